@@ -1,0 +1,396 @@
+"""Centreline geometry of n twisted filaments, after the paper's model.
+
+All lengths are in mm and angles in radians unless a name says ``_deg``. The
+frame is the twist-axis frame: ``s`` runs along the twist axis with ``s = 0`` at
+the middle of the bundle (the middle between the clamps), the clamps at
+``s = -L/2`` and ``s = +L/2``; points are stored ``(s, y', x')``, in the same
+order as the volume's ``(z, y, x)``.
+
+Two regimes (sections "Experimental System" and "Bundle structure"):
+
+* **Before contact** (``theta <= theta_c``) every filament is the straight line
+  between its clamp points, rotated by ``theta`` against each other: the lines
+  are generators of a hyperboloid of one sheet, with closest approach
+  ``R_0 cos(theta/2)`` to the axis.
+* **After contact** a helical bundle of length ``L_B`` sits in the middle. Inside
+  it filament ``i`` turns about the axis at one twist rate
+  ``Omega_B = (theta - theta_c) / L_B`` at radius ``r_i(s)``, so that
+  ``tan(phi_i) = Omega_B r_i`` (Eq. (2)). Between the bundle ends and the clamps
+  each filament is straight and enters the bundle tangentially in projection,
+  so its projected length is ``sqrt(R_0^2 - r_i^2)`` and
+  ``tan(alpha_i) = 2 sqrt(R_0^2 - r_i^2) / (L - L_B)`` (Eq. (14) of the paper,
+  the fan-out inclination).
+
+The clamp points follow from the bundle: a filament that enters the bundle at
+radius ``r`` has turned by ``arccos(r / R_0)`` about the axis over its fan-out.
+For the ordered ring at the contact radius this is ``theta_c / 2`` at each end and
+the clamp points are uniform; in a disordered packing, where ``r_i`` differ, they
+deviate from uniform by a few degrees (recorded as the truth's clamp angles).
+This keeps Eq. (2) and the tangent fan-out exact, which is what a phantom has
+to provide to test the measurements.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import optimize
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "hyperboloid_length",
+    "contact_angle",
+    "ring_radius",
+    "compact_packing",
+    "BundleGeometry",
+    "resolve_geometry",
+    "sample_centrelines",
+    "Centrelines",
+    "min_separation",
+]
+
+
+def hyperboloid_length(L_0: float, R_0: float, theta: float) -> float:
+    """End-to-end length ``L = sqrt(L_0^2 - 4 R_0^2 sin^2(theta/2))`` of straight filaments.
+
+    Eq. (11) of the paper: inextensible filaments of length ``L_0`` between clamps
+    of radius ``R_0`` twisted by ``theta`` (radians) before contact.
+    """
+    value = L_0**2 - 4.0 * R_0**2 * np.sin(theta / 2.0) ** 2
+    if np.any(value <= 0):
+        raise ValueError(f"filaments of length {L_0} mm cannot span clamps of radius {R_0} mm "
+                         f"twisted by {np.degrees(theta):.1f} deg")
+    return float(np.sqrt(value))
+
+
+def _generator_distance(theta: float, n: int, R_0: float, L_0: float) -> float:
+    """Shortest distance between two neighbouring straight filaments (hyperboloid generators)."""
+    L = hyperboloid_length(L_0, R_0, theta)
+    delta = 2.0 * np.pi / n
+    a0, a1 = 0.0, delta
+    p0 = np.array([-L / 2, R_0 * np.sin(a0), R_0 * np.cos(a0)])
+    q0 = np.array([L / 2, R_0 * np.sin(a0 + theta), R_0 * np.cos(a0 + theta)])
+    p1 = np.array([-L / 2, R_0 * np.sin(a1), R_0 * np.cos(a1)])
+    q1 = np.array([L / 2, R_0 * np.sin(a1 + theta), R_0 * np.cos(a1 + theta)])
+    u, v = q0 - p0, q1 - p1
+    w = p0 - p1
+    # closest points of the two segments: solve the 2x2 normal equations, clip to [0, 1]
+    a, b, c, dd, e = u @ u, u @ v, v @ v, u @ w, v @ w
+    den = a * c - b * b
+    s = np.clip((b * e - c * dd) / den, 0, 1) if den > 1e-12 else 0.5
+    t = np.clip((a * e - b * dd) / den, 0, 1) if den > 1e-12 else 0.5
+    return float(np.linalg.norm(w + s * u - t * v))
+
+
+def contact_angle(n: int, d: float, R_0: float, L_0: float) -> float:
+    """Twist angle ``theta_c`` (radians) at which neighbouring straight filaments first touch.
+
+    Solves exactly, for the straight-filament (hyperboloid) geometry, for the
+    angle at which the shortest distance between neighbouring filament axes
+    equals the diameter ``d``. The paper's Eq. (1) approximates the same
+    condition, ``cos(theta_c/2) = R_c / R_0`` with the contact ring radius
+    ``R_c``; for ``n = 2`` the exact answer is ``R_c = d / 2``.
+    """
+    if n < 2:
+        raise ValueError(f"n must be at least 2 filaments, got {n}")
+    if _generator_distance(1e-6, n, R_0, L_0) <= d:
+        raise ValueError(f"{n} filaments of diameter {d} mm do not fit on clamps of radius {R_0} mm")
+    upper = min(np.pi, 2.0 * np.arcsin(min(1.0, L_0 / (2.0 * R_0))) - 1e-9)
+    if _generator_distance(upper, n, R_0, L_0) > d:
+        raise ValueError(f"{n} filaments of diameter {d} mm on clamps of radius {R_0} mm never touch")
+    return float(optimize.brentq(lambda t: _generator_distance(t, n, R_0, L_0) - d, 1e-6, upper, xtol=1e-10))
+
+
+def _helix_gap(r: float, delta: float, omega: float) -> float:
+    """Shortest distance between two helices of radius r, twist rate omega, phase delta apart."""
+    if omega <= 0:
+        return 2.0 * r * np.sin(delta / 2.0)
+
+    def dist2(s):
+        return 2.0 * r * r * (1.0 - np.cos(omega * s + delta)) + s * s
+
+    res = optimize.minimize_scalar(dist2, bounds=(-delta / omega, 0.0), method="bounded",
+                                   options={"xatol": 1e-9})
+    return float(np.sqrt(min(res.fun, dist2(0.0))))
+
+
+def ring_radius(n: int, d: float, omega: float) -> float:
+    """Radius of an ordered ring of n helices of diameter d whose neighbours touch.
+
+    Neighbouring helices (phase ``2 pi / n`` apart, twist rate ``omega``) are at
+    shortest distance ``d``. For large ``n`` this approaches the paper's
+    ``2 pi R = n d / cos(phi)``; for ``n = 2`` it is ``d / 2``.
+    """
+    delta = 2.0 * np.pi / n
+    lo, hi = 1e-6, n * d  # gap(lo) < d < gap(hi)
+    return float(optimize.brentq(lambda r: _helix_gap(r, delta, omega) - d, lo, hi, xtol=1e-10))
+
+
+def _required_separation(pos: np.ndarray, d: float, omega: float) -> np.ndarray:
+    """Centre distance at which two oblique cross-sections touch, for every pair.
+
+    The cross-section of a helix at radius r perpendicular to the axis is an
+    ellipse with semi-axis d/2 along the radius and (d/2)/cos(phi) along the
+    azimuth (tan(phi) = omega r). The separation is the sum of the two ellipse
+    radii along the line joining the centres.
+    """
+    r = np.hypot(pos[:, 0], pos[:, 1])
+    cos_phi = 1.0 / np.sqrt(1.0 + (omega * r) ** 2)
+    a = d / 2.0
+    b = a / cos_phi
+    diff = pos[None, :, :] - pos[:, None, :]                       # (i, j, 2), j - i
+    dist = np.hypot(diff[..., 0], diff[..., 1]) + 1e-12
+    unit = diff / dist[..., None]
+    radial = pos / np.maximum(r, 1e-12)[:, None]
+    cos_beta = np.abs(np.einsum("ijk,ik->ij", unit, radial))      # angle to the radius of i
+    sin_beta = np.sqrt(np.clip(1.0 - cos_beta**2, 0.0, 1.0))
+    rho_i = a * b[:, None] / np.sqrt((b[:, None] * cos_beta) ** 2 + (a * sin_beta) ** 2)
+    return rho_i + rho_i.T
+
+
+def compact_packing(n: int, d: float, omega: float, start: np.ndarray, *, n_iter: int = 400) -> np.ndarray:
+    """A disordered, compact packing of n oblique filament cross-sections.
+
+    Starting from positions ``start`` (shape (n, 2), mm), alternately pulls every
+    filament towards the axis and pushes apart every overlapping pair until the
+    packing is jammed. Returns positions (y', x') in mm, centred on their mean
+    so that the twist axis passes through the bundle's centroid.
+    """
+    pos = np.array(start, dtype=float)
+    for it in range(n_iter):
+        pull = 0.02 * (1.0 - it / n_iter)
+        pos -= pull * pos
+        for _ in range(8):
+            need = _required_separation(pos, d, omega)
+            diff = pos[None, :, :] - pos[:, None, :]
+            dist = np.hypot(diff[..., 0], diff[..., 1])
+            np.fill_diagonal(dist, np.inf)
+            overlap = np.clip(need - dist, 0.0, None)
+            if overlap.max() < 1e-4 * d:
+                break
+            push = (overlap / (2.0 * dist))[..., None] * diff     # move j away from i
+            pos += push.sum(axis=0)
+        pos -= pos.mean(axis=0)
+    # final clean-up: no overlap left beyond a hair
+    for _ in range(200):
+        need = _required_separation(pos, d, omega)
+        diff = pos[None, :, :] - pos[:, None, :]
+        dist = np.hypot(diff[..., 0], diff[..., 1])
+        np.fill_diagonal(dist, np.inf)
+        overlap = np.clip(need - dist, 0.0, None)
+        if overlap.max() < 1e-4 * d:
+            break
+        pos += ((overlap / (2.0 * dist))[..., None] * diff).sum(axis=0)
+    return pos - pos.mean(axis=0)
+
+
+@dataclass(frozen=True)
+class BundleGeometry:
+    """Resolved geometry of one twisted configuration (mm, radians).
+
+    ``r0`` and ``psi0`` are each filament's radius and azimuth at ``s = 0`` (the
+    bundle centre, or the waist of the hyperboloid before contact).
+    """
+
+    n: int
+    d: float
+    R_0: float
+    L_0: float
+    L: float
+    theta: float
+    theta_c: float
+    bundled: bool
+    L_B: float
+    omega_B: float
+    r0: np.ndarray
+    psi0: np.ndarray
+    migration_amplitude: np.ndarray
+    migration_phase: np.ndarray
+    migration_wavelength: float
+    packing: str
+
+    def radius(self, i: int, s: np.ndarray) -> np.ndarray:
+        """r_i(s) inside the bundle: r0 plus slow sinusoidal migration."""
+        k = 2.0 * np.pi / self.migration_wavelength
+        return self.r0[i] + self.migration_amplitude[i] * np.sin(k * s + self.migration_phase[i])
+
+    def radius_slope(self, i: int, s: np.ndarray) -> np.ndarray:
+        k = 2.0 * np.pi / self.migration_wavelength
+        return self.migration_amplitude[i] * k * np.cos(k * s + self.migration_phase[i])
+
+
+def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, L: float | None = None,
+                     L_B: float | None = None, theta_c: float | None = None, packing: str = "auto",
+                     migration_amplitude: float = 0.0, migration_wavelength: float = 20.0,
+                     rng: np.random.Generator) -> BundleGeometry:
+    """Fill in the geometry that the given parameters leave open.
+
+    Defaults follow the paper: ``theta_c`` is the exact contact angle of the
+    straight filaments (:func:`contact_angle`); before contact
+    ``L = sqrt(L_0^2 - 4 R_0^2 sin^2(theta/2))`` (Eq. (11)); after contact the
+    filaments keep their length, ``L_0^2 = L^2 + W^2`` with the projected length
+    ``W = 2 sqrt(R_0^2 - R_B^2) + R_B (theta - theta_c)`` (Eqs. (19)-(22) with
+    ``lambda`` fixed), and ``L_B = L R_B (theta - theta_c) / W``, the bundle length
+    at which the bundle and fan-out inclinations agree (the equilibrium of
+    Eq. (18) with ``delta L = 0``). ``R_B`` is the radius of gyration of the packing.
+    """
+    if theta_c is None:
+        theta_c = contact_angle(n, d, R_0, L_0)
+    if packing == "auto":
+        packing = "ring" if n <= 4 else "disordered"
+    if packing not in ("ring", "disordered"):
+        raise ValueError(f"packing must be 'auto', 'ring' or 'disordered', got {packing!r}")
+    zeros = np.zeros(n)
+
+    if theta <= theta_c:
+        L_res = hyperboloid_length(L_0, R_0, theta) if L is None else float(L)
+        r0 = np.full(n, R_0 * np.cos(theta / 2.0))
+        psi0 = 2.0 * np.pi * np.arange(n) / n + theta / 2.0
+        return BundleGeometry(n, d, R_0, L_0, L_res, theta, theta_c, False, 0.0, 0.0, r0, psi0,
+                              zeros, zeros, float(migration_wavelength), "hyperboloid")
+
+    dtheta = theta - theta_c
+    start = None
+    if packing == "disordered":
+        radius = 0.6 * d * np.sqrt(n)
+        rr = radius * np.sqrt(rng.uniform(0, 1, n))
+        aa = rng.uniform(0, 2 * np.pi, n)
+        start = np.column_stack([rr * np.sin(aa), rr * np.cos(aa)])
+    omega = 0.0
+    for _ in range(6):  # the packing depends weakly on the twist rate through the oblique sections
+        if packing == "ring":
+            r0 = np.full(n, ring_radius(n, d, omega))
+            psi0 = 2.0 * np.pi * np.arange(n) / n
+        else:
+            pos = compact_packing(n, d, omega, start)
+            r0 = np.hypot(pos[:, 0], pos[:, 1])
+            psi0 = np.arctan2(pos[:, 0], pos[:, 1])
+        R_B = float(np.sqrt(np.mean(r0**2)))
+        W = 2.0 * np.sqrt(R_0**2 - R_B**2) + R_B * dtheta
+        if L is None:
+            if W >= L_0:
+                raise ValueError(f"filaments of length L_0 = {L_0} mm are too short to be twisted by "
+                                 f"{np.degrees(theta):.0f} deg on clamps of radius {R_0} mm")
+            L_res = float(np.sqrt(L_0**2 - W**2))
+        else:
+            L_res = float(L)
+        L_B_res = L_res * R_B * dtheta / W if L_B is None else float(L_B)
+        new_omega = dtheta / L_B_res
+        if abs(new_omega - omega) < 1e-9:
+            break
+        omega = new_omega
+    if not 0 < L_B_res < L_res:
+        raise ValueError(f"bundle length L_B = {L_B_res:.3g} mm must lie between 0 and L = {L_res:.3g} mm")
+    if np.any(r0 >= R_0):
+        raise ValueError(f"the bundle (R_max = {r0.max():.3g} mm) does not fit inside the clamps (R_0 = {R_0} mm)")
+
+    amplitude = np.minimum(float(migration_amplitude), 0.8 * r0)
+    phase = rng.uniform(0, 2 * np.pi, n) if migration_amplitude > 0 else zeros
+    return BundleGeometry(n, d, R_0, L_0, L_res, theta, theta_c, True, float(L_B_res), float(dtheta / L_B_res),
+                          r0, psi0, amplitude, phase, float(migration_wavelength), packing)
+
+
+@dataclass(frozen=True)
+class Centrelines:
+    """Densely sampled centrelines in the axis frame.
+
+    ``points[i]`` (m, 3) are ``(s, y', x')`` in mm, ``tangents[i]`` unit tangents in
+    the same order pointing towards +s, ``region[i]`` 0 (low fan-out), 1 (bundle),
+    2 (high fan-out), or 3 (hyperboloid, before contact), ``radius[i]`` the distance
+    from the axis in mm.
+    """
+
+    points: list[np.ndarray]
+    tangents: list[np.ndarray]
+    region: list[np.ndarray]
+    radius: list[np.ndarray]
+    clamp_angle_low: np.ndarray
+    clamp_angle_high: np.ndarray
+
+    @property
+    def inclination(self) -> list[np.ndarray]:
+        """Angle of each tangent to the twist axis (radians)."""
+        return [np.arccos(np.clip(t[:, 0], -1.0, 1.0)) for t in self.tangents]
+
+
+def sample_centrelines(g: BundleGeometry, step: float) -> Centrelines:
+    """Sample every filament's centreline every ``step`` mm along the axis."""
+    half = g.L / 2.0
+    points, tangents, regions, radii = [], [], [], []
+    clamp_low = np.empty(g.n)
+    clamp_high = np.empty(g.n)
+    for i in range(g.n):
+        if not g.bundled:
+            a_low = g.psi0[i] - g.theta / 2.0
+            a_high = g.psi0[i] + g.theta / 2.0
+            s = np.linspace(-half, half, max(2, int(np.ceil(g.L / step)) + 1))
+            p_low = g.R_0 * np.array([np.sin(a_low), np.cos(a_low)])
+            p_high = g.R_0 * np.array([np.sin(a_high), np.cos(a_high)])
+            t = (s + half) / g.L
+            yx = p_low[None, :] + t[:, None] * (p_high - p_low)[None, :]
+            pts = np.column_stack([s, yx])
+            tan = np.tile(np.array([g.L, *(p_high - p_low)]), (len(s), 1))
+            region = np.full(len(s), 3, np.int8)
+            clamp_low[i], clamp_high[i] = a_low, a_high
+        else:
+            hb = g.L_B / 2.0
+            fan = half - hb
+            s_b = np.linspace(-hb, hb, max(2, int(np.ceil(g.L_B / step)) + 1))
+            r = g.radius(i, s_b)
+            dr = g.radius_slope(i, s_b)
+            psi = g.psi0[i] + g.omega_B * s_b
+            yx_b = np.column_stack([r * np.sin(psi), r * np.cos(psi)])
+            # d/ds of (r sin psi, r cos psi)
+            t_b = np.column_stack([np.ones_like(s_b),
+                                   dr * np.sin(psi) + r * g.omega_B * np.cos(psi),
+                                   dr * np.cos(psi) - r * g.omega_B * np.sin(psi)])
+            parts_p, parts_t, parts_r = [], [], []
+            for end, sign in ((0, -1.0), (-1, 1.0)):
+                e_yx = yx_b[end]
+                re, pe = r[end], psi[end]
+                e_psi = np.array([np.cos(pe), -np.sin(pe)])  # direction of increasing psi, (y, x)
+                c_yx = e_yx + sign * np.sqrt(g.R_0**2 - re**2) * e_psi
+                angle = pe + sign * np.arccos(re / g.R_0)
+                if sign < 0:
+                    clamp_low[i] = angle
+                else:
+                    clamp_high[i] = angle
+                m = max(2, int(np.ceil(fan / step)) + 1)
+                u = np.linspace(0.0, 1.0, m)  # 0 at the bundle end, 1 at the clamp
+                s_f = sign * (hb + u * fan)
+                yx_f = e_yx[None, :] + u[:, None] * (c_yx - e_yx)[None, :]
+                direction = np.array([fan, *(sign * (c_yx - e_yx))])  # towards +s
+                parts_p.append(np.column_stack([s_f, yx_f]))
+                parts_t.append(np.tile(direction, (m, 1)))
+            low_p, high_p = parts_p
+            low_t, high_t = parts_t
+            # order along +s: low fan-out reversed (clamp -> bundle), bundle, high fan-out
+            pts = np.concatenate([low_p[::-1][:-1], np.column_stack([s_b, yx_b]), high_p[1:]])
+            tan = np.concatenate([low_t[:-1], t_b, high_t[1:]])
+            region = np.concatenate([np.zeros(len(low_p) - 1, np.int8), np.ones(len(s_b), np.int8),
+                                     np.full(len(high_p) - 1, 2, np.int8)])
+        tan = tan / np.linalg.norm(tan, axis=1, keepdims=True)
+        points.append(pts)
+        tangents.append(tan)
+        regions.append(region)
+        radii.append(np.hypot(pts[:, 1], pts[:, 2]))
+    return Centrelines(points, tangents, regions, radii, clamp_low, clamp_high)
+
+
+def min_separation(lines: Centrelines, region: int | None = 1) -> float:
+    """Shortest distance (mm) between the centrelines of two different filaments.
+
+    Restricted to one region (default 1, the bundle). Equal to ``d`` where
+    neighbours just touch; less where the phantom lets them overlap (migration).
+    """
+    pts = [p if region is None else p[reg == region] for p, reg in zip(lines.points, lines.region)]
+    best = np.inf
+    for i in range(len(pts) - 1):
+        if len(pts[i]) == 0:
+            continue
+        tree = cKDTree(pts[i])
+        others = [q for q in pts[i + 1:] if len(q)]
+        if others:
+            best = min(best, float(tree.query(np.concatenate(others), k=1)[0].min()))
+    return float(best)

@@ -1,0 +1,575 @@
+"""Synthetic CT volumes of twisted filament bundles, with their ground truth.
+
+A phantom is a generator, in the sense of PoreSpy's ``generators``: a function
+that returns an image and, here, the truth it was made from, so that every
+measurement ctbundle makes can be checked against known values.
+
+:func:`make_phantom` builds the paper's geometry (:mod:`ctbundle.geometry`),
+places it in the scanner frame (optional tilt of the twist axis against z, and
+an offset from the image centre), renders every slice and degrades it like a
+CT scan:
+
+1. each slice shows each filament's exact oblique cross-section, the section of
+   a cylinder of diameter ``d`` about the local tangent: an ellipse with
+   semi-minor ``d/2`` and semi-major ``(d/2)/cos(tilt)`` along the projected
+   tangent, with partial-volume edges (a one-pixel linear ramp of the in-plane
+   signed distance); touching filaments merge as the union of their sections;
+2. optional clamps: a bright disc slab beyond each clamp plane;
+3. blur with a Gaussian point-spread function (``psf_sigma_mm``);
+4. either Gaussian noise at a contrast-to-noise ratio ``cnr`` plus ring
+   artefacts, or (``fbp=True``) a simulated acquisition: forward projection of
+   each slice (Radon transform), detector noise and per-detector offsets, and
+   filtered back-projection, which gives real streaks, rings and noise texture;
+5. quantisation to the output dtype.
+
+The truth holds the centre of every filament in every slice in the table
+schema that tracking produces (``filament, z, y, x`` in voxels, z the slice
+index) and, per filament, the true ``r``, ``phi``, ``alpha``, ``Omega_B``, ``L_B``
+and the bundle ends. The same ``rng`` seed gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy import ndimage
+
+from . import geometry
+from .io import parse_voxel_size
+
+__all__ = ["PhantomParams", "PhantomTruth", "make_phantom", "REGION_NAMES"]
+
+REGION_NAMES = {0: "fanout_low", 1: "bundle", 2: "fanout_high", 3: "hyperboloid"}
+
+
+@dataclass(frozen=True)
+class PhantomParams:
+    """Parameters of a phantom, in mm and degrees.
+
+    Geometry
+    --------
+    n_filaments : number of filaments n.
+    theta_deg : applied twist theta.
+    diameter_mm : filament diameter d (2.5 mm: the paper's stretched silicone).
+    clamp_radius_mm : clamp radius R_0 (20 mm: the paper's X-ray apparatus).
+    filament_length_mm : filament length L_0 between the clamps (110 mm).
+    length_mm : end-to-end distance L; default from L_0 (see
+        :func:`ctbundle.geometry.resolve_geometry`).
+    bundle_length_mm : bundle length L_B; default from the paper's equilibrium
+        condition (bundle and fan-out inclinations equal).
+    theta_c_deg : contact angle theta_c; default the exact contact angle of the
+        straight filaments.
+    packing : ``"auto"`` (ring for n <= 4, else disordered), ``"ring"`` or
+        ``"disordered"`` (a seeded compact packing of non-overlapping sections).
+    migration_amplitude_mm, migration_wavelength_mm : slow radial migration in
+        the bundle, ``r_i(s) = r_i + A sin(2 pi s / lambda + phase_i)`` (the
+        amplitude is capped at 0.8 r_i so that no filament crosses the axis).
+
+    Scanner frame
+    -------------
+    tilt_deg, tilt_azimuth_deg : tilt of the twist axis against the scanner z
+        axis, towards the image-plane direction at ``tilt_azimuth_deg`` from +x
+        towards +y.
+    offset_mm : (y, x) offset of the twist axis from the image centre.
+    voxel_size_mm : one number or (dz, dy, dx).
+    fov_mm : (low, high) range along the twist axis covered by the volume,
+        relative to the bundle centre; default clamp to clamp (with the clamp
+        slabs when ``clamp_thickness_mm > 0``).
+    shape_yx : image size; default just large enough for the filaments in view.
+    clamp_thickness_mm : thickness of the clamp discs shown beyond each clamp
+        plane (0: none).
+
+    Degradation
+    -----------
+    psf_sigma_mm : Gaussian blur; None for no blur.
+    cnr : contrast-to-noise ratio (filament minus background over the noise
+        standard deviation); None for no noise.
+    ring_amplitude : standard deviation of the ring artefacts as a fraction of
+        the contrast (0: none).
+    fbp : simulate the acquisition with Radon transform and filtered
+        back-projection instead of adding noise in the image.
+    n_angles : projections for ``fbp`` (default: about pi/2 times the image width).
+    dtype : ``"uint8"``, ``"uint16"`` or ``"float32"``; background and filament
+        levels are 35% and 65% of the integer range (0 and 1 for float32).
+    """
+
+    n_filaments: int = 16
+    theta_deg: float = 720.0
+    diameter_mm: float = 2.5
+    clamp_radius_mm: float = 20.0
+    filament_length_mm: float = 110.0
+    length_mm: float | None = None
+    bundle_length_mm: float | None = None
+    theta_c_deg: float | None = None
+    packing: str = "auto"
+    migration_amplitude_mm: float = 0.0
+    migration_wavelength_mm: float = 20.0
+    tilt_deg: float = 0.0
+    tilt_azimuth_deg: float = 0.0
+    offset_mm: tuple[float, float] = (0.0, 0.0)
+    voxel_size_mm: float | tuple[float, float, float] = 0.23
+    fov_mm: tuple[float, float] | None = None
+    shape_yx: tuple[int, int] | None = None
+    clamp_thickness_mm: float = 0.0
+    psf_sigma_mm: float | None = 0.1
+    cnr: float | None = 8.0
+    ring_amplitude: float = 0.0
+    fbp: bool = False
+    n_angles: int | None = None
+    dtype: str = "uint8"
+
+    def __post_init__(self):
+        def check(name, ok, what):
+            if not ok:
+                raise ValueError(f"{name} must be {what}, got {getattr(self, name)!r}")
+
+        check("n_filaments", isinstance(self.n_filaments, (int, np.integer)) and self.n_filaments >= 2,
+              "an integer >= 2")
+        check("theta_deg", np.isfinite(self.theta_deg) and self.theta_deg >= 0, "a twist angle >= 0 degrees")
+        for name in ("diameter_mm", "clamp_radius_mm", "filament_length_mm", "migration_wavelength_mm"):
+            check(name, np.isfinite(getattr(self, name)) and getattr(self, name) > 0, "positive")
+        for name in ("length_mm", "bundle_length_mm"):
+            value = getattr(self, name)
+            check(name, value is None or (np.isfinite(value) and value > 0), "positive or None")
+        check("migration_amplitude_mm", self.migration_amplitude_mm >= 0, ">= 0")
+        check("tilt_deg", 0 <= abs(self.tilt_deg) < 45, "between -45 and 45 degrees")
+        check("clamp_thickness_mm", self.clamp_thickness_mm >= 0, ">= 0")
+        check("cnr", self.cnr is None or self.cnr > 0, "positive or None")
+        check("psf_sigma_mm", self.psf_sigma_mm is None or self.psf_sigma_mm >= 0, ">= 0 or None")
+        check("ring_amplitude", self.ring_amplitude >= 0, ">= 0")
+        check("dtype", self.dtype in ("uint8", "uint16", "float32"), "'uint8', 'uint16' or 'float32'")
+        check("packing", self.packing in ("auto", "ring", "disordered"), "'auto', 'ring' or 'disordered'")
+        check("offset_mm", len(self.offset_mm) == 2, "two numbers (y, x)")
+        if self.fov_mm is not None:
+            check("fov_mm", len(self.fov_mm) == 2 and self.fov_mm[0] < self.fov_mm[1], "(low, high) with low < high")
+        parse_voxel_size(self.voxel_size_mm, name="voxel_size_mm")
+
+    @property
+    def voxel_size(self) -> tuple[float, float, float]:
+        return parse_voxel_size(self.voxel_size_mm, name="voxel_size_mm")
+
+
+@dataclass(frozen=True)
+class PhantomTruth:
+    """Ground truth of a phantom.
+
+    Attributes
+    ----------
+    params : PhantomParams
+    shape, voxel_size_mm : the volume's shape (z, y, x) and voxel size (dz, dy, dx).
+    bundled : whether the filaments form a bundle (theta > theta_c).
+    theta_c_deg, length_mm, bundle_length_mm, twist_rate_rad_per_mm :
+        theta_c, L, L_B and Omega_B = (theta - theta_c) / L_B (L_B and Omega_B are
+        0 before contact).
+    axis_point_vox : (z, y, x) of the bundle centre on the twist axis, in voxels.
+    axis_direction : unit direction (dz, dy, dx) of the twist axis in physical
+        space, pointing towards +z.
+    bundle_z_vox : slice coordinates (z) where the twist axis crosses the two
+        bundle ends (None before contact).
+    R_g_mm, R_min_mm, R_max_mm : radius of gyration, smallest and largest
+        filament radius at the bundle centre (s = 0).
+    min_separation_mm : shortest distance between two filament axes in the
+        bundle (d where neighbours just touch; less where they are pressed).
+    centres : DataFrame, one row per filament and slice in which its centre lies
+        inside the image: ``filament, z, y, x`` (voxels), ``s_mm`` (position
+        along the twist axis from the bundle centre), ``r_mm`` (distance from the
+        axis), ``inclination_deg`` (angle of the tangent to the twist axis: phi
+        in the bundle, alpha in the fan-outs), ``tilt_deg`` (angle of the tangent
+        to the scanner z axis, which sets the ellipse of the cross-section),
+        ``tz, ty, tx`` (unit tangent, physical space) and ``region``.
+    filaments : DataFrame, one row per filament: ``filament``, ``r_mm`` and
+        ``phi_deg`` at the bundle centre (before contact: closest approach and
+        inclination), ``r_low_mm``/``r_high_mm`` where it enters the bundle at
+        each end, ``alpha_low_deg``/``alpha_high_deg`` the fan-out inclinations,
+        ``clamp_angle_low_deg``/``clamp_angle_high_deg``, ``twist_deg`` (its
+        total turn about the axis between the clamps), the migration amplitude
+        and phase.
+    """
+
+    params: PhantomParams
+    shape: tuple[int, int, int]
+    voxel_size_mm: tuple[float, float, float]
+    bundled: bool
+    theta_c_deg: float
+    length_mm: float
+    bundle_length_mm: float
+    twist_rate_rad_per_mm: float
+    axis_point_vox: tuple[float, float, float]
+    axis_direction: tuple[float, float, float]
+    tilt_deg: float
+    bundle_z_vox: tuple[float, float] | None
+    R_g_mm: float
+    R_min_mm: float
+    R_max_mm: float
+    min_separation_mm: float
+    packing: str
+    centres: pd.DataFrame = field(repr=False)
+    filaments: pd.DataFrame = field(repr=False)
+    warnings: tuple[str, ...] = ()
+
+    def summary(self) -> dict:
+        """Everything but the per-slice centres, as plain JSON-ready values."""
+        out = {}
+        for f in fields(self):
+            if f.name in ("centres", "filaments"):
+                continue
+            value = getattr(self, f.name)
+            out[f.name] = asdict(value) if f.name == "params" else _plain(value)
+        out["filaments"] = _plain(self.filaments.to_dict(orient="records"))
+        return out
+
+    def save(self, volume_path) -> tuple[Path, Path]:
+        """Write ``<stem>.truth.json`` (summary and per filament) and ``<stem>.truth.csv`` (centres)."""
+        volume_path = Path(volume_path)
+        stem = volume_path.with_suffix("")
+        json_path = stem.with_name(stem.name + ".truth.json")
+        csv_path = stem.with_name(stem.name + ".truth.csv")
+        json_path.write_text(json.dumps(self.summary(), indent=2) + "\n")
+        self.centres.to_csv(csv_path, index=False, float_format="%.4f")
+        return json_path, csv_path
+
+    @classmethod
+    def load(cls, volume_path) -> "PhantomTruth":
+        """Read the truth saved beside a phantom volume by :meth:`save`."""
+        volume_path = Path(volume_path)
+        stem = volume_path.with_suffix("")
+        json_path = stem.with_name(stem.name + ".truth.json")
+        csv_path = stem.with_name(stem.name + ".truth.csv")
+        for p in (json_path, csv_path):
+            if not p.exists():
+                raise ValueError(f"{p}: no phantom truth beside {volume_path}")
+        data = json.loads(json_path.read_text())
+        params = data.pop("params")
+        for key in ("offset_mm", "fov_mm", "shape_yx", "voxel_size_mm"):
+            if isinstance(params.get(key), list):
+                params[key] = tuple(params[key])
+        filaments = pd.DataFrame(data.pop("filaments"))
+        for key in ("shape", "voxel_size_mm", "axis_point_vox", "axis_direction", "bundle_z_vox", "warnings"):
+            if isinstance(data.get(key), list):
+                data[key] = tuple(data[key])
+        return cls(params=PhantomParams(**params), centres=pd.read_csv(csv_path), filaments=filaments, **data)
+
+
+def _plain(value):
+    """numpy scalars and arrays to plain Python for JSON."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# --------------------------------------------------------------------------- frame
+
+def _tilt_rotation(tilt: float, azimuth: float) -> np.ndarray:
+    """Rotation (in (z, y, x) components) taking the z axis to the tilted twist axis."""
+    axis = np.array([np.cos(tilt), np.sin(tilt) * np.sin(azimuth), np.sin(tilt) * np.cos(azimuth)])
+    if tilt == 0:
+        return np.eye(3)
+    k = np.cross([1.0, 0.0, 0.0], axis)
+    k /= np.linalg.norm(k)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    R = np.eye(3) + np.sin(tilt) * K + (1 - np.cos(tilt)) * K @ K
+    if not np.allclose(R @ [1.0, 0.0, 0.0], axis):  # cross product handedness in (z, y, x) order
+        R = np.eye(3) - np.sin(tilt) * K + (1 - np.cos(tilt)) * K @ K
+    return R
+
+
+def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: bool = False,
+                 **kwargs) -> tuple[np.ndarray, PhantomTruth]:
+    """Generate a CT volume of n twisted filaments and its ground truth.
+
+    Parameters
+    ----------
+    params : PhantomParams, optional
+        All parameters; or give them as keyword arguments (``n_filaments=8,
+        theta_deg=360, ...``), which override fields of ``params``.
+    rng : int or numpy.random.Generator, optional
+        Seed for the packing, migration phases, noise and rings. The same seed
+        gives the same bytes.
+    progress : bool
+        Show a progress bar over slices (tqdm).
+
+    Returns
+    -------
+    volume : ndarray, shape (z, y, x), dtype ``params.dtype``
+    truth : PhantomTruth
+
+    Examples
+    --------
+    >>> vol, truth = make_phantom(n_filaments=4, theta_deg=360, voxel_size_mm=0.5,
+    ...                           fov_mm=(-5, 5), rng=1)
+    >>> vol.shape[0] == len(truth.centres.z.unique())
+    True
+    """
+    params = replace(params or PhantomParams(), **kwargs)
+    rng = np.random.default_rng(rng)
+    dz, dy, dx = params.voxel_size
+    d = params.diameter_mm
+    found_warnings: list[str] = []
+
+    g = geometry.resolve_geometry(
+        params.n_filaments, np.radians(params.theta_deg), d=d, R_0=params.clamp_radius_mm,
+        L_0=params.filament_length_mm, L=params.length_mm, L_B=params.bundle_length_mm,
+        theta_c=None if params.theta_c_deg is None else np.radians(params.theta_c_deg),
+        packing=params.packing, migration_amplitude=params.migration_amplitude_mm,
+        migration_wavelength=params.migration_wavelength_mm, rng=rng)
+    step = min(dz, dy, dx) / 4.0
+    lines = geometry.sample_centrelines(g, step)
+    sep = geometry.min_separation(lines, region=1) if g.bundled else float("nan")
+    if g.bundled and sep < 0.7 * d:
+        found_warnings.append(f"filament axes come within {sep:.2f} mm (d = {d} mm) in the bundle: "
+                              f"sections overlap strongly; reduce the migration amplitude")
+
+    # ---- scanner frame: slice k lies at world z = k dz
+    R = _tilt_rotation(np.radians(params.tilt_deg), np.radians(params.tilt_azimuth_deg))
+    axis_dir = R @ np.array([1.0, 0.0, 0.0])
+    half = g.L / 2.0
+    fov = params.fov_mm if params.fov_mm is not None else (-half - params.clamp_thickness_mm,
+                                                           half + params.clamp_thickness_mm)
+    nz = int(round((fov[1] - fov[0]) * axis_dir[0] / dz)) + 1
+    world = [p @ R.T for p in lines.points]  # (s, y', x') -> tilted (z, y, x), origin at the bundle centre
+    world_t = [t @ R.T for t in lines.tangents]
+    z_origin = -fov[0] * axis_dir[0]  # world z of the bundle centre
+    if params.shape_yx is not None:
+        ny, nx = (int(v) for v in params.shape_yx)
+    else:
+        z_lo, z_hi = -z_origin, (nz - 1) * dz - z_origin
+        in_view = [w[(w[:, 0] >= z_lo - d) & (w[:, 0] <= z_hi + d)] for w in world]
+        reach = np.concatenate([np.abs(w[:, 1:]) for w in in_view if len(w)] or [np.zeros((1, 2))])
+        margin = d + 3 * min(dy, dx)
+        if params.clamp_thickness_mm > 0:
+            reach = np.vstack([reach, [params.clamp_radius_mm + d] * 2])
+        ny = 2 * int(np.ceil((reach[:, 0].max() + abs(params.offset_mm[0]) + margin) / dy)) + 1
+        nx = 2 * int(np.ceil((reach[:, 1].max() + abs(params.offset_mm[1]) + margin) / dx)) + 1
+    centre_yx = np.array([(ny - 1) / 2 * dy + params.offset_mm[0], (nx - 1) / 2 * dx + params.offset_mm[1]])
+    origin = np.array([z_origin, *centre_yx])
+    world = [w + origin for w in world]
+
+    # ---- truth centres: where each centreline crosses each slice plane
+    slice_z = np.arange(nz) * dz
+    rows = []
+    for i in range(g.n):
+        w, t = world[i], world_t[i]
+        if np.any(np.diff(w[:, 0]) <= 0):
+            raise ValueError(f"filament {i} turns back along z (tilt {params.tilt_deg} deg plus inclination "
+                             f"reach 90 deg); reduce the tilt or the twist")
+        k = np.flatnonzero((slice_z >= w[0, 0]) & (slice_z <= w[-1, 0]))
+        if len(k) == 0:
+            continue
+        zq = slice_z[k]
+        cols = {name: np.interp(zq, w[:, 0], w[:, j]) for j, name in ((1, "y_mm"), (2, "x_mm"))}
+        tan = np.column_stack([np.interp(zq, w[:, 0], t[:, j]) for j in range(3)])
+        tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+        s_mm = np.interp(zq, w[:, 0], lines.points[i][:, 0])
+        local_t = np.column_stack([np.interp(zq, w[:, 0], lines.tangents[i][:, j]) for j in range(3)])
+        local_t /= np.linalg.norm(local_t, axis=1, keepdims=True)
+        region = lines.region[i][np.clip(np.searchsorted(w[:, 0], zq), 0, len(w) - 1)]
+        rows.append(pd.DataFrame({
+            "filament": i, "z": k, "y": cols["y_mm"] / dy, "x": cols["x_mm"] / dx, "s_mm": s_mm,
+            "r_mm": np.interp(zq, w[:, 0], lines.radius[i]),
+            "inclination_deg": np.degrees(np.arccos(np.clip(local_t[:, 0], -1, 1))),
+            "tilt_deg": np.degrees(np.arccos(np.clip(tan[:, 0], -1, 1))),
+            "tz": tan[:, 0], "ty": tan[:, 1], "tx": tan[:, 2],
+            "region": [REGION_NAMES[int(v)] for v in region],
+        }))
+    centres = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(
+        columns=["filament", "z", "y", "x", "s_mm", "r_mm", "inclination_deg", "tilt_deg", "tz", "ty", "tx",
+                 "region"])
+
+    # ---- render
+    volume = np.zeros((nz, ny, nx), np.float32)
+    clamp_level = 1.5
+    _render_sections(volume, centres, d, (dz, dy, dx), progress=progress)
+    if params.clamp_thickness_mm > 0:
+        _render_clamps(volume, R, origin, half, params.clamp_thickness_mm, params.clamp_radius_mm + d,
+                       (dz, dy, dx), clamp_level)
+    inside = (centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)
+    centres = centres[inside].reset_index(drop=True)
+
+    if params.psf_sigma_mm:
+        sigma = [params.psf_sigma_mm / s for s in (dz, dy, dx)]
+        ndimage.gaussian_filter(volume, sigma, output=volume, mode="nearest")
+    if params.fbp:
+        _simulate_acquisition(volume, params, rng)
+    else:
+        _add_noise_and_rings(volume, params, rng)
+    volume, clipped = _quantise(volume, params.dtype)
+    if clipped > 1e-4:
+        found_warnings.append(f"{100 * clipped:.2f}% of voxels clipped to the {params.dtype} range; "
+                              f"use dtype='float32' or a higher cnr")
+
+    truth = _make_truth(params, g, lines, centres, (nz, ny, nx), (dz, dy, dx), origin, axis_dir, sep,
+                        found_warnings)
+    for message in found_warnings:
+        warnings.warn(message, stacklevel=2)
+    return volume, truth
+
+
+def _render_sections(volume: np.ndarray, centres: pd.DataFrame, d: float, spacing, *, progress: bool) -> None:
+    """Draw every oblique cross-section with partial-volume edges (union of filaments)."""
+    dz, dy, dx = spacing
+    nz, ny, nx = volume.shape
+    a = d / 2.0
+    h = math.sqrt(dy * dx)  # width of the partial-volume ramp
+    groups = centres.groupby("z", sort=True)
+    if progress:
+        from tqdm import tqdm
+
+        groups = tqdm(groups, total=centres.z.nunique(), desc="rendering", unit="slice")
+    for k, group in groups:
+        image = volume[int(k)]
+        for yc, xc, ty, tx, tz in group[["y", "x", "ty", "tx", "tz"]].to_numpy():
+            semi_major = a / max(abs(tz), 1e-6)
+            ry, rx = int(np.ceil((semi_major + 2 * h) / dy)), int(np.ceil((semi_major + 2 * h) / dx))
+            y0, y1 = max(0, int(yc) - ry), min(ny, int(yc) + ry + 2)
+            x0, x1 = max(0, int(xc) - rx), min(nx, int(xc) + rx + 2)
+            if y0 >= y1 or x0 >= x1:
+                continue
+            vy = (np.arange(y0, y1) - yc)[:, None] * dy
+            vx = (np.arange(x0, x1) - xc)[None, :] * dx
+            along = vy * ty + vx * tx                      # component along the projected tangent
+            g = vy * vy + vx * vx - along * along          # squared distance to the filament axis
+            root = np.sqrt(g)
+            grad = np.sqrt((vy - along * ty) ** 2 + (vx - along * tx) ** 2)  # |grad g| / 2
+            with np.errstate(divide="ignore", invalid="ignore"):
+                signed = np.where(grad > 1e-12, (root - a) * root / grad, -a)
+            occupancy = np.clip(0.5 - signed / h, 0.0, 1.0)
+            np.maximum(image[y0:y1, x0:x1], occupancy, out=image[y0:y1, x0:x1])
+
+
+def _render_clamps(volume, R, origin, half, thickness, radius, spacing, level) -> None:
+    """Bright disc slabs beyond the clamp planes, s in +-[L/2, L/2 + thickness]."""
+    dz, dy, dx = spacing
+    nz, ny, nx = volume.shape
+    yy, xx = np.meshgrid(np.arange(ny) * dy, np.arange(nx) * dx, indexing="ij")
+    for k in range(nz):
+        p = np.stack([np.full_like(yy, k * dz), yy, xx], axis=-1) - origin
+        local = p @ R                                    # back to (s, y', x')
+        s = np.abs(local[..., 0])
+        disc = (s >= half) & (s <= half + thickness) & (np.hypot(local[..., 1], local[..., 2]) <= radius)
+        if disc.any():
+            np.maximum(volume[k], level * disc, out=volume[k])
+
+
+def _ring_image(shape_yx, rng) -> np.ndarray:
+    """Concentric rings about the image centre (the scanner's rotation axis), unit std."""
+    ny, nx = shape_yx
+    rho = np.hypot(np.arange(ny)[:, None] - (ny - 1) / 2, np.arange(nx)[None, :] - (nx - 1) / 2)
+    n_rings = max(3, int(rho.max() / 6))
+    radii = rng.uniform(0, rho.max(), n_rings)
+    amps = rng.normal(0, 1, n_rings)
+    rings = np.zeros(shape_yx)
+    for r, amp in zip(radii, amps):
+        rings += amp * np.exp(-0.5 * ((rho - r) / 0.7) ** 2)
+    std = rings.std()
+    return (rings / std if std > 0 else rings).astype(np.float32)
+
+
+def _add_noise_and_rings(volume, params: PhantomParams, rng) -> None:
+    if params.ring_amplitude > 0:
+        volume += params.ring_amplitude * _ring_image(volume.shape[1:], rng)[None]
+    if params.cnr:
+        sigma = np.float32(1.0 / params.cnr)
+        for k in range(volume.shape[0]):
+            volume[k] += sigma * rng.standard_normal(volume.shape[1:], dtype=np.float32)
+
+
+def _simulate_acquisition(volume, params: PhantomParams, rng) -> None:
+    """Radon transform, detector noise and offsets, filtered back-projection, per slice."""
+    from skimage.transform import iradon, radon
+
+    nz, ny, nx = volume.shape
+    size = max(ny, nx)
+    pad = ((0, size - ny), (0, size - nx))
+    n_angles = params.n_angles or int(np.ceil(np.pi / 2 * size))
+    angles = np.linspace(0.0, 180.0, n_angles, endpoint=False)
+
+    def fbp(sinogram):
+        return iradon(sinogram, theta=angles, filter_name="ramp", circle=True, output_size=size)
+
+    n_det = radon(np.zeros((size, size)), theta=angles[:1], circle=True).shape[0]
+    # FBP is linear: calibrate the sinogram noise that gives the requested image noise
+    noise_gain = 0.0
+    if params.cnr:
+        probe = fbp(rng.standard_normal((n_det, n_angles)))
+        core = probe[size // 4: 3 * size // 4, size // 4: 3 * size // 4]
+        noise_gain = 1.0 / params.cnr / core.std()
+    ring = np.zeros((size, size), np.float32)
+    if params.ring_amplitude > 0:  # a fixed offset per detector pixel, the same in every projection
+        offsets = np.repeat(rng.standard_normal((n_det, 1)), n_angles, axis=1)
+        ring = fbp(offsets)
+        inside = ring != 0
+        ring = (params.ring_amplitude * ring / ring[inside].std()).astype(np.float32)
+    disc = np.hypot(*np.meshgrid(np.arange(size) - (size - 1) / 2, np.arange(size) - (size - 1) / 2,
+                                 indexing="ij")) <= (size - 1) / 2
+    for k in range(nz):
+        image = np.pad(volume[k], pad) * disc
+        sinogram = radon(image, theta=angles, circle=True)
+        if noise_gain:
+            sinogram += noise_gain * rng.standard_normal(sinogram.shape)
+        volume[k] = (fbp(sinogram) + ring)[:ny, :nx]
+
+
+def _quantise(volume: np.ndarray, dtype: str) -> tuple[np.ndarray, float]:
+    """Map background 0 and filament 1 to 35% and 65% of the integer range."""
+    if dtype == "float32":
+        return volume, 0.0
+    top = np.iinfo(dtype).max
+    out = np.empty(volume.shape, dtype)
+    clipped = 0
+    for k in range(volume.shape[0]):
+        scaled = (0.35 + 0.30 * volume[k]) * top + 0.5
+        clipped += int(np.count_nonzero((scaled < 0) | (scaled > top)))
+        out[k] = np.clip(scaled, 0, top)
+    return out, clipped / volume.size
+
+
+def _make_truth(params, g, lines, centres, shape, spacing, origin, axis_dir, sep, found_warnings):
+    dz, dy, dx = spacing
+    n = g.n
+    if g.bundled:
+        hb = g.L_B / 2.0
+        r_low, r_high = np.array([g.radius(i, -hb) for i in range(n)]), np.array([g.radius(i, hb) for i in range(n)])
+        fan = (g.L - g.L_B)
+        alpha_low = np.degrees(np.arctan(2 * np.sqrt(g.R_0**2 - r_low**2) / fan))
+        alpha_high = np.degrees(np.arctan(2 * np.sqrt(g.R_0**2 - r_high**2) / fan))
+        r_mid = np.array([g.radius(i, 0.0) for i in range(n)])
+        slope = np.array([g.radius_slope(i, 0.0) for i in range(n)])
+        phi = np.degrees(np.arctan(np.hypot(g.omega_B * r_mid, slope)))
+        ends = [origin[0] + s * axis_dir[0] for s in (-hb, hb)]
+        bundle_z = tuple(float(e / dz) for e in ends)
+    else:
+        r_mid = r_low = r_high = g.r0
+        alpha = np.degrees(np.arctan(2 * g.R_0 * np.sin(g.theta / 2) / g.L))
+        alpha_low = alpha_high = phi = np.full(n, alpha)
+        bundle_z = None
+    filaments = pd.DataFrame({
+        "filament": np.arange(n), "r_mm": r_mid, "phi_deg": phi,
+        "r_low_mm": r_low, "r_high_mm": r_high, "alpha_low_deg": alpha_low, "alpha_high_deg": alpha_high,
+        "clamp_angle_low_deg": np.degrees(lines.clamp_angle_low),
+        "clamp_angle_high_deg": np.degrees(lines.clamp_angle_high),
+        "twist_deg": np.degrees(lines.clamp_angle_high - lines.clamp_angle_low),
+        "migration_amplitude_mm": g.migration_amplitude, "migration_phase_rad": g.migration_phase,
+    })
+    return PhantomTruth(
+        params=params, shape=shape, voxel_size_mm=(dz, dy, dx), bundled=g.bundled,
+        theta_c_deg=float(np.degrees(g.theta_c)), length_mm=g.L, bundle_length_mm=g.L_B,
+        twist_rate_rad_per_mm=g.omega_B,
+        axis_point_vox=(float(origin[0] / dz), float(origin[1] / dy), float(origin[2] / dx)),
+        axis_direction=tuple(float(v) for v in axis_dir), tilt_deg=float(params.tilt_deg),
+        bundle_z_vox=bundle_z, R_g_mm=float(np.sqrt(np.mean(r_mid**2))), R_min_mm=float(r_mid.min()),
+        R_max_mm=float(r_mid.max()), min_separation_mm=sep, packing=g.packing,
+        centres=centres, filaments=filaments, warnings=tuple(found_warnings))
