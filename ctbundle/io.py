@@ -20,6 +20,7 @@ A voxel size given by the caller always overrides the file's metadata.
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import math
 import os
@@ -412,11 +413,20 @@ def _check_3d(data, name: str):
 def _open_tiff(path: Path):
     import tifffile
 
-    try:
+    with _tiff_errors(path):
         return tifffile.TiffFile(path)
+
+
+@contextlib.contextmanager
+def _tiff_errors(path: Path):
+    """Turn tifffile's and struct's complaints about a broken file into one line naming it."""
+    import tifffile
+
+    try:
+        yield
     except tifffile.TiffFileError as exc:
         raise ValueError(f"{path}: is not a readable TIFF file ({exc})") from None
-    except (OSError, EOFError, struct.error) as exc:
+    except (OSError, EOFError, struct.error, IndexError, KeyError) as exc:
         raise ValueError(f"{path}: could not be read as TIFF, it may be truncated ({exc})") from None
 
 
@@ -502,8 +512,7 @@ def _ome_voxel_size(xml: str):
 def _read_tiff(path: Path, found_warnings: list[str]):
     import tifffile
 
-    tif = _open_tiff(path)
-    try:
+    with _open_tiff(path) as tif, _tiff_errors(path):
         series, shape = _tiff_series(tif, path)
         _check_tiff_complete(tif, series, path)
         voxel_size, source = _tiff_voxel_size(tif, path, found_warnings)
@@ -521,8 +530,6 @@ def _read_tiff(path: Path, found_warnings: list[str]):
                              f"ctbundle reads stacks stored one slice per page")
         stack = SliceStack(_TiffPageReader(path), shape[0], shape[1:], series.dtype, describe=str(path))
         return stack, voxel_size, source, "lazy"
-    finally:
-        tif.close()
 
 
 class _TiffPageReader:
@@ -557,8 +564,7 @@ def _read_tiff_files(files: list[Path], name: str, found_warnings: list[str]):
     first_dtype = None
     voxel_size, source = None, ""
     for k, f in enumerate(files):
-        tif = _open_tiff(f)
-        try:
+        with _open_tiff(f) as tif, _tiff_errors(f):
             series, shape = _tiff_series(tif, f)
             if k == 0:
                 first_dtype = series.dtype
@@ -566,8 +572,6 @@ def _read_tiff_files(files: list[Path], name: str, found_warnings: list[str]):
                 if len(shape) != 2:
                     raise ValueError(f"{f}: a slice file must hold one 2D image, found shape {shape}")
             _check_tiff_complete(tif, series, f)
-        finally:
-            tif.close()
         shapes.setdefault(shape, f)
         if len(shapes) > 1:
             (s0, f0), (s1, f1) = list(shapes.items())[:2]

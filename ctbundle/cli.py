@@ -1,0 +1,197 @@
+"""The ``ctbundle`` command line.
+
+Every subcommand turns user errors (``ValueError``, ``TypeError``, ``OSError``)
+into one line on stderr and exit status 2; ``--debug`` shows the traceback
+instead. Warnings are printed as one line each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+def _volume_options() -> argparse.ArgumentParser:
+    """Options shared by every command that opens a volume."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("volume", help="TIFF file, folder or glob of slice TIFFs, .npy, raw file or Zarr store")
+    p.add_argument("--voxel-size", metavar="MM",
+                   help="voxel size in mm: one number, or dz,dy,dx; overrides the file's metadata")
+    raw = p.add_argument_group("raw binary files")
+    raw.add_argument("--shape", nargs=3, type=int, metavar=("Z", "Y", "X"), help="shape of a raw file")
+    raw.add_argument("--dtype", help="sample type of a raw file, e.g. uint16 or float32")
+    raw.add_argument("--byteorder", choices=("little", "big"), default="little", help="byte order of a raw file")
+    raw.add_argument("--offset", type=int, default=0, metavar="BYTES", help="header bytes to skip in a raw file")
+    p.add_argument("--key", help="array inside a Zarr group")
+    return p
+
+
+def _open(args):
+    from .io import read_volume
+
+    return read_volume(args.volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
+                       byteorder=args.byteorder, offset=args.offset, key=args.key)
+
+
+def _cmd_info(args) -> int:
+    from .io import volume_percentiles
+
+    vol = _open(args)
+    dz, dy, dx = vol.voxel_size_mm
+    ez, ey, ex = vol.extent_mm
+    nbytes = int(np.prod(vol.shape)) * vol.dtype.itemsize
+    pct = volume_percentiles(vol.data)
+    rows = [
+        ("volume", str(vol.path)),
+        ("format", vol.format),
+        ("access", f"{vol.access} (memory-mapped: {'yes' if vol.memmapped else 'no'})"),
+        ("shape", f"z={vol.shape[0]} y={vol.shape[1]} x={vol.shape[2]} ({nbytes / 2**20:.1f} MiB)"),
+        ("dtype", str(vol.dtype)),
+        ("voxel size", f"dz={dz:.6g} dy={dy:.6g} dx={dx:.6g} mm (from {vol.voxel_size_source})"),
+        ("extent", f"z={ez:.4g} y={ey:.4g} x={ex:.4g} mm"),
+        ("intensity", "  ".join(f"p{q:g}={v:.6g}" for q, v in pct.items()) + " (subsampled)"),
+    ]
+    for label, value in rows:
+        print(f"{label:<12} {value}")
+    return 0
+
+
+def _cmd_phantom(args) -> int:
+    from .io import write_volume
+    from .phantom import PhantomParams, make_phantom
+
+    out = Path(args.output)
+    if out.suffix.lower() not in (".tif", ".tiff"):
+        raise ValueError(f"{out}: the phantom is written as TIFF; give an output name ending in .tif")
+    if out.exists() and not args.force:
+        raise ValueError(f"{out}: exists already; use --force to overwrite")
+    params = PhantomParams(
+        n_filaments=args.filaments, theta_deg=args.theta, diameter_mm=args.diameter,
+        clamp_radius_mm=args.clamp_radius, filament_length_mm=args.filament_length, length_mm=args.length,
+        bundle_length_mm=args.bundle_length, theta_c_deg=args.theta_c, packing=args.packing,
+        migration_amplitude_mm=args.migration_amplitude, migration_wavelength_mm=args.migration_wavelength,
+        tilt_deg=args.tilt, tilt_azimuth_deg=args.tilt_azimuth, offset_mm=tuple(args.offset_mm),
+        voxel_size_mm=args.voxel_size, fov_mm=None if args.fov is None else tuple(args.fov),
+        clamp_thickness_mm=args.clamp_thickness, psf_sigma_mm=args.psf_sigma or None,
+        cnr=None if args.cnr == 0 else args.cnr, ring_amplitude=args.rings, fbp=args.fbp,
+        n_angles=args.angles, dtype=args.out_dtype)
+    start = time.perf_counter()
+    volume, truth = make_phantom(params, rng=args.seed, progress=args.progress)
+    elapsed = time.perf_counter() - start
+    write_volume(out, volume, truth.voxel_size_mm, compression=None if args.no_compress else "zlib")
+    try:
+        json_path, csv_path = truth.save(out)
+    except BaseException:
+        out.unlink(missing_ok=True)
+        raise
+    nz, ny, nx = truth.shape
+    print(f"phantom      {out} (z={nz} y={ny} x={nx}, {truth.voxel_size_mm[0]:.4g} mm voxels, "
+          f"{elapsed:.1f} s)")
+    print(f"truth        {json_path.name}, {csv_path.name}")
+    print(f"geometry     n={params.n_filaments} theta={params.theta_deg:g} deg theta_c={truth.theta_c_deg:.1f} deg "
+          f"L={truth.length_mm:.2f} mm")
+    if truth.bundled:
+        print(f"bundle       {truth.packing}: L_B={truth.bundle_length_mm:.2f} mm "
+              f"Omega_B={truth.twist_rate_rad_per_mm:.4f} rad/mm R_g={truth.R_g_mm:.3f} mm "
+              f"R_min={truth.R_min_mm:.3f} mm R_max={truth.R_max_mm:.3f} mm")
+    else:
+        print(f"hyperboloid  before contact: closest approach {truth.R_g_mm:.3f} mm, "
+              f"alpha_f={truth.filaments.phi_deg.iloc[0]:.2f} deg")
+    return 0
+
+
+def _phantom_parser(sub) -> None:
+    p = sub.add_parser("phantom", help="generate a synthetic CT volume of twisted filaments with its truth",
+                       description="Generate a phantom volume from the paper's geometry and write it as TIFF, "
+                                   "with its ground truth beside it (<name>.truth.json, <name>.truth.csv).")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.tif", help="output TIFF")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    g = p.add_argument_group("geometry (mm, degrees)")
+    g.add_argument("--filaments", type=int, default=16, metavar="N", help="number of filaments n (16)")
+    g.add_argument("--theta", type=float, default=720.0, metavar="DEG", help="applied twist theta (720)")
+    g.add_argument("--diameter", type=float, default=2.5, metavar="MM", help="filament diameter d (2.5)")
+    g.add_argument("--clamp-radius", type=float, default=20.0, metavar="MM", help="clamp radius R_0 (20)")
+    g.add_argument("--filament-length", type=float, default=110.0, metavar="MM",
+                   help="filament length L_0 between clamps (110)")
+    g.add_argument("--length", type=float, metavar="MM", help="end-to-end length L (default: from L_0)")
+    g.add_argument("--bundle-length", type=float, metavar="MM",
+                   help="bundle length L_B (default: where bundle and fan-out inclinations agree)")
+    g.add_argument("--theta-c", type=float, metavar="DEG", help="contact angle (default: exact geometric value)")
+    g.add_argument("--packing", choices=("auto", "ring", "disordered"), default="auto",
+                   help="bundle cross-section: ring for n <= 4 by default, else disordered")
+    g.add_argument("--migration-amplitude", type=float, default=0.0, metavar="MM", help="radial migration (0)")
+    g.add_argument("--migration-wavelength", type=float, default=20.0, metavar="MM",
+                   help="wavelength of the migration along the axis (20)")
+    s = p.add_argument_group("scanner frame")
+    s.add_argument("--tilt", type=float, default=0.0, metavar="DEG", help="tilt of the twist axis against z")
+    s.add_argument("--tilt-azimuth", type=float, default=0.0, metavar="DEG", help="direction of the tilt from +x")
+    s.add_argument("--offset-mm", type=float, nargs=2, default=(0.0, 0.0), metavar=("Y", "X"),
+                   help="offset of the twist axis from the image centre")
+    s.add_argument("--voxel-size", default="0.23", metavar="MM", help="voxel size: one number or dz,dy,dx (0.23)")
+    s.add_argument("--fov", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                   help="range along the axis in view, mm from the bundle centre (default: clamp to clamp)")
+    s.add_argument("--clamp-thickness", type=float, default=0.0, metavar="MM",
+                   help="show clamp discs this thick beyond each clamp plane (0: none)")
+    d = p.add_argument_group("degradation")
+    d.add_argument("--psf-sigma", type=float, default=0.1, metavar="MM", help="Gaussian blur (0.1; 0 for none)")
+    d.add_argument("--cnr", type=float, default=8.0, help="contrast-to-noise ratio (8; 0 for no noise)")
+    d.add_argument("--rings", type=float, default=0.0, metavar="FRAC",
+                   help="ring artefacts, std as a fraction of the contrast (0)")
+    d.add_argument("--fbp", action="store_true", help="simulate projections and filtered back-projection")
+    d.add_argument("--angles", type=int, metavar="N", help="projections for --fbp")
+    o = p.add_argument_group("output")
+    o.add_argument("--out-dtype", choices=("uint8", "uint16", "float32"), default="uint8", help="(uint8)")
+    o.add_argument("--no-compress", action="store_true", help="write uncompressed (memory-mappable) TIFF")
+    o.add_argument("--seed", type=int, default=0, help="random seed (0); the same seed gives the same bytes")
+    o.add_argument("--progress", action="store_true", help="show a progress bar")
+    p.set_defaults(func=_cmd_phantom)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ctbundle", description="Analyse X-ray CT volumes of twisted filament bundles.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"ctbundle {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    info = sub.add_parser("info", parents=[_volume_options()], help="describe a volume: shape, voxel size, intensities",
+                          description="Print shape, dtype, voxel size, physical extent, intensity percentiles and "
+                                      "whether the volume is memory-mapped.")
+    info.set_defaults(func=_cmd_info)
+    _phantom_parser(sub)
+    return parser
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"ctbundle: warning: {message}", file=sys.stderr)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.debug:
+        return args.func(args)
+    previous = warnings.showwarning
+    warnings.showwarning = _show_warning
+    try:
+        return args.func(args)
+    except (ValueError, TypeError, OSError) as exc:
+        print(f"ctbundle: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ctbundle: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        warnings.showwarning = previous
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
