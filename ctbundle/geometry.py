@@ -123,7 +123,11 @@ def ring_radius(n: int, d: float, omega: float) -> float:
     ``2 pi R = n d / cos(phi)``; for ``n = 2`` it is ``d / 2``.
     """
     delta = 2.0 * np.pi / n
-    lo, hi = 1e-6, n * d  # gap(lo) < d < gap(hi)
+    lo, hi = 1e-6, n * d
+    if _helix_gap(hi, delta, omega) < d:
+        # neighbours one turn apart along the axis collide: the ring would have to be flatter
+        raise ValueError(f"no ring of {n} filaments of diameter {d} mm can twist at {omega:.3g} rad/mm; "
+                         f"use the disordered packing")
     return float(optimize.brentq(lambda r: _helix_gap(r, delta, omega) - d, lo, hi, xtol=1e-10))
 
 

@@ -352,6 +352,9 @@ def write_volume(path, volume, voxel_size, *, compression: str | None = None,
             tifffile.imwrite(tmp, pages(), shape=volume.shape, dtype=dtype, imagej=True,
                            resolution=(1.0 / dx, 1.0 / dy), compression=compression,
                            metadata={"spacing": dz, "unit": "mm", "axes": "ZYX"})
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it the usual permissions
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -352,8 +352,12 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
         margin = d + 3 * min(dy, dx)
         if params.clamp_thickness_mm > 0:
             reach = np.vstack([reach, [params.clamp_radius_mm + d] * 2])
-        ny = 2 * int(np.ceil((reach[:, 0].max() + abs(params.offset_mm[0]) + margin) / dy)) + 1
-        nx = 2 * int(np.ceil((reach[:, 1].max() + abs(params.offset_mm[1]) + margin) / dx)) + 1
+        half_y = reach[:, 0].max() + abs(params.offset_mm[0]) + margin
+        half_x = reach[:, 1].max() + abs(params.offset_mm[1]) + margin
+        if params.fbp:  # the scanner sees only the disc inscribed in the image: keep everything inside it
+            half_y = half_x = np.hypot(reach[:, 0], reach[:, 1]).max() + np.hypot(*params.offset_mm) + margin
+        ny = 2 * int(np.ceil(half_y / dy)) + 1
+        nx = 2 * int(np.ceil(half_x / dx)) + 1
     centre_yx = np.array([(ny - 1) / 2 * dy + params.offset_mm[0], (nx - 1) / 2 * dx + params.offset_mm[1]])
     origin = np.array([z_origin, *centre_yx])
     world = [w + origin for w in world]

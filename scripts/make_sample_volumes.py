@@ -1,0 +1,88 @@
+"""Regenerate the phantom volumes shipped in ``sample_volumes/`` (and their README).
+
+    python scripts/make_sample_volumes.py [--out sample_volumes]
+
+Every sample is reproducible from its seed: running this script again gives the
+same bytes. The voxel size (0.23 mm) puts the 2.5 mm filaments at about 11
+voxels across; each field of view covers the bundle and part of both fan-outs
+(or the waist of the hyperboloid before contact), so every file stays a few MB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from ctbundle import PhantomParams, make_phantom, write_volume
+
+BASE = PhantomParams(voxel_size_mm=0.23, psf_sigma_mm=0.1, cnr=8.0, dtype="uint8")
+
+# name: (parameters, seed, what it is for)
+SAMPLES = {
+    "n02_theta720": (replace(BASE, n_filaments=2, theta_deg=720), 2, "ordered pair"),
+    "n04_theta720": (replace(BASE, n_filaments=4, theta_deg=720, tilt_deg=1.0), 4, "ordered square ring, tilted axis"),
+    "n08_theta720": (replace(BASE, n_filaments=8, theta_deg=720, migration_amplitude_mm=0.2,
+                             tilt_deg=1.5, tilt_azimuth_deg=60), 8, "disordered, migrating, tilted"),
+    "n16_theta720": (replace(BASE, n_filaments=16, theta_deg=720, migration_amplitude_mm=0.2,
+                             tilt_deg=2.0, tilt_azimuth_deg=150, offset_mm=(0.8, -0.5), ring_amplitude=0.05),
+                     16, "disordered, migrating, tilted, off-centre, ring artefacts"),
+    "n16_theta120": (replace(BASE, n_filaments=16, theta_deg=120, fov_mm=(-15.0, 15.0)), 120,
+                     "before contact: hyperboloid"),
+}
+FANOUT_IN_VIEW_MM = 8.0
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default=Path(__file__).resolve().parents[1] / "sample_volumes", type=Path)
+    args = parser.parse_args(argv)
+    args.out.mkdir(exist_ok=True)
+    rows = []
+    for name, (params, seed, purpose) in SAMPLES.items():
+        start = time.perf_counter()
+        if params.fov_mm is None:  # bundle plus the start of both fan-outs
+            _, probe = make_phantom(params, rng=seed, fov_mm=(-0.5, 0.5), cnr=None, psf_sigma_mm=None)
+            half = min(probe.bundle_length_mm / 2 + FANOUT_IN_VIEW_MM, probe.length_mm / 2)
+            params = replace(params, fov_mm=(-half, half))
+        volume, truth = make_phantom(params, rng=seed)
+        path = write_volume(args.out / f"{name}.tif", volume, truth.voxel_size_mm, compression="zlib")
+        truth.save(path)
+        size_mb = path.stat().st_size / 1e6
+        print(f"{name}: shape {truth.shape}, {size_mb:.1f} MB, {time.perf_counter() - start:.1f} s")
+        rows.append((name, params, seed, purpose, truth, size_mb))
+    (args.out / "README.md").write_text(_readme(rows))
+
+
+def _readme(rows) -> str:
+    lines = [
+        "# Sample volumes",
+        "",
+        "Synthetic CT volumes of twisted filament bundles made by `scripts/make_sample_volumes.py` with",
+        "`ctbundle.make_phantom` (regenerate them with `python scripts/make_sample_volumes.py`; the same",
+        "seeds give the same bytes). Each `NAME.tif` is a zlib-compressed ImageJ hyperstack with its voxel",
+        "size in mm; `NAME.truth.json` holds the parameters and the true geometry (theta_c, L, L_B, Omega_B,",
+        "R_g, per-filament r, phi, alpha), `NAME.truth.csv` the true centre of every filament in every slice",
+        "(`filament, z, y, x` in voxels, and `s_mm, r_mm, inclination_deg, tilt_deg, tz, ty, tx, region`).",
+        "",
+        "Common to all: filament diameter d = 2.5 mm, clamp radius R_0 = 20 mm, filament length",
+        "L_0 = 110 mm (the paper's X-ray apparatus), voxel size 0.23 mm (d is about 11 voxels), PSF sigma",
+        "0.1 mm, contrast-to-noise ratio 8, uint8.",
+        "",
+        "| file | n | theta (deg) | theta_c (deg) | L (mm) | L_B (mm) | Omega_B (rad/mm) | R_g (mm) | tilt (deg) | migration (mm) | shape (z, y, x) | MB | seed | what |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, p, seed, purpose, t, size in rows:
+        lines.append(
+            f"| `{name}.tif` | {p.n_filaments} | {p.theta_deg:g} | {t.theta_c_deg:.1f} | {t.length_mm:.2f} | "
+            f"{t.bundle_length_mm:.2f} | {t.twist_rate_rad_per_mm:.4f} | {t.R_g_mm:.3f} | {p.tilt_deg:g} | "
+            f"{p.migration_amplitude_mm:g} | {t.shape} | {size:.1f} | {seed} | {purpose} |")
+    lines += ["", "The field of view along the axis is the bundle plus 8 mm of each fan-out (the 120 deg volume:",
+              "15 mm either side of the hyperboloid's waist). Ring artefacts in `n16_theta720` have a standard",
+              "deviation of 5% of the contrast.", ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

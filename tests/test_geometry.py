@@ -1,0 +1,144 @@
+"""The phantom geometry against the paper's equations."""
+
+import numpy as np
+import pytest
+
+from ctbundle import geometry as g
+
+D, R0, L0 = 2.5, 20.0, 110.0
+
+
+def test_hyperboloid_length_eq11():
+    theta = np.radians(100)
+    assert g.hyperboloid_length(L0, R0, theta) == pytest.approx(np.sqrt(L0**2 - 4 * R0**2 * np.sin(theta / 2) ** 2))
+    assert g.hyperboloid_length(L0, R0, 0.0) == pytest.approx(L0)
+    with pytest.raises(ValueError, match="cannot span"):
+        g.hyperboloid_length(30.0, R0, np.pi)
+
+
+def test_contact_angle_two_filaments_touch_at_half_diameter():
+    # two straight filaments meet at the waist, 2 R_0 cos(theta/2) apart: R_c = d/2
+    tc = g.contact_angle(2, D, R0, L0)
+    assert np.cos(tc / 2) == pytest.approx(D / (2 * R0), rel=1e-6)
+
+
+def test_contact_angle_xray_apparatus_n16_near_140_degrees():
+    # the paper observes theta_c of about 140 deg for n = 16 in the scaled-down apparatus
+    assert np.degrees(g.contact_angle(16, D, R0, L0)) == pytest.approx(140, abs=2)
+    # and near 180 deg for the 25 mm clamps with few filaments
+    assert np.degrees(g.contact_angle(4, D, 25.0, 168.0)) > 170
+
+
+def test_contact_angle_grows_as_filaments_get_fewer():
+    angles = [g.contact_angle(n, D, R0, L0) for n in (2, 4, 8, 16)]
+    assert np.all(np.diff(angles) < 0)
+
+
+def test_ring_radius_limits():
+    assert g.ring_radius(2, D, 0.2) == pytest.approx(D / 2, rel=1e-6)
+    # many filaments: circumference n d / cos(phi) (touch along the long ellipse axes)
+    n, omega = 40, 0.05
+    r = g.ring_radius(n, D, omega)
+    phi = np.arctan(omega * r)
+    assert 2 * np.pi * r == pytest.approx(n * D / np.cos(phi), rel=0.01)
+
+
+def _geometry(n=16, theta=720, **kw):
+    return g.resolve_geometry(n, np.radians(theta), d=D, R_0=R0, L_0=L0, rng=np.random.default_rng(1), **kw)
+
+
+def test_bundled_geometry_follows_eq2_and_fanout_formula():
+    geo = _geometry()
+    assert geo.bundled and geo.packing == "disordered"
+    assert geo.omega_B == pytest.approx((geo.theta - geo.theta_c) / geo.L_B)
+    lines = g.sample_centrelines(geo, 0.05)
+    for i in range(geo.n):
+        incl = lines.inclination[i]
+        bundle = lines.region[i] == 1
+        np.testing.assert_allclose(np.tan(incl[bundle]), geo.omega_B * lines.radius[i][bundle], rtol=1e-6)
+        for reg, r_end in ((0, lines.radius[i][bundle][0]), (2, lines.radius[i][bundle][-1])):
+            fan = lines.region[i] == reg
+            expected = 2 * np.sqrt(R0**2 - r_end**2) / (geo.L - geo.L_B)
+            np.testing.assert_allclose(np.tan(incl[fan]), expected, rtol=1e-6)
+        # the path is continuous and reaches the clamp circle at both ends
+        steps = np.linalg.norm(np.diff(lines.points[i], axis=0), axis=1)
+        assert steps.max() < 0.2
+        assert lines.radius[i][0] == pytest.approx(R0) and lines.radius[i][-1] == pytest.approx(R0)
+        assert lines.points[i][0, 0] == pytest.approx(-geo.L / 2) and lines.points[i][-1, 0] == pytest.approx(geo.L / 2)
+
+
+def test_fanout_enters_the_bundle_tangentially():
+    geo = _geometry(n=8, theta=540)
+    lines = g.sample_centrelines(geo, 0.05)
+    for i in range(geo.n):
+        bundle = np.flatnonzero(lines.region[i] == 1)
+        entry = lines.points[i][bundle[-1], 1:]
+        clamp = lines.points[i][-1, 1:]
+        # projected fan-out is perpendicular to the radius at the entry point
+        assert np.dot(clamp - entry, entry) == pytest.approx(0, abs=1e-9)
+
+
+def test_ring_is_uniform_and_twists_by_theta():
+    geo = _geometry(n=4, theta=720)
+    assert geo.packing == "ring"
+    lines = g.sample_centrelines(geo, 0.05)
+    twist = lines.clamp_angle_high - lines.clamp_angle_low
+    # Omega_B L_B + 2 arccos(r / R_0): theta, up to the small difference between the ring of touching
+    # helices and the contact ring of straight filaments that defines theta_c
+    np.testing.assert_allclose(twist, geo.theta - geo.theta_c + 2 * np.arccos(geo.r0 / R0), rtol=1e-9)
+    np.testing.assert_allclose(np.degrees(twist), 720, atol=1.0)
+    gaps = np.diff(np.sort(np.mod(lines.clamp_angle_low, 2 * np.pi)))
+    np.testing.assert_allclose(gaps, np.pi / 2, atol=1e-9)
+    # neighbours touch: closest approach between axes equals d
+    assert g.min_separation(lines) == pytest.approx(D, abs=0.01)
+
+
+def test_before_contact_lines_lie_on_the_hyperboloid():
+    theta = np.radians(120)
+    geo = _geometry(theta=120)
+    assert not geo.bundled
+    assert geo.L == pytest.approx(g.hyperboloid_length(L0, R0, theta))
+    lines = g.sample_centrelines(geo, 0.05)
+    for r in lines.radius:
+        assert r.min() == pytest.approx(R0 * np.cos(theta / 2), rel=1e-4)
+    np.testing.assert_allclose(np.tan(lines.inclination[0]), 2 * R0 * np.sin(theta / 2) / geo.L, rtol=1e-9)
+
+
+def test_disordered_packing_is_compact_and_seeded():
+    geo = _geometry(n=16)
+    geo2 = _geometry(n=16)
+    np.testing.assert_array_equal(geo.r0, geo2.r0)
+    geo3 = g.resolve_geometry(16, np.radians(720), d=D, R_0=R0, L_0=L0, rng=np.random.default_rng(2))
+    assert not np.allclose(np.sort(geo.r0), np.sort(geo3.r0))
+    # compact: radius of gyration close to a dense disc of 16 ellipses, well below the ring
+    R_g = np.sqrt(np.mean(geo.r0**2))
+    ring = 16 * D / (2 * np.pi)  # the contact ring of untwisted sections
+    assert R_g < 0.75 * ring
+    # no two cross-sections overlap in the plane perpendicular to the axis
+    pos = np.column_stack([geo.r0 * np.sin(geo.psi0), geo.r0 * np.cos(geo.psi0)])
+    dist = np.hypot(*(pos[None] - pos[:, None]).transpose(2, 0, 1))
+    np.fill_diagonal(dist, np.inf)
+    assert dist.min() >= 0.999 * D
+
+
+def test_migration_changes_radius_slowly_and_keeps_eq2_twist():
+    geo = _geometry(n=8, theta=720, migration_amplitude=0.6, migration_wavelength=15.0)
+    s = np.linspace(-geo.L_B / 2, geo.L_B / 2, 500)
+    for i in range(geo.n):
+        r = geo.radius(i, s)
+        assert np.ptp(r) <= 2 * 0.6 + 1e-9 and r.min() > 0
+    lines = g.sample_centrelines(geo, 0.05)
+    i = 0
+    bundle = lines.region[i] == 1
+    p = lines.points[i][bundle]
+    psi = np.unwrap(np.arctan2(p[:, 1], p[:, 2]))
+    np.testing.assert_allclose(np.gradient(psi, p[:, 0]), geo.omega_B, rtol=1e-3)
+
+
+def test_bad_geometry_is_refused():
+    with pytest.raises(ValueError, match="too short"):
+        g.resolve_geometry(16, np.radians(3000), d=D, R_0=R0, L_0=L0, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="no ring of 16"):
+        g.ring_radius(16, D, 0.3)
+    with pytest.raises(ValueError, match="do not fit"):
+        g.contact_angle(60, D, 5.0, L0)
