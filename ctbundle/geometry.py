@@ -18,8 +18,8 @@ Two regimes (sections "Experimental System" and "Bundle structure"):
   ``tan(phi_i) = Omega_B r_i`` (Eq. (2)). Between the bundle ends and the clamps
   each filament is straight and enters the bundle tangentially in projection,
   so its projected length is ``sqrt(R_0^2 - r_i^2)`` and
-  ``tan(alpha_i) = 2 sqrt(R_0^2 - r_i^2) / (L - L_B)`` (Eq. (14) of the paper,
-  the fan-out inclination).
+  ``tan(alpha_i) = 2 sqrt(R_0^2 - r_i^2) / (L - L_B)`` (Eq. (9) of the paper,
+  ``eq:inclination_at_triangular_part``).
 
 The clamp points follow from the bundle: a filament that enters the bundle at
 radius ``r`` has turned by ``arccos(r / R_0)`` about the axis over its fan-out.
@@ -54,7 +54,7 @@ __all__ = [
 def hyperboloid_length(L_0: float, R_0: float, theta: float) -> float:
     """End-to-end length ``L = sqrt(L_0^2 - 4 R_0^2 sin^2(theta/2))`` of straight filaments.
 
-    Eq. (11) of the paper: inextensible filaments of length ``L_0`` between clamps
+    Eq. (5) of the paper (``eq:hyperboloid``): inextensible filaments of length ``L_0`` between clamps
     of radius ``R_0`` twisted by ``theta`` (radians) before contact.
     """
     value = L_0**2 - 4.0 * R_0**2 * np.sin(theta / 2.0) ** 2
@@ -232,12 +232,12 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
 
     Defaults follow the paper: ``theta_c`` is the exact contact angle of the
     straight filaments (:func:`contact_angle`); before contact
-    ``L = sqrt(L_0^2 - 4 R_0^2 sin^2(theta/2))`` (Eq. (11)); after contact the
+    ``L = sqrt(L_0^2 - 4 R_0^2 sin^2(theta/2))`` (Eq. (5)); after contact the
     filaments keep their length, ``L_0^2 = L^2 + W^2`` with the projected length
-    ``W = 2 sqrt(R_0^2 - R_B^2) + R_B (theta - theta_c)`` (Eqs. (19)-(22) with
-    ``lambda`` fixed), and ``L_B = L R_B (theta - theta_c) / W``, the bundle length
+    ``W = 2 sqrt(R_0^2 - R_B^2) + R_B (theta - theta_c)`` (Eqs. (20), (22) and (23)
+    with the curvilinear length fixed at ``L_0``), and ``L_B = L R_B (theta - theta_c) / W``, the bundle length
     at which the bundle and fan-out inclinations agree (the equilibrium of
-    Eq. (18) with ``delta L = 0``). ``R_B`` is the radius of gyration of the packing.
+    Eq. (19), ``eq:normalforcebalance``, with ``delta L = 0``; Eq. (21)). ``R_B`` is the radius of gyration of the packing.
     """
     if theta_c is None:
         theta_c = contact_angle(n, d, R_0, L_0)

@@ -43,7 +43,7 @@ from scipy import ndimage
 from . import geometry
 from .io import parse_voxel_size
 
-__all__ = ["PhantomParams", "PhantomTruth", "make_phantom", "REGION_NAMES"]
+__all__ = ["PhantomParams", "PhantomTruth", "make_phantom", "benchmark_params", "REGION_NAMES"]
 
 REGION_NAMES = {0: "fanout_low", 1: "bundle", 2: "fanout_high", 3: "hyperboloid"}
 
@@ -153,6 +153,19 @@ class PhantomParams:
     @property
     def voxel_size(self) -> tuple[float, float, float]:
         return parse_voxel_size(self.voxel_size_mm, name="voxel_size_mm")
+
+
+def benchmark_params(**overrides) -> PhantomParams:
+    """The benchmark phantom of the tracking issue: n = 16, 720 deg, about 530 x 350 x 350 voxels.
+
+    Clamp to clamp (L = 105 mm, elastic filaments contract less than the
+    inextensible default) with 2.5 mm clamp discs at both ends, 0.21 mm voxels
+    (d is 12 voxels), a 2 deg axis tilt and slow migration (0.25 mm over 20 mm).
+    """
+    base = PhantomParams(n_filaments=16, theta_deg=720.0, length_mm=105.0, voxel_size_mm=0.21,
+                         clamp_thickness_mm=2.5, shape_yx=(350, 350), tilt_deg=2.0, tilt_azimuth_deg=30.0,
+                         migration_amplitude_mm=0.25, migration_wavelength_mm=20.0, cnr=8.0)
+    return replace(base, **overrides)
 
 
 @dataclass(frozen=True)
