@@ -255,7 +255,7 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
                               zeros, zeros, float(migration_wavelength), "hyperboloid")
 
     dtheta = theta - theta_c
-    start = None
+    start = pos = None
     if packing == "disordered":
         radius = 0.6 * d * np.sqrt(n)
         rr = radius * np.sqrt(rng.uniform(0, 1, n))
@@ -266,8 +266,9 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
         if packing == "ring":
             r0 = np.full(n, ring_radius(n, d, omega))
             psi0 = 2.0 * np.pi * np.arange(n) / n
-        else:
-            pos = compact_packing(n, d, omega, start)
+        else:  # the first packing from the random start, then short re-relaxations from the last one
+            pos = compact_packing(n, d, omega, start if pos is None else pos,
+                                  n_iter=400 if pos is None else 60)
             r0 = np.hypot(pos[:, 0], pos[:, 1])
             psi0 = np.arctan2(pos[:, 0], pos[:, 1])
         R_B = float(np.sqrt(np.mean(r0**2)))
@@ -281,7 +282,7 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
             L_res = float(L)
         L_B_res = L_res * R_B * dtheta / W if L_B is None else float(L_B)
         new_omega = dtheta / L_B_res
-        if abs(new_omega - omega) < 1e-9:
+        if abs(new_omega - omega) < 1e-6 * new_omega:
             break
         omega = new_omega
     if not 0 < L_B_res < L_res:

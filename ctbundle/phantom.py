@@ -266,6 +266,8 @@ class PhantomTruth:
         for key in ("shape", "voxel_size_mm", "axis_point_vox", "axis_direction", "bundle_z_vox", "warnings"):
             if isinstance(data.get(key), list):
                 data[key] = tuple(data[key])
+        if data.get("min_separation_mm") is None:  # NaN (no bundle) is stored as JSON null
+            data["min_separation_mm"] = float("nan")
         return cls(params=PhantomParams(**params), centres=pd.read_csv(csv_path), filaments=filaments, **data)
 
 

@@ -38,12 +38,13 @@ def main(argv=None) -> None:
     print(f"baseline   one 3D Gaussian filter of the same volume: {t_base:.1f} s")
     print(f"ratio      phantom / baseline = {t_phantom / t_base:.1f}")
 
+    del volume
     tracemalloc.start()
-    make_phantom(params, rng=0, fov_mm=(-5, 5))
+    make_phantom(params, rng=0)
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    print(f"memory     a 10 mm slab peaks at {peak / 2**20:.0f} MiB (the full volume scales with its slices: "
-          f"float32 working copy plus the output)")
+    print(f"memory     peak {peak / 2**20:.0f} MiB while generating ({truth.shape[0]} slices: a float32 working "
+          f"volume plus the output)")
 
     if args.fbp_slices:
         half = args.fbp_slices * params.voxel_size[0] / 2

@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 import tifffile
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ctbundle.io import SliceStack, parse_voxel_size, read_volume, volume_percentiles, write_volume
 
@@ -240,3 +242,14 @@ def test_percentiles_subsample():
     data = np.broadcast_to(np.arange(100, dtype=float)[None, None, :], (50, 40, 100))
     pct = volume_percentiles(data, q=(50,))
     assert pct[50.0] == pytest.approx(49.5, abs=2)
+
+
+@given(st.data())
+@settings(max_examples=60, deadline=None)
+def test_slice_stack_indexes_like_numpy(data):
+    array = np.arange(5 * 3 * 4).reshape(5, 3, 4)
+    stack = SliceStack(lambda k: array[k], 5, (3, 4), array.dtype)
+    zkey = data.draw(st.one_of(st.integers(-5, 4), st.slices(5)))
+    rest = data.draw(st.lists(st.one_of(st.integers(0, 2), st.slices(3)), max_size=1))
+    key = (zkey, *rest)
+    np.testing.assert_array_equal(stack[key], array[key])

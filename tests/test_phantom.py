@@ -202,3 +202,22 @@ def test_bad_parameters_name_the_argument():
         PhantomParams(voxel_size_mm=(0.1, 0.2))
     with pytest.raises(ValueError, match="tilt_deg"):
         PhantomParams(tilt_deg=60)
+
+
+def test_truth_before_contact_round_trips(tmp_path):
+    _, truth = make_phantom(n_filaments=4, theta_deg=60, voxel_size_mm=0.5, fov_mm=(-2, 2), rng=0)
+    truth.save(tmp_path / "h.tif")
+    back = PhantomTruth.load(tmp_path / "h.tif")
+    assert not back.bundled and back.bundle_z_vox is None and np.isnan(back.min_separation_mm)
+
+
+def test_migration_truth():
+    _, truth = make_phantom(n_filaments=8, theta_deg=720, voxel_size_mm=0.4, cnr=None, psf_sigma_mm=None,
+                            migration_amplitude_mm=0.3, migration_wavelength_mm=15, rng=4)
+    f = truth.filaments
+    assert np.all(f.migration_amplitude_mm <= 0.3) and np.all(f.migration_amplitude_mm > 0)
+    bundle = truth.centres[truth.centres.region == "bundle"]
+    for fid, rows in bundle.groupby("filament"):
+        amp = f.migration_amplitude_mm[fid]
+        assert np.ptp(rows.r_mm) == pytest.approx(2 * amp, rel=0.05)  # the bundle spans several wavelengths
+    assert truth.min_separation_mm > 0.7 * 2.5
