@@ -153,6 +153,19 @@ def _required_separation(pos: np.ndarray, d: float, omega: float) -> np.ndarray:
     return rho_i + rho_i.T
 
 
+def _push_apart(pos: np.ndarray, d: float, omega: float, tolerance: float) -> bool:
+    """Move every overlapping pair apart by half their overlap each, in place; False if none overlaps."""
+    need = _required_separation(pos, d, omega)
+    diff = pos[None, :, :] - pos[:, None, :]
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    np.fill_diagonal(dist, np.inf)
+    overlap = np.clip(need - dist, 0.0, None)
+    if overlap.max() < tolerance:
+        return False
+    pos += ((overlap / (2.0 * dist))[..., None] * diff).sum(axis=0)  # j moves away from i
+    return True
+
+
 def compact_packing(n: int, d: float, omega: float, start: np.ndarray, *, n_iter: int = 400) -> np.ndarray:
     """A disordered, compact packing of n oblique filament cross-sections.
 
@@ -162,30 +175,16 @@ def compact_packing(n: int, d: float, omega: float, start: np.ndarray, *, n_iter
     so that the twist axis passes through the bundle's centroid.
     """
     pos = np.array(start, dtype=float)
+    tolerance = 1e-4 * d
     for it in range(n_iter):
-        pull = 0.02 * (1.0 - it / n_iter)
-        pos -= pull * pos
+        pos -= 0.02 * (1.0 - it / n_iter) * pos
         for _ in range(8):
-            need = _required_separation(pos, d, omega)
-            diff = pos[None, :, :] - pos[:, None, :]
-            dist = np.hypot(diff[..., 0], diff[..., 1])
-            np.fill_diagonal(dist, np.inf)
-            overlap = np.clip(need - dist, 0.0, None)
-            if overlap.max() < 1e-4 * d:
+            if not _push_apart(pos, d, omega, tolerance):
                 break
-            push = (overlap / (2.0 * dist))[..., None] * diff     # move j away from i
-            pos += push.sum(axis=0)
         pos -= pos.mean(axis=0)
-    # final clean-up: no overlap left beyond a hair
-    for _ in range(200):
-        need = _required_separation(pos, d, omega)
-        diff = pos[None, :, :] - pos[:, None, :]
-        dist = np.hypot(diff[..., 0], diff[..., 1])
-        np.fill_diagonal(dist, np.inf)
-        overlap = np.clip(need - dist, 0.0, None)
-        if overlap.max() < 1e-4 * d:
+    for _ in range(200):  # final clean-up: no overlap left beyond a hair
+        if not _push_apart(pos, d, omega, tolerance):
             break
-        pos += ((overlap / (2.0 * dist))[..., None] * diff).sum(axis=0)
     return pos - pos.mean(axis=0)
 
 
