@@ -349,7 +349,7 @@ def sample_centrelines(g: BundleGeometry, step: float) -> Centrelines:
             t_b = np.column_stack([np.ones_like(s_b),
                                    dr * np.sin(psi) + r * g.omega_B * np.cos(psi),
                                    dr * np.cos(psi) - r * g.omega_B * np.sin(psi)])
-            parts_p, parts_t, parts_r = [], [], []
+            parts_p, parts_t = [], []
             for end, sign in ((0, -1.0), (-1, 1.0)):
                 e_yx = yx_b[end]
                 re, pe = r[end], psi[end]

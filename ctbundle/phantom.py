@@ -474,7 +474,12 @@ def _render_clamps(volume, R, origin, half, thickness, radius, spacing, level) -
     dz, dy, dx = spacing
     nz, ny, nx = volume.shape
     yy, xx = np.meshgrid(np.arange(ny) * dy, np.arange(nx) * dx, indexing="ij")
+    cos_t = R[0, 0]  # the axis's z component
+    sin_t = np.sqrt(max(0.0, 1.0 - cos_t**2))
+    inner = half * cos_t - radius * sin_t - dz  # slices closer to the centre than this miss both slabs
     for k in range(nz):
+        if abs(k * dz - origin[0]) < inner:
+            continue
         p = np.stack([np.full_like(yy, k * dz), yy, xx], axis=-1) - origin
         local = p @ R                                    # back to (s, y', x')
         s = np.abs(local[..., 0])

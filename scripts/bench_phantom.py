@@ -52,7 +52,7 @@ def main(argv=None) -> None:
         slab, _ = make_phantom(params, rng=0, fov_mm=(-half, half), fbp=True, clamp_thickness_mm=0.0)
         t_fbp = (time.perf_counter() - start) / slab.shape[0]
         print(f"fbp        simulated acquisition: {t_fbp:.2f} s per slice "
-              f"(about {t_fbp * volume.shape[0] / 60:.0f} min for the whole volume)")
+              f"(about {t_fbp * truth.shape[0] / 60:.0f} min for the whole volume)")
 
 
 if __name__ == "__main__":

@@ -9,7 +9,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from ctbundle import PhantomTruth, read_volume  # noqa: E402
 
@@ -31,7 +30,7 @@ def main() -> None:
         ax.set_axis_off()
     ax = axes[3]
     dz = truth.voxel_size_mm[0]
-    for fid, track in truth.centres.groupby("filament"):
+    for _, track in truth.centres.groupby("filament"):
         ax.plot(track.z * dz, track.r_mm, lw=0.8)
     ax.axvspan(z0 * dz, z1 * dz, color="0.9", zorder=0, label="bundle (truth)")
     ax.set_xlabel("z (mm)")

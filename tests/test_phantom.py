@@ -151,16 +151,20 @@ def test_filtered_back_projection_acquisition():
     assert vol[k][inside].mean() - noise.mean() == pytest.approx(1.0, abs=0.1)
 
 
-def test_clamps_are_bright_discs_beyond_the_clamp_planes():
+@pytest.mark.parametrize("tilt", [0.0, 4.0])
+def test_clamps_are_bright_discs_beyond_the_clamp_planes(tilt):
     vol, truth = make_phantom(n_filaments=4, theta_deg=90, voxel_size_mm=0.5, cnr=None, psf_sigma_mm=None,
-                              dtype="float32", clamp_thickness_mm=3.0, rng=0)
+                              dtype="float32", clamp_thickness_mm=3.0, tilt_deg=tilt, rng=0)
     nz, ny, nx = vol.shape
     half_slices = truth.length_mm / 2 / 0.5
     mid = truth.axis_point_vox[0]
-    end = vol[0]
-    assert end.max() == pytest.approx(1.5) and (end > 1).mean() > 0.5  # a large disc fills the end slice
+    slab = vol[: int(3.0 / 0.5)]
+    assert slab.max() == pytest.approx(1.5)
+    assert (slab > 1).any(axis=0).mean() > 0.5  # a large (tilted) disc fills the end of the volume
     assert vol[int(mid)].max() <= 1.0
-    inside_clamps = [k for k in range(nz) if abs(k - mid) < half_slices - 1]
+    reach = (20 + 2.5) * np.sin(np.radians(tilt)) / 0.5  # a tilted disc spreads over these many slices
+    inside_clamps = [k for k in range(nz) if abs(k - mid) < half_slices * np.cos(np.radians(tilt)) - reach - 1]
+    assert len(inside_clamps) > 0.8 * nz
     assert all(vol[k].max() <= 1.0 for k in inside_clamps)
 
 
