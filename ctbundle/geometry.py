@@ -16,23 +16,26 @@ Two regimes (sections "Experimental System" and "Bundle structure"):
   it filament ``i`` turns about the axis at one twist rate
   ``Omega_B = (theta - theta_c) / L_B`` at radius ``r_i(s)``, so that
   ``tan(phi_i) = Omega_B r_i`` (Eq. (2)). Between the bundle ends and the clamps
-  each filament is straight and enters the bundle tangentially in projection,
-  so its projected length is ``sqrt(R_0^2 - r_i^2)`` and
-  ``tan(alpha_i) = 2 sqrt(R_0^2 - r_i^2) / (L - L_B)`` (Eq. (9) of the paper,
-  ``eq:inclination_at_triangular_part``).
+  each filament is a straight fan-out segment from its clamp point to where it
+  enters the bundle.
 
-The clamp points follow from the bundle: a filament that enters the bundle at
-radius ``r`` has turned by ``arccos(r / R_0)`` about the axis over its fan-out.
-For the ordered ring at the contact radius this is ``theta_c / 2`` at each end and
-the clamp points are uniform; in a disordered packing, where ``r_i`` differ, they
-deviate from uniform by a few degrees (recorded as the truth's clamp angles).
-This keeps Eq. (2) and the tangent fan-out exact, which is what a phantom has
-to provide to test the measurements.
+The clamp points are uniform on the clamp circle, as on the apparatus, and the
+top ones are turned by ``theta``. A straight segment from a clamp point at
+``R_0`` that enters the bundle tangentially (in projection) at radius ``r``
+turns by ``arccos(r / R_0)`` about the axis and has projected length
+``sqrt(R_0^2 - r^2)``, which gives the paper's fan-out inclination
+``tan(alpha_i) = 2 sqrt(R_0^2 - r_i^2) / (L - L_B)`` (Eq. (9),
+``eq:inclination_at_triangular_part``). With uniform clamps that can hold
+exactly only for the ordered ring; in a disordered packing each filament's
+entry azimuth is set by the packing, so the filaments are given the clamp
+slots (and the packing the rotation) that bring every fan-out as close to
+tangential as the packing allows. The truth records the exact inclination of
+every segment.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import optimize
@@ -193,7 +196,9 @@ class BundleGeometry:
     """Resolved geometry of one twisted configuration (mm, radians).
 
     ``r0`` and ``psi0`` are each filament's radius and azimuth at ``s = 0`` (the
-    bundle centre, or the waist of the hyperboloid before contact).
+    bundle centre, or the waist of the hyperboloid before contact);
+    ``clamp_low`` the azimuth of its clamp point at ``s = -L/2`` (the one at
+    ``s = +L/2`` is turned by ``theta``).
     """
 
     n: int
@@ -212,6 +217,15 @@ class BundleGeometry:
     migration_phase: np.ndarray
     migration_wavelength: float
     packing: str
+    clamp_low: np.ndarray
+    exit_low: np.ndarray | None = None
+    exit_high: np.ndarray | None = None
+
+    def exits(self, i: int) -> tuple[float, float]:
+        """Where filament i leaves the helix at each end, s_low < 0 < s_high (mm)."""
+        lo = 0.0 if self.exit_low is None else float(self.exit_low[i])
+        hi = 0.0 if self.exit_high is None else float(self.exit_high[i])
+        return -(self.L_B / 2.0 + lo), self.L_B / 2.0 + hi
 
     def radius(self, i: int, s: np.ndarray) -> np.ndarray:
         """r_i(s) inside the bundle: r0 plus slow sinusoidal migration."""
@@ -251,14 +265,16 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
         r0 = np.full(n, R_0 * np.cos(theta / 2.0))
         psi0 = 2.0 * np.pi * np.arange(n) / n + theta / 2.0
         return BundleGeometry(n, d, R_0, L_0, L_res, theta, theta_c, False, 0.0, 0.0, r0, psi0,
-                              zeros, zeros, float(migration_wavelength), "hyperboloid")
+                              zeros, zeros, float(migration_wavelength), "hyperboloid", psi0 - theta / 2.0)
 
     dtheta = theta - theta_c
     start = pos = None
     if packing == "disordered":
-        radius = 0.6 * d * np.sqrt(n)
-        rr = radius * np.sqrt(rng.uniform(0, 1, n))
-        aa = rng.uniform(0, 2 * np.pi, n)
+        # the radial instability of the paper: start from the contact ring, jittered, and let it collapse;
+        # the filaments keep roughly the azimuthal order of their clamps, as on the apparatus
+        ring = n * d / (2.0 * np.pi)
+        rr = ring * (1.0 + 0.25 * rng.standard_normal(n))
+        aa = 2.0 * np.pi * (np.arange(n) + 0.2 * rng.standard_normal(n)) / n
         start = np.column_stack([rr * np.sin(aa), rr * np.cos(aa)])
     omega = 0.0
     for _ in range(6):  # the packing depends weakly on the twist rate through the oblique sections
@@ -291,8 +307,85 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
 
     amplitude = np.minimum(float(migration_amplitude), 0.8 * r0)
     phase = rng.uniform(0, 2 * np.pi, n) if migration_amplitude > 0 else zeros
-    return BundleGeometry(n, d, R_0, L_0, L_res, theta, theta_c, True, float(L_B_res), float(dtheta / L_B_res),
-                          r0, psi0, amplitude, phase, float(migration_wavelength), packing)
+    omega_B = float(dtheta / L_B_res)
+    k = 2.0 * np.pi / float(migration_wavelength)
+    hb = L_B_res / 2.0
+    r_low = r0 + amplitude * np.sin(-k * hb + phase)
+    r_high = r0 + amplitude * np.sin(k * hb + phase)
+    rotation, clamp_low = _clamp_slots(psi0 - omega_B * hb, r_low, psi0 + omega_B * hb, r_high, theta, R_0)
+    geo = BundleGeometry(n, d, R_0, L_0, L_res, theta, theta_c, True, float(L_B_res), omega_B,
+                         r0, psi0 + rotation, amplitude, phase, float(migration_wavelength), packing, clamp_low)
+    return _stagger_exits(geo)
+
+
+def _stagger_exits(g: BundleGeometry, *, clearance: float = 0.9, step: float = 0.25,
+                   max_rounds: int = 60) -> BundleGeometry:
+    """Let inner filaments stay in the helix a little longer so that straight fan-outs do not collide.
+
+    A straight segment from an inner filament to its clamp would cross the fan-outs of the outer
+    filaments right at the bundle end. Real filaments wait until the outer ones have spread: here,
+    for every pair of fan-outs closer than ``clearance * d`` the filament that enters deeper in
+    the bundle keeps turning on its helix ``step`` mm further, until no pair is that close (or the
+    fan-out would get shorter than half its length). The nominal bundle [-L_B/2, L_B/2] is
+    where every filament is in the helix.
+    """
+    n = g.n
+    exits = {0: np.zeros(n), 2: np.zeros(n)}
+    limit = 0.5 * (g.L - g.L_B) / 2.0
+    geo = g
+    for _ in range(max_rounds):
+        geo = replace(g, exit_low=exits[0].copy(), exit_high=exits[2].copy())
+        lines = sample_centrelines(geo, 0.1)
+        moved = False
+        for region in (0, 2):
+            pts = [p[(reg == region) | ((reg == 1) & (np.abs(p[:, 0]) > g.L_B / 2.0) &
+                                        (np.sign(p[:, 0]) == (1 if region == 2 else -1)))]
+                   for p, reg in zip(lines.points, lines.region)]
+            trees = [cKDTree(q) for q in pts]
+            r_exit = np.array([np.hypot(*q[np.argmin(np.abs(q[:, 0])), 1:]) for q in pts])
+            for i in range(n):
+                for j in range(i + 1, n):
+                    if trees[i].query(pts[j], k=1, distance_upper_bound=clearance * g.d)[0].min() < np.inf:
+                        inner = i if r_exit[i] < r_exit[j] else j
+                        if exits[region][inner] + step <= limit:
+                            exits[region][inner] += step
+                            moved = True
+        if not moved:
+            break
+    return geo
+
+
+def _wrap(angle):
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _clamp_slots(psi_low, r_low, psi_high, r_high, theta, R_0):
+    """Rotate the packing and give each filament a uniform clamp slot so that fan-outs are nearly tangent.
+
+    A tangent fan-out at the low end starts from azimuth ``psi_low - arccos(r_low / R_0)``; at the
+    high end it ends at ``psi_high + arccos(r_high / R_0)``, which is the low clamp plus theta. The
+    wanted low clamp angle is the mean of the two; the slots ``2 pi k / n`` are assigned (after
+    rotating the packing by the best angle) by the least total squared deviation.
+    Returns the rotation of the packing and each filament's low clamp angle.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    n = len(psi_low)
+    want_low = psi_low - np.arccos(r_low / R_0)
+    want_high = psi_high + np.arccos(r_high / R_0) - theta
+    want = want_low + 0.5 * _wrap(want_high - want_low)
+    slots = 2.0 * np.pi * np.arange(n) / n
+    best = None
+    for rotation in np.linspace(0.0, 2.0 * np.pi / n, 90, endpoint=False):
+        cost = _wrap((want + rotation)[:, None] - slots[None, :]) ** 2
+        rows, cols = linear_sum_assignment(cost)
+        total = cost[rows, cols].sum()
+        if best is None or total < best[0] - 1e-12:
+            best = (total, rotation, cols[np.argsort(rows)])
+    _, rotation, assigned = best
+    # the assigned slot, unwrapped next to the wanted angle, so that each fan-out turns the short way
+    clamp = want + rotation + _wrap(slots[assigned] - (want + rotation))
+    return rotation, clamp
 
 
 @dataclass(frozen=True)
@@ -338,9 +431,8 @@ def sample_centrelines(g: BundleGeometry, step: float) -> Centrelines:
             region = np.full(len(s), 3, np.int8)
             clamp_low[i], clamp_high[i] = a_low, a_high
         else:
-            hb = g.L_B / 2.0
-            fan = half - hb
-            s_b = np.linspace(-hb, hb, max(2, int(np.ceil(g.L_B / step)) + 1))
+            s_lo, s_hi = g.exits(i)
+            s_b = np.linspace(s_lo, s_hi, max(2, int(np.ceil((s_hi - s_lo) / step)) + 1))
             r = g.radius(i, s_b)
             dr = g.radius_slope(i, s_b)
             psi = g.psi0[i] + g.omega_B * s_b
@@ -350,16 +442,11 @@ def sample_centrelines(g: BundleGeometry, step: float) -> Centrelines:
                                    dr * np.sin(psi) + r * g.omega_B * np.cos(psi),
                                    dr * np.cos(psi) - r * g.omega_B * np.sin(psi)])
             parts_p, parts_t = [], []
-            for end, sign in ((0, -1.0), (-1, 1.0)):
+            for end, sign, angle in ((0, -1.0, g.clamp_low[i]), (-1, 1.0, g.clamp_low[i] + g.theta)):
+                hb = abs(s_b[end])
+                fan = half - hb
                 e_yx = yx_b[end]
-                re, pe = r[end], psi[end]
-                e_psi = np.array([np.cos(pe), -np.sin(pe)])  # direction of increasing psi, (y, x)
-                c_yx = e_yx + sign * np.sqrt(g.R_0**2 - re**2) * e_psi
-                angle = pe + sign * np.arccos(re / g.R_0)
-                if sign < 0:
-                    clamp_low[i] = angle
-                else:
-                    clamp_high[i] = angle
+                c_yx = g.R_0 * np.array([np.sin(angle), np.cos(angle)])
                 m = max(2, int(np.ceil(fan / step)) + 1)
                 u = np.linspace(0.0, 1.0, m)  # 0 at the bundle end, 1 at the clamp
                 s_f = sign * (hb + u * fan)
@@ -367,6 +454,7 @@ def sample_centrelines(g: BundleGeometry, step: float) -> Centrelines:
                 direction = np.array([fan, *(sign * (c_yx - e_yx))])  # towards +s
                 parts_p.append(np.column_stack([s_f, yx_f]))
                 parts_t.append(np.tile(direction, (m, 1)))
+            clamp_low[i], clamp_high[i] = g.clamp_low[i], g.clamp_low[i] + g.theta
             low_p, high_p = parts_p
             low_t, high_t = parts_t
             # order along +s: low fan-out reversed (clamp -> bundle), bundle, high fan-out

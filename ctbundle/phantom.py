@@ -198,8 +198,10 @@ class PhantomTruth:
         ``tz, ty, tx`` (unit tangent, physical space) and ``region``.
     filaments : DataFrame, one row per filament: ``filament``, ``r_mm`` and
         ``phi_deg`` at the bundle centre (before contact: closest approach and
-        inclination), ``r_low_mm``/``r_high_mm`` where it enters the bundle at
-        each end, ``alpha_low_deg``/``alpha_high_deg`` the fan-out inclinations,
+        inclination), ``r_low_mm``/``r_high_mm`` where it leaves the helix at
+        each end (``exit_low_mm``/``exit_high_mm``, the s where it does: inner
+        filaments leave a little beyond the bundle ends), ``alpha_low_deg`` /
+        ``alpha_high_deg`` the exact inclinations of its straight fan-outs,
         ``clamp_angle_low_deg``/``clamp_angle_high_deg``, ``twist_deg`` (its
         total turn about the axis between the clamps), the migration amplitude
         and phase.
@@ -566,10 +568,12 @@ def _make_truth(params, g, lines, centres, shape, spacing, origin, axis_dir, sep
     n = g.n
     if g.bundled:
         hb = g.L_B / 2.0
-        r_low, r_high = np.array([g.radius(i, -hb) for i in range(n)]), np.array([g.radius(i, hb) for i in range(n)])
-        fan = (g.L - g.L_B)
-        alpha_low = np.degrees(np.arctan(2 * np.sqrt(g.R_0**2 - r_low**2) / fan))
-        alpha_high = np.degrees(np.arctan(2 * np.sqrt(g.R_0**2 - r_high**2) / fan))
+        exits = np.array([g.exits(i) for i in range(n)])
+        r_low = np.array([g.radius(i, exits[i, 0]) for i in range(n)])
+        r_high = np.array([g.radius(i, exits[i, 1]) for i in range(n)])
+        # the exact inclination of each straight fan-out segment
+        alpha_low = np.array([np.degrees(inc[reg == 0][0]) for inc, reg in zip(lines.inclination, lines.region)])
+        alpha_high = np.array([np.degrees(inc[reg == 2][-1]) for inc, reg in zip(lines.inclination, lines.region)])
         r_mid = np.array([g.radius(i, 0.0) for i in range(n)])
         slope = np.array([g.radius_slope(i, 0.0) for i in range(n)])
         phi = np.degrees(np.arctan(np.hypot(g.omega_B * r_mid, slope)))
@@ -577,12 +581,14 @@ def _make_truth(params, g, lines, centres, shape, spacing, origin, axis_dir, sep
         bundle_z = tuple(float(e / dz) for e in ends)
     else:
         r_mid = r_low = r_high = g.r0
+        exits = np.zeros((n, 2))
         alpha = np.degrees(np.arctan(2 * g.R_0 * np.sin(g.theta / 2) / g.L))
         alpha_low = alpha_high = phi = np.full(n, alpha)
         bundle_z = None
     filaments = pd.DataFrame({
         "filament": np.arange(n), "r_mm": r_mid, "phi_deg": phi,
         "r_low_mm": r_low, "r_high_mm": r_high, "alpha_low_deg": alpha_low, "alpha_high_deg": alpha_high,
+        "exit_low_mm": exits[:, 0], "exit_high_mm": exits[:, 1],
         "clamp_angle_low_deg": np.degrees(lines.clamp_angle_low),
         "clamp_angle_high_deg": np.degrees(lines.clamp_angle_high),
         "twist_deg": np.degrees(lines.clamp_angle_high - lines.clamp_angle_low),

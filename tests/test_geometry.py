@@ -47,19 +47,27 @@ def _geometry(n=16, theta=720, **kw):
     return g.resolve_geometry(n, np.radians(theta), d=D, R_0=R0, L_0=L0, rng=np.random.default_rng(1), **kw)
 
 
-def test_bundled_geometry_follows_eq2_and_fanout_formula():
+def test_bundled_geometry_follows_eq2_and_straight_fanouts():
     geo = _geometry()
     assert geo.bundled and geo.packing == "disordered"
     assert geo.omega_B == pytest.approx((geo.theta - geo.theta_c) / geo.L_B)
     lines = g.sample_centrelines(geo, 0.05)
     for i in range(geo.n):
         incl = lines.inclination[i]
-        bundle = lines.region[i] == 1
-        np.testing.assert_allclose(np.tan(incl[bundle]), geo.omega_B * lines.radius[i][bundle], rtol=1e-6)
-        for reg, r_end in ((0, lines.radius[i][bundle][0]), (2, lines.radius[i][bundle][-1])):
+        helix = lines.region[i] == 1
+        np.testing.assert_allclose(np.tan(incl[helix]), geo.omega_B * lines.radius[i][helix], rtol=1e-6)
+        s_lo, s_hi = geo.exits(i)
+        assert s_lo <= -geo.L_B / 2 and s_hi >= geo.L_B / 2
+        for reg, k, s_exit in ((0, np.flatnonzero(helix)[0], s_lo), (2, np.flatnonzero(helix)[-1], s_hi)):
             fan = lines.region[i] == reg
-            expected = 2 * np.sqrt(R0**2 - r_end**2) / (geo.L - geo.L_B)
-            np.testing.assert_allclose(np.tan(incl[fan]), expected, rtol=1e-6)
+            exit_point = lines.points[i][k]
+            clamp = lines.points[i][0 if reg == 0 else -1]
+            tan_alpha = np.hypot(*(clamp - exit_point)[1:]) / (geo.L / 2 - abs(s_exit))
+            np.testing.assert_allclose(np.tan(incl[fan]), tan_alpha, rtol=1e-6)  # one straight segment
+            # close to the tangent-entry estimate of the paper, Eq. (9), for this compact bundle
+            r = lines.radius[i][k]
+            paper = np.arctan(2 * np.sqrt(R0**2 - r**2) / (geo.L - 2 * abs(s_exit)))
+            assert abs(np.degrees(incl[fan][0] - paper)) < 6.0
         # the path is continuous and reaches the clamp circle at both ends
         steps = np.linalg.norm(np.diff(lines.points[i], axis=0), axis=1)
         assert steps.max() < 0.2
@@ -67,28 +75,37 @@ def test_bundled_geometry_follows_eq2_and_fanout_formula():
         assert lines.points[i][0, 0] == pytest.approx(-geo.L / 2) and lines.points[i][-1, 0] == pytest.approx(geo.L / 2)
 
 
-def test_fanout_enters_the_bundle_tangentially():
+def test_clamps_are_uniform_and_turned_by_theta():
     geo = _geometry(n=8, theta=540)
     lines = g.sample_centrelines(geo, 0.05)
-    for i in range(geo.n):
-        bundle = np.flatnonzero(lines.region[i] == 1)
-        entry = lines.points[i][bundle[-1], 1:]
-        clamp = lines.points[i][-1, 1:]
-        # projected fan-out is perpendicular to the radius at the entry point
-        assert np.dot(clamp - entry, entry) == pytest.approx(0, abs=1e-9)
+    gaps = np.diff(np.sort(np.mod(lines.clamp_angle_low, 2 * np.pi)))
+    np.testing.assert_allclose(gaps, 2 * np.pi / 8, atol=1e-9)
+    np.testing.assert_allclose(lines.clamp_angle_high - lines.clamp_angle_low, geo.theta, atol=1e-12)
 
 
-def test_ring_is_uniform_and_twists_by_theta():
+def test_filaments_never_pass_through_each_other():
+    # inner filaments stay in the helix until the outer fan-outs have spread (staggered exits)
+    for n, theta, seed in ((8, 720, 1), (16, 360, 2), (16, 720, 3)):
+        geo = g.resolve_geometry(n, np.radians(theta), d=D, R_0=R0, L_0=L0, rng=np.random.default_rng(seed))
+        lines = g.sample_centrelines(geo, 0.05)
+        assert g.min_separation(lines, region=None) >= 0.89 * D
+
+
+def test_ring_is_uniform_tangent_and_twists_by_theta():
     geo = _geometry(n=4, theta=720)
     assert geo.packing == "ring"
     lines = g.sample_centrelines(geo, 0.05)
-    twist = lines.clamp_angle_high - lines.clamp_angle_low
-    # Omega_B L_B + 2 arccos(r / R_0): theta, up to the small difference between the ring of touching
-    # helices and the contact ring of straight filaments that defines theta_c
-    np.testing.assert_allclose(twist, geo.theta - geo.theta_c + 2 * np.arccos(geo.r0 / R0), rtol=1e-9)
-    np.testing.assert_allclose(np.degrees(twist), 720, atol=1.0)
+    np.testing.assert_allclose(lines.clamp_angle_high - lines.clamp_angle_low, geo.theta, atol=1e-12)
     gaps = np.diff(np.sort(np.mod(lines.clamp_angle_low, 2 * np.pi)))
     np.testing.assert_allclose(gaps, np.pi / 2, atol=1e-9)
+    for i in range(4):
+        # the ring enters tangentially up to the small difference between the ring of touching helices
+        # and the contact ring of straight filaments that defines theta_c
+        helix = np.flatnonzero(lines.region[i] == 1)
+        entry, clamp = lines.points[i][helix[-1], 1:], lines.points[i][-1, 1:]
+        off = np.degrees(np.arcsin(abs(np.dot(clamp - entry, entry)) / np.linalg.norm(clamp - entry) / np.linalg.norm(entry)))
+        assert off < 0.5
+    assert np.all(geo.exit_low == 0) and np.all(geo.exit_high == 0)
     # neighbours touch: closest approach between axes equals d
     assert g.min_separation(lines) == pytest.approx(D, abs=0.01)
 

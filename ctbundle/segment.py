@@ -1,0 +1,330 @@
+"""Per-slice segmentation: denoise, threshold, fill holes, drop specks, label blobs.
+
+A segmentation stage is a pure function of one slice: :func:`segment_slice`
+returns the foreground of the slice as sparse pixels (coordinates, weights and
+blob labels), which is all the tracking stage needs to split merged blobs
+among the filaments it knows. Slices are independent, so
+:func:`iter_segmented` runs them on all cores (threads: scipy.ndimage releases
+the GIL) and yields them in order; the results do not depend on the number of
+workers.
+
+:func:`plan_segmentation` looks at an evenly spaced subsample of the volume
+once, before any slice is segmented: the Otsu threshold, the background and
+filament levels, the region of interest that holds the filaments (work is
+cropped to it), the filament diameter when it is not given, and which sampled
+slices show clamps (a disc much larger than any bundle section).
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Iterable, Iterator
+
+import numpy as np
+from scipy import ndimage
+from skimage.filters import threshold_otsu
+
+__all__ = ["SegmentationPlan", "SliceBlobs", "plan_segmentation", "segment_slice", "iter_segmented",
+           "ellipse_from_moments", "default_workers"]
+
+
+def default_workers() -> int:
+    import os
+
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
+class SegmentationPlan:
+    """What is fixed for the whole volume before slices are segmented (voxel units).
+
+    threshold : intensity level separating filament from background (after denoising).
+    background, foreground : median levels below and above the threshold; pixel
+        weights are ``(I - background) / (foreground - background)`` clipped to [0, 1].
+    denoise, sigma_px : ``"gaussian"`` (sigma in pixels) or ``"median"`` (size
+        ``2 * round(sigma_px) + 1``), or ``"none"``.
+    roi : ``(y0, y1, x0, x1)``, the part of every slice that is segmented.
+    diameter_px : filament diameter in pixels (the minor axis of any oblique section).
+    min_area_px : blobs smaller than this are specks and dropped.
+    clamp_area_px : a blob larger than this marks a slice that shows a clamp.
+    clamp_slices_sampled : sampled slices that showed a clamp.
+    """
+
+    threshold: float
+    background: float
+    foreground: float
+    denoise: str
+    sigma_px: float
+    roi: tuple[int, int, int, int]
+    diameter_px: float
+    min_area_px: float
+    clamp_area_px: float
+    clamp_slices_sampled: tuple[int, ...] = ()
+
+    @property
+    def single_area_px(self) -> float:
+        """Area of an untilted section, pi d^2 / 4 (pixels)."""
+        return math.pi * self.diameter_px**2 / 4.0
+
+
+@dataclass(frozen=True)
+class SliceBlobs:
+    """The segmented foreground of one slice (full-slice pixel coordinates).
+
+    coords : (P, 2) int32 ``y, x`` of every foreground pixel, sorted by blob label.
+    weights : (P,) float32, occupancy estimate of each pixel in [0, 1].
+    labels : (P,) int32 blob label, 0 .. n_blobs - 1.
+    starts : (n_blobs + 1,) index of each blob's first pixel in ``coords``.
+    clamp : the slice shows a clamp (a blob larger than ``plan.clamp_area_px``).
+    """
+
+    z: int
+    coords: np.ndarray
+    weights: np.ndarray
+    labels: np.ndarray
+    starts: np.ndarray
+    clamp: bool
+    largest_area_px: int
+
+    @property
+    def n_blobs(self) -> int:
+        return len(self.starts) - 1
+
+    @property
+    def areas(self) -> np.ndarray:
+        return np.diff(self.starts)
+
+    def blob(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        s, e = self.starts[b], self.starts[b + 1]
+        return self.coords[s:e], self.weights[s:e]
+
+
+def _denoise(image: np.ndarray, method: str, sigma_px: float) -> np.ndarray:
+    image = np.asarray(image, dtype=np.float32)
+    if method == "gaussian" and sigma_px > 0:
+        return ndimage.gaussian_filter(image, sigma_px, mode="nearest")
+    if method == "median" and sigma_px > 0:
+        return ndimage.median_filter(image, size=2 * int(round(sigma_px)) + 1, mode="nearest")
+    if method in ("gaussian", "median", "none"):
+        return image
+    raise ValueError(f"denoise must be 'gaussian', 'median' or 'none', got {method!r}")
+
+
+def _foreground(smooth: np.ndarray, threshold: float, min_area_px: float):
+    """Mask with holes filled and specks dropped, and its blob labels (0 = background)."""
+    mask = ndimage.binary_fill_holes(smooth > threshold)
+    labels, n = ndimage.label(mask)
+    if n:
+        areas = np.bincount(labels.ravel(), minlength=n + 1)
+        keep = areas >= min_area_px
+        keep[0] = False
+        if not keep[1:].all():
+            relabel = np.zeros(n + 1, np.int32)
+            relabel[keep] = np.arange(1, int(keep.sum()) + 1)
+            labels = relabel[labels]
+            n = int(keep.sum())
+    return labels, n
+
+
+def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlobs:
+    """Segment one slice inside the plan's region of interest.
+
+    Parameters
+    ----------
+    image : 2D array
+        The whole slice ``z`` (only ``plan.roi`` of it is used).
+    z : int
+        Its slice index.
+    plan : SegmentationPlan
+
+    Returns
+    -------
+    SliceBlobs
+    """
+    y0, y1, x0, x1 = plan.roi
+    smooth = _denoise(np.asarray(image)[y0:y1, x0:x1], plan.denoise, plan.sigma_px)
+    labels, n = _foreground(smooth, plan.threshold, plan.min_area_px)
+    flat = labels.ravel()
+    index = np.flatnonzero(flat)
+    order = np.argsort(flat[index], kind="stable")
+    index = index[order]
+    lab = flat[index] - 1
+    ys, xs = np.divmod(index, labels.shape[1])
+    coords = np.column_stack([ys + y0, xs + x0]).astype(np.int32)
+    scale = plan.foreground - plan.background
+    weights = np.clip((smooth.ravel()[index] - plan.background) / scale, 0.0, 1.0).astype(np.float32)
+    starts = np.searchsorted(lab, np.arange(n + 1)).astype(np.int64)
+    largest = int(np.diff(starts).max()) if n else 0
+    return SliceBlobs(z=int(z), coords=coords, weights=weights, labels=lab.astype(np.int32), starts=starts,
+                      clamp=largest > plan.clamp_area_px, largest_area_px=largest)
+
+
+def iter_segmented(volume, plan: SegmentationPlan, slices: Iterable[int], *, workers: int | None = None,
+                   chunk: int = 16) -> Iterator[SliceBlobs]:
+    """Segment ``slices`` of ``volume`` in order, ``workers`` slices at a time.
+
+    Reads each slice once from the (memory-mapped or lazy) volume; at most about
+    ``workers * chunk`` slices are held at once.
+    """
+    slices = list(slices)
+    workers = default_workers() if workers is None else max(1, int(workers))
+    if workers == 1:
+        for z in slices:
+            yield segment_slice(volume[z], z, plan)
+        return
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for start in range(0, len(slices), workers * chunk):
+            batch = slices[start:start + workers * chunk]
+            yield from pool.map(lambda z: segment_slice(volume[z], z, plan), batch)
+
+
+def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0)) -> dict:
+    """Ellipse of a set of pixels, with scikit-image's regionprops definitions.
+
+    ``axis_major_length``, ``axis_minor_length`` (4 sqrt of the eigenvalues of
+    the covariance of the pixel coordinates) and ``orientation`` (angle between
+    the row axis and the major axis, radians in [-pi/2, pi/2]) are in pixels, as
+    regionprops gives them. ``tilt_deg`` is the tilt of a cylinder of circular
+    section implied by the ellipse, arccos(minor / major), computed in physical
+    space (``spacing = (dy, dx)``) so that anisotropic pixels do not bias it, and
+    ``tilt_direction_deg`` the direction of the major axis in the image plane,
+    degrees from +x towards +y in [0, 180).
+    """
+    pts = coords.astype(np.float64)
+    if len(pts) < 3:
+        return dict(axis_major_length=np.nan, axis_minor_length=np.nan, orientation=np.nan, tilt_deg=np.nan,
+                    tilt_direction_deg=np.nan)
+    cov = np.cov(pts.T, bias=True)
+    major, minor, orientation = _axes(cov)
+    phys = np.cov((pts * np.asarray(spacing, float)).T, bias=True)
+    pmaj, pmin, porient = _axes(phys)
+    tilt = np.degrees(np.arccos(np.clip(pmin / pmaj, 0.0, 1.0))) if pmaj > 0 else np.nan
+    # orientation is measured from the row (y) axis: the major axis points along (cos o, sin o) in (y, x)
+    direction = np.degrees(np.arctan2(np.cos(porient), np.sin(porient))) % 180.0
+    return dict(axis_major_length=major, axis_minor_length=minor, orientation=orientation, tilt_deg=tilt,
+                tilt_direction_deg=direction)
+
+
+def _axes(cov: np.ndarray) -> tuple[float, float, float]:
+    c_rr, c_rc, c_cc = cov[0, 0], cov[0, 1], cov[1, 1]
+    half_trace = (c_rr + c_cc) / 2
+    root = math.sqrt(max(0.0, ((c_rr - c_cc) / 2) ** 2 + c_rc**2))
+    l1, l2 = half_trace + root, max(0.0, half_trace - root)
+    orientation = 0.5 * math.atan2(2 * c_rc, c_rr - c_cc) if (c_rr != c_cc or c_rc != 0) else 0.0
+    # scikit-image returns orientation in [-pi/2, pi/2] measured from the row axis
+    return 4 * math.sqrt(l1), 4 * math.sqrt(l2), orientation
+
+
+def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, denoise: str = "gaussian",
+                      sigma_px: float = 1.0, diameter_mm: float | None = None, n_samples: int = 24) -> SegmentationPlan:
+    """Fix threshold, levels, region of interest and diameter from a subsample of slices.
+
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+    voxel_size_mm : (dz, dy, dx)
+    threshold : float, optional
+        Intensity level; default Otsu's threshold of the denoised subsample
+        (excluding slices that show clamps).
+    denoise : {"gaussian", "median", "none"}
+    sigma_px : float
+        Gaussian sigma (or median half-size) in pixels.
+    diameter_mm : float, optional
+        Filament diameter; default the median minor axis of the clean,
+        single-filament blobs of the subsample.
+    n_samples : int
+        Number of evenly spaced slices to look at.
+
+    Raises
+    ------
+    ValueError
+        If the volume is constant, or the threshold finds no filament.
+    """
+    nz, ny, nx = volume.shape
+    _, dy, dx = voxel_size_mm
+    picks = np.unique(np.linspace(0, nz - 1, min(nz, n_samples)).round().astype(int))
+    smooth = [_denoise(volume[int(k)], denoise, sigma_px) for k in picks]
+    step = max(1, int(math.sqrt(ny * nx / 200_000)))
+    sample = np.concatenate([s[::step, ::step].ravel() for s in smooth])
+    if not np.isfinite(sample).all():
+        raise ValueError("the volume holds NaN or infinite values; replace them before segmenting")
+    if np.ptp(sample) == 0:
+        raise ValueError(f"the volume is constant (every sampled voxel is {sample[0]:g}); nothing to segment")
+    # filaments fill a small fraction of a CT slice, too small for Otsu on the whole histogram: find
+    # what is surely brighter than the background (median + 5 robust sigma), and take Otsu's threshold
+    # of the pixels around it, where filament and background are in balance
+    median = float(np.median(sample))
+    sigma = 1.4826 * float(np.median(np.abs(sample - median)))
+    sure = median + 5.0 * max(sigma, 1e-12 * max(1.0, abs(median)))
+
+    largest = []
+    for sm in smooth:
+        labels, n = _foreground(sm, sure, 1)
+        largest.append(np.bincount(labels.ravel())[1:].max() if n else 0)
+    largest = np.array(largest)
+    if not (largest > 0).any():
+        raise ValueError("no sampled slice holds anything brighter than the background noise; "
+                         "check the volume, or give a threshold")
+    typical = np.median(largest[largest > 0])
+    clamp_area = max(8.0 * typical, 0.05 * ny * nx)
+    clamp = largest > clamp_area                      # slices that show a clamp: a huge disc
+    if threshold is None:
+        near = []
+        for sm, c in zip(smooth, clamp):
+            if not c:
+                around = ndimage.binary_dilation(sm > sure, iterations=4)
+                near.append(sm[around])
+        near = np.concatenate(near) if near else sample
+        level = float(threshold_otsu(near)) if np.ptp(near) > 0 else sure
+    else:
+        level = float(threshold)
+    kept = np.concatenate([sm[::step, ::step].ravel() for sm, c in zip(smooth, clamp) if not c] or [sample])
+    below, above = kept[kept <= level], kept[kept > level]
+    if len(above) == 0 or len(below) == 0:
+        raise ValueError(f"the threshold {level:.6g} leaves no background or no filament; give another threshold")
+    background, foreground = float(np.median(below)), float(np.median(above))
+
+    # diameter from clean single blobs, region of interest from every non-clamp sampled slice
+    minors, boxes = [], []
+    for s, c in zip(smooth, clamp):
+        if c:
+            continue
+        labels, n = _foreground(s, level, 4)
+        for sl in ndimage.find_objects(labels):
+            boxes.append((sl[0].start, sl[0].stop, sl[1].start, sl[1].stop))
+        if diameter_mm is None:
+            minors.extend(_single_blob_minor_axes(labels, n))
+    if diameter_mm is not None:
+        diameter_px = diameter_mm / math.sqrt(dy * dx)
+    elif minors:
+        diameter_px = float(np.median(minors))
+    else:
+        raise ValueError("no isolated filament section found to learn the diameter from; give --diameter MM")
+    boxes = np.array(boxes)
+    margin = int(math.ceil(2 * diameter_px))
+    roi = (max(0, int(boxes[:, 0].min()) - margin), min(ny, int(boxes[:, 1].max()) + margin),
+           max(0, int(boxes[:, 2].min()) - margin), min(nx, int(boxes[:, 3].max()) + margin))
+    return SegmentationPlan(threshold=level, background=background, foreground=foreground, denoise=denoise,
+                            sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
+                            min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
+                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]))
+
+
+def _single_blob_minor_axes(labels: np.ndarray, n: int) -> list[float]:
+    """Minor axes of blobs that look like one convex elliptical section."""
+    from skimage.measure import regionprops
+
+    out = []
+    for p in regionprops(labels):
+        if p.area < 12 or p.solidity < 0.93:
+            continue
+        ellipse_area = math.pi / 4 * p.axis_major_length * p.axis_minor_length
+        if abs(p.area / ellipse_area - 1) < 0.1:
+            out.append(p.axis_minor_length)
+    if not out:
+        return out
+    # merged pairs are convex too, but wider: keep the narrow mode
+    out = np.array(out)
+    return list(out[out < 1.3 * np.percentile(out, 25)])

@@ -1,0 +1,596 @@
+"""Track every filament through z: one loop that splits merged blobs with what tracking knows.
+
+Inside a tight bundle there is often no intensity valley between touching
+filaments and a merged blob's distance transform has one maximum for several
+filaments, so detecting centres from scratch in each slice fails. ctbundle uses
+the positions predicted from the slices already tracked as markers instead:
+
+1. **Start** in the cleanest slice near an end of the volume, where every blob
+   is one isolated elliptical section (or, failing that, split the end slice
+   by k-means and flag it).
+2. **Predict** each filament's centre in the next slice from its last detected
+   centres in polar coordinates about the bundle's centre (the mean of all
+   filament centres, extrapolated along z): inside the bundle every filament
+   turns about the axis at nearly one rate, so its radius and azimuth are
+   linear in z and a straight-line fit over ten slices averages the noise
+   without lagging behind the rotation; in the fan-outs the same fit follows the
+   straight segments. A filament without history turns with the median rate of
+   the others (the common rotation).
+3. **Assign** predicted filaments to the slice's blobs by one global
+   assignment (``scipy.optimize.linear_sum_assignment``) whose cost is the
+   distance from a prediction to a blob, with as many slots per blob as its
+   area holds sections (plus penalised spare slots).
+4. **Split** a blob that holds several filaments by a few Lloyd iterations of
+   an anisotropic (elliptical) Voronoi partition of its pixels, started from the
+   predictions: each filament's metric is the oblique section that its motion
+   implies (semi-minor d/2, semi-major (d/2)/cos(tilt) along the direction of
+   motion), and pixels inside several predicted sections count for each of
+   them, so contact flattening does not pull the centres apart. An isolated
+   blob with one filament is measured whole.
+5. **Gap closing**: a filament that is missed (no blob, or a cell too small or
+   too far from its prediction) keeps its prediction and is bridged by linear
+   interpolation between its detections, flagged ``interpolated``.
+
+The loop runs from the start slice to both ends; slices that show clamps (a
+blob far larger than any bundle section) end the pass and are reported. The
+per-slice segmentation it consumes is computed in parallel
+(:func:`ctbundle.segment.iter_segmented`); the loop itself is sequential, so
+the result does not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import linear_sum_assignment
+
+from .segment import SegmentationPlan, SliceBlobs, ellipse_from_moments, iter_segmented, plan_segmentation
+
+__all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS"]
+
+CROSS_SECTION_COLUMNS = ["z", "y", "x", "area", "intensity_area", "major", "minor", "orientation", "tilt_deg",
+                         "tilt_direction_deg", "blob", "blob_filaments", "blob_area", "filament"]
+TRACK_COLUMNS = ["filament", "z", "y", "x", "interpolated"]
+
+_HISTORY = 10         # detected centres used for the prediction fit
+_LLOYD_ITERATIONS = 8
+
+
+@dataclass(frozen=True)
+class TrackingResult:
+    """Cross-sections and tracks of one volume (voxel units).
+
+    cross_sections : one row per measured section: ``z, y, x`` (intensity-weighted
+        centroid), ``area`` (pixels), ``intensity_area`` (sum of occupancy
+        weights, the partial-volume area), ``major, minor, orientation`` (ellipse
+        by regionprops' definitions), ``tilt_deg`` = arccos(minor/major) and
+        ``tilt_direction_deg``, ``blob`` (label of the connected blob in its
+        slice), ``blob_filaments`` (how many filaments that blob held),
+        ``blob_area``, ``filament`` (-1 for a blob no filament explains).
+    tracks : one row per filament and slice from its first to its last detection:
+        ``filament, z, y, x, interpolated`` and the section's ``area, major,
+        minor, tilt_deg`` where it was measured.
+    quality : one row per filament: ``z_first, z_last, n_slices, n_detected,
+        fraction_detected, longest_gap, largest_jump_px`` (largest in-plane step
+        between neighbouring slices).
+    start_slice : where tracking started; ``excluded`` : ranges of slices left
+        out (clamps), as (first, last) inclusive.
+    """
+
+    cross_sections: pd.DataFrame
+    tracks: pd.DataFrame
+    quality: pd.DataFrame
+    n_filaments: int
+    start_slice: int
+    excluded: tuple[tuple[int, int], ...]
+    plan: SegmentationPlan
+    warnings: tuple[str, ...] = ()
+    flags: tuple[str, ...] = ()
+
+
+@dataclass
+class _Filament:
+    id: int
+    zs: list = field(default_factory=list)       # detected centres, in tracking order
+    ys: list = field(default_factory=list)
+    xs: list = field(default_factory=list)
+    last: tuple = (0, 0.0, 0.0)                  # (z, y, x) last predicted or detected
+    shape: np.ndarray | None = None               # metric (mm^-2) of the last measured section
+    missing: int = 0
+    active: bool = True
+
+    def add(self, z, y, x, shape=None):
+        self.zs.append(z)
+        self.ys.append(y)
+        self.xs.append(x)
+        self.last = (z, y, x)
+        self.missing = 0
+        if shape is not None:
+            self.shape = shape
+
+
+def _metric(velocity, d_mm, spacing):
+    """Inverse-squared-axes matrix (mm^-2) of the oblique section implied by a velocity (px/slice)."""
+    dz, dy, dx = spacing
+    a = d_mm / 2.0
+    if velocity is None:
+        return np.eye(2) / a**2
+    slope = np.array([velocity[0] * dy / dz, velocity[1] * dx / dz])
+    s = float(np.hypot(*slope))
+    if s < 1e-9:
+        return np.eye(2) / a**2
+    u = slope / s
+    b = a * math.sqrt(1.0 + s * s)
+    perp = np.array([-u[1], u[0]])
+    return np.outer(u, u) / b**2 + np.outer(perp, perp) / a**2
+
+
+def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6):
+    """Lloyd iterations of the elliptical Voronoi partition of one blob's pixels.
+
+    Returns the final centres (m, 2) and membership (m, P) booleans.
+    """
+    pts = coords.astype(np.float64)
+    scale = np.asarray(spacing_yx, float)
+    centres = np.array(seeds, float)
+    member = None
+    for _ in range(_LLOYD_ITERATIONS):
+        delta = (pts[None, :, :] - centres[:, None, :]) * scale      # (m, P, 2) mm
+        q2 = np.einsum("mpi,mij,mpj->mp", delta, metrics, delta)
+        nearest = np.argmin(q2, axis=0)
+        member = np.zeros(q2.shape, bool)
+        member[nearest, np.arange(len(pts))] = q2[nearest, np.arange(len(pts))] <= q_max**2
+        wm = member * weights[None, :]
+        mass = wm.sum(axis=1)
+        ok = mass > 0
+        new = centres.copy()
+        new[ok] = (wm[ok] @ pts) / mass[ok, None]
+        shift = np.abs(new - centres).max()
+        centres = new
+        if shift < 0.01:
+            break
+    return centres, member
+
+
+def _single_like(coords, d_px, spacing_yx):
+    """One convex oblique section: minor axis close to d, area close to its ellipse's."""
+    if len(coords) < 0.5 * math.pi * d_px**2 / 4:
+        return False
+    e = ellipse_from_moments(coords, spacing_yx)
+    ellipse_area = math.pi / 4 * e["axis_major_length"] * e["axis_minor_length"]
+    return 0.8 * d_px <= e["axis_minor_length"] <= 1.25 * d_px and abs(len(coords) / ellipse_area - 1) < 0.12
+
+
+def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, filament):
+    mass = float(weights.astype(np.float64).sum())
+    cy, cx = _centroid(coords, weights)
+    e = ellipse_from_moments(coords, spacing_yx)
+    return {"z": z, "y": cy, "x": cx, "area": len(coords), "intensity_area": mass,
+            "major": e["axis_major_length"], "minor": e["axis_minor_length"], "orientation": e["orientation"],
+            "tilt_deg": e["tilt_deg"], "tilt_direction_deg": e["tilt_direction_deg"], "blob": blob,
+            "blob_filaments": blob_filaments, "blob_area": blob_area, "filament": filament}
+
+
+class _Tracker:
+    """State of one tracking run: the filaments, their rows, and the slice loop."""
+
+    def __init__(self, plan: SegmentationPlan, spacing, shape_yx, n_filaments):
+        self.plan = plan
+        self.spacing = spacing
+        self.spacing_yx = spacing[1:]
+        self.shape_yx = shape_yx
+        self.d_px = plan.diameter_px
+        self.d_mm = plan.diameter_px * math.sqrt(spacing[1] * spacing[2])
+        self.n_target = n_filaments
+        self.filaments: list[_Filament] = []
+        self.rows: list[dict] = []
+        self.centres: list[tuple[int, np.ndarray]] = []   # bundle centre per tracked slice, in order
+        self.centre_of: dict[int, np.ndarray] = {}
+        self.unexplained_slices = 0
+
+    # -- one slice -------------------------------------------------------------------------------
+    def step(self, blobs: SliceBlobs, record: bool = True):
+        z = blobs.z
+        active = [f for f in self.filaments if f.active]
+        centre, centre_velocity = self._centre_at(z)
+        fits = [self._polar_fit(f, z, centre) for f in active]
+        rates = [fit[3] for fit in fits if fit is not None and fit[2] > self.d_px]
+        common_rate = float(np.median(rates)) if rates else 0.0
+        preds, metrics = [], []
+        for f, fit in zip(active, fits):
+            if fit is None:  # no history: turn with the others about the centre
+                zl, yl, xl = f.last
+                rel = np.array([yl, xl]) - centre
+                step_angle = common_rate * (z - zl)
+                c, s_ = math.cos(step_angle), math.sin(step_angle)
+                p = centre + np.array([c * rel[0] + s_ * rel[1], -s_ * rel[0] + c * rel[1]])
+                v = None if not rates else centre_velocity + common_rate * np.array([rel[1], -rel[0]])
+            else:
+                p, v = fit[0], fit[1]
+            preds.append(p)
+            metrics.append(_metric(v, self.d_mm, self.spacing) if v is not None else
+                           (f.shape if f.shape is not None else _metric(None, self.d_mm, self.spacing)))
+        preds = np.array(preds).reshape(-1, 2)
+        metrics = np.array(metrics).reshape(-1, 2, 2)
+
+        owner = self._assign(blobs, preds, metrics)
+        seen_blobs = set()
+        for b in sorted(set(owner.values())):
+            members = [k for k, bb in owner.items() if bb == b]
+            seen_blobs.add(b)
+            coords, weights = blobs.blob(b)
+            area_b = len(coords)
+            expected = [self._expected_area(metrics[k]) for k in members]
+            if area_b > 1.5 * max(self.n_target, 1) * max(expected):
+                # larger than every filament together: a clamp reaching into the slice, not a section
+                for k in members:
+                    self._miss(active[k], z, preds[k])
+                continue
+            if len(members) == 1 and area_b <= 1.5 * expected[0]:
+                cells = [(members[0], coords, weights)]
+            else:
+                centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
+                cells = [(k, coords[member[j]], weights[member[j]]) for j, k in enumerate(members)]
+            for (k, ccoords, cweights), exp in zip(cells, expected):
+                f = active[k]
+                if len(ccoords) < 3:
+                    self._miss(f, z, preds[k])
+                    continue
+                row = _cell_row(z, ccoords, cweights, self.spacing_yx, b, len(members), area_b, f.id)
+                jump = math.hypot(row["y"] - preds[k][0], row["x"] - preds[k][1])
+                if row["intensity_area"] < 0.35 * exp or jump > 0.5 * self.d_px:
+                    self._miss(f, z, preds[k])
+                    continue
+                f.add(z, row["y"], row["x"], _measured_metric(ccoords, self.spacing_yx))
+                if record:
+                    self.rows.append(row)
+        for k, f in enumerate(active):
+            if k not in owner:
+                self._miss(f, z, preds[k])
+        self._unexplained(blobs, seen_blobs, record)
+        self._record_centre(z)
+
+    def _centre_at(self, z):
+        """Bundle centre (y, x) extrapolated to slice z from the last centres, and its velocity per slice."""
+        known = self.centres[-_HISTORY:]
+        if not known:
+            return np.zeros(2), np.zeros(2)
+        zs = np.array([k[0] for k in known], float)
+        cs = np.array([k[1] for k in known])
+        if len(known) < 3:
+            return cs[-1], np.zeros(2)
+        coef = np.polynomial.polynomial.polyfit(zs - z, cs, 1)
+        return coef[0], coef[1]
+
+    def _record_centre(self, z):
+        """The centre of slice z: the mean of every active filament's latest centre."""
+        pts = [(f.last[1], f.last[2]) for f in self.filaments if f.active]
+        if pts:
+            centre = np.mean(pts, axis=0)
+            self.centres.append((z, centre))
+            self.centre_of[int(z)] = centre
+
+    def _polar_fit(self, f: _Filament, z, centre):
+        """Predicted centre, velocity (px/slice), radius and turning rate at z, or None without history.
+
+        Radius and azimuth about the bundle centre of the filament's last detections are fitted by
+        straight lines in z; near the axis, where the azimuth is ill-defined, x and y are.
+        """
+        n = len(f.zs)
+        if n < 2:
+            return None
+        zs = np.asarray(f.zs[-_HISTORY:], float)
+        pts = np.column_stack([f.ys[-_HISTORY:], f.xs[-_HISTORY:]])
+        cs = np.array([self.centre_of.get(int(k), centre) for k in zs])
+        rel = pts - cs
+        r = np.hypot(rel[:, 0], rel[:, 1])
+        t = zs - z
+        _, centre_velocity = self._centre_at(z)
+        # straight lines in x and y near the axis, where the azimuth is ill-defined
+        coef = np.polynomial.polynomial.polyfit(t, pts, 1)
+        line = (coef[0], coef[1], float(np.hypot(*(coef[0] - centre))), 0.0)
+        if n < 3 or r.min() <= 0.5 * self.d_px:
+            return line
+        # straight lines in radius and azimuth: exact for a helix about the axis, and close to the
+        # straight fan-outs over ten slices
+        psi = np.unwrap(np.arctan2(rel[:, 0], rel[:, 1]))
+        (r0, r1), (p0, p1) = np.polynomial.polynomial.polyfit(t, np.column_stack([r, psi]), 1).T
+        u_r = np.array([math.sin(p0), math.cos(p0)])
+        u_psi = np.array([math.cos(p0), -math.sin(p0)])
+        return centre + r0 * u_r, centre_velocity + r1 * u_r + r0 * p1 * u_psi, r0, p1
+
+    def _expected_area(self, metric):
+        # area pi a b of the ellipse x^T M x <= 1 in mm^2, converted to pixels
+        return math.pi / math.sqrt(np.linalg.det(metric)) / (self.spacing[1] * self.spacing[2])
+
+    def _assign(self, blobs: SliceBlobs, preds, metrics) -> dict:
+        """Filament index -> blob index, by one global assignment with capacities."""
+        if blobs.n_blobs == 0 or len(preds) == 0:
+            return {}
+        d2 = ((blobs.coords[None, :, :] - preds[:, None, :]) ** 2).sum(axis=2)
+        to_blob = np.sqrt(np.minimum.reduceat(d2, blobs.starts[:-1], axis=1))   # (filaments, blobs)
+        typical = np.median([self._expected_area(m) for m in metrics])
+        capacity = np.maximum(1, np.round(blobs.areas / typical)).astype(int)
+        gate, spare_cost, big = 0.6 * self.d_px, 0.25 * self.d_px, 1e6
+        columns, cost_cols = [], []
+        for b in np.flatnonzero(to_blob.min(axis=0) <= gate):
+            for s in range(capacity[b] + 2):
+                columns.append(b)
+                cost_cols.append(to_blob[:, b] + (spare_cost if s >= capacity[b] else 0.0))
+        if not columns:
+            return {}
+        cost = np.column_stack(cost_cols)
+        cost[cost > gate + spare_cost] = big
+        rows, cols = linear_sum_assignment(cost)
+        return {int(r): int(columns[c]) for r, c in zip(rows, cols) if cost[r, c] < big}
+
+    def _miss(self, f: _Filament, z, pred):
+        f.last = (z, float(pred[0]), float(pred[1]))
+        f.missing += 1
+        ny, nx = self.shape_yx
+        outside = not (-0.5 * self.d_px <= pred[0] <= ny - 1 + 0.5 * self.d_px
+                       and -0.5 * self.d_px <= pred[1] <= nx - 1 + 0.5 * self.d_px)
+        if outside or f.missing > 4 * self.d_px:
+            f.active = False
+
+    def _unexplained(self, blobs: SliceBlobs, seen, record):
+        """Blobs no filament claimed: a lost filament found again, a filament entering, or an extra object."""
+        spare = [b for b in range(blobs.n_blobs) if b not in seen]
+        if not spare:
+            return
+        self.unexplained_slices += 1
+        for b in spare:
+            coords, weights = blobs.blob(b)
+            fid = -1
+            if _single_like(coords, self.d_px, self.spacing_yx):
+                centre = _centroid(coords, weights)
+                lost = [f for f in self.filaments if not f.active and f.zs
+                        and math.hypot(f.last[1] - centre[0], f.last[2] - centre[1]) < self.d_px]
+                if lost:
+                    f = min(lost, key=lambda f: math.hypot(f.last[1] - centre[0], f.last[2] - centre[1]))
+                    f.active = True
+                    f.add(blobs.z, *centre, _measured_metric(coords, self.spacing_yx))
+                    fid = f.id
+                elif len(self.filaments) < self.n_target:
+                    fid = self.new_filament(coords, weights, blobs.z).id
+            if record:
+                self.rows.append(_cell_row(blobs.z, coords, weights, self.spacing_yx, b, int(fid >= 0),
+                                           len(coords), fid))
+
+    def new_filament(self, coords, weights, z) -> _Filament:
+        f = _Filament(id=len(self.filaments))
+        f.add(z, *_centroid(coords, weights), _measured_metric(coords, self.spacing_yx))
+        self.filaments.append(f)
+        return f
+
+
+def _centroid(coords, weights) -> tuple[float, float]:
+    w = weights.astype(np.float64)
+    cy, cx = (w @ coords) / w.sum() if w.sum() > 0 else coords.mean(axis=0)
+    return float(cy), float(cx)
+
+
+def _measured_metric(coords, spacing_yx):
+    """Metric (mm^-2) of the ellipse with the same second moments as a section: x^T M x <= 1 inside."""
+    if len(coords) < 3:
+        return None
+    cov = np.cov((coords * np.asarray(spacing_yx, float)).T, bias=True)
+    try:
+        return np.linalg.inv(4.0 * cov)
+    except np.linalg.LinAlgError:
+        return None
+
+
+@dataclass(frozen=True)
+class _StartSlice:
+    blobs: SliceBlobs
+    counts: np.ndarray        # filaments each blob holds, judged by its area
+    singles: np.ndarray       # blob looks like one isolated oblique section
+    unit_area: float          # area of one section in this slice (pixels)
+
+
+def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments):
+    """How many sections each blob of a slice holds, judged by area against the slice's single sections."""
+    singles = np.array([_single_like(blobs.blob(b)[0], d_px, spacing_yx) for b in range(blobs.n_blobs)], bool)
+    areas = blobs.areas.astype(float)
+    unit = float(np.median(areas[singles])) if singles.any() else math.pi * d_px**2 / 4
+    raw = areas / unit
+    counts = np.maximum(np.where(singles, 1, np.round(raw)), 1).astype(int)
+    if n_filaments:  # largest remainders: make the counts add up to N when the areas allow it
+        while counts.sum() < n_filaments and (~singles).any():
+            spare = np.where(~singles, raw - counts, -np.inf)
+            counts[int(np.argmax(spare))] += 1
+        while counts.sum() > n_filaments and (counts > 1).any():
+            excess = np.where(counts > 1, counts - raw, -np.inf)
+            counts[int(np.argmax(excess))] -= 1
+    return counts, singles, unit
+
+
+def _choose_start(candidates: list[SliceBlobs], n_filaments, d_px, spacing_yx, nz) -> _StartSlice | None:
+    """The cleanest slice near an end: all blobs isolated sections, as many as wanted; else fewest merged.
+
+    Among equally clean slices, those within a diameter of a clamp are avoided: a tilted clamp
+    reaches into them.
+    """
+    clamp_z = np.array([b.z for b in candidates if b.clamp])
+    best, best_key = None, None
+    for blobs in candidates:
+        if blobs.clamp or blobs.n_blobs == 0:
+            continue
+        near_clamp = len(clamp_z) and np.min(np.abs(clamp_z - blobs.z)) < d_px
+        counts, singles, unit = _blob_counts(blobs, d_px, spacing_yx, n_filaments)
+        # filaments whose start would come from splitting a blob, plus those the slice cannot account for
+        uncertain = int(counts[~singles].sum()) + (abs(int(counts.sum()) - n_filaments) if n_filaments else 0)
+        key = (uncertain, bool(near_clamp), min(blobs.z, nz - 1 - blobs.z))
+        if best_key is None or key < best_key:
+            best, best_key = _StartSlice(blobs, counts, singles, unit), key
+    return best
+
+
+def _split_blob(coords, weights, k, spacing_yx):
+    """k centres of a k-means (Lloyd) partition of one blob, from a farthest-point start."""
+    pts = coords.astype(float)
+    seeds = [_centroid(coords, weights)]
+    for _ in range(k - 1):
+        dist = np.min([((pts - np.array(c)) ** 2).sum(1) for c in seeds], axis=0)
+        seeds.append(tuple(pts[int(np.argmax(dist))]))
+    metrics = np.repeat(np.eye(2)[None], k, axis=0)
+    centres, _ = _partition(coords, weights, np.array(seeds), metrics, spacing_yx, q_max=np.inf)
+    return centres
+
+
+def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
+                 threshold: float | None = None, denoise: str = "gaussian", sigma_px: float = 1.0,
+                 workers: int | None = None, progress: bool = False) -> TrackingResult:
+    """Segment every slice and track every filament through z.
+
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+        A memory-mapped or lazy volume is read one slice at a time.
+    voxel_size_mm : (dz, dy, dx)
+    n_filaments : int, optional
+        Number of filaments N; inferred from the cleanest slice when not given
+        (and said so in the warnings).
+    diameter_mm : float, optional
+        Filament diameter; learned from isolated sections when not given.
+    threshold : float, optional
+        Intensity level; default Otsu on a subsample.
+    denoise, sigma_px : see :func:`ctbundle.segment.plan_segmentation`.
+    workers : int, optional
+        Threads for the per-slice segmentation (default: all cores). The result
+        does not depend on it.
+
+    Returns
+    -------
+    TrackingResult
+    """
+    nz, ny, nx = volume.shape
+    spacing = tuple(float(s) for s in voxel_size_mm)
+    if n_filaments is not None and n_filaments < 1:
+        raise ValueError(f"n_filaments must be at least 1, got {n_filaments}")
+    plan = plan_segmentation(volume, spacing, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
+                             diameter_mm=diameter_mm)
+    found: list[str] = []
+    flags: list[str] = []
+    d_px = plan.diameter_px
+    spacing_yx = spacing[1:]
+
+    # -- the start slice: the cleanest slice among the outer fifths of the volume
+    reach = max(1, min(nz // 5, 80))
+    candidate_z = sorted(set(range(0, reach)) | set(range(nz - reach, nz)))
+    candidates = list(iter_segmented(volume, plan, candidate_z, workers=workers))
+    chosen = _choose_start(candidates, n_filaments, d_px, spacing_yx, nz)
+    if chosen is None:
+        raise ValueError("no slice without clamps holds any filament; check the threshold and the volume")
+    start = chosen.blobs
+    tracker = _Tracker(plan, spacing, (ny, nx), n_filaments or 0)
+    merged = chosen.counts > 1
+    if merged.any() or not chosen.singles.all():
+        flags.append("start_not_clean")
+        found.append(f"no slice near the ends shows every filament isolated; tracking starts from slice "
+                     f"{start.z}, splitting {int(merged.sum())} merged blob(s) by area, so the identities "
+                     f"of those filaments at the start are less certain")
+    for b in range(start.n_blobs):
+        coords, weights = start.blob(b)
+        if chosen.counts[b] == 1:
+            f = tracker.new_filament(coords, weights, start.z)
+            tracker.rows.append(_cell_row(start.z, coords, weights, spacing_yx, b, 1, len(coords), f.id))
+            continue
+        for c in _split_blob(coords, weights, int(chosen.counts[b]), spacing_yx):
+            f = _Filament(id=len(tracker.filaments))
+            f.add(start.z, float(c[0]), float(c[1]))
+            tracker.filaments.append(f)
+    tracker._record_centre(start.z)
+    n_found = len(tracker.filaments)
+    if n_filaments is None:
+        n_filaments = n_found
+        tracker.n_target = n_found
+        found.append(f"inferred {n_found} filaments from the isolated sections of slice {start.z}")
+    elif n_found < n_filaments:
+        flags.append("fewer_filaments_at_start")
+        found.append(f"only {n_found} of {n_filaments} filaments are isolated in the start slice {start.z}; "
+                     f"the others are picked up where they appear")
+
+    excluded = []
+    forward = range(start.z + 1, nz)
+    backward = range(start.z - 1, -1, -1)
+    for direction, order in ((1, forward), (-1, backward)):
+        if direction == -1:  # restart every filament from its first centres, now looking the other way
+            for f in tracker.filaments:
+                keep = np.argsort(f.zs)[:_HISTORY]
+                f.zs, f.ys, f.xs = ([lst[i] for i in keep][::-1] for lst in (f.zs, f.ys, f.xs))
+                f.active = bool(f.zs) and f.zs[-1] <= start.z + 2  # only those seen at the start go down
+                if f.active:
+                    f.last, f.missing = (f.zs[-1], f.ys[-1], f.xs[-1]), 0
+            near = sorted(z for z in tracker.centre_of if z >= start.z)[:_HISTORY]
+            tracker.centres = [(z, tracker.centre_of[z]) for z in near[::-1]]
+        iterator = iter_segmented(volume, plan, order, workers=workers)
+        if progress:
+            from tqdm import tqdm
+
+            iterator = tqdm(iterator, total=len(order), desc="tracking " + ("up" if direction > 0 else "down"),
+                            unit="slice")
+        for blobs in iterator:
+            if blobs.clamp:
+                end = nz - 1 if direction > 0 else 0
+                excluded.append((min(blobs.z, end), max(blobs.z, end)))
+                break
+            tracker.step(blobs)
+            if not any(f.active for f in tracker.filaments):
+                break
+        if hasattr(iterator, "close"):
+            iterator.close()
+
+    cross = pd.DataFrame(tracker.rows, columns=CROSS_SECTION_COLUMNS)
+    cross = cross.sort_values(["z", "filament"], kind="stable").reset_index(drop=True)
+    tracks, quality = _close_gaps(cross[cross.filament >= 0], n_filaments)
+    for z0, z1 in excluded:
+        found.append(f"slices {z0}-{z1} show a clamp and were left out of tracking")
+    if tracker.unexplained_slices:
+        found.append(f"{tracker.unexplained_slices} slices hold blobs that no filament explains "
+                     f"(more objects than {n_filaments} filaments, or specks); they are kept with filament = -1")
+        flags.append("unexplained_blobs")
+    poor = quality[quality.fraction_detected < 0.95]
+    if len(poor):
+        flags.append("filaments_lost")
+        found.append("filaments detected in less than 95% of their slices: "
+                     + ", ".join(f"{int(r.filament)} ({100 * r.fraction_detected:.0f}%)" for r in poor.itertuples()))
+    if len(quality) < n_filaments:
+        flags.append("filaments_missing")
+        found.append(f"{n_filaments - len(quality)} of {n_filaments} filaments were never found")
+    for message in found:
+        warnings.warn(message, stacklevel=2)
+    return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
+                          start_slice=start.z, excluded=tuple(excluded), plan=plan, warnings=tuple(found),
+                          flags=tuple(flags))
+
+
+def _close_gaps(cross: pd.DataFrame, n_filaments: int):
+    """One row per filament and slice between its first and last detection; gaps interpolated."""
+    tracks, quality = [], []
+    for fid, rows in cross.groupby("filament", sort=True):
+        rows = rows.drop_duplicates("z").sort_values("z")
+        z_all = np.arange(int(rows.z.iloc[0]), int(rows.z.iloc[-1]) + 1)
+        detected = np.isin(z_all, rows.z.to_numpy())
+        y = np.interp(z_all, rows.z, rows.y)
+        x = np.interp(z_all, rows.z, rows.x)
+        t = pd.DataFrame({"filament": int(fid), "z": z_all, "y": y, "x": x, "interpolated": ~detected})
+        t = t.merge(rows[["z", "area", "major", "minor", "tilt_deg"]], on="z", how="left")
+        tracks.append(t)
+        gaps = np.diff(np.flatnonzero(detected)) - 1
+        steps = np.hypot(np.diff(y), np.diff(x))
+        quality.append({"filament": int(fid), "z_first": int(z_all[0]), "z_last": int(z_all[-1]),
+                        "n_slices": len(z_all), "n_detected": int(detected.sum()),
+                        "fraction_detected": float(detected.mean()),
+                        "longest_gap": int(gaps.max()) if len(gaps) else 0,
+                        "largest_jump_px": float(steps.max()) if len(steps) else 0.0})
+    columns = TRACK_COLUMNS + ["area", "major", "minor", "tilt_deg"]
+    tracks = pd.concat(tracks, ignore_index=True) if tracks else pd.DataFrame(columns=columns)
+    quality = pd.DataFrame(quality, columns=["filament", "z_first", "z_last", "n_slices", "n_detected",
+                                             "fraction_detected", "longest_gap", "largest_jump_px"])
+    return tracks, quality
