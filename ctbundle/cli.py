@@ -107,6 +107,76 @@ def _cmd_phantom(args) -> int:
     return 0
 
 
+def _cmd_track(args) -> int:
+    import shutil
+    import tempfile
+
+    from .track import track_volume
+
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise ValueError(f"{out}: exists and is not empty; use --force to overwrite")
+    vol = _open(args)
+    start = time.perf_counter()
+    result = track_volume(vol.data, vol.voxel_size_mm, n_filaments=args.filaments, diameter_mm=args.diameter,
+                          threshold=args.threshold, denoise=args.denoise, sigma_px=args.sigma,
+                          workers=args.workers, progress=args.progress)
+    elapsed = time.perf_counter() - start
+    # write into a temporary folder beside the target and move it into place when complete
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=out.name + ".", dir=out.parent))
+    try:
+        result.cross_sections.to_csv(tmp / "cross_sections.csv", index=False, float_format="%.4f")
+        result.tracks.to_csv(tmp / "tracks.csv", index=False, float_format="%.4f")
+        result.quality.to_csv(tmp / "quality.csv", index=False, float_format="%.4f")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    q = result.quality
+    print(f"tracked      {len(q)} filaments in {vol.shape[0]} slices of {vol.path} ({elapsed:.1f} s)")
+    print(f"start slice  {result.start_slice}; threshold {result.plan.threshold:.4g}; "
+          f"diameter {result.plan.diameter_px:.2f} px")
+    for z0, z1 in result.excluded:
+        print(f"left out     slices {z0}-{z1} (clamp)")
+    if len(q):
+        print(f"detected     {100 * q.n_detected.sum() / max(q.n_slices.sum(), 1):.1f}% of filament slices "
+              f"(worst filament {100 * q.fraction_detected.min():.1f}%), longest gap {q.longest_gap.max()} slices, "
+              f"largest jump {q.largest_jump_px.max():.2f} px")
+    if result.flags:
+        print(f"flags        {', '.join(result.flags)}")
+    print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv")
+    return 0
+
+
+def _cmd_validate(args) -> int:
+    import pandas as pd
+
+    from .validate import TARGETS, run_validation, validation_grid
+
+    cases = validation_grid(quick=args.quick)
+    table = run_validation(cases, seed=args.seed, workers=args.workers, progress=args.progress)
+    cols = ["n_filaments", "theta_deg", "cnr", "tilt_deg", "migration", "rings", "recall", "rms_px", "purity",
+            "switches", "complete", "flags"]
+    with pd.option_context("display.width", 200, "display.max_rows", 1000, "display.max_colwidth", 40):
+        print(table[[c for c in cols if c in table]].round(3).to_string(index=False))
+    for cnr, target in TARGETS.items():
+        part = table[table.cnr == cnr]
+        if not len(part):
+            continue
+        ok = (part.recall >= target["recall"]) & (part.rms_px <= target["rms_px"]) & (part.switches == 0)
+        if target["complete"]:
+            ok &= part.complete == part.n_filaments
+        print(f"cnr {cnr:g}: {int(ok.sum())} of {len(part)} cases meet recall >= {target['recall']}, "
+              f"RMS <= {target['rms_px']} px, 0 switches" + (", all tracks complete" if target["complete"] else ""))
+    if args.out:
+        table.to_csv(args.out, index=False, float_format="%.4f")
+        print(f"wrote        {args.out}")
+    return 0
+
+
 def _phantom_parser(sub) -> None:
     p = sub.add_parser("phantom", help="generate a synthetic CT volume of twisted filaments with its truth",
                        description="Generate a phantom volume from the paper's geometry and write it as TIFF, "
@@ -167,6 +237,31 @@ def build_parser() -> argparse.ArgumentParser:
                                       "whether the volume is memory-mapped.")
     info.set_defaults(func=_cmd_info)
     _phantom_parser(sub)
+
+    track = sub.add_parser("track", parents=[_volume_options()], help="segment every slice and track every filament",
+                           description="Segment every slice, split touching filaments, and track each filament "
+                                       "through z. Writes DIR/cross_sections.csv, DIR/tracks.csv, DIR/quality.csv.")
+    track.add_argument("--filaments", type=int, metavar="N", help="number of filaments (default: inferred)")
+    track.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    track.add_argument("--diameter", type=float, metavar="MM", help="filament diameter (default: learned)")
+    track.add_argument("--threshold", type=float, help="intensity threshold (default: Otsu near the filaments)")
+    track.add_argument("--denoise", choices=("gaussian", "median", "none"), default="gaussian")
+    track.add_argument("--sigma", type=float, default=1.0, metavar="PX", help="denoising sigma in pixels (1)")
+    track.add_argument("--workers", type=int, help="threads for the per-slice segmentation (default: all cores)")
+    track.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
+    track.add_argument("--progress", action="store_true", help="show a progress bar")
+    track.set_defaults(func=_cmd_track)
+
+    val = sub.add_parser("validate", help="track phantoms over a grid and score them against their truth",
+                         description="Generate phantoms over the validation grid (n, theta, contrast-to-noise, "
+                                     "tilt, migration, rings), track them, and print recall, RMS error, identity "
+                                     "purity, switches and complete tracks per case.")
+    val.add_argument("--quick", action="store_true", help="12 representative cases instead of all 256")
+    val.add_argument("--out", metavar="CSV", help="write the table")
+    val.add_argument("--seed", type=int, default=0)
+    val.add_argument("--workers", type=int)
+    val.add_argument("--progress", action="store_true")
+    val.set_defaults(func=_cmd_validate)
     return parser
 
 

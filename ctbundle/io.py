@@ -27,6 +27,7 @@ import os
 import re
 import struct
 import tempfile
+import threading
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -536,21 +537,30 @@ def _read_tiff(path: Path, found_warnings: list[str]):
 
 
 class _TiffPageReader:
-    """Decode page k of a multi-page TIFF; the file handle is reopened after pickling."""
+    """Decode page k of a multi-page TIFF.
+
+    Each thread opens its own file handle (a shared handle's seek-and-read races under threads);
+    handles are reopened after pickling.
+    """
 
     def __init__(self, path: Path):
         self.path = path
-        self._tif = None
+        self._local = threading.local()
 
     def __getstate__(self):
-        return {"path": self.path, "_tif": None}
+        return {"path": self.path}
+
+    def __setstate__(self, state):
+        self.path = state["path"]
+        self._local = threading.local()
 
     def __call__(self, k: int) -> np.ndarray:
-        if self._tif is None:
+        tif = getattr(self._local, "tif", None)
+        if tif is None:
             import tifffile
 
-            self._tif = tifffile.TiffFile(self.path)
-        return self._tif.series[0].pages[k].asarray()
+            tif = self._local.tif = tifffile.TiffFile(self.path)
+        return tif.series[0].pages[k].asarray()
 
 
 def _read_one_tiff_slice(path: Path) -> np.ndarray:

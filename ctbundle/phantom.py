@@ -189,6 +189,7 @@ class PhantomTruth:
         filament radius at the bundle centre (s = 0).
     min_separation_mm : shortest distance between two filament axes in the
         bundle (d where neighbours just touch; less where they are pressed).
+    clamp_slices : ranges (first, last) of slices that show any part of a clamp.
     centres : DataFrame, one row per filament and slice in which its centre lies
         inside the image: ``filament, z, y, x`` (voxels), ``s_mm`` (position
         along the twist axis from the bundle centre), ``r_mm`` (distance from the
@@ -226,7 +227,15 @@ class PhantomTruth:
     packing: str
     centres: pd.DataFrame = field(repr=False)
     filaments: pd.DataFrame = field(repr=False)
+    clamp_slices: tuple = ()
     warnings: tuple[str, ...] = ()
+
+    def centres_outside_clamps(self) -> pd.DataFrame:
+        """True centres in the slices that show no clamp: what tracking is scored against."""
+        keep = np.ones(len(self.centres), bool)
+        for z0, z1 in self.clamp_slices:
+            keep &= ~self.centres.z.between(z0, z1).to_numpy()
+        return self.centres[keep]
 
     def summary(self) -> dict:
         """Everything but the per-slice centres, as plain JSON-ready values."""
@@ -265,6 +274,7 @@ class PhantomTruth:
             if isinstance(params.get(key), list):
                 params[key] = tuple(params[key])
         filaments = pd.DataFrame(data.pop("filaments"))
+        data["clamp_slices"] = tuple(tuple(r) for r in data.get("clamp_slices", ()))
         for key in ("shape", "voxel_size_mm", "axis_point_vox", "axis_direction", "bundle_z_vox", "warnings"):
             if isinstance(data.get(key), list):
                 data[key] = tuple(data[key])
@@ -414,9 +424,10 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     volume = np.zeros((nz, ny, nx), np.float32)
     clamp_level = 1.5
     _render_sections(volume, centres, d, (dz, dy, dx), progress=progress)
+    clamp_slices = ()
     if params.clamp_thickness_mm > 0:
-        _render_clamps(volume, R, origin, half, params.clamp_thickness_mm, params.clamp_radius_mm + d,
-                       (dz, dy, dx), clamp_level)
+        clamp_slices = _render_clamps(volume, R, origin, half, params.clamp_thickness_mm,
+                                      params.clamp_radius_mm + d, (dz, dy, dx), clamp_level)
     inside = (centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)
     centres = centres[inside].reset_index(drop=True)
 
@@ -433,7 +444,7 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
                               f"use dtype='float32' or a higher cnr")
 
     truth = _make_truth(params, g, lines, centres, (nz, ny, nx), (dz, dy, dx), origin, axis_dir, sep,
-                        found_warnings)
+                        found_warnings, clamp_slices)
     for message in found_warnings:
         warnings.warn(message, stacklevel=2)
     return volume, truth
@@ -471,14 +482,18 @@ def _render_sections(volume: np.ndarray, centres: pd.DataFrame, d: float, spacin
             np.maximum(image[y0:y1, x0:x1], occupancy, out=image[y0:y1, x0:x1])
 
 
-def _render_clamps(volume, R, origin, half, thickness, radius, spacing, level) -> None:
-    """Bright disc slabs beyond the clamp planes, s in +-[L/2, L/2 + thickness]."""
+def _render_clamps(volume, R, origin, half, thickness, radius, spacing, level) -> tuple:
+    """Bright disc slabs beyond the clamp planes, s in +-[L/2, L/2 + thickness].
+
+    Returns the ranges (first, last) of slices that show any part of a clamp.
+    """
     dz, dy, dx = spacing
     nz, ny, nx = volume.shape
     yy, xx = np.meshgrid(np.arange(ny) * dy, np.arange(nx) * dx, indexing="ij")
     cos_t = R[0, 0]  # the axis's z component
     sin_t = np.sqrt(max(0.0, 1.0 - cos_t**2))
     inner = half * cos_t - radius * sin_t - dz  # slices closer to the centre than this miss both slabs
+    shown = []
     for k in range(nz):
         if abs(k * dz - origin[0]) < inner:
             continue
@@ -488,6 +503,9 @@ def _render_clamps(volume, R, origin, half, thickness, radius, spacing, level) -
         disc = (s >= half) & (s <= half + thickness) & (np.hypot(local[..., 1], local[..., 2]) <= radius)
         if disc.any():
             np.maximum(volume[k], level * disc, out=volume[k])
+            shown.append(k)
+    return tuple((int(run[0]), int(run[-1])) for run in np.split(np.array(shown), np.flatnonzero(np.diff(shown) > 1) + 1)
+                 if len(run))
 
 
 def _ring_image(shape_yx, rng) -> np.ndarray:
@@ -563,7 +581,7 @@ def _quantise(volume: np.ndarray, dtype: str) -> tuple[np.ndarray, float]:
     return out, clipped / volume.size
 
 
-def _make_truth(params, g, lines, centres, shape, spacing, origin, axis_dir, sep, found_warnings):
+def _make_truth(params, g, lines, centres, shape, spacing, origin, axis_dir, sep, found_warnings, clamp_slices):
     dz, dy, dx = spacing
     n = g.n
     if g.bundled:
@@ -601,5 +619,5 @@ def _make_truth(params, g, lines, centres, shape, spacing, origin, axis_dir, sep
         axis_point_vox=(float(origin[0] / dz), float(origin[1] / dy), float(origin[2] / dx)),
         axis_direction=tuple(float(v) for v in axis_dir), tilt_deg=float(params.tilt_deg),
         bundle_z_vox=bundle_z, R_g_mm=float(np.sqrt(np.mean(r_mid**2))), R_min_mm=float(r_mid.min()),
-        R_max_mm=float(r_mid.max()), min_separation_mm=sep, packing=g.packing,
+        R_max_mm=float(r_mid.max()), min_separation_mm=sep, packing=g.packing, clamp_slices=clamp_slices,
         centres=centres, filaments=filaments, warnings=tuple(found_warnings))

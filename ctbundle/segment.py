@@ -180,7 +180,7 @@ def iter_segmented(volume, plan: SegmentationPlan, slices: Iterable[int], *, wor
             yield from pool.map(lambda z: segment_slice(volume[z], z, plan), batch)
 
 
-def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0)) -> dict:
+def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0), weights: np.ndarray | None = None) -> dict:
     """Ellipse of a set of pixels, with scikit-image's regionprops definitions.
 
     ``axis_major_length``, ``axis_minor_length`` (4 sqrt of the eigenvalues of
@@ -190,7 +190,9 @@ def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0)) -> dict:
     section implied by the ellipse, arccos(minor / major), computed in physical
     space (``spacing = (dy, dx)``) so that anisotropic pixels do not bias it, and
     ``tilt_direction_deg`` the direction of the major axis in the image plane,
-    degrees from +x towards +y in [0, 180).
+    degrees from +x towards +y in [0, 180). With ``weights`` (the pixels'
+    partial-volume occupancy) the tilt comes from the weighted moments, which
+    are far less coarse than the binary ones at small tilts.
     """
     pts = coords.astype(np.float64)
     if len(pts) < 3:
@@ -198,7 +200,9 @@ def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0)) -> dict:
                     tilt_direction_deg=np.nan)
     cov = np.cov(pts.T, bias=True)
     major, minor, orientation = _axes(cov)
-    phys = np.cov((pts * np.asarray(spacing, float)).T, bias=True)
+    scaled = pts * np.asarray(spacing, float)
+    phys = (np.cov(scaled.T, aweights=np.asarray(weights, float)) if weights is not None and np.sum(weights) > 0
+            else np.cov(scaled.T, bias=True))
     pmaj, pmin, porient = _axes(phys)
     tilt = np.degrees(np.arccos(np.clip(pmin / pmaj, 0.0, 1.0))) if pmaj > 0 else np.nan
     # orientation is measured from the row (y) axis: the major axis points along (cos o, sin o) in (y, x)

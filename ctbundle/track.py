@@ -168,7 +168,7 @@ def _single_like(coords, d_px, spacing_yx):
 def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, filament):
     mass = float(weights.astype(np.float64).sum())
     cy, cx = _centroid(coords, weights)
-    e = ellipse_from_moments(coords, spacing_yx)
+    e = ellipse_from_moments(coords, spacing_yx, weights)
     return {"z": z, "y": cy, "x": cx, "area": len(coords), "intensity_area": mass,
             "major": e["axis_major_length"], "minor": e["axis_minor_length"], "orientation": e["orientation"],
             "tilt_deg": e["tilt_deg"], "tilt_direction_deg": e["tilt_direction_deg"], "blob": blob,
@@ -191,6 +191,7 @@ class _Tracker:
         self.centres: list[tuple[int, np.ndarray]] = []   # bundle centre per tracked slice, in order
         self.centre_of: dict[int, np.ndarray] = {}
         self.unexplained_slices = 0
+        self.foreign_area = np.inf
 
     # -- one slice -------------------------------------------------------------------------------
     def step(self, blobs: SliceBlobs, record: bool = True):
@@ -225,7 +226,7 @@ class _Tracker:
             coords, weights = blobs.blob(b)
             area_b = len(coords)
             expected = [self._expected_area(metrics[k]) for k in members]
-            if area_b > 1.5 * max(self.n_target, 1) * max(expected):
+            if area_b > self.foreign_area:
                 # larger than every filament together: a clamp reaching into the slice, not a section
                 for k in members:
                     self._miss(active[k], z, preds[k])
@@ -495,8 +496,20 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         found.append(f"no slice near the ends shows every filament isolated; tracking starts from slice "
                      f"{start.z}, splitting {int(merged.sum())} merged blob(s) by area, so the identities "
                      f"of those filaments at the start are less certain")
+    use = np.ones(start.n_blobs, bool)
+    if n_filaments and chosen.counts.sum() > n_filaments:  # more sections than filaments: keep the typical ones
+        excess = int(chosen.counts.sum() - n_filaments)
+        odd = np.argsort(-np.abs(start.areas - np.median(start.areas)))
+        use[[b for b in odd if chosen.counts[b] == 1][:excess]] = False
+        flags.append("more_objects_at_start")
+        found.append(f"slice {start.z} holds {int(chosen.counts.sum())} sections for {n_filaments} filaments; "
+                     f"the {excess} least typical are left untracked")
     for b in range(start.n_blobs):
         coords, weights = start.blob(b)
+        if not use[b]:
+            tracker.rows.append(_cell_row(start.z, coords, weights, spacing_yx, b, 0, len(coords), -1))
+            tracker.unexplained_slices += 1
+            continue
         if chosen.counts[b] == 1:
             f = tracker.new_filament(coords, weights, start.z)
             tracker.rows.append(_cell_row(start.z, coords, weights, spacing_yx, b, 1, len(coords), f.id))
@@ -506,6 +519,9 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
             f.add(start.z, float(c[0]), float(c[1]))
             tracker.filaments.append(f)
     tracker._record_centre(start.z)
+    # a blob larger than all filaments together is a clamp reaching into the slice
+    tracker.foreign_area = 2.5 * max(n_filaments or 0, len(tracker.filaments), 1) * max(chosen.unit_area,
+                                                                                      plan.single_area_px)
     n_found = len(tracker.filaments)
     if n_filaments is None:
         n_filaments = n_found
@@ -536,7 +552,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
             iterator = tqdm(iterator, total=len(order), desc="tracking " + ("up" if direction > 0 else "down"),
                             unit="slice")
         for blobs in iterator:
-            if blobs.clamp:
+            if blobs.clamp or blobs.largest_area_px > tracker.foreign_area:
                 end = nz - 1 if direction > 0 else 0
                 excluded.append((min(blobs.z, end), max(blobs.z, end)))
                 break

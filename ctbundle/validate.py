@@ -7,6 +7,9 @@ returns one row per case. ``ctbundle validate`` prints and writes that table.
 
 Scores, per case:
 
+True centres in slices that show a clamp are left out of the scores, as the
+tracker leaves those slices out.
+
 - ``recall``: fraction of true centres with a tracked centre within d/2 in
   the same slice (one-to-one, by minimum total distance); ``recall_detected``
   counts only measured, not interpolated, centres;
@@ -143,7 +146,7 @@ def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress
                 continue
             t2 = time.perf_counter()
         d_px = params.diameter_mm / truth.voxel_size_mm[1]
-        score = score_tracks(result.tracks, truth.centres, d_px)
+        score = score_tracks(result.tracks, truth.centres_outside_clamps(), d_px)
         rows.append({**case.__dict__, "shape": "x".join(map(str, volume.shape)), **score,
                      "flags": ",".join(result.flags), "phantom_s": t1 - t0, "track_s": t2 - t1})
     return pd.DataFrame(rows)
