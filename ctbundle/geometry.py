@@ -35,6 +35,7 @@ every segment.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -220,6 +221,7 @@ class BundleGeometry:
     clamp_low: np.ndarray
     exit_low: np.ndarray | None = None
     exit_high: np.ndarray | None = None
+    junction_mm: float = 0.0          # bending length where fan-outs meet the helix (0: a kink)
 
     def exits(self, i: int) -> tuple[float, float]:
         """Where filament i leaves the helix at each end, s_low < 0 < s_high (mm)."""
@@ -314,7 +316,8 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
     r_high = r0 + amplitude * np.sin(k * hb + phase)
     rotation, clamp_low = _clamp_slots(psi0 - omega_B * hb, r_low, psi0 + omega_B * hb, r_high, theta, R_0)
     geo = BundleGeometry(n, d, R_0, L_0, L_res, theta, theta_c, True, float(L_B_res), omega_B,
-                         r0, psi0 + rotation, amplitude, phase, float(migration_wavelength), packing, clamp_low)
+                         r0, psi0 + rotation, amplitude, phase, float(migration_wavelength), packing, clamp_low,
+                         junction_mm=0.5 * d)
     return _stagger_exits(geo)
 
 
@@ -462,12 +465,44 @@ def sample_centrelines(g: BundleGeometry, step: float) -> Centrelines:
             tan = np.concatenate([low_t[:-1], t_b, high_t[1:]])
             region = np.concatenate([np.zeros(len(low_p) - 1, np.int8), np.ones(len(s_b), np.int8),
                                      np.full(len(high_p) - 1, 2, np.int8)])
+            pts, tan = _round_junctions(pts, tan, (s_lo, s_hi), g.junction_mm)
         tan = tan / np.linalg.norm(tan, axis=1, keepdims=True)
         points.append(pts)
         tangents.append(tan)
         regions.append(region)
         radii.append(np.hypot(pts[:, 1], pts[:, 2]))
     return Centrelines(points, tangents, regions, radii, clamp_low, clamp_high)
+
+
+def _round_junctions(pts, tan, junctions, width):
+    """Bend the path smoothly where a straight fan-out meets the helix, as a stiff filament does.
+
+    Within about 3 ``width`` (mm along the axis) of each junction the path is blended with its
+    Gaussian-smoothed self (sigma = ``width``), and the tangents there are those of the blended
+    path; elsewhere it is untouched, so Eq. (2) and the straight fan-outs hold exactly there.
+    (Smoothing pulls the helix in by a few per cent next to the junction; the blend with a
+    continued helix and line instead overshoots and brings neighbours closer, so this one is used.)
+    """
+    if width <= 0:
+        return pts, tan
+    from scipy.ndimage import gaussian_filter1d
+
+    s = pts[:, 0]
+    step = float(np.median(np.diff(s)))
+    smooth = gaussian_filter1d(pts[:, 1:], width / step, axis=0, mode="nearest")
+    weight = np.zeros(len(s))
+    for s_j in junctions:
+        weight = np.maximum(weight, np.exp(-0.5 * ((s - s_j) / width) ** 2))
+    weight[weight < 0.011] = 0.0  # beyond 3 sigma: exactly the model path
+    near = weight > 0
+    if not near.any():
+        return pts, tan
+    out = pts.copy()
+    out[:, 1:] += weight[:, None] * (smooth - pts[:, 1:])
+    tangents = tan.copy()
+    grad = np.gradient(out[:, 1:], s, axis=0)
+    tangents[near] = np.column_stack([np.ones(near.sum()), grad[near]])
+    return out, tangents
 
 
 def min_separation(lines: Centrelines, region: int | None = 1) -> float:

@@ -58,6 +58,7 @@ TRACK_COLUMNS = ["filament", "z", "y", "x", "interpolated"]
 
 _HISTORY = 10         # detected centres used for the prediction fit
 _LLOYD_ITERATIONS = 8
+_KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion changed (a kink)
 
 
 @dataclass(frozen=True)
@@ -129,16 +130,24 @@ def _metric(velocity, d_mm, spacing):
     return np.outer(u, u) / b**2 + np.outer(perp, perp) / a**2
 
 
-def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6):
+def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6, iterations=_LLOYD_ITERATIONS):
     """Lloyd iterations of the elliptical Voronoi partition of one blob's pixels.
 
-    Returns the final centres (m, 2) and membership (m, P) booleans.
+    Returns the final centres (m, 2) and membership (m, P) booleans; with ``iterations=0`` only
+    the partition of the given centres.
     """
     pts = coords.astype(np.float64)
     scale = np.asarray(spacing_yx, float)
     centres = np.array(seeds, float)
+    if iterations == 0:
+        delta = (pts[None, :, :] - centres[:, None, :]) * scale
+        q2 = np.einsum("mpi,mij,mpj->mp", delta, metrics, delta)
+        nearest = np.argmin(q2, axis=0)
+        member = np.zeros(q2.shape, bool)
+        member[nearest, np.arange(len(pts))] = q2[nearest, np.arange(len(pts))] <= q_max**2
+        return centres, member
     member = None
-    for _ in range(_LLOYD_ITERATIONS):
+    for _ in range(iterations):
         delta = (pts[None, :, :] - centres[:, None, :]) * scale      # (m, P, 2) mm
         q2 = np.einsum("mpi,mij,mpj->mp", delta, metrics, delta)
         nearest = np.argmin(q2, axis=0)
@@ -154,6 +163,57 @@ def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6):
         if shift < 0.01:
             break
     return centres, member
+
+
+def _fit_union(coords, weights, centres, metrics, spacing_yx, edge_px, iterations=6):
+    """Centres of the oblique sections whose union best explains a merged blob.
+
+    The model of the blob is the union (pixelwise maximum, as sections merge in the image) of the
+    filaments' elliptical sections, each with a Gaussian-blurred edge of ``edge_px``; its centres
+    are fitted to the pixel occupancies by Gauss-Newton steps. A pixel informs only the section
+    that explains it, so every step is a 2 x 2 solve per filament. Unlike a partition of the blob,
+    this is exact where sections overlap, as long oblique sections do in the fan-outs and at the
+    bundle's ends.
+    """
+    from scipy.special import erfc
+
+    pts = coords.astype(np.float64)
+    scale = np.asarray(spacing_yx, float)
+    h = math.sqrt(scale[0] * scale[1])
+    w = weights.astype(np.float64)
+    c = np.array(centres, float)
+    m = len(c)
+    for _ in range(iterations):
+        delta = (pts[None, :, :] - c[:, None, :]) * scale                 # (m, P, 2) mm
+        md = np.einsum("mij,mpj->mpi", metrics, delta)
+        q = np.sqrt(np.maximum(np.einsum("mpi,mpi->mp", delta, md), 1e-12))
+        grad = md / q[..., None]                                           # dq/d(delta), mm^-1
+        gnorm = np.maximum(np.linalg.norm(grad, axis=2), 1e-12)
+        sd = (q - 1.0) / gnorm / h                                         # signed distance, pixels
+        E = 0.5 * erfc(sd / (math.sqrt(2.0) * edge_px))
+        owner = np.argmax(E, axis=0)
+        idx = np.arange(len(pts))
+        resid = E[owner, idx] - w
+        # d sd / d c = -(normal . scale) / h ; d E / d sd = -gauss(sd)
+        normal = grad[owner, idx] / gnorm[owner, idx][:, None]
+        dE = -np.exp(-0.5 * (sd[owner, idx] / edge_px) ** 2) / (math.sqrt(2.0 * math.pi) * edge_px)
+        jac = (dE * (1.0 / h))[:, None] * (normal * scale) * -1.0        # dE/dc, (P, 2)
+        step_max = 0.0
+        for i in range(m):
+            mine = owner == i
+            if mine.sum() < 3:
+                continue
+            J = jac[mine]
+            A = J.T @ J + 1e-6 * np.eye(2)
+            delta_c = -np.linalg.solve(A, J.T @ resid[mine])
+            norm = float(np.hypot(*delta_c))
+            if norm > 1.0:  # trust region: at most a pixel per step
+                delta_c /= norm
+            c[i] += delta_c
+            step_max = max(step_max, norm)
+        if step_max < 0.01:
+            break
+    return c
 
 
 def _single_like(coords, d_px, spacing_yx):
@@ -185,6 +245,8 @@ class _Tracker:
         self.shape_yx = shape_yx
         self.d_px = plan.diameter_px
         self.d_mm = plan.diameter_px * math.sqrt(spacing[1] * spacing[2])
+        # edge width of a section in the segmented image: the denoising blur, at least half a pixel
+        self.edge_px = max(0.5, plan.sigma_px if plan.denoise == "gaussian" else 0.5)
         self.n_target = n_filaments
         self.filaments: list[_Filament] = []
         self.rows: list[dict] = []
@@ -231,17 +293,27 @@ class _Tracker:
                 for k in members:
                     self._miss(active[k], z, preds[k])
                 continue
+            refined = None
             if len(members) == 1 and area_b <= 1.5 * expected[0]:
                 cells = [(members[0], coords, weights)]
             else:
                 centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
+                refined = _fit_union(coords, weights, centres, metrics[members], self.spacing_yx, self.edge_px)
+                # the union fit trusts the predicted section shapes; where it strays far from the
+                # partition's centroid the shape is wrong, and the centroid is the safer answer
+                far = np.hypot(*(refined - centres).T) > 0.15 * self.d_px
+                refined[far] = centres[far]
+                centres, member = _partition(coords, weights, refined, metrics[members], self.spacing_yx,
+                                             iterations=0)
                 cells = [(k, coords[member[j]], weights[member[j]]) for j, k in enumerate(members)]
-            for (k, ccoords, cweights), exp in zip(cells, expected):
+            for j, ((k, ccoords, cweights), exp) in enumerate(zip(cells, expected)):
                 f = active[k]
                 if len(ccoords) < 3:
                     self._miss(f, z, preds[k])
                     continue
                 row = _cell_row(z, ccoords, cweights, self.spacing_yx, b, len(members), area_b, f.id)
+                if refined is not None:  # a merged blob: the centre of the fitted section, not of the cell
+                    row["y"], row["x"] = float(refined[j, 0]), float(refined[j, 1])
                 jump = math.hypot(row["y"] - preds[k][0], row["x"] - preds[k][1])
                 if row["intensity_area"] < 0.35 * exp or jump > 0.5 * self.d_px:
                     self._miss(f, z, preds[k])
@@ -275,34 +347,42 @@ class _Tracker:
             self.centres.append((z, centre))
             self.centre_of[int(z)] = centre
 
-    def _polar_fit(self, f: _Filament, z, centre):
+    def _polar_fit(self, f: _Filament, z, centre, window: int = _HISTORY):
         """Predicted centre, velocity (px/slice), radius and turning rate at z, or None without history.
 
-        Radius and azimuth about the bundle centre of the filament's last detections are fitted by
-        straight lines in z; near the axis, where the azimuth is ill-defined, x and y are.
+        The filament's last detections are fitted by straight lines in z, of radius and azimuth
+        about the bundle centre (a helix in the bundle) or of x and y (a fan-out), whichever fits
+        them better; near the axis, where the azimuth is ill-defined, always x and y. Where
+        neither fits (the kink where a fan-out meets the helix), only the last four centres are
+        used, which lie on one side of the kink sooner.
         """
         n = len(f.zs)
         if n < 2:
             return None
-        zs = np.asarray(f.zs[-_HISTORY:], float)
-        pts = np.column_stack([f.ys[-_HISTORY:], f.xs[-_HISTORY:]])
+        zs = np.asarray(f.zs[-window:], float)
+        pts = np.column_stack([f.ys[-window:], f.xs[-window:]])
         cs = np.array([self.centre_of.get(int(k), centre) for k in zs])
         rel = pts - cs
         r = np.hypot(rel[:, 0], rel[:, 1])
         t = zs - z
         _, centre_velocity = self._centre_at(z)
-        # straight lines in x and y near the axis, where the azimuth is ill-defined
         coef = np.polynomial.polynomial.polyfit(t, pts, 1)
         line = (coef[0], coef[1], float(np.hypot(*(coef[0] - centre))), 0.0)
-        if n < 3 or r.min() <= 0.5 * self.d_px:
-            return line
-        # straight lines in radius and azimuth: exact for a helix about the axis, and close to the
-        # straight fan-outs over ten slices
-        psi = np.unwrap(np.arctan2(rel[:, 0], rel[:, 1]))
-        (r0, r1), (p0, p1) = np.polynomial.polynomial.polyfit(t, np.column_stack([r, psi]), 1).T
-        u_r = np.array([math.sin(p0), math.cos(p0)])
-        u_psi = np.array([math.cos(p0), -math.sin(p0)])
-        return centre + r0 * u_r, centre_velocity + r1 * u_r + r0 * p1 * u_psi, r0, p1
+        line_sse = float(np.sum((coef[0] + t[:, None] * coef[1] - pts) ** 2))
+        best, best_sse = line, line_sse
+        if len(zs) >= 3 and r.min() > 0.5 * self.d_px:
+            psi = np.unwrap(np.arctan2(rel[:, 0], rel[:, 1]))
+            (r0, r1), (p0, p1) = np.polynomial.polynomial.polyfit(t, np.column_stack([r, psi]), 1).T
+            rr, pp = r0 + r1 * t, p0 + p1 * t
+            polar_sse = float(np.sum((cs + np.column_stack([rr * np.sin(pp), rr * np.cos(pp)]) - pts) ** 2))
+            if polar_sse < line_sse:
+                u_r = np.array([math.sin(p0), math.cos(p0)])
+                u_psi = np.array([math.cos(p0), -math.sin(p0)])
+                best = (centre + r0 * u_r, centre_velocity + r1 * u_r + r0 * p1 * u_psi, r0, p1)
+                best_sse = polar_sse
+        if window > 4 and len(zs) > 4 and best_sse / len(zs) > _KINK_RESIDUAL_PX**2:
+            return self._polar_fit(f, z, centre, window=4)
+        return best
 
     def _expected_area(self, metric):
         # area pi a b of the ellipse x^T M x <= 1 in mm^2, converted to pixels

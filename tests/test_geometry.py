@@ -52,20 +52,27 @@ def test_bundled_geometry_follows_eq2_and_straight_fanouts():
     assert geo.bundled and geo.packing == "disordered"
     assert geo.omega_B == pytest.approx((geo.theta - geo.theta_c) / geo.L_B)
     lines = g.sample_centrelines(geo, 0.05)
+    bend = 3 * geo.junction_mm  # the path bends smoothly this close to a junction
+    assert 0 < geo.junction_mm <= D
     for i in range(geo.n):
         incl = lines.inclination[i]
-        helix = lines.region[i] == 1
-        np.testing.assert_allclose(np.tan(incl[helix]), geo.omega_B * lines.radius[i][helix], rtol=1e-6)
         s_lo, s_hi = geo.exits(i)
+        s = lines.points[i][:, 0]
+        away = (np.abs(s - s_lo) > bend) & (np.abs(s - s_hi) > bend)
+        helix = lines.region[i] == 1
+        np.testing.assert_allclose(np.tan(incl[helix & away]), geo.omega_B * lines.radius[i][helix & away],
+                                   rtol=1e-6)
         assert s_lo <= -geo.L_B / 2 and s_hi >= geo.L_B / 2
         for reg, k, s_exit in ((0, np.flatnonzero(helix)[0], s_lo), (2, np.flatnonzero(helix)[-1], s_hi)):
-            fan = lines.region[i] == reg
-            exit_point = lines.points[i][k]
+            fan = (lines.region[i] == reg) & away
             clamp = lines.points[i][0 if reg == 0 else -1]
+            # the straight part points at where the helix ends: the exit point of the unbent path
+            psi_exit = geo.psi0[i] + geo.omega_B * s_exit
+            r = geo.radius(i, s_exit)
+            exit_point = np.array([s_exit, r * np.sin(psi_exit), r * np.cos(psi_exit)])
             tan_alpha = np.hypot(*(clamp - exit_point)[1:]) / (geo.L / 2 - abs(s_exit))
             np.testing.assert_allclose(np.tan(incl[fan]), tan_alpha, rtol=1e-6)  # one straight segment
             # close to the tangent-entry estimate of the paper, Eq. (9), for this compact bundle
-            r = lines.radius[i][k]
             paper = np.arctan(2 * np.sqrt(R0**2 - r**2) / (geo.L - 2 * abs(s_exit)))
             assert abs(np.degrees(incl[fan][0] - paper)) < 6.0
         # the path is continuous and reaches the clamp circle at both ends
@@ -106,8 +113,9 @@ def test_ring_is_uniform_tangent_and_twists_by_theta():
         off = np.degrees(np.arcsin(abs(np.dot(clamp - entry, entry)) / np.linalg.norm(clamp - entry) / np.linalg.norm(entry)))
         assert off < 0.5
     assert np.all(geo.exit_low == 0) and np.all(geo.exit_high == 0)
-    # neighbours touch: closest approach between axes equals d
-    assert g.min_separation(lines) == pytest.approx(D, abs=0.01)
+    # neighbours touch: closest approach between axes equals d (a few per cent less where the
+    # path bends into the fan-outs)
+    assert g.min_separation(lines) == pytest.approx(D, rel=0.05)
 
 
 def test_before_contact_lines_lie_on_the_hyperboloid():
@@ -146,7 +154,9 @@ def test_migration_changes_radius_slowly_and_keeps_eq2_twist():
         assert np.ptp(r) <= 2 * 0.6 + 1e-9 and r.min() > 0
     lines = g.sample_centrelines(geo, 0.05)
     i = 0
-    bundle = lines.region[i] == 1
+    s_lo, s_hi = geo.exits(i)
+    s = lines.points[i][:, 0]
+    bundle = (lines.region[i] == 1) & (s > s_lo + 3 * geo.junction_mm) & (s < s_hi - 3 * geo.junction_mm)
     p = lines.points[i][bundle]
     psi = np.unwrap(np.arctan2(p[:, 1], p[:, 2]))
     np.testing.assert_allclose(np.gradient(psi, p[:, 0]), geo.omega_B, rtol=1e-3)

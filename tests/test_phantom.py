@@ -66,10 +66,13 @@ def test_bundled_truth_follows_eq2_and_fanout_formula():
     omega = truth.twist_rate_rad_per_mm
     assert omega == pytest.approx(np.radians(720 - truth.theta_c_deg) / truth.bundle_length_mm)
     c = truth.centres
-    bundle = c[c.region == "bundle"]
-    off = np.abs(np.tan(np.radians(bundle.inclination_deg)) / (omega * bundle.r_mm) - 1)
-    assert np.mean(off < 1e-3) > 0.99  # all but the slices that cut the kink where a fan-out meets the helix
     f = truth.filaments
+    bend = 3 * 0.5 * 2.5  # the path bends smoothly within three bending lengths of a junction
+    ends = c.merge(f[["filament", "exit_low_mm", "exit_high_mm"]], on="filament")
+    away = ((ends.s_mm - ends.exit_low_mm).abs() > bend) & ((ends.s_mm - ends.exit_high_mm).abs() > bend)
+    bundle = c[(c.region == "bundle") & away.to_numpy()]
+    off = np.abs(np.tan(np.radians(bundle.inclination_deg)) / (omega * bundle.r_mm) - 1)
+    assert np.mean(off < 1e-3) > 0.99  # all but the slices that cut the rounded junction
     np.testing.assert_allclose(np.tan(np.radians(f.phi_deg)), omega * f.r_mm, rtol=1e-9)
     L, LB, R0 = truth.length_mm, truth.bundle_length_mm, 20.0
     # fan-outs are close to the paper's tangent-entry estimate, Eq. (9), with each filament's own exit
@@ -77,7 +80,7 @@ def test_bundled_truth_follows_eq2_and_fanout_formula():
     np.testing.assert_allclose(f.alpha_low_deg, paper, atol=6.0)
     assert np.all(np.abs(f.exit_low_mm) >= LB / 2)
     for region, col in (("fanout_low", "alpha_low_deg"), ("fanout_high", "alpha_high_deg")):
-        fan = c[c.region == region].merge(f[["filament", col]], on="filament")
+        fan = c[(c.region == region) & away.to_numpy()].merge(f[["filament", col]], on="filament")
         assert np.mean(np.abs(fan.inclination_deg - fan[col]) < 1e-3) > 0.99  # but the slices at the kink
     assert truth.R_g_mm == pytest.approx(np.sqrt(np.mean(f.r_mm**2)))
     assert truth.R_min_mm <= truth.R_g_mm <= truth.R_max_mm
@@ -221,10 +224,12 @@ def test_truth_before_contact_round_trips(tmp_path):
 
 def test_migration_truth():
     _, truth = make_phantom(n_filaments=8, theta_deg=720, voxel_size_mm=0.4, cnr=None, psf_sigma_mm=None,
-                            migration_amplitude_mm=0.3, migration_wavelength_mm=15, rng=4)
+                            migration_amplitude_mm=0.25, migration_wavelength_mm=15, rng=4)
     f = truth.filaments
-    assert np.all(f.migration_amplitude_mm <= 0.3) and np.all(f.migration_amplitude_mm > 0)
-    bundle = truth.centres[truth.centres.region == "bundle"]
+    assert np.all(f.migration_amplitude_mm <= 0.25) and np.all(f.migration_amplitude_mm > 0)
+    c = truth.centres.merge(f[["filament", "exit_low_mm", "exit_high_mm"]], on="filament")
+    bend = 3 * 0.5 * 2.5
+    bundle = c[(c.region == "bundle") & (c.s_mm > c.exit_low_mm + bend) & (c.s_mm < c.exit_high_mm - bend)]
     for fid, rows in bundle.groupby("filament"):
         amp = f.migration_amplitude_mm[fid]
         assert np.ptp(rows.r_mm) == pytest.approx(2 * amp, rel=0.05)  # the bundle spans several wavelengths
