@@ -198,17 +198,29 @@ def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0), weights: np.nda
     if len(pts) < 3:
         return dict(axis_major_length=np.nan, axis_minor_length=np.nan, orientation=np.nan, tilt_deg=np.nan,
                     tilt_direction_deg=np.nan)
-    cov = np.cov(pts.T, bias=True)
-    major, minor, orientation = _axes(cov)
-    scaled = pts * np.asarray(spacing, float)
-    phys = (np.cov(scaled.T, aweights=np.asarray(weights, float)) if weights is not None and np.sum(weights) > 0
-            else np.cov(scaled.T, bias=True))
+    major, minor, orientation = _axes(_covariance(pts))
+    sy, sx = (float(v) for v in spacing)
+    cov = _covariance(pts, weights)
+    phys = cov * np.array([[sy * sy, sy * sx], [sy * sx, sx * sx]])
     pmaj, pmin, porient = _axes(phys)
     tilt = np.degrees(np.arccos(np.clip(pmin / pmaj, 0.0, 1.0))) if pmaj > 0 else np.nan
     # orientation is measured from the row (y) axis: the major axis points along (cos o, sin o) in (y, x)
     direction = np.degrees(np.arctan2(np.cos(porient), np.sin(porient))) % 180.0
     return dict(axis_major_length=major, axis_minor_length=minor, orientation=orientation, tilt_deg=tilt,
                 tilt_direction_deg=direction)
+
+
+def _covariance(pts: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """2 x 2 (weighted) covariance of pixel coordinates, normalised by the total weight."""
+    if weights is None or not np.sum(weights) > 0:
+        w = None
+        mean = pts.mean(axis=0)
+        d = pts - mean
+        return (d.T @ d) / len(pts)
+    w = np.asarray(weights, np.float64)
+    mean = (w @ pts) / w.sum()
+    d = pts - mean
+    return (d.T * w) @ d / w.sum()
 
 
 def _axes(cov: np.ndarray) -> tuple[float, float, float]:

@@ -48,7 +48,8 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
-from .segment import SegmentationPlan, SliceBlobs, ellipse_from_moments, iter_segmented, plan_segmentation
+from .segment import (SegmentationPlan, SliceBlobs, _covariance, ellipse_from_moments, iter_segmented,
+                      plan_segmentation)
 
 __all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS"]
 
@@ -57,7 +58,7 @@ CROSS_SECTION_COLUMNS = ["z", "y", "x", "area", "intensity_area", "major", "mino
 TRACK_COLUMNS = ["filament", "z", "y", "x", "interpolated"]
 
 _HISTORY = 10         # detected centres used for the prediction fit
-_LLOYD_ITERATIONS = 8
+_LLOYD_ITERATIONS = 5
 _KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion changed (a kink)
 
 
@@ -114,6 +115,16 @@ class _Filament:
             self.shape = shape
 
 
+def _linear_fit(t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Least-squares straight lines ``values ~ a + b t`` for every column: returns rows (a, b)."""
+    tm = t.mean()
+    dt = t - tm
+    denom = float(dt @ dt)
+    vm = values.mean(axis=0)
+    slope = (dt @ (values - vm)) / denom if denom > 0 else np.zeros(values.shape[1])
+    return np.vstack([vm - slope * tm, slope])
+
+
 def _metric(velocity, d_mm, spacing):
     """Inverse-squared-axes matrix (mm^-2) of the oblique section implied by a velocity (px/slice)."""
     dz, dy, dx = spacing
@@ -130,6 +141,15 @@ def _metric(velocity, d_mm, spacing):
     return np.outer(u, u) / b**2 + np.outer(perp, perp) / a**2
 
 
+def _q2(pts, centres, metrics, scale):
+    """Squared elliptical distance of every pixel from every section: (m, P), and the offsets in mm."""
+    dy = (pts[None, :, 0] - centres[:, 0, None]) * scale[0]
+    dx = (pts[None, :, 1] - centres[:, 1, None]) * scale[1]
+    q2 = (metrics[:, 0, 0, None] * dy * dy + 2.0 * metrics[:, 0, 1, None] * dy * dx
+          + metrics[:, 1, 1, None] * dx * dx)
+    return q2, dy, dx
+
+
 def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6, iterations=_LLOYD_ITERATIONS):
     """Lloyd iterations of the elliptical Voronoi partition of one blob's pixels.
 
@@ -140,16 +160,14 @@ def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6, iteration
     scale = np.asarray(spacing_yx, float)
     centres = np.array(seeds, float)
     if iterations == 0:
-        delta = (pts[None, :, :] - centres[:, None, :]) * scale
-        q2 = np.einsum("mpi,mij,mpj->mp", delta, metrics, delta)
+        q2 = _q2(pts, centres, metrics, scale)[0]
         nearest = np.argmin(q2, axis=0)
         member = np.zeros(q2.shape, bool)
         member[nearest, np.arange(len(pts))] = q2[nearest, np.arange(len(pts))] <= q_max**2
         return centres, member
     member = None
     for _ in range(iterations):
-        delta = (pts[None, :, :] - centres[:, None, :]) * scale      # (m, P, 2) mm
-        q2 = np.einsum("mpi,mij,mpj->mp", delta, metrics, delta)
+        q2 = _q2(pts, centres, metrics, scale)[0]
         nearest = np.argmin(q2, axis=0)
         member = np.zeros(q2.shape, bool)
         member[nearest, np.arange(len(pts))] = q2[nearest, np.arange(len(pts))] <= q_max**2
@@ -165,7 +183,7 @@ def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6, iteration
     return centres, member
 
 
-def _fit_union(coords, weights, centres, metrics, spacing_yx, edge_px, iterations=6):
+def _fit_union(coords, weights, centres, metrics, spacing_yx, edge_px, iterations=4):
     """Centres of the oblique sections whose union best explains a merged blob.
 
     The model of the blob is the union (pixelwise maximum, as sections merge in the image) of the
@@ -182,36 +200,50 @@ def _fit_union(coords, weights, centres, metrics, spacing_yx, edge_px, iteration
     h = math.sqrt(scale[0] * scale[1])
     w = weights.astype(np.float64)
     c = np.array(centres, float)
-    m = len(c)
+    m, n_pix = len(c), len(pts)
+    # each section only sees the pixels within its semi-major axis plus a margin: pairs, found once
+    semi_major = 1.0 / np.sqrt(np.linalg.eigvalsh(metrics)[:, 0])                 # mm
+    reach = semi_major + 4.0 * h
+    d2 = (((pts[None, :, :] - c[:, None, :]) * scale) ** 2).sum(axis=2)
+    fi, pi = np.nonzero(d2 <= reach[:, None] ** 2)
+    m00, m01, m11 = metrics[fi, 0, 0], metrics[fi, 0, 1], metrics[fi, 1, 1]
+    sd_all = np.full((m, n_pix), np.inf)
+    pair_of = np.full((m, n_pix), -1)
+    pair_of[fi, pi] = np.arange(len(fi))
+    idx = np.arange(n_pix)
     for _ in range(iterations):
-        delta = (pts[None, :, :] - c[:, None, :]) * scale                 # (m, P, 2) mm
-        md = np.einsum("mij,mpj->mpi", metrics, delta)
-        q = np.sqrt(np.maximum(np.einsum("mpi,mpi->mp", delta, md), 1e-12))
-        grad = md / q[..., None]                                           # dq/d(delta), mm^-1
-        gnorm = np.maximum(np.linalg.norm(grad, axis=2), 1e-12)
+        dy = (pts[pi, 0] - c[fi, 0]) * scale[0]
+        dx = (pts[pi, 1] - c[fi, 1]) * scale[1]
+        q = np.sqrt(np.maximum(m00 * dy * dy + 2.0 * m01 * dy * dx + m11 * dx * dx, 1e-12))
+        gy = (m00 * dy + m01 * dx) / q                                     # dq/d(offset), mm^-1
+        gx = (m01 * dy + m11 * dx) / q
+        gnorm = np.maximum(np.hypot(gy, gx), 1e-12)
         sd = (q - 1.0) / gnorm / h                                         # signed distance, pixels
-        E = 0.5 * erfc(sd / (math.sqrt(2.0) * edge_px))
-        owner = np.argmax(E, axis=0)
-        idx = np.arange(len(pts))
-        resid = E[owner, idx] - w
-        # d sd / d c = -(normal . scale) / h ; d E / d sd = -gauss(sd)
-        normal = grad[owner, idx] / gnorm[owner, idx][:, None]
-        dE = -np.exp(-0.5 * (sd[owner, idx] / edge_px) ** 2) / (math.sqrt(2.0 * math.pi) * edge_px)
-        jac = (dE * (1.0 / h))[:, None] * (normal * scale) * -1.0        # dE/dc, (P, 2)
-        step_max = 0.0
-        for i in range(m):
-            mine = owner == i
-            if mine.sum() < 3:
-                continue
-            J = jac[mine]
-            A = J.T @ J + 1e-6 * np.eye(2)
-            delta_c = -np.linalg.solve(A, J.T @ resid[mine])
-            norm = float(np.hypot(*delta_c))
-            if norm > 1.0:  # trust region: at most a pixel per step
-                delta_c /= norm
-            c[i] += delta_c
-            step_max = max(step_max, norm)
-        if step_max < 0.01:
+        sd_all[fi, pi] = sd
+        owner = np.argmin(sd_all, axis=0)                                  # the section that covers most
+        pair = pair_of[owner, idx]
+        seen = pair >= 0
+        pair, own = pair[seen], owner[seen]
+        sd_own = sd[pair]
+        E = 0.5 * erfc(sd_own / (math.sqrt(2.0) * edge_px))
+        resid = E - w[seen]
+        # d sd / d c = -(normal . scale) / h ; d E / d sd = -gauss(sd): dE/dc = gauss * normal * scale / h
+        gauss = np.exp(-0.5 * (sd_own / edge_px) ** 2) / (math.sqrt(2.0 * math.pi) * edge_px)
+        j0 = gauss * gy[pair] / gnorm[pair] * scale[0] / h
+        j1 = gauss * gx[pair] / gnorm[pair] * scale[1] / h
+        # one 2 x 2 Gauss-Newton system per section, accumulated over the pixels it explains
+        a00 = np.bincount(own, j0 * j0, m) + 1e-6
+        a01 = np.bincount(own, j0 * j1, m)
+        a11 = np.bincount(own, j1 * j1, m) + 1e-6
+        b0 = np.bincount(own, j0 * resid, m)
+        b1 = np.bincount(own, j1 * resid, m)
+        det = a00 * a11 - a01 * a01
+        step = -np.column_stack([a11 * b0 - a01 * b1, a00 * b1 - a01 * b0]) / det[:, None]
+        step[np.bincount(own, minlength=m) < 3] = 0.0
+        norm = np.hypot(step[:, 0], step[:, 1])
+        step[norm > 1.0] /= norm[norm > 1.0, None]  # trust region: at most a pixel per step
+        c += step
+        if norm.max() < 0.01:
             break
     return c
 
@@ -336,7 +368,7 @@ class _Tracker:
         cs = np.array([k[1] for k in known])
         if len(known) < 3:
             return cs[-1], np.zeros(2)
-        coef = np.polynomial.polynomial.polyfit(zs - z, cs, 1)
+        coef = _linear_fit(zs - z, cs)
         return coef[0], coef[1]
 
     def _record_centre(self, z):
@@ -366,13 +398,13 @@ class _Tracker:
         r = np.hypot(rel[:, 0], rel[:, 1])
         t = zs - z
         _, centre_velocity = self._centre_at(z)
-        coef = np.polynomial.polynomial.polyfit(t, pts, 1)
+        coef = _linear_fit(t, pts)
         line = (coef[0], coef[1], float(np.hypot(*(coef[0] - centre))), 0.0)
         line_sse = float(np.sum((coef[0] + t[:, None] * coef[1] - pts) ** 2))
         best, best_sse = line, line_sse
         if len(zs) >= 3 and r.min() > 0.5 * self.d_px:
             psi = np.unwrap(np.arctan2(rel[:, 0], rel[:, 1]))
-            (r0, r1), (p0, p1) = np.polynomial.polynomial.polyfit(t, np.column_stack([r, psi]), 1).T
+            (r0, r1), (p0, p1) = _linear_fit(t, np.column_stack([r, psi])).T
             rr, pp = r0 + r1 * t, p0 + p1 * t
             polar_sse = float(np.sum((cs + np.column_stack([rr * np.sin(pp), rr * np.cos(pp)]) - pts) ** 2))
             if polar_sse < line_sse:
@@ -459,7 +491,7 @@ def _measured_metric(coords, spacing_yx):
     """Metric (mm^-2) of the ellipse with the same second moments as a section: x^T M x <= 1 inside."""
     if len(coords) < 3:
         return None
-    cov = np.cov((coords * np.asarray(spacing_yx, float)).T, bias=True)
+    cov = _covariance(coords * np.asarray(spacing_yx, float))
     try:
         return np.linalg.inv(4.0 * cov)
     except np.linalg.LinAlgError:

@@ -1,0 +1,83 @@
+"""Speed and accuracy of segmentation + tracking on the 16-filament benchmark phantom.
+
+    python scripts/bench_tracking.py [--workers N]
+
+In one process, on the benchmark phantom of the tracking issue (n = 16, 720 deg,
+about 530 x 350 x 350 voxels, 2 deg tilt, slow migration, clamps), times
+
+  (a) the floor any per-slice segmentation pays: a plain pass of Gaussian
+      filter + threshold + label + centroid over every whole slice, and
+  (b) ctbundle's segmentation + tracking (``track_volume``),
+
+and prints the ratio b/a (target: b/a <= 2), the accuracy of (b) against the
+phantom's truth, and the peak memory of (b) beyond the volume itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import tracemalloc
+import warnings
+
+import numpy as np
+from scipy import ndimage
+
+from ctbundle.phantom import benchmark_params, make_phantom
+from ctbundle.track import track_volume
+from ctbundle.validate import score_tracks
+
+
+def baseline_pass(volume, threshold: float, sigma_px: float = 1.0) -> int:
+    """Gaussian + threshold + label + centroid of every slice: returns the number of blobs found."""
+    found = 0
+    for k in range(volume.shape[0]):
+        smooth = ndimage.gaussian_filter(np.asarray(volume[k], np.float32), sigma_px)
+        labels, n = ndimage.label(smooth > threshold)
+        if n:
+            ndimage.center_of_mass(smooth, labels, range(1, n + 1))
+        found += n
+    return found
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", type=int, default=None, help="threads for the segmentation (all cores)")
+    args = parser.parse_args(argv)
+    params = benchmark_params()
+    volume, truth = make_phantom(params, rng=0)
+    print(f"phantom    {volume.shape} voxels, n={params.n_filaments}, theta={params.theta_deg:g} deg, "
+          f"tilt {params.tilt_deg:g} deg, migration {params.migration_amplitude_mm:g} mm")
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        start = time.perf_counter()
+        result = track_volume(volume, truth.voxel_size_mm, n_filaments=params.n_filaments,
+                              diameter_mm=params.diameter_mm, workers=args.workers)
+        t_track = time.perf_counter() - start
+    start = time.perf_counter()
+    baseline_pass(volume, result.plan.threshold)
+    t_base = time.perf_counter() - start
+
+    print(f"(a)        gaussian + threshold + label + centroid, every whole slice: {t_base:.2f} s")
+    print(f"(b)        ctbundle segmentation + tracking: {t_track:.2f} s")
+    print(f"ratio      b/a = {t_track / t_base:.2f}  (target <= 2)")
+    d_px = params.diameter_mm / truth.voxel_size_mm[1]
+    score = score_tracks(result.tracks, truth.centres_outside_clamps(), d_px)
+    print(f"accuracy   recall {score['recall']:.4f}, RMS {score['rms_px']:.3f} px, purity {score['purity']:.4f}, "
+          f"switches {score['switches']}, complete {score['complete']}/{params.n_filaments}; "
+          f"clamp slices left out: {result.excluded}")
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tracemalloc.start()
+        track_volume(volume, truth.voxel_size_mm, n_filaments=params.n_filaments, diameter_mm=params.diameter_mm,
+                     workers=args.workers)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    print(f"memory     peak {peak / 2**20:.0f} MiB allocated by tracking (the volume itself: "
+          f"{volume.nbytes / 2**20:.0f} MiB)")
+
+
+if __name__ == "__main__":
+    main()
