@@ -292,7 +292,7 @@ class _Tracker:
         z = blobs.z
         active = [f for f in self.filaments if f.active]
         centre, centre_velocity = self._centre_at(z)
-        fits = [self._polar_fit(f, z, centre) for f in active]
+        fits = self._fits(active, z, centre)
         rates = [fit[3] for fit in fits if fit is not None and fit[2] > self.d_px]
         common_rate = float(np.median(rates)) if rates else 0.0
         preds, metrics = [], []
@@ -378,6 +378,49 @@ class _Tracker:
             centre = np.mean(pts, axis=0)
             self.centres.append((z, centre))
             self.centre_of[int(z)] = centre
+
+    def _fits(self, active, z, centre):
+        """:meth:`_polar_fit` for every active filament, in one batch for those with a full history."""
+        full = [k for k, f in enumerate(active) if len(f.zs) >= _HISTORY]
+        fits = [None if k in set(full) else self._polar_fit(f, z, centre) for k, f in enumerate(active)]
+        if not full:
+            return fits
+        W = _HISTORY
+        zs = np.array([active[k].zs[-W:] for k in full], float)                      # (m, W)
+        pts = np.stack([np.column_stack([active[k].ys[-W:], active[k].xs[-W:]]) for k in full])
+        cs = np.array([[self.centre_of.get(int(q), centre) for q in row] for row in zs])
+        _, centre_velocity = self._centre_at(z)
+        t = zs - z
+        tm = t.mean(axis=1, keepdims=True)
+        dt = t - tm
+        denom = np.maximum((dt * dt).sum(axis=1), 1e-12)
+
+        def lines(values):  # batched straight lines over axis 1: intercept at t = 0 and slope
+            vm = values.mean(axis=1)
+            slope = np.einsum("mw,mwc->mc", dt, values - vm[:, None, :]) / denom[:, None]
+            return vm - slope * tm, slope
+
+        a, b = lines(pts)
+        line_sse = ((a[:, None, :] + t[..., None] * b[:, None, :] - pts) ** 2).sum(axis=(1, 2))
+        rel = pts - cs
+        r = np.hypot(rel[..., 0], rel[..., 1])
+        psi = np.unwrap(np.arctan2(rel[..., 0], rel[..., 1]), axis=1)
+        (r0, p0), (r1, p1) = (v.T for v in lines(np.stack([r, psi], axis=2)))
+        rr, pp = r0[:, None] + r1[:, None] * t, p0[:, None] + p1[:, None] * t
+        polar_sse = ((cs + np.stack([rr * np.sin(pp), rr * np.cos(pp)], axis=2) - pts) ** 2).sum(axis=(1, 2))
+        use_polar = (polar_sse < line_sse) & (r.min(axis=1) > 0.5 * self.d_px)
+        for j, k in enumerate(full):
+            sse = polar_sse[j] if use_polar[j] else line_sse[j]
+            if sse / W > _KINK_RESIDUAL_PX**2:
+                fits[k] = self._polar_fit(active[k], z, centre, window=4)
+            elif use_polar[j]:
+                u_r = np.array([math.sin(p0[j]), math.cos(p0[j])])
+                u_psi = np.array([math.cos(p0[j]), -math.sin(p0[j])])
+                fits[k] = (centre + r0[j] * u_r, centre_velocity + r1[j] * u_r + r0[j] * p1[j] * u_psi,
+                           r0[j], p1[j])
+            else:
+                fits[k] = (a[j], b[j], float(np.hypot(*(a[j] - centre))), 0.0)
+        return fits
 
     def _polar_fit(self, f: _Filament, z, centre, window: int = _HISTORY):
         """Predicted centre, velocity (px/slice), radius and turning rate at z, or None without history.
