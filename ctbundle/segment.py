@@ -162,22 +162,27 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
 
 
 def iter_segmented(volume, plan: SegmentationPlan, slices: Iterable[int], *, workers: int | None = None,
-                   chunk: int = 16) -> Iterator[SliceBlobs]:
+                   chunk: int = 16, done: dict | None = None) -> Iterator[SliceBlobs]:
     """Segment ``slices`` of ``volume`` in order, ``workers`` slices at a time.
 
     Reads each slice once from the (memory-mapped or lazy) volume; at most about
-    ``workers * chunk`` slices are held at once.
+    ``workers * chunk`` slices are held at once. Slices already in ``done``
+    (z -> SliceBlobs) are not segmented again.
     """
     slices = list(slices)
+    done = {} if done is None else done
     workers = default_workers() if workers is None else max(1, int(workers))
+
+    def one(z):
+        return done[z] if z in done else segment_slice(volume[z], z, plan)
+
     if workers == 1:
         for z in slices:
-            yield segment_slice(volume[z], z, plan)
+            yield one(z)
         return
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for start in range(0, len(slices), workers * chunk):
-            batch = slices[start:start + workers * chunk]
-            yield from pool.map(lambda z: segment_slice(volume[z], z, plan), batch)
+            yield from pool.map(one, slices[start:start + workers * chunk])
 
 
 def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0), weights: np.ndarray | None = None) -> dict:

@@ -350,7 +350,9 @@ class _Tracker:
                 if row["intensity_area"] < 0.35 * exp or jump > 0.5 * self.d_px:
                     self._miss(f, z, preds[k])
                     continue
-                f.add(z, row["y"], row["x"], _measured_metric(ccoords, self.spacing_yx))
+                # the measured shape only matters until the motion gives the section's shape
+                shape = _measured_metric(ccoords, self.spacing_yx) if len(f.zs) < 3 else None
+                f.add(z, row["y"], row["x"], shape)
                 if record:
                     self.rows.append(row)
         for k, f in enumerate(active):
@@ -467,11 +469,18 @@ class _Tracker:
         """Filament index -> blob index, by one global assignment with capacities."""
         if blobs.n_blobs == 0 or len(preds) == 0:
             return {}
-        d2 = ((blobs.coords[None, :, :] - preds[:, None, :]) ** 2).sum(axis=2)
-        to_blob = np.sqrt(np.minimum.reduceat(d2, blobs.starts[:-1], axis=1))   # (filaments, blobs)
+        gate, spare_cost, big = 0.6 * self.d_px, 0.25 * self.d_px, 1e6
+        # distances only to the pixels near some prediction (the rest cannot pass the gate)
+        lo, hi = preds.min(axis=0) - gate - 1, preds.max(axis=0) + gate + 1
+        near = np.all((blobs.coords >= lo) & (blobs.coords <= hi), axis=1)
+        to_blob = np.full((len(preds), blobs.n_blobs), np.inf)
+        if near.any():
+            d2 = ((blobs.coords[near][None, :, :] - preds[:, None, :]) ** 2).sum(axis=2)
+            lab = blobs.labels[near]
+            starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])  # labels are sorted
+            to_blob[:, lab[starts]] = np.sqrt(np.minimum.reduceat(d2, starts, axis=1))
         typical = np.median([self._expected_area(m) for m in metrics])
         capacity = np.maximum(1, np.round(blobs.areas / typical)).astype(int)
-        gate, spare_cost, big = 0.6 * self.d_px, 0.25 * self.d_px, 1e6
         columns, cost_cols = [], []
         for b in np.flatnonzero(to_blob.min(axis=0) <= gate):
             for s in range(capacity[b] + 2):
@@ -640,6 +649,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     reach = max(1, min(nz // 5, 80))
     candidate_z = sorted(set(range(0, reach)) | set(range(nz - reach, nz)))
     candidates = list(iter_segmented(volume, plan, candidate_z, workers=workers))
+    done = {b.z: b for b in candidates}  # segmented once: the tracking passes reuse them
     chosen = _choose_start(candidates, n_filaments, d_px, spacing_yx, nz)
     if chosen is None:
         raise ValueError("no slice without clamps holds any filament; check the threshold and the volume")
@@ -700,7 +710,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
                     f.last, f.missing = (f.zs[-1], f.ys[-1], f.xs[-1]), 0
             near = sorted(z for z in tracker.centre_of if z >= start.z)[:_HISTORY]
             tracker.centres = [(z, tracker.centre_of[z]) for z in near[::-1]]
-        iterator = iter_segmented(volume, plan, order, workers=workers)
+        iterator = iter_segmented(volume, plan, order, workers=workers, done=done)
         if progress:
             from tqdm import tqdm
 

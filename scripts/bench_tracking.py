@@ -43,24 +43,30 @@ def baseline_pass(volume, threshold: float, sigma_px: float = 1.0) -> int:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=None, help="threads for the segmentation (all cores)")
+    parser.add_argument("--repeat", type=int, default=3, help="timed runs of each; the best counts (3)")
     args = parser.parse_args(argv)
     params = benchmark_params()
-    volume, truth = make_phantom(params, rng=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the migration presses some filaments together: known, and intended
+        volume, truth = make_phantom(params, rng=0)
     print(f"phantom    {volume.shape} voxels, n={params.n_filaments}, theta={params.theta_deg:g} deg, "
           f"tilt {params.tilt_deg:g} deg, migration {params.migration_amplitude_mm:g} mm")
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    # best of three runs each: single timings on this machine scatter by +-20%
+    t_track, t_base = np.inf, np.inf
+    for _ in range(args.repeat):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            start = time.perf_counter()
+            result = track_volume(volume, truth.voxel_size_mm, n_filaments=params.n_filaments,
+                                  diameter_mm=params.diameter_mm, workers=args.workers)
+            t_track = min(t_track, time.perf_counter() - start)
         start = time.perf_counter()
-        result = track_volume(volume, truth.voxel_size_mm, n_filaments=params.n_filaments,
-                              diameter_mm=params.diameter_mm, workers=args.workers)
-        t_track = time.perf_counter() - start
-    start = time.perf_counter()
-    baseline_pass(volume, result.plan.threshold)
-    t_base = time.perf_counter() - start
+        baseline_pass(volume, result.plan.threshold)
+        t_base = min(t_base, time.perf_counter() - start)
 
-    print(f"(a)        gaussian + threshold + label + centroid, every whole slice: {t_base:.2f} s")
-    print(f"(b)        ctbundle segmentation + tracking: {t_track:.2f} s")
+    print(f"(a)        gaussian + threshold + label + centroid, every whole slice: {t_base:.2f} s (best of {args.repeat})")
+    print(f"(b)        ctbundle segmentation + tracking: {t_track:.2f} s (best of {args.repeat})")
     print(f"ratio      b/a = {t_track / t_base:.2f}  (target <= 2)")
     d_px = params.diameter_mm / truth.voxel_size_mm[1]
     score = score_tracks(result.tracks, truth.centres_outside_clamps(), d_px)
