@@ -564,6 +564,7 @@ def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments):
     areas = blobs.areas.astype(float)
     unit = float(np.median(areas[singles])) if singles.any() else math.pi * d_px**2 / 4
     raw = areas / unit
+    singles &= raw < 1.5  # two sections touching end to end look like one long ellipse, of twice the area
     counts = np.maximum(np.where(singles, 1, np.round(raw)), 1).astype(int)
     if n_filaments:  # largest remainders: make the counts add up to N when the areas allow it
         while counts.sum() < n_filaments and (~singles).any():
