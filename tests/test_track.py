@@ -160,3 +160,37 @@ def test_track_command(tmp_path, capsys):
     assert list(cross.columns) == CROSS_SECTION_COLUMNS
     assert main(["track", str(path), "--out", str(tmp_path / "res")]) == 2  # exists: needs --force
     assert "--force" in capsys.readouterr().err
+
+
+def test_filaments_leaving_the_field_of_view():
+    # a narrow image: near the clamps the fan-outs run out of it, in the bundle all are inside
+    vol, truth = make_phantom(n_filaments=4, theta_deg=720, shape_yx=(60, 60), fov_mm=(-40, 0), rng=9, **SMALL)
+    assert truth.centres.groupby("filament").z.min().max() > 0  # some enter the view late
+    with pytest.warns(UserWarning):
+        result = track_volume(vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
+    score = score_tracks(result.tracks, truth.centres, D_PX)
+    assert score["switches"] == 0
+    assert score["recall"] >= 0.95
+    assert result.tracks.filament.nunique() == 4
+
+
+def test_validation_harness_scores_a_case():
+    from ctbundle.validate import ValidationCase, run_validation
+
+    table = run_validation([ValidationCase(4, 360, 8.0, 0.0, False, False)], voxel_size_mm=0.3,
+                           clamp_thickness_mm=0.0, fov_mm=(-30, 0))
+    row = table.iloc[0]
+    assert row.recall >= 0.99 and row.switches == 0 and row.complete == 4
+    assert {"rms_px", "purity", "phantom_s", "track_s"} <= set(table.columns)
+
+
+def test_score_counts_switches_and_misses():
+    truth = pd.DataFrame({"filament": [0, 1] * 4, "z": np.repeat(np.arange(4), 2),
+                          "y": [0.0, 20.0] * 4, "x": [0.0, 0.0] * 4})
+    tracks = truth.copy()
+    tracks["interpolated"] = False
+    tracks.loc[tracks.z >= 2, "filament"] = 1 - tracks.loc[tracks.z >= 2, "filament"]  # identities swap
+    tracks = tracks[~((tracks.z == 3) & (tracks.filament == 0))]                          # and one is missed
+    score = score_tracks(tracks, truth, diameter_px=10.0)
+    assert score["switches"] == 2 and score["complete"] == 0
+    assert score["recall"] == pytest.approx(7 / 8) and score["rms_px"] == pytest.approx(0.0)
