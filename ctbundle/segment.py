@@ -27,7 +27,7 @@ from scipy import ndimage
 from skimage.filters import threshold_otsu
 
 __all__ = ["SegmentationPlan", "SliceBlobs", "plan_segmentation", "segment_slice", "iter_segmented",
-           "ellipse_from_moments", "default_workers"]
+           "ellipse_from_moments", "pixel_covariance", "default_workers"]
 
 
 def default_workers() -> int:
@@ -203,9 +203,9 @@ def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0), weights: np.nda
     if len(pts) < 3:
         return dict(axis_major_length=np.nan, axis_minor_length=np.nan, orientation=np.nan, tilt_deg=np.nan,
                     tilt_direction_deg=np.nan)
-    major, minor, orientation = _axes(_covariance(pts))
+    major, minor, orientation = _axes(pixel_covariance(pts))
     sy, sx = (float(v) for v in spacing)
-    cov = _covariance(pts, weights)
+    cov = pixel_covariance(pts, weights)
     phys = cov * np.array([[sy * sy, sy * sx], [sy * sx, sx * sx]])
     pmaj, pmin, porient = _axes(phys)
     tilt = np.degrees(np.arccos(np.clip(pmin / pmaj, 0.0, 1.0))) if pmaj > 0 else np.nan
@@ -215,10 +215,9 @@ def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0), weights: np.nda
                 tilt_direction_deg=direction)
 
 
-def _covariance(pts: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+def pixel_covariance(pts: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """2 x 2 (weighted) covariance of pixel coordinates, normalised by the total weight."""
     if weights is None or not np.sum(weights) > 0:
-        w = None
         mean = pts.mean(axis=0)
         d = pts - mean
         return (d.T @ d) / len(pts)

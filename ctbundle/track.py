@@ -6,27 +6,25 @@ filaments, so detecting centres from scratch in each slice fails. ctbundle uses
 the positions predicted from the slices already tracked as markers instead:
 
 1. **Start** in the cleanest slice near an end of the volume, where every blob
-   is one isolated elliptical section (or, failing that, split the end slice
-   by k-means and flag it).
-2. **Predict** each filament's centre in the next slice from its last detected
-   centres in polar coordinates about the bundle's centre (the mean of all
-   filament centres, extrapolated along z): inside the bundle every filament
-   turns about the axis at nearly one rate, so its radius and azimuth are
-   linear in z and a straight-line fit over ten slices averages the noise
-   without lagging behind the rotation; in the fan-outs the same fit follows the
-   straight segments. A filament without history turns with the median rate of
-   the others (the common rotation).
+   is one isolated oblique section (or, failing that, the slice with the fewest
+   merged blobs, split by area and k-means, and flagged).
+2. **Predict** each filament's centre in the next slice by straight-line fits
+   over its last ten centres, of radius and azimuth about the bundle's centre
+   (inside the bundle every filament turns about the axis at nearly one rate)
+   or of x and y (a fan-out), whichever fits better; where neither fits (a
+   fan-out bending into the helix) only the last four; a filament without
+   history turns with the median rate of the others (the common rotation).
 3. **Assign** predicted filaments to the slice's blobs by one global
    assignment (``scipy.optimize.linear_sum_assignment``) whose cost is the
    distance from a prediction to a blob, with as many slots per blob as its
    area holds sections (plus penalised spare slots).
-4. **Split** a blob that holds several filaments by a few Lloyd iterations of
-   an anisotropic (elliptical) Voronoi partition of its pixels, started from the
-   predictions: each filament's metric is the oblique section that its motion
-   implies (semi-minor d/2, semi-major (d/2)/cos(tilt) along the direction of
-   motion), and pixels inside several predicted sections count for each of
-   them, so contact flattening does not pull the centres apart. An isolated
-   blob with one filament is measured whole.
+4. **Measure** an isolated blob by its intensity-weighted centroid. Split a
+   blob that holds several filaments by Lloyd iterations of an elliptical
+   Voronoi partition of its pixels, started from the predictions, each
+   filament's metric being the oblique section its motion implies (semi-minor
+   d/2, semi-major (d/2)/cos(tilt) along the direction of motion); then refine
+   the centres by fitting the union of those sections to the pixel occupancies
+   (:func:`_fit_union`), which stays exact where long oblique sections overlap.
 5. **Gap closing**: a filament that is missed (no blob, or a cell too small or
    too far from its prediction) keeps its prediction and is bridged by linear
    interpolation between its detections, flagged ``interpolated``.
@@ -48,7 +46,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
-from .segment import (SegmentationPlan, SliceBlobs, _covariance, ellipse_from_moments, iter_segmented,
+from .segment import (SegmentationPlan, SliceBlobs, ellipse_from_moments, iter_segmented, pixel_covariance,
                       plan_segmentation)
 
 __all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS"]
@@ -288,7 +286,7 @@ class _Tracker:
         self.foreign_area = np.inf
 
     # -- one slice -------------------------------------------------------------------------------
-    def step(self, blobs: SliceBlobs, record: bool = True):
+    def step(self, blobs: SliceBlobs):
         z = blobs.z
         active = [f for f in self.filaments if f.active]
         centre, centre_velocity = self._centre_at(z)
@@ -353,12 +351,11 @@ class _Tracker:
                 # the measured shape only matters until the motion gives the section's shape
                 shape = _measured_metric(ccoords, self.spacing_yx) if len(f.zs) < 3 else None
                 f.add(z, row["y"], row["x"], shape)
-                if record:
-                    self.rows.append(row)
+                self.rows.append(row)
         for k, f in enumerate(active):
             if k not in owner:
                 self._miss(f, z, preds[k])
-        self._unexplained(blobs, seen_blobs, record)
+        self._unexplained(blobs, seen_blobs)
         self._record_centre(z)
 
     def _centre_at(self, z):
@@ -502,7 +499,7 @@ class _Tracker:
         if outside or f.missing > 4 * self.d_px:
             f.active = False
 
-    def _unexplained(self, blobs: SliceBlobs, seen, record):
+    def _unexplained(self, blobs: SliceBlobs, seen):
         """Blobs no filament claimed: a lost filament found again, a filament entering, or an extra object."""
         spare = [b for b in range(blobs.n_blobs) if b not in seen]
         if not spare:
@@ -522,9 +519,8 @@ class _Tracker:
                     fid = f.id
                 elif len(self.filaments) < self.n_target:
                     fid = self.new_filament(coords, weights, blobs.z).id
-            if record:
-                self.rows.append(_cell_row(blobs.z, coords, weights, self.spacing_yx, b, int(fid >= 0),
-                                           len(coords), fid))
+            self.rows.append(_cell_row(blobs.z, coords, weights, self.spacing_yx, b, int(fid >= 0),
+                                       len(coords), fid))
 
     def new_filament(self, coords, weights, z) -> _Filament:
         f = _Filament(id=len(self.filaments))
@@ -543,7 +539,7 @@ def _measured_metric(coords, spacing_yx):
     """Metric (mm^-2) of the ellipse with the same second moments as a section: x^T M x <= 1 inside."""
     if len(coords) < 3:
         return None
-    cov = _covariance(coords * np.asarray(spacing_yx, float))
+    cov = pixel_covariance(coords * np.asarray(spacing_yx, float))
     try:
         return np.linalg.inv(4.0 * cov)
     except np.linalg.LinAlgError:
@@ -730,7 +726,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
 
     cross = pd.DataFrame(tracker.rows, columns=CROSS_SECTION_COLUMNS)
     cross = cross.sort_values(["z", "filament"], kind="stable").reset_index(drop=True)
-    tracks, quality = _close_gaps(cross[cross.filament >= 0], n_filaments)
+    tracks, quality = _close_gaps(cross[cross.filament >= 0])
     for z0, z1 in excluded:
         found.append(f"slices {z0}-{z1} show a clamp and were left out of tracking")
     if tracker.unexplained_slices:
@@ -752,7 +748,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
                           flags=tuple(flags))
 
 
-def _close_gaps(cross: pd.DataFrame, n_filaments: int):
+def _close_gaps(cross: pd.DataFrame):
     """One row per filament and slice between its first and last detection; gaps interpolated."""
     tracks, quality = [], []
     for fid, rows in cross.groupby("filament", sort=True):

@@ -63,7 +63,7 @@ def test_bundled_geometry_follows_eq2_and_straight_fanouts():
         np.testing.assert_allclose(np.tan(incl[helix & away]), geo.omega_B * lines.radius[i][helix & away],
                                    rtol=1e-6)
         assert s_lo <= -geo.L_B / 2 and s_hi >= geo.L_B / 2
-        for reg, k, s_exit in ((0, np.flatnonzero(helix)[0], s_lo), (2, np.flatnonzero(helix)[-1], s_hi)):
+        for reg, s_exit in ((0, s_lo), (2, s_hi)):
             fan = (lines.region[i] == reg) & away
             clamp = lines.points[i][0 if reg == 0 else -1]
             # the straight part points at where the helix ends: the exit point of the unbent path

@@ -53,7 +53,7 @@ def test_tracks_table_schema(ring4):
     q = result.quality
     assert set(q.columns) >= {"filament", "fraction_detected", "longest_gap", "largest_jump_px"}
     # one row per filament and slice between its first and last detection
-    for fid, rows in result.tracks.groupby("filament"):
+    for _, rows in result.tracks.groupby("filament"):
         assert np.all(np.diff(rows.z) == 1)
 
 
