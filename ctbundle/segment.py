@@ -278,6 +278,10 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     median = float(np.median(sample))
     sigma = 1.4826 * float(np.median(np.abs(sample - median)))
     sure = median + 5.0 * max(sigma, 1e-12 * max(1.0, abs(median)))
+    # ring artefacts survive denoising and can pass that level: also require half-way to the filament
+    # level (the median over slices of the 99.9th percentile; clamp slices are a minority)
+    bright = float(np.median([np.percentile(sm[::step, ::step], 99.9) for sm in smooth]))
+    sure = max(sure, median + 0.5 * (bright - median))
 
     largest = []
     for sm in smooth:
