@@ -9,7 +9,8 @@ the GIL) and yields them in order; the results do not depend on the number of
 workers.
 
 :func:`plan_segmentation` looks at an evenly spaced subsample of the volume
-once, before any slice is segmented: the Otsu threshold, the background and
+once, before any slice is segmented: the threshold (Otsu's, of the pixels
+around what is surely brighter than the background), the background and
 filament levels, the region of interest that holds the filaments (work is
 cropped to it), the filament diameter when it is not given, and which sampled
 slices show clamps (a disc much larger than any bundle section).
@@ -246,8 +247,11 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     volume : array-like (z, y, x)
     voxel_size_mm : (dz, dy, dx)
     threshold : float, optional
-        Intensity level; default Otsu's threshold of the denoised subsample
-        (excluding slices that show clamps).
+        Intensity level; default Otsu's threshold of the denoised subsample's
+        pixels within 4 pixels of surely bright ones (brighter than the median plus
+        5 robust sigma and half-way to the filament level), excluding slices that
+        show clamps: filaments fill too small a part of a CT slice for Otsu on the
+        whole histogram.
     denoise : {"gaussian", "median", "none"}
     sigma_px : float
         Gaussian sigma (or median half-size) in pixels.

@@ -621,7 +621,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     diameter_mm : float, optional
         Filament diameter; learned from isolated sections when not given.
     threshold : float, optional
-        Intensity level; default Otsu on a subsample.
+        Intensity level; default from :func:`ctbundle.segment.plan_segmentation`.
     denoise, sigma_px : see :func:`ctbundle.segment.plan_segmentation`.
     workers : int, optional
         Threads for the per-slice segmentation (default: all cores). The result
