@@ -287,8 +287,21 @@ class _Tracker:
 
     # -- one slice -------------------------------------------------------------------------------
     def step(self, blobs: SliceBlobs):
+        """Predict, assign, measure and record every active filament in one slice."""
         z = blobs.z
         active = [f for f in self.filaments if f.active]
+        preds, metrics = self._predict(active, z)
+        owner = self._assign(blobs, preds, metrics)
+        for b in sorted(set(owner.values())):
+            self._measure(blobs, b, [k for k, bb in owner.items() if bb == b], active, preds, metrics)
+        for k, f in enumerate(active):
+            if k not in owner:
+                self._miss(f, z, preds[k])
+        self._unexplained(blobs, set(owner.values()))
+        self._record_centre(z)
+
+    def _predict(self, active, z):
+        """Predicted centres (m, 2) and section metrics (m, 2, 2) of the active filaments at slice z."""
         centre, centre_velocity = self._centre_at(z)
         fits = self._fits(active, z, centre)
         rates = [fit[3] for fit in fits if fit is not None and fit[2] > self.d_px]
@@ -307,56 +320,48 @@ class _Tracker:
             preds.append(p)
             metrics.append(_metric(v, self.d_mm, self.spacing) if v is not None else
                            (f.shape if f.shape is not None else _metric(None, self.d_mm, self.spacing)))
-        preds = np.array(preds).reshape(-1, 2)
-        metrics = np.array(metrics).reshape(-1, 2, 2)
+        return np.array(preds).reshape(-1, 2), np.array(metrics).reshape(-1, 2, 2)
 
-        owner = self._assign(blobs, preds, metrics)
-        seen_blobs = set()
-        for b in sorted(set(owner.values())):
-            members = [k for k, bb in owner.items() if bb == b]
-            seen_blobs.add(b)
-            coords, weights = blobs.blob(b)
-            area_b = len(coords)
-            expected = [self._expected_area(metrics[k]) for k in members]
-            if area_b > self.foreign_area:
-                # larger than every filament together: a clamp reaching into the slice, not a section
-                for k in members:
-                    self._miss(active[k], z, preds[k])
-                continue
-            refined = None
-            if len(members) == 1 and area_b <= 1.5 * expected[0]:
-                cells = [(members[0], coords, weights)]
-            else:
-                centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
-                refined = _fit_union(coords, weights, centres, metrics[members], self.spacing_yx, self.edge_px)
-                # the union fit trusts the predicted section shapes; where it strays far from the
-                # partition's centroid the shape is wrong, and the centroid is the safer answer
-                far = np.hypot(*(refined - centres).T) > 0.15 * self.d_px
-                refined[far] = centres[far]
-                centres, member = _partition(coords, weights, refined, metrics[members], self.spacing_yx,
-                                             iterations=0)
-                cells = [(k, coords[member[j]], weights[member[j]]) for j, k in enumerate(members)]
-            for j, ((k, ccoords, cweights), exp) in enumerate(zip(cells, expected)):
-                f = active[k]
-                if len(ccoords) < 3:
-                    self._miss(f, z, preds[k])
-                    continue
-                row = _cell_row(z, ccoords, cweights, self.spacing_yx, b, len(members), area_b, f.id)
-                if refined is not None:  # a merged blob: the centre of the fitted section, not of the cell
-                    row["y"], row["x"] = float(refined[j, 0]), float(refined[j, 1])
-                jump = math.hypot(row["y"] - preds[k][0], row["x"] - preds[k][1])
-                if row["intensity_area"] < 0.35 * exp or jump > 0.5 * self.d_px:
-                    self._miss(f, z, preds[k])
-                    continue
-                # the measured shape only matters until the motion gives the section's shape
-                shape = _measured_metric(ccoords, self.spacing_yx) if len(f.zs) < 3 else None
-                f.add(z, row["y"], row["x"], shape)
-                self.rows.append(row)
-        for k, f in enumerate(active):
-            if k not in owner:
+    def _measure(self, blobs: SliceBlobs, b: int, members: list, active, preds, metrics):
+        """Measure the filaments ``members`` (indices into ``active``) assigned to blob ``b``."""
+        z = blobs.z
+        coords, weights = blobs.blob(b)
+        area_b = len(coords)
+        expected = [self._expected_area(metrics[k]) for k in members]
+        if area_b > self.foreign_area:
+            # larger than every filament together: a clamp reaching into the slice, not a section
+            for k in members:
+                self._miss(active[k], z, preds[k])
+            return
+        refined = None
+        if len(members) == 1 and area_b <= 1.5 * expected[0]:
+            cells = [(members[0], coords, weights)]
+        else:
+            centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
+            refined = _fit_union(coords, weights, centres, metrics[members], self.spacing_yx, self.edge_px)
+            # the union fit trusts the predicted section shapes; where it strays far from the
+            # partition's centroid the shape is wrong, and the centroid is the safer answer
+            far = np.hypot(*(refined - centres).T) > 0.15 * self.d_px
+            refined[far] = centres[far]
+            centres, member = _partition(coords, weights, refined, metrics[members], self.spacing_yx,
+                                         iterations=0)
+            cells = [(k, coords[member[j]], weights[member[j]]) for j, k in enumerate(members)]
+        for j, ((k, ccoords, cweights), exp) in enumerate(zip(cells, expected)):
+            f = active[k]
+            if len(ccoords) < 3:
                 self._miss(f, z, preds[k])
-        self._unexplained(blobs, seen_blobs)
-        self._record_centre(z)
+                continue
+            row = _cell_row(z, ccoords, cweights, self.spacing_yx, b, len(members), area_b, f.id)
+            if refined is not None:  # a merged blob: the centre of the fitted section, not of the cell
+                row["y"], row["x"] = float(refined[j, 0]), float(refined[j, 1])
+            jump = math.hypot(row["y"] - preds[k][0], row["x"] - preds[k][1])
+            if row["intensity_area"] < 0.35 * exp or jump > 0.5 * self.d_px:
+                self._miss(f, z, preds[k])
+                continue
+            # the measured shape only matters until the motion gives the section's shape
+            shape = _measured_metric(ccoords, self.spacing_yx) if len(f.zs) < 3 else None
+            f.add(z, row["y"], row["x"], shape)
+            self.rows.append(row)
 
     def _centre_at(self, z):
         """Bundle centre (y, x) extrapolated to slice z from the last centres, and its velocity per slice."""
