@@ -156,9 +156,19 @@ def _cmd_validate(args) -> int:
 
     from .validate import TARGETS, run_validation, validation_grid
 
-    cases = validation_grid(quick=args.quick)
-    table = run_validation(cases, seed=args.seed, workers=args.workers, progress=args.progress)
-    cols = ["n_filaments", "theta_deg", "cnr", "tilt_deg", "migration", "rings", "recall", "rms_px", "purity",
+    indices = None
+    if args.cases:
+        grid = validation_grid()
+        try:
+            indices = [int(v) for v in args.cases.split(",")]
+            cases = [grid[i] for i in indices]
+        except (ValueError, IndexError):
+            raise ValueError(f"--cases {args.cases!r}: give case numbers 0-{len(grid) - 1} of the whole grid, "
+                             f"separated by commas") from None
+    else:
+        cases = validation_grid(quick=args.quick)
+    table = run_validation(cases, seed=args.seed, workers=args.workers, progress=args.progress, indices=indices)
+    cols = ["case", "n_filaments", "theta_deg", "cnr", "tilt_deg", "migration", "rings", "recall", "rms_px", "purity",
             "switches", "complete", "flags"]
     with pd.option_context("display.width", 200, "display.max_rows", 1000, "display.max_colwidth", 40):
         print(table[[c for c in cols if c in table]].round(3).to_string(index=False))
@@ -257,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      "tilt, migration, rings), track them, and print recall, RMS error, identity "
                                      "purity, switches and complete tracks per case.")
     val.add_argument("--quick", action="store_true", help="12 representative cases instead of all 256")
+    val.add_argument("--cases", metavar="I,J,...", help="rerun these cases of the whole grid (numbers as in "
+                                                        "the 'case' column), with the same phantoms")
     val.add_argument("--out", metavar="CSV", help="write the table")
     val.add_argument("--seed", type=int, default=0)
     val.add_argument("--workers", type=int)

@@ -119,8 +119,13 @@ def validation_grid(*, quick: bool = False) -> list[ValidationCase]:
 
 
 def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress: bool = False,
-                   **phantom_overrides) -> pd.DataFrame:
-    """Generate, track and score every case; one row per case with its scores and times."""
+                   indices=None, **phantom_overrides) -> pd.DataFrame:
+    """Generate, track and score every case; one row per case with its scores and times.
+
+    Case k is generated with ``rng = seed + k``, or ``seed + indices[k]`` when ``indices`` (the
+    cases' positions in a larger grid) are given, so that a case of the whole grid can be rerun
+    alone with the same phantom.
+    """
     from .phantom import make_phantom
     from .track import track_volume
 
@@ -135,18 +140,20 @@ def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             t0 = time.perf_counter()
-            volume, truth = make_phantom(params, rng=seed + k)
+            volume, truth = make_phantom(params, rng=seed + (k if indices is None else int(indices[k])))
             t1 = time.perf_counter()
             try:
                 result = track_volume(volume, truth.voxel_size_mm, n_filaments=case.n_filaments,
                                       diameter_mm=params.diameter_mm, workers=workers)
             except ValueError as exc:  # a failed case is a result of the validation, not its end
-                rows.append({**case.__dict__, "shape": "x".join(map(str, volume.shape)), "recall": 0.0,
+                rows.append({"case": k if indices is None else int(indices[k]), **case.__dict__,
+                             "shape": "x".join(map(str, volume.shape)), "recall": 0.0,
                              "flags": f"error: {exc}", "phantom_s": t1 - t0})
                 continue
             t2 = time.perf_counter()
         d_px = params.diameter_mm / truth.voxel_size_mm[1]
         score = score_tracks(result.tracks, truth.centres_outside_clamps(), d_px)
-        rows.append({**case.__dict__, "shape": "x".join(map(str, volume.shape)), **score,
+        rows.append({"case": k if indices is None else int(indices[k]), **case.__dict__,
+                     "shape": "x".join(map(str, volume.shape)), **score,
                      "flags": ",".join(result.flags), "phantom_s": t1 - t0, "track_s": t2 - t1})
     return pd.DataFrame(rows)

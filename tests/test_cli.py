@@ -93,3 +93,8 @@ def test_debug_shows_the_traceback(tmp_path):
     result = subprocess.run([sys.executable, "-m", "ctbundle", "--debug", "info", str(tmp_path / "nope.tif")],
                             capture_output=True, text=True)
     assert result.returncode != 0 and "Traceback" in result.stderr
+
+
+def test_validate_names_bad_case_numbers(capsys):
+    code, _, err = _run(capsys, "validate", "--cases", "999")
+    assert code == 2 and "--cases '999'" in err
