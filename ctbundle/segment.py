@@ -323,13 +323,16 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
         for sl in ndimage.find_objects(labels):
             boxes.append((sl[0].start, sl[0].stop, sl[1].start, sl[1].stop))
         if diameter_mm is None:
-            minors.extend(_single_blob_minor_axes(labels, n))
+            minors.extend(_single_blob_minor_axes(labels))
     if diameter_mm is not None:
         diameter_px = diameter_mm / math.sqrt(dy * dx)
     elif minors:
         diameter_px = float(np.median(minors))
     else:
         raise ValueError("no isolated filament section found to learn the diameter from; give --diameter MM")
+    if not boxes:
+        raise ValueError(f"the threshold {level:.6g} finds no blob of a few pixels in any sampled slice; "
+                         f"give a lower threshold or check the volume")
     boxes = np.array(boxes)
     margin = int(math.ceil(2 * diameter_px))
     roi = (max(0, int(boxes[:, 0].min()) - margin), min(ny, int(boxes[:, 1].max()) + margin),
@@ -340,7 +343,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
                             clamp_slices_sampled=tuple(int(k) for k in picks[clamp]))
 
 
-def _single_blob_minor_axes(labels: np.ndarray, n: int) -> list[float]:
+def _single_blob_minor_axes(labels: np.ndarray) -> list[float]:
     """Minor axes of blobs that look like one convex elliptical section."""
     from skimage.measure import regionprops
 

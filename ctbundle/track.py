@@ -386,7 +386,8 @@ class _Tracker:
     def _fits(self, active, z, centre):
         """:meth:`_polar_fit` for every active filament, in one batch for those with a full history."""
         full = [k for k, f in enumerate(active) if len(f.zs) >= _HISTORY]
-        fits = [None if k in set(full) else self._polar_fit(f, z, centre) for k, f in enumerate(active)]
+        in_batch = set(full)
+        fits = [None if k in in_batch else self._polar_fit(f, z, centre) for k, f in enumerate(active)]
         if not full:
             return fits
         W = _HISTORY
