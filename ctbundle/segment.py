@@ -37,6 +37,9 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+HALO_PX = 3  # how far below-threshold pixels around a blob are kept for fitting section shapes
+
+
 @dataclass(frozen=True)
 class SegmentationPlan:
     """What is fixed for the whole volume before slices are segmented (voxel units).
@@ -51,6 +54,8 @@ class SegmentationPlan:
     min_area_px : blobs smaller than this are specks and dropped.
     clamp_area_px : a blob larger than this marks a slice that shows a clamp.
     clamp_slices_sampled : sampled slices that showed a clamp.
+    noise : standard deviation of the denoised background in units of
+        ``foreground - background`` (robust, from the sampled slices).
     """
 
     threshold: float
@@ -63,6 +68,7 @@ class SegmentationPlan:
     min_area_px: float
     clamp_area_px: float
     clamp_slices_sampled: tuple[int, ...] = ()
+    noise: float = 0.0
 
     @property
     def single_area_px(self) -> float:
@@ -79,6 +85,10 @@ class SliceBlobs:
     labels : (P,) int32 blob label, 0 .. n_blobs - 1.
     starts : (n_blobs + 1,) index of each blob's first pixel in ``coords``.
     clamp : the slice shows a clamp (a blob larger than ``plan.clamp_area_px``).
+    halo_coords, halo_weights, halo_starts : the background pixels within
+        ``HALO_PX`` (chessboard distance) of exactly one blob, sorted by that blob, with
+        their unclipped occupancy: a section's blurred edge reaches below the threshold,
+        and a fit of its shape that saw only the thresholded pixels would be biased.
     """
 
     z: int
@@ -88,6 +98,9 @@ class SliceBlobs:
     starts: np.ndarray
     clamp: bool
     largest_area_px: int
+    halo_coords: np.ndarray | None = None
+    halo_weights: np.ndarray | None = None
+    halo_starts: np.ndarray | None = None
 
     @property
     def n_blobs(self) -> int:
@@ -101,6 +114,12 @@ class SliceBlobs:
         s, e = self.starts[b], self.starts[b + 1]
         return self.coords[s:e], self.weights[s:e]
 
+    def halo(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.halo_starts is None:
+            return np.zeros((0, 2), np.int32), np.zeros(0, np.float32)
+        s, e = self.halo_starts[b], self.halo_starts[b + 1]
+        return self.halo_coords[s:e], self.halo_weights[s:e]
+
 
 def _denoise(image: np.ndarray, method: str, sigma_px: float) -> np.ndarray:
     image = np.asarray(image, dtype=np.float32)
@@ -113,9 +132,21 @@ def _denoise(image: np.ndarray, method: str, sigma_px: float) -> np.ndarray:
     raise ValueError(f"denoise must be 'gaussian', 'median' or 'none', got {method!r}")
 
 
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``ndimage.binary_fill_holes`` by one labelling of the background (several times faster)."""
+    background, n = ndimage.label(~mask)
+    if n == 0:
+        return mask
+    edge = np.unique(np.concatenate([background[0], background[-1], background[:, 0], background[:, -1]]))
+    hole = np.ones(n + 1, bool)
+    hole[edge] = False
+    hole[0] = False
+    return mask | hole[background]
+
+
 def _foreground(smooth: np.ndarray, threshold: float, min_area_px: float):
     """Mask with holes filled and specks dropped, and its blob labels (0 = background)."""
-    mask = ndimage.binary_fill_holes(smooth > threshold)
+    mask = _fill_holes(smooth > threshold)
     labels, n = ndimage.label(mask)
     if n:
         areas = np.bincount(labels.ravel(), minlength=n + 1)
@@ -158,8 +189,21 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
     weights = np.clip((smooth.ravel()[index] - plan.background) / scale, 0.0, 1.0).astype(np.float32)
     starts = np.searchsorted(lab, np.arange(n + 1)).astype(np.int64)
     largest = int(np.diff(starts).max()) if n else 0
+    # the halo: background pixels near exactly one blob (nearest and farthest label in the window agree)
+    size = 2 * HALO_PX + 1
+    near_max = ndimage.maximum_filter(labels, size=size)
+    near_min = ndimage.minimum_filter(np.where(labels > 0, labels, np.iinfo(np.int32).max), size=size)
+    hflat = np.flatnonzero(((labels == 0) & (near_max > 0) & (near_max == near_min)).ravel())
+    hlab = near_max.ravel()[hflat]
+    order = np.argsort(hlab, kind="stable")
+    hflat, hlab = hflat[order], hlab[order] - 1
+    hy, hx = np.divmod(hflat, labels.shape[1])
+    halo_starts = np.searchsorted(hlab, np.arange(n + 1)).astype(np.int64)
+    halo_weights = ((smooth.ravel()[hflat] - plan.background) / scale).astype(np.float32)
     return SliceBlobs(z=int(z), coords=coords, weights=weights, labels=lab.astype(np.int32), starts=starts,
-                      clamp=largest > plan.clamp_area_px, largest_area_px=largest)
+                      clamp=largest > plan.clamp_area_px, largest_area_px=largest,
+                      halo_coords=np.column_stack([hy + y0, hx + x0]).astype(np.int32), halo_weights=halo_weights,
+                      halo_starts=halo_starts)
 
 
 def iter_segmented(volume, plan: SegmentationPlan, slices: Iterable[int], *, workers: int | None = None,
@@ -340,7 +384,8 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     return SegmentationPlan(threshold=level, background=background, foreground=foreground, denoise=denoise,
                             sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
                             min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
-                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]))
+                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]),
+                            noise=sigma / (foreground - background))
 
 
 def _single_blob_minor_axes(labels: np.ndarray) -> list[float]:

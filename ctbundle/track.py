@@ -46,6 +46,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
+from . import _kernels
 from .segment import (SegmentationPlan, SliceBlobs, ellipse_from_moments, iter_segmented, pixel_covariance,
                       plan_segmentation)
 
@@ -139,111 +140,64 @@ def _metric(velocity, d_mm, spacing):
     return np.outer(u, u) / b**2 + np.outer(perp, perp) / a**2
 
 
-def _q2(pts, centres, metrics, scale):
-    """Squared elliptical distance of every pixel from every section: (m, P), and the offsets in mm."""
-    dy = (pts[None, :, 0] - centres[:, 0, None]) * scale[0]
-    dx = (pts[None, :, 1] - centres[:, 1, None]) * scale[1]
-    q2 = (metrics[:, 0, 0, None] * dy * dy + 2.0 * metrics[:, 0, 1, None] * dy * dx
-          + metrics[:, 1, 1, None] * dx * dx)
-    return q2, dy, dx
-
-
 def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6, iterations=_LLOYD_ITERATIONS):
     """Lloyd iterations of the elliptical Voronoi partition of one blob's pixels.
 
-    Returns the final centres (m, 2) and membership (m, P) booleans; with ``iterations=0`` only
-    the partition of the given centres.
+    Each pixel belongs to the section nearest in that section's own metric (the
+    oblique section its motion implies), if within ``q_max`` of it; each centre moves
+    to the intensity-weighted centroid of its pixels, until no centre moves more than
+    0.01 pixel. Returns the final centres (m, 2) and membership (m, P) booleans of the
+    final centres; with ``iterations=0`` only the partition of the given centres.
     """
-    pts = coords.astype(np.float64)
-    scale = np.asarray(spacing_yx, float)
-    centres = np.array(seeds, float)
-    if iterations == 0:
-        q2 = _q2(pts, centres, metrics, scale)[0]
-        nearest = np.argmin(q2, axis=0)
-        member = np.zeros(q2.shape, bool)
-        member[nearest, np.arange(len(pts))] = q2[nearest, np.arange(len(pts))] <= q_max**2
-        return centres, member
-    member = None
-    for _ in range(iterations):
-        q2 = _q2(pts, centres, metrics, scale)[0]
-        nearest = np.argmin(q2, axis=0)
-        member = np.zeros(q2.shape, bool)
-        member[nearest, np.arange(len(pts))] = q2[nearest, np.arange(len(pts))] <= q_max**2
-        wm = member * weights[None, :]
-        mass = wm.sum(axis=1)
-        ok = mass > 0
-        new = centres.copy()
-        new[ok] = (wm[ok] @ pts) / mass[ok, None]
-        shift = np.abs(new - centres).max()
-        centres = new
-        if shift < 0.01:
-            break
-    return centres, member
+    centres, label = _kernels.lloyd(np.asarray(coords, np.float64), np.asarray(weights, np.float64),
+                                    np.array(seeds, np.float64), np.ascontiguousarray(metrics, np.float64),
+                                    np.asarray(spacing_yx, np.float64), float(q_max), int(iterations))
+    return centres, label[None, :] == np.arange(len(centres))[:, None]
 
 
-def _fit_union(coords, weights, centres, metrics, spacing_yx, edge_px, iterations=4):
-    """Centres of the oblique sections whose union best explains a merged blob.
+def _slopes_of(metrics, a_mm):
+    """In-plane slopes (mm per mm of z, (m, 2)) of the sections with metrics (m, 2, 2) and semi-minor a.
 
-    The model of the blob is the union (pixelwise maximum, as sections merge in the image) of the
-    filaments' elliptical sections, each with a Gaussian-blurred edge of ``edge_px``; its centres
-    are fitted to the pixel occupancies by Gauss-Newton steps. A pixel informs only the section
-    that explains it, so every step is a 2 x 2 solve per filament. Unlike a partition of the blob,
-    this is exact where sections overlap, as long oblique sections do in the fan-outs and at the
-    bundle's ends.
+    A section of a cylinder of radius a whose axis has slope s has the metric
+    ``M = (I - s s^T / (1 + |s|^2)) / a^2``; the sign of s is immaterial.
     """
-    from scipy.special import erfc
+    ev, evec = np.linalg.eigh(metrics)                                # ascending: major axis first
+    length = np.sqrt(np.maximum(ev[:, 1] / np.maximum(ev[:, 0], 1e-300) - 1.0, 0.0))
+    return evec[:, :, 0] * length[:, None]
 
-    pts = coords.astype(np.float64)
-    scale = np.asarray(spacing_yx, float)
-    h = math.sqrt(scale[0] * scale[1])
-    w = weights.astype(np.float64)
-    c = np.array(centres, float)
-    m, n_pix = len(c), len(pts)
-    # each section only sees the pixels within its semi-major axis plus a margin: pairs, found once
-    semi_major = 1.0 / np.sqrt(np.linalg.eigvalsh(metrics)[:, 0])                 # mm
-    reach = semi_major + 4.0 * h
-    d2 = (((pts[None, :, :] - c[:, None, :]) * scale) ** 2).sum(axis=2)
-    fi, pi = np.nonzero(d2 <= reach[:, None] ** 2)
-    m00, m01, m11 = metrics[fi, 0, 0], metrics[fi, 0, 1], metrics[fi, 1, 1]
-    sd_all = np.full((m, n_pix), np.inf)
-    pair_of = np.full((m, n_pix), -1)
-    pair_of[fi, pi] = np.arange(len(fi))
-    idx = np.arange(n_pix)
-    for _ in range(iterations):
-        dy = (pts[pi, 0] - c[fi, 0]) * scale[0]
-        dx = (pts[pi, 1] - c[fi, 1]) * scale[1]
-        q = np.sqrt(np.maximum(m00 * dy * dy + 2.0 * m01 * dy * dx + m11 * dx * dx, 1e-12))
-        gy = (m00 * dy + m01 * dx) / q                                     # dq/d(offset), mm^-1
-        gx = (m01 * dy + m11 * dx) / q
-        gnorm = np.maximum(np.hypot(gy, gx), 1e-12)
-        sd = (q - 1.0) / gnorm / h                                         # signed distance, pixels
-        sd_all[fi, pi] = sd
-        owner = np.argmin(sd_all, axis=0)                                  # the section that covers most
-        pair = pair_of[owner, idx]
-        seen = pair >= 0
-        pair, own = pair[seen], owner[seen]
-        sd_own = sd[pair]
-        E = 0.5 * erfc(sd_own / (math.sqrt(2.0) * edge_px))
-        resid = E - w[seen]
-        # d sd / d c = -(normal . scale) / h ; d E / d sd = -gauss(sd): dE/dc = gauss * normal * scale / h
-        gauss = np.exp(-0.5 * (sd_own / edge_px) ** 2) / (math.sqrt(2.0 * math.pi) * edge_px)
-        j0 = gauss * gy[pair] / gnorm[pair] * scale[0] / h
-        j1 = gauss * gx[pair] / gnorm[pair] * scale[1] / h
-        # one 2 x 2 Gauss-Newton system per section, accumulated over the pixels it explains
-        a00 = np.bincount(own, j0 * j0, m) + 1e-6
-        a01 = np.bincount(own, j0 * j1, m)
-        a11 = np.bincount(own, j1 * j1, m) + 1e-6
-        b0 = np.bincount(own, j0 * resid, m)
-        b1 = np.bincount(own, j1 * resid, m)
-        det = a00 * a11 - a01 * a01
-        step = -np.column_stack([a11 * b0 - a01 * b1, a00 * b1 - a01 * b0]) / det[:, None]
-        step[np.bincount(own, minlength=m) < 3] = 0.0
-        norm = np.hypot(step[:, 0], step[:, 1])
-        step[norm > 1.0] /= norm[norm > 1.0, None]  # trust region: at most a pixel per step
-        c += step
-        if norm.max() < 0.01:
-            break
-    return c
+
+def _metrics_of(slopes, a_mm):
+    """Inverse of :func:`_slopes_of`: metrics (m, 2, 2) in mm^-2."""
+    n = 1.0 + (slopes**2).sum(axis=1)
+    return (np.eye(2)[None] - slopes[:, :, None] * slopes[:, None, :] / n[:, None, None]) / a_mm**2
+
+
+def _fit_union(coords, weights, centres, slopes, a_mm, spacing_yx, edge_px, *, fit_shape=True,
+               slope_weight=1.0, iterations=3):
+    """Centres (and shapes) of the oblique sections whose union best explains a merged blob.
+
+    Each filament's section is the cut of a cylinder of radius ``a_mm`` whose axis has the
+    in-plane slope ``s`` (mm per mm of z): an ellipse of semi-minor a and semi-major
+    a sqrt(1 + |s|^2) along s. Alone it gives the occupancy ``E_i = erfc(d_i / (sqrt(2) edge_px)) / 2``
+    at a pixel whose signed distance from its edge is ``d_i``; the union gives ``1 - prod_i (1 - E_i)``
+    (exact for straight edges crossing at right angles, where the larger of the ``E_i`` would miss
+    the blur that fills the corners between touching sections). The centres, and with
+    ``fit_shape`` the slopes too, are fitted to the pixel occupancies (pass the halo below the
+    threshold with the blob: the edge profile is then seen whole) by Gauss-Newton steps on all
+    sections together. The slopes are pulled towards the given ones (the motion's) with
+    ``slope_weight`` (occupancy^2 per unit slope^2), which holds them where a section's ends are
+    hidden in its neighbours; where an end is seen, the fit corrects the shape the motion implies,
+    which lags where a filament bends (the junction of a fan-out and the bundle). A section sees
+    the pixels within 1.3 times its semi-major axis plus 4 pixels of its starting centre; a step
+    moves a centre by at most a pixel and a slope by at most 0.3; the fit stops when no centre
+    moves more than 0.01 pixel (and no slope more than 0.001), or after ``iterations`` steps.
+
+    Returns the centres (m, 2) and slopes (m, 2).
+    """
+    return _kernels.union_fit(np.asarray(coords, np.float64), np.asarray(weights, np.float64),
+                              np.array(centres, np.float64), np.array(slopes, np.float64), float(a_mm),
+                              np.asarray(spacing_yx, np.float64), float(edge_px), bool(fit_shape),
+                              float(slope_weight), int(iterations))
 
 
 def _single_like(coords, d_px, spacing_yx):
@@ -253,6 +207,46 @@ def _single_like(coords, d_px, spacing_yx):
     e = ellipse_from_moments(coords, spacing_yx)
     ellipse_area = math.pi / 4 * e["axis_major_length"] * e["axis_minor_length"]
     return 0.8 * d_px <= e["axis_minor_length"] <= 1.25 * d_px and abs(len(coords) / ellipse_area - 1) < 0.12
+
+
+def _axes_batch(cyy, cyx, cxx):
+    """``segment._axes`` for many covariances at once: 4 sqrt(eigenvalues) and the orientation."""
+    half_trace = 0.5 * (cyy + cxx)
+    root = np.sqrt(np.maximum(0.0, (0.5 * (cyy - cxx)) ** 2 + cyx**2))
+    l1, l2 = half_trace + root, np.maximum(0.0, half_trace - root)
+    return 4.0 * np.sqrt(l1), 4.0 * np.sqrt(l2), 0.5 * np.arctan2(2.0 * cyx, cyy - cxx)
+
+
+def _cell_rows(z, coords, weights, member, spacing_yx, blob, blob_area, filaments):
+    """Cross-section rows of the cells ``member`` (m, P) of one blob, as :func:`_cell_row` gives them
+    one by one (the same definitions), in one batch."""
+    pts = coords.astype(np.float64)
+    w = weights.astype(np.float64)
+    sy, sx = (float(v) for v in spacing_yx)
+    b = member.astype(np.float64)
+    rows = []
+    for wt in (b, b * w[None, :]):  # binary moments (regionprops' axes), weighted ones (the tilt)
+        tot = wt.sum(axis=1)
+        safe = np.maximum(tot, 1e-300)
+        my, mx = wt @ pts[:, 0] / safe, wt @ pts[:, 1] / safe
+        cyy = wt @ pts[:, 0] ** 2 / safe - my**2
+        cyx = wt @ (pts[:, 0] * pts[:, 1]) / safe - my * mx
+        cxx = wt @ pts[:, 1] ** 2 / safe - mx**2
+        rows.append((tot, my, mx, cyy, cyx, cxx))
+    (area, *_, byy, byx, bxx), (mass, cy, cx, wyy, wyx, wxx) = rows
+    major, minor, orientation = _axes_batch(byy, byx, bxx)
+    pmaj, pmin, porient = _axes_batch(wyy * sy * sy, wyx * sy * sx, wxx * sx * sx)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tilt = np.degrees(np.arccos(np.clip(pmin / pmaj, 0.0, 1.0)))
+    direction = np.degrees(np.arctan2(np.cos(porient), np.sin(porient))) % 180.0
+    out = []
+    for j, fid in enumerate(filaments):
+        out.append({"z": z, "y": float(cy[j]), "x": float(cx[j]), "area": int(area[j]),
+                    "intensity_area": float(mass[j]), "major": float(major[j]), "minor": float(minor[j]),
+                    "orientation": float(orientation[j]), "tilt_deg": float(tilt[j]),
+                    "tilt_direction_deg": float(direction[j]), "blob": blob, "blob_filaments": len(filaments),
+                    "blob_area": blob_area, "filament": fid})
+    return out
 
 
 def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, filament):
@@ -327,39 +321,34 @@ class _Tracker:
         z = blobs.z
         coords, weights = blobs.blob(b)
         area_b = len(coords)
-        expected = [self._expected_area(metrics[k]) for k in members]
+        expected = self._expected_areas(metrics[members])
         if area_b > self.foreign_area:
             # larger than every filament together: a clamp reaching into the slice, not a section
             for k in members:
                 self._miss(active[k], z, preds[k])
             return
-        refined = None
         if len(members) == 1 and area_b <= 1.5 * expected[0]:
-            cells = [(members[0], coords, weights)]
+            member = np.ones((1, area_b), bool)
+            rows = [_cell_row(z, coords, weights, self.spacing_yx, b, 1, area_b, active[members[0]].id)]
         else:
             centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
-            refined = _fit_union(coords, weights, centres, metrics[members], self.spacing_yx, self.edge_px)
-            # the union fit trusts the predicted section shapes; where it strays far from the
-            # partition's centroid the shape is wrong, and the centroid is the safer answer
-            far = np.hypot(*(refined - centres).T) > 0.15 * self.d_px
-            refined[far] = centres[far]
-            centres, member = _partition(coords, weights, refined, metrics[members], self.spacing_yx,
-                                         iterations=0)
-            cells = [(k, coords[member[j]], weights[member[j]]) for j, k in enumerate(members)]
-        for j, ((k, ccoords, cweights), exp) in enumerate(zip(cells, expected)):
+            hc, hw = blobs.halo(b)
+            refined, _ = _fit_union(np.vstack([coords, hc]), np.concatenate([weights, hw]), centres,
+                                    _slopes_of(metrics[members], self.d_mm / 2), self.d_mm / 2, self.spacing_yx,
+                                    self.edge_px)
+            _, member = _partition(coords, weights, refined, metrics[members], self.spacing_yx, iterations=0)
+            rows = _cell_rows(z, coords, weights, member, self.spacing_yx, b, area_b,
+                              [active[k].id for k in members])
+            for row, (y, x) in zip(rows, refined):  # the centre of the fitted section, not of the cell
+                row["y"], row["x"] = float(y), float(x)
+        for j, (k, row, exp) in enumerate(zip(members, rows, expected)):
             f = active[k]
-            if len(ccoords) < 3:
-                self._miss(f, z, preds[k])
-                continue
-            row = _cell_row(z, ccoords, cweights, self.spacing_yx, b, len(members), area_b, f.id)
-            if refined is not None:  # a merged blob: the centre of the fitted section, not of the cell
-                row["y"], row["x"] = float(refined[j, 0]), float(refined[j, 1])
             jump = math.hypot(row["y"] - preds[k][0], row["x"] - preds[k][1])
-            if row["intensity_area"] < 0.35 * exp or jump > 0.5 * self.d_px:
+            if row["area"] < 3 or row["intensity_area"] < 0.35 * exp or jump > 0.5 * self.d_px:
                 self._miss(f, z, preds[k])
                 continue
             # the measured shape only matters until the motion gives the section's shape
-            shape = _measured_metric(ccoords, self.spacing_yx) if len(f.zs) < 3 else None
+            shape = _measured_metric(coords[member[j]], self.spacing_yx) if len(f.zs) < 3 else None
             f.add(z, row["y"], row["x"], shape)
             self.rows.append(row)
 
@@ -464,34 +453,28 @@ class _Tracker:
             return self._polar_fit(f, z, centre, window=4)
         return best
 
-    def _expected_area(self, metric):
-        # area pi a b of the ellipse x^T M x <= 1 in mm^2, converted to pixels
-        return math.pi / math.sqrt(np.linalg.det(metric)) / (self.spacing[1] * self.spacing[2])
+    def _expected_areas(self, metrics):
+        """Areas (pixels) of the sections x^T M x <= 1 of metrics (m, 2, 2): pi a b in mm^2, converted."""
+        det = metrics[:, 0, 0] * metrics[:, 1, 1] - metrics[:, 0, 1] * metrics[:, 1, 0]
+        return math.pi / np.sqrt(det) / (self.spacing[1] * self.spacing[2])
 
     def _assign(self, blobs: SliceBlobs, preds, metrics) -> dict:
         """Filament index -> blob index, by one global assignment with capacities."""
         if blobs.n_blobs == 0 or len(preds) == 0:
             return {}
         gate, spare_cost, big = 0.6 * self.d_px, 0.25 * self.d_px, 1e6
-        # distances only to the pixels near some prediction (the rest cannot pass the gate)
-        lo, hi = preds.min(axis=0) - gate - 1, preds.max(axis=0) + gate + 1
-        near = np.all((blobs.coords >= lo) & (blobs.coords <= hi), axis=1)
-        to_blob = np.full((len(preds), blobs.n_blobs), np.inf)
-        if near.any():
-            d2 = ((blobs.coords[near][None, :, :] - preds[:, None, :]) ** 2).sum(axis=2)
-            lab = blobs.labels[near]
-            starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])  # labels are sorted
-            to_blob[:, lab[starts]] = np.sqrt(np.minimum.reduceat(d2, starts, axis=1))
-        typical = np.median([self._expected_area(m) for m in metrics])
+        to_blob = _kernels.distance_to_blobs(blobs.coords, blobs.labels, blobs.n_blobs,
+                                             np.ascontiguousarray(preds, np.float64))
+        typical = float(np.median(self._expected_areas(metrics)))
         capacity = np.maximum(1, np.round(blobs.areas / typical)).astype(int)
-        columns, cost_cols = [], []
-        for b in np.flatnonzero(to_blob.min(axis=0) <= gate):
-            for s in range(capacity[b] + 2):
-                columns.append(b)
-                cost_cols.append(to_blob[:, b] + (spare_cost if s >= capacity[b] else 0.0))
-        if not columns:
+        # one column per slot of every blob within the gate: its capacity, plus two penalised spares
+        near = np.flatnonzero(to_blob.min(axis=0) <= gate)
+        if not len(near):
             return {}
-        cost = np.column_stack(cost_cols)
+        slots = capacity[near] + 2
+        columns = np.repeat(near, slots)
+        rank = np.arange(len(columns)) - np.repeat(np.cumsum(slots) - slots, slots)  # slot number in its blob
+        cost = to_blob[:, columns] + np.where(rank >= np.repeat(capacity[near], slots), spare_cost, 0.0)
         cost[cost > gate + spare_cost] = big
         rows, cols = linear_sum_assignment(cost)
         return {int(r): int(columns[c]) for r, c in zip(rows, cols) if cost[r, c] < big}
@@ -591,9 +574,11 @@ def _choose_start(candidates: list[SliceBlobs], n_filaments, d_px, spacing_yx, n
             continue
         near_clamp = len(clamp_z) and np.min(np.abs(clamp_z - blobs.z)) < d_px
         counts, singles, unit = _blob_counts(blobs, d_px, spacing_yx, n_filaments)
-        # filaments whose start would come from splitting a blob, plus those the slice cannot account for
-        uncertain = int(counts[~singles].sum()) + (abs(int(counts.sum()) - n_filaments) if n_filaments else 0)
-        key = (uncertain, bool(near_clamp), min(blobs.z, nz - 1 - blobs.z))
+        # filaments whose start would come from splitting a blob, plus those the slice cannot account
+        # for (hidden, or extra objects); then blobs of one section's area that do not look like one
+        uncertain = int(counts[counts > 1].sum()) + (abs(int(counts.sum()) - n_filaments) if n_filaments else 0)
+        odd = int(np.count_nonzero((counts == 1) & ~singles))
+        key = (uncertain, odd, bool(near_clamp), min(blobs.z, nz - 1 - blobs.z))
         if best_key is None or key < best_key:
             best, best_key = _StartSlice(blobs, counts, singles, unit), key
     return best

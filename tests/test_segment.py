@@ -1,0 +1,84 @@
+"""Per-slice segmentation and the fit that splits merged blobs."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage
+
+from ctbundle.phantom import _render_sections
+from ctbundle.segment import HALO_PX, SegmentationPlan, _fill_holes, segment_slice
+from ctbundle.track import _fit_union, _metric, _metrics_of, _partition, _slopes_of
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.3, 0.7))
+def test_fill_holes_matches_scipy(seed, level):
+    rng = np.random.default_rng(seed)
+    mask = ndimage.gaussian_filter(rng.random((30, 41)), 1.2) > level
+    assert np.array_equal(_fill_holes(mask), ndimage.binary_fill_holes(mask))
+
+
+def _sections_image(sections, shape=(120, 120), d=12.0, blur_px=1.0):
+    """Occupancy image of oblique sections (y, x, ty, tx, tz) drawn like the phantom, blurred."""
+    volume = np.zeros((1, *shape), np.float32)
+    centres = pd.DataFrame([dict(z=0, y=y, x=x, ty=ty, tx=tx, tz=tz) for y, x, ty, tx, tz in sections])
+    _render_sections(volume, centres, d, (1.0, 1.0, 1.0), progress=False)
+    return ndimage.gaussian_filter(volume[0], blur_px)
+
+
+def _plan(shape, d=12.0):
+    return SegmentationPlan(threshold=0.5, background=0.0, foreground=1.0, denoise="gaussian", sigma_px=1.0,
+                            roi=(0, shape[0], 0, shape[1]), diameter_px=d, min_area_px=5.0, clamp_area_px=1e9)
+
+
+def test_halo_holds_the_background_next_to_one_blob():
+    image = _sections_image([(40, 40, 0, 0, 1), (40, 58, 0, 0, 1), (90, 80, 0, 0, 1)])
+    blobs = segment_slice(image, 0, _plan(image.shape))
+    assert blobs.n_blobs == 3
+    inside = np.zeros(image.shape, bool)
+    inside[tuple(blobs.coords.T)] = True
+    for b in range(blobs.n_blobs):
+        hc, hw = blobs.halo(b)
+        assert len(hc) > 0 and not inside[tuple(hc.T)].any()
+        own = blobs.blob(b)[0]
+        others = np.delete(blobs.coords, np.arange(blobs.starts[b], blobs.starts[b + 1]), axis=0)
+        # chessboard distance to the own blob <= HALO_PX, to any other blob > HALO_PX
+        cheb = lambda a, p: np.abs(a[:, None, :] - p[None, :, :]).max(axis=2).min(axis=1)  # noqa: E731
+        assert cheb(hc, own).max() <= HALO_PX
+        assert cheb(hc, others).min() > HALO_PX
+        smooth = ndimage.gaussian_filter(image, 1.0, mode="nearest")  # the plan's denoising
+        np.testing.assert_allclose(hw, smooth[tuple(hc.T)], atol=1e-5)  # unclipped occupancy
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 30.0])
+def test_union_fit_splits_overlapping_oblique_sections(angle_deg):
+    """Two 70-deg oblique sections overlapping end to end: the Voronoi partition is biased by pixels,
+    the union fit (with the halo below the threshold) finds both centres to a fraction of a pixel."""
+    tilt = math.radians(70.0)
+    spacing = (1.0, 1.0, 1.0)
+    sections, velocities = [], []
+    for k, (y, x) in enumerate([(60.0, 45.3), (63.7, 70.6)]):
+        phi = math.radians(angle_deg * k)
+        ty, tx = math.sin(tilt) * math.sin(phi), math.sin(tilt) * math.cos(phi)
+        sections.append((y, x, ty, tx, math.cos(tilt)))
+        velocities.append((ty / math.cos(tilt), tx / math.cos(tilt)))  # px per slice
+    image = _sections_image(sections)
+    blobs = segment_slice(image, 0, _plan(image.shape))
+    assert blobs.n_blobs == 1  # merged
+    true = np.array([s[:2] for s in sections])
+    metrics = np.array([_metric(v, 12.0, spacing) for v in velocities])
+    coords, weights = blobs.blob(0)
+    start = true + np.array([[1.0, -0.8], [-0.7, 1.1]])
+    centres, _ = _partition(coords, weights, start, metrics, spacing[1:])
+    hc, hw = blobs.halo(0)
+    slopes = _slopes_of(metrics, 6.0)
+    np.testing.assert_allclose(_metrics_of(slopes, 6.0), metrics, atol=1e-12)
+    fitted, _ = _fit_union(np.vstack([coords, hc]), np.concatenate([weights, hw]), centres, slopes, 6.0,
+                           spacing[1:], edge_px=1.0)
+    error = np.hypot(*(fitted - true).T)
+    assert error.max() < 0.25, error
+    assert error.max() < np.hypot(*(centres - true).T).max()
