@@ -23,8 +23,12 @@ the positions predicted from the slices already tracked as markers instead:
    Voronoi partition of its pixels, started from the predictions, each
    filament's metric being the oblique section its motion implies (semi-minor
    d/2, semi-major (d/2)/cos(tilt) along the direction of motion); then refine
-   the centres by fitting the union of those sections to the pixel occupancies
-   (:func:`_fit_union`), which stays exact where long oblique sections overlap.
+   the centres, and the sections' shapes, by fitting the blurred union of those
+   sections to the pixel occupancies of the blob and of its halo below the
+   threshold (:func:`_fit_union`). That fit stays exact where long oblique
+   sections overlap (a partition is biased there by pixels, up to 3 pixels in
+   the fan-outs), and it corrects the shape the motion implies where a filament
+   bends, which a fit of the last slices' motion gives late.
 5. **Gap closing**: a filament that is missed (no blob, or a cell too small or
    too far from its prediction) keeps its prediction and is bridged by linear
    interpolation between its detections, flagged ``interpolated``.

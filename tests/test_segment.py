@@ -82,3 +82,35 @@ def test_union_fit_splits_overlapping_oblique_sections(angle_deg):
     error = np.hypot(*(fitted - true).T)
     assert error.max() < 0.25, error
     assert error.max() < np.hypot(*(centres - true).T).max()
+
+
+def test_union_fit_corrects_a_lagging_section_shape():
+    """Where a filament bends, the slope its motion implies lags: a section drawn at 60 deg, predicted
+    at 68 deg (too long by a third), next to a neighbour. With its shape fitted the centres stay within
+    a quarter pixel; with the shape held, the wrong length biases them."""
+    spacing = (1.0, 1.0, 1.0)
+    true_tilts, pred_tilts = np.radians([60.0, 66.0]), np.radians([68.0, 66.0])
+    centres_true = np.array([[60.0, 48.0], [64.0, 70.0]])
+    directions = np.radians([10.0, -20.0])
+    sections, slopes_true, slopes_pred = [], [], []
+    for (y, x), t, tp, phi in zip(centres_true, true_tilts, pred_tilts, directions):
+        u = np.array([math.sin(phi), math.cos(phi)])
+        sections.append((y, x, math.sin(t) * u[0], math.sin(t) * u[1], math.cos(t)))
+        slopes_true.append(math.tan(t) * u)
+        slopes_pred.append(math.tan(tp) * u)
+    image = _sections_image(sections)
+    blobs = segment_slice(image, 0, _plan(image.shape))
+    assert blobs.n_blobs == 1
+    coords, weights = blobs.blob(0)
+    hc, hw = blobs.halo(0)
+    pts, w = np.vstack([coords, hc]), np.concatenate([weights, hw])
+    start = centres_true + np.array([[0.6, -0.5], [-0.4, 0.5]])
+    fitted, slopes = _fit_union(pts, w, start, np.array(slopes_pred), 6.0, spacing[1:], edge_px=1.0,
+                                iterations=10)
+    held, _ = _fit_union(pts, w, start, np.array(slopes_pred), 6.0, spacing[1:], edge_px=1.0, fit_shape=False,
+                         iterations=10)
+    error = np.hypot(*(fitted - centres_true).T)
+    assert error.max() < 0.25, error
+    assert error.max() < np.hypot(*(held - centres_true).T).max()
+    length = np.hypot(*slopes.T)
+    assert abs(length[0] - math.tan(true_tilts[0])) < 0.5 * abs(math.tan(pred_tilts[0]) - math.tan(true_tilts[0]))
