@@ -33,6 +33,21 @@ def _volume_options() -> argparse.ArgumentParser:
     return p
 
 
+def _tracking_options() -> argparse.ArgumentParser:
+    """Options of the commands that track (track, analyze)."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--filaments", type=int, metavar="N", help="number of filaments (default: inferred)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--diameter", type=float, metavar="MM", help="filament diameter (default: learned)")
+    p.add_argument("--threshold", type=float, help="intensity threshold (default: Otsu near the filaments)")
+    p.add_argument("--denoise", choices=("gaussian", "median", "none"), default="gaussian")
+    p.add_argument("--sigma", type=float, default=1.0, metavar="PX", help="denoising sigma in pixels (1)")
+    p.add_argument("--workers", type=int, help="threads for the per-slice segmentation (default: all cores)")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
+    p.add_argument("--progress", action="store_true", help="show a progress bar")
+    return p
+
+
 def _open(args):
     from .io import read_volume
 
@@ -107,34 +122,7 @@ def _cmd_phantom(args) -> int:
     return 0
 
 
-def _cmd_track(args) -> int:
-    import shutil
-    import tempfile
-
-    from .track import track_volume
-
-    out = Path(args.out)
-    if out.exists() and any(out.iterdir()) and not args.force:
-        raise ValueError(f"{out}: exists and is not empty; use --force to overwrite")
-    vol = _open(args)
-    start = time.perf_counter()
-    result = track_volume(vol.data, vol.voxel_size_mm, n_filaments=args.filaments, diameter_mm=args.diameter,
-                          threshold=args.threshold, denoise=args.denoise, sigma_px=args.sigma,
-                          workers=args.workers, progress=args.progress)
-    elapsed = time.perf_counter() - start
-    # write into a temporary folder beside the target and move it into place when complete
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=out.name + ".", dir=out.parent))
-    try:
-        result.cross_sections.to_csv(tmp / "cross_sections.csv", index=False, float_format="%.4f")
-        result.tracks.to_csv(tmp / "tracks.csv", index=False, float_format="%.4f")
-        result.quality.to_csv(tmp / "quality.csv", index=False, float_format="%.4f")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+def _tracking_summary(result, vol, elapsed) -> None:
     q = result.quality
     print(f"tracked      {len(q)} filaments in {vol.shape[0]} slices of {vol.path} ({elapsed:.1f} s)")
     print(f"start slice  {result.start_slice}; threshold {result.plan.threshold:.4g}; "
@@ -145,9 +133,76 @@ def _cmd_track(args) -> int:
         print(f"detected     {100 * q.n_detected.sum() / max(q.n_slices.sum(), 1):.1f}% of filament slices "
               f"(worst filament {100 * q.fraction_detected.min():.1f}%), longest gap {q.longest_gap.max()} slices, "
               f"largest jump {q.largest_jump_px.max():.2f} px")
+
+
+def _refuse_existing(out, force) -> Path:
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
+        raise ValueError(f"{out}: exists and is not empty; use --force to overwrite")
+    return out
+
+
+def _cmd_track(args) -> int:
+    from .analyze import write_tracking
+    from .track import track_volume
+
+    out = _refuse_existing(args.out, args.force)  # before the work, not after
+    vol = _open(args)
+    start = time.perf_counter()
+    result = track_volume(vol.data, vol.voxel_size_mm, n_filaments=args.filaments, diameter_mm=args.diameter,
+                          threshold=args.threshold, denoise=args.denoise, sigma_px=args.sigma,
+                          workers=args.workers, progress=args.progress)
+    elapsed = time.perf_counter() - start
+    write_tracking(result, out, force=args.force)
+    _tracking_summary(result, vol, elapsed)
     if result.flags:
         print(f"flags        {', '.join(result.flags)}")
     print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv")
+    return 0
+
+
+def _fmt(value, spec=".3f", unit=""):
+    return "n/a" if value is None or value != value else f"{value:{spec}}{unit}"
+
+
+def _cmd_analyze(args) -> int:
+    from .analyze import analyze_volume, write_results
+
+    out = _refuse_existing(args.out, args.force)
+    vol = _open(args)
+    start = time.perf_counter()
+    result = analyze_volume(vol.data, vol.voxel_size_mm, n_filaments=args.filaments, diameter_mm=args.diameter,
+                            theta_deg=args.theta, theta_c_deg=args.theta_c, clamp_radius_mm=args.clamp_radius,
+                            threshold=args.threshold, denoise=args.denoise, sigma_px=args.sigma,
+                            workers=args.workers, progress=args.progress)
+    elapsed = time.perf_counter() - start
+    write_results(result, out, force=args.force)
+    _tracking_summary(result.tracking, vol, elapsed)
+    b = result.bundle
+    print(f"twist axis   tilt {b.tilt_deg:.2f} deg, through (z, y, x) = "
+          f"({', '.join(f'{v:.1f}' for v in b.axis_point_vox)}) vox")
+    if b.bundle is None:
+        print("bundle       none: the filaments do not touch (hyperboloid regime)")
+    else:
+        print(f"bundle       slices {b.bundle['z_start']}-{b.bundle['z_end']}, L_B = {b.bundle['length_mm']:.2f} mm")
+    print(f"central      slice {b.central_z}: R_g = {b.R_g_mm:.3f} mm, R_min = {b.R_min_mm:.3f} mm, "
+          f"R_max = {b.R_max_mm:.3f} mm")
+    if b.twist_rate_rad_per_mm is not None:
+        line = f"Eq. (2)      Omega_B = {b.twist_rate_rad_per_mm:.4f} +- {b.twist_rate_se_rad_per_mm:.4f} rad/mm"
+        if b.predicted_twist_rate_rad_per_mm is not None:
+            line += f" (predicted (theta - theta_c)/L_B = {b.predicted_twist_rate_rad_per_mm:.4f})"
+        print(line)
+    print(f"fan-outs     alpha_f = {_fmt(b.alpha_f_deg, '.2f', ' deg')} (spread {_fmt(b.alpha_f_spread_deg, '.2f')})"
+          + (f", L = {b.length_mm:.2f} mm" if b.length_mm is not None else ""))
+    fil = b.filaments
+    if "rms_deviation" in fil and fil.rms_deviation.notna().any():
+        print(f"migration    mean Ybar {fil.mean_position.mean():.3f}, mean D {fil.rms_deviation.mean():.3f}, "
+              f"mean I {fil.intensity_per_mm.mean():.4f} /mm")
+    print(f"contacts     {b.contacts_mean_per_section:.1f} touching pairs per cross-section (bundle mean)")
+    if result.flags:
+        print(f"flags        {', '.join(result.flags)}")
+    print(f"wrote        {out}/summary.json, filaments.csv, tracks.csv, cross_sections.csv, quality.csv, "
+          f"profiles.csv, contacts.csv")
     return 0
 
 
@@ -248,19 +303,23 @@ def build_parser() -> argparse.ArgumentParser:
     info.set_defaults(func=_cmd_info)
     _phantom_parser(sub)
 
-    track = sub.add_parser("track", parents=[_volume_options()], help="segment every slice and track every filament",
+    track = sub.add_parser("track", parents=[_volume_options(), _tracking_options()],
+                           help="segment every slice and track every filament",
                            description="Segment every slice, split touching filaments, and track each filament "
                                        "through z. Writes DIR/cross_sections.csv, DIR/tracks.csv, DIR/quality.csv.")
-    track.add_argument("--filaments", type=int, metavar="N", help="number of filaments (default: inferred)")
-    track.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    track.add_argument("--diameter", type=float, metavar="MM", help="filament diameter (default: learned)")
-    track.add_argument("--threshold", type=float, help="intensity threshold (default: Otsu near the filaments)")
-    track.add_argument("--denoise", choices=("gaussian", "median", "none"), default="gaussian")
-    track.add_argument("--sigma", type=float, default=1.0, metavar="PX", help="denoising sigma in pixels (1)")
-    track.add_argument("--workers", type=int, help="threads for the per-slice segmentation (default: all cores)")
-    track.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
-    track.add_argument("--progress", action="store_true", help="show a progress bar")
     track.set_defaults(func=_cmd_track)
+
+    ana = sub.add_parser("analyze", parents=[_volume_options(), _tracking_options()],
+                         help="track every filament and measure the bundle: the whole job",
+                         description="Segment, track and measure: twist axis and tilt, bundle region and L_B, "
+                                     "R_g, R_min, R_max, inclinations and Eq. (2), fan-out inclinations, migration "
+                                     "and contacts. Writes DIR/summary.json, filaments.csv, tracks.csv, "
+                                     "cross_sections.csv, quality.csv, profiles.csv, contacts.csv.")
+    model = ana.add_argument_group("model inputs (optional: for comparisons)")
+    model.add_argument("--theta", type=float, metavar="DEG", help="applied twist theta")
+    model.add_argument("--theta-c", type=float, metavar="DEG", help="contact angle theta_c")
+    model.add_argument("--clamp-radius", type=float, metavar="MM", help="clamp radius R_0")
+    ana.set_defaults(func=_cmd_analyze)
 
     val = sub.add_parser("validate", help="track phantoms over a grid and score them against their truth",
                          description="Generate phantoms over the validation grid (n, theta, contrast-to-noise, "
