@@ -4,10 +4,13 @@ From a tracks table (``filament, z, y, x`` in voxels, one row per filament and
 slice, as :func:`ctbundle.track.track_volume` gives it) :func:`measure_bundle`
 derives, in this order:
 
-1. **Twist axis**: a 3D line fitted (least squares) to the per-slice centre of
-   the filaments (the mean of their centres, on the axis for a helix) over the
-   bundle region; a point, the unit direction and the tilt against the scanner
-   z axis. Every radius is the distance of a centre from that line and every
+1. **Twist axis**: first a line fitted (least squares) to the per-slice mean
+   of the filament centres; in a bundle then the line about which every filament
+   turns at one rate (:func:`_refine_axis`, a fit of the centres' azimuths that
+   leaves their radii free, so that neither an uneven packing nor migration
+   pulls it); before contact the line through the mean centres at common axial
+   positions (:func:`_fit_axis_s`). A point, the unit direction and the tilt
+   against the scanner z axis. Every radius is the distance of a centre from that line and every
    axial position ``s_mm`` its projection on it, so a tilted scan measures the
    same as an aligned one. The region and the axis are refined together (three
    rounds), starting from the middle half of the tracked slices.
@@ -20,8 +23,9 @@ derives, in this order:
    removes the threshold's own bias). There is no bundle (the hyperboloid regime,
    before contact) when no two filaments touch in the central third. L_B is the
    length between the two ends along the axis.
-3. **Radial statistics** at the central cross-section (the slice nearest the
-   middle of the bundle region, or of the tracked slices without a bundle):
+3. **Radial statistics** at the central cross-section (perpendicular to the
+   axis at the middle of the bundle region, or of the tracked slices without a
+   bundle; each r_i the mean over the filament's centres within d/2 of it):
    R_g = sqrt(mean r_i^2), R_min, R_max; and the same per slice (``profiles``).
 4. **Inclination phi_i**: the angle between the axis and the tangent of the
    path, from a local quadratic (Savitzky-Golay) fit of y(z) and x(z) over a
@@ -46,7 +50,8 @@ derives, in this order:
    smoothed over a diameter), F_i = I_i / (2 sqrt(3) D_i).
 8. **Contacts**: per slice, the pairs of filaments whose axes are within
    ``(1 + contact_tolerance) d`` (the distance of one centre from the other's
-   local tangent line, so oblique sections are not mistaken for distant ones);
+   path in the slices around, so oblique sections are not mistaken for distant
+   ones);
    their number per cross-section and its mean over the bundle region (the
    paper had to assume n_c = 1, 4, 12, 22 for n = 2, 4, 8, 16).
 
@@ -165,6 +170,36 @@ def _fit_axis(pos_mm: np.ndarray, slices: np.ndarray, keep: np.ndarray):
     (y0, by), *_ = np.linalg.lstsq(A, centres[:, 1], rcond=None)
     (x0, bx), *_ = np.linalg.lstsq(A, centres[:, 2], rcond=None)
     return np.array([zc.mean(), y0, x0]), _unit([1.0, by, bx])
+
+
+def _fit_axis_s(pos_mm, fids, point, direction, s_range, rounds: int = 2):
+    """Line through the mean centres at common axial positions ``s`` (not in common slices).
+
+    In a slice of a tilted bundle the filaments are cut at different positions along the axis, so
+    the per-slice mean of their centres is off the axis; at a common s, for a symmetric
+    arrangement (a hyperboloid from uniform clamps), it lies on the axis.
+    """
+    for _ in range(rounds):
+        s, _, _ = _radial(pos_mm, point, direction)
+        grid = np.linspace(s_range[0], s_range[1], 64)
+        means, ok = np.zeros((len(grid), 3)), np.zeros(len(grid), int)
+        for f in np.unique(fids):
+            sel = fids == f
+            order = np.argsort(s[sel])
+            sf, pf = s[sel][order], pos_mm[sel][order]
+            inside = (grid >= sf[0]) & (grid <= sf[-1])
+            for c in range(3):
+                means[inside, c] += np.interp(grid[inside], sf, pf[:, c])
+            ok += inside
+        full = ok == ok.max()
+        if full.sum() < 3:
+            break
+        pts = means[full] / ok[full, None]
+        centre = pts.mean(axis=0)
+        new_dir = np.linalg.svd(pts - centre, full_matrices=False)[2][0]
+        direction = new_dir if new_dir[0] > 0 else -new_dir
+        point = centre
+    return point, direction
 
 
 def _refine_axis(pos_mm, fids, slices, keep, point, direction):
@@ -310,7 +345,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     tangents = np.zeros((len(tr), 3))
     for rows in tr.groupby("filament").indices.values():
         tangents[rows] = _tangents(tr.iloc[rows], spacing, window)
-    contacts = _contacts(tr, tangents, spacing, d, contact_tolerance)
+    contacts = _contacts(tr, spacing, d, contact_tolerance)
     per_slice_contacts = contacts.groupby("z").size().reindex(z_all, fill_value=0)
 
     # -- axis and bundle region, refined together
@@ -328,6 +363,10 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         point, direction = _fit_axis(pos, slices, keep)
         if bundle is not None:  # in a helix every filament keeps its radius about the true axis
             point, direction = _refine_axis(pos, tr.filament.to_numpy(), slices, keep, point, direction)
+    if bundle is None:  # a hyperboloid (or no bundle found): the mean centres at common s
+        s, _, _ = _radial(pos, point, direction)
+        lo, hi = np.percentile(s, [10, 90])
+        point, direction = _fit_axis_s(pos, tr.filament.to_numpy(), point, direction, (lo, hi))
     s, r, _ = _radial(pos, point, direction)
     tr["s_mm"], tr["r_mm"] = s, r
     if bundle is not None:
@@ -362,7 +401,10 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     contacts_mean = float(prof_in.contacts.mean()) if len(prof_in) else 0.0
 
     # -- per filament: central r and phi, ellipse estimate, fan-outs, migration
-    at_c = tr[tr.z == central_z].set_index("filament")
+    # each filament's radius and inclination at the central cross-section: its mean over the centres
+    # within half a diameter of it along the axis (a z slice of a tilted bundle is not a cross-section;
+    # and a single centre's 0.03 mm of noise is 3% of a central filament's radius)
+    at_c = tr[tr.s_mm.abs() <= d / 2].groupby("filament")[["r_mm", "phi_deg"]].mean()
     ell = _ellipse_estimates(tr, tangents, direction, central_z, cross_sections)
     rows = []
     core = None
@@ -428,11 +470,11 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         flags.append("no_bundle")
         found.append("no two filaments touch in the central third of the tracked slices: no bundle region "
                      "(the hyperboloid regime, before contact)")
-    central = tr[tr.z == central_z]
-    if len(central) < n:
+    if len(at_c) < n:
         flags.append("central_section_incomplete")
-        found.append(f"only {len(central)} of {n} filaments are tracked in the central slice {central_z}")
-    rc = central.r_mm.to_numpy()
+        found.append(f"only {len(at_c)} of {n} filaments are tracked at the central cross-section "
+                     f"(slice {central_z})")
+    rc = at_c.r_mm.to_numpy()
     for col in ("r_core_mm", "tan_phi_core", "s_clamp_low_mm", "s_clamp_high_mm"):
         if col not in fil:
             fil[col] = np.nan
@@ -530,23 +572,37 @@ def _exits(tr, s_lo, s_hi, d, spacing):
     return float(s_start), float(s_end)
 
 
-def _contacts(tr, tangents, spacing, d, tolerance) -> pd.DataFrame:
-    """Touching pairs per slice: the distance of each centre from the other's tangent line, within the limit."""
+def _contacts(tr, spacing, d, tolerance) -> pd.DataFrame:
+    """Touching pairs per slice: filaments whose axes come within ``(1 + tolerance) d``.
+
+    The distance of a pair in slice z is the smaller of the two distances from one filament's centre
+    in z to the other's path (its centres in the slices within 2 d / dz of z). A tight helix curves
+    too much for the distance to a tangent line, and oblique neighbours are closest at other z.
+    """
     dz, dy, dx = spacing
-    pos = np.column_stack([tr.z * dz, tr.y * dy, tr.x * dx]).astype(float)
-    fids = tr.filament.to_numpy()
+    fids = np.sort(tr.filament.unique())
+    index = {f: k for k, f in enumerate(fids)}
+    z0, z1 = int(tr.z.min()), int(tr.z.max())
+    path = np.full((len(fids), z1 - z0 + 1, 3), np.nan)
+    path[tr.filament.map(index).to_numpy(), tr.z.to_numpy().astype(int) - z0] = np.column_stack(
+        [tr.z * dz, tr.y * dy, tr.x * dx])
+    w = max(1, int(math.ceil(2 * d / dz)))
     limit = (1 + tolerance) * d
+    iu, ju = np.triu_indices(len(fids), 1)
     out = []
-    for z, rows in tr.groupby("z").indices.items():
-        p, t, fid = pos[rows], tangents[rows], fids[rows]
-        rel = p[:, None, :] - p[None, :, :]                               # (i, j): p_i - p_j
-        along = np.einsum("ijk,jk->ij", rel, t)                           # onto filament j's tangent
-        dist = np.linalg.norm(rel - along[..., None] * t[None, :, :], axis=2)
-        dist = np.minimum(dist, dist.T)
-        iu, ju = np.triu_indices(len(rows), 1)
-        touch = dist[iu, ju] <= limit
-        out.extend(zip([int(z)] * int(touch.sum()), fid[iu[touch]].tolist(), fid[ju[touch]].tolist(),
-                       dist[iu, ju][touch].tolist()))
+    for k in range(path.shape[1]):
+        here = path[:, k]                                                 # (n, 3)
+        if np.isnan(here[:, 0]).sum() > len(fids) - 2:
+            continue
+        window = path[:, max(0, k - w):k + w + 1]                        # (n, W, 3)
+        diff = here[:, None, None, :] - window[None, :, :, :]            # (i, j, W, 3): centre i to path j
+        with np.errstate(invalid="ignore"):
+            dist = np.sqrt(np.nanmin((diff**2).sum(axis=3), axis=2)) if window.shape[1] else None
+        pair = np.fmin(dist[iu, ju], dist[ju, iu])
+        with np.errstate(invalid="ignore"):
+            touch = pair <= limit
+        for a, b, dd in zip(fids[iu[touch]], fids[ju[touch]], pair[touch]):
+            out.append((z0 + k, int(a), int(b), float(dd)))
     return pd.DataFrame(out, columns=["z", "filament_a", "filament_b", "distance_mm"])
 
 

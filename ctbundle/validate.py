@@ -24,6 +24,7 @@ tracker leaves those slices out.
 from __future__ import annotations
 
 import itertools
+import math
 import time
 import warnings
 from dataclasses import dataclass
@@ -156,4 +157,127 @@ def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress
         rows.append({"case": k if indices is None else int(indices[k]), **case.__dict__,
                      "shape": "x".join(map(str, volume.shape)), **score,
                      "flags": ",".join(result.flags), "phantom_s": t1 - t0, "track_s": t2 - t1})
+    return pd.DataFrame(rows)
+
+
+# -- measurements of the bundle against phantom truth ----------------------------------------------------
+
+# the measurement issue's targets (d about 12 voxels, contrast-to-noise 8)
+BUNDLE_TARGETS = dict(R_err_rel=0.02, phi_err_deg=1.0, omega_err_rel=0.02, alpha_err_deg=1.0, L_B_err_rel=0.05,
+                      tilt_err_deg=0.3, migration_err=0.02)
+
+
+def truth_migration(truth) -> pd.DataFrame:
+    """The migration statistics of the phantom's own centres over its true bundle region."""
+    from .measure import _migration
+
+    if not truth.bundled:
+        return _migration(truth.centres, None, truth.params.diameter_mm, truth.voxel_size_mm)
+    # the bundle region as measured: every filament between the two ends (not each one's own helix)
+    lo, hi = truth.filaments.exit_low_mm.max(), truth.filaments.exit_high_mm.min()
+    c = truth.centres.assign(region=np.where(truth.centres.s_mm.between(lo, hi), "bundle", "fan"))
+    return _migration(c, {}, truth.params.diameter_mm, truth.voxel_size_mm)
+
+
+def score_bundle(measurement, truth) -> dict:
+    """Errors of a :class:`ctbundle.measure.BundleMeasurement` against a phantom's truth.
+
+    Radii and inclinations are compared with the true centres in the measured central slice
+    (filaments matched there by position); alpha with each true fan-out's exact inclination;
+    Ybar and D with the same statistics of the true centres over the true bundle region.
+    """
+    m, t = measurement, truth
+    out = {}
+    tc = t.centres[t.centres.z == m.central_z]
+    mc = m.tracks[m.tracks.z == m.central_z]
+    dist = np.hypot(mc.y.to_numpy()[:, None] - tc.y.to_numpy()[None], mc.x.to_numpy()[:, None] - tc.x.to_numpy()[None])
+    rows, cols = linear_sum_assignment(dist)
+    to_true = dict(zip(mc.filament.to_numpy()[rows], tc.filament.to_numpy()[cols]))
+    r_true = tc.r_mm.to_numpy()
+    for key, value in (("R_g", math.sqrt(np.mean(r_true**2))), ("R_min", r_true.min()), ("R_max", r_true.max())):
+        out[f"{key}_err_rel"] = abs(getattr(m, f"{key}_mm") - value) / value
+    out["R_err_rel"] = max(out["R_g_err_rel"], out["R_min_err_rel"], out["R_max_err_rel"])
+    true_phi = tc.set_index("filament").inclination_deg
+    fil = m.filaments.set_index("filament")
+    out["phi_err_deg"] = float(max(abs(fil.phi_deg[k] - true_phi[v]) for k, v in to_true.items()))
+    tf = t.filaments.set_index("filament")
+    errs = []
+    for k, v in to_true.items():
+        for side in ("low", "high"):
+            a = fil[f"alpha_{side}_deg"].get(k, np.nan)
+            if np.isfinite(a):
+                errs.append(abs(a - tf[f"alpha_{side}_deg"][v]))
+    out["alpha_err_deg"] = float(max(errs)) if errs else np.nan
+    out["tilt_err_deg"] = abs(m.tilt_deg - t.tilt_deg)
+    if t.bundled and m.bundle is not None:
+        # the length over which every filament is in the helix: the phantom's L_B, unless even the
+        # outermost filaments leave late (a tight pair: the staggered exits keep fan-outs apart)
+        true_length = float(tf.exit_high_mm.min() - tf.exit_low_mm.max())
+        out["L_B_err_rel"] = abs(m.bundle["length_mm"] - true_length) / true_length
+        out["omega_err_rel"] = (abs(m.twist_rate_rad_per_mm - t.twist_rate_rad_per_mm) / t.twist_rate_rad_per_mm
+                            if m.twist_rate_rad_per_mm is not None else np.nan)
+        true_mig = truth_migration(t).set_index("filament")
+        mig = fil[["mean_position", "rms_deviation"]]
+        out["migration_err"] = float(max(max(abs(mig.mean_position[k] - true_mig.mean_position[v]),
+                                         abs(mig.rms_deviation[k] - true_mig.rms_deviation[v]))
+                                     for k, v in to_true.items()))
+    else:
+        out["L_B_err_rel"] = out["omega_err_rel"] = out["migration_err"] = np.nan
+    out["bundle_found"] = m.bundle is not None
+    out["bundled"] = bool(t.bundled)
+    return out
+
+
+def bundle_cases() -> list[dict]:
+    """Phantoms for the measurement targets: every n, aligned and tilted by 5 deg and off-centre,
+    with migration; one hyperboloid (before contact)."""
+    cases = []
+    for n in (2, 4, 8, 16):
+        cases.append(dict(n_filaments=n, theta_deg=720.0, tilt_deg=0.0, offset_mm=(0.0, 0.0),
+                          migration_amplitude_mm=0.25))
+        cases.append(dict(n_filaments=n, theta_deg=720.0, tilt_deg=5.0, offset_mm=(2.0, -3.0),
+                          migration_amplitude_mm=0.25))
+        cases.append(dict(n_filaments=n, theta_deg=1080.0 if n < 16 else 360.0, tilt_deg=3.0, offset_mm=(-1.5, 1.0),
+                          migration_amplitude_mm=0.0))
+    cases.append(dict(n_filaments=16, theta_deg=120.0, tilt_deg=5.0, offset_mm=(2.0, -3.0), migration_amplitude_mm=0.0))
+    return cases
+
+
+def run_bundle_validation(cases=None, *, seed: int = 0, workers: int | None = None, progress: bool = False,
+                          from_truth: bool = False) -> pd.DataFrame:
+    """Generate, track, measure and score every case (``from_truth``: measure the true centres instead of
+    tracking, which isolates the measurement's own error)."""
+    from .measure import measure_bundle
+    from .phantom import PhantomParams, make_phantom
+    from .track import track_volume
+
+    cases = bundle_cases() if cases is None else cases
+    rows = []
+    iterator = enumerate(cases)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, total=len(cases), desc="measuring", unit="case")
+    for k, case in iterator:
+        params = PhantomParams(voxel_size_mm=0.21, clamp_thickness_mm=2.0, cnr=8.0, tilt_azimuth_deg=35.0,
+                               length_mm=None if case["theta_deg"] <= 180 else 80.0, **case)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            volume, truth = make_phantom(params, rng=seed + k)
+            t0 = time.perf_counter()
+            if from_truth:
+                tracks, cross = truth.centres_outside_clamps()[["filament", "z", "y", "x"]], None
+            else:
+                result = track_volume(volume, truth.voxel_size_mm, n_filaments=params.n_filaments,
+                                      diameter_mm=params.diameter_mm, workers=workers)
+                tracks, cross = result.tracks, result.cross_sections
+            t1 = time.perf_counter()
+            m = measure_bundle(tracks, truth.voxel_size_mm, params.diameter_mm, cross_sections=cross,
+                               theta_deg=params.theta_deg, theta_c_deg=truth.theta_c_deg,
+                               clamp_radius_mm=params.clamp_radius_mm)
+            t2 = time.perf_counter()
+        rows.append({"case": k, "n_filaments": params.n_filaments, "theta_deg": params.theta_deg,
+                     "tilt_deg": params.tilt_deg, "offset_mm": "%g,%g" % tuple(params.offset_mm),
+                     "migration": params.migration_amplitude_mm > 0, **score_bundle(m, truth),
+                     "contacts": m.contacts_mean_per_section, "track_s": t1 - t0, "measure_s": t2 - t1})
     return pd.DataFrame(rows)

@@ -1,0 +1,115 @@
+"""Bundle measurements against phantom truth, and the analyze command."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from ctbundle.analyze import FILAMENT_COLUMNS, analyze_volume
+from ctbundle.cli import main
+from ctbundle.io import write_volume
+from ctbundle.measure import measure_bundle
+from ctbundle.phantom import PhantomParams, make_phantom
+from ctbundle.validate import BUNDLE_TARGETS, score_bundle
+
+
+def _phantom(**kw):
+    base = dict(voxel_size_mm=0.21, clamp_thickness_mm=2.0, cnr=8.0, tilt_azimuth_deg=35.0, length_mm=80.0)
+    base.update(kw)
+    params = PhantomParams(**base)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return params, *make_phantom(params, rng=3)
+
+
+def _assert_targets(score, slack=1.0, skip=()):
+    for key, limit in BUNDLE_TARGETS.items():
+        if key in skip or not np.isfinite(score[key]):
+            continue
+        assert score[key] <= slack * limit, (key, score[key], limit)
+
+
+@pytest.fixture(scope="module")
+def tilted8():
+    """8 filaments, 720 deg, tilted 5 deg, off-centre, migrating."""
+    return _phantom(n_filaments=8, theta_deg=720.0, tilt_deg=5.0, offset_mm=(2.0, -3.0), migration_amplitude_mm=0.25)
+
+
+def test_measurements_of_the_true_centres_meet_the_targets(tilted8):
+    """The measurement's own error: fed the exact centres, every quantity is well inside its target."""
+    params, _, truth = tilted8
+    m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
+                       params.diameter_mm, theta_deg=720.0, theta_c_deg=truth.theta_c_deg,
+                       clamp_radius_mm=params.clamp_radius_mm)
+    score = score_bundle(m, truth)
+    _assert_targets(score, slack=0.5)
+    assert m.bundle is not None and m.flags == ()
+    assert abs(m.length_mm - truth.length_mm) < 0.02 * truth.length_mm  # L from where the fan-outs reach R_0
+    assert m.predicted_twist_rate_rad_per_mm == pytest.approx(np.radians(720 - truth.theta_c_deg)
+                                                             / m.bundle["length_mm"])
+
+
+def test_tracked_bundle_meets_the_targets(tilted8):
+    params, volume, truth = tilted8
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = analyze_volume(volume, truth.voxel_size_mm, n_filaments=8, diameter_mm=params.diameter_mm)
+    score = score_bundle(result.bundle, truth)
+    _assert_targets(score)
+    # the ellipse's independent estimate of phi agrees with the path's to a few degrees (an axis ratio
+    # of 12-pixel sections is coarse: 1% in minor/major is 3 deg at 20 deg of tilt)
+    fil = result.bundle.filaments
+    diff = np.abs(fil.phi_ellipse_deg - fil.phi_deg)
+    assert np.nanmedian(diff) < 3.0 and np.nanmax(diff) < 8.0
+    # contacts: the compact bundle of 8 has about the paper's 12 touching pairs per section
+    assert 8 <= result.bundle.contacts_mean_per_section <= 16
+    summary = result.summary()
+    for key in ("n_filaments", "voxel_size_mm", "axis", "bundle", "central", "twist_rate_rad_per_mm", "filaments",
+                "contacts", "warnings", "flags"):
+        assert key in summary
+    assert set(summary["filaments"][0]["migration"]) == {"mean_position", "rms_deviation", "intensity_per_mm",
+                                                         "frequency_per_mm"}
+
+
+def test_hyperboloid_has_no_bundle_and_its_fan_out_angle():
+    params, _, truth = _phantom(n_filaments=8, theta_deg=100.0, tilt_deg=3.0, length_mm=None)
+    assert not truth.bundled
+    m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
+                       params.diameter_mm, theta_deg=100.0, clamp_radius_mm=params.clamp_radius_mm)
+    assert m.bundle is None and "no_bundle" in m.flags and m.twist_rate_rad_per_mm is None
+    score = score_bundle(m, truth)
+    assert score["alpha_err_deg"] < 0.2 and score["tilt_err_deg"] < 0.1 and score["R_err_rel"] < 0.01
+    assert m.contacts_mean_per_section == 0.0
+
+
+def test_analyze_command_writes_everything_or_nothing(tmp_path, capsys):
+    params, volume, truth = _phantom(n_filaments=4, theta_deg=720.0, tilt_deg=2.0, fov_mm=(-25.0, 25.0),
+                                     clamp_thickness_mm=0.0)
+    path = tmp_path / "v.tif"
+    write_volume(path, volume, truth.voxel_size_mm)
+    out = tmp_path / "res"
+    assert main(["analyze", str(path), "--filaments", "4", "--out", str(out), "--theta", "720",
+                 "--theta-c", f"{truth.theta_c_deg}"]) == 0
+    text = capsys.readouterr().out
+    assert "Eq. (2)" in text and "R_g" in text
+    for name in ("summary.json", "filaments.csv", "tracks.csv", "cross_sections.csv", "quality.csv", "profiles.csv",
+                 "contacts.csv"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["bundle"]["length_mm"] > 0 and summary["n_filaments"] == 4
+    import pandas as pd
+
+    assert list(pd.read_csv(out / "filaments.csv").columns) == FILAMENT_COLUMNS
+    assert {"r_mm", "phi_deg", "s_mm"} <= set(pd.read_csv(out / "tracks.csv").columns)
+    # an existing folder is not overwritten without --force
+    assert main(["analyze", str(path), "--filaments", "4", "--out", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err
+    # a run that fails leaves nothing behind
+    flat = tmp_path / "flat.npy"
+    np.save(flat, np.zeros((20, 30, 30), np.uint8))
+    bad = tmp_path / "bad"
+    assert main(["analyze", str(flat), "--voxel-size", "0.2", "--out", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "constant" in err
+    assert not bad.exists() and not list(tmp_path.glob("bad.*"))
