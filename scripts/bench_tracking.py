@@ -10,7 +10,9 @@ about 530 x 350 x 350 voxels, 2 deg tilt, slow migration, clamps), times
   (b) ctbundle's segmentation + tracking (``track_volume``),
 
 and prints the ratio b/a (target: b/a <= 2), the accuracy of (b) against the
-phantom's truth, and the peak memory of (b) beyond the volume itself.
+phantom's truth, and the peak memory of (b) beyond the volume itself. It also times
+(c) ``analyze`` without rendering, i.e. (b) plus every bundle measurement
+(``measure_bundle``), and prints c/b (target: c/b <= 1.2).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import warnings
 import numpy as np
 from scipy import ndimage
 
+from ctbundle.measure import measure_bundle
 from ctbundle.phantom import benchmark_params, make_phantom
 from ctbundle.track import track_volume
 from ctbundle.validate import score_tracks
@@ -65,9 +68,19 @@ def main(argv=None) -> None:
         baseline_pass(volume, result.plan.threshold)
         t_base = min(t_base, time.perf_counter() - start)
 
+    t_measure = np.inf
+    for _ in range(args.repeat):
+        start = time.perf_counter()
+        measure_bundle(result.tracks, truth.voxel_size_mm, params.diameter_mm, cross_sections=result.cross_sections,
+                       theta_deg=params.theta_deg, theta_c_deg=truth.theta_c_deg,
+                       clamp_radius_mm=params.clamp_radius_mm)
+        t_measure = min(t_measure, time.perf_counter() - start)
+
     print(f"(a)        gaussian + threshold + label + centroid, every whole slice: {t_base:.2f} s (best of {args.repeat})")
     print(f"(b)        ctbundle segmentation + tracking: {t_track:.2f} s (best of {args.repeat})")
     print(f"ratio      b/a = {t_track / t_base:.2f}  (target <= 2)")
+    print(f"(c)        analyze = (b) + bundle measurements ({t_measure:.2f} s): c/b = "
+          f"{(t_track + t_measure) / t_track:.2f}  (target <= 1.2)")
     d_px = params.diameter_mm / truth.voxel_size_mm[1]
     score = score_tracks(result.tracks, truth.centres_outside_clamps(), d_px)
     print(f"accuracy   recall {score['recall']:.4f}, RMS {score['rms_px']:.3f} px, purity {score['purity']:.4f}, "
