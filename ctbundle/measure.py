@@ -5,30 +5,31 @@ slice, as :func:`ctbundle.track.track_volume` gives it) :func:`measure_bundle`
 derives, in this order:
 
 1. **Twist axis**: first a line fitted (least squares) to the per-slice mean
-   of the filament centres; in a bundle then the line about which every filament
-   turns at one rate (:func:`_refine_axis`, a fit of the centres' azimuths that
-   leaves their radii free, so that neither an uneven packing nor migration
-   pulls it); before contact the line through the mean centres at common axial
-   positions (:func:`_fit_axis_s`). A point, the unit direction and the tilt
-   against the scanner z axis. Every radius is the distance of a centre from that line and every
-   axial position ``s_mm`` its projection on it, so a tilted scan measures the
-   same as an aligned one. The region and the axis are refined together (three
-   rounds), starting from the middle half of the tracked slices.
-2. **Bundle region**: per slice the largest filament radius R_max(s). The
-   bundle's own radius R_core is its median over the central third of the
-   tracked slices; the bundle extends from the central slice, both ways, as long
-   as R_max(s) <= R_core + d/4 (d the filament diameter). Beyond that, the
-   outermost fan-out's r(s) is straight: each end is moved back to where the
-   straight line through R_max over the next diameter of s crosses R_core (which
-   removes the threshold's own bias). There is no bundle (the hyperboloid regime,
-   before contact) when no two filaments touch in the central third. L_B is the
-   length between the two ends along the axis.
+   of the filament centres; in a bundle then the line about which every
+   filament turns at one rate (:func:`_refine_axis`, a fit of the centres'
+   azimuths that leaves their radii free, so that neither an uneven packing nor
+   migration pulls it); before contact the line through the mean centres at
+   common axial positions (:func:`_fit_axis_s`). A point, the unit direction and
+   the tilt against the scanner z axis. Every radius is the distance of a centre
+   from that line and every axial position ``s_mm`` its projection on it, so a
+   tilted scan measures the same as an aligned one. The region and the axis are
+   refined together (three rounds), starting from the middle half of the
+   tracked slices.
+2. **Bundle region**: first where the largest filament radius R_max(s) stays
+   within d/4 of its median over the central third of the tracked slices (d the
+   filament diameter); then each end from the fan-outs (:func:`_exits`): a
+   fan-out is a straight line that leaves the helix where it meets the cylinder
+   of its filament's radius in the bundle; the outer filaments leave first and
+   together, inner ones later, so each end is the mean of the earliest quarter of
+   the exits. There is no bundle (the hyperboloid regime, before contact) when no
+   two filaments touch in the central third. L_B is the length between the two
+   ends along the axis.
 3. **Radial statistics** at the central cross-section (perpendicular to the
    axis at the middle of the bundle region, or of the tracked slices without a
    bundle; each r_i the mean over the filament's centres within d/2 of it):
    R_g = sqrt(mean r_i^2), R_min, R_max; and the same per slice (``profiles``).
 4. **Inclination phi_i**: the angle between the axis and the tangent of the
-   path, from a local quadratic (Savitzky-Golay) fit of y(z) and x(z) over a
+   path, from a local cubic (Savitzky-Golay) fit of y(z) and x(z) over a
    window of twice the diameter; the cross-section ellipse gives an independent
    estimate (``phi_ellipse_deg``: of the two tangents an ellipse allows, the one
    nearer the path's).
@@ -51,8 +52,7 @@ derives, in this order:
 8. **Contacts**: per slice, the pairs of filaments whose axes are within
    ``(1 + contact_tolerance) d`` (the distance of one centre from the other's
    path in the slices around, so oblique sections are not mistaken for distant
-   ones);
-   their number per cross-section and its mean over the bundle region (the
+   ones); their number per cross-section and its mean over the bundle region (the
    paper had to assume n_c = 1, 4, 12, 22 for n = 2, 4, 8, 16).
 
 Units: positions in voxels (``z, y, x``), physical quantities in mm, degrees
@@ -356,7 +356,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     for _ in range(_AXIS_ROUNDS):
         s, r, _ = _radial(pos, point, direction)
         tr["s_mm"], tr["r_mm"] = s, r
-        bundle, keep_new = _bundle_region(tr, d, per_slice_contacts, spacing)
+        bundle, keep_new = _bundle_region(tr, d, per_slice_contacts)
         if keep_new is None or len(keep_new) < 3:
             break
         keep = keep_new
@@ -370,7 +370,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     s, r, _ = _radial(pos, point, direction)
     tr["s_mm"], tr["r_mm"] = s, r
     if bundle is not None:
-        bundle, _ = _bundle_region(tr, d, per_slice_contacts, spacing)
+        bundle, _ = _bundle_region(tr, d, per_slice_contacts)
 
     # the central cross-section: middle of the bundle (or of the tracks without one); the axis point there
     if bundle is not None:
@@ -490,7 +490,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         profiles=profiles, contacts=contacts, warnings=tuple(found), flags=tuple(flags))
 
 
-def _bundle_region(tr, d, per_slice_contacts, spacing):
+def _bundle_region(tr, d, per_slice_contacts):
     """The bundle's ends from R_max(s), or None before contact; and the slices to refit the axis on."""
     per = tr.groupby("z").agg(s=("s_mm", "mean"), rmax=("r_mm", "max"), count=("r_mm", "size"))
     per = per[per["count"] == per["count"].max()]  # slices that show every filament
@@ -511,7 +511,7 @@ def _bundle_region(tr, d, per_slice_contacts, spacing):
     while hi < len(zs) - 1 and ok[hi + 1]:
         hi += 1
     s = per.s.to_numpy()
-    s_start, s_end = _exits(tr, s[lo], s[hi], d, spacing)
+    s_start, s_end = _exits(tr, s[lo], s[hi], d)
     if s_end - s_start < 2 * d:
         return None, zs[middle]
     keep = zs[lo:hi + 1]
@@ -522,7 +522,7 @@ def _bundle_region(tr, d, per_slice_contacts, spacing):
     return bundle, (trim if len(trim) >= 3 else keep)
 
 
-def _exits(tr, s_lo, s_hi, d, spacing):
+def _exits(tr, s_lo, s_hi, d):
     """Bundle ends: at each end, the earliest exit of a filament from the helix.
 
     A filament's exit is where the straight line fitted to its fan-out (its centres at least a
