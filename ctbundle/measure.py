@@ -631,14 +631,33 @@ def _ellipse_estimates(tr, tangents, direction, central_z, cross_sections) -> di
     return out
 
 
+def _clamp_positions(points, u, point, direction, radius):
+    """Axial positions (low, high) where the line through ``points`` along ``u`` reaches ``radius``."""
+    p0 = points.mean(axis=0)
+    rel = p0 - point
+    w0 = rel - (rel @ direction) * direction
+    wu = u - (u @ direction) * direction
+    A, B, C = wu @ wu, 2 * (w0 @ wu), w0 @ w0 - radius**2
+    disc = B * B - 4 * A * C
+    if A <= 1e-12 or disc < 0:
+        return np.nan, np.nan
+    s_roots = [float((p0 + t * u - point) @ direction) for t in ((-B - math.sqrt(disc)) / (2 * A),
+                                                                  (-B + math.sqrt(disc)) / (2 * A))]
+    return min(s_roots), max(s_roots)
+
+
 def _fanout_alphas(ft, bundle, direction, point, spacing, d, profiles, clamp_radius_mm) -> dict:
+    """Each fan-out's inclination, and where its straight line reaches the clamp radius (with R_0)."""
     dz, dy, dx = spacing
     pos = np.column_stack([ft.z * dz, ft.y * dy, ft.x * dx]).astype(float)
     out = {"alpha_low_deg": np.nan, "alpha_high_deg": np.nan, "s_clamp_low_mm": np.nan, "s_clamp_high_mm": np.nan}
     if bundle is None:  # the hyperboloid: the whole path is one straight line
         if len(pos) >= 3:
-            a, _ = _line_angle(pos, direction)
+            a, u = _line_angle(pos, direction)
             out["alpha_low_deg"] = out["alpha_high_deg"] = a
+            if clamp_radius_mm is not None:
+                out["s_clamp_low_mm"], out["s_clamp_high_mm"] = _clamp_positions(pos, u, point, direction,
+                                                                                 clamp_radius_mm)
         return out
     inside = profiles[profiles.region == "bundle"]
     r_core = float(inside.R_max_mm.median()) if len(inside) else 0.0
@@ -650,17 +669,8 @@ def _fanout_alphas(ft, bundle, direction, point, spacing, d, profiles, clamp_rad
         a, u = _line_angle(pos[sel], direction)
         out[f"alpha_{side}_deg"] = a
         if clamp_radius_mm is not None:
-            # where the straight fan-out reaches r = R_0: solve |perp(p0 + t u)| = R_0 for the axial position
-            p0 = pos[sel].mean(axis=0)
-            rel = p0 - point
-            w0 = rel - (rel @ direction) * direction
-            wu = u - (u @ direction) * direction
-            A, B, C = wu @ wu, 2 * (w0 @ wu), w0 @ w0 - clamp_radius_mm**2
-            disc = B * B - 4 * A * C
-            if A > 1e-12 and disc >= 0:
-                roots = [(-B - math.sqrt(disc)) / (2 * A), (-B + math.sqrt(disc)) / (2 * A)]
-                s_roots = [float((p0 + t * u - point) @ direction) for t in roots]
-                out[f"s_clamp_{side}_mm"] = min(s_roots) if side == "low" else max(s_roots)
+            low, high = _clamp_positions(pos[sel], u, point, direction, clamp_radius_mm)
+            out[f"s_clamp_{side}_mm"] = low if side == "low" else high
     return out
 
 

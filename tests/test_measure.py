@@ -78,6 +78,11 @@ def test_hyperboloid_has_no_bundle_and_its_fan_out_angle():
     m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
                        params.diameter_mm, theta_deg=100.0, clamp_radius_mm=params.clamp_radius_mm)
     assert m.bundle is None and "no_bundle" in m.flags and m.twist_rate_rad_per_mm is None
+    # L from where the straight filaments reach R_0; tan(alpha_f) = 2 R_0 sin(theta/2) / L
+    assert abs(m.length_mm - truth.length_mm) < 0.01 * truth.length_mm
+    predicted = np.degrees(np.arctan(2 * params.clamp_radius_mm * np.sin(np.radians(50.0)) / truth.length_mm))
+    np.testing.assert_allclose(m.filaments.alpha_predicted_deg, predicted, atol=0.2)
+    np.testing.assert_allclose(m.filaments.alpha_deg, predicted, atol=0.3)
     score = score_bundle(m, truth)
     assert score["alpha_err_deg"] < 0.2 and score["tilt_err_deg"] < 0.1 and score["R_err_rel"] < 0.01
     assert m.contacts_mean_per_section == 0.0
