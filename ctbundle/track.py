@@ -493,25 +493,39 @@ class _Tracker:
             f.active = False
 
     def _unexplained(self, blobs: SliceBlobs, seen):
-        """Blobs no filament claimed: a lost filament found again, a filament entering, or an extra object."""
+        """Blobs no filament claimed: a missing filament found again, a filament entering, or an extra object.
+
+        A blob that looks like one section goes to a filament not measured in this slice (missing
+        for a while, or lost), by one assignment on the distance from where that filament is
+        expected (its prediction, or its last centre when lost) with a gate of 4 d: with N
+        filaments known, a section nobody claims next to a filament nobody found is that filament,
+        even after its prediction drifted. Else, while fewer than N are known, a new filament.
+        """
         spare = [b for b in range(blobs.n_blobs) if b not in seen]
         if not spare:
             return
         self.unexplained_slices += 1
+        singles = [b for b in spare if _single_like(blobs.blob(b)[0], self.d_px, self.spacing_yx)]
+        centres = {b: _centroid(*blobs.blob(b)) for b in singles}
+        wanting = [f for f in self.filaments if f.zs and (not f.active or f.missing > 0)]
+        claimed = {}
+        if singles and wanting:
+            gate = 4.0 * self.d_px
+            cost = np.array([[math.hypot(f.last[1] - centres[b][0], f.last[2] - centres[b][1]) for b in singles]
+                             for f in wanting])
+            for i, j in zip(*linear_sum_assignment(np.where(cost <= gate, cost, 1e6))):
+                if cost[i, j] <= gate:
+                    claimed[singles[j]] = wanting[i]
         for b in spare:
             coords, weights = blobs.blob(b)
             fid = -1
-            if _single_like(coords, self.d_px, self.spacing_yx):
-                centre = _centroid(coords, weights)
-                lost = [f for f in self.filaments if not f.active and f.zs
-                        and math.hypot(f.last[1] - centre[0], f.last[2] - centre[1]) < self.d_px]
-                if lost:
-                    f = min(lost, key=lambda f: math.hypot(f.last[1] - centre[0], f.last[2] - centre[1]))
-                    f.active = True
-                    f.add(blobs.z, *centre, _measured_metric(coords, self.spacing_yx))
-                    fid = f.id
-                elif len(self.filaments) < self.n_target:
-                    fid = self.new_filament(coords, weights, blobs.z).id
+            if b in claimed:
+                f = claimed[b]
+                f.active = True
+                f.add(blobs.z, *centres[b], _measured_metric(coords, self.spacing_yx))
+                fid = f.id
+            elif b in centres and len(self.filaments) < self.n_target:
+                fid = self.new_filament(coords, weights, blobs.z).id
             self.rows.append(_cell_row(blobs.z, coords, weights, self.spacing_yx, b, int(fid >= 0),
                                        len(coords), fid))
 
