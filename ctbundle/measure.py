@@ -335,6 +335,11 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     tr = tracks.sort_values(["filament", "z"]).reset_index(drop=True).copy()
     ids = np.sort(tr.filament.unique())
     n = len(ids)
+    if n < 2:
+        raise ValueError(f"the tracks hold {n} filament(s): a bundle needs at least two")
+    complete_slices = int((tr.groupby("z").size() == n).sum())
+    if complete_slices < 5:
+        raise ValueError(f"only {complete_slices} slices show all {n} filaments: too few to measure a bundle")
     pos = np.column_stack([tr.z * dz, tr.y * dy, tr.x * dx]).astype(float)
     slices = tr.z.to_numpy().astype(int)
     z_all = np.unique(slices)
@@ -470,6 +475,11 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         flags.append("no_bundle")
         found.append("no two filaments touch in the central third of the tracked slices: no bundle region "
                      "(the hyperboloid regime, before contact)")
+    elif bundle.pop("cut"):
+        flags.append("bundle_cut_by_field_of_view")
+        found.append(f"the bundle region reaches the end of the tracked slices ({bundle['z_start']}-"
+                     f"{bundle['z_end']}): L_B = {bundle['length_mm']:.2f} mm is only a lower bound, and the "
+                     f"central cross-section is the middle of what is seen")
     if len(at_c) < n:
         flags.append("central_section_incomplete")
         found.append(f"only {len(at_c)} of {n} filaments are tracked at the central cross-section "
@@ -511,14 +521,15 @@ def _bundle_region(tr, d, per_slice_contacts):
     while hi < len(zs) - 1 and ok[hi + 1]:
         hi += 1
     s = per.s.to_numpy()
-    s_start, s_end = _exits(tr, s[lo], s[hi], d)
+    s_start, s_end, cut = _exits(tr, s[lo], s[hi], d)
+    cut = cut or lo == 0 or hi == len(zs) - 1
     if s_end - s_start < 2 * d:
         return None, zs[middle]
     keep = zs[lo:hi + 1]
     # the region's slices, trimmed by a diameter at each end where exits are staggered
     trim = keep[(s[lo:hi + 1] >= s_start + d) & (s[lo:hi + 1] <= s_end - d)]
     bundle = {"z_start": int(zs[lo]), "z_end": int(zs[hi]), "length_mm": float(s_end - s_start),
-              "s_start_mm": float(s_start), "s_end_mm": float(s_end)}
+              "s_start_mm": float(s_start), "s_end_mm": float(s_end), "cut": bool(cut)}
     return bundle, (trim if len(trim) >= 3 else keep)
 
 
@@ -531,7 +542,7 @@ def _exits(tr, s_lo, s_hi, d):
     helix. That radius is first the filament's median over the region's central half, then (as
     migration changes it along the bundle) its mean between one and two diameters inside the
     exit found (beyond the bend of the junction), twice more. Where a line never comes that close (a tangent fan-out, with noise),
-    its closest approach. Without fan-outs, the region's own ends.
+    its closest approach. Without fan-outs at an end, the region's own end there (and ``cut``).
     """
     found = {"low": [], "high": []}
     quarter = 0.25 * (s_hi - s_lo)
@@ -569,7 +580,7 @@ def _exits(tr, s_lo, s_hi, d):
 
     s_start = earliest(found["low"], -1.0) if found["low"] else s_lo
     s_end = earliest(found["high"], 1.0) if found["high"] else s_hi
-    return float(s_start), float(s_end)
+    return float(s_start), float(s_end), not (found["low"] and found["high"])
 
 
 def _contacts(tr, spacing, d, tolerance) -> pd.DataFrame:

@@ -118,3 +118,16 @@ def test_analyze_command_writes_everything_or_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "constant" in err
     assert not bad.exists() and not list(tmp_path.glob("bad.*"))
+
+
+def test_a_bundle_cut_by_the_field_of_view_is_flagged_and_too_little_is_refused():
+    params, _, truth = _phantom(n_filaments=4, theta_deg=720.0, voxel_size_mm=0.3, fov_mm=(-5.0, 5.0),
+                                clamp_thickness_mm=0.0, length_mm=None)
+    tracks = truth.centres[["filament", "z", "y", "x"]]
+    m = measure_bundle(tracks, truth.voxel_size_mm, params.diameter_mm)
+    assert "bundle_cut_by_field_of_view" in m.flags and "lower bound" in " ".join(m.warnings)
+    assert "cut" not in m.summary()["bundle"]
+    with pytest.raises(ValueError, match="at least two"):
+        measure_bundle(tracks[tracks.filament == 0], truth.voxel_size_mm, params.diameter_mm)
+    with pytest.raises(ValueError, match="too few"):
+        measure_bundle(tracks[tracks.z < 4], truth.voxel_size_mm, params.diameter_mm)
