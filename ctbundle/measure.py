@@ -366,7 +366,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
             break
         keep = keep_new
         point, direction = _fit_axis(pos, slices, keep)
-        if bundle is not None:  # in a helix every filament keeps its radius about the true axis
+        if bundle is not None:  # in a helix every filament turns about the true axis at one rate
             point, direction = _refine_axis(pos, tr.filament.to_numpy(), slices, keep, point, direction)
     if bundle is None:  # a hyperboloid (or no bundle found): the mean centres at common s
         s, _, _ = _radial(pos, point, direction)
@@ -435,7 +435,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
 
     # -- Eq. (2)
     omega = omega_se = omega_pred = None
-    if bundle is not None and fil.get("r_core_mm") is not None:
+    if core is not None:
         ok = np.isfinite(fil.r_core_mm) & np.isfinite(fil.tan_phi_core)
         rr, tt = fil.r_core_mm[ok].to_numpy(), fil.tan_phi_core[ok].to_numpy()
         if len(rr) >= 2 and (rr**2).sum() > 0:
