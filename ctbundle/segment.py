@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterable, Iterator
 
 import numpy as np
@@ -68,6 +68,7 @@ class SegmentationPlan:
     min_area_px: float
     clamp_area_px: float
     clamp_slices_sampled: tuple[int, ...] = ()
+    rings: np.ndarray | None = field(default=None, repr=False, compare=False)
     noise: float = 0.0
 
     @property
@@ -177,6 +178,8 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
     """
     y0, y1, x0, x1 = plan.roi
     smooth = _denoise(np.asarray(image)[y0:y1, x0:x1], plan.denoise, plan.sigma_px)
+    if plan.rings is not None:
+        smooth -= plan.rings[y0:y1, x0:x1]
     labels, n = _foreground(smooth, plan.threshold, plan.min_area_px)
     flat = labels.ravel()
     index = np.flatnonzero(flat)
@@ -284,7 +287,7 @@ def _axes(cov: np.ndarray) -> tuple[float, float, float]:
 
 def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, denoise: str = "gaussian",
                       sigma_px: float = 1.0, diameter_mm: float | None = None, n_samples: int = 24) -> SegmentationPlan:
-    """Fix threshold, levels, region of interest and diameter from a subsample of slices.
+    """Fix threshold, levels, ring artefacts, region of interest and diameter from a subsample of slices.
 
     Parameters
     ----------
@@ -357,6 +360,9 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     if len(above) == 0 or len(below) == 0:
         raise ValueError(f"the threshold {level:.6g} leaves no background or no filament; give another threshold")
     background, foreground = float(np.median(below)), float(np.median(above))
+    rings = _ring_profile(smooth, clamp, level, background)
+    if rings is not None:
+        smooth = [sm - rings for sm in smooth]
 
     # diameter from clean single blobs, region of interest from every non-clamp sampled slice
     minors, boxes = [], []
@@ -385,7 +391,28 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
                             sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
                             min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
                             clamp_slices_sampled=tuple(int(k) for k in picks[clamp]),
-                            noise=sigma / (foreground - background))
+                            noise=sigma / (foreground - background), rings=rings)
+
+
+def _ring_profile(smooth, clamp, level, background):
+    """Ring artefacts as an image: the mean background level at each distance from the image centre
+    (half-pixel bins), over the sampled slices without clamps, minus the overall background; pixels
+    within 3 pixels of anything above the threshold are left out. None where fewer than two slices
+    without clamps were sampled."""
+    kept = [sm for sm, c in zip(smooth, clamp) if not c]
+    if len(kept) < 2:
+        return None
+    ny, nx = kept[0].shape
+    rho = np.hypot(np.arange(ny)[:, None] - (ny - 1) / 2, np.arange(nx)[None, :] - (nx - 1) / 2)
+    bins = np.round(2 * rho).astype(np.int64).ravel()
+    total = np.zeros(bins.max() + 1)
+    count = np.zeros(bins.max() + 1)
+    for sm in kept:
+        bg = ~ndimage.binary_dilation(sm > level, iterations=3).ravel()
+        total += np.bincount(bins[bg], sm.ravel()[bg].astype(np.float64), len(total))
+        count += np.bincount(bins[bg], minlength=len(total))
+    profile = np.where(count > 0, total / np.maximum(count, 1) - background, 0.0)
+    return profile[bins].reshape(ny, nx).astype(np.float32)
 
 
 def _single_blob_minor_axes(labels: np.ndarray) -> list[float]:

@@ -114,3 +114,24 @@ def test_union_fit_corrects_a_lagging_section_shape():
     assert error.max() < np.hypot(*(held - centres_true).T).max()
     length = np.hypot(*slopes.T)
     assert abs(length[0] - math.tan(true_tilts[0])) < 0.5 * abs(math.tan(pred_tilts[0]) - math.tan(true_tilts[0]))
+
+
+def test_ring_artefacts_are_estimated_and_removed():
+    """Rings concentric about the image centre, the same in every slice, at 20% of the contrast: the plan
+    recovers them from the background (correlation > 0.95) and segmentation subtracts them."""
+    from ctbundle.phantom import _ring_image
+    from ctbundle.segment import plan_segmentation
+
+    rng = np.random.default_rng(5)
+    shape = (120, 120)
+    rings = 0.2 * _ring_image(shape, rng)
+    sections = [(30 + 60 * (k % 2), 30 + 20 * k, 0.0, 0.0, 1.0) for k in range(4)]
+    base = _sections_image(sections, shape=shape, blur_px=0.5)
+    volume = np.stack([base + rings + 0.05 * rng.standard_normal(shape) for _ in range(30)]).astype(np.float32)
+    plan = plan_segmentation(volume, (0.2, 0.2, 0.2), diameter_mm=12 * 0.2)
+    assert plan.rings is not None
+    truth = ndimage.gaussian_filter(rings, 1.0, mode="nearest")   # the plan works on denoised slices
+    inside = np.hypot(*np.mgrid[:120, :120] - 59.5) < 55
+    estimate, truth = plan.rings[inside], truth[inside]
+    assert np.corrcoef(estimate, truth)[0, 1] > 0.95
+    assert np.std(estimate - truth) < 0.3 * np.std(truth)
