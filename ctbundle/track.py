@@ -31,7 +31,10 @@ the positions predicted from the slices already tracked as markers instead:
    bends, which a fit of the last slices' motion gives late.
 5. **Gap closing**: a filament that is missed (no blob, or a cell too small or
    too far from its prediction) keeps its prediction and is bridged by linear
-   interpolation between its detections, flagged ``interpolated``.
+   interpolation between its detections, flagged ``interpolated``. A blob no
+   filament claimed that looks like one section goes to a filament not found in
+   that slice (:meth:`_Tracker._unexplained`), so a filament whose prediction
+   drifted is found again.
 
 The loop runs from the start slice to both ends; slices that show clamps (a
 blob far larger than any bundle section) end the pass and are reported. The
