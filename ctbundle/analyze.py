@@ -19,7 +19,7 @@ from pathlib import Path
 from .measure import BundleMeasurement, measure_bundle
 from .track import TrackingResult, track_volume
 
-__all__ = ["AnalysisResult", "analyze_volume", "write_results", "FILAMENT_COLUMNS"]
+__all__ = ["AnalysisResult", "analyze_volume", "write_results", "write_tracking", "check_output", "FILAMENT_COLUMNS"]
 
 # the per-filament table, filaments.csv
 FILAMENT_COLUMNS = ["filament", "r_mm", "phi_deg", "phi_ellipse_deg", "alpha_deg", "alpha_low_deg", "alpha_high_deg",
@@ -74,11 +74,17 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
     return AnalysisResult(tracking=tracking, bundle=bundle)
 
 
-def _write_folder(out, writers: dict, force: bool) -> Path:
-    """Write files into a temporary folder beside ``out``; move it into place only when all are written."""
+def check_output(out, force: bool = False) -> Path:
+    """``out`` as a Path; a ValueError if it exists and is not an empty folder, unless ``force``."""
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
         raise ValueError(f"{out}: exists and is not empty; use --force to overwrite")
+    return out
+
+
+def _write_folder(out, writers: dict, force: bool) -> Path:
+    """Write files into a temporary folder beside ``out``; move it into place only when all are written."""
+    out = check_output(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=out.name + ".", dir=out.parent))
     try:

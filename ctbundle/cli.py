@@ -135,18 +135,11 @@ def _tracking_summary(result, vol, elapsed) -> None:
               f"largest jump {q.largest_jump_px.max():.2f} px")
 
 
-def _refuse_existing(out, force) -> Path:
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
-        raise ValueError(f"{out}: exists and is not empty; use --force to overwrite")
-    return out
-
-
 def _cmd_track(args) -> int:
-    from .analyze import write_tracking
+    from .analyze import check_output, write_tracking
     from .track import track_volume
 
-    out = _refuse_existing(args.out, args.force)  # before the work, not after
+    out = check_output(args.out, args.force)  # before the work, not after
     vol = _open(args)
     start = time.perf_counter()
     result = track_volume(vol.data, vol.voxel_size_mm, n_filaments=args.filaments, diameter_mm=args.diameter,
@@ -166,9 +159,9 @@ def _fmt(value, spec=".3f", unit=""):
 
 
 def _cmd_analyze(args) -> int:
-    from .analyze import analyze_volume, write_results
+    from .analyze import analyze_volume, check_output, write_results
 
-    out = _refuse_existing(args.out, args.force)
+    out = check_output(args.out, args.force)  # before the work, not after
     vol = _open(args)
     start = time.perf_counter()
     result = analyze_volume(vol.data, vol.voxel_size_mm, n_filaments=args.filaments, diameter_mm=args.diameter,

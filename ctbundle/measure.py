@@ -452,7 +452,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
                 fil["phi_predicted_deg"] = np.degrees(np.arctan(omega_pred * fil.r_core_mm))
 
     # -- migration over the bundle region
-    mig = _migration(tr, bundle, d, spacing)
+    mig = _migration(tr, d, dz)
     fil = fil.merge(mig, on="filament", how="left")
 
     # -- clamp-to-clamp length and Eq. (9) / hyperboloid prediction
@@ -685,14 +685,15 @@ def _fanout_alphas(ft, bundle, direction, point, spacing, d, profiles, clamp_rad
     return out
 
 
-def _migration(tr, bundle, d, spacing) -> pd.DataFrame:
+def _migration(tr, d, dz) -> pd.DataFrame:
+    """Migration statistics of each filament over the rows of ``tr`` in the bundle (``region == "bundle"``;
+    none before contact): Ybar, D, I (per mm, from Y smoothed over d) and F."""
     cols = ["filament", "mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm"]
-    if bundle is None:
-        return pd.DataFrame(columns=cols)
     inb = tr[tr.region == "bundle"]
+    if not len(inb):
+        return pd.DataFrame(columns=cols)
     R_B = float(inb.groupby("z").r_mm.max().mean())
     rows = []
-    dz = spacing[0]
     for fid, g in inb.groupby("filament"):
         g = g.sort_values("s_mm")
         Y = (g.r_mm.to_numpy() / R_B) ** 2

@@ -54,8 +54,6 @@ class SegmentationPlan:
     min_area_px : blobs smaller than this are specks and dropped.
     clamp_area_px : a blob larger than this marks a slice that shows a clamp.
     clamp_slices_sampled : sampled slices that showed a clamp.
-    noise : standard deviation of the denoised background in units of
-        ``foreground - background`` (robust, from the sampled slices).
     """
 
     threshold: float
@@ -69,7 +67,6 @@ class SegmentationPlan:
     clamp_area_px: float
     clamp_slices_sampled: tuple[int, ...] = ()
     rings: np.ndarray | None = field(default=None, repr=False, compare=False)
-    noise: float = 0.0
 
     @property
     def single_area_px(self) -> float:
@@ -390,8 +387,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     return SegmentationPlan(threshold=level, background=background, foreground=foreground, denoise=denoise,
                             sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
                             min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
-                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]),
-                            noise=sigma / (foreground - background), rings=rings)
+                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]), rings=rings)
 
 
 def _ring_profile(smooth, clamp, level, background):

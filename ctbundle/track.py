@@ -224,9 +224,13 @@ def _axes_batch(cyy, cyx, cxx):
     return 4.0 * np.sqrt(l1), 4.0 * np.sqrt(l2), 0.5 * np.arctan2(2.0 * cyx, cyy - cxx)
 
 
-def _cell_rows(z, coords, weights, member, spacing_yx, blob, blob_area, filaments):
-    """Cross-section rows of the cells ``member`` (m, P) of one blob, as :func:`_cell_row` gives them
-    one by one (the same definitions), in one batch."""
+def _cell_rows(z, coords, weights, member, spacing_yx, blob, blob_area, filaments, blob_filaments=None):
+    """Cross-section rows of the cells ``member`` (m, P booleans) of one blob, filament ids ``filaments``.
+
+    The definitions of :func:`ctbundle.segment.ellipse_from_moments` (regionprops' axes from the
+    binary moments, the tilt from the weighted ones in physical units), for all cells at once.
+    ``blob_filaments`` defaults to the number of cells.
+    """
     pts = coords.astype(np.float64)
     w = weights.astype(np.float64)
     sy, sx = (float(v) for v in spacing_yx)
@@ -251,19 +255,16 @@ def _cell_rows(z, coords, weights, member, spacing_yx, blob, blob_area, filament
         out.append({"z": z, "y": float(cy[j]), "x": float(cx[j]), "area": int(area[j]),
                     "intensity_area": float(mass[j]), "major": float(major[j]), "minor": float(minor[j]),
                     "orientation": float(orientation[j]), "tilt_deg": float(tilt[j]),
-                    "tilt_direction_deg": float(direction[j]), "blob": blob, "blob_filaments": len(filaments),
+                    "tilt_direction_deg": float(direction[j]), "blob": blob,
+                    "blob_filaments": len(filaments) if blob_filaments is None else blob_filaments,
                     "blob_area": blob_area, "filament": fid})
     return out
 
 
 def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, filament):
-    mass = float(weights.astype(np.float64).sum())
-    cy, cx = _centroid(coords, weights)
-    e = ellipse_from_moments(coords, spacing_yx, weights)
-    return {"z": z, "y": cy, "x": cx, "area": len(coords), "intensity_area": mass,
-            "major": e["axis_major_length"], "minor": e["axis_minor_length"], "orientation": e["orientation"],
-            "tilt_deg": e["tilt_deg"], "tilt_direction_deg": e["tilt_direction_deg"], "blob": blob,
-            "blob_filaments": blob_filaments, "blob_area": blob_area, "filament": filament}
+    """The cross-section row of one whole blob (see :func:`_cell_rows`)."""
+    return _cell_rows(z, coords, weights, np.ones((1, len(coords)), bool), spacing_yx, blob, blob_area, [filament],
+                      blob_filaments)[0]
 
 
 class _Tracker:

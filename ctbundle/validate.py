@@ -171,12 +171,11 @@ def truth_migration(truth) -> pd.DataFrame:
     """The migration statistics of the phantom's own centres over its true bundle region."""
     from .measure import _migration
 
-    if not truth.bundled:
-        return _migration(truth.centres, None, truth.params.diameter_mm, truth.voxel_size_mm)
-    # the bundle region as measured: every filament between the two ends (not each one's own helix)
-    lo, hi = truth.filaments.exit_low_mm.max(), truth.filaments.exit_high_mm.min()
-    c = truth.centres.assign(region=np.where(truth.centres.s_mm.between(lo, hi), "bundle", "fan"))
-    return _migration(c, {}, truth.params.diameter_mm, truth.voxel_size_mm)
+    c = truth.centres
+    if truth.bundled:  # the bundle region as measured: every filament between the two ends, not each own helix
+        lo, hi = truth.filaments.exit_low_mm.max(), truth.filaments.exit_high_mm.min()
+        c = c.assign(region=np.where(c.s_mm.between(lo, hi), "bundle", "fan"))
+    return _migration(c, truth.params.diameter_mm, truth.voxel_size_mm[0])
 
 
 def score_bundle(measurement, truth) -> dict:
