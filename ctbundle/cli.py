@@ -48,6 +48,12 @@ def _tracking_options() -> argparse.ArgumentParser:
     return p
 
 
+def _tracking_kwargs(args) -> dict:
+    """The keyword arguments of ``track_volume`` from the options of :func:`_tracking_options`."""
+    return dict(n_filaments=args.filaments, diameter_mm=args.diameter, threshold=args.threshold,
+                denoise=args.denoise, sigma_px=args.sigma, workers=args.workers, progress=args.progress)
+
+
 def _open(args):
     from .io import read_volume
 
@@ -142,9 +148,7 @@ def _cmd_track(args) -> int:
     out = check_output(args.out, args.force)  # before the work, not after
     vol = _open(args)
     start = time.perf_counter()
-    result = track_volume(vol.data, vol.voxel_size_mm, n_filaments=args.filaments, diameter_mm=args.diameter,
-                          threshold=args.threshold, denoise=args.denoise, sigma_px=args.sigma,
-                          workers=args.workers, progress=args.progress)
+    result = track_volume(vol.data, vol.voxel_size_mm, **_tracking_kwargs(args))
     elapsed = time.perf_counter() - start
     write_tracking(result, out, force=args.force)
     _tracking_summary(result, vol, elapsed)
@@ -164,10 +168,8 @@ def _cmd_analyze(args) -> int:
     out = check_output(args.out, args.force)  # before the work, not after
     vol = _open(args)
     start = time.perf_counter()
-    result = analyze_volume(vol.data, vol.voxel_size_mm, n_filaments=args.filaments, diameter_mm=args.diameter,
-                            theta_deg=args.theta, theta_c_deg=args.theta_c, clamp_radius_mm=args.clamp_radius,
-                            threshold=args.threshold, denoise=args.denoise, sigma_px=args.sigma,
-                            workers=args.workers, progress=args.progress)
+    result = analyze_volume(vol.data, vol.voxel_size_mm, theta_deg=args.theta, theta_c_deg=args.theta_c,
+                            clamp_radius_mm=args.clamp_radius, **_tracking_kwargs(args))
     elapsed = time.perf_counter() - start
     write_results(result, out, force=args.force)
     _tracking_summary(result.tracking, vol, elapsed)
