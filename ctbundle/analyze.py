@@ -11,20 +11,28 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
+from . import model
 from .measure import BundleMeasurement, measure_bundle
+from .model import ModelParams
 from .track import TrackingResult, track_volume
 
-__all__ = ["AnalysisResult", "analyze_volume", "write_results", "write_tracking", "check_output", "FILAMENT_COLUMNS"]
+__all__ = ["AnalysisResult", "analyze_volume", "compare_with_model", "write_results", "write_tracking",
+           "check_output", "FILAMENT_COLUMNS"]
 
 # the per-filament table, filaments.csv
 FILAMENT_COLUMNS = ["filament", "r_mm", "phi_deg", "phi_ellipse_deg", "alpha_deg", "alpha_low_deg", "alpha_high_deg",
                     "mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm", "r_core_mm",
-                    "eq2_residual_deg", "phi_predicted_deg", "alpha_predicted_deg"]
+                    "r_entry_mm", "eq2_residual_deg", "phi_predicted_deg", "alpha_predicted_deg"]
+
+MODEL_SKIPPED = "give --theta (the applied twist) to compare with the model, and --clamp-radius for alpha_f and torque"
 
 
 @dataclass(frozen=True)
@@ -33,6 +41,7 @@ class AnalysisResult:
 
     tracking: TrackingResult
     bundle: BundleMeasurement
+    model: dict | None = None    # :func:`compare_with_model`, when the twist angle was given
 
     @property
     def warnings(self) -> tuple[str, ...]:
@@ -44,6 +53,7 @@ class AnalysisResult:
 
     def summary(self) -> dict:
         out = self.bundle.summary()
+        out["model"] = self.model if self.model is not None else {"skipped": MODEL_SKIPPED}
         out["warnings"], out["flags"] = list(self.warnings), list(self.flags)
         out["tracking"] = {"start_slice": int(self.tracking.start_slice),
                            "excluded_slices": [list(map(int, r)) for r in self.tracking.excluded],
@@ -61,17 +71,104 @@ class AnalysisResult:
 
 def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
                    theta_deg: float | None = None, theta_c_deg: float | None = None,
-                   clamp_radius_mm: float | None = None, threshold: float | None = None, denoise: str = "gaussian",
-                   sigma_px: float = 1.0, workers: int | None = None, progress: bool = False) -> AnalysisResult:
-    """Segment, track (:func:`ctbundle.track.track_volume`) and measure (:func:`ctbundle.measure.measure_bundle`)."""
+                   clamp_radius_mm: float | None = None, setup: str = "xray", model_options: dict | None = None,
+                   threshold: float | None = None, denoise: str = "gaussian", sigma_px: float = 1.0,
+                   workers: int | None = None, progress: bool = False) -> AnalysisResult:
+    """Segment, track (:func:`ctbundle.track.track_volume`), measure (:func:`ctbundle.measure.measure_bundle`)
+    and, with ``theta_deg``, compare with the model (:func:`compare_with_model`).
+
+    The model's apparatus is ``setup`` (:data:`ctbundle.model.SETUPS`; the paper's X-ray apparatus
+    by default) with ``clamp_radius_mm`` and ``model_options`` (keyword arguments of
+    :class:`ctbundle.model.ModelParams`) over it, ``n`` the tracked filaments and ``d`` the
+    measured diameter. Without ``theta_c_deg`` the contact angle is the model's (exact contact
+    of the straight filaments).
+    """
     tracking = track_volume(volume, voxel_size_mm, n_filaments=n_filaments, diameter_mm=diameter_mm,
                             threshold=threshold, denoise=denoise, sigma_px=sigma_px, workers=workers,
                             progress=progress)
     d_mm = diameter_mm if diameter_mm is not None else tracking.plan.diameter_px * (
         float(voxel_size_mm[1]) * float(voxel_size_mm[2])) ** 0.5
+    params = theta_c_source = None
+    if theta_deg is not None:
+        options = dict(model_options or {})
+        if clamp_radius_mm is not None:
+            options["R_0_mm"] = float(clamp_radius_mm)
+        options["d_mm"] = float(d_mm)
+        params = ModelParams.setup(setup, max(int(tracking.tracks.filament.nunique()), 2), **options)
+        theta_c_source = "given"
+        if theta_c_deg is None:
+            theta_c_deg, theta_c_source = math.degrees(params.theta_c()), "model (exact contact of straight filaments)"
     bundle = measure_bundle(tracking.tracks, voxel_size_mm, d_mm, cross_sections=tracking.cross_sections,
                             theta_deg=theta_deg, theta_c_deg=theta_c_deg, clamp_radius_mm=clamp_radius_mm)
-    return AnalysisResult(tracking=tracking, bundle=bundle)
+    comparison = None
+    if params is not None:
+        comparison = compare_with_model(bundle, params, theta_deg, theta_c_deg)
+        comparison["theta_c_source"] = theta_c_source
+    return AnalysisResult(tracking=tracking, bundle=bundle, model=comparison)
+
+
+def compare_with_model(bundle: BundleMeasurement, params: ModelParams, theta_deg: float,
+                       theta_c_deg: float | None = None) -> dict:
+    """The measured structure against the model: theta_c, Omega_B, alpha_f and the torque.
+
+    * ``theta_c``: Eq. (1) and the exact straight-filament contact, with the measured diameter.
+    * ``twist_rate``: measured Omega_B (Eq. (2) fit) against ``(theta - theta_c) / L_B`` with the
+      measured L_B (``theta_c_deg``, else the exact model value).
+    * ``alpha_f``: the measured mean fan-out inclination against Eq. (9) at each filament's entry
+      radius with the measured clamp distance L and L_B (after contact), or against
+      ``arctan(2 R_0 sin(theta/2) / L)`` (before contact; L measured, else Eq. (5)).
+    * ``torque_Nmm``: Eq. (12) and its tight-bundle form Eq. (13) from the measured entry radii,
+      L and L_B, with the tension ``F_1 + F_mu / n`` per filament (the paper adds the sliders'
+      friction); before contact Eq. (4). L needs the clamp radius (the fan-outs are extended to it).
+
+    Quantities that cannot be formed say why in ``notes``. Angles in degrees, torques in N mm.
+    """
+    theta = math.radians(theta_deg)
+    eq1, exact = math.degrees(params.theta_c(exact=False)), math.degrees(params.theta_c())
+    theta_c_deg = exact if theta_c_deg is None else float(theta_c_deg)
+    notes = []
+    out = {"parameters": asdict(params), "theta_deg": float(theta_deg),
+           "theta_c_eq1_deg": eq1, "theta_c_exact_deg": exact, "theta_c_used_deg": theta_c_deg,
+           "regime_predicted": "bundle" if theta_deg > theta_c_deg else "hyperboloid",
+           "regime_measured": "hyperboloid" if bundle.bundle is None else "bundle"}
+    if out["regime_predicted"] != out["regime_measured"]:
+        notes.append(f"the model predicts the {out['regime_predicted']} regime at theta = {theta_deg:g} deg "
+                     f"(theta_c = {theta_c_deg:.1f} deg) but the scan shows the {out['regime_measured']}")
+    L = bundle.length_mm
+    fil = bundle.filaments
+    twist = alpha = torque = None
+    if bundle.bundle is not None:
+        L_B = bundle.bundle["length_mm"]
+        predicted = math.radians(theta_deg - theta_c_deg) / L_B
+        measured = bundle.twist_rate_rad_per_mm
+        twist = {"measured_rad_per_mm": measured, "predicted_rad_per_mm": predicted,
+                 "ratio": None if measured is None or predicted == 0 else measured / predicted}
+        r_entry = fil.r_entry_mm.to_numpy(float)
+        if L is None:
+            notes.append("alpha_f and torque after contact need the clamp distance L: give --clamp-radius so that "
+                         "the fan-outs can be extended to the clamps")
+        elif L <= L_B:
+            notes.append(f"the measured clamp distance L = {L:.1f} mm is not longer than L_B = {L_B:.1f} mm")
+        elif not np.isfinite(r_entry).all():
+            notes.append("some filaments have no entry radius (not tracked at a bundle end): no torque")
+        else:
+            tension = params.F_1_N + params.F_mu_N / params.n
+            alpha = float(np.degrees(model.fanout_inclination_bundle(r_entry, params.R_0_mm, L, L_B)).mean())
+            torque = {"eq12": model.torque_bundle(r_entry, tension, params.R_0_mm, L, L_B),
+                      "eq13_tight": model.torque_bundle_tight(r_entry, tension, params.R_0_mm, L, L_B),
+                      "tension_per_filament_N": tension, "clamp_distance_mm": L, "sum_r_entry_mm": float(r_entry.sum())}
+    else:
+        L_used = L if L is not None else model.hyperboloid_length(params.L_0_mm, params.R_0_mm, theta)
+        alpha = math.degrees(math.atan(2 * params.R_0_mm * math.sin(theta / 2) / L_used))
+        torque = {"eq4": float(model.torque_hyperboloid(theta, params.load_N, params.R_0_mm, params.L_0_mm)),
+                  "clamp_distance_mm": float(L_used)}
+        if L is None:
+            notes.append(f"before contact L is the hyperboloid's, Eq. (5), with L_0 = {params.L_0_mm:.1f} mm")
+    out["twist_rate"] = twist
+    out["alpha_f_deg"] = {"measured": bundle.alpha_f_deg, "predicted": alpha}
+    out["torque_Nmm"] = torque
+    out["notes"] = notes
+    return out
 
 
 def check_output(out, force: bool = False) -> Path:

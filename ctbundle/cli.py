@@ -169,7 +169,8 @@ def _cmd_analyze(args) -> int:
     vol = _open(args)
     start = time.perf_counter()
     result = analyze_volume(vol.data, vol.voxel_size_mm, theta_deg=args.theta, theta_c_deg=args.theta_c,
-                            clamp_radius_mm=args.clamp_radius, **_tracking_kwargs(args))
+                            clamp_radius_mm=args.clamp_radius, setup=args.setup,
+                            model_options=_model_overrides(args), **_tracking_kwargs(args))
     elapsed = time.perf_counter() - start
     write_results(result, out, force=args.force)
     _tracking_summary(result.tracking, vol, elapsed)
@@ -194,11 +195,38 @@ def _cmd_analyze(args) -> int:
         print(f"migration    mean Ybar {fil.mean_position.mean():.3f}, mean D {fil.rms_deviation.mean():.3f}, "
               f"mean I {fil.intensity_per_mm.mean():.4f} /mm")
     print(f"contacts     {b.contacts_mean_per_section:.1f} touching pairs per cross-section (bundle mean)")
+    _print_comparison(result.model)
     if result.flags:
         print(f"flags        {', '.join(result.flags)}")
     print(f"wrote        {out}/summary.json, filaments.csv, tracks.csv, cross_sections.csv, quality.csv, "
           f"profiles.csv, contacts.csv")
     return 0
+
+
+def _print_comparison(cmp_) -> None:
+    from .analyze import MODEL_SKIPPED
+
+    if cmp_ is None:
+        print(f"model        skipped: {MODEL_SKIPPED}")
+        return
+    print(f"model        theta = {cmp_['theta_deg']:g} deg; theta_c = {cmp_['theta_c_eq1_deg']:.1f} deg (Eq. 1), "
+          f"{cmp_['theta_c_exact_deg']:.1f} deg (exact); used {cmp_['theta_c_used_deg']:.1f} deg "
+          f"({cmp_['theta_c_source']})")
+    tw = cmp_["twist_rate"]
+    if tw is not None:
+        print(f"             Omega_B measured {_fmt(tw['measured_rad_per_mm'], '.4f')} rad/mm, predicted "
+              f"{tw['predicted_rad_per_mm']:.4f} (ratio {_fmt(tw['ratio'], '.3f')})")
+    al = cmp_["alpha_f_deg"]
+    print(f"             alpha_f measured {_fmt(al['measured'], '.2f', ' deg')}, predicted "
+          f"{_fmt(al['predicted'], '.2f', ' deg')}")
+    tq = cmp_["torque_Nmm"]
+    if tq is not None and "eq12" in tq:
+        print(f"             torque from the measured radii {tq['eq12']:.2f} N mm (Eq. 12), "
+              f"{tq['eq13_tight']:.2f} N mm (Eq. 13, tight bundle)")
+    elif tq is not None:
+        print(f"             torque before contact {tq['eq4']:.2f} N mm (Eq. 4)")
+    for note in cmp_["notes"]:
+        print(f"             note: {note}")
 
 
 def _cmd_validate(args) -> int:
@@ -235,6 +263,83 @@ def _cmd_validate(args) -> int:
         table.to_csv(args.out, index=False, float_format="%.4f")
         print(f"wrote        {args.out}")
     return 0
+
+
+def _theta_range(text: str) -> np.ndarray:
+    """``START:STOP:STEP`` (STOP included) or ``A,B,C`` in degrees."""
+    try:
+        if ":" in text:
+            start, stop, step = (float(v) for v in text.split(":"))
+            if step <= 0 or stop < start:
+                raise ValueError
+            values = np.arange(start, stop + step / 2, step)
+        else:
+            values = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise ValueError(f"--theta {text!r}: give START:STOP:STEP in degrees (STEP > 0), e.g. 0:1800:10, "
+                         f"or a list such as 90,180,720") from None
+    if np.any(values < 0):
+        raise ValueError(f"--theta {text!r}: angles must be >= 0 degrees")
+    return values
+
+
+def _model_overrides(args) -> dict:
+    """The ModelParams fields given by the model options (the others come from --setup)."""
+    given = {"R_0_mm": args.clamp_radius, "L_f_mm": args.filament_length, "d_0_mm": args.relaxed_diameter,
+             "mu_MPa": args.shear_modulus, "nu": args.poisson, "F_1_N": args.load, "F_mu_N": args.friction,
+             "R_B_mm": args.bundle_radius, "n_c": args.contacts}
+    return {k: v for k, v in given.items() if v is not None}
+
+
+def _cmd_model(args) -> int:
+    from . import model
+
+    p = model.ModelParams.setup(args.setup, args.filaments, **_model_overrides(args))
+    theta_deg = _theta_range(args.theta)
+    table = model.model_table(p, np.radians(theta_deg))
+    peak_theta, peak_M = model.torque_peak(p.load_N, p.R_0_mm, p.L_0_mm)
+    nh = model.prestretch_neo_hookean(p.F_1_N, p.L_f_mm, p.d_0_mm, p.mu_MPa)
+    print(f"apparatus    {args.setup}: n = {p.n}, R_0 = {p.R_0_mm:g} mm, L_f = {p.L_f_mm:g} mm, d_0 = {p.d_0_mm:g} mm, "
+          f"mu = {p.mu_MPa:g} MPa, nu = {p.nu:g}, F_1 = {p.F_1_N:g} N, F_mu = {p.F_mu_N:g} N")
+    print(f"pre-stretch  Delta L = {p.delta_L_mm:.2f} mm (neo-Hookean {nh:.2f} mm), L_0 = {p.L_0_mm:.2f} mm, "
+          f"d = {p.d_mm:.3f} mm")
+    print(f"contact      theta_c = {np.degrees(p.theta_c(exact=False)):.1f} deg (Eq. 1), "
+          f"{np.degrees(p.theta_c()):.1f} deg (exact, straight filaments), "
+          f"{np.degrees(p.theta_c_energy()):.1f} deg (energy model, R_B = {p.bundle_radius():g} mm)")
+    print(f"torque peak  {peak_M:.2f} N mm at {np.degrees(peak_theta):.1f} deg (Eq. 4)")
+    cols = ["theta_deg", "regime", "L_mm", "L_over_L0", "epsilon_L", "M_Nmm", "M_eq4_Nmm", "E_s_mJ", "E_t_mJ",
+            "E_b_mJ", "E_c_mJ", "E_el_mJ"]
+    import pandas as pd
+
+    with pd.option_context("display.width", 200, "display.max_rows", 10000):
+        print(table[cols].round(4).to_string(index=False))
+    if args.out:
+        table.to_csv(args.out, index=False, float_format="%.6g")
+        print(f"wrote        {args.out}")
+    if args.plot:
+        from .figures import plot_model
+
+        plot_model(table, p, args.plot)
+        print(f"wrote        {args.plot}")
+    return 0
+
+
+def _model_options(parser, *, setup_default="xray") -> None:
+    """The apparatus and material options shared by ``model`` and ``analyze``."""
+    g = parser.add_argument_group("model parameters (defaults: the paper's; mm, N, MPa)")
+    g.add_argument("--setup", choices=("bench", "xray"), default=setup_default,
+                   help=f"apparatus: bench (R_0 = 25, L_f = 162) or xray (R_0 = 20, L_f = 110); ({setup_default})")
+    g.add_argument("--clamp-radius", type=float, metavar="MM", help="clamp radius R_0 (from --setup)")
+    g.add_argument("--filament-length", type=float, metavar="MM", help="relaxed filament length L_f (from --setup)")
+    g.add_argument("--relaxed-diameter", type=float, metavar="MM", help="relaxed filament diameter d_0 (2.60)")
+    g.add_argument("--shear-modulus", type=float, metavar="MPA", help="shear modulus mu (1.43)")
+    g.add_argument("--poisson", type=float, metavar="NU", help="Poisson ratio (0.5)")
+    g.add_argument("--load", type=float, metavar="N", help="load per filament F_1 (0.735)")
+    g.add_argument("--friction", type=float, metavar="N", help="slider friction F_mu added while twisting (1)")
+    g.add_argument("--bundle-radius", type=float, metavar="MM",
+                   help="bundle radius R_B of the energy model (the paper's for n = 2, 4, 8, 16)")
+    g.add_argument("--contacts", type=float, metavar="N_C",
+                   help="contacts per cross-section n_c of the energy model (the paper's for n = 2, 4, 8, 16)")
 
 
 def _phantom_parser(sub) -> None:
@@ -310,11 +415,24 @@ def build_parser() -> argparse.ArgumentParser:
                                      "R_g, R_min, R_max, inclinations and Eq. (2), fan-out inclinations, migration "
                                      "and contacts. Writes DIR/summary.json, filaments.csv, tracks.csv, "
                                      "cross_sections.csv, quality.csv, profiles.csv, contacts.csv.")
-    model = ana.add_argument_group("model inputs (optional: for comparisons)")
-    model.add_argument("--theta", type=float, metavar="DEG", help="applied twist theta")
-    model.add_argument("--theta-c", type=float, metavar="DEG", help="contact angle theta_c")
-    model.add_argument("--clamp-radius", type=float, metavar="MM", help="clamp radius R_0")
+    cmp_ = ana.add_argument_group("model comparison (optional)")
+    cmp_.add_argument("--theta", type=float, metavar="DEG", help="applied twist theta: compare with the model")
+    cmp_.add_argument("--theta-c", type=float, metavar="DEG", help="contact angle theta_c (default: the model's)")
+    _model_options(ana, setup_default="xray")
     ana.set_defaults(func=_cmd_analyze)
+
+    mod = sub.add_parser("model", help="the paper's model along theta: length, torque, energies, theta_c",
+                         description="Print (and with --out write, with --plot draw) the elastogeometric model "
+                                     "along theta: equilibrium length L/L_0, contraction, torque (energy "
+                                     "derivative and Eq. 4) and the stretching, twisting, bending and contact "
+                                     "energies, with the pre-stretch and the contact angle theta_c.")
+    mod.add_argument("--filaments", type=int, required=True, metavar="N", help="number of filaments n")
+    mod.add_argument("--theta", default="0:1800:10", metavar="START:STOP:STEP",
+                     help="twist angles in degrees, STOP included, or a list A,B,C (0:1800:10)")
+    mod.add_argument("--out", metavar="CSV", help="write the whole table")
+    mod.add_argument("--plot", metavar="FILE", help="draw L/L_0, torque and energies against theta (PNG, PDF, SVG)")
+    _model_options(mod, setup_default="bench")
+    mod.set_defaults(func=_cmd_model)
 
     val = sub.add_parser("validate", help="track phantoms over a grid and score them against their truth",
                          description="Generate phantoms over the validation grid (n, theta, contrast-to-noise, "

@@ -41,6 +41,8 @@ import numpy as np
 from scipy import optimize
 from scipy.spatial import cKDTree
 
+from .model import _helix_gap, contact_angle, hyperboloid_length
+
 __all__ = [
     "hyperboloid_length",
     "contact_angle",
@@ -52,70 +54,6 @@ __all__ = [
     "Centrelines",
     "min_separation",
 ]
-
-
-def hyperboloid_length(L_0: float, R_0: float, theta: float) -> float:
-    """End-to-end length ``L = sqrt(L_0^2 - 4 R_0^2 sin^2(theta/2))`` of straight filaments.
-
-    Eq. (5) of the paper (``eq:hyperboloid``): inextensible filaments of length ``L_0`` between clamps
-    of radius ``R_0`` twisted by ``theta`` (radians) before contact.
-    """
-    value = L_0**2 - 4.0 * R_0**2 * np.sin(theta / 2.0) ** 2
-    if np.any(value <= 0):
-        raise ValueError(f"filaments of length {L_0} mm cannot span clamps of radius {R_0} mm "
-                         f"twisted by {np.degrees(theta):.1f} deg")
-    return float(np.sqrt(value))
-
-
-def _generator_distance(theta: float, n: int, R_0: float, L_0: float) -> float:
-    """Shortest distance between two neighbouring straight filaments (hyperboloid generators)."""
-    L = hyperboloid_length(L_0, R_0, theta)
-    delta = 2.0 * np.pi / n
-    a0, a1 = 0.0, delta
-    p0 = np.array([-L / 2, R_0 * np.sin(a0), R_0 * np.cos(a0)])
-    q0 = np.array([L / 2, R_0 * np.sin(a0 + theta), R_0 * np.cos(a0 + theta)])
-    p1 = np.array([-L / 2, R_0 * np.sin(a1), R_0 * np.cos(a1)])
-    q1 = np.array([L / 2, R_0 * np.sin(a1 + theta), R_0 * np.cos(a1 + theta)])
-    u, v = q0 - p0, q1 - p1
-    w = p0 - p1
-    # closest points of the two segments: solve the 2x2 normal equations, clip to [0, 1]
-    a, b, c, dd, e = u @ u, u @ v, v @ v, u @ w, v @ w
-    den = a * c - b * b
-    s = np.clip((b * e - c * dd) / den, 0, 1) if den > 1e-12 else 0.5
-    t = np.clip((a * e - b * dd) / den, 0, 1) if den > 1e-12 else 0.5
-    return float(np.linalg.norm(w + s * u - t * v))
-
-
-def contact_angle(n: int, d: float, R_0: float, L_0: float) -> float:
-    """Twist angle ``theta_c`` (radians) at which neighbouring straight filaments first touch.
-
-    Solves exactly, for the straight-filament (hyperboloid) geometry, for the
-    angle at which the shortest distance between neighbouring filament axes
-    equals the diameter ``d``. The paper's Eq. (1) approximates the same
-    condition, ``cos(theta_c/2) = R_c / R_0`` with the contact ring radius
-    ``R_c``; for ``n = 2`` the exact answer is ``R_c = d / 2``.
-    """
-    if n < 2:
-        raise ValueError(f"n must be at least 2 filaments, got {n}")
-    if _generator_distance(1e-6, n, R_0, L_0) <= d:
-        raise ValueError(f"{n} filaments of diameter {d} mm do not fit on clamps of radius {R_0} mm")
-    upper = min(np.pi, 2.0 * np.arcsin(min(1.0, L_0 / (2.0 * R_0))) - 1e-9)
-    if _generator_distance(upper, n, R_0, L_0) > d:
-        raise ValueError(f"{n} filaments of diameter {d} mm on clamps of radius {R_0} mm never touch")
-    return float(optimize.brentq(lambda t: _generator_distance(t, n, R_0, L_0) - d, 1e-6, upper, xtol=1e-10))
-
-
-def _helix_gap(r: float, delta: float, omega: float) -> float:
-    """Shortest distance between two helices of radius r, twist rate omega, phase delta apart."""
-    if omega <= 0:
-        return 2.0 * r * np.sin(delta / 2.0)
-
-    def dist2(s):
-        return 2.0 * r * r * (1.0 - np.cos(omega * s + delta)) + s * s
-
-    res = optimize.minimize_scalar(dist2, bounds=(-delta / omega, 0.0), method="bounded",
-                                   options={"xatol": 1e-9})
-    return float(np.sqrt(min(res.fun, dist2(0.0))))
 
 
 def ring_radius(n: int, d: float, omega: float) -> float:

@@ -68,6 +68,8 @@ import numpy as np
 import pandas as pd
 from scipy.signal import savgol_filter
 
+from . import model
+
 __all__ = ["BundleMeasurement", "measure_bundle"]
 
 _AXIS_ROUNDS = 3
@@ -424,6 +426,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
             fc = core[core.filament == fid]
             row["r_core_mm"] = float(fc.r_mm.mean()) if len(fc) else np.nan
             row["tan_phi_core"] = float(np.tan(np.radians(fc.phi_deg)).mean()) if len(fc) else np.nan
+            row["r_entry_mm"] = _entry_radius(ft, bundle, d)
         row.update(_fanout_alphas(ft, bundle, direction, point, spacing, d, profiles, clamp_radius_mm))
         rows.append(row)
     fil = pd.DataFrame(rows)
@@ -448,8 +451,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
                 found.append(f"Eq. (2) fits poorly: Omega_B = {omega:.4f} +- {omega_se:.4f} rad/mm")
         if theta_deg is not None and theta_c_deg is not None:
             omega_pred = math.radians(theta_deg - theta_c_deg) / bundle["length_mm"]
-            if omega is not None:
-                fil["phi_predicted_deg"] = np.degrees(np.arctan(omega_pred * fil.r_core_mm))
+            fil["phi_predicted_deg"] = np.degrees(model.bundle_inclination(
+                math.radians(theta_deg), math.radians(theta_c_deg), bundle["length_mm"], fil.r_core_mm))
 
     # -- migration over the bundle region
     mig = _migration(tr, d, dz)
@@ -463,10 +466,9 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
             length_mm = float(ends.iloc[1] - ends.iloc[0])
     if length_mm is not None:
         R0 = float(clamp_radius_mm)
-        if bundle is not None:
-            gap = length_mm - bundle["length_mm"]
-            fil["alpha_predicted_deg"] = np.degrees(np.arctan(
-                2 * np.sqrt(np.maximum(R0**2 - fil.r_mm**2, 0.0)) / gap)) if gap > 0 else np.nan
+        if bundle is not None:  # Eq. (9) at each filament's entry radius
+            fil["alpha_predicted_deg"] = np.degrees(model.fanout_inclination_bundle(
+                fil.r_entry_mm, R0, length_mm, bundle["length_mm"])) if length_mm > bundle["length_mm"] else np.nan
         elif theta_deg is not None:
             fil["alpha_predicted_deg"] = math.degrees(math.atan(2 * R0 * math.sin(math.radians(theta_deg) / 2)
                                                                 / length_mm))
@@ -485,7 +487,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         found.append(f"only {len(at_c)} of {n} filaments are tracked at the central cross-section "
                      f"(slice {central_z})")
     rc = at_c.r_mm.to_numpy()
-    for col in ("r_core_mm", "tan_phi_core", "s_clamp_low_mm", "s_clamp_high_mm"):
+    for col in ("r_core_mm", "r_entry_mm", "tan_phi_core", "s_clamp_low_mm", "s_clamp_high_mm"):
         if col not in fil:
             fil[col] = np.nan
     return BundleMeasurement(
@@ -640,6 +642,14 @@ def _ellipse_estimates(tr, tangents, direction, central_z, cross_sections) -> di
         if vals:
             out[int(fid)] = float(np.median(vals))
     return out
+
+
+def _entry_radius(ft, bundle, d) -> float:
+    """Where a filament enters the bundle: its mean r within d of each bundle end, averaged over the ends."""
+    inside = ft[ft.region == "bundle"]
+    ends = [inside.r_mm[inside.s_mm <= bundle["s_start_mm"] + d], inside.r_mm[inside.s_mm >= bundle["s_end_mm"] - d]]
+    values = [float(e.mean()) for e in ends if len(e)]
+    return float(np.mean(values)) if values else np.nan
 
 
 def _clamp_positions(points, u, point, direction, radius):

@@ -131,3 +131,59 @@ def test_a_bundle_cut_by_the_field_of_view_is_flagged_and_too_little_is_refused(
         measure_bundle(tracks[tracks.filament == 0], truth.voxel_size_mm, params.diameter_mm)
     with pytest.raises(ValueError, match="too few"):
         measure_bundle(tracks[tracks.z < 4], truth.voxel_size_mm, params.diameter_mm)
+
+
+def _truth_torque(truth, params, model_params):
+    """Eq. (12) from the phantom's true entry radii, clamp distance and bundle length."""
+    from ctbundle import model
+
+    fil = truth.filaments
+    r_entry = 0.5 * (fil.r_low_mm + fil.r_high_mm)
+    tension = model_params.F_1_N + model_params.F_mu_N / model_params.n
+    return model.torque_bundle(r_entry, tension, params.clamp_radius_mm, truth.length_mm, truth.bundle_length_mm)
+
+
+@pytest.mark.parametrize("tracked", [False, True])
+def test_model_comparison_against_the_truth(tilted8, tracked):
+    """theta_c, Omega_B, alpha_f and the torque of the comparison, from true centres and from tracking."""
+    from ctbundle.analyze import compare_with_model
+    from ctbundle.model import ModelParams
+
+    params, volume, truth = tilted8
+    # the phantom's apparatus: its clamp distance at theta = 0 and diameter, as measured quantities
+    mp = ModelParams.xray(8, R_0_mm=params.clamp_radius_mm, L_0_mm=params.filament_length_mm,
+                          d_mm=params.diameter_mm)
+    if tracked:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            result = analyze_volume(volume, truth.voxel_size_mm, n_filaments=8, diameter_mm=params.diameter_mm,
+                                    theta_deg=720.0, clamp_radius_mm=params.clamp_radius_mm,
+                                    model_options={"L_0_mm": params.filament_length_mm})
+        cmp_ = result.model
+        assert cmp_["theta_c_source"].startswith("model")
+        assert result.summary()["model"]["theta_deg"] == 720.0
+    else:
+        m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
+                           params.diameter_mm, theta_deg=720.0, clamp_radius_mm=params.clamp_radius_mm)
+        cmp_ = compare_with_model(m, mp, 720.0)
+    # the phantom's theta_c is the exact contact of its straight filaments
+    assert cmp_["theta_c_used_deg"] == pytest.approx(truth.theta_c_deg, abs=1e-6)
+    assert cmp_["theta_c_eq1_deg"] == pytest.approx(truth.theta_c_deg, abs=1.0)
+    assert cmp_["regime_predicted"] == cmp_["regime_measured"] == "bundle" and cmp_["notes"] == []
+    # measured Omega_B against (theta - theta_c) / L_B with the measured L_B: within the two targets
+    tw = cmp_["twist_rate"]
+    assert abs(tw["ratio"] - 1) <= BUNDLE_TARGETS["omega_err_rel"] + BUNDLE_TARGETS["L_B_err_rel"]
+    # the bundle torque from the measured radii and lengths against the same formula on the truth
+    assert cmp_["torque_Nmm"]["eq12"] == pytest.approx(_truth_torque(truth, params, mp), rel=0.10)
+    assert cmp_["torque_Nmm"]["eq13_tight"] > cmp_["torque_Nmm"]["eq12"]
+    assert cmp_["alpha_f_deg"]["predicted"] > 0
+
+
+def test_model_comparison_is_skipped_without_theta_and_says_how(tilted8):
+    from ctbundle.analyze import MODEL_SKIPPED, AnalysisResult
+
+    params, _, truth = tilted8
+    m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
+                       params.diameter_mm)
+    result = AnalysisResult(tracking=None, bundle=m)
+    assert result.model is None and "--theta" in MODEL_SKIPPED and "--clamp-radius" in MODEL_SKIPPED
