@@ -205,11 +205,15 @@ def write_tracking(result: TrackingResult, out, *, force: bool = False) -> Path:
     }, force)
 
 
-def write_results(result: AnalysisResult, out, *, force: bool = False) -> Path:
+def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict | None = None) -> Path:
     """The analysis files in ``out``: ``summary.json``, ``filaments.csv``, ``tracks.csv`` (with ``s_mm, r_mm,
     phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``profiles.csv``, ``contacts.csv``;
-    written to a temporary folder and moved into place only when complete."""
+    written to a temporary folder and moved into place only when complete. ``run`` (for example the
+    volume's path and the options) goes into ``summary.json`` under ``"run"``."""
     b = result.bundle
+    summary = result.summary()
+    if run is not None:
+        summary["run"] = run
     return _write_folder(out, {
         "cross_sections.csv": lambda p: result.tracking.cross_sections.to_csv(p, index=False, float_format="%.4f"),
         "tracks.csv": lambda p: b.tracks.to_csv(p, index=False, float_format="%.4f"),
@@ -217,5 +221,5 @@ def write_results(result: AnalysisResult, out, *, force: bool = False) -> Path:
         "profiles.csv": lambda p: b.profiles.to_csv(p, index=False, float_format="%.4f"),
         "contacts.csv": lambda p: b.contacts.to_csv(p, index=False, float_format="%.4f"),
         "filaments.csv": lambda p: result.filaments_table().to_csv(p, index=False, float_format="%.4f"),
-        "summary.json": lambda p: p.write_text(json.dumps(result.summary(), indent=2) + "\n"),
+        "summary.json": lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"),
     }, force)

@@ -146,6 +146,7 @@ def _cmd_track(args) -> int:
     from .track import track_volume
 
     out = check_output(args.out, args.force)  # before the work, not after
+    _check_turntable(args)
     vol = _open(args)
     start = time.perf_counter()
     result = track_volume(vol.data, vol.voxel_size_mm, **_tracking_kwargs(args))
@@ -166,13 +167,16 @@ def _cmd_analyze(args) -> int:
     from .analyze import analyze_volume, check_output, write_results
 
     out = check_output(args.out, args.force)  # before the work, not after
+    _check_turntable(args)
     vol = _open(args)
     start = time.perf_counter()
     result = analyze_volume(vol.data, vol.voxel_size_mm, theta_deg=args.theta, theta_c_deg=args.theta_c,
                             clamp_radius_mm=args.clamp_radius, setup=args.setup,
                             model_options=_model_overrides(args), **_tracking_kwargs(args))
     elapsed = time.perf_counter() - start
-    write_results(result, out, force=args.force)
+    run = {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items()
+                                                 if k not in ("func", "debug", "volume") and v is not None}}
+    write_results(result, out, force=args.force, run=run)
     _tracking_summary(result.tracking, vol, elapsed)
     b = result.bundle
     print(f"twist axis   tilt {b.tilt_deg:.2f} deg, through (z, y, x) = "
@@ -200,6 +204,65 @@ def _cmd_analyze(args) -> int:
         print(f"flags        {', '.join(result.flags)}")
     print(f"wrote        {out}/summary.json, filaments.csv, tracks.csv, cross_sections.csv, quality.csv, "
           f"profiles.csv, contacts.csv")
+    _report(out, args, volume=vol.data, parameters={"volume": str(vol.path), **run["options"]})
+    return 0
+
+
+def _check_turntable(args) -> None:
+    if getattr(args, "turntable", None) == "mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise ValueError("--turntable mp4 needs imageio-ffmpeg: pip install imageio-ffmpeg "
+                             "(or use --turntable gif)") from None
+
+
+def _report(out, args, *, volume, parameters) -> None:
+    """Figures, renderings, meshes and report.html in ``out``; the 3D part falls back to none if VTK fails."""
+    from .report import render_results
+
+    start = time.perf_counter()
+    kw = dict(volume=volume, size=tuple(args.size), turntable=args.turntable, mesh_format=args.mesh_format,
+              color_by=args.color_by, parameters=parameters)
+    try:
+        done = render_results(out, render_3d=not args.no_render, **kw)
+    except (RuntimeError, OSError, ImportError) as exc:
+        if args.no_render:
+            raise
+        warnings.warn(f"3D rendering failed ({exc}); writing the report without it")
+        done = render_results(out, render_3d=False, **kw)
+    made = [f"figures/ ({len(done['figures'])})"] + [f"renders/{name}" for name in done["renders"]]
+    made += [str(Path(f).relative_to(out)) for f in done["files"]]
+    print(f"report       {', '.join(made)} in {time.perf_counter() - start:.1f} s")
+
+
+def _render_options(parser) -> None:
+    g = parser.add_argument_group("report and rendering")
+    g.add_argument("--no-render", action="store_true", help="skip the 3D part (renderings, meshes, .vtp)")
+    g.add_argument("--size", type=int, nargs=2, default=(1200, 900), metavar=("W", "H"),
+                   help="size of the tube rendering in pixels (1200 900)")
+    g.add_argument("--color-by", choices=("phi", "r", "filament"), default="phi", help="tube colours (phi)")
+    g.add_argument("--turntable", choices=("gif", "mp4"), help="also a turntable animation (mp4 needs imageio-ffmpeg)")
+    g.add_argument("--mesh-format", choices=("stl", "ply", "obj", "glb"), default="stl",
+                   help="format of meshes/filaments.* and meshes/surface.* (stl)")
+
+
+def _cmd_render(args) -> int:
+    from .io import read_volume
+    from .report import load_results
+
+    _check_turntable(args)
+    saved = load_results(args.folder)   # fails early, naming what is missing
+    volume = None
+    if not (args.no_surface or args.no_render):
+        path = args.volume or saved.summary.get("run", {}).get("volume")
+        if path and Path(path).exists():
+            volume = read_volume(path, voxel_size=saved.summary["voxel_size_mm"]).data
+        elif args.volume:
+            raise ValueError(f"--volume {args.volume}: no such file or folder")
+        else:
+            print("surface      skipped: the scanned volume is not at hand (give --volume)")
+    _report(Path(args.folder), args, volume=volume, parameters=saved.summary.get("run", {}).get("options"))
     return 0
 
 
@@ -419,7 +482,17 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--theta", type=float, metavar="DEG", help="applied twist theta: compare with the model")
     cmp_.add_argument("--theta-c", type=float, metavar="DEG", help="contact angle theta_c (default: the model's)")
     _model_options(ana, setup_default="xray")
+    _render_options(ana)
     ana.set_defaults(func=_cmd_analyze)
+
+    ren = sub.add_parser("render", help="figures, renderings, meshes and report.html from saved analyze results",
+                         description="Redraw the figures, the renderings, centrelines.vtp, the meshes and "
+                                     "report.html of an analysis folder without re-running the analysis.")
+    ren.add_argument("folder", metavar="DIR", help="output folder of ctbundle analyze")
+    ren.add_argument("--volume", help="the scanned volume, for the segmented surface (default: the one analysed)")
+    ren.add_argument("--no-surface", action="store_true", help="no segmented surface")
+    _render_options(ren)
+    ren.set_defaults(func=_cmd_render)
 
     mod = sub.add_parser("model", help="the paper's model along theta: length, torque, energies, theta_c",
                          description="Print (and with --out write, with --plot draw) the elastogeometric model "

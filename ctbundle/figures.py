@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_model"]
+__all__ = ["plot_model", "plot_radii", "plot_bundle_radii", "plot_phi_r", "plot_phi_predicted", "plot_alpha",
+           "plot_migration", "plot_contacts", "plot_axis_view", "plot_all", "FIGURES"]
 
 
 def _pyplot():
@@ -53,3 +54,210 @@ def plot_model(table, params, path) -> Path:
     for ax in axes:
         ax.axvline(theta_c, color="0.6", lw=0.8, ls=":")
     return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------------
+# per-scan figures, from the tables of ctbundle analyze
+# ---------------------------------------------------------------------------------------------------
+
+def _shade_bundle(ax, summary, dz):
+    b = summary.get("bundle")
+    if b:
+        ax.axvspan(b["z_start"] * dz, b["z_end"] * dz, color="0.92", zorder=0, label="bundle")
+
+
+def _per_filament(ax, tracks, column, x="z", scale=1.0, rows=None, **kw):
+    cmap = _pyplot().get_cmap("tab20")
+    data = tracks if rows is None else tracks[rows]
+    for k, (fid, tr) in enumerate(data.groupby("filament")):
+        ax.plot(tr[x] * scale, tr[column], lw=0.9, color=cmap(k % 20), **kw)
+
+
+def plot_radii(tracks, summary, path) -> Path:
+    """r_i(z) of every filament, the bundle region shaded."""
+    plt = _pyplot()
+    dz = summary["voxel_size_mm"][0]
+    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    _shade_bundle(ax, summary, dz)
+    _per_filament(ax, tracks, "r_mm", scale=dz)
+    ax.set(xlabel="z (mm)", ylabel="r_i (mm)", title="distance of each filament from the twist axis")
+    return _save(fig, path)
+
+
+def plot_bundle_radii(profiles, summary, path) -> Path:
+    """R_g, R_min and R_max of every slice along z."""
+    plt = _pyplot()
+    dz = summary["voxel_size_mm"][0]
+    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    _shade_bundle(ax, summary, dz)
+    z = profiles.z * dz
+    for col, label, colour in (("R_max_mm", "R_max", "C3"), ("R_g_mm", "R_g", "k"), ("R_min_mm", "R_min", "C0")):
+        ax.plot(z, profiles[col], label=label, color=colour, lw=1.2)
+    ax.set(xlabel="z (mm)", ylabel="radius (mm)", title="bundle radii per slice")
+    ax.legend(frameon=False)
+    return _save(fig, path)
+
+
+def plot_phi_r(filaments, summary, path) -> Path:
+    """phi_i against r_i with the Eq. (2) line through the fitted Omega_B (and the predicted one)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.8, 4), constrained_layout=True)
+    ax.plot(filaments.r_mm, filaments.phi_deg, "o", color="k", ms=5, label="central section")
+    rmax = float(np.nanmax(filaments.r_mm)) * 1.1 if filaments.r_mm.notna().any() else 1.0
+    r = np.linspace(0, rmax, 100)
+    omega = summary.get("twist_rate_rad_per_mm")
+    if omega:
+        ax.plot(r, np.degrees(np.arctan(omega * r)), color="C0", label=f"Eq. (2), Omega_B = {omega:.3f} rad/mm")
+    predicted = summary.get("predicted_twist_rate_rad_per_mm")
+    if predicted:
+        ax.plot(r, np.degrees(np.arctan(predicted * r)), color="C1", ls="--",
+                label=f"(theta - theta_c)/L_B = {predicted:.3f} rad/mm")
+    ax.set(xlabel="r_i (mm)", ylabel="phi_i (deg)", title="inclination in the bundle", xlim=(0, rmax), ylim=(0, None))
+    ax.legend(frameon=False, fontsize=8)
+    return _save(fig, path)
+
+
+def plot_phi_predicted(filaments, summary, path) -> Path:
+    """Measured against predicted phi_i with the unit-slope line.
+
+    The prediction is Eq. (2) with (theta - theta_c)/L_B when theta was given, else with the fitted
+    Omega_B (then the plot shows only how well one twist rate explains every filament).
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.4, 4.2), constrained_layout=True)
+    if "phi_predicted_deg" in filaments and filaments.phi_predicted_deg.notna().any():
+        predicted, label = filaments.phi_predicted_deg, "Eq. (2) with (theta - theta_c)/L_B"
+    elif summary.get("twist_rate_rad_per_mm"):
+        r = filaments.r_core_mm if "r_core_mm" in filaments else filaments.r_mm
+        predicted = np.degrees(np.arctan(summary["twist_rate_rad_per_mm"] * r))
+        label = "Eq. (2) with the fitted Omega_B"
+    else:
+        predicted, label = None, None
+    if predicted is not None:
+        ax.plot(predicted, filaments.phi_deg, "o", color="k", ms=5)
+        lo = float(np.nanmin(np.r_[predicted, filaments.phi_deg])) - 2
+        hi = float(np.nanmax(np.r_[predicted, filaments.phi_deg])) + 2
+        ax.plot([lo, hi], [lo, hi], color="0.5", lw=0.8)
+        ax.set(xlim=(lo, hi), ylim=(lo, hi))
+    else:
+        ax.text(0.5, 0.5, "no bundle: no Eq. (2)", ha="center", transform=ax.transAxes)
+    ax.set(xlabel=f"predicted phi_i (deg)\n{label or ''}", ylabel="measured phi_i (deg)", title="Eq. (2)")
+    return _save(fig, path)
+
+
+def plot_alpha(tracks, summary, path) -> Path:
+    """The inclination of every filament along z in the fan-outs (before contact: along the whole path)."""
+    plt = _pyplot()
+    dz = summary["voxel_size_mm"][0]
+    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    _shade_bundle(ax, summary, dz)
+    rows = tracks.region.isin(["fanout_low", "fanout_high", "hyperboloid"])
+    cmap = plt.get_cmap("tab20")
+    for k, (fid, tr) in enumerate(tracks[rows].groupby("filament")):
+        for _, part in tr.groupby("region"):
+            ax.plot(part.z * dz, part.phi_deg, lw=0.9, color=cmap(k % 20))
+    if summary.get("alpha_f_deg") is not None:
+        ax.axhline(summary["alpha_f_deg"], color="k", ls="--", lw=0.8, label=f"alpha_f = {summary['alpha_f_deg']:.1f} deg")
+        ax.legend(frameon=False)
+    ax.set(xlabel="z (mm)", ylabel="inclination (deg)", title="fan-out inclination alpha_i")
+    return _save(fig, path)
+
+
+def plot_migration(tracks, profiles, summary, path) -> Path:
+    """Migration Y_i = (r_i / R_B)^2 along z in the bundle (R_B: mean of the per-slice R_max there)."""
+    plt = _pyplot()
+    dz = summary["voxel_size_mm"][0]
+    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    inside = tracks[tracks.region == "bundle"]
+    if len(inside):
+        R_B = float(profiles.R_max_mm[profiles.region == "bundle"].mean())
+        inside = inside.assign(Y=(inside.r_mm / R_B) ** 2)
+        _per_filament(ax, inside, "Y", scale=dz)
+        ax.set(ylim=(0, None))
+    else:
+        ax.text(0.5, 0.5, "no bundle: no migration", ha="center", transform=ax.transAxes)
+    ax.set(xlabel="z (mm)", ylabel="Y_i = (r_i / R_B)^2", title="migration in the bundle")
+    return _save(fig, path)
+
+
+def plot_contacts(profiles, summary, path) -> Path:
+    """Touching pairs per cross-section along z."""
+    plt = _pyplot()
+    dz = summary["voxel_size_mm"][0]
+    fig, ax = plt.subplots(figsize=(7, 3.2), constrained_layout=True)
+    _shade_bundle(ax, summary, dz)
+    ax.plot(profiles.z * dz, profiles.contacts, color="k", lw=1)
+    ax.set(xlabel="z (mm)", ylabel="contacts per section", title="touching pairs", ylim=(0, None))
+    return _save(fig, path)
+
+
+def axis_frame(summary):
+    """Origin (z, y, x mm) and orthonormal (u, v) of the plane perpendicular to the twist axis."""
+    spacing = np.array(summary["voxel_size_mm"], float)
+    point = np.array(summary["axis"]["point_vox"], float) * spacing
+    w = np.array(summary["axis"]["direction"], float)
+    w /= np.linalg.norm(w)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(w[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = helper - (helper @ w) * w
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    return point, u, v
+
+
+def plot_axis_view(tracks, summary, path, highlight=None) -> Path:
+    """Every filament's trajectory projected on the plane perpendicular to the twist axis.
+
+    All filaments in light grey; ``highlight`` (filament ids; default the innermost, the median and
+    the outermost at the central section, as the paper's three representative filaments) in colour.
+    """
+    plt = _pyplot()
+    spacing = np.array(summary["voxel_size_mm"], float)
+    point, u, v = axis_frame(summary)
+    pos = tracks[["z", "y", "x"]].to_numpy(float) * spacing - point
+    proj = np.column_stack([pos @ u, pos @ v])
+    if highlight is None:
+        central = _central_radius(tracks)
+        order = central.sort_values().index.to_numpy()
+        highlight = [order[0], order[len(order) // 2], order[-1]] if len(order) >= 3 else list(order)
+    fig, ax = plt.subplots(figsize=(5, 5), constrained_layout=True)
+    ids = tracks.filament.to_numpy()
+    for fid in np.unique(ids):
+        sel = ids == fid
+        if fid in highlight:
+            continue
+        ax.plot(proj[sel, 1], proj[sel, 0], color="0.8", lw=0.6)
+    for k, fid in enumerate(highlight):
+        sel = ids == fid
+        ax.plot(proj[sel, 1], proj[sel, 0], color=f"C{k}", lw=1.2, label=f"filament {fid}")
+    ax.plot(0, 0, "+", color="k")
+    ax.set_aspect("equal")
+    ax.set(xlabel="v (mm)", ylabel="u (mm)", title="trajectories seen along the twist axis")
+    ax.legend(frameon=False, fontsize=8)
+    return _save(fig, path)
+
+
+def _central_radius(tracks):
+    """Each filament's mean r within a diameter of the central cross-section (s = 0), else its mean r."""
+    near = tracks[tracks.s_mm.abs() <= 1.0] if "s_mm" in tracks else tracks
+    if not near.filament.nunique():
+        near = tracks
+    return near.groupby("filament").r_mm.mean()
+
+
+FIGURES = {
+    "radii.png": ("r_i(z) of every filament", lambda t, f, p, s, path: plot_radii(t, s, path)),
+    "bundle_radii.png": ("R_g, R_min, R_max along z", lambda t, f, p, s, path: plot_bundle_radii(p, s, path)),
+    "phi_r.png": ("phi_i against r_i and Eq. (2)", lambda t, f, p, s, path: plot_phi_r(f, s, path)),
+    "phi_predicted.png": ("measured against predicted phi_i", lambda t, f, p, s, path: plot_phi_predicted(f, s, path)),
+    "alpha.png": ("fan-out inclination along z", lambda t, f, p, s, path: plot_alpha(t, s, path)),
+    "migration.png": ("migration Y_i(z)", lambda t, f, p, s, path: plot_migration(t, p, s, path)),
+    "contacts.png": ("contacts per cross-section along z", lambda t, f, p, s, path: plot_contacts(p, s, path)),
+    "axis_view.png": ("trajectories seen along the twist axis", lambda t, f, p, s, path: plot_axis_view(t, s, path)),
+}
+
+
+def plot_all(tracks, filaments, profiles, summary, folder) -> dict:
+    """Every figure of :data:`FIGURES` into ``folder``; {file name: (caption, path)}."""
+    folder = Path(folder)
+    return {name: (caption, draw(tracks, filaments, profiles, summary, folder / name))
+            for name, (caption, draw) in FIGURES.items()}

@@ -25,6 +25,8 @@ def test_prestretch_and_thinning_against_the_paper():
     assert m.prestretch_neo_hookean(0.735, 162.0, 2.60, 1.33) > 5.5 > m.prestretch_neo_hookean(0.735, 162.0, 2.60, 1.53)
     lam = 1 + nh / 162.0
     assert 0.735 / (1.43 * math.pi * 2.6**2 / 4) == pytest.approx(lam - lam**-2, rel=1e-10)
+    # the footnote: the tension grows by sec(alpha_f), sin(alpha_f) = 2 R_0 / L_0, "5.76 mm instead of 5.5"
+    assert 5.5 / math.cos(math.asin(2 * 25.0 / 168.0)) == pytest.approx(5.76, abs=0.005)
     assert p.L_0_mm == pytest.approx(168, abs=1.0)        # "L_0 = L_f + Delta L ~ 168 mm"
     assert p.d_mm == pytest.approx(2.5, abs=0.06)         # "d ~ 2.5 mm"
     assert p.d_mm == pytest.approx(2.60 / math.sqrt(1 + p.delta_L_mm / 162), abs=0.01)

@@ -1,0 +1,211 @@
+"""Figures, renderings, geometry files and ``report.html`` from the saved results of ``ctbundle analyze``.
+
+:func:`render_results` reads an analysis folder (``summary.json``, ``tracks.csv``,
+``filaments.csv``, ``profiles.csv``) and writes beside them:
+
+* ``figures/*.png`` -- the paper-style plots of :mod:`ctbundle.figures`;
+* ``renders/tubes.png`` (tubes coloured by phi, with the segmented surface when the
+  volume is at hand), ``renders/slab.png`` (the central section along the axis),
+  optionally ``renders/turntable.gif`` / ``.mp4``;
+* ``centrelines.vtp`` (ParaView), ``meshes/filaments.<fmt>`` and, with the volume,
+  ``meshes/surface.<fmt>``;
+* ``report.html`` -- one self-contained page (images embedded) with the run's
+  parameters, the summary numbers, the per-filament table, every figure and
+  rendering, and the warnings and flags.
+
+``render_3d=False`` (``--no-render``) keeps the figures and the report and skips
+the 3D part (renderings, meshes, ``.vtp``).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from . import figures
+
+__all__ = ["SavedResults", "load_results", "render_results", "write_report"]
+
+
+@dataclass(frozen=True)
+class SavedResults:
+    """The tables of an analysis folder."""
+
+    folder: Path
+    summary: dict
+    tracks: pd.DataFrame
+    filaments: pd.DataFrame
+    profiles: pd.DataFrame
+
+
+def load_results(folder) -> SavedResults:
+    """Read an analysis folder written by ``ctbundle analyze`` (a ValueError naming what is missing)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: not a folder of ctbundle analyze results")
+    needed = ("summary.json", "tracks.csv", "filaments.csv", "profiles.csv")
+    missing = [name for name in needed if not (folder / name).is_file()]
+    if missing:
+        raise ValueError(f"{folder}: missing {', '.join(missing)}; run ctbundle analyze with --out {folder} first")
+    summary = json.loads((folder / "summary.json").read_text())
+    tracks = pd.read_csv(folder / "tracks.csv")
+    for col in ("s_mm", "r_mm", "phi_deg", "region"):
+        if col not in tracks:
+            raise ValueError(f"{folder / 'tracks.csv'}: no {col} column; it comes from ctbundle analyze, "
+                             f"not ctbundle track")
+    return SavedResults(folder, summary, tracks, pd.read_csv(folder / "filaments.csv"),
+                        pd.read_csv(folder / "profiles.csv"))
+
+
+def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 900), turntable: str | None = None,
+                   mesh_format: str = "stl", color_by: str = "phi", parameters: dict | None = None) -> dict:
+    """Figures, renderings, geometry files and ``report.html`` for an analysis folder.
+
+    ``volume`` (the scanned array, memory-mapped is fine) adds the segmented surface, at the
+    threshold of ``summary.json``, to the tube rendering and the meshes. ``turntable`` is
+    ``"gif"`` or ``"mp4"`` (MP4 needs imageio-ffmpeg). ``parameters`` are shown in the report
+    (the command line's options). Returns {"figures": {...}, "renders": {...}, "files": [...],
+    "seconds": {...}}.
+    """
+    res = load_results(folder)
+    folder = res.folder
+    s = res.summary
+    spacing = tuple(s["voxel_size_mm"])
+    d_mm = float(s["diameter_mm"])
+    timing = {}
+    start = time.perf_counter()
+    figs = figures.plot_all(res.tracks, res.filaments, res.profiles, s, folder / "figures")
+    timing["figures"] = time.perf_counter() - start
+    renders, files, notes = {}, [], []
+    if render_3d:
+        from . import render
+
+        start = time.perf_counter()
+        surface = None
+        if volume is not None:
+            surface = render.surface_mesh(volume, float(s["tracking"]["threshold"]), spacing)
+        renders["tubes.png"] = (f"tracked filaments coloured by {color_by}"
+                                + (", segmented surface behind" if surface is not None else ""),
+                                render.render_tubes(res.tracks, spacing, d_mm, folder / "renders" / "tubes.png",
+                                                    size=size, color_by=color_by, surface=surface))
+        if s.get("bundle"):
+            renders["slab.png"] = ("central 5 mm of the bundle seen along the twist axis, coloured by phi",
+                                   render.render_slab(res.tracks, spacing, d_mm, s["axis"]["direction"],
+                                                      folder / "renders" / "slab.png", size=(size[1], size[1])))
+        else:
+            notes.append("no bundle region: no central slab rendering")
+        if turntable:
+            renders[f"turntable.{turntable}"] = ("turntable", render.turntable(
+                res.tracks, spacing, d_mm, folder / "renders" / f"turntable.{turntable}", color_by=color_by))
+        timing["renders"] = time.perf_counter() - start
+        start = time.perf_counter()
+        render.centrelines(res.tracks, spacing).save(str(folder / "centrelines.vtp"))
+        files.append(folder / "centrelines.vtp")
+        files.append(render.export_mesh(render.filament_meshes(res.tracks, spacing, d_mm),
+                                        folder / "meshes" / f"filaments.{mesh_format}"))
+        if surface is not None:
+            files.append(render.export_mesh(surface, folder / "meshes" / f"surface.{mesh_format}"))
+        timing["meshes"] = time.perf_counter() - start
+    start = time.perf_counter()
+    files.append(write_report(res, figs, renders, folder / "report.html", parameters=parameters,
+                              notes=notes + ([] if render_3d else ["3D rendering skipped (--no-render)"])))
+    timing["report"] = time.perf_counter() - start
+    return {"figures": figs, "renders": renders, "files": files, "seconds": timing}
+
+
+def _img(path: Path) -> str:
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    mime = "image/gif" if str(path).endswith(".gif") else "image/png"
+    return f'<img src="data:{mime};base64,{data}" alt="{html.escape(Path(path).name)}">'
+
+
+def _fmt(value, spec=".4g"):
+    if value is None:
+        return "n/a"
+    if isinstance(value, float):
+        return format(value, spec)
+    return html.escape(str(value))
+
+
+def _summary_rows(s: dict) -> list[tuple[str, str]]:
+    b = s.get("bundle")
+    rows = [("filaments", _fmt(s["n_filaments"])),
+            ("voxel size (dz, dy, dx)", ", ".join(f"{v:.4g}" for v in s["voxel_size_mm"]) + " mm"),
+            ("diameter d", f"{s['diameter_mm']:.3f} mm"),
+            ("twist axis tilt", f"{s['axis']['tilt_deg']:.2f} deg"),
+            ("bundle", "none (hyperboloid regime)" if not b else
+             f"slices {b['z_start']}-{b['z_end']}, L_B = {b['length_mm']:.2f} mm"),
+            ("central cross-section", f"slice {s['central']['z']}: R_g = {_fmt(s['central']['R_g_mm'])} mm, "
+                                      f"R_min = {_fmt(s['central']['R_min_mm'])} mm, "
+                                      f"R_max = {_fmt(s['central']['R_max_mm'])} mm"),
+            ("Omega_B (Eq. 2)", f"{_fmt(s.get('twist_rate_rad_per_mm'))} +- {_fmt(s.get('twist_rate_se_rad_per_mm'))}"
+                                " rad/mm"),
+            ("alpha_f", f"{_fmt(s.get('alpha_f_deg'))} deg (spread {_fmt(s.get('alpha_f_spread_deg'))})"),
+            ("clamp distance L", f"{_fmt(s.get('length_mm'))} mm"),
+            ("contacts per section", _fmt(s.get("contacts", {}).get("mean_per_section")))]
+    m = s.get("model") or {}
+    if "skipped" in m:
+        rows.append(("model comparison", html.escape(m["skipped"])))
+    elif m:
+        rows.append(("theta, theta_c", f"{m['theta_deg']:g} deg; {m['theta_c_eq1_deg']:.1f} (Eq. 1), "
+                                       f"{m['theta_c_exact_deg']:.1f} (exact), used {m['theta_c_used_deg']:.1f} deg"))
+        if m.get("twist_rate"):
+            tw = m["twist_rate"]
+            rows.append(("Omega_B measured / predicted", f"{_fmt(tw['measured_rad_per_mm'])} / "
+                                                         f"{_fmt(tw['predicted_rad_per_mm'])} rad/mm"))
+        rows.append(("alpha_f measured / predicted", f"{_fmt(m['alpha_f_deg']['measured'])} / "
+                                                     f"{_fmt(m['alpha_f_deg']['predicted'])} deg"))
+        tq = m.get("torque_Nmm")
+        if tq:
+            rows.append(("torque", ", ".join(f"{k} = {_fmt(v)}" for k, v in tq.items())))
+        for note in m.get("notes", []):
+            rows.append(("model note", html.escape(note)))
+    return rows
+
+
+def write_report(res: SavedResults, figs: dict, renders: dict, path, *, parameters: dict | None = None,
+                 notes=()) -> Path:
+    """One self-contained HTML page: parameters, summary, per-filament table, figures, renderings, flags."""
+    s = res.summary
+    parts = ["<!DOCTYPE html>", "<html lang=\"en\"><head><meta charset=\"utf-8\">",
+             f"<title>ctbundle report: {html.escape(res.folder.name)}</title>",
+             "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}"
+             "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}"
+             "img{max-width:100%;margin:0.5em 0}figure{margin:1em 0}.flag{color:#a00}</style></head><body>",
+             f"<h1>ctbundle report: {html.escape(res.folder.name)}</h1>"]
+    if parameters:
+        parts.append("<h2>Parameters</h2><table>")
+        parts += [f"<tr><th>{html.escape(str(k))}</th><td>{_fmt(v)}</td></tr>" for k, v in parameters.items()]
+        parts.append("</table>")
+    parts.append("<h2>Summary</h2><table>")
+    parts += [f"<tr><th>{html.escape(k)}</th><td>{v}</td></tr>" for k, v in _summary_rows(s)]
+    parts.append("</table>")
+    parts.append("<h2>Warnings and quality flags</h2>")
+    flags, warnings = s.get("flags", []), s.get("warnings", [])
+    if not flags and not warnings and not notes:
+        parts.append("<p>none</p>")
+    parts.append("<ul>" + "".join(f"<li class=\"flag\">flag: {html.escape(f)}</li>" for f in flags)
+                 + "".join(f"<li>{html.escape(w)}</li>" for w in warnings)
+                 + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>")
+    parts.append("<h2>Filaments</h2>")
+    parts.append(res.filaments.to_html(index=False, float_format=lambda v: f"{v:.3f}", na_rep="",
+                                       border=0))
+    for title, items in (("Figures", figs), ("Renderings", renders)):
+        if items:
+            parts.append(f"<h2>{title}</h2>")
+            for name, (caption, file) in items.items():
+                parts.append(f"<figure id=\"{html.escape(name)}\">{_img(file)}"
+                             f"<figcaption>{html.escape(caption)} ({html.escape(name)})</figcaption></figure>")
+    parts.append("<p><small>written by ctbundle; images are embedded, and also in figures/ and renders/ "
+                 "beside this file</small></p></body></html>")
+    path = Path(path)
+    tmp = path.with_suffix(".html.tmp")
+    tmp.write_text("\n".join(parts), encoding="utf-8")
+    tmp.replace(path)
+    return path
