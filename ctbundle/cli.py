@@ -146,7 +146,6 @@ def _cmd_track(args) -> int:
     from .track import track_volume
 
     out = check_output(args.out, args.force)  # before the work, not after
-    _check_turntable(args)
     vol = _open(args)
     start = time.perf_counter()
     result = track_volume(vol.data, vol.voxel_size_mm, **_tracking_kwargs(args))
@@ -167,7 +166,7 @@ def _cmd_analyze(args) -> int:
     from .analyze import analyze_volume, check_output, write_results
 
     out = check_output(args.out, args.force)  # before the work, not after
-    _check_turntable(args)
+    _check_render_options(args)
     vol = _open(args)
     start = time.perf_counter()
     result = analyze_volume(vol.data, vol.voxel_size_mm, theta_deg=args.theta, theta_c_deg=args.theta_c,
@@ -208,8 +207,11 @@ def _cmd_analyze(args) -> int:
     return 0
 
 
-def _check_turntable(args) -> None:
-    if getattr(args, "turntable", None) == "mp4":
+def _check_render_options(args) -> None:
+    """Refuse render options that would fail only after the analysis."""
+    if min(args.size) < 16:
+        raise ValueError(f"--size {args.size[0]} {args.size[1]}: give the image width and height in pixels, >= 16")
+    if args.turntable == "mp4":
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
@@ -229,7 +231,7 @@ def _report(out, args, *, volume, parameters) -> None:
     except (RuntimeError, OSError, ImportError) as exc:
         if args.no_render:
             raise
-        warnings.warn(f"3D rendering failed ({exc}); writing the report without it")
+        warnings.warn(f"3D rendering failed ({exc}); writing the report without it", stacklevel=2)
         done = render_results(out, render_3d=False, **kw)
     made = [f"figures/ ({len(done['figures'])})"] + [f"renders/{name}" for name in done["renders"]]
     made += [str(Path(f).relative_to(out)) for f in done["files"]]
@@ -251,7 +253,7 @@ def _cmd_render(args) -> int:
     from .io import read_volume
     from .report import load_results
 
-    _check_turntable(args)
+    _check_render_options(args)
     saved = load_results(args.folder)   # fails early, naming what is missing
     volume = None
     if not (args.no_surface or args.no_render):

@@ -66,19 +66,25 @@ def _shade_bundle(ax, summary, dz):
         ax.axvspan(b["z_start"] * dz, b["z_end"] * dz, color="0.92", zorder=0, label="bundle")
 
 
+def _along_z(summary, height=3.6):
+    """A figure with z (mm) along x and the bundle region shaded; (fig, ax, dz)."""
+    plt = _pyplot()
+    dz = summary["voxel_size_mm"][0]
+    fig, ax = plt.subplots(figsize=(7, height), constrained_layout=True)
+    _shade_bundle(ax, summary, dz)
+    return fig, ax, dz
+
+
 def _per_filament(ax, tracks, column, x="z", scale=1.0, rows=None, **kw):
     cmap = _pyplot().get_cmap("tab20")
     data = tracks if rows is None else tracks[rows]
-    for k, (fid, tr) in enumerate(data.groupby("filament")):
+    for k, (_, tr) in enumerate(data.groupby("filament")):
         ax.plot(tr[x] * scale, tr[column], lw=0.9, color=cmap(k % 20), **kw)
 
 
 def plot_radii(tracks, summary, path) -> Path:
     """r_i(z) of every filament, the bundle region shaded."""
-    plt = _pyplot()
-    dz = summary["voxel_size_mm"][0]
-    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
-    _shade_bundle(ax, summary, dz)
+    fig, ax, dz = _along_z(summary, height=3.6)
     _per_filament(ax, tracks, "r_mm", scale=dz)
     ax.set(xlabel="z (mm)", ylabel="r_i (mm)", title="distance of each filament from the twist axis")
     return _save(fig, path)
@@ -86,10 +92,7 @@ def plot_radii(tracks, summary, path) -> Path:
 
 def plot_bundle_radii(profiles, summary, path) -> Path:
     """R_g, R_min and R_max of every slice along z."""
-    plt = _pyplot()
-    dz = summary["voxel_size_mm"][0]
-    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
-    _shade_bundle(ax, summary, dz)
+    fig, ax, dz = _along_z(summary, height=3.6)
     z = profiles.z * dz
     for col, label, colour in (("R_max_mm", "R_max", "C3"), ("R_g_mm", "R_g", "k"), ("R_min_mm", "R_min", "C0")):
         ax.plot(z, profiles[col], label=label, color=colour, lw=1.2)
@@ -147,17 +150,15 @@ def plot_phi_predicted(filaments, summary, path) -> Path:
 
 def plot_alpha(tracks, summary, path) -> Path:
     """The inclination of every filament along z in the fan-outs (before contact: along the whole path)."""
-    plt = _pyplot()
-    dz = summary["voxel_size_mm"][0]
-    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
-    _shade_bundle(ax, summary, dz)
+    fig, ax, dz = _along_z(summary, height=3.6)
     rows = tracks.region.isin(["fanout_low", "fanout_high", "hyperboloid"])
-    cmap = plt.get_cmap("tab20")
-    for k, (fid, tr) in enumerate(tracks[rows].groupby("filament")):
+    cmap = _pyplot().get_cmap("tab20")
+    for k, (_, tr) in enumerate(tracks[rows].groupby("filament")):
         for _, part in tr.groupby("region"):
             ax.plot(part.z * dz, part.phi_deg, lw=0.9, color=cmap(k % 20))
     if summary.get("alpha_f_deg") is not None:
-        ax.axhline(summary["alpha_f_deg"], color="k", ls="--", lw=0.8, label=f"alpha_f = {summary['alpha_f_deg']:.1f} deg")
+        ax.axhline(summary["alpha_f_deg"], color="k", ls="--", lw=0.8,
+                   label=f"alpha_f = {summary['alpha_f_deg']:.1f} deg")
         ax.legend(frameon=False)
     ax.set(xlabel="z (mm)", ylabel="inclination (deg)", title="fan-out inclination alpha_i")
     return _save(fig, path)
@@ -165,9 +166,7 @@ def plot_alpha(tracks, summary, path) -> Path:
 
 def plot_migration(tracks, profiles, summary, path) -> Path:
     """Migration Y_i = (r_i / R_B)^2 along z in the bundle (R_B: mean of the per-slice R_max there)."""
-    plt = _pyplot()
-    dz = summary["voxel_size_mm"][0]
-    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    fig, ax, dz = _along_z(summary, height=3.6)
     inside = tracks[tracks.region == "bundle"]
     if len(inside):
         R_B = float(profiles.R_max_mm[profiles.region == "bundle"].mean())
@@ -182,10 +181,7 @@ def plot_migration(tracks, profiles, summary, path) -> Path:
 
 def plot_contacts(profiles, summary, path) -> Path:
     """Touching pairs per cross-section along z."""
-    plt = _pyplot()
-    dz = summary["voxel_size_mm"][0]
-    fig, ax = plt.subplots(figsize=(7, 3.2), constrained_layout=True)
-    _shade_bundle(ax, summary, dz)
+    fig, ax, dz = _along_z(summary, height=3.2)
     ax.plot(profiles.z * dz, profiles.contacts, color="k", lw=1)
     ax.set(xlabel="z (mm)", ylabel="contacts per section", title="touching pairs", ylim=(0, None))
     return _save(fig, path)

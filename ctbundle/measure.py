@@ -609,8 +609,9 @@ def _contacts(tr, spacing, d, tolerance) -> pd.DataFrame:
             continue
         window = path[:, max(0, k - w):k + w + 1]                        # (n, W, 3)
         diff = here[:, None, None, :] - window[None, :, :, :]            # (i, j, W, 3): centre i to path j
-        with np.errstate(invalid="ignore"):
-            dist = np.sqrt(np.nanmin((diff**2).sum(axis=3), axis=2)) if window.shape[1] else None
+        sq = (diff**2).sum(axis=3)
+        # a neighbour absent from the whole window (not yet entered, or left the view) is far away
+        dist = np.sqrt(np.where(np.isnan(sq), np.inf, sq).min(axis=2))
         pair = np.fmin(dist[iu, ju], dist[ju, iu])
         with np.errstate(invalid="ignore"):
             touch = pair <= limit

@@ -217,7 +217,6 @@ _COLOUR_BY = {"phi": ("phi_deg", "phi (deg)", "viridis"), "r": ("r_mm", "r (mm)"
 
 def _tube_polydata(tracks, spacing, diameter_mm, color_by, n_sides):
     """Tubes as pyvista PolyData with the colouring scalar on their points."""
-    pv = _pyvista()
     scalar, _, _ = _COLOUR_BY[color_by]
     if scalar not in tracks:
         raise ValueError(f"colour by {color_by!r} needs the column {scalar!r} in the tracks (from ctbundle analyze)")

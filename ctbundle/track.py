@@ -475,11 +475,14 @@ class _Tracker:
                                              np.ascontiguousarray(preds, np.float64))
         typical = float(np.median(self._expected_areas(metrics)))
         capacity = np.maximum(1, np.round(blobs.areas / typical)).astype(int)
-        # one column per slot of every blob within the gate: its capacity, plus two penalised spares
+        # one column per slot of every blob within the gate: its capacity, plus penalised spares. A
+        # dense bundle packs sections tighter than their expected areas (and the median expected area
+        # is an oblique fan-out's where filaments enter the bundle), so its area undercounts them:
+        # half as many spares again as its capacity, at least two.
         near = np.flatnonzero(to_blob.min(axis=0) <= gate)
         if not len(near):
             return {}
-        slots = capacity[near] + 2
+        slots = capacity[near] + np.maximum(2, (capacity[near] + 1) // 2)
         columns = np.repeat(near, slots)
         rank = np.arange(len(columns)) - np.repeat(np.cumsum(slots) - slots, slots)  # slot number in its blob
         cost = to_blob[:, columns] + np.where(rank >= np.repeat(capacity[near], slots), spare_cost, 0.0)

@@ -4,8 +4,8 @@
 
 Runs ``analyze_volume`` on ``sample_volumes/n16_theta720.tif`` (the baseline), writes the results
 to a temporary folder and times ``render_results`` there: figures, renderings (tubes with the
-segmented surface, central slab, a 36-frame GIF turntable), centrelines.vtp, meshes and
-report.html. Prints each part's seconds and the ratio of the whole report to the analysis.
+segmented surface, central slab), centrelines.vtp, meshes and report.html, then the same with a
+36-frame GIF turntable. Prints each part's seconds and the ratio of the report to the analysis.
 With ``--readme`` it also writes docs/sample_render.png (tubes and slab side by side).
 """
 
@@ -41,8 +41,11 @@ def main(argv=None) -> int:
         out = write_results(result, Path(tmp) / "n16")
         render_results(out, volume=vol.data, size=(400, 300))               # VTK/EGL start-up, fonts
         start = time.perf_counter()
-        done = render_results(out, volume=vol.data, turntable="gif")
+        done = render_results(out, volume=vol.data)
         total = time.perf_counter() - start
+        start = time.perf_counter()
+        render_results(out, volume=vol.data, turntable="gif")
+        with_gif = time.perf_counter() - start
         sizes = {f.name: f.stat().st_size for f in map(Path, done["files"])}
         if args.readme:
             tubes = Image.open(out / "renders" / "tubes.png").convert("RGB")
@@ -59,6 +62,7 @@ def main(argv=None) -> int:
     for part, seconds in done["seconds"].items():
         print(f"{part:<21} {seconds:6.2f} s")
     print(f"report in all         {total:6.2f} s  (report / analysis = {total / analysis:.2f})")
+    print(f"with a GIF turntable  {with_gif:6.2f} s  (report / analysis = {with_gif / analysis:.2f})")
     print("files                 " + ", ".join(f"{k} {v / 2**20:.1f} MiB" for k, v in sizes.items()))
     faces = sum(len(m.faces) for m in render.filament_meshes(result.bundle.tracks, vol.voxel_size_mm,
                                                               result.bundle.diameter_mm))

@@ -187,3 +187,16 @@ def test_model_comparison_is_skipped_without_theta_and_says_how(tilted8):
                        params.diameter_mm)
     result = AnalysisResult(tracking=None, bundle=m)
     assert result.model is None and "--theta" in MODEL_SKIPPED and "--clamp-radius" in MODEL_SKIPPED
+
+
+def test_a_filament_absent_from_part_of_the_volume_is_measured_without_warnings(tilted8):
+    """Contacts with a neighbour that has not entered the view yet: no NaN warning, no contact counted."""
+    params, _, truth = tilted8
+    centres = truth.centres_outside_clamps()[["filament", "z", "y", "x"]]
+    late = centres[~((centres.filament == 0) & (centres.z < centres.z.min() + 60))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = measure_bundle(late, truth.voxel_size_mm, params.diameter_mm)
+    early = m.contacts[m.contacts.z < late.z.min() + 50]
+    assert not ((early.filament_a == 0) | (early.filament_b == 0)).any()
+    assert m.bundle is not None
