@@ -264,7 +264,16 @@ def _cmd_render(args) -> int:
             raise ValueError(f"--volume {args.volume}: no such file or folder")
         else:
             print("surface      skipped: the scanned volume is not at hand (give --volume)")
+    if args.show:
+        from .render import require_display
+
+        require_display()
     _report(Path(args.folder), args, volume=volume, parameters=saved.summary.get("run", {}).get("options"))
+    if args.show:
+        from .render import show_tubes
+
+        show_tubes(saved.tracks, tuple(saved.summary["voxel_size_mm"]), float(saved.summary["diameter_mm"]),
+                   color_by=args.color_by)
     return 0
 
 
@@ -493,6 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("folder", metavar="DIR", help="output folder of ctbundle analyze")
     ren.add_argument("--volume", help="the scanned volume, for the segmented surface (default: the one analysed)")
     ren.add_argument("--no-surface", action="store_true", help="no segmented surface")
+    ren.add_argument("--show", action="store_true", help="also open an interactive window (needs a display)")
     _render_options(ren)
     ren.set_defaults(func=_cmd_render)
 

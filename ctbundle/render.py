@@ -12,7 +12,8 @@ mesh formats' point order ``(x, y, z)``: ``x = x_vox dx``, ``y = y_vox dy``,
 * :func:`surface_mesh` -- the segmented volume's surface by marching cubes on a
   zero-padded (so closed) and optionally downsampled volume, normals outward.
 * :func:`render_tubes`, :func:`render_slab`, :func:`turntable` -- off-screen
-  renderings (PNG, GIF, MP4 with imageio-ffmpeg).
+  renderings (PNG, GIF, MP4 with imageio-ffmpeg); :func:`show_tubes` an
+  interactive window where a display exists.
 
 Headless machines need no display: when ``DISPLAY`` is unset, VTK is told to
 use its EGL window (``VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow``) before it
@@ -29,7 +30,7 @@ import pandas as pd
 from scipy.signal import savgol_filter
 
 __all__ = ["centrelines", "tube_mesh", "filament_meshes", "surface_mesh", "export_mesh", "render_tubes",
-           "render_slab", "turntable", "MESH_FORMATS"]
+           "render_slab", "turntable", "show_tubes", "MESH_FORMATS"]
 
 MESH_FORMATS = ("stl", "ply", "obj", "glb")
 
@@ -39,7 +40,6 @@ def _pyvista():
         os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
     import pyvista as pv
 
-    pv.OFF_SCREEN = True
     return pv
 
 
@@ -266,6 +266,23 @@ def render_tubes(tracks: pd.DataFrame, spacing, diameter_mm: float, path, *, siz
     pl.screenshot(str(path))
     pl.close()
     return path
+
+
+def require_display() -> None:
+    """A ValueError unless a window can be opened (DISPLAY set, or Windows / macOS)."""
+    if not os.environ.get("DISPLAY") and os.name == "posix" and not os.uname().sysname == "Darwin":
+        raise ValueError("--show needs a display (DISPLAY is not set); the renderings are written off screen")
+
+
+def show_tubes(tracks: pd.DataFrame, spacing, diameter_mm: float, *, color_by: str = "phi", n_sides: int = 12):
+    """Open an interactive window with the tubes (needs a display; everything else renders off screen)."""
+    require_display()
+    pv = _pyvista()
+    pl = pv.Plotter(window_size=[1200, 900])
+    pl.set_background("white")
+    _add_tubes(pl, _tube_polydata(tracks, spacing, diameter_mm, color_by, n_sides), color_by)
+    _view(pl)
+    pl.show()
 
 
 def render_slab(tracks: pd.DataFrame, spacing, diameter_mm: float, axis_direction_zyx, path, *,

@@ -173,8 +173,11 @@ def test_report_embeds_every_figure_and_rendering(analysed):
     assert "table" in parser.tags and "html" in parser.tags
 
 
-def test_render_command_redraws_and_refuses_what_is_not_an_analysis(analysed, tmp_path, capsys):
+def test_render_command_redraws_and_refuses_what_is_not_an_analysis(analysed, tmp_path, capsys, monkeypatch):
     out, _, _, _ = analysed
+    monkeypatch.delenv("DISPLAY", raising=False)
+    assert main(["render", str(out), "--show"]) == 2          # no window without a display, said before any work
+    assert "needs a display" in capsys.readouterr().err
     (out / "report.html").unlink()
     assert main(["render", str(out), "--no-render"]) == 0
     assert (out / "report.html").exists() and "report.html" in capsys.readouterr().out
