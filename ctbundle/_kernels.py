@@ -4,7 +4,8 @@ They run once per merged blob and slice, over every pixel and every section near
 it; in NumPy their temporaries cost more than the arithmetic. The maths is
 documented where they are called, in :mod:`ctbundle.track`; these functions only
 loop. ``cache=True`` keeps the compiled code next to this file, so only the
-first run after an install pays the compilation (a few seconds).
+first run after an install pays the compilation (a few seconds); ``nogil=True``
+lets the segmentation threads run while the tracker is in a kernel.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pairs(pts, centres, slopes, a_mm, margin_mm, scale):
     """Pixel-major (pixel, section) pairs: the pixels within ``margin_mm`` of each section's ellipse
     (the ellipse grown by the margin along both axes); the section of each pair and pointers."""
@@ -39,7 +40,7 @@ def _pairs(pts, centres, slopes, a_mm, margin_mm, scale):
     return sec[:n], ptr
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def union_fit(pts, w, centres, slopes, a_mm, scale, edge_px, fit_shape, slope_weight, iterations):
     """Gauss-Newton fit of the blurred union of oblique sections; see ``track._fit_union``."""
     m = centres.shape[0]
@@ -147,7 +148,7 @@ def union_fit(pts, w, centres, slopes, a_mm, scale, edge_px, fit_shape, slope_we
     return c, s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def nearest_section(pts, centres, metrics, scale, q_max):
     """Index of the section nearest each pixel in its own metric, or -1 beyond ``q_max``."""
     n_pix, m = pts.shape[0], centres.shape[0]
@@ -166,7 +167,7 @@ def nearest_section(pts, centres, metrics, scale, q_max):
     return label
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lloyd(pts, w, centres, metrics, scale, q_max, iterations):
     """Lloyd iterations of the elliptical Voronoi partition: final centres and each pixel's section."""
     m = centres.shape[0]
@@ -194,7 +195,7 @@ def lloyd(pts, w, centres, metrics, scale, q_max, iterations):
     return c, label
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def distance_to_blobs(coords, labels, n_blobs, points):
     """Distance (pixels) from every point (m, 2) to the nearest pixel of every blob: (m, n_blobs)."""
     m = points.shape[0]

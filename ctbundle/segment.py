@@ -18,7 +18,9 @@ slices show clamps (a disc much larger than any bundle section).
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Iterable, Iterator
@@ -225,9 +227,16 @@ def iter_segmented(volume, plan: SegmentationPlan, slices: Iterable[int], *, wor
         for z in slices:
             yield one(z)
         return
+    # a window of workers * chunk slices in flight, refilled as each is consumed: the threads segment
+    # ahead while the caller tracks (scipy's filters and the compiled kernels release the GIL)
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for start in range(0, len(slices), workers * chunk):
-            yield from pool.map(one, slices[start:start + workers * chunk])
+        ahead = iter(slices)
+        pending = deque(pool.submit(one, z) for z in itertools.islice(ahead, workers * chunk))
+        while pending:
+            result = pending.popleft().result()
+            for z in itertools.islice(ahead, 1):
+                pending.append(pool.submit(one, z))
+            yield result
 
 
 def ellipse_from_moments(coords: np.ndarray, spacing=(1.0, 1.0), weights: np.ndarray | None = None) -> dict:
