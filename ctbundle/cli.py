@@ -225,7 +225,7 @@ def _report(out, args, *, volume, parameters) -> None:
 
     start = time.perf_counter()
     kw = dict(volume=volume, size=tuple(args.size), turntable=args.turntable, mesh_format=args.mesh_format,
-              color_by=args.color_by, parameters=parameters)
+              color_by=args.color_by, highlight=args.highlight, parameters=parameters)
     try:
         done = render_results(out, render_3d=not args.no_render, **kw)
     except (RuntimeError, OSError, ImportError) as exc:
@@ -238,6 +238,13 @@ def _report(out, args, *, volume, parameters) -> None:
     print(f"report       {', '.join(made)} in {time.perf_counter() - start:.1f} s")
 
 
+def _id_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give filament numbers separated by commas, e.g. 0,5,11") from None
+
+
 def _render_options(parser) -> None:
     g = parser.add_argument_group("report and rendering")
     g.add_argument("--no-render", action="store_true", help="skip the 3D part (renderings, meshes, .vtp)")
@@ -247,6 +254,8 @@ def _render_options(parser) -> None:
     g.add_argument("--turntable", choices=("gif", "mp4"), help="also a turntable animation (mp4 needs imageio-ffmpeg)")
     g.add_argument("--mesh-format", choices=("stl", "ply", "obj", "glb"), default="stl",
                    help="format of meshes/filaments.* and meshes/surface.* (stl)")
+    g.add_argument("--highlight", metavar="I,J,...", type=_id_list,
+                   help="filaments drawn in colour in the view along the axis (default: innermost, median, outermost)")
 
 
 def _cmd_render(args) -> int:

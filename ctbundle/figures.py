@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["plot_model", "plot_radii", "plot_bundle_radii", "plot_phi_r", "plot_phi_predicted", "plot_alpha",
-           "plot_migration", "plot_contacts", "plot_axis_view", "plot_all", "FIGURES"]
+           "plot_migration", "plot_contacts", "plot_axis_view", "plot_all"]
 
 
 def _pyplot():
@@ -211,6 +211,10 @@ def plot_axis_view(tracks, summary, path, highlight=None) -> Path:
     point, u, v = axis_frame(summary)
     pos = tracks[["z", "y", "x"]].to_numpy(float) * spacing - point
     proj = np.column_stack([pos @ u, pos @ v])
+    known = set(tracks.filament.unique().tolist())
+    if highlight is not None and not set(highlight) <= known:
+        raise ValueError(f"--highlight {','.join(map(str, highlight))}: filaments are numbered "
+                         f"{min(known)}-{max(known)}")
     if highlight is None:
         central = _central_radius(tracks)
         order = central.sort_values().index.to_numpy()
@@ -240,20 +244,25 @@ def _central_radius(tracks):
     return near.groupby("filament").r_mm.mean()
 
 
-FIGURES = {
-    "radii.png": ("r_i(z) of every filament", lambda t, f, p, s, path: plot_radii(t, s, path)),
-    "bundle_radii.png": ("R_g, R_min, R_max along z", lambda t, f, p, s, path: plot_bundle_radii(p, s, path)),
-    "phi_r.png": ("phi_i against r_i and Eq. (2)", lambda t, f, p, s, path: plot_phi_r(f, s, path)),
-    "phi_predicted.png": ("measured against predicted phi_i", lambda t, f, p, s, path: plot_phi_predicted(f, s, path)),
-    "alpha.png": ("fan-out inclination along z", lambda t, f, p, s, path: plot_alpha(t, s, path)),
-    "migration.png": ("migration Y_i(z)", lambda t, f, p, s, path: plot_migration(t, p, s, path)),
-    "contacts.png": ("contacts per cross-section along z", lambda t, f, p, s, path: plot_contacts(p, s, path)),
-    "axis_view.png": ("trajectories seen along the twist axis", lambda t, f, p, s, path: plot_axis_view(t, s, path)),
-}
+def plot_all(tracks, filaments, profiles, summary, folder, *, highlight=None) -> dict:
+    """Every per-scan figure into ``folder``: {file name: (caption, path)}.
 
-
-def plot_all(tracks, filaments, profiles, summary, folder) -> dict:
-    """Every figure of :data:`FIGURES` into ``folder``; {file name: (caption, path)}."""
+    ``highlight``: the filaments drawn in colour in the view along the axis (default: innermost,
+    median and outermost).
+    """
     folder = Path(folder)
-    return {name: (caption, draw(tracks, filaments, profiles, summary, folder / name))
-            for name, (caption, draw) in FIGURES.items()}
+    figures = {
+        "radii.png": ("r_i(z) of every filament", plot_radii(tracks, summary, folder / "radii.png")),
+        "bundle_radii.png": ("R_g, R_min, R_max along z",
+                             plot_bundle_radii(profiles, summary, folder / "bundle_radii.png")),
+        "phi_r.png": ("phi_i against r_i and Eq. (2)", plot_phi_r(filaments, summary, folder / "phi_r.png")),
+        "phi_predicted.png": ("measured against predicted phi_i",
+                              plot_phi_predicted(filaments, summary, folder / "phi_predicted.png")),
+        "alpha.png": ("fan-out inclination along z", plot_alpha(tracks, summary, folder / "alpha.png")),
+        "migration.png": ("migration Y_i(z)", plot_migration(tracks, profiles, summary, folder / "migration.png")),
+        "contacts.png": ("contacts per cross-section along z", plot_contacts(profiles, summary,
+                                                                            folder / "contacts.png")),
+        "axis_view.png": ("trajectories seen along the twist axis",
+                          plot_axis_view(tracks, summary, folder / "axis_view.png", highlight=highlight)),
+    }
+    return figures

@@ -64,12 +64,14 @@ def load_results(folder) -> SavedResults:
 
 
 def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 900), turntable: str | None = None,
-                   mesh_format: str = "stl", color_by: str = "phi", parameters: dict | None = None) -> dict:
+                   mesh_format: str = "stl", color_by: str = "phi", highlight=None,
+                   parameters: dict | None = None) -> dict:
     """Figures, renderings, geometry files and ``report.html`` for an analysis folder.
 
     ``volume`` (the scanned array, memory-mapped is fine) adds the segmented surface, at the
     threshold of ``summary.json``, to the tube rendering and the meshes. ``turntable`` is
-    ``"gif"`` or ``"mp4"`` (MP4 needs imageio-ffmpeg). ``parameters`` are shown in the report
+    ``"gif"`` or ``"mp4"`` (MP4 needs imageio-ffmpeg). ``highlight``: filament ids drawn in colour in
+    the view along the axis. ``parameters`` are shown in the report
     (the command line's options). Returns {"figures": {...}, "renders": {...}, "files": [...],
     "seconds": {...}}.
     """
@@ -80,7 +82,7 @@ def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 9
     d_mm = float(s["diameter_mm"])
     timing = {}
     start = time.perf_counter()
-    figs = figures.plot_all(res.tracks, res.filaments, res.profiles, s, folder / "figures")
+    figs = figures.plot_all(res.tracks, res.filaments, res.profiles, s, folder / "figures", highlight=highlight)
     timing["figures"] = time.perf_counter() - start
     renders, files, notes = {}, [], []
     if render_3d:

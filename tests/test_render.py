@@ -191,3 +191,16 @@ def test_render_command_redraws_and_refuses_what_is_not_an_analysis(analysed, tm
     assert main(["render", str(track_only)]) == 2
     err = capsys.readouterr().err
     assert "s_mm" in err and len(err.strip().splitlines()) == 1
+
+
+def test_axis_view_draws_a_chosen_set_and_refuses_unknown_filaments(analysed, tmp_path):
+    from ctbundle import figures
+    from ctbundle.report import load_results
+
+    out, _, _, _ = analysed
+    saved = load_results(out)
+    path = figures.plot_axis_view(saved.tracks, saved.summary, tmp_path / "a.png", highlight=[0, 2])
+    img, chroma = _image_stats(path)
+    assert img.std() > 10 and (chroma > 60).any()
+    with pytest.raises(ValueError, match="numbered 0-3"):
+        figures.plot_axis_view(saved.tracks, saved.summary, tmp_path / "b.png", highlight=[7])
