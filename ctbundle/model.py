@@ -136,6 +136,11 @@ class ModelParams:
             object.__setattr__(self, "d_mm", thinned_diameter(self.d_0_mm, self.nu, self.delta_L_mm, self.L_f_mm))
         if self.L_0_mm is None:
             object.__setattr__(self, "L_0_mm", self.L_f_mm + self.delta_L_mm)
+        if self.n_c is not None and not self.n_c >= 0:
+            raise ValueError(f"n_c must be >= 0 contacts per cross-section, got {self.n_c}")
+        for name in ("d_mm", "L_0_mm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.R_B_mm is not None and not 0 < self.R_B_mm < self.R_0_mm:
             raise ValueError(f"R_B_mm must lie between 0 and R_0 = {self.R_0_mm} mm, got {self.R_B_mm}")
 

@@ -188,6 +188,10 @@ def test_params_reject_bad_values():
         m.ModelParams(1)
     with pytest.raises(ValueError, match="mu_MPa"):
         m.ModelParams(4, mu_MPa=-1.0)
+    with pytest.raises(ValueError, match="n_c must be"):
+        m.ModelParams(4, n_c=-1)
+    with pytest.raises(ValueError, match="R_B_mm must lie"):
+        m.ModelParams(4, R_B_mm=30.0)
     with pytest.raises(ValueError, match="give R_B_mm"):
         m.ModelParams(5).bundle_radius()
     with pytest.raises(ValueError, match="setup must be"):
