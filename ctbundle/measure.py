@@ -361,9 +361,9 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     bundle = None
     point, direction = _fit_axis(pos, slices, keep)
     for _ in range(_AXIS_ROUNDS):
-        s, r, _ = _radial(pos, point, direction)
+        s, r, perp = _radial(pos, point, direction)
         tr["s_mm"], tr["r_mm"] = s, r
-        bundle, keep_new = _bundle_region(tr, d, per_slice_contacts)
+        bundle, keep_new = _bundle_region(tr, perp, d, per_slice_contacts)
         if keep_new is None or len(keep_new) < 3:
             break
         keep = keep_new
@@ -374,10 +374,10 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         s, _, _ = _radial(pos, point, direction)
         lo, hi = np.percentile(s, [10, 90])
         point, direction = _fit_axis_s(pos, tr.filament.to_numpy(), point, direction, (lo, hi))
-    s, r, _ = _radial(pos, point, direction)
+    s, r, perp = _radial(pos, point, direction)
     tr["s_mm"], tr["r_mm"] = s, r
     if bundle is not None:
-        bundle, _ = _bundle_region(tr, d, per_slice_contacts)
+        bundle, _ = _bundle_region(tr, perp, d, per_slice_contacts)
 
     # the central cross-section: middle of the bundle (or of the tracks without one); the axis point there
     if bundle is not None:
@@ -502,8 +502,11 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         profiles=profiles, contacts=contacts, warnings=tuple(found), flags=tuple(flags))
 
 
-def _bundle_region(tr, d, per_slice_contacts):
-    """The bundle's ends from R_max(s), or None before contact; and the slices to refit the axis on."""
+def _bundle_region(tr, perp, d, per_slice_contacts):
+    """The bundle's ends from R_max(s), or None before contact; and the slices to refit the axis on.
+
+    ``perp``: each row's offset from the axis (mm, 3D, perpendicular to it), aligned with ``tr``.
+    """
     per = tr.groupby("z").agg(s=("s_mm", "mean"), rmax=("r_mm", "max"), count=("r_mm", "size"))
     per = per[per["count"] == per["count"].max()]  # slices that show every filament
     if len(per) < 5:
@@ -523,7 +526,7 @@ def _bundle_region(tr, d, per_slice_contacts):
     while hi < len(zs) - 1 and ok[hi + 1]:
         hi += 1
     s = per.s.to_numpy()
-    s_start, s_end, cut = _exits(tr, s[lo], s[hi], d)
+    s_start, s_end, cut = _exits(tr, perp, s[lo], s[hi], d)
     cut = cut or lo == 0 or hi == len(zs) - 1
     if s_end - s_start < 2 * d:
         return None, zs[middle]
@@ -535,7 +538,7 @@ def _bundle_region(tr, d, per_slice_contacts):
     return bundle, (trim if len(trim) >= 3 else keep)
 
 
-def _exits(tr, s_lo, s_hi, d):
+def _exits(tr, perp, s_lo, s_hi, d):
     """Bundle ends: at each end, the earliest exit of a filament from the helix.
 
     A filament's exit is where the straight line fitted to its fan-out (its centres at least a
@@ -550,7 +553,7 @@ def _exits(tr, s_lo, s_hi, d):
     quarter = 0.25 * (s_hi - s_lo)
     middle = 0.5 * (s_hi + s_lo)
     for _, g in tr.groupby("filament"):
-        s, r = g.s_mm.to_numpy(), g.r_mm.to_numpy()
+        s, r, q = g.s_mm.to_numpy(), g.r_mm.to_numpy(), perp[g.index.to_numpy()]
         core = np.abs(s - middle) <= quarter
         if not core.any():
             continue
@@ -558,8 +561,12 @@ def _exits(tr, s_lo, s_hi, d):
         for side, beyond in (("low", s < s_lo - d), ("high", s > s_hi + d)):
             if beyond.sum() < 5:
                 continue
-            # the fan-out's line as s -> (r^2 = a s^2 + b s + c), from its points: exact for a straight line
-            a, b, c = np.polyfit(s[beyond], r[beyond] ** 2, 2)
+            # the fan-out's line: its offset from the axis linear in s, q(s) = q0 + s q1 (a least-squares
+            # line in 3D); then r^2 = a s^2 + b s + c. (A quadratic fitted to r^2 alone extrapolates its
+            # vertex from one side and put the closest approach of tangent fan-outs 0.6-1.3 mm off.)
+            (q0, q1), *_ = np.linalg.lstsq(np.column_stack([np.ones(beyond.sum()), s[beyond]]), q[beyond],
+                                           rcond=None)
+            a, b, c = q1 @ q1, 2.0 * (q0 @ q1), q0 @ q0
             if a <= 0:
                 continue
             s_min = -b / (2 * a)
