@@ -541,13 +541,15 @@ def _bundle_region(tr, perp, d, per_slice_contacts):
 def _exits(tr, perp, s_lo, s_hi, d):
     """Bundle ends: at each end, the earliest exit of a filament from the helix.
 
-    A filament's exit is where the straight line fitted to its fan-out (its centres at least a
-    diameter beyond the region ``s_lo .. s_hi`` where R_max stays at the bundle radius) meets the
-    cylinder of the filament's radius in the bundle, on the clamp side: the fan-out starts on the
-    helix. That radius is first the filament's median over the region's central half, then (as
-    migration changes it along the bundle) its mean between one and two diameters inside the
-    exit found (beyond the bend of the junction), twice more. Where a line never comes that close (a tangent fan-out, with noise),
-    its closest approach. Without fan-outs at an end, the region's own end there (and ``cut``).
+    A filament's exit is where the straight line fitted to its fan-out (least squares in 3D through
+    its centres at least a diameter beyond the region ``s_lo .. s_hi`` where R_max stays at the
+    bundle radius; ``perp`` holds each row's offset from the axis) meets the cylinder of the
+    filament's radius in the bundle, on the clamp side: the fan-out starts on the helix. That
+    radius is first the filament's median over the region's central half, then (as migration
+    changes it along the bundle) its mean between one and two diameters inside the exit found
+    (beyond the bend of the junction), twice more. Where a line never comes that close (a tangent
+    fan-out, with noise), its closest approach. Without fan-outs at an end, the region's own end
+    there (and ``cut``).
     """
     found = {"low": [], "high": []}
     quarter = 0.25 * (s_hi - s_lo)
