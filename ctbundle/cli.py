@@ -389,7 +389,10 @@ def _cmd_model(args) -> int:
     print(f"contact      theta_c = {np.degrees(p.theta_c(exact=False)):.1f} deg (Eq. 1), "
           f"{np.degrees(p.theta_c()):.1f} deg (exact, straight filaments), "
           f"{np.degrees(p.theta_c_energy()):.1f} deg (energy model, R_B = {p.bundle_radius():g} mm)")
-    print(f"torque peak  {peak_M:.2f} N mm at {np.degrees(peak_theta):.1f} deg (Eq. 4)")
+    theta_c = p.theta_c()
+    at_contact = float(model.torque_hyperboloid(theta_c, p.load_N, p.R_0_mm, p.L_0_mm))
+    print(f"torque peak  {peak_M:.2f} N mm at {np.degrees(peak_theta):.1f} deg (Eq. 4); at contact "
+          f"{at_contact:.2f} N mm (Eq. 6, theta_c = {np.degrees(theta_c):.1f} deg)")
     cols = ["theta_deg", "regime", "L_mm", "L_over_L0", "epsilon_L", "M_Nmm", "M_eq4_Nmm", "E_s_mJ", "E_t_mJ",
             "E_b_mJ", "E_c_mJ", "E_el_mJ"]
     import pandas as pd

@@ -202,7 +202,7 @@ def test_model_command(tmp_path, capsys):
     out, plot = tmp_path / "model.csv", tmp_path / "model.png"
     assert main(["model", "--filaments", "16", "--theta", "0:1800:30", "--out", str(out), "--plot", str(plot)]) == 0
     text = capsys.readouterr().out
-    assert "theta_c = 148.3 deg (Eq. 1)" in text and "torque peak" in text
+    assert "theta_c = 148.3 deg (Eq. 1)" in text and "torque peak" in text and "at contact" in text
     table = pd.read_csv(out)
     assert len(table) == 61 and {"theta_deg", "L_over_L0", "M_Nmm", "E_el_mJ"} <= set(table.columns)
     assert plot.stat().st_size > 10_000
