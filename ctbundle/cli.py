@@ -211,6 +211,10 @@ def _check_render_options(args) -> None:
     """Refuse render options that would fail only after the analysis."""
     if min(args.size) < 16:
         raise ValueError(f"--size {args.size[0]} {args.size[1]}: give the image width and height in pixels, >= 16")
+    n = getattr(args, "filaments", None)
+    if args.highlight and n and not all(0 <= k < n for k in args.highlight):
+        raise ValueError(f"--highlight {','.join(map(str, args.highlight))}: with --filaments {n} the filaments "
+                         f"are numbered 0-{n - 1}")
     if args.turntable == "mp4":
         try:
             import imageio_ffmpeg  # noqa: F401

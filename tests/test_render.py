@@ -178,9 +178,12 @@ def test_render_command_redraws_and_refuses_what_is_not_an_analysis(analysed, tm
     monkeypatch.delenv("DISPLAY", raising=False)
     assert main(["render", str(out), "--show"]) == 2          # no window without a display, said before any work
     assert "needs a display" in capsys.readouterr().err
-    (out / "report.html").unlink()
+    (out / "report.html").unlink(missing_ok=True)   # the report test may or may not have run first
     assert main(["render", str(out), "--no-render"]) == 0
     assert (out / "report.html").exists() and "report.html" in capsys.readouterr().out
+    assert main(["analyze", str(tmp_path / "v.npy"), "--filaments", "4", "--out", str(tmp_path / "o"),
+                 "--highlight", "0,7"]) == 2                 # refused before any work
+    assert "numbered 0-3" in capsys.readouterr().err and not (tmp_path / "o").exists()
     assert main(["render", str(tmp_path / "none")]) == 2
     assert "not a folder" in capsys.readouterr().err
     track_only = tmp_path / "tr"
