@@ -17,7 +17,8 @@ the positions predicted from the slices already tracked as markers instead:
 3. **Assign** predicted filaments to the slice's blobs by one global
    assignment (``scipy.optimize.linear_sum_assignment``) whose cost is the
    distance from a prediction to a blob, with as many slots per blob as its
-   area holds sections (plus penalised spare slots).
+   area holds sections plus penalised spare slots, half as many again (a
+   dense bundle packs its sections tighter than their expected areas).
 4. **Measure** an isolated blob by its intensity-weighted centroid. Split a
    blob that holds several filaments by Lloyd iterations of an elliptical
    Voronoi partition of its pixels, started from the predictions, each
