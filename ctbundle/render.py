@@ -60,19 +60,18 @@ def centrelines(tracks: pd.DataFrame, spacing, *, smooth: bool = False):
     """
     pv = _pyvista()
     points, lines = [], []
-    arrays = {k: [] for k in ("filament", "r_mm", "phi_deg", "interpolated") if k in tracks or k == "filament"}
+    arrays = {k: [] for k in ("filament", "r_mm", "phi_deg", "interpolated") if k in tracks}
     start = 0
-    for fid, tr in tracks.sort_values(["filament", "z"]).groupby("filament"):
+    for _, tr in tracks.sort_values(["filament", "z"]).groupby("filament"):
         if len(tr) < 2:
             continue
         pts = _points_mm(tr, spacing)
-        points.append(savgol_filter(pts, 9, 2, axis=0) if smooth and len(pts) >= 9 else pts)
+        points.append(_smoothed(pts) if smooth else pts)
         lines.append(np.r_[len(tr), np.arange(start, start + len(tr))])
         start += len(tr)
-        arrays["filament"].append(np.full(len(tr), int(fid)))
-        for k in arrays:
-            if k != "filament":
-                arrays[k].append(tr[k].to_numpy().astype(float if k != "interpolated" else np.uint8))
+        for k, values in arrays.items():
+            values.append(tr[k].to_numpy().astype(np.uint8 if k == "interpolated" else
+                                                  np.int32 if k == "filament" else float))
     if not points:
         raise ValueError("no track has two points: nothing to draw")
     poly = pv.PolyData(np.vstack(points), lines=np.concatenate(lines))
@@ -81,13 +80,17 @@ def centrelines(tracks: pd.DataFrame, spacing, *, smooth: bool = False):
     return poly
 
 
-def _smooth_path(points: np.ndarray, step_mm: float, window: int = 9) -> np.ndarray:
-    """The path resampled every ``step_mm`` along its length after a quadratic Savitzky-Golay smoothing.
+def _smoothed(points: np.ndarray, window: int = 9) -> np.ndarray:
+    """A quadratic Savitzky-Golay smoothing of a path (unchanged when shorter than the window)."""
+    return savgol_filter(points, window, 2, axis=0) if len(points) >= window else points
+
+
+def _smooth_path(points: np.ndarray, step_mm: float) -> np.ndarray:
+    """The path resampled every ``step_mm`` along its length after :func:`_smoothed`.
 
     Tracking noise (a tenth of a pixel) would otherwise wrinkle the tube surface.
     """
-    if len(points) >= window:
-        points = savgol_filter(points, window, 2, axis=0)
+    points = _smoothed(points)
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     arc = np.r_[0.0, np.cumsum(seg)]
     if arc[-1] <= 0:

@@ -122,8 +122,12 @@ def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 9
 
 
 def _img(path: Path) -> str:
+    """The file embedded as a data URI: an image, or a video for an MP4 turntable."""
     data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-    mime = "image/gif" if str(path).endswith(".gif") else "image/png"
+    suffix = Path(path).suffix.lower()
+    if suffix == ".mp4":
+        return f'<video controls loop src="data:video/mp4;base64,{data}"></video>'
+    mime = "image/gif" if suffix == ".gif" else "image/png"
     return f'<img src="data:{mime};base64,{data}" alt="{html.escape(Path(path).name)}">'
 
 
