@@ -144,7 +144,10 @@ def compare_with_model(bundle: BundleMeasurement, params: ModelParams, theta_deg
         twist = {"measured_rad_per_mm": measured, "predicted_rad_per_mm": predicted,
                  "ratio": None if measured is None or predicted == 0 else measured / predicted}
         r_entry = fil.r_entry_mm.to_numpy(float)
-        if L is None:
+        if L is None and bundle.alpha_f_deg is None:
+            notes.append("alpha_f and torque after contact need the clamp distance L, from the fan-outs extended "
+                         "to the clamps, and no fan-out is in view")
+        elif L is None:
             notes.append("alpha_f and torque after contact need the clamp distance L: give --clamp-radius so that "
                          "the fan-outs can be extended to the clamps")
         elif L <= L_B:

@@ -200,3 +200,20 @@ def test_a_filament_absent_from_part_of_the_volume_is_measured_without_warnings(
     early = m.contacts[m.contacts.z < late.z.min() + 50]
     assert not ((early.filament_a == 0) | (early.filament_b == 0)).any()
     assert m.bundle is not None
+
+
+def test_model_comparison_says_why_the_torque_is_missing(tilted8):
+    from ctbundle.analyze import compare_with_model
+    from ctbundle.model import ModelParams
+
+    params, _, truth = tilted8
+    mp = ModelParams.xray(8, L_0_mm=params.filament_length_mm, d_mm=params.diameter_mm)
+    centres = truth.centres_outside_clamps()[["filament", "z", "y", "x"]]
+    without_r0 = compare_with_model(measure_bundle(centres, truth.voxel_size_mm, params.diameter_mm), mp, 720.0)
+    assert without_r0["torque_Nmm"] is None and "give --clamp-radius" in without_r0["notes"][0]
+    # only the bundle in view: no fan-out to extend, whatever the clamp radius
+    b = truth.bundle_z_vox
+    inside = centres[(centres.z > b[0] + 10) & (centres.z < b[1] - 10)]
+    cut = compare_with_model(measure_bundle(inside, truth.voxel_size_mm, params.diameter_mm,
+                                            clamp_radius_mm=params.clamp_radius_mm), mp, 720.0)
+    assert cut["torque_Nmm"] is None and "no fan-out is in view" in cut["notes"][0]
