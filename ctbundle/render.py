@@ -241,7 +241,8 @@ def _add_tubes(pl, tube, color_by):
     # the colour range of the central 98%: a few noisy tangents at the path ends would stretch it
     clim = None if color_by == "filament" or not np.isfinite(values).any() else np.nanpercentile(values, [1, 99])
     pl.add_mesh(tube, scalars=scalar, cmap=cmap, smooth_shading=True, clim=clim,
-                scalar_bar_args={"title": title, "color": "black", "vertical": True},
+                scalar_bar_args={"title": title, "color": "black", "vertical": True, "position_x": 0.84,
+                                 "position_y": 0.15, "width": 0.08, "height": 0.6},
                 show_scalar_bar=color_by != "filament")
 
 
@@ -261,7 +262,11 @@ def render_tubes(tracks: pd.DataFrame, spacing, diameter_mm: float, path, *, siz
     pv = _pyvista()
     pl = _plotter(size)
     if surface is not None:
-        pl.add_mesh(pv.wrap(surface), color="lightgrey", opacity=0.25)
+        # depth peeling sorts the translucent surface from the tubes it wraps (no z-fighting speckle);
+        # a light Taubin smoothing hides the voxel steps of marching cubes (for display only)
+        pl.enable_depth_peeling()
+        pl.add_mesh(pv.wrap(surface).smooth_taubin(n_iter=30), color="lightgrey", opacity=0.2,
+                    smooth_shading=True)
     _add_tubes(pl, _tube_polydata(tracks, spacing, diameter_mm, color_by, n_sides), color_by)
     _view(pl)
     path = Path(path)
