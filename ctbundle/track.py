@@ -67,6 +67,8 @@ TRACK_COLUMNS = ["filament", "z", "y", "x", "interpolated"]
 _HISTORY = 10         # detected centres used for the prediction fit
 _LLOYD_ITERATIONS = 5
 _KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion changed (a kink)
+_PARALLEL_COS = math.cos(math.radians(35.0))  # sections closer than this to parallel slide along each other
+_AMBIGUOUS_RUN = 5       # consecutive slices of such a pair that make its identities uncertain
 
 
 @dataclass(frozen=True)
@@ -286,6 +288,7 @@ class _Tracker:
         self.centres: list[tuple[int, np.ndarray]] = []   # bundle centre per tracked slice, in order
         self.centre_of: dict[int, np.ndarray] = {}
         self.unexplained_slices = 0
+        self.ambiguous: list[tuple[int, int, int]] = []   # (z, filament, filament): see _note_ambiguous
         self.foreign_area = np.inf
 
     # -- one slice -------------------------------------------------------------------------------
@@ -342,7 +345,7 @@ class _Tracker:
         else:
             centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
             hc, hw = blobs.halo(b)
-            refined, _ = _fit_union(np.vstack([coords, hc]), np.concatenate([weights, hw]), centres,
+            refined, fitted_slopes = _fit_union(np.vstack([coords, hc]), np.concatenate([weights, hw]), centres,
                                     _slopes_of(metrics[members], self.d_mm / 2), self.d_mm / 2, self.spacing_yx,
                                     self.edge_px)
             _, member = _partition(coords, weights, refined, metrics[members], self.spacing_yx, iterations=0)
@@ -350,6 +353,7 @@ class _Tracker:
                               [active[k].id for k in members])
             for row, (y, x) in zip(rows, refined):  # the centre of the fitted section, not of the cell
                 row["y"], row["x"] = float(y), float(x)
+            self._note_ambiguous(z, [active[k].id for k in members], refined, fitted_slopes)
         for j, (k, row, exp) in enumerate(zip(members, rows, expected)):
             f = active[k]
             jump = math.hypot(row["y"] - preds[k][0], row["x"] - preds[k][1])
@@ -360,6 +364,25 @@ class _Tracker:
             shape = _measured_metric(coords[member[j]], self.spacing_yx) if len(f.zs) < 3 else None
             f.add(z, row["y"], row["x"], shape)
             self.rows.append(row)
+
+    def _note_ambiguous(self, z, ids, centres, slopes):
+        """Record pairs of sections in one blob whose positions along their long axes the pixels hardly fix.
+
+        Both at least twice as long as wide (tilted 60 degrees or more), within 35 degrees of
+        parallel, and side by side (centres closer than the shorter half-length): their union
+        changes little when one slides along the other, so the identities there rest on the
+        motion's prediction. (The one grid case that loses identities, two such sections 25-32
+        degrees apart for 15 slices, is flagged; so are 15 of the 63 n = 16 cases that do not.)
+        """
+        elong = np.sqrt(1.0 + (slopes**2).sum(axis=1))
+        half_length = 0.5 * self.d_px * elong
+        for j in range(len(ids)):
+            for k in range(j + 1, len(ids)):
+                if min(elong[j], elong[k]) < 2.0:
+                    continue
+                cos = abs(slopes[j] @ slopes[k]) / (np.linalg.norm(slopes[j]) * np.linalg.norm(slopes[k]))
+                if cos >= _PARALLEL_COS and np.hypot(*(centres[j] - centres[k])) < min(half_length[j], half_length[k]):
+                    self.ambiguous.append((int(z), int(ids[j]), int(ids[k])))
 
     def _centre_at(self, z):
         """Bundle centre (y, x) extrapolated to slice z from the last centres, and its velocity per slice."""
@@ -750,6 +773,12 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         found.append(f"{tracker.unexplained_slices} slices hold blobs that no filament explains "
                      f"(more objects than {n_filaments} filaments, or specks); they are kept with filament = -1")
         flags.append("unexplained_blobs")
+    runs = _ambiguous_runs(tracker.ambiguous)
+    if runs:
+        flags.append("identities_uncertain")
+        found.append("pairs of long, nearly parallel oblique sections merged side by side, where the identities "
+                     "rest on the motion's prediction: " + ", ".join(f"filaments {a} and {b} in slices {z0}-{z1}"
+                                                                     for a, b, z0, z1 in runs))
     poor = quality[quality.fraction_detected < 0.95]
     if len(poor):
         flags.append("filaments_lost")
@@ -763,6 +792,22 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
                           start_slice=start.z, excluded=tuple(excluded), plan=plan, warnings=tuple(found),
                           flags=tuple(flags))
+
+
+def _ambiguous_runs(records) -> list[tuple[int, int, int, int]]:
+    """(filament, filament, z_first, z_last) of every run of at least ``_AMBIGUOUS_RUN`` slices (gaps of one
+    slice bridged) in which the pair was recorded by :meth:`_Tracker._note_ambiguous`."""
+    by_pair: dict[tuple[int, int], list[int]] = {}
+    for z, a, b in records:
+        by_pair.setdefault((min(a, b), max(a, b)), []).append(z)
+    runs = []
+    for (a, b), zs in sorted(by_pair.items()):
+        zs = np.unique(zs)
+        breaks = np.flatnonzero(np.diff(zs) > 2)
+        for first, last in zip(np.r_[0, breaks + 1], np.r_[breaks, len(zs) - 1]):
+            if zs[last] - zs[first] + 1 >= _AMBIGUOUS_RUN:
+                runs.append((a, b, int(zs[first]), int(zs[last])))
+    return runs
 
 
 def _close_gaps(cross: pd.DataFrame):

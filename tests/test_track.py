@@ -188,3 +188,22 @@ def test_score_counts_switches_and_misses():
     score = score_tracks(tracks, truth, diameter_px=10.0)
     assert score["switches"] == 2 and score["complete"] == 0
     assert score["recall"] == pytest.approx(7 / 8) and score["rms_px"] == pytest.approx(0.0)
+
+
+def test_long_parallel_merged_sections_make_identities_uncertain():
+    """The flag's geometry: long sections side by side and nearly parallel are recorded, others not."""
+    from types import SimpleNamespace
+
+    from ctbundle.track import _ambiguous_runs, _Tracker
+
+    tracker = SimpleNamespace(d_px=12.0, ambiguous=[])
+    slope = np.array([2.0, 0.5])                          # a section 2.1 times as long as wide
+    turned = np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]]) @ slope   # 29 degrees off
+    for z, other, gap in ((10, slope, 8.0), (11, turned, 8.0), (12, slope, 30.0), (13, slope[::-1] * [1, -1], 8.0),
+                          (14, slope / 4, 8.0)):
+        _Tracker._note_ambiguous(tracker, z, [3, 5], np.array([[0.0, 0.0], [gap, 0.0]]), np.array([slope, other]))
+    # parallel and 29 degrees apart, side by side: recorded; far apart, crossing at right angles, or short: not
+    assert [r[0] for r in tracker.ambiguous] == [10, 11]
+    records = [(z, 3, 5) for z in range(100, 106)] + [(z, 5, 3) for z in (107, 108)] + [(z, 1, 2) for z in (5, 6, 7)]
+    # one gap of a slice is bridged; a run shorter than five slices is not reported
+    assert _ambiguous_runs(records) == [(3, 5, 100, 108)]
