@@ -69,6 +69,7 @@ _LLOYD_ITERATIONS = 5
 _KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion changed (a kink)
 _PARALLEL_COS = math.cos(math.radians(35.0))  # sections closer than this to parallel slide along each other
 _AMBIGUOUS_RUN = 5       # consecutive slices of such a pair that make its identities uncertain
+_SWAP_MARGIN = 3         # slices between an ambiguous run and the positions that judge a swap in it
 
 
 @dataclass(frozen=True)
@@ -371,8 +372,10 @@ class _Tracker:
         Both at least twice as long as wide (tilted 60 degrees or more), within 35 degrees of
         parallel, and side by side (centres closer than the shorter half-length): their union
         changes little when one slides along the other, so the identities there rest on the
-        motion's prediction. (The one grid case that loses identities, two such sections 25-32
-        degrees apart for 15 slices, is flagged; so are 15 of the 63 n = 16 cases that do not.)
+        motion's prediction (:func:`_repair_swaps` checks them against the fan-outs beyond). On
+        the validation grid: raised in 16 of 256 cases (all n = 16, 720 and 1080 degrees),
+        including the one whose pair had exchanged identities (sections 25-32 degrees apart for
+        15 slices).
         """
         elong = np.sqrt(1.0 + (slopes**2).sum(axis=1))
         half_length = 0.5 * self.d_px * elong
@@ -766,6 +769,8 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
 
     cross = pd.DataFrame(tracker.rows, columns=CROSS_SECTION_COLUMNS)
     cross = cross.sort_values(["z", "filament"], kind="stable").reset_index(drop=True)
+    runs = _ambiguous_runs(tracker.ambiguous)
+    repaired = _repair_swaps(cross, runs, start.z, d_px)
     tracks, quality = _close_gaps(cross[cross.filament >= 0])
     for z0, z1 in excluded:
         found.append(f"slices {z0}-{z1} show a clamp and were left out of tracking")
@@ -773,7 +778,10 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         found.append(f"{tracker.unexplained_slices} slices hold blobs that no filament explains "
                      f"(more objects than {n_filaments} filaments, or specks); they are kept with filament = -1")
         flags.append("unexplained_blobs")
-    runs = _ambiguous_runs(tracker.ambiguous)
+    for a, b, z0, z1 in repaired:
+        found.append(f"filaments {a} and {b} had exchanged identities in slices {z0}-{z1}, where their sections "
+                     f"lay merged side by side; their straight fan-outs beyond tell them apart, and their rows "
+                     f"beyond were exchanged back")
     if runs:
         flags.append("identities_uncertain")
         found.append("pairs of long, nearly parallel oblique sections merged side by side, where the identities "
@@ -808,6 +816,71 @@ def _ambiguous_runs(records) -> list[tuple[int, int, int, int]]:
             if zs[last] - zs[first] + 1 >= _AMBIGUOUS_RUN:
                 runs.append((a, b, int(zs[first]), int(zs[last])))
     return runs
+
+
+def _fanout_line_at(seg: pd.DataFrame, z: float, d_px: float):
+    """Where the straight line through a track's rows ``seg`` (``z, y, x``) is at slice z, or None.
+
+    None unless the rows (after leaving out those 1.5 pixels off a first line) span at least half a
+    diameter of slices and lie on the line to a tenth of a diameter RMS: a straight fan-out.
+    """
+    t, pts = seg.z.to_numpy(float), seg[["y", "x"]].to_numpy(float)
+    if len(t) < 0.5 * d_px:
+        return None
+    for _ in range(2):
+        coef = np.polyfit(t, pts, 1)                                      # (2, 2): slopes, intercepts
+        off = np.hypot(*(pts - (np.outer(t, coef[0]) + coef[1])).T)
+        t, pts, off = t[off <= 1.5], pts[off <= 1.5], off[off <= 1.5]
+        if len(t) < 0.5 * d_px:
+            return None
+    return coef[0] * z + coef[1] if np.sqrt((off**2).mean()) <= 0.1 * d_px else None
+
+
+def _repair_swaps(cross: pd.DataFrame, runs, start_z: int, d_px: float) -> list:
+    """Undo an exchange of two filaments' identities inside an ambiguous run, in place; the runs repaired.
+
+    The tracker enters each run (:func:`_ambiguous_runs`) from the start slice's side with the
+    identities right. Beyond the run, where the sections have separated, each filament goes on as
+    a straight fan-out: the line through each of the two tracks there (``_SWAP_MARGIN`` to 3 d
+    slices past the run; :func:`_fanout_line_at`) is extended back to ``_SWAP_MARGIN`` slices
+    before the run and compared with where the two filaments were there. The pairing with the
+    smaller total miss is taken, if its misses average less than the two filaments' distance
+    there (else the lines say nothing: near a bend they miss by far more). When the exchanged
+    pairing wins, the two filaments' rows beyond the slice of the run where they were closest
+    are exchanged back. On the validation grid this repairs the one case that lost identities
+    (misses 12 against 24 pixels, 11 pixels apart) and no other: where the extension is
+    meaningful the kept pairing misses 3-9 times less, and where it is not (a bend) both miss
+    by 70-100 pixels.
+    """
+    repaired = []
+    for a, b, z0, z1 in runs:
+        ahead = 1 if z0 > start_z else -1
+        entry, exit_ = (z0, z1) if ahead > 0 else (z1, z0)
+        entry -= ahead * _SWAP_MARGIN
+        rows = cross[cross.filament.isin([a, b])]
+        past = ahead * (rows.z - exit_)
+        beyond = rows[(past >= _SWAP_MARGIN) & (past <= 3 * d_px)]
+        at_entry = rows[rows.z == entry].set_index("filament")
+        if not {a, b} <= set(at_entry.index):
+            continue
+        ends = [_fanout_line_at(beyond[beyond.filament == f], entry, d_px) for f in (a, b)]
+        if ends[0] is None or ends[1] is None:
+            continue
+        pa, pb = (at_entry.loc[f, ["y", "x"]].to_numpy(float) for f in (a, b))
+        keep = np.hypot(*(ends[0] - pa)) + np.hypot(*(ends[1] - pb))
+        swap = np.hypot(*(ends[0] - pb)) + np.hypot(*(ends[1] - pa))
+        if not (swap < keep and 0.5 * swap < np.hypot(*(pa - pb))):
+            continue
+        # exchange back beyond the slice of the run where the two were closest (where they slid past
+        # each other; a cut where a step between them is largest left the grid's case two switches)
+        inside = rows[(rows.z >= z0) & (rows.z <= z1)]
+        diff = (inside[inside.filament == a].set_index("z")[["y", "x"]]
+                - inside[inside.filament == b].set_index("z")[["y", "x"]]).dropna()
+        cut = int(diff.index[int(np.argmin(np.hypot(diff.y, diff.x)))]) if len(diff) else entry
+        tail = cross.filament.isin([a, b]) & (ahead * (cross.z - cut) > 0)
+        cross.loc[tail, "filament"] = np.where(cross.filament[tail] == a, b, a)
+        repaired.append((a, b, z0, z1))
+    return repaired
 
 
 def _close_gaps(cross: pd.DataFrame):

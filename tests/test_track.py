@@ -207,3 +207,32 @@ def test_long_parallel_merged_sections_make_identities_uncertain():
     records = [(z, 3, 5) for z in range(100, 106)] + [(z, 5, 3) for z in (107, 108)] + [(z, 1, 2) for z in (5, 6, 7)]
     # one gap of a slice is bridged; a run shorter than five slices is not reported
     assert _ambiguous_runs(records) == [(3, 5, 100, 108)]
+
+
+def test_an_exchange_inside_an_ambiguous_run_is_undone_by_the_fan_outs_beyond():
+    """Two fan-outs whose tracks exchanged identities in a run get them back where they passed closest."""
+    from ctbundle.track import CROSS_SECTION_COLUMNS, _repair_swaps
+
+    z = np.arange(0, 60)
+    true_a = np.column_stack([100 + 0.8 * z, 100 + 0.3 * z])
+    # the other filament passes closest (6 px) at slice 30 and bends there: its fan-out beyond is straight
+    true_b = true_a + np.column_stack([np.zeros(60), 6 + 0.3 * np.abs(z - 30)])
+
+    def table(swapped):
+        rows = []
+        for k, zz in enumerate(z):
+            pa, pb = true_a[k], true_b[k]
+            if swapped and zz > 30:                                     # exchanged inside the run 25-35
+                pa, pb = pb, pa
+            for fid, (y, x) in ((0, pa), (1, pb)):
+                rows.append(dict.fromkeys(CROSS_SECTION_COLUMNS, 0.0) | {"z": zz, "y": y, "x": x, "filament": fid})
+        return pd.DataFrame(rows, columns=CROSS_SECTION_COLUMNS)
+
+    bad = table(swapped=True)
+    assert _repair_swaps(bad, [(0, 1, 25, 35)], start_z=0, d_px=12.0) == [(0, 1, 25, 35)]
+    # exchanged back right where the exchange happened: both paths whole again
+    np.testing.assert_allclose(bad[bad.filament == 0][["y", "x"]].to_numpy(), true_a)
+    np.testing.assert_allclose(bad[bad.filament == 1][["y", "x"]].to_numpy(), true_b)
+    good = table(swapped=False)
+    assert _repair_swaps(good, [(0, 1, 25, 35)], start_z=0, d_px=12.0) == []
+    np.testing.assert_allclose(good[good.filament == 0][["y", "x"]].to_numpy(), true_a)
