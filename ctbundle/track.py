@@ -872,7 +872,8 @@ def _repair_swaps(cross: pd.DataFrame, runs, start_z: int, d_px: float) -> list:
         if not (swap < keep and 0.5 * swap < np.hypot(*(pa - pb))):
             continue
         # exchange back beyond the slice of the run where the two were closest (where they slid past
-        # each other; a cut where a step between them is largest left the grid's case two switches)
+        # each other; cutting where the exchanged paths step least instead left the grid's case with
+        # four switches)
         inside = rows[(rows.z >= z0) & (rows.z <= z1)]
         diff = (inside[inside.filament == a].set_index("z")[["y", "x"]]
                 - inside[inside.filament == b].set_index("z")[["y", "x"]]).dropna()
