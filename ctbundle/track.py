@@ -36,6 +36,10 @@ the positions predicted from the slices already tracked as markers instead:
    filament claimed that looks like one section goes to a filament not found in
    that slice (:meth:`_Tracker._unexplained`), so a filament whose prediction
    drifted is found again.
+6. **Ambiguous stretches**: pairs of long, nearly parallel sections merged side
+   by side (:meth:`_Tracker._note_ambiguous`) are flagged ``identities_uncertain``
+   and, after the loop, checked against the straight fan-outs beyond them; an
+   exchange of the two identities there is undone (:func:`_repair_swaps`).
 
 The loop runs from the start slice to both ends; slices that show clamps (a
 blob far larger than any bundle section) end the pass and are reported. The
