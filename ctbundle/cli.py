@@ -216,11 +216,9 @@ def _check_render_options(args) -> None:
         raise ValueError(f"--highlight {','.join(map(str, args.highlight))}: with --filaments {n} the filaments "
                          f"are numbered 0-{n - 1}")
     if args.turntable == "mp4":
-        try:
-            import imageio_ffmpeg  # noqa: F401
-        except ImportError:
-            raise ValueError("--turntable mp4 needs imageio-ffmpeg: pip install imageio-ffmpeg "
-                             "(or use --turntable gif)") from None
+        from .render import require_ffmpeg
+
+        require_ffmpeg()
 
 
 def _report(out, args, *, volume, parameters) -> None:

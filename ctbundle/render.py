@@ -269,11 +269,24 @@ def render_tubes(tracks: pd.DataFrame, spacing, diameter_mm: float, path, *, siz
                     smooth_shading=True)
     _add_tubes(pl, _tube_polydata(tracks, spacing, diameter_mm, color_by, n_sides), color_by)
     _view(pl)
+    return _screenshot(pl, path)
+
+
+def _screenshot(pl, path) -> Path:
+    """Write the plotter's image to ``path`` (folders made as needed) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     pl.screenshot(str(path))
     pl.close()
     return path
+
+
+def require_ffmpeg() -> None:
+    """A ValueError that says how to get imageio-ffmpeg (needed for MP4) when it is not installed."""
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        raise ValueError("MP4 needs imageio-ffmpeg: pip install imageio-ffmpeg (or write a GIF)") from None
 
 
 def require_display() -> None:
@@ -311,11 +324,7 @@ def render_slab(tracks: pd.DataFrame, spacing, diameter_mm: float, axis_directio
     pl.view_vector((-dx, -dy, -dz), viewup=(0.0, 1.0, 0.0))  # looking down the axis, from its high end
     pl.enable_parallel_projection()
     pl.reset_camera()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pl.screenshot(str(path))
-    pl.close()
-    return path
+    return _screenshot(pl, path)
 
 
 def turntable(tracks: pd.DataFrame, spacing, diameter_mm: float, path, *, frames: int = 36,
@@ -329,10 +338,7 @@ def turntable(tracks: pd.DataFrame, spacing, diameter_mm: float, path, *, frames
     if suffix not in (".gif", ".mp4"):
         raise ValueError(f"{path}: a turntable is a .gif or .mp4")
     if suffix == ".mp4":
-        try:
-            import imageio_ffmpeg  # noqa: F401
-        except ImportError:
-            raise ValueError("MP4 needs imageio-ffmpeg: pip install imageio-ffmpeg (or write a .gif)") from None
+        require_ffmpeg()
     pl = _plotter(size)
     _add_tubes(pl, _tube_polydata(tracks, spacing, diameter_mm, color_by, n_sides), color_by)
     _view(pl)
