@@ -13,7 +13,8 @@ CT scan:
    a cylinder of diameter ``d`` about the local tangent: an ellipse with
    semi-minor ``d/2`` and semi-major ``(d/2)/cos(tilt)`` along the projected
    tangent, with partial-volume edges (a one-pixel linear ramp of the in-plane
-   signed distance); touching filaments merge as the union of their sections;
+   signed distance); the occupancies of touching filaments add (clipped at 1), so
+   a tight bundle shows no seam between its sections;
 2. optional clamps: a bright disc slab beyond each clamp plane;
 3. blur with a Gaussian point-spread function (``psf_sigma_mm``);
 4. either Gaussian noise at a contrast-to-noise ratio ``cnr`` plus ring
@@ -451,7 +452,15 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
 
 
 def _render_sections(volume: np.ndarray, centres: pd.DataFrame, d: float, spacing, *, progress: bool) -> None:
-    """Draw every oblique cross-section with partial-volume edges (union of filaments)."""
+    """Draw every oblique cross-section with partial-volume edges.
+
+    A voxel's value is the fraction of it filled with filament: the occupancies of the sections
+    add (clipped at 1 where migrating sections overlap), as attenuation does in a CT voxel. Two
+    touching sections therefore fill the pixels along their contact (0.5 + 0.5) and show no dark
+    line between them: a tight bundle is one bright region, as in a scan. (Taking the larger of
+    the two occupancies instead draws a half-dark seam along every contact, which a tracker
+    can split at but a scan never shows.)
+    """
     dz, dy, dx = spacing
     nz, ny, nx = volume.shape
     a = d / 2.0
@@ -478,8 +487,8 @@ def _render_sections(volume: np.ndarray, centres: pd.DataFrame, d: float, spacin
             grad = np.sqrt((vy - along * ty) ** 2 + (vx - along * tx) ** 2)  # |grad g| / 2
             with np.errstate(divide="ignore", invalid="ignore"):
                 signed = np.where(grad > 1e-12, (root - a) * root / grad, -a)
-            occupancy = np.clip(0.5 - signed / h, 0.0, 1.0)
-            np.maximum(image[y0:y1, x0:x1], occupancy, out=image[y0:y1, x0:x1])
+            image[y0:y1, x0:x1] += np.clip(0.5 - signed / h, 0.0, 1.0)
+        np.minimum(image, 1.0, out=image)
 
 
 def _render_clamps(volume, R, origin, half, thickness, radius, spacing, level) -> tuple:

@@ -1,0 +1,361 @@
+"""A second phantom generator: tubes rendered from their 3D distance field, packed by 3D contact.
+
+:mod:`ctbundle.phantom` builds the paper's geometry (uniform clamps, staggered
+exits, packings judged by the in-plane ellipses of the sections) and draws each
+slice as ellipses about the local tangent. A tracker validated only there can
+learn that generator's habits. This module makes the same kind of scene another
+way, so that the two can check each other:
+
+* **Packing**: the filaments are helices about one axis with one twist rate
+  ``Omega``; two helices at radii ``r_i, r_j`` and azimuths ``psi_i, psi_j``
+  are closest at ``D^2 = min_t (r_i^2 + r_j^2 - 2 r_i r_j cos(psi_j - psi_i +
+  Omega t) + t^2)``. The packing pulls every filament towards the axis and
+  pushes apart every pair with ``D`` below the mean of their diameters, until
+  it is jammed: a tight bundle, every filament touching its neighbours in 3D.
+* **Fan-outs**: at each bundle end every filament leaves along the projection
+  of its helix's tangent and goes straight to the point where that line reaches
+  the clamp radius ``R_0`` at the clamp plane (clamp points where tangency puts
+  them, not uniform), so ``tan(alpha_i) = sqrt(R_0^2 - r_i^2) / ((L - L_B)/2)``
+  holds by construction. The kink is rounded over one diameter.
+* **Rendering**: a voxel's occupancy is a one-voxel ramp of its 3D distance
+  to the centreline (found by a k-d tree over densely sampled centreline
+  points), not of an in-plane ellipse; the occupancies of all filaments add
+  (clipped at 1); then a 3D Gaussian point-spread function.
+* **Degradation**: a spread of diameters, an in-plane field of view that cuts
+  the fan-outs (``fov_radius_mm``: the image is the square of that half-width
+  about the axis), beam-hardening cupping (the filament signal dips towards the
+  middle of the bundle), a drift of the contrast and of the background along z,
+  Gaussian noise at a contrast-to-noise ratio, ``uint16`` quantisation.
+
+The truth is the centre of every filament in every slice where its centreline
+crosses the slice plane inside the image (``filament, z, y, x`` in voxels),
+with the region (``fanout_low``, ``bundle``, ``fanout_high``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pandas as pd
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+__all__ = ["TubePhantomParams", "TubeTruth", "make_tube_phantom", "tight_packing"]
+
+
+@dataclass(frozen=True)
+class TubePhantomParams:
+    """Parameters of a tube phantom (mm, degrees).
+
+    n_filaments, diameter_mm, diameter_spread : n filaments of diameter d, each
+        scaled by ``1 + spread * N(0, 1)`` (clipped to +-2.5 spread).
+    twist_deg : how far each filament turns about the axis inside the bundle,
+        ``Omega L_B`` (the applied twist theta minus theta_c and the fan-outs' turns).
+    length_mm, bundle_length_mm, clamp_radius_mm : L (clamp to clamp), L_B, R_0.
+    migration_amplitude_mm, migration_wavelength_mm : ``r_i(s) = r_i + A sin(2 pi s / lambda + phase_i)``.
+    tilt_deg, tilt_azimuth_deg, offset_mm : tilt of the axis against z (towards the in-plane
+        direction at the azimuth, from +x towards +y) and (y, x) offset of the axis from the image centre.
+    voxel_size_mm : cubic voxels.
+    z_range_mm : (low, high) along the axis from the bundle centre; default the clamps less 1 mm.
+    fov_radius_mm : half-width of the square image about the axis; default all filaments in view.
+    psf_sigma_mm, cnr, cupping, drift : blur; contrast-to-noise ratio; fractional dip of the filament
+        signal at the bundle's middle; relative change of the contrast from the first slice to the last
+        (the background drifts by a tenth of the contrast times the same fraction).
+    """
+
+    n_filaments: int = 16
+    diameter_mm: float = 2.5
+    diameter_spread: float = 0.0
+    twist_deg: float = 720.0
+    length_mm: float = 80.0
+    bundle_length_mm: float = 48.0
+    clamp_radius_mm: float = 20.0
+    migration_amplitude_mm: float = 0.0
+    migration_wavelength_mm: float = 20.0
+    tilt_deg: float = 0.0
+    tilt_azimuth_deg: float = 0.0
+    offset_mm: tuple[float, float] = (0.0, 0.0)
+    voxel_size_mm: float = 0.21
+    z_range_mm: tuple[float, float] | None = None
+    fov_radius_mm: float | None = None
+    psf_sigma_mm: float = 0.1
+    cnr: float | None = 8.0
+    cupping: float = 0.0
+    drift: float = 0.0
+
+    def __post_init__(self):
+        if not (isinstance(self.n_filaments, (int, np.integer)) and self.n_filaments >= 2):
+            raise ValueError(f"n_filaments must be an integer >= 2, got {self.n_filaments!r}")
+        for name in ("diameter_mm", "length_mm", "bundle_length_mm", "clamp_radius_mm", "voxel_size_mm",
+                     "migration_wavelength_mm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if not self.bundle_length_mm < self.length_mm:
+            raise ValueError(f"bundle_length_mm ({self.bundle_length_mm}) must be below length_mm ({self.length_mm})")
+        if not 0 <= self.cupping < 1 or not 0 <= self.diameter_spread < 0.2:
+            raise ValueError("cupping must lie in [0, 1) and diameter_spread in [0, 0.2)")
+
+
+@dataclass(frozen=True)
+class TubeTruth:
+    """What a tube phantom was made from: centres per slice (voxels) and the bundle's parameters."""
+
+    params: TubePhantomParams
+    shape: tuple[int, int, int]
+    voxel_size_mm: tuple[float, float, float]
+    diameters_mm: np.ndarray
+    radii_mm: np.ndarray
+    twist_rate_rad_per_mm: float
+    bundle_z_vox: tuple[float, float]
+    min_separation_mm: float
+    centres: pd.DataFrame = field(repr=False)
+    clamp_slices: tuple = ()
+
+    def centres_outside_clamps(self) -> pd.DataFrame:
+        """Every true centre (a tube phantom shows no clamps): what tracking is scored against."""
+        return self.centres
+
+
+def _helix_distance(r_i, psi_i, r_j, psi_j, omega, reach):
+    """Closest 3D distance between pairs of helices (one twist rate), and the axial offset t where it is."""
+    t = np.linspace(-reach, reach, 161)
+    shape = np.broadcast(r_i, r_j).shape
+    dpsi = (psi_j - psi_i)[..., None] + omega * t
+    d2 = r_i[..., None] ** 2 + r_j[..., None] ** 2 - 2 * r_i[..., None] * r_j[..., None] * np.cos(dpsi) + t**2
+    k = np.argmin(d2, axis=-1)
+    # refine the grid minimum by a parabola through its neighbours
+    k = np.clip(k, 1, len(t) - 2)
+    idx = np.indices(shape)
+    lo, mid, hi = (d2[(*idx, k + o)] for o in (-1, 0, 1))
+    denom = lo - 2 * mid + hi
+    shift = np.where(denom > 0, 0.5 * (lo - hi) / np.where(denom > 0, denom, 1.0), 0.0)
+    best = t[k] + np.clip(shift, -1, 1) * (t[1] - t[0])
+    dpsi = (psi_j - psi_i) + omega * best
+    d2 = r_i**2 + r_j**2 - 2 * r_i * r_j * np.cos(dpsi) + best**2
+    return np.sqrt(np.maximum(d2, 0.0)), best
+
+
+def tight_packing(diameters, omega, rng, *, n_iter=1500):
+    """Jammed positions (y, x) in mm of helices of these diameters turning at ``omega`` rad/mm about (0, 0).
+
+    Pull towards the axis, push apart every pair closer in 3D than the mean of their diameters
+    (each pair's push acts at its closest approach, carried back to the slice by the rotation
+    ``omega t``), repeat until no pair overlaps by more than 0.1% of d and the pull no longer
+    gains room.
+    """
+    d = np.asarray(diameters, float)
+    n = len(d)
+    need = 0.5 * (d[:, None] + d[None, :])
+    radius = 0.6 * math.sqrt(n) * d.mean()
+    a = rng.uniform(0, 2 * np.pi, n)
+    rr = radius * np.sqrt(rng.uniform(0, 1, n))
+    pos = np.column_stack([rr * np.sin(a), rr * np.cos(a)])
+    reach = 2.5 * d.max()
+    iu = np.triu_indices(n, 1)
+    for it in range(n_iter):
+        pull = 0.01 * max(0.0, 1.0 - it / (0.8 * n_iter))
+        pos *= 1.0 - pull
+        for _ in range(10):
+            r = np.hypot(pos[:, 0], pos[:, 1])
+            psi = np.arctan2(pos[:, 0], pos[:, 1])
+            D, t = _helix_distance(r[iu[0]], psi[iu[0]], r[iu[1]], psi[iu[1]], omega, reach)
+            overlap = need[iu] - D
+            hit = overlap > 1e-3 * d.mean()
+            if not hit.any():
+                break
+            for i, j, o, tt in zip(iu[0][hit], iu[1][hit], overlap[hit], t[hit]):
+                # j's point at its closest approach, seen in slice s = 0 of i: rotate it back by omega t
+                c, s = math.cos(omega * tt), math.sin(omega * tt)
+                qj = np.array([c * pos[j, 0] + s * pos[j, 1], -s * pos[j, 0] + c * pos[j, 1]])
+                sep = pos[i] - qj
+                norm = max(math.hypot(*sep), 1e-9)
+                push = 0.5 * (o + 1e-4) * sep / norm
+                pos[i] += push
+                pos[j] -= np.array([c * push[0] - s * push[1], s * push[0] + c * push[1]])  # rotated back
+        pos -= pos.mean(axis=0)
+    r = np.hypot(pos[:, 0], pos[:, 1])
+    psi = np.arctan2(pos[:, 0], pos[:, 1])
+    D, _ = _helix_distance(r[iu[0]], psi[iu[0]], r[iu[1]], psi[iu[1]], omega, reach)
+    return pos, float((D - need[iu]).min())
+
+
+def _rotation(tilt, azimuth):
+    """Rotation of (z, y, x) vectors taking +z to the tilted axis (Rodrigues)."""
+    if tilt == 0:
+        return np.eye(3)
+    axis = np.array([0.0, math.cos(azimuth), -math.sin(azimuth)])  # in-plane, perpendicular to the tilt
+    # the rotation about ``axis`` by ``tilt`` moves +z towards (sin(az), cos(az)) in (y, x)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + math.sin(tilt) * K + (1 - math.cos(tilt)) * K @ K
+    target = np.array([math.cos(tilt), math.sin(tilt) * math.sin(azimuth), math.sin(tilt) * math.cos(azimuth)])
+    if not np.allclose(R @ [1.0, 0.0, 0.0], target):
+        R = np.eye(3) - math.sin(tilt) * K + (1 - math.cos(tilt)) * K @ K
+    return R
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds, exits):
+    """Centreline samples (s, y', x') per filament in the axis frame, and their region codes.
+
+    Filament i leaves the helix at ``s = -(L_B/2 + exits[i, 0])`` and ``s = L_B/2 + exits[i, 1]``.
+    """
+    L, LB, R0 = p.length_mm, p.bundle_length_mm, p.clamp_radius_mm
+    hb = LB / 2
+    k = 2 * np.pi / p.migration_wavelength_mm
+    s = np.arange(-L / 2, L / 2 + ds / 2, ds)
+    width = p.diameter_mm  # the kink at each bundle end is rounded over this length of s
+    out = []
+    for i in range(len(pos)):
+        r0, psi0 = math.hypot(*pos[i]), math.atan2(pos[i, 0], pos[i, 1])
+
+        def helix(q):
+            r = r0 + amp[i] * np.sin(k * q + phase[i])
+            a = psi0 + omega * q
+            return np.column_stack([r * np.sin(a), r * np.cos(a)])
+
+        def lines(end):
+            """The straight fan-out beyond filament i's exit at the end ``end`` (-1, 1), as a function of s."""
+            se = end * (hb + exits[i, (end + 1) // 2])
+            e = helix(np.array([se]))[0]
+            h = 1e-4
+            tan = (helix(np.array([se + h]))[0] - helix(np.array([se - h]))[0]) / (2 * h) * end  # outwards
+            u = tan / max(np.hypot(*tan), 1e-12)
+            eu = float(e @ u)
+            t_clamp = -eu + math.sqrt(eu * eu - float(e @ e) + R0 * R0)
+            slope = t_clamp / (L / 2 - abs(se))  # in-plane distance per mm of s
+            return lambda q: e + (np.abs(q - se) * slope)[:, None] * u, se
+
+        yx = helix(s)
+        region = np.ones(len(s), np.int8)
+        for end, code in ((-1, 0), (1, 2)):
+            line, se = lines(end)
+            beyond = end * (s - se)
+            blend = _smoothstep((beyond + width / 2) / width)[:, None]  # 0 inside, 1 a half-width past
+            near = beyond > -width / 2
+            yx[near] = (1 - blend[near]) * helix(s[near]) + blend[near] * line(s[near])
+            region[beyond > 0] = code
+        out.append((np.column_stack([s, yx]), region))
+    return out
+
+
+def _separated_fanouts(p, pos, omega, amp, phase, diam, *, ds=0.03, step=0.5, clearance=0.9):
+    """Centrelines whose fan-outs keep apart: where two come closer than ``clearance`` times their
+    mean diameter, the one that leaves from the smaller radius stays in the helix ``step`` mm longer
+    (as real filaments do: the inner ones wait until the outer ones have spread), at most a third of
+    its fan-out's length."""
+    n = len(pos)
+    exits = np.zeros((n, 2))
+    limit = (p.length_mm - p.bundle_length_mm) / 6
+    need = clearance * 0.5 * (diam[:, None] + diam[None, :])
+    for _ in range(60):
+        lines = _centrelines(p, pos, omega, amp, phase, ds, exits)
+        moved = False
+        for end in (0, 1):
+            sign = 2 * end - 1
+            parts = [c[sign * c[:, 0] >= p.bundle_length_mm / 2] for c, _ in lines]
+            trees = [cKDTree(q) for q in parts]
+            r_exit = np.array([np.hypot(*q[np.argmin(np.abs(q[:, 0])), 1:]) for q in parts])
+            for i in range(n):
+                for j in range(i + 1, n):
+                    if trees[i].query(parts[j], distance_upper_bound=need[i, j])[0].min() < np.inf:
+                        inner = i if r_exit[i] < r_exit[j] else j
+                        if exits[inner, end] + step <= limit:
+                            exits[inner, end] += step
+                            moved = True
+        if not moved:
+            break
+    return lines
+
+
+def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kwargs):
+    """A CT volume of n tubes in a tight twisted bundle, and its truth (see the module docstring).
+
+    Returns ``(volume, truth)``: ``volume`` uint16 (z, y, x); background level 10000, filaments
+    30000 before cupping and drift.
+    """
+    p = replace(params or TubePhantomParams(), **kwargs)
+    rng = np.random.default_rng(rng)
+    n, h = p.n_filaments, p.voxel_size_mm
+    diam = p.diameter_mm * (1 + p.diameter_spread * np.clip(rng.standard_normal(n), -2.5, 2.5))
+    omega = math.radians(p.twist_deg) / p.bundle_length_mm
+    pos, gap = tight_packing(diam, omega, rng)
+    radii = np.hypot(pos[:, 0], pos[:, 1])
+    amp = np.minimum(p.migration_amplitude_mm, 0.8 * radii)
+    phase = rng.uniform(0, 2 * np.pi, n)
+    lines = _separated_fanouts(p, pos, omega, amp, phase, diam)
+
+    R = _rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
+    z_lo, z_hi = p.z_range_mm if p.z_range_mm is not None else (-p.length_mm / 2 + 1, p.length_mm / 2 - 1)
+    nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
+    if p.fov_radius_mm is not None:
+        half = p.fov_radius_mm
+    else:
+        reach = max(np.abs(c[(c[:, 0] >= z_lo) & (c[:, 0] <= z_hi), 1:]).max() for c, _ in lines)
+        half = reach + (z_hi - z_lo) / 2 * math.sin(math.radians(p.tilt_deg)) + diam.max() + 3 * h
+    ny = nx = 2 * int(math.ceil((half + max(abs(p.offset_mm[0]), abs(p.offset_mm[1]))) / h)) + 1
+    # world frame (z, y, x) in mm: slice k at z = k h; the bundle centre at the middle of the z range
+    origin = np.array([-z_lo * R[0, 0], (ny - 1) / 2 * h + p.offset_mm[0], (nx - 1) / 2 * h + p.offset_mm[1]])
+    world = [(c @ R.T) + origin for c, _ in lines]
+
+    volume = np.zeros((nz, ny, nx), np.float32)
+    rows = []
+    yy, xx = np.mgrid[0:ny, 0:nx]
+    for i, (w, (c, region)) in enumerate(zip(world, lines)):
+        a = diam[i] / 2
+        zk = np.arange(nz) * h
+        inside = (zk >= w[0, 0]) & (zk <= w[-1, 0])
+        zq = zk[inside]
+        y = np.interp(zq, w[:, 0], w[:, 1]) / h
+        x = np.interp(zq, w[:, 0], w[:, 2]) / h
+        reg = region[np.clip(np.searchsorted(w[:, 0], zq), 0, len(w) - 1)]
+        rows.append(pd.DataFrame({"filament": i, "z": np.flatnonzero(inside), "y": y, "x": x,
+                                  "region": np.array(["fanout_low", "bundle", "fanout_high"])[reg]}))
+        tree = cKDTree(w)
+        for k in range(nz):
+            near = np.abs(w[:, 0] - k * h) <= a + 2 * h
+            if not near.any():
+                continue
+            box = w[near, 1:] / h
+            y0, y1 = max(0, int(box[:, 0].min() - (a + 2 * h) / h) - 1), min(ny, int(box[:, 0].max() + (a + 2 * h) / h) + 2)
+            x0, x1 = max(0, int(box[:, 1].min() - (a + 2 * h) / h) - 1), min(nx, int(box[:, 1].max() + (a + 2 * h) / h) + 2)
+            if y0 >= y1 or x0 >= x1:
+                continue
+            pts = np.column_stack([np.full((y1 - y0) * (x1 - x0), k * h), yy[y0:y1, x0:x1].ravel() * h,
+                                   xx[y0:y1, x0:x1].ravel() * h])
+            dist, _ = tree.query(pts, distance_upper_bound=a + h)
+            occ = np.clip(0.5 - (np.minimum(dist, a + h) - a) / h, 0.0, 1.0)
+            volume[k, y0:y1, x0:x1] += occ.reshape(y1 - y0, x1 - x0).astype(np.float32)
+    np.minimum(volume, 1.0, out=volume)
+    if p.psf_sigma_mm:
+        ndimage.gaussian_filter(volume, p.psf_sigma_mm / h, output=volume, mode="nearest")
+
+    centres = pd.concat(rows, ignore_index=True)
+    centres = centres[(centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)]
+    centres = centres.reset_index(drop=True)
+    axis_yx = np.array([origin[1] + R[1, 0] * (np.arange(nz) * h - origin[0]) / R[0, 0],
+                        origin[2] + R[2, 0] * (np.arange(nz) * h - origin[0]) / R[0, 0]]).T / h
+    signal_radius = (radii.max() + diam.max()) / h
+    rng_noise = rng
+    out = np.empty(volume.shape, np.uint16)
+    contrast, background = 20000.0, 10000.0
+    for k in range(nz):
+        frac = k / max(nz - 1, 1) - 0.5
+        signal = volume[k]
+        if p.cupping:
+            rho2 = ((yy - axis_yx[k, 0]) ** 2 + (xx - axis_yx[k, 1]) ** 2) / signal_radius**2
+            signal = signal * (1 - p.cupping * np.clip(1 - rho2, 0, 1))
+        image = background + 0.1 * p.drift * frac * contrast + contrast * (1 + p.drift * frac) * signal
+        if p.cnr:
+            image = image + (contrast / p.cnr) * rng_noise.standard_normal(image.shape)
+        out[k] = np.clip(np.round(image), 0, 65535)
+    ends = [(origin[0] + R[0, 0] * e) / h for e in (-p.bundle_length_mm / 2, p.bundle_length_mm / 2)]
+    truth = TubeTruth(params=p, shape=out.shape, voxel_size_mm=(h, h, h), diameters_mm=diam, radii_mm=radii,
+                      twist_rate_rad_per_mm=omega, bundle_z_vox=(float(ends[0]), float(ends[1])),
+                      min_separation_mm=float(gap), centres=centres)
+    return out, truth
