@@ -9,12 +9,12 @@ places it in the scanner frame (optional tilt of the twist axis against z, and
 an offset from the image centre), renders every slice and degrades it like a
 CT scan:
 
-1. each slice shows each filament's exact oblique cross-section, the section of
-   a cylinder of diameter ``d`` about the local tangent: an ellipse with
-   semi-minor ``d/2`` and semi-major ``(d/2)/cos(tilt)`` along the projected
-   tangent, with partial-volume edges (a one-pixel linear ramp of the in-plane
-   signed distance); the occupancies of touching filaments add (clipped at 1), so
-   a tight bundle shows no seam between its sections;
+1. each filament is a tube of diameter ``d`` about its centreline: a voxel's
+   occupancy is a one-voxel ramp of its 3D distance to the centreline, so each
+   slice shows the true section (an ellipse of semi-axes ``d/2`` and
+   ``(d/2)/cos(tilt)`` where the filament is straight, curved along the circle
+   it turns on where it is helical); the occupancies of touching filaments add
+   (clipped at 1), so a tight bundle shows no seam between its sections;
 2. optional clamps: a bright disc slab beyond each clamp plane;
 3. blur with a Gaussian point-spread function (``psf_sigma_mm``);
 4. either Gaussian noise at a contrast-to-noise ratio ``cnr`` plus ring
@@ -424,7 +424,7 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     # ---- render
     volume = np.zeros((nz, ny, nx), np.float32)
     clamp_level = 1.5
-    _render_sections(volume, centres, d, (dz, dy, dx), progress=progress)
+    _render_sections(volume, world, d, (dz, dy, dx), progress=progress)
     clamp_slices = ()
     if params.clamp_thickness_mm > 0:
         clamp_slices = _render_clamps(volume, R, origin, half, params.clamp_thickness_mm,
@@ -451,43 +451,48 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     return volume, truth
 
 
-def _render_sections(volume: np.ndarray, centres: pd.DataFrame, d: float, spacing, *, progress: bool) -> None:
-    """Draw every oblique cross-section with partial-volume edges.
+def _render_sections(volume: np.ndarray, world: list, d: float, spacing, *, progress: bool) -> None:
+    """Draw every filament as a tube of diameter d about its centreline, with partial-volume edges.
 
-    A voxel's value is the fraction of it filled with filament: the occupancies of the sections
-    add (clipped at 1 where migrating sections overlap), as attenuation does in a CT voxel. Two
-    touching sections therefore fill the pixels along their contact (0.5 + 0.5) and show no dark
-    line between them: a tight bundle is one bright region, as in a scan. (Taking the larger of
-    the two occupancies instead draws a half-dark seam along every contact, which a tracker
-    can split at but a scan never shows.)
+    A voxel's occupancy is a one-voxel ramp of its 3D distance to the centreline (the nearest of
+    the densely sampled centreline points ``world``, (s, 3) arrays of (z, y, x) in mm), so each
+    slice shows the filament's true section: an ellipse where the filament is straight, and
+    curved along the circle it turns on where it is helical (a section elongated 2:1 at radius
+    r bends by about (d/cos(phi))^2 / (8 r) along its length; an ellipse about the local tangent
+    misses that). The occupancies of the filaments add (clipped at 1 where migrating sections
+    overlap), as attenuation does in a CT voxel: two touching sections fill the pixels along
+    their contact (0.5 + 0.5) and show no dark seam, so a tight bundle is one bright region, as
+    in a scan.
     """
+    from scipy.spatial import cKDTree
+
     dz, dy, dx = spacing
     nz, ny, nx = volume.shape
     a = d / 2.0
     h = math.sqrt(dy * dx)  # width of the partial-volume ramp
-    groups = centres.groupby("z", sort=True)
+    reach = a + 2 * h
+    trees = [cKDTree(w) for w in world]
+    slices = range(nz)
     if progress:
         from tqdm import tqdm
 
-        groups = tqdm(groups, total=centres.z.nunique(), desc="rendering", unit="slice")
-    for k, group in groups:
-        image = volume[int(k)]
-        for yc, xc, ty, tx, tz in group[["y", "x", "ty", "tx", "tz"]].to_numpy():
-            semi_major = a / max(abs(tz), 1e-6)
-            ry, rx = int(np.ceil((semi_major + 2 * h) / dy)), int(np.ceil((semi_major + 2 * h) / dx))
-            y0, y1 = max(0, int(yc) - ry), min(ny, int(yc) + ry + 2)
-            x0, x1 = max(0, int(xc) - rx), min(nx, int(xc) + rx + 2)
+        slices = tqdm(slices, desc="rendering", unit="slice")
+    for k in slices:
+        image = volume[k]
+        for w, tree in zip(world, trees):
+            near = np.abs(w[:, 0] - k * dz) <= reach
+            if not near.any():
+                continue
+            box = w[near]
+            y0, y1 = max(0, int((box[:, 1].min() - reach) / dy)), min(ny, int((box[:, 1].max() + reach) / dy) + 2)
+            x0, x1 = max(0, int((box[:, 2].min() - reach) / dx)), min(nx, int((box[:, 2].max() + reach) / dx) + 2)
             if y0 >= y1 or x0 >= x1:
                 continue
-            vy = (np.arange(y0, y1) - yc)[:, None] * dy
-            vx = (np.arange(x0, x1) - xc)[None, :] * dx
-            along = vy * ty + vx * tx                      # component along the projected tangent
-            g = vy * vy + vx * vx - along * along          # squared distance to the filament axis
-            root = np.sqrt(g)
-            grad = np.sqrt((vy - along * ty) ** 2 + (vx - along * tx) ** 2)  # |grad g| / 2
-            with np.errstate(divide="ignore", invalid="ignore"):
-                signed = np.where(grad > 1e-12, (root - a) * root / grad, -a)
-            image[y0:y1, x0:x1] += np.clip(0.5 - signed / h, 0.0, 1.0)
+            yy, xx = np.mgrid[y0:y1, x0:x1]
+            pts = np.column_stack([np.full(yy.size, k * dz), yy.ravel() * dy, xx.ravel() * dx])
+            dist, _ = tree.query(pts, distance_upper_bound=a + h)
+            occupancy = np.clip(0.5 - (np.minimum(dist, a + h) - a) / h, 0.0, 1.0)
+            image[y0:y1, x0:x1] += occupancy.reshape(yy.shape).astype(np.float32)
         np.minimum(image, 1.0, out=image)
 
 

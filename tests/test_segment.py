@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-import pandas as pd
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -25,8 +24,10 @@ def test_fill_holes_matches_scipy(seed, level):
 def _sections_image(sections, shape=(120, 120), d=12.0, blur_px=1.0):
     """Occupancy image of oblique sections (y, x, ty, tx, tz) drawn like the phantom, blurred."""
     volume = np.zeros((1, *shape), np.float32)
-    centres = pd.DataFrame([dict(z=0, y=y, x=x, ty=ty, tx=tx, tz=tz) for y, x, ty, tx, tz in sections])
-    _render_sections(volume, centres, d, (1.0, 1.0, 1.0), progress=False)
+    # each section is the cut of a straight cylinder through (0, y, x) along the unit tangent (tz, ty, tx)
+    t = np.linspace(-3 * d, 3 * d, 1201)[:, None]
+    world = [np.array([0.0, y, x]) + t * np.array([tz, ty, tx]) for y, x, ty, tx, tz in sections]
+    _render_sections(volume, world, d, (1.0, 1.0, 1.0), progress=False)
     return ndimage.gaussian_filter(volume[0], blur_px)
 
 
