@@ -17,23 +17,41 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def _pairs(pts, centres, slopes, a_mm, margin_mm, scale):
-    """Pixel-major (pixel, section) pairs: the pixels within ``margin_mm`` of each section's ellipse
-    (the ellipse grown by the margin along both axes); the section of each pair and pointers."""
+def _tube_point(vy, vx, sy, sx, ky, kx):
+    """The point of a section's centreline nearest a pixel, and the pixel's offset from it.
+
+    Near its slice a filament's centreline is the parabola ``t -> (t, s t + k t^2 / 2)`` (z, then
+    the in-plane offset from the section's centre, mm) with slope ``s`` and in-plane curvature ``k``
+    (second derivative of the centre along z). For a pixel at in-plane offset ``v`` (mm) this
+    finds t minimising the 3D distance (two Newton steps from the straight line's answer) and
+    returns ``t`` and the offset ``(P - Q(t))`` split into its z part ``-t`` and in-plane part.
+    """
+    t = (vy * sy + vx * sx) / (1.0 + sy * sy + sx * sx)
+    for _ in range(2):
+        ty, tx = sy + ky * t, sx + kx * t                    # in-plane tangent at t
+        dy, dx = vy - sy * t - 0.5 * ky * t * t, vx - sx * t - 0.5 * kx * t * t
+        f1 = t - (dy * ty + dx * tx)                         # d/dt of half the squared distance
+        f2 = 1.0 + ty * ty + tx * tx - (dy * ky + dx * kx)
+        if f2 <= 1e-9:
+            break
+        t -= f1 / f2
+    return t, vy - sy * t - 0.5 * ky * t * t, vx - sx * t - 0.5 * kx * t * t
+
+
+@njit(cache=True, nogil=True)
+def _pairs(pts, centres, slopes, curvatures, a_mm, margin_mm, scale):
+    """Pixel-major (pixel, section) pairs: the pixels within ``margin_mm`` (3D) of each section's tube;
+    the section of each pair and pointers."""
     n_pix, m = pts.shape[0], centres.shape[0]
     sec = np.empty(n_pix * m, np.int64)
     ptr = np.zeros(n_pix + 1, np.int64)
     n = 0
+    reach2 = (a_mm + margin_mm) ** 2
     for p in range(n_pix):
         for i in range(m):
-            dy = (pts[p, 0] - centres[i, 0]) * scale[0]
-            dx = (pts[p, 1] - centres[i, 1]) * scale[1]
-            sy, sx = slopes[i, 0], slopes[i, 1]
-            s2 = sy * sy + sx * sx
-            minor2 = (a_mm + margin_mm) ** 2
-            major2 = (a_mm * math.sqrt(1.0 + s2) + margin_mm) ** 2
-            along2 = (sy * dy + sx * dx) ** 2 / s2 if s2 > 1e-12 else 0.0
-            if (dy * dy + dx * dx - along2) / minor2 + along2 / major2 <= 1.0:
+            t, dy, dx = _tube_point((pts[p, 0] - centres[i, 0]) * scale[0], (pts[p, 1] - centres[i, 1]) * scale[1],
+                                    slopes[i, 0], slopes[i, 1], curvatures[i, 0], curvatures[i, 1])
+            if t * t + dy * dy + dx * dx <= reach2:
                 sec[n] = i
                 n += 1
         ptr[p + 1] = n
@@ -41,19 +59,19 @@ def _pairs(pts, centres, slopes, a_mm, margin_mm, scale):
 
 
 @njit(cache=True, nogil=True)
-def union_fit(pts, w, centres, slopes, a_mm, scale, edge_px, fit_shape, slope_weight, iterations):
-    """Gauss-Newton fit of the blurred union of oblique sections; see ``track._fit_union``."""
+def union_fit(pts, w, centres, slopes, curvatures, a_mm, scale, edge_px, fit_shape, slope_weight, iterations,
+              min_sep_px, sep_weight):
+    """Gauss-Newton fit of the blurred union of tube sections; see ``track._fit_union``."""
     m = centres.shape[0]
     k = 4 if fit_shape else 2
     c = centres.copy()
     s = slopes.copy()
     s0 = slopes.copy()
     h = math.sqrt(scale[0] * scale[1])
-    a2 = a_mm * a_mm
     root2e = math.sqrt(2.0) * edge_px
     norm_gauss = 1.0 / (math.sqrt(2.0 * math.pi) * edge_px)
     # pairs found once: room for the edge band and a pixel more (the centre moving, the section lengthening)
-    sec, ptr = _pairs(pts, c, s, a_mm, (3.0 * edge_px + 1.0) * h, scale)
+    sec, ptr = _pairs(pts, c, s, curvatures, a_mm, (3.0 * edge_px + 1.0) * h, scale)
     jac = np.empty((m, 4))
     outside = np.empty(m)
     edge_sec = np.empty(m, np.int64)
@@ -69,16 +87,13 @@ def union_fit(pts, w, centres, slopes, a_mm, scale, edge_px, fit_shape, slope_we
             n_edge = 0  # pairs on the blurred edge of their section: the only ones with a gradient
             for q_ in range(start, stop):
                 i = sec[q_]
-                vy = (pts[p, 0] - c[i, 0]) * scale[0]
-                vx = (pts[p, 1] - c[i, 1]) * scale[1]
-                sy, sx = s[i, 0], s[i, 1]
-                n = 1.0 + sy * sy + sx * sx
-                dot = sy * vy + sx * vx
-                q = math.sqrt(max((vy * vy + vx * vx - dot * dot / n) / a2, 1e-12))
-                gy = (vy - dot * sy / n) / (a2 * q)
-                gx = (vx - dot * sx / n) / (a2 * q)
-                gnorm = max(math.hypot(gy, gx), 1e-12)
-                sd = (q - 1.0) / gnorm / h
+                t, dy, dx = _tube_point((pts[p, 0] - c[i, 0]) * scale[0], (pts[p, 1] - c[i, 1]) * scale[1],
+                                        s[i, 0], s[i, 1], curvatures[i, 0], curvatures[i, 1])
+                dist = math.sqrt(t * t + dy * dy + dx * dx)
+                inplane = max(math.hypot(dy, dx), 1e-12)
+                # signed distance from the section's edge in the slice (pixels): the 3D distance from the
+                # tube's surface over the in-plane part of its gradient, (P - Q)_yx / |P - Q|
+                sd = (dist - a_mm) * dist / inplane / h
                 if sd > band:  # far outside this section: E_i = 0, no gradient
                     continue
                 if sd < -band:  # deep inside: the union is 1 here whatever the centres, no gradient
@@ -90,13 +105,15 @@ def union_fit(pts, w, centres, slopes, a_mm, scale, edge_px, fit_shape, slope_we
                 n_edge += 1
                 outside[j] = out
                 edge_sec[j] = i
-                factor = norm_gauss * math.exp(-0.5 * (sd / edge_px) ** 2) / (gnorm * h)
-                jac[j, 0] = factor * gy * scale[0]
-                jac[j, 1] = factor * gx * scale[1]
+                # d E / d sd times d sd / d (centre, slope): moving the centre by dc moves the nearest
+                # centreline point by dc, and the slope by ds moves it by t ds (envelope theorem)
+                factor = norm_gauss * math.exp(-0.5 * (sd / edge_px) ** 2) / h
+                uy, ux = dy / inplane, dx / inplane
+                jac[j, 0] = factor * uy * scale[0]
+                jac[j, 1] = factor * ux * scale[1]
                 if fit_shape:
-                    dq = -dot / (a2 * n * q)
-                    jac[j, 2] = -factor * dq * (vy - dot * sy / n)
-                    jac[j, 3] = -factor * dq * (vx - dot * sx / n)
+                    jac[j, 2] = factor * uy * t
+                    jac[j, 3] = factor * ux * t
             if empty == 0.0 or n_edge == 0:
                 continue
             resid = (1.0 - empty) - w[p]
@@ -119,6 +136,24 @@ def union_fit(pts, w, centres, slopes, a_mm, scale, edge_px, fit_shape, slope_we
             for r2 in range(r):
                 A[r2, r] = A[r, r2]
             A[r, r] += 1e-6
+        # two filaments cannot overlap: a residual sqrt(sep_weight) (min_sep - distance) for every pair
+        # of centres closer than min_sep_px (pixels)
+        for i in range(m):
+            for j in range(i + 1, m):
+                ey, ex = c[i, 0] - c[j, 0], c[i, 1] - c[j, 1]
+                dist = math.hypot(ey, ex)
+                if dist >= min_sep_px or dist < 1e-9:
+                    continue
+                resid = sep_weight * (min_sep_px - dist)
+                uy, ux = ey / dist, ex / dist  # d(min_sep - dist)/d c_i = -u, d/d c_j = +u
+                for a_, sa in ((i, -1.0), (j, 1.0)):
+                    for b_, sb in ((i, -1.0), (j, 1.0)):
+                        A[k * a_, k * b_] += sep_weight * sa * sb * uy * uy
+                        A[k * a_, k * b_ + 1] += sep_weight * sa * sb * uy * ux
+                        A[k * a_ + 1, k * b_] += sep_weight * sa * sb * ux * uy
+                        A[k * a_ + 1, k * b_ + 1] += sep_weight * sa * sb * ux * ux
+                    g[k * a_] += sa * uy * resid
+                    g[k * a_ + 1] += sa * ux * resid
         if fit_shape:
             for i in range(m):
                 for d in range(2):

@@ -74,6 +74,7 @@ _KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion cha
 _PARALLEL_COS = math.cos(math.radians(35.0))  # sections closer than this to parallel slide along each other
 _AMBIGUOUS_RUN = 5       # consecutive slices of such a pair that make its identities uncertain
 _SWAP_MARGIN = 3         # slices between an ambiguous run and the positions that judge a swap in it
+_MIN_SEPARATION = 0.7    # diameters: fitted centres in one blob are kept at least this far apart
 
 
 @dataclass(frozen=True)
@@ -187,8 +188,8 @@ def _metrics_of(slopes, a_mm):
     return (np.eye(2)[None] - slopes[:, :, None] * slopes[:, None, :] / n[:, None, None]) / a_mm**2
 
 
-def _fit_union(coords, weights, centres, slopes, a_mm, spacing_yx, edge_px, *, fit_shape=True,
-               slope_weight=1.0, iterations=3):
+def _fit_union(coords, weights, centres, slopes, a_mm, spacing_yx, edge_px, *, curvatures=None, fit_shape=True,
+               slope_weight=1.0, iterations=3, min_separation_px=0.0, separation_weight=4.0):
     """Centres (and shapes) of the oblique sections whose union best explains a merged blob.
 
     Each filament's section is the cut of a cylinder of radius ``a_mm`` whose axis has the
@@ -209,10 +210,12 @@ def _fit_union(coords, weights, centres, slopes, a_mm, spacing_yx, edge_px, *, f
 
     Returns the centres (m, 2) and slopes (m, 2).
     """
+    curvatures = np.zeros((len(centres), 2)) if curvatures is None else np.asarray(curvatures, np.float64)
     return _kernels.union_fit(np.asarray(coords, np.float64), np.asarray(weights, np.float64),
-                              np.array(centres, np.float64), np.array(slopes, np.float64), float(a_mm),
+                              np.array(centres, np.float64), np.array(slopes, np.float64), curvatures, float(a_mm),
                               np.asarray(spacing_yx, np.float64), float(edge_px), bool(fit_shape),
-                              float(slope_weight), int(iterations))
+                              float(slope_weight), int(iterations), float(min_separation_px),
+                              float(separation_weight))
 
 
 def _single_like(coords, d_px, spacing_yx):
@@ -301,10 +304,10 @@ class _Tracker:
         """Predict, assign, measure and record every active filament in one slice."""
         z = blobs.z
         active = [f for f in self.filaments if f.active]
-        preds, metrics = self._predict(active, z)
+        preds, metrics, curvatures = self._predict(active, z)
         owner = self._assign(blobs, preds, metrics)
         for b in sorted(set(owner.values())):
-            self._measure(blobs, b, [k for k, bb in owner.items() if bb == b], active, preds, metrics)
+            self._measure(blobs, b, [k for k, bb in owner.items() if bb == b], active, preds, metrics, curvatures)
         for k, f in enumerate(active):
             if k not in owner:
                 self._miss(f, z, preds[k])
@@ -317,7 +320,7 @@ class _Tracker:
         fits = self._fits(active, z, centre)
         rates = [fit[3] for fit in fits if fit is not None and fit[2] > self.d_px]
         common_rate = float(np.median(rates)) if rates else 0.0
-        preds, metrics = [], []
+        preds, metrics, curvatures = [], [], []
         for f, fit in zip(active, fits):
             if fit is None:  # no history: turn with the others about the centre
                 zl, yl, xl = f.last
@@ -331,9 +334,13 @@ class _Tracker:
             preds.append(p)
             metrics.append(_metric(v, self.d_mm, self.spacing) if v is not None else
                            (f.shape if f.shape is not None else _metric(None, self.d_mm, self.spacing)))
-        return np.array(preds).reshape(-1, 2), np.array(metrics).reshape(-1, 2, 2)
+            # a filament turning about the centre at rate w (rad per mm of z) curves towards it by w^2 rel
+            rate = fit[3] / self.spacing[0] if fit is not None else 0.0
+            curvatures.append(rate**2 * (centre - p) * np.asarray(self.spacing_yx))
+        return (np.array(preds).reshape(-1, 2), np.array(metrics).reshape(-1, 2, 2),
+                np.array(curvatures).reshape(-1, 2))
 
-    def _measure(self, blobs: SliceBlobs, b: int, members: list, active, preds, metrics):
+    def _measure(self, blobs: SliceBlobs, b: int, members: list, active, preds, metrics, curvatures):
         """Measure the filaments ``members`` (indices into ``active``) assigned to blob ``b``."""
         z = blobs.z
         coords, weights = blobs.blob(b)
@@ -352,7 +359,8 @@ class _Tracker:
             hc, hw = blobs.halo(b)
             refined, fitted_slopes = _fit_union(np.vstack([coords, hc]), np.concatenate([weights, hw]), centres,
                                     _slopes_of(metrics[members], self.d_mm / 2), self.d_mm / 2, self.spacing_yx,
-                                    self.edge_px)
+                                    self.edge_px, curvatures=curvatures[members],
+                                    min_separation_px=_MIN_SEPARATION * self.d_px)
             _, member = _partition(coords, weights, refined, metrics[members], self.spacing_yx, iterations=0)
             rows = _cell_rows(z, coords, weights, member, self.spacing_yx, b, area_b,
                               [active[k].id for k in members])
@@ -513,7 +521,9 @@ class _Tracker:
         near = np.flatnonzero(to_blob.min(axis=0) <= gate)
         if not len(near):
             return {}
-        slots = capacity[near] + np.maximum(2, (capacity[near] + 1) // 2)
+        # and never fewer slots than predictions within the gate: a blob's area must not drop a filament
+        n_near = (to_blob[:, near] <= gate).sum(axis=0)
+        slots = np.maximum(capacity[near] + np.maximum(2, (capacity[near] + 1) // 2), n_near)
         columns = np.repeat(near, slots)
         rank = np.arange(len(columns)) - np.repeat(np.cumsum(slots) - slots, slots)  # slot number in its blob
         cost = to_blob[:, columns] + np.where(rank >= np.repeat(capacity[near], slots), spare_cost, 0.0)

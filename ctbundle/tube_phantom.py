@@ -15,8 +15,9 @@ way, so that the two can check each other:
 * **Fan-outs**: at each bundle end every filament leaves along the projection
   of its helix's tangent and goes straight to the point where that line reaches
   the clamp radius ``R_0`` at the clamp plane (clamp points where tangency puts
-  them, not uniform), so ``tan(alpha_i) = sqrt(R_0^2 - r_i^2) / ((L - L_B)/2)``
-  holds by construction. The kink is rounded over one diameter.
+  them, not uniform, but moved apart where two would be closer than 1.2 d), so
+  ``tan(alpha_i) = sqrt(R_0^2 - r_i^2) / ((L - L_B)/2)`` holds but where clamp
+  points had to move. The kink is rounded over one diameter.
 * **Rendering**: a voxel's occupancy is a one-voxel ramp of its 3D distance
   to the centreline (found by a k-d tree over densely sampled centreline
   points), not of an in-plane ellipse; the occupancies of all filaments add
@@ -200,45 +201,71 @@ def _smoothstep(x):
     return x * x * (3 - 2 * x)
 
 
+def _spread_on_circle(angles, min_gap):
+    """Angles moved apart (least change, in order around the circle) until neighbours are ``min_gap`` apart."""
+    order = np.argsort(angles)
+    a = np.unwrap(angles[order])
+    for _ in range(500):
+        gaps = np.diff(np.r_[a, a[0] + 2 * np.pi])
+        short = gaps < min_gap
+        if not short.any():
+            break
+        for j in np.flatnonzero(short):  # push the two ends of each short gap apart by half the shortfall
+            push = 0.5 * (min_gap - gaps[j]) + 1e-6
+            a[j] -= push
+            a[(j + 1) % len(a)] += push
+    out = np.empty_like(angles)
+    out[order] = a
+    return out
+
+
 def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds, exits):
     """Centreline samples (s, y', x') per filament in the axis frame, and their region codes.
 
-    Filament i leaves the helix at ``s = -(L_B/2 + exits[i, 0])`` and ``s = L_B/2 + exits[i, 1]``.
+    Filament i leaves the helix at ``s = -(L_B/2 + exits[i, 0])`` and ``s = L_B/2 + exits[i, 1]``
+    along the projection of its tangent, towards the clamp point where that line meets the clamp
+    radius; clamp points closer than 1.2 diameters along the clamp circle are moved apart (holes in a
+    clamp cannot overlap), which turns those fan-outs slightly away from the tangent.
     """
     L, LB, R0 = p.length_mm, p.bundle_length_mm, p.clamp_radius_mm
+    n = len(pos)
     hb = LB / 2
     k = 2 * np.pi / p.migration_wavelength_mm
     s = np.arange(-L / 2, L / 2 + ds / 2, ds)
     width = p.diameter_mm  # the kink at each bundle end is rounded over this length of s
+    r0, psi0 = np.hypot(pos[:, 0], pos[:, 1]), np.arctan2(pos[:, 0], pos[:, 1])
+
+    def helix(i, q):
+        r = r0[i] + amp[i] * np.sin(k * q + phase[i])
+        a = psi0[i] + omega * q
+        return np.column_stack([r * np.sin(a), r * np.cos(a)])
+
+    ends = {}
+    for end in (-1, 1):
+        se = end * (hb + exits[:, (end + 1) // 2])
+        e = np.array([helix(i, np.array([se[i]]))[0] for i in range(n)])
+        h = 1e-4
+        tan = np.array([(helix(i, np.array([se[i] + h]))[0] - helix(i, np.array([se[i] - h]))[0]) / (2 * h) * end
+                        for i in range(n)])
+        u = tan / np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-12)[:, None]
+        eu = (e * u).sum(axis=1)
+        t_clamp = -eu + np.sqrt(eu * eu - (e * e).sum(axis=1) + R0 * R0)
+        clamp = e + t_clamp[:, None] * u
+        angle = _spread_on_circle(np.arctan2(clamp[:, 0], clamp[:, 1]), 1.2 * p.diameter_mm / R0)
+        ends[end] = (se, e, R0 * np.column_stack([np.sin(angle), np.cos(angle)]))
+
     out = []
-    for i in range(len(pos)):
-        r0, psi0 = math.hypot(*pos[i]), math.atan2(pos[i, 0], pos[i, 1])
-
-        def helix(q):
-            r = r0 + amp[i] * np.sin(k * q + phase[i])
-            a = psi0 + omega * q
-            return np.column_stack([r * np.sin(a), r * np.cos(a)])
-
-        def lines(end):
-            """The straight fan-out beyond filament i's exit at the end ``end`` (-1, 1), as a function of s."""
-            se = end * (hb + exits[i, (end + 1) // 2])
-            e = helix(np.array([se]))[0]
-            h = 1e-4
-            tan = (helix(np.array([se + h]))[0] - helix(np.array([se - h]))[0]) / (2 * h) * end  # outwards
-            u = tan / max(np.hypot(*tan), 1e-12)
-            eu = float(e @ u)
-            t_clamp = -eu + math.sqrt(eu * eu - float(e @ e) + R0 * R0)
-            slope = t_clamp / (L / 2 - abs(se))  # in-plane distance per mm of s
-            return lambda q: e + (np.abs(q - se) * slope)[:, None] * u, se
-
-        yx = helix(s)
+    for i in range(n):
+        yx = helix(i, s)
         region = np.ones(len(s), np.int8)
         for end, code in ((-1, 0), (1, 2)):
-            line, se = lines(end)
+            se, e, clamp = ends[end][0][i], ends[end][1][i], ends[end][2][i]
+            frac = np.clip(np.abs(s - se) / (L / 2 - abs(se)), 0.0, None)[:, None]
+            line = e + frac * (clamp - e)
             beyond = end * (s - se)
             blend = _smoothstep((beyond + width / 2) / width)[:, None]  # 0 inside, 1 a half-width past
             near = beyond > -width / 2
-            yx[near] = (1 - blend[near]) * helix(s[near]) + blend[near] * line(s[near])
+            yx[near] = (1 - blend[near]) * yx[near] + blend[near] * line[near]
             region[beyond > 0] = code
         out.append((np.column_stack([s, yx]), region))
     return out
