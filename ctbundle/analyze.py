@@ -24,8 +24,24 @@ from .measure import BundleMeasurement, measure_bundle
 from .model import ModelParams
 from .track import TrackingResult, track_volume
 
-__all__ = ["AnalysisResult", "analyze_volume", "compare_with_model", "write_results", "write_tracking",
-           "check_output", "FILAMENT_COLUMNS"]
+__all__ = ["AnalysisResult", "IncompleteTracking", "analyze_volume", "compare_with_model", "write_results",
+           "write_tracking", "check_output", "FILAMENT_COLUMNS"]
+
+
+class IncompleteTracking(ValueError):
+    """Tracking lost filaments inside the image: a bundle measured from those tracks would be wrong.
+
+    ``tracking`` holds the result, so that the tracks can still be written and looked at.
+    """
+
+    def __init__(self, tracking: TrackingResult):
+        self.tracking = tracking
+        q = tracking.quality
+        lost = q[(q.end_low == "lost") | (q.end_high == "lost")]
+        what = (f"{len(lost)} of {tracking.n_filaments} tracks end inside the image, away from a clamp"
+                if len(lost) else f"only {len(q)} of {tracking.n_filaments} filaments were found")
+        super().__init__(f"tracking is incomplete ({what}; flag tracks_incomplete): no bundle is measured from "
+                         f"such tracks; give --allow-incomplete to measure it anyway")
 
 # the per-filament table, filaments.csv
 FILAMENT_COLUMNS = ["filament", "r_mm", "phi_deg", "phi_ellipse_deg", "alpha_deg", "alpha_low_deg", "alpha_high_deg",
@@ -73,7 +89,8 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
                    theta_deg: float | None = None, theta_c_deg: float | None = None,
                    clamp_radius_mm: float | None = None, setup: str = "xray", model_options: dict | None = None,
                    threshold: float | None = None, denoise: str = "gaussian", sigma_px: float = 1.0,
-                   workers: int | None = None, progress: bool = False) -> AnalysisResult:
+                   workers: int | None = None, progress: bool = False,
+                   allow_incomplete: bool = False) -> AnalysisResult:
     """Segment, track (:func:`ctbundle.track.track_volume`), measure (:func:`ctbundle.measure.measure_bundle`)
     and, with ``theta_deg``, compare with the model (:func:`compare_with_model`).
 
@@ -82,10 +99,16 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
     :class:`ctbundle.model.ModelParams`) over it, ``n`` the tracked filaments and ``d`` the
     measured diameter. Without ``theta_c_deg`` the contact angle is the model's (exact contact
     of the straight filaments).
+
+    Raises :class:`IncompleteTracking` when tracking lost filaments inside the image (flag
+    ``tracks_incomplete``), unless ``allow_incomplete``: the bundle's length, radii and twist from
+    tracks that stop early would read as measurements.
     """
     tracking = track_volume(volume, voxel_size_mm, n_filaments=n_filaments, diameter_mm=diameter_mm,
                             threshold=threshold, denoise=denoise, sigma_px=sigma_px, workers=workers,
                             progress=progress)
+    if "tracks_incomplete" in tracking.flags and not allow_incomplete:
+        raise IncompleteTracking(tracking)
     d_mm = diameter_mm if diameter_mm is not None else tracking.plan.diameter_px * (
         float(voxel_size_mm[1]) * float(voxel_size_mm[2])) ** 0.5
     params = theta_c_source = None

@@ -136,9 +136,14 @@ def _tracking_summary(result, vol, elapsed) -> None:
     for z0, z1 in result.excluded:
         print(f"left out     slices {z0}-{z1} (clamp)")
     if len(q):
-        print(f"detected     {100 * q.n_detected.sum() / max(q.n_slices.sum(), 1):.1f}% of filament slices "
-              f"(worst filament {100 * q.fraction_detected.min():.1f}%), longest gap {q.longest_gap.max()} slices, "
-              f"largest jump {q.largest_jump_px.max():.2f} px")
+        missing = max(0, (result.n_filaments - len(q))) * int(q.n_expected.max())
+        print(f"detected     {100 * q.n_detected.sum() / max(q.n_expected.sum() + missing, 1):.1f}% of the slices "
+              f"where the {result.n_filaments} filaments must be (worst filament {100 * q.coverage.min():.1f}%), "
+              f"longest gap {q.longest_gap.max()} slices, largest jump {q.largest_jump_px.max():.2f} px")
+        ends = q[(q.end_low == "lost") | (q.end_high == "lost")]
+        if len(ends):
+            print(f"lost         {len(ends)} track(s) end inside the image: "
+                  + ", ".join(f"{int(r.filament)} ({int(r.z_first)}-{int(r.z_last)})" for r in ends.itertuples()))
 
 
 def _cmd_track(args) -> int:
@@ -163,15 +168,23 @@ def _fmt(value, spec=".3f", unit=""):
 
 
 def _cmd_analyze(args) -> int:
-    from .analyze import analyze_volume, check_output, write_results
+    from .analyze import IncompleteTracking, analyze_volume, check_output, write_results, write_tracking
 
     out = check_output(args.out, args.force)  # before the work, not after
     _check_render_options(args)
     vol = _open(args)
     start = time.perf_counter()
-    result = analyze_volume(vol.data, vol.voxel_size_mm, theta_deg=args.theta, theta_c_deg=args.theta_c,
-                            clamp_radius_mm=args.clamp_radius, setup=args.setup,
-                            model_options=_model_overrides(args), **_tracking_kwargs(args))
+    try:
+        result = analyze_volume(vol.data, vol.voxel_size_mm, theta_deg=args.theta, theta_c_deg=args.theta_c,
+                                clamp_radius_mm=args.clamp_radius, setup=args.setup,
+                                model_options=_model_overrides(args), allow_incomplete=args.allow_incomplete,
+                                **_tracking_kwargs(args))
+    except IncompleteTracking as exc:  # the tracks are still worth looking at: written as `track` writes them
+        write_tracking(exc.tracking, out, force=args.force)
+        _tracking_summary(exc.tracking, vol, time.perf_counter() - start)
+        print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv (tracking only)")
+        print(f"ctbundle: {exc}", file=sys.stderr)
+        return 1
     elapsed = time.perf_counter() - start
     run = {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items()
                                                  if k not in ("func", "debug", "volume") and v is not None}}
@@ -503,6 +516,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "R_g, R_min, R_max, inclinations and Eq. (2), fan-out inclinations, migration "
                                      "and contacts. Writes DIR/summary.json, filaments.csv, tracks.csv, "
                                      "cross_sections.csv, quality.csv, profiles.csv, contacts.csv.")
+    ana.add_argument("--allow-incomplete", action="store_true",
+                     help="measure the bundle even when tracks end inside the image (flag tracks_incomplete); "
+                          "without it analyze writes only the tracking tables and exits with status 1")
     cmp_ = ana.add_argument_group("model comparison (optional)")
     cmp_.add_argument("--theta", type=float, metavar="DEG", help="applied twist theta: compare with the model")
     cmp_.add_argument("--theta-c", type=float, metavar="DEG", help="contact angle theta_c (default: the model's)")

@@ -56,6 +56,8 @@ class SegmentationPlan:
     min_area_px : blobs smaller than this are specks and dropped.
     clamp_area_px : a blob larger than this marks a slice that shows a clamp.
     clamp_slices_sampled : sampled slices that showed a clamp.
+    rings : ring artefacts (an image) subtracted from every denoised slice, or None.
+    notes : what the planning had to guess, for the run's warnings.
     """
 
     threshold: float
@@ -69,6 +71,7 @@ class SegmentationPlan:
     clamp_area_px: float
     clamp_slices_sampled: tuple[int, ...] = ()
     rings: np.ndarray | None = field(default=None, repr=False, compare=False)
+    notes: tuple[str, ...] = ()
 
     @property
     def single_area_px(self) -> float:
@@ -291,8 +294,39 @@ def _axes(cov: np.ndarray) -> tuple[float, float, float]:
     return 4 * math.sqrt(l1), 4 * math.sqrt(l2), orientation
 
 
+def _sure_level(sample, smooth, step):
+    """A level surely above the background, and Otsu's threshold when the histogram is plainly bimodal.
+
+    Filaments may fill 2% of a slice (a whole bundle in a wide field of view) or 90% (a tight crop of
+    a dense packing). Otsu's threshold of the whole sample is right when both classes are well
+    represented: taken when the brighter class holds 20-95% of the pixels (a tight crop) and the class means lie
+    more than 6 of the classes' pooled robust deviations apart. Otherwise (filaments a few percent
+    of the slice) the background is the median, and what is brighter than the median plus 5 robust
+    sigma, and half-way to the filament level (the median over slices of the 99.9th percentile; ring
+    artefacts can pass the first), is surely filament; the threshold is then taken from the pixels
+    around it (see :func:`plan_segmentation`).
+    """
+    otsu = float(threshold_otsu(sample))
+    low, high = sample[sample <= otsu], sample[sample > otsu]
+    if 0.2 <= len(high) / len(sample) <= 0.95:
+        spread = math.sqrt(0.5 * (_robust_sigma(low) ** 2 + _robust_sigma(high) ** 2))
+        if np.median(high) - np.median(low) > 6.0 * max(spread, 1e-12 * max(1.0, abs(otsu))):
+            return otsu, otsu
+    median = float(np.median(sample))
+    sigma = _robust_sigma(sample)
+    sure = median + 5.0 * max(sigma, 1e-12 * max(1.0, abs(median)))
+    bright = float(np.median([np.percentile(sm[::step, ::step], 99.9) for sm in smooth]))
+    return max(sure, median + 0.5 * (bright - median)), None
+
+
+def _robust_sigma(values) -> float:
+    """1.4826 times the median absolute deviation: the standard deviation of Gaussian noise."""
+    return 1.4826 * float(np.median(np.abs(values - np.median(values)))) if len(values) else 0.0
+
+
 def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, denoise: str = "gaussian",
-                      sigma_px: float = 1.0, diameter_mm: float | None = None, n_samples: int = 24) -> SegmentationPlan:
+                      sigma_px: float = 1.0, diameter_mm: float | None = None, n_filaments: int | None = None,
+                      n_samples: int = 24) -> SegmentationPlan:
     """Fix threshold, levels, ring artefacts, region of interest and diameter from a subsample of slices.
 
     Parameters
@@ -300,17 +334,20 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     volume : array-like (z, y, x)
     voxel_size_mm : (dz, dy, dx)
     threshold : float, optional
-        Intensity level; default Otsu's threshold of the denoised subsample's
-        pixels within 4 pixels of surely bright ones (brighter than the median plus
-        5 robust sigma and half-way to the filament level), excluding slices that
-        show clamps: filaments fill too small a part of a CT slice for Otsu on the
-        whole histogram.
+        Intensity level; default Otsu's threshold of the denoised subsample when
+        its histogram is plainly bimodal (filaments fill 20-95% of it), else Otsu's
+        threshold of the pixels within 4 pixels of surely bright ones (brighter
+        than the median plus 5 robust sigma and half-way to the filament level),
+        excluding slices that show clamps (see :func:`_sure_level`).
     denoise : {"gaussian", "median", "none"}
     sigma_px : float
         Gaussian sigma (or median half-size) in pixels.
     diameter_mm : float, optional
         Filament diameter; default the median minor axis of the clean,
         single-filament blobs of the subsample.
+    n_filaments : int, optional
+        With ``diameter_mm``, bounds the area a bundle can cover, so that a bundle
+        filling a tightly cropped slice is not taken for a clamp.
     n_samples : int
         Number of evenly spaced slices to look at.
 
@@ -329,17 +366,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
         raise ValueError("the volume holds NaN or infinite values; replace them before segmenting")
     if np.ptp(sample) == 0:
         raise ValueError(f"the volume is constant (every sampled voxel is {sample[0]:g}); nothing to segment")
-    # filaments fill a small fraction of a CT slice, too small for Otsu on the whole histogram: find
-    # what is surely brighter than the background (median + 5 robust sigma), and take Otsu's threshold
-    # of the pixels around it, where filament and background are in balance
-    median = float(np.median(sample))
-    sigma = 1.4826 * float(np.median(np.abs(sample - median)))
-    sure = median + 5.0 * max(sigma, 1e-12 * max(1.0, abs(median)))
-    # ring artefacts survive denoising and can pass that level: also require half-way to the filament
-    # level (the median over slices of the 99.9th percentile; clamp slices are a minority)
-    bright = float(np.median([np.percentile(sm[::step, ::step], 99.9) for sm in smooth]))
-    sure = max(sure, median + 0.5 * (bright - median))
-
+    sure, bimodal = _sure_level(sample, smooth, step)
     largest = []
     for sm in smooth:
         labels, n = _foreground(sm, sure, 1)
@@ -349,9 +376,20 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
         raise ValueError("no sampled slice holds anything brighter than the background noise; "
                          "check the volume, or give a threshold")
     typical = np.median(largest[largest > 0])
-    clamp_area = max(8.0 * typical, 0.05 * ny * nx)
+    # a clamp is a disc far larger than any bundle section: larger than 8 times the typical largest
+    # blob, and (when n is known) than n oblique sections of twice the area of a cross-section; without
+    # n, than 5% of the slice. A bundle that fills a tightly cropped slice is not a clamp.
+    if n_filaments and diameter_mm:
+        floor = 2.0 * n_filaments * math.pi * (diameter_mm / 2) ** 2 / (dy * dx)
+    else:
+        floor = 0.05 * ny * nx
+    clamp_area = max(8.0 * typical, floor)
     clamp = largest > clamp_area                      # slices that show a clamp: a huge disc
-    if threshold is None:
+    if threshold is not None:
+        level = float(threshold)
+    elif bimodal is not None:
+        level = bimodal
+    else:
         near = []
         for sm, c in zip(smooth, clamp):
             if not c:
@@ -359,8 +397,6 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
                 near.append(sm[around])
         near = np.concatenate(near) if near else sample
         level = float(threshold_otsu(near)) if np.ptp(near) > 0 else sure
-    else:
-        level = float(threshold)
     kept = np.concatenate([sm[::step, ::step].ravel() for sm, c in zip(smooth, clamp) if not c] or [sample])
     below, above = kept[kept <= level], kept[kept > level]
     if len(above) == 0 or len(below) == 0:
@@ -371,7 +407,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
         smooth = [sm - rings for sm in smooth]
 
     # diameter from clean single blobs, region of interest from every non-clamp sampled slice
-    minors, boxes = [], []
+    minors, boxes, notes = [], [], []
     for s, c in zip(smooth, clamp):
         if c:
             continue
@@ -385,7 +421,12 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     elif minors:
         diameter_px = float(np.median(minors))
     else:
-        raise ValueError("no isolated filament section found to learn the diameter from; give --diameter MM")
+        diameter_px = _packed_diameter([s for s, c in zip(smooth, clamp) if not c], level)
+        if diameter_px is None:
+            raise ValueError("no isolated filament section found to learn the diameter from; give --diameter MM")
+        notes.append(f"no isolated section to learn the diameter from: {diameter_px:.1f} px "
+                     f"({diameter_px * math.sqrt(dy * dx):.3g} mm) from the ridges of the packing's distance map; "
+                     f"give --diameter to be sure")
     if not boxes:
         raise ValueError(f"the threshold {level:.6g} finds no blob of a few pixels in any sampled slice; "
                          f"give a lower threshold or check the volume")
@@ -396,7 +437,8 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     return SegmentationPlan(threshold=level, background=background, foreground=foreground, denoise=denoise,
                             sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
                             min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
-                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]), rings=rings)
+                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]), rings=rings,
+                            notes=tuple(notes))
 
 
 def _ring_profile(smooth, clamp, level, background):
@@ -418,6 +460,19 @@ def _ring_profile(smooth, clamp, level, background):
         count += np.bincount(bins[bg], minlength=len(total))
     profile = np.where(count > 0, total / np.maximum(count, 1) - background, 0.0)
     return profile[bins].reshape(ny, nx).astype(np.float32)
+
+
+def _packed_diameter(smooth, level) -> float | None:
+    """Filament diameter (pixels) where no section is isolated: twice the median height of the
+    ridges of the foreground's distance map (its local maxima at least 3 pixels deep lie on the
+    filaments' axes in a packing), plus the 0.4 pixel that the distance to the nearest background
+    pixel centre falls short of a disc's radius. None if no ridge is found."""
+    peaks = []
+    for sm in smooth:
+        edt = ndimage.distance_transform_edt(sm > level)
+        top = (edt == ndimage.maximum_filter(edt, size=5)) & (edt >= 3)
+        peaks.extend(edt[top].tolist())
+    return 2.0 * (float(np.median(peaks)) + 0.4) if peaks else None
 
 
 def _single_blob_minor_axes(labels: np.ndarray) -> list[float]:

@@ -92,8 +92,11 @@ class TrackingResult:
         ``filament, z, y, x, interpolated`` and the section's ``area, major,
         minor, tilt_deg`` where it was measured.
     quality : one row per filament: ``z_first, z_last, n_slices, n_detected,
-        fraction_detected, longest_gap, largest_jump_px`` (largest in-plane step
-        between neighbouring slices).
+        fraction_detected`` (of its own slices), ``longest_gap, largest_jump_px``
+        (largest in-plane step between neighbouring slices), ``end_low, end_high``
+        (why the track ends: ``volume``, ``clamp``, ``left_field_of_view`` or
+        ``lost``), ``n_expected`` (slices where it must exist: out to the tracked
+        range where an end is ``lost``) and ``coverage = n_detected / n_expected``.
     start_slice : where tracking started; ``excluded`` : ranges of slices left
         out (clamps), as (first, last) inclusive.
     """
@@ -693,8 +696,8 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     if n_filaments is not None and n_filaments < 1:
         raise ValueError(f"n_filaments must be at least 1, got {n_filaments}")
     plan = plan_segmentation(volume, spacing, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
-                             diameter_mm=diameter_mm)
-    found: list[str] = []
+                             diameter_mm=diameter_mm, n_filaments=n_filaments)
+    found: list[str] = list(plan.notes)
     flags: list[str] = []
     d_px = plan.diameter_px
     spacing_yx = spacing[1:]
@@ -801,14 +804,27 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         found.append("pairs of long, nearly parallel oblique sections merged side by side, where the identities "
                      "rest on the motion's prediction: " + ", ".join(f"filaments {a} and {b} in slices {z0}-{z1}"
                                                                      for a, b, z0, z1 in runs))
-    poor = quality[quality.fraction_detected < 0.95]
+    clamped = np.zeros(nz, bool)
+    for z0, z1 in excluded:
+        clamped[z0:z1 + 1] = True
+    open_slices = np.flatnonzero(~clamped)  # where a filament must be tracked (a pass may stop short of it)
+    quality = _track_ends(quality, tracks, (int(open_slices[0]), int(open_slices[-1])), excluded, (ny, nx), d_px)
+    poor = quality[quality.coverage < 0.95]
     if len(poor):
         flags.append("filaments_lost")
-        found.append("filaments detected in less than 95% of their slices: "
-                     + ", ".join(f"{int(r.filament)} ({100 * r.fraction_detected:.0f}%)" for r in poor.itertuples()))
+        found.append("filaments detected in less than 95% of the slices where they must be (tracked slices, "
+                     "in the field of view): " + ", ".join(f"{int(r.filament)} ({100 * r.coverage:.0f}%)"
+                                                           for r in poor.itertuples()))
     if len(quality) < n_filaments:
         flags.append("filaments_missing")
         found.append(f"{n_filaments - len(quality)} of {n_filaments} filaments were never found")
+    lost = quality[(quality.end_low == "lost") | (quality.end_high == "lost")]
+    if len(lost) or len(quality) < n_filaments:
+        flags.append("tracks_incomplete")
+        found.append("tracks end inside the image, away from a clamp and the volume's ends (the filament was "
+                     "lost there): " + (", ".join(
+                         f"{int(r.filament)} (slices {int(r.z_first)}-{int(r.z_last)})" for r in lost.itertuples())
+                         or "none, but filaments are missing"))
     for message in found:
         warnings.warn(message, stacklevel=2)
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
@@ -896,6 +912,45 @@ def _repair_swaps(cross: pd.DataFrame, runs, start_z: int, d_px: float) -> list:
         cross.loc[tail, "filament"] = np.where(cross.filament[tail] == a, b, a)
         repaired.append((a, b, z0, z1))
     return repaired
+
+
+QUALITY_COLUMNS = ["filament", "z_first", "z_last", "n_slices", "n_detected", "fraction_detected", "longest_gap",
+                   "largest_jump_px", "end_low", "end_high", "n_expected", "coverage"]
+
+
+def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px) -> pd.DataFrame:
+    """Why each track ends at each end, and its detections over every slice where it must exist.
+
+    An end is ``"volume"`` at the first or last tracked slice, ``"clamp"`` next to slices left out
+    for a clamp, ``"left_field_of_view"`` where the centre is within a diameter of the image's
+    edge (the filament leaves the image), and ``"lost"`` anywhere else: a filament seen in one
+    slice exists in the next unless it left the image or met a clamp. ``n_expected`` counts the
+    slices from the track's ends that are not "lost" out to the tracked range, so a track that
+    ends early cannot read as complete: ``coverage = n_detected / n_expected``.
+    """
+    lo, hi = tracked
+    ny, nx = shape_yx
+    clamp_next = {z0 - 1 for z0, _ in excluded} | {z1 + 1 for _, z1 in excluded}
+    first = tracks.groupby("filament").first()
+    last = tracks.groupby("filament").last()
+
+    def reason(z, y, x, bound):
+        if z == bound:
+            return "volume"
+        if z in clamp_next:
+            return "clamp"
+        if min(y, x, ny - 1 - y, nx - 1 - x) < d_px:
+            return "left_field_of_view"
+        return "lost"
+
+    q = quality.copy()
+    q["end_low"] = [reason(int(first.z[f]), first.y[f], first.x[f], lo) for f in q.filament]
+    q["end_high"] = [reason(int(last.z[f]), last.y[f], last.x[f], hi) for f in q.filament]
+    start = np.where(q.end_low == "lost", lo, q.z_first)
+    stop = np.where(q.end_high == "lost", hi, q.z_last)
+    q["n_expected"] = (stop - start + 1).astype(int)
+    q["coverage"] = q.n_detected / q.n_expected.clip(lower=1)
+    return q[QUALITY_COLUMNS]
 
 
 def _close_gaps(cross: pd.DataFrame):
