@@ -644,10 +644,14 @@ def _choose_start(candidates: list[SliceBlobs], n_filaments, d_px, spacing_yx, n
         near_clamp = len(clamp_z) and np.min(np.abs(clamp_z - blobs.z)) < d_px
         counts, singles, unit = _blob_counts(blobs, d_px, spacing_yx, n_filaments)
         # filaments whose start would come from splitting a blob, plus those the slice cannot account
-        # for (hidden, or extra objects); then blobs of one section's area that do not look like one
+        # for (hidden, or extra objects), plus twice how far the blobs' areas are from the counts given
+        # them (a pair of sections overlapping end to end can pass for one, and the count it lacks is
+        # then forced onto another blob: in a shipped sample that slice looked cleaner than its
+        # correctly counted neighbours); then blobs of one section's area that do not look like one
+        misfit = float(np.abs(counts - blobs.areas / unit).sum())
         uncertain = int(counts[counts > 1].sum()) + (abs(int(counts.sum()) - n_filaments) if n_filaments else 0)
         odd = int(np.count_nonzero((counts == 1) & ~singles))
-        key = (uncertain, odd, bool(near_clamp), min(blobs.z, nz - 1 - blobs.z))
+        key = (round(uncertain + 2.0 * misfit, 1), odd, bool(near_clamp), min(blobs.z, nz - 1 - blobs.z))
         if best_key is None or key < best_key:
             best, best_key = _StartSlice(blobs, counts, singles, unit), key
     return best
@@ -921,8 +925,9 @@ QUALITY_COLUMNS = ["filament", "z_first", "z_last", "n_slices", "n_detected", "f
 def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px) -> pd.DataFrame:
     """Why each track ends at each end, and its detections over every slice where it must exist.
 
-    An end is ``"volume"`` at the first or last tracked slice, ``"clamp"`` next to slices left out
-    for a clamp, ``"left_field_of_view"`` where the centre is within a diameter of the image's
+    An end is ``"clamp"`` within half a diameter of slices left out for a clamp (a tilted clamp
+    merges with the sections next to it), ``"volume"`` as near the first or last slice that is
+    tracked, ``"left_field_of_view"`` where the centre is within a diameter of the image's
     edge (the filament leaves the image), and ``"lost"`` anywhere else: a filament seen in one
     slice exists in the next unless it left the image or met a clamp. ``n_expected`` counts the
     slices from the track's ends that are not "lost" out to the tracked range, so a track that
@@ -930,15 +935,16 @@ def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, 
     """
     lo, hi = tracked
     ny, nx = shape_yx
-    clamp_next = {z0 - 1 for z0, _ in excluded} | {z1 + 1 for _, z1 in excluded}
+    near = max(1, int(math.ceil(d_px / 2)))  # a tilted clamp hides a section for a few slices before it
+    clamp_edges = np.array([z0 - 1 for z0, _ in excluded] + [z1 + 1 for _, z1 in excluded], float)
     first = tracks.groupby("filament").first()
     last = tracks.groupby("filament").last()
 
     def reason(z, y, x, bound):
-        if z == bound:
-            return "volume"
-        if z in clamp_next:
+        if len(clamp_edges) and np.min(np.abs(clamp_edges - z)) <= near:
             return "clamp"
+        if abs(z - bound) <= near:
+            return "volume"
         if min(y, x, ny - 1 - y, nx - 1 - x) < d_px:
             return "left_field_of_view"
         return "lost"
