@@ -184,6 +184,39 @@ def union_fit(pts, w, centres, slopes, curvatures, a_mm, scale, edge_px, fit_sha
 
 
 @njit(cache=True, nogil=True)
+def union_occupancy(pts, data, centres, slopes, curvatures, a_mm, scale, edge_px):
+    """The model of ``union_fit`` at pixels: the blurred union ``1 - prod(1 - E_i)`` of the tube sections,
+    the section with the largest ``E_i`` at each pixel (-1 where every ``E_i`` is below 0.02), and for
+    each section the sum over the pixels of ``E_i`` times the data clipped to [0, 1] (its area where
+    the data show filament)."""
+    n_pix, m = pts.shape[0], centres.shape[0]
+    mass = np.zeros(m)
+    h = math.sqrt(scale[0] * scale[1])
+    root2e = math.sqrt(2.0) * edge_px
+    model = np.zeros(n_pix)
+    owner = np.full(n_pix, -1, np.int64)
+    reach2 = (a_mm + 4.0 * edge_px * h) ** 2
+    for p in range(n_pix):
+        empty = 1.0
+        best = 0.02
+        for i in range(m):
+            t, dy, dx = _tube_point((pts[p, 0] - centres[i, 0]) * scale[0], (pts[p, 1] - centres[i, 1]) * scale[1],
+                                    slopes[i, 0], slopes[i, 1], curvatures[i, 0], curvatures[i, 1])
+            d2 = t * t + dy * dy + dx * dx
+            if d2 > reach2:
+                continue
+            dist = math.sqrt(d2)
+            sd = (dist - a_mm) * dist / max(math.hypot(dy, dx), 1e-12) / h
+            e = 0.5 * math.erfc(sd / root2e)
+            empty *= 1.0 - e
+            mass[i] += e * min(max(data[p], 0.0), 1.0)
+            if e > best:
+                best, owner[p] = e, i
+        model[p] = 1.0 - empty
+    return model, owner, mass
+
+
+@njit(cache=True, nogil=True)
 def nearest_section(pts, centres, metrics, scale, q_max):
     """Index of the section nearest each pixel in its own metric, or -1 beyond ``q_max``."""
     n_pix, m = pts.shape[0], centres.shape[0]

@@ -223,17 +223,19 @@ def _write_folder(out, writers: dict, force: bool) -> Path:
 
 
 def write_tracking(result: TrackingResult, out, *, force: bool = False) -> Path:
-    """``cross_sections.csv``, ``tracks.csv``, ``quality.csv`` in ``out`` (written whole or not at all)."""
+    """``cross_sections.csv``, ``tracks.csv``, ``quality.csv``, ``slices.csv`` in ``out`` (written whole or not
+    at all)."""
     return _write_folder(out, {
         "cross_sections.csv": lambda p: result.cross_sections.to_csv(p, index=False, float_format="%.4f"),
         "tracks.csv": lambda p: result.tracks.to_csv(p, index=False, float_format="%.4f"),
         "quality.csv": lambda p: result.quality.to_csv(p, index=False, float_format="%.4f"),
+        "slices.csv": lambda p: result.slices.to_csv(p, index=False, float_format="%.4f"),
     }, force)
 
 
 def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict | None = None) -> Path:
     """The analysis files in ``out``: ``summary.json``, ``filaments.csv``, ``tracks.csv`` (with ``s_mm, r_mm,
-    phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``profiles.csv``, ``contacts.csv``;
+    phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``slices.csv``, ``profiles.csv``, ``contacts.csv``;
     written to a temporary folder and moved into place only when complete. ``run`` (for example the
     volume's path and the options) goes into ``summary.json`` under ``"run"``."""
     b = result.bundle
@@ -244,6 +246,7 @@ def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict
         "cross_sections.csv": lambda p: result.tracking.cross_sections.to_csv(p, index=False, float_format="%.4f"),
         "tracks.csv": lambda p: b.tracks.to_csv(p, index=False, float_format="%.4f"),
         "quality.csv": lambda p: result.tracking.quality.to_csv(p, index=False, float_format="%.4f"),
+        "slices.csv": lambda p: result.tracking.slices.to_csv(p, index=False, float_format="%.4f"),
         "profiles.csv": lambda p: b.profiles.to_csv(p, index=False, float_format="%.4f"),
         "contacts.csv": lambda p: b.contacts.to_csv(p, index=False, float_format="%.4f"),
         "filaments.csv": lambda p: result.filaments_table().to_csv(p, index=False, float_format="%.4f"),

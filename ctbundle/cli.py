@@ -140,6 +140,10 @@ def _tracking_summary(result, vol, elapsed) -> None:
         print(f"detected     {100 * q.n_detected.sum() / max(q.n_expected.sum() + missing, 1):.1f}% of the slices "
               f"where the {result.n_filaments} filaments must be (worst filament {100 * q.coverage.min():.1f}%), "
               f"longest gap {q.longest_gap.max()} slices, largest jump {q.largest_jump_px.max():.2f} px")
+        sl = result.slices
+        if len(sl):
+            print(f"model fit    residual {sl.residual.median():.2f} noise deviations (median over slices, "
+                  f"worst {sl.residual.max():.2f}); {int(sl.poor_fit.sum())} slices not explained by the tracks")
         ends = q[(q.end_low == "lost") | (q.end_high == "lost")]
         if len(ends):
             print(f"lost         {len(ends)} track(s) end inside the image: "
@@ -159,7 +163,7 @@ def _cmd_track(args) -> int:
     _tracking_summary(result, vol, elapsed)
     if result.flags:
         print(f"flags        {', '.join(result.flags)}")
-    print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv")
+    print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv, slices.csv")
     return 0
 
 
@@ -182,7 +186,7 @@ def _cmd_analyze(args) -> int:
     except IncompleteTracking as exc:  # the tracks are still worth looking at: written as `track` writes them
         write_tracking(exc.tracking, out, force=args.force)
         _tracking_summary(exc.tracking, vol, time.perf_counter() - start)
-        print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv (tracking only)")
+        print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv, slices.csv (tracking only)")
         print(f"ctbundle: {exc}", file=sys.stderr)
         return 1
     elapsed = time.perf_counter() - start
@@ -215,7 +219,7 @@ def _cmd_analyze(args) -> int:
     if result.flags:
         print(f"flags        {', '.join(result.flags)}")
     print(f"wrote        {out}/summary.json, filaments.csv, tracks.csv, cross_sections.csv, quality.csv, "
-          f"profiles.csv, contacts.csv")
+          f"slices.csv, profiles.csv, contacts.csv")
     _report(out, args, volume=vol.data, parameters={"volume": str(vol.path), **run["options"]})
     return 0
 
@@ -507,7 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
     track = sub.add_parser("track", parents=[_volume_options(), _tracking_options()],
                            help="segment every slice and track every filament",
                            description="Segment every slice, split touching filaments, and track each filament "
-                                       "through z. Writes DIR/cross_sections.csv, DIR/tracks.csv, DIR/quality.csv.")
+                                       "through z. Writes DIR/cross_sections.csv, DIR/tracks.csv, DIR/quality.csv, DIR/slices.csv.")
     track.set_defaults(func=_cmd_track)
 
     ana = sub.add_parser("analyze", parents=[_volume_options(), _tracking_options()],
@@ -515,7 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Segment, track and measure: twist axis and tilt, bundle region and L_B, "
                                      "R_g, R_min, R_max, inclinations and Eq. (2), fan-out inclinations, migration "
                                      "and contacts. Writes DIR/summary.json, filaments.csv, tracks.csv, "
-                                     "cross_sections.csv, quality.csv, profiles.csv, contacts.csv.")
+                                     "cross_sections.csv, quality.csv, slices.csv, profiles.csv, contacts.csv.")
     ana.add_argument("--allow-incomplete", action="store_true",
                      help="measure the bundle even when tracks end inside the image (flag tracks_incomplete); "
                           "without it analyze writes only the tracking tables and exits with status 1")

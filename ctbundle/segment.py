@@ -57,6 +57,8 @@ class SegmentationPlan:
     clamp_area_px : a blob larger than this marks a slice that shows a clamp.
     clamp_slices_sampled : sampled slices that showed a clamp.
     rings : ring artefacts (an image) subtracted from every denoised slice, or None.
+    noise : standard deviation of the denoised background, in occupancy units (the scale of the
+        model residual).
     notes : what the planning had to guess, for the run's warnings.
     """
 
@@ -71,6 +73,7 @@ class SegmentationPlan:
     clamp_area_px: float
     clamp_slices_sampled: tuple[int, ...] = ()
     rings: np.ndarray | None = field(default=None, repr=False, compare=False)
+    noise: float = float("nan")
     notes: tuple[str, ...] = ()
 
     @property
@@ -85,6 +88,7 @@ class SliceBlobs:
 
     coords : (P, 2) int32 ``y, x`` of every foreground pixel, sorted by blob label.
     weights : (P,) float32, occupancy estimate of each pixel in [0, 1].
+    levels : (P,) float32, the same before clipping (noise and all: what a model is compared with).
     labels : (P,) int32 blob label, 0 .. n_blobs - 1.
     starts : (n_blobs + 1,) index of each blob's first pixel in ``coords``.
     clamp : the slice shows a clamp (a blob larger than ``plan.clamp_area_px``).
@@ -97,6 +101,7 @@ class SliceBlobs:
     z: int
     coords: np.ndarray
     weights: np.ndarray
+    levels: np.ndarray
     labels: np.ndarray
     starts: np.ndarray
     clamp: bool
@@ -191,7 +196,8 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
     ys, xs = np.divmod(index, labels.shape[1])
     coords = np.column_stack([ys + y0, xs + x0]).astype(np.int32)
     scale = plan.foreground - plan.background
-    weights = np.clip((smooth.ravel()[index] - plan.background) / scale, 0.0, 1.0).astype(np.float32)
+    levels = ((smooth.ravel()[index] - plan.background) / scale).astype(np.float32)
+    weights = np.clip(levels, 0.0, 1.0)
     starts = np.searchsorted(lab, np.arange(n + 1)).astype(np.int64)
     largest = int(np.diff(starts).max()) if n else 0
     # the halo: background pixels near exactly one blob (nearest and farthest label in the window agree)
@@ -205,7 +211,8 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
     hy, hx = np.divmod(hflat, labels.shape[1])
     halo_starts = np.searchsorted(hlab, np.arange(n + 1)).astype(np.int64)
     halo_weights = ((smooth.ravel()[hflat] - plan.background) / scale).astype(np.float32)
-    return SliceBlobs(z=int(z), coords=coords, weights=weights, labels=lab.astype(np.int32), starts=starts,
+    return SliceBlobs(z=int(z), coords=coords, weights=weights, levels=levels, labels=lab.astype(np.int32),
+                      starts=starts,
                       clamp=largest > plan.clamp_area_px, largest_area_px=largest,
                       halo_coords=np.column_stack([hy + y0, hx + x0]).astype(np.int32), halo_weights=halo_weights,
                       halo_starts=halo_starts)
@@ -402,6 +409,8 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     if len(above) == 0 or len(below) == 0:
         raise ValueError(f"the threshold {level:.6g} leaves no background or no filament; give another threshold")
     background, foreground = float(np.median(below)), float(np.median(above))
+    # the noise of the denoised image in occupancy units, from the background's robust spread
+    noise = _robust_sigma(below) / max(foreground - background, 1e-12)
     rings = _ring_profile(smooth, clamp, level, background)
     if rings is not None:
         smooth = [sm - rings for sm in smooth]
@@ -438,7 +447,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
                             sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
                             min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
                             clamp_slices_sampled=tuple(int(k) for k in picks[clamp]), rings=rings,
-                            notes=tuple(notes))
+                            noise=float(noise), notes=tuple(notes))
 
 
 def _ring_profile(smooth, clamp, level, background):

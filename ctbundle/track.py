@@ -67,6 +67,11 @@ __all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COL
 CROSS_SECTION_COLUMNS = ["z", "y", "x", "area", "intensity_area", "major", "minor", "orientation", "tilt_deg",
                          "tilt_direction_deg", "blob", "blob_filaments", "blob_area", "filament"]
 TRACK_COLUMNS = ["filament", "z", "y", "x", "interpolated"]
+SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsupported", "poor_fit"]
+# slices whose tracked sections leave more than this many noise deviations (RMS) unexplained, in runs of
+# POOR_FIT_RUN or more, are flagged ``model_residual`` (see _poor_fit)
+RESIDUAL_LEVEL = 5.0
+POOR_FIT_RUN = 3
 
 _HISTORY = 10         # detected centres used for the prediction fit
 _LLOYD_ITERATIONS = 5
@@ -99,6 +104,14 @@ class TrackingResult:
         range where an end is ``lost``) and ``coverage = n_detected / n_expected``.
     start_slice : where tracking started; ``excluded`` : ranges of slices left
         out (clamps), as (first, last) inclusive.
+    slices : one row per tracked slice: ``z, n_sections`` (filaments modelled there),
+        ``n_pixels`` (blob and halo pixels compared), ``residual`` (RMS of the data less the
+        model of the tracked sections, in units of the noise: about 1 where the sections explain
+        the slice), ``unexplained`` (how many sections' worth of filament pixels no tracked
+        section covers), ``unsupported`` (tracked sections with less than half their area on
+        filament), ``poor_fit`` (the slice counts towards the flag ``model_residual``).
+        ``tracks`` carries the residual per filament and slice (``residual``, over the pixels its
+        section dominates) and ``quality`` its median and maximum.
     """
 
     cross_sections: pd.DataFrame
@@ -110,6 +123,7 @@ class TrackingResult:
     plan: SegmentationPlan
     warnings: tuple[str, ...] = ()
     flags: tuple[str, ...] = ()
+    slices: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=SLICE_COLUMNS))
 
 
 @dataclass
@@ -300,6 +314,9 @@ class _Tracker:
         self.centre_of: dict[int, np.ndarray] = {}
         self.unexplained_slices = 0
         self.ambiguous: list[tuple[int, int, int]] = []   # (z, filament, filament): see _note_ambiguous
+        self.slice_slopes: dict[int, np.ndarray] = {}       # filament -> slope of its section in this slice
+        self.slice_quality: list[dict] = []                 # see _residual
+        self.filament_residual: dict[tuple[int, int], float] = {}
         self.foreign_area = np.inf
 
     # -- one slice -------------------------------------------------------------------------------
@@ -309,13 +326,72 @@ class _Tracker:
         active = [f for f in self.filaments if f.active]
         preds, metrics, curvatures = self._predict(active, z)
         owner = self._assign(blobs, preds, metrics)
+        self.slice_slopes = {}
         for b in sorted(set(owner.values())):
             self._measure(blobs, b, [k for k, bb in owner.items() if bb == b], active, preds, metrics, curvatures)
         for k, f in enumerate(active):
             if k not in owner:
                 self._miss(f, z, preds[k])
         self._unexplained(blobs, set(owner.values()))
+        self._residual(blobs, active, metrics, curvatures)
         self._record_centre(z)
+
+    def _residual(self, blobs: SliceBlobs, active, metrics, curvatures):
+        """How well the sections tracked in this slice explain its pixels, in units of the noise.
+
+        The model is the fitted union of every filament's section where it is this slice (measured,
+        or predicted where it was missed; the fitted or predicted slope, the curvature of its
+        turning), compared with the denoised occupancies of every blob's pixels and of their halo:
+        ``sqrt(mean((data - model)^2)) / noise``, about 1 where the model explains the data, large
+        where a filament was lost, doubled or put on the wrong pixels. Per filament over the
+        pixels its section dominates. Recorded in ``slice_quality`` and ``filament_residual``.
+        """
+        z = blobs.z
+        index = {f.id: k for k, f in enumerate(active)}
+        ids, centres, slopes, curves = [], [], [], []
+        for f in self.filaments:
+            if not f.zs or f.last[0] != z or not (f.active or f.missing == 0):
+                continue
+            k = index.get(f.id)
+            ids.append(f.id)
+            centres.append(f.last[1:])
+            if f.id in self.slice_slopes:
+                slopes.append(self.slice_slopes[f.id])
+            elif k is not None:
+                slopes.append(_slopes_of(metrics[k:k + 1], self.d_mm / 2)[0])
+            else:
+                slopes.append(np.zeros(2))
+            curves.append(curvatures[k] if k is not None else np.zeros(2))
+        hc, hw = (blobs.halo_coords, blobs.halo_weights) if blobs.halo_coords is not None else (
+            np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
+        pts = np.vstack([blobs.coords, hc]).astype(np.float64)
+        data = np.concatenate([blobs.levels, hw]).astype(np.float64)
+        if not len(pts):
+            return
+        slopes = np.array(slopes, np.float64).reshape(-1, 2)
+        if ids:
+            model, own, mass = _kernels.union_occupancy(pts, data, np.array(centres, np.float64), slopes,
+                                                        np.array(curves, np.float64), self.d_mm / 2,
+                                                        np.asarray(self.spacing_yx, np.float64), self.edge_px)
+        else:
+            model, own, mass = np.zeros(len(pts)), np.full(len(pts), -1), np.zeros(0)
+        sq = (data - model) ** 2
+        noise = self.plan.noise if self.plan.noise > 0 else 1.0
+        single = math.pi * self.d_px**2 / 4
+        # sections' worth of plain filament that no tracked section covers, and tracked sections of which
+        # less than half the area (pi a^2 / cos(tilt)) lies on filament
+        area = single * np.sqrt(1.0 + (slopes**2).sum(axis=1))
+        self.slice_quality.append({
+            "z": int(z), "n_sections": len(ids), "n_pixels": len(pts),
+            "residual": float(np.sqrt(sq.mean()) / noise),
+            "unexplained": float(np.count_nonzero((data > 0.5) & (model < 0.25)) / single),
+            "unsupported": int(np.count_nonzero(mass < 0.5 * area)) if ids else 0})
+        if ids:
+            total = np.bincount(own[own >= 0], sq[own >= 0], len(ids))
+            count = np.bincount(own[own >= 0], minlength=len(ids))
+            for j, fid in enumerate(ids):
+                if count[j]:
+                    self.filament_residual[(fid, int(z))] = float(np.sqrt(total[j] / count[j]) / noise)
 
     def _predict(self, active, z):
         """Predicted centres (m, 2) and section metrics (m, 2, 2) of the active filaments at slice z."""
@@ -354,6 +430,7 @@ class _Tracker:
             for k in members:
                 self._miss(active[k], z, preds[k])
             return
+        slopes = _slopes_of(metrics[members], self.d_mm / 2)
         if len(members) == 1 and area_b <= 1.5 * expected[0]:
             member = np.ones((1, area_b), bool)
             rows = [_cell_row(z, coords, weights, self.spacing_yx, b, 1, area_b, active[members[0]].id)]
@@ -370,6 +447,7 @@ class _Tracker:
             for row, (y, x) in zip(rows, refined):  # the centre of the fitted section, not of the cell
                 row["y"], row["x"] = float(y), float(x)
             self._note_ambiguous(z, [active[k].id for k in members], refined, fitted_slopes)
+            slopes = fitted_slopes
         for j, (k, row, exp) in enumerate(zip(members, rows, expected)):
             f = active[k]
             jump = math.hypot(row["y"] - preds[k][0], row["x"] - preds[k][1])
@@ -380,6 +458,7 @@ class _Tracker:
             shape = _measured_metric(coords[member[j]], self.spacing_yx) if len(f.zs) < 3 else None
             f.add(z, row["y"], row["x"], shape)
             self.rows.append(row)
+            self.slice_slopes[f.id] = slopes[j]
 
     def _note_ambiguous(self, z, ids, centres, slopes):
         """Record pairs of sections in one blob whose positions along their long axes the pixels hardly fix.
@@ -793,6 +872,12 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     runs = _ambiguous_runs(tracker.ambiguous)
     repaired = _repair_swaps(cross, runs, start.z, d_px)
     tracks, quality = _close_gaps(cross[cross.filament >= 0])
+    tracks["residual"] = np.array([tracker.filament_residual.get((int(f), int(z)), np.nan)
+                                   for f, z in zip(tracks.filament, tracks.z)], float)
+    by_filament = tracks.groupby("filament").residual
+    quality["residual_median"] = quality.filament.map(by_filament.median()).to_numpy(float)
+    quality["residual_max"] = quality.filament.map(by_filament.max()).to_numpy(float)
+    slices = pd.DataFrame(tracker.slice_quality, columns=SLICE_COLUMNS[:-1]).sort_values("z").reset_index(drop=True)
     for z0, z1 in excluded:
         found.append(f"slices {z0}-{z1} show a clamp and were left out of tracking")
     if tracker.unexplained_slices:
@@ -819,6 +904,15 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         found.append("filaments detected in less than 95% of the slices where they must be (tracked slices, "
                      "in the field of view): " + ", ".join(f"{int(r.filament)} ({100 * r.coverage:.0f}%)"
                                                            for r in poor.itertuples()))
+    slices["poor_fit"] = _poor_fit(slices)
+    bad = slices[slices.poor_fit]
+    if len(bad):
+        flags.append("model_residual")
+        found.append(f"the tracked sections do not explain {len(bad)} slices ({_ranges(bad.z.to_numpy())}; "
+                     f"residual up to {bad.residual.max():.1f} noise deviations, up to "
+                     f"{bad.unexplained.max():.1f} sections' worth of filament uncovered, up to "
+                     f"{int(bad.unsupported.max())} sections off the filaments): filaments may be lost, "
+                     f"doubled or misplaced there")
     if len(quality) < n_filaments:
         flags.append("filaments_missing")
         found.append(f"{n_filaments - len(quality)} of {n_filaments} filaments were never found")
@@ -833,7 +927,35 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         warnings.warn(message, stacklevel=2)
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
                           start_slice=start.z, excluded=tuple(excluded), plan=plan, warnings=tuple(found),
-                          flags=tuple(flags))
+                          flags=tuple(flags), slices=slices)
+
+
+def _poor_fit(slices: pd.DataFrame) -> np.ndarray:
+    """Slices in runs of at least ``POOR_FIT_RUN`` where the tracked sections leave three quarters of
+    a section of filament uncovered (a lost filament leaves a whole one), or put a section off the
+    filaments, or leave an RMS residual above ``RESIDUAL_LEVEL`` noise deviations. Single slices
+    are spared: where a fan-out meets the bundle the tracker's section model is poorest for a few
+    slices (residual 3-5 on phantoms tracked without error)."""
+    z = slices.z.to_numpy()
+    bad = ((slices.unexplained >= 0.75) | (slices.unsupported >= 1) | (slices.residual > RESIDUAL_LEVEL)).to_numpy()
+    keep = np.zeros(len(z), bool)
+    start = 0
+    for i in range(1, len(z) + 1):  # runs of consecutive bad slices
+        if i == len(z) or not bad[i] or not bad[i - 1] or z[i] != z[i - 1] + 1:
+            if bad[start] and i - start >= POOR_FIT_RUN:
+                keep[start:i] = True
+            start = i
+    return keep
+
+
+def _ranges(zs) -> str:
+    """Slice numbers as runs: ``3-7, 12, 20-21``."""
+    zs = np.unique(np.asarray(zs, int))
+    if not len(zs):
+        return ""
+    breaks = np.flatnonzero(np.diff(zs) > 1)
+    runs = zip(np.r_[zs[0], zs[breaks + 1]], np.r_[zs[breaks], zs[-1]])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
 
 
 def _ambiguous_runs(records) -> list[tuple[int, int, int, int]]:
@@ -919,7 +1041,7 @@ def _repair_swaps(cross: pd.DataFrame, runs, start_z: int, d_px: float) -> list:
 
 
 QUALITY_COLUMNS = ["filament", "z_first", "z_last", "n_slices", "n_detected", "fraction_detected", "longest_gap",
-                   "largest_jump_px", "end_low", "end_high", "n_expected", "coverage"]
+                   "largest_jump_px", "end_low", "end_high", "n_expected", "coverage", "residual_median", "residual_max"]
 
 
 def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px) -> pd.DataFrame:
@@ -956,7 +1078,7 @@ def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, 
     stop = np.where(q.end_high == "lost", hi, q.z_last)
     q["n_expected"] = (stop - start + 1).astype(int)
     q["coverage"] = q.n_detected / q.n_expected.clip(lower=1)
-    return q[QUALITY_COLUMNS]
+    return q[[c for c in QUALITY_COLUMNS if c in q]]
 
 
 def _close_gaps(cross: pd.DataFrame):
