@@ -336,6 +336,8 @@ def _cmd_validate(args) -> int:
 
     from .validate import TARGETS, run_validation, validation_grid
 
+    if args.random is not None or args.tight:
+        return _validate_phantom_cases(args)
     indices = None
     if args.cases:
         grid = validation_grid()
@@ -361,6 +363,35 @@ def _cmd_validate(args) -> int:
             ok &= part.complete == part.n_filaments
         print(f"cnr {cnr:g}: {int(ok.sum())} of {len(part)} cases meet recall >= {target['recall']}, "
               f"RMS <= {target['rms_px']} px, 0 switches" + (", all tracks complete" if target["complete"] else ""))
+    if args.out:
+        table.to_csv(args.out, index=False, float_format="%.4f")
+        print(f"wrote        {args.out}")
+    return 0
+
+
+def _validate_phantom_cases(args) -> int:
+    """``validate --random K`` / ``--tight``: cases from both generators, judged by their CNR band."""
+    import pandas as pd
+
+    from .validate import BAND_TARGETS, random_cases, run_phantom_cases, tight_cases
+
+    if args.random is not None and args.random < 1:
+        raise ValueError(f"--random {args.random}: give the number of cases to draw (1 or more)")
+    cases = tight_cases() if args.tight else random_cases(args.random, seed=args.seed)
+    table = run_phantom_cases(cases, seed=args.seed, workers=args.workers, progress=args.progress)
+    cols = ["case", "generator", "n_filaments", "theta_deg", "twist_deg", "cnr", "tilt_deg", "migration_amplitude_mm",
+            "crop_fraction", "recall", "rms_px", "switches", "complete", "meets", "flags"]
+    with pd.option_context("display.width", 250, "display.max_rows", 1000, "display.max_colwidth", 60):
+        print(table[[c for c in cols if c in table]].round(3).to_string(index=False))
+    for band, target in BAND_TARGETS.items():
+        part = table[(table.cnr >= 6) == (band == "high")]
+        if len(part):
+            print(f"cnr {'>= 6' if band == 'high' else '3-6'}: {int(part.meets.sum())} of {len(part)} cases meet "
+                  f"recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, all tracks complete")
+    missed = table[~table.meets.astype(bool)]
+    silent = missed[~missed.flagged.astype(bool)]
+    print(f"missed       {len(missed)} of {len(table)}; {len(missed) - len(silent)} of them raised a failure flag, "
+          f"{len(silent)} silently" + (f" (cases {', '.join(str(int(c)) for c in silent.case)})" if len(silent) else ""))
     if args.out:
         table.to_csv(args.out, index=False, float_format="%.4f")
         print(f"wrote        {args.out}")
@@ -560,6 +591,9 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--quick", action="store_true", help="12 representative cases instead of all 256")
     val.add_argument("--cases", metavar="I,J,...", help="rerun these cases of the whole grid (numbers as in "
                                                         "the 'case' column), with the same phantoms")
+    val.add_argument("--random", type=int, metavar="K", help="K cases drawn at random from wide ranges of every "
+                     "parameter, from both phantom generators (see ctbundle.validate.RANDOM_RANGES)")
+    val.add_argument("--tight", action="store_true", help="the tight-bundle set (n = 8, 16, 24 at 720-1800 deg)")
     val.add_argument("--out", metavar="CSV", help="write the table")
     val.add_argument("--seed", type=int, default=0)
     val.add_argument("--workers", type=int)

@@ -83,6 +83,8 @@ class PhantomParams:
         relative to the bundle centre; default clamp to clamp (with the clamp
         slabs when ``clamp_thickness_mm > 0``).
     shape_yx : image size; default just large enough for the filaments in view.
+    crop_fraction : with the default image size, shrink both half-widths by this factor (the
+        fan-outs leave the image: a tight crop).
     clamp_thickness_mm : thickness of the clamp discs shown beyond each clamp
         plane (0: none).
 
@@ -117,6 +119,7 @@ class PhantomParams:
     voxel_size_mm: float | tuple[float, float, float] = 0.23
     fov_mm: tuple[float, float] | None = None
     shape_yx: tuple[int, int] | None = None
+    crop_fraction: float | None = None
     clamp_thickness_mm: float = 0.0
     psf_sigma_mm: float | None = 0.1
     cnr: float | None = 8.0
@@ -149,6 +152,7 @@ class PhantomParams:
         check("offset_mm", len(self.offset_mm) == 2, "two numbers (y, x)")
         if self.fov_mm is not None:
             check("fov_mm", len(self.fov_mm) == 2 and self.fov_mm[0] < self.fov_mm[1], "(low, high) with low < high")
+        check("crop_fraction", self.crop_fraction is None or 0.2 <= self.crop_fraction <= 1.0, "None or in [0.2, 1]")
         parse_voxel_size(self.voxel_size_mm, name="voxel_size_mm")
 
     @property
@@ -384,8 +388,9 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
         half_x = reach[:, 1].max() + abs(params.offset_mm[1]) + margin
         if params.fbp:  # the scanner sees only the disc inscribed in the image: keep everything inside it
             half_y = half_x = np.hypot(reach[:, 0], reach[:, 1]).max() + np.hypot(*params.offset_mm) + margin
-        ny = 2 * int(np.ceil(half_y / dy)) + 1
-        nx = 2 * int(np.ceil(half_x / dx)) + 1
+        crop = params.crop_fraction or 1.0
+        ny = 2 * int(np.ceil(crop * half_y / dy)) + 1
+        nx = 2 * int(np.ceil(crop * half_x / dx)) + 1
     centre_yx = np.array([(ny - 1) / 2 * dy + params.offset_mm[0], (nx - 1) / 2 * dx + params.offset_mm[1]])
     origin = np.array([z_origin, *centre_yx])
     world = [w + origin for w in world]

@@ -54,13 +54,20 @@ class TubePhantomParams:
         scaled by ``1 + spread * N(0, 1)`` (clipped to +-2.5 spread).
     twist_deg : how far each filament turns about the axis inside the bundle,
         ``Omega L_B`` (the applied twist theta minus theta_c and the fan-outs' turns).
-    length_mm, bundle_length_mm, clamp_radius_mm : L (clamp to clamp), L_B, R_0.
+    length_mm, bundle_length_mm, clamp_radius_mm : L (clamp to clamp), L_B, R_0. By default L_B is
+        the length over which the twist gives the outermost filaments about ``max_inclination_deg``
+        (``Omega R = tan(phi)`` with R the radius of a compact disc of n sections, 0.54 d sqrt(n)),
+        and L = max(80 mm, L_B / 0.6): a bundle that grows with the twist, as the paper's do,
+        instead of helices steeper than a rope's.
     migration_amplitude_mm, migration_wavelength_mm : ``r_i(s) = r_i + A sin(2 pi s / lambda + phase_i)``.
     tilt_deg, tilt_azimuth_deg, offset_mm : tilt of the axis against z (towards the in-plane
         direction at the azimuth, from +x towards +y) and (y, x) offset of the axis from the image centre.
     voxel_size_mm : cubic voxels.
-    z_range_mm : (low, high) along the axis from the bundle centre; default the clamps less 1 mm.
+    z_range_mm : (low, high) along the axis from the bundle centre; default the clamps less 1 mm, at
+        most 60 mm either side (a scan's field of view: long bundles are cut).
     fov_radius_mm : half-width of the square image about the axis; default all filaments in view.
+    crop_fraction : with the default field of view, shrink its half-width by this factor (fan-outs
+        and, below about 0.5, the bundle leave the image).
     psf_sigma_mm, cnr, cupping, drift : blur; contrast-to-noise ratio; fractional dip of the filament
         signal at the bundle's middle; relative change of the contrast from the first slice to the last
         (the background drifts by a tenth of the contrast times the same fraction).
@@ -70,8 +77,9 @@ class TubePhantomParams:
     diameter_mm: float = 2.5
     diameter_spread: float = 0.0
     twist_deg: float = 720.0
-    length_mm: float = 80.0
-    bundle_length_mm: float = 48.0
+    length_mm: float | None = None
+    bundle_length_mm: float | None = None
+    max_inclination_deg: float = 50.0
     clamp_radius_mm: float = 20.0
     migration_amplitude_mm: float = 0.0
     migration_wavelength_mm: float = 20.0
@@ -81,6 +89,7 @@ class TubePhantomParams:
     voxel_size_mm: float = 0.21
     z_range_mm: tuple[float, float] | None = None
     fov_radius_mm: float | None = None
+    crop_fraction: float | None = None
     psf_sigma_mm: float = 0.1
     cnr: float | None = 8.0
     cupping: float = 0.0
@@ -90,11 +99,26 @@ class TubePhantomParams:
         if not (isinstance(self.n_filaments, (int, np.integer)) and self.n_filaments >= 2):
             raise ValueError(f"n_filaments must be an integer >= 2, got {self.n_filaments!r}")
         for name in ("diameter_mm", "length_mm", "bundle_length_mm", "clamp_radius_mm", "voxel_size_mm",
-                     "migration_wavelength_mm"):
-            if not getattr(self, name) > 0:
+                     "migration_wavelength_mm", "twist_deg"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
-        if not self.bundle_length_mm < self.length_mm:
+        if self.crop_fraction is not None and not 0.2 <= self.crop_fraction <= 1.0:
+            raise ValueError(f"crop_fraction must be None or in [0.2, 1], got {self.crop_fraction!r}")
+        if not 5 <= self.max_inclination_deg <= 75:
+            raise ValueError(f"max_inclination_deg must lie in [5, 75], got {self.max_inclination_deg!r}")
+        if self.length_mm is not None and self.bundle_length_mm is not None and \
+                not self.bundle_length_mm < self.length_mm:
             raise ValueError(f"bundle_length_mm ({self.bundle_length_mm}) must be below length_mm ({self.length_mm})")
+
+    def resolved(self) -> "TubePhantomParams":
+        """These parameters with L_B and L filled in (see the class docstring)."""
+        LB = self.bundle_length_mm
+        if LB is None:
+            omega = math.tan(math.radians(self.max_inclination_deg)) / (0.54 * self.diameter_mm
+                                                                         * math.sqrt(self.n_filaments))
+            LB = math.radians(self.twist_deg) / omega
+        L = self.length_mm if self.length_mm is not None else max(80.0, LB / 0.6)
+        return replace(self, bundle_length_mm=float(LB), length_mm=float(L))
         if not 0 <= self.cupping < 1 or not 0 <= self.diameter_spread < 0.2:
             raise ValueError("cupping must lie in [0, 1) and diameter_spread in [0, 0.2)")
 
@@ -306,7 +330,7 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     Returns ``(volume, truth)``: ``volume`` uint16 (z, y, x); background level 10000, filaments
     30000 before cupping and drift.
     """
-    p = replace(params or TubePhantomParams(), **kwargs)
+    p = replace(params or TubePhantomParams(), **kwargs).resolved()
     rng = np.random.default_rng(rng)
     n, h = p.n_filaments, p.voxel_size_mm
     diam = p.diameter_mm * (1 + p.diameter_spread * np.clip(rng.standard_normal(n), -2.5, 2.5))
@@ -318,13 +342,15 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     lines = _separated_fanouts(p, pos, omega, amp, phase, diam)
 
     R = _rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
-    z_lo, z_hi = p.z_range_mm if p.z_range_mm is not None else (-p.length_mm / 2 + 1, p.length_mm / 2 - 1)
+    view = min(p.length_mm / 2 - 1, 60.0)
+    z_lo, z_hi = p.z_range_mm if p.z_range_mm is not None else (-view, view)
     nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
     if p.fov_radius_mm is not None:
         half = p.fov_radius_mm
     else:
         reach = max(np.abs(c[(c[:, 0] >= z_lo) & (c[:, 0] <= z_hi), 1:]).max() for c, _ in lines)
         half = reach + (z_hi - z_lo) / 2 * math.sin(math.radians(p.tilt_deg)) + diam.max() + 3 * h
+        half *= p.crop_fraction or 1.0
     ny = nx = 2 * int(math.ceil((half + max(abs(p.offset_mm[0]), abs(p.offset_mm[1]))) / h)) + 1
     # world frame (z, y, x) in mm: slice k at z = k h; the bundle centre at the middle of the z range
     origin = np.array([-z_lo * R[0, 0], (ny - 1) / 2 * h + p.offset_mm[0], (nx - 1) / 2 * h + p.offset_mm[1]])

@@ -33,7 +33,8 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["score_tracks", "run_validation", "validation_grid", "ValidationCase", "TARGETS"]
+__all__ = ["score_tracks", "run_validation", "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS",
+           "PhantomCase", "draw_case", "random_cases", "tight_cases", "run_phantom_cases", "RANDOM_RANGES"]
 
 # the issue's targets with d about 12 voxels
 TARGETS = {8.0: dict(recall=0.995, rms_px=0.3, switches=0, complete=True),
@@ -117,6 +118,147 @@ def validation_grid(*, quick: bool = False) -> list[ValidationCase]:
             (16, 120, 4, 3, False, True), (16, 720, 4, 0, True, False), (16, 1080, 4, 3, True, True))]
     return [ValidationCase(*c) for c in itertools.product((2, 4, 8, 16), (120, 360, 720, 1080), (8.0, 4.0),
                                                           (0.0, 3.0), (False, True), (False, True))]
+
+
+# targets by contrast-to-noise band for tight bundles and random draws (d about 12 voxels)
+BAND_TARGETS = {"high": dict(recall=0.995, rms_px=0.4, switches=0, complete=True),   # cnr >= 6
+                "low": dict(recall=0.98, rms_px=0.6, switches=0, complete=True)}     # 3 <= cnr < 6
+# flags that say tracking itself may have failed (the others describe the volume or the start)
+FAILURE_FLAGS = ("tracks_incomplete", "filaments_lost", "filaments_missing", "model_residual", "identities_uncertain")
+
+# the ranges random cases are drawn from (uniform unless said): see draw_case
+RANDOM_RANGES = dict(generator=("paper", "tube"), n_filaments=(2, 32), theta_deg=(90.0, 1800.0), cnr=(3.0, 12.0),
+                     tilt_deg=(0.0, 5.0), migration_mm=(0.0, 0.3), crop=(0.6, 1.0), cupping=(0.0, 0.2),
+                     drift=(0.0, 0.3), rings=(0.0, 0.1), max_inclination_deg=(35.0, 60.0))
+
+
+@dataclass(frozen=True)
+class PhantomCase:
+    """One validation phantom from either generator: ``generator`` ("paper": :func:`ctbundle.phantom.make_phantom`,
+    "tube": :func:`ctbundle.tube_phantom.make_tube_phantom`) and its keyword arguments."""
+
+    generator: str
+    kwargs: tuple
+
+    @property
+    def n_filaments(self) -> int:
+        return int(dict(self.kwargs)["n_filaments"])
+
+    @property
+    def cnr(self) -> float:
+        return float(dict(self.kwargs)["cnr"])
+
+    def make(self, rng):
+        if self.generator == "paper":
+            from .phantom import make_phantom
+
+            return make_phantom(rng=rng, **dict(self.kwargs))
+        from .tube_phantom import make_tube_phantom
+
+        return make_tube_phantom(rng=rng, **dict(self.kwargs))
+
+    def describe(self) -> dict:
+        return {"generator": self.generator, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in self.kwargs}}
+
+
+def draw_case(rng: np.random.Generator) -> PhantomCase:
+    """A case drawn from :data:`RANDOM_RANGES`: either generator; n, theta, contrast-to-noise, tilt,
+    migration uniform; in-plane crop (a field of view of 0.6-1.0 of what holds every filament) in
+    3 of 10 draws; cupping and drift (tube generator) and rings (paper generator) uniform.
+    d = 2.5 mm at 0.21 mm voxels (12 voxels). The paper generator twists by theta between clamps
+    80 mm apart (theta_c follows); the tube generator turns each filament by theta - 140 deg inside
+    the bundle (at least 90) with the outermost inclination drawn from 35-60 deg, and shows at most
+    120 mm along the axis. Filtered back-projection is left out (minutes per case)."""
+    R = RANDOM_RANGES
+
+    def u(key):
+        lo, hi = R[key]
+        return float(rng.uniform(lo, hi))
+
+    generator = str(rng.choice(R["generator"]))
+    n = int(rng.integers(R["n_filaments"][0], R["n_filaments"][1] + 1))
+    theta, cnr, tilt, migration = u("theta_deg"), u("cnr"), u("tilt_deg"), u("migration_mm")
+    crop = u("crop") if rng.random() < 0.3 else None
+    base = dict(n_filaments=n, cnr=round(cnr, 2), tilt_deg=round(tilt, 2), migration_amplitude_mm=round(migration, 3),
+                voxel_size_mm=0.21)
+    if generator == "paper":
+        kw = dict(base, theta_deg=round(theta, 1), tilt_azimuth_deg=round(u("tilt_deg") * 72, 1),
+                  ring_amplitude=round(u("rings"), 3), clamp_thickness_mm=2.0,
+                  length_mm=None if theta <= 180 else 80.0)
+        if crop is not None:
+            kw["crop_fraction"] = round(crop, 3)
+    else:
+        twist = max(90.0, theta - 140.0)
+        kw = dict(base, twist_deg=round(twist, 1), tilt_azimuth_deg=round(u("tilt_deg") * 72, 1),
+                  cupping=round(u("cupping"), 3), drift=round(u("drift"), 3),
+                  diameter_spread=round(float(rng.uniform(0, 0.05)), 3),
+                  max_inclination_deg=round(u("max_inclination_deg"), 1))
+        if crop is not None:
+            kw["crop_fraction"] = round(crop, 3)
+    return PhantomCase(generator, tuple(sorted(kw.items())))
+
+
+def random_cases(k: int, seed: int = 0) -> list[PhantomCase]:
+    """``k`` cases drawn by :func:`draw_case` from one seeded generator (the same seed gives the same cases)."""
+    rng = np.random.default_rng(seed)
+    return [draw_case(rng) for _ in range(k)]
+
+
+def tight_cases() -> list[PhantomCase]:
+    """Tight bundles: n = 8, 16, 24 at 720, 1080, 1440 and 1800 deg, CNR 8 and 4, from the tube generator
+    (every filament touching its neighbours in 3D), tilted 0 or 3 deg, migrating or not, and tightly
+    cropped in plane (a field of view of 0.7 of what holds every filament) in one case of four."""
+    out = []
+    for j, (n, theta, cnr) in enumerate(itertools.product((8, 16, 24), (720, 1080, 1440, 1800), (8.0, 4.0))):
+        kw = dict(n_filaments=n, twist_deg=theta - 140.0, cnr=cnr, tilt_deg=3.0 * (j % 2), tilt_azimuth_deg=35.0,
+                  migration_amplitude_mm=0.25 * ((j // 2) % 2), voxel_size_mm=0.21)
+        if j % 4 == 3:
+            kw["crop_fraction"] = 0.7
+        out.append(PhantomCase("tube", tuple(sorted(kw.items()))))
+    return out
+
+
+def run_phantom_cases(cases, *, seed: int = 0, workers: int | None = None, progress: bool = False) -> pd.DataFrame:
+    """Generate (case k with ``rng = seed + k``), track and score :class:`PhantomCase` s; one row per case
+    with its parameters, scores, flags, the CNR band's verdict (``meets``) and whether a miss was
+    flagged (``flagged``: one of :data:`FAILURE_FLAGS` raised)."""
+    from .track import track_volume
+
+    rows = []
+    iterator = cases
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(cases, desc="validating", unit="case")
+    for k, case in enumerate(iterator):
+        row = {"case": k, **case.describe()}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = time.perf_counter()
+            try:
+                volume, truth = case.make(seed + k)
+            except ValueError as exc:  # a draw the generator cannot build
+                rows.append({**row, "flags": f"phantom refused: {exc}"})
+                continue
+            t1 = time.perf_counter()
+            try:
+                result = track_volume(volume, truth.voxel_size_mm, n_filaments=case.n_filaments, diameter_mm=2.5,
+                                      workers=workers)
+                flags = result.flags
+            except ValueError as exc:
+                result, flags = None, (f"error: {exc}",)
+            t2 = time.perf_counter()
+        d_px = 2.5 / truth.voxel_size_mm[1]
+        score = (score_tracks(result.tracks, truth.centres_outside_clamps(), d_px) if result is not None else
+                 dict(recall=0.0, rms_px=np.nan, switches=0, complete=0,
+                      n_true_filaments=int(truth.centres.filament.nunique())))
+        target = BAND_TARGETS["high" if case.cnr >= 6 else "low"]
+        meets = bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"]
+                     and score["switches"] == 0 and score["complete"] >= score["n_true_filaments"])
+        flagged = result is None or any(f in FAILURE_FLAGS for f in flags)
+        rows.append({**row, "shape": "x".join(map(str, volume.shape)), **score, "meets": meets, "flagged": flagged,
+                     "flags": ",".join(flags), "phantom_s": t1 - t0, "track_s": t2 - t1})
+    return pd.DataFrame(rows)
 
 
 def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress: bool = False,
