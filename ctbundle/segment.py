@@ -306,12 +306,14 @@ def _sure_level(sample, smooth, step):
 
     Filaments may fill 2% of a slice (a whole bundle in a wide field of view) or 90% (a tight crop of
     a dense packing). Otsu's threshold of the whole sample is right when both classes are well
-    represented: taken when the brighter class holds 20-95% of the pixels (a tight crop) and the class means lie
-    more than 6 of the classes' pooled robust deviations apart. Otherwise (filaments a few percent
-    of the slice) the background is the median, and what is brighter than the median plus 5 robust
-    sigma, and half-way to the filament level (the median over slices of the 99.9th percentile; ring
-    artefacts can pass the first), is surely filament; the threshold is then taken from the pixels
-    around it (see :func:`plan_segmentation`).
+    represented: taken when the brighter class holds 20-95% of the pixels (a tight crop) and the
+    class medians lie more than 6 of the classes' pooled robust deviations apart. Where the filament
+    is the majority (a crop inside a dense packing: more pixels lie 5 robust sigma below the median
+    than above it), the threshold is Otsu's of the pixels around those surely dark ones. Otherwise
+    (filaments a few percent of the slice) the background is the median, and what is brighter than
+    the median plus 5 robust sigma, and half-way to the filament level (the median over slices of
+    the 99.9th percentile; ring artefacts can pass the first), is surely filament; the threshold is
+    then taken from the pixels around it (see :func:`plan_segmentation`).
     """
     otsu = float(threshold_otsu(sample))
     low, high = sample[sample <= otsu], sample[sample > otsu]
@@ -320,8 +322,15 @@ def _sure_level(sample, smooth, step):
         if np.median(high) - np.median(low) > 6.0 * max(spread, 1e-12 * max(1.0, abs(otsu))):
             return otsu, otsu
     median = float(np.median(sample))
-    sigma = _robust_sigma(sample)
-    sure = median + 5.0 * max(sigma, 1e-12 * max(1.0, abs(median)))
+    sigma = max(_robust_sigma(sample), 1e-12 * max(1.0, abs(median)))
+    if np.mean(sample < median - 5.0 * sigma) > np.mean(sample > median + 5.0 * sigma):
+        # a crop inside a dense packing: filament is the majority, the background the dark minority;
+        # Otsu's threshold of the pixels around what is surely darker than the filament
+        dark = [ndimage.binary_dilation(sm < median - 5.0 * sigma, iterations=4) for sm in smooth]
+        near = np.concatenate([sm[d] for sm, d in zip(smooth, dark)])
+        level = float(threshold_otsu(near)) if np.ptp(near) > 0 else median - 5.0 * sigma
+        return level, level
+    sure = median + 5.0 * sigma
     bright = float(np.median([np.percentile(sm[::step, ::step], 99.9) for sm in smooth]))
     return max(sure, median + 0.5 * (bright - median)), None
 
@@ -474,8 +483,10 @@ def _ring_profile(smooth, clamp, level, background):
 def _packed_diameter(smooth, level) -> float | None:
     """Filament diameter (pixels) where no section is isolated: twice the median height of the
     ridges of the foreground's distance map (its local maxima at least 3 pixels deep lie on the
-    filaments' axes in a packing), plus the 0.4 pixel that the distance to the nearest background
-    pixel centre falls short of a disc's radius. None if no ridge is found."""
+    filaments' axes), plus the 0.4 pixel by which the distance to the nearest background pixel
+    centre falls short of a disc's radius. A rough guess: in a tight packing the sections fill
+    their contacts and it comes out up to 30% large (tight crops of the tube phantom, 2026-12);
+    the run's warnings say to give the diameter. None if no ridge is found."""
     peaks = []
     for sm in smooth:
         edt = ndimage.distance_transform_edt(sm > level)
@@ -489,9 +500,11 @@ def _single_blob_minor_axes(labels: np.ndarray) -> list[float]:
     from skimage.measure import regionprops
 
     out = []
+    ny, nx = labels.shape
     for p in regionprops(labels):
-        if p.area < 12 or p.solidity < 0.93:
-            continue
+        y0, x0, y1, x1 = p.bbox
+        if p.area < 12 or p.solidity < 0.93 or y0 == 0 or x0 == 0 or y1 == ny or x1 == nx:
+            continue  # too small, not convex, or cut by the image's edge
         ellipse_area = math.pi / 4 * p.axis_major_length * p.axis_minor_length
         if abs(p.area / ellipse_area - 1) < 0.1:
             out.append(p.axis_minor_length)

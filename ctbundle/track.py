@@ -359,6 +359,8 @@ class _Tracker:
                 slopes.append(self.slice_slopes[f.id])
             elif k is not None:
                 slopes.append(_slopes_of(metrics[k:k + 1], self.d_mm / 2)[0])
+            elif f.shape is not None:  # found in this slice: the shape of its pixels
+                slopes.append(_slopes_of(f.shape[None], self.d_mm / 2)[0])
             else:
                 slopes.append(np.zeros(2))
             curves.append(curvatures[k] if k is not None else np.zeros(2))
@@ -823,6 +825,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
             f = _Filament(id=len(tracker.filaments))
             f.add(start.z, float(c[0]), float(c[1]))
             tracker.filaments.append(f)
+    tracker._residual(start, [], np.zeros((0, 2, 2)), np.zeros((0, 2)))
     tracker._record_centre(start.z)
     # a blob larger than all filaments together is a clamp reaching into the slice
     tracker.foreign_area = 2.5 * max(n_filaments or 0, len(tracker.filaments), 1) * max(chosen.unit_area,
