@@ -308,9 +308,11 @@ def _sure_level(sample, smooth, step):
     a dense packing). Otsu's threshold of the whole sample is right when both classes are well
     represented: taken when the brighter class holds 20-95% of the pixels (a tight crop) and the
     class medians lie more than 6 of the classes' pooled robust deviations apart. Where the filament
-    is the majority (a crop inside a dense packing: more pixels lie 5 robust sigma below the median
-    than above it), the threshold is Otsu's of the pixels around those surely dark ones. Otherwise
-    (filaments a few percent of the slice) the background is the median, and what is brighter than
+    is the majority (a crop inside a dense packing: 5% of the pixels lie 5 robust sigma below the
+    median, and the brightest (99.9th percentile) not 5 above it, so the median is the filament's
+    level; dark ring artefacts alone leave the filaments far brighter), the threshold is Otsu's of
+    the pixels around those surely dark ones. Otherwise (filaments a few percent of the slice) the
+    background is the median, and what is brighter than
     the median plus 5 robust sigma, and half-way to the filament level (the median over slices of
     the 99.9th percentile; ring artefacts can pass the first), is surely filament; the threshold is
     then taken from the pixels around it (see :func:`plan_segmentation`).
@@ -323,7 +325,8 @@ def _sure_level(sample, smooth, step):
             return otsu, otsu
     median = float(np.median(sample))
     sigma = max(_robust_sigma(sample), 1e-12 * max(1.0, abs(median)))
-    if np.mean(sample < median - 5.0 * sigma) > np.mean(sample > median + 5.0 * sigma):
+    bright = float(np.median([np.percentile(sm[::step, ::step], 99.9) for sm in smooth]))
+    if np.mean(sample < median - 5.0 * sigma) > 0.05 and bright < median + 5.0 * sigma:
         # a crop inside a dense packing: filament is the majority, the background the dark minority;
         # Otsu's threshold of the pixels around what is surely darker than the filament
         dark = [ndimage.binary_dilation(sm < median - 5.0 * sigma, iterations=4) for sm in smooth]
@@ -331,7 +334,6 @@ def _sure_level(sample, smooth, step):
         level = float(threshold_otsu(near)) if np.ptp(near) > 0 else median - 5.0 * sigma
         return level, level
     sure = median + 5.0 * sigma
-    bright = float(np.median([np.percentile(sm[::step, ::step], 99.9) for sm in smooth]))
     return max(sure, median + 0.5 * (bright - median)), None
 
 
