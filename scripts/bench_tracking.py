@@ -1,6 +1,6 @@
 """Speed and accuracy of segmentation + tracking on the 16-filament benchmark phantom.
 
-    python scripts/bench_tracking.py [--workers N]
+    python scripts/bench_tracking.py [--workers N] [--tight]
 
 In one process, on the benchmark phantom of the tracking issue (n = 16, 720 deg,
 about 530 x 350 x 350 voxels, 2 deg tilt, slow migration, clamps), times
@@ -13,6 +13,11 @@ and prints the ratio b/a (target: b/a <= 2), the accuracy of (b) against the
 phantom's truth, and the peak memory of (b) beyond the volume itself. It also times
 (c) ``analyze`` without rendering, i.e. (b) plus every bundle measurement
 (``measure_bundle``), and prints c/b (target: c/b <= 1.2).
+
+``--tight`` times a tight bundle of the same size instead (target: b/a <= 3): the tube
+generator's n = 16 turned by 940 deg inside the bundle (1080 deg applied), every filament touching
+its neighbours in 3D, 524 x 351 x 351 voxels at 0.21 mm, CNR 8, a 2 deg tilt and 0.25 mm migration
+(no clamps: c is not timed there).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from scipy import ndimage
 from ctbundle.measure import measure_bundle
 from ctbundle.phantom import benchmark_params, make_phantom
 from ctbundle.track import track_volume
+from ctbundle.tube_phantom import make_tube_phantom
 from ctbundle.validate import score_tracks
 
 
@@ -47,7 +53,10 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=None, help="threads for the segmentation (all cores)")
     parser.add_argument("--repeat", type=int, default=3, help="timed runs of each; the best counts (3)")
+    parser.add_argument("--tight", action="store_true", help="a tight 1080 deg bundle of the same size instead")
     args = parser.parse_args(argv)
+    if args.tight:
+        return tight(args)
     params = benchmark_params()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the migration presses some filaments together: known, and intended
@@ -56,17 +65,7 @@ def main(argv=None) -> None:
           f"tilt {params.tilt_deg:g} deg, migration {params.migration_amplitude_mm:g} mm")
 
     # best of three runs each: single timings on this machine scatter by +-20%
-    t_track, t_base = np.inf, np.inf
-    for _ in range(args.repeat):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            start = time.perf_counter()
-            result = track_volume(volume, truth.voxel_size_mm, n_filaments=params.n_filaments,
-                                  diameter_mm=params.diameter_mm, workers=args.workers)
-            t_track = min(t_track, time.perf_counter() - start)
-        start = time.perf_counter()
-        baseline_pass(volume, result.plan.threshold)
-        t_base = min(t_base, time.perf_counter() - start)
+    t_track, t_base, result = timed(volume, truth.voxel_size_mm, params.n_filaments, args.repeat, args.workers)
 
     t_measure = np.inf
     for _ in range(args.repeat):
@@ -96,6 +95,36 @@ def main(argv=None) -> None:
         tracemalloc.stop()
     print(f"memory     peak {peak / 2**20:.0f} MiB allocated by tracking (the volume itself: "
           f"{volume.nbytes / 2**20:.0f} MiB)")
+
+
+def timed(volume, voxel_size_mm, n, repeat, workers):
+    """Best of ``repeat`` runs of (b) tracking and (a) the baseline pass: (t_track, t_base, result)."""
+    t_track, t_base = np.inf, np.inf
+    for _ in range(repeat):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            start = time.perf_counter()
+            result = track_volume(volume, voxel_size_mm, n_filaments=n, diameter_mm=2.5, workers=workers)
+            t_track = min(t_track, time.perf_counter() - start)
+        start = time.perf_counter()
+        baseline_pass(volume, result.plan.threshold)
+        t_base = min(t_base, time.perf_counter() - start)
+    return t_track, t_base, result
+
+
+def tight(args) -> None:
+    volume, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, cnr=8.0, tilt_deg=2.0, tilt_azimuth_deg=30.0,
+                                      migration_amplitude_mm=0.25, z_range_mm=(-55.0, 55.0), fov_radius_mm=36.75,
+                                      rng=0)
+    print(f"phantom    tight bundle {volume.shape} voxels, n=16, 940 deg inside the bundle, tilt 2 deg, "
+          f"migration 0.25 mm")
+    t_track, t_base, result = timed(volume, truth.voxel_size_mm, 16, args.repeat, args.workers)
+    print(f"(a)        gaussian + threshold + label + centroid, every whole slice: {t_base:.2f} s (best of {args.repeat})")
+    print(f"(b)        ctbundle segmentation + tracking: {t_track:.2f} s (best of {args.repeat})")
+    print(f"ratio      b/a = {t_track / t_base:.2f}  (target <= 3)")
+    score = score_tracks(result.tracks, truth.centres, 2.5 / truth.voxel_size_mm[1])
+    print(f"accuracy   recall {score['recall']:.4f}, RMS {score['rms_px']:.3f} px, purity {score['purity']:.4f}, "
+          f"switches {score['switches']}, complete {score['complete']}/16; flags {', '.join(result.flags) or 'none'}")
 
 
 if __name__ == "__main__":
