@@ -542,7 +542,8 @@ def build_parser() -> argparse.ArgumentParser:
     track = sub.add_parser("track", parents=[_volume_options(), _tracking_options()],
                            help="segment every slice and track every filament",
                            description="Segment every slice, split touching filaments, and track each filament "
-                                       "through z. Writes DIR/cross_sections.csv, DIR/tracks.csv, DIR/quality.csv, DIR/slices.csv.")
+                                       "through z. Writes DIR/cross_sections.csv, DIR/tracks.csv, DIR/quality.csv, "
+                                       "DIR/slices.csv.")
     track.set_defaults(func=_cmd_track)
 
     ana = sub.add_parser("analyze", parents=[_volume_options(), _tracking_options()],

@@ -440,9 +440,9 @@ class _Tracker:
             centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
             hc, hw = blobs.halo(b)
             refined, fitted_slopes = _fit_union(np.vstack([coords, hc]), np.concatenate([weights, hw]), centres,
-                                    _slopes_of(metrics[members], self.d_mm / 2), self.d_mm / 2, self.spacing_yx,
-                                    self.edge_px, curvatures=curvatures[members],
-                                    min_separation_px=_MIN_SEPARATION * self.d_px)
+                                                slopes, self.d_mm / 2, self.spacing_yx, self.edge_px,
+                                                curvatures=curvatures[members],
+                                                min_separation_px=_MIN_SEPARATION * self.d_px)
             _, member = _partition(coords, weights, refined, metrics[members], self.spacing_yx, iterations=0)
             rows = _cell_rows(z, coords, weights, member, self.spacing_yx, b, area_b,
                               [active[k].id for k in members])
@@ -880,7 +880,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     by_filament = tracks.groupby("filament").residual
     quality["residual_median"] = quality.filament.map(by_filament.median()).to_numpy(float)
     quality["residual_max"] = quality.filament.map(by_filament.max()).to_numpy(float)
-    slices = pd.DataFrame(tracker.slice_quality, columns=SLICE_COLUMNS[:-1]).sort_values("z").reset_index(drop=True)
+    slices = pd.DataFrame(tracker.slice_quality, columns=SLICE_COLUMNS[:-1]).sort_values("z", ignore_index=True)
     for z0, z1 in excluded:
         found.append(f"slices {z0}-{z1} show a clamp and were left out of tracking")
     if tracker.unexplained_slices:

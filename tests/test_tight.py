@@ -116,15 +116,20 @@ def test_a_filament_left_out_is_unexplained_and_flagged(tight16):
     assert result.slices.unexplained.median() > 0.75
 
 
-def test_a_track_that_stops_inside_the_image_is_lost_not_complete():
+def _vanishing_filament():
+    """Four filaments, of which filament 0 vanishes from slice 150 on (as if a tracker had lost it)."""
     vol, truth = make_phantom(n_filaments=4, theta_deg=720, voxel_size_mm=0.25, cnr=8.0, rng=0)
     vol = vol.copy()
-    # filament 0 vanishes from slice 150 on (as if the tracker had lost it there)
     rows = truth.centres[(truth.centres.filament == 0) & (truth.centres.z >= 150)]
     background = np.median(vol[0])
+    yy, xx = np.ogrid[:vol.shape[1], :vol.shape[2]]
     for z, y, x in rows[["z", "y", "x"]].to_numpy():
-        yy, xx = np.ogrid[:vol.shape[1], :vol.shape[2]]
         vol[int(z)][(yy - y) ** 2 + (xx - x) ** 2 <= 7.5**2] = background
+    return vol, truth
+
+
+def test_a_track_that_stops_inside_the_image_is_lost_not_complete():
+    vol, truth = _vanishing_filament()
     result = _quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
     assert "tracks_incomplete" in result.flags and "filaments_lost" in result.flags
     q = result.quality.set_index("filament")
@@ -155,13 +160,7 @@ def test_planning_holds_for_a_tight_crop():
 
 
 def test_analyze_refuses_incomplete_tracks(tmp_path, capsys):
-    vol, truth = make_phantom(n_filaments=4, theta_deg=720, voxel_size_mm=0.25, cnr=8.0, rng=0)
-    vol = vol.copy()
-    rows = truth.centres[(truth.centres.filament == 0) & (truth.centres.z >= 150)]
-    background = np.median(vol[0])
-    yy, xx = np.ogrid[:vol.shape[1], :vol.shape[2]]
-    for z, y, x in rows[["z", "y", "x"]].to_numpy():
-        vol[int(z)][(yy - y) ** 2 + (xx - x) ** 2 <= 7.5**2] = background
+    vol, truth = _vanishing_filament()
     path = tmp_path / "cut.tif"
     write_volume(path, vol, truth.voxel_size_mm)
     out = tmp_path / "res"
