@@ -71,10 +71,13 @@ class AnalysisResult:
         out = self.bundle.summary()
         out["model"] = self.model if self.model is not None else {"skipped": MODEL_SKIPPED}
         out["warnings"], out["flags"] = list(self.warnings), list(self.flags)
+        sl = self.tracking.slices
         out["tracking"] = {"start_slice": int(self.tracking.start_slice),
                            "excluded_slices": [list(map(int, r)) for r in self.tracking.excluded],
                            "threshold": float(self.tracking.plan.threshold),
-                           "diameter_px": float(self.tracking.plan.diameter_px)}
+                           "diameter_px": float(self.tracking.plan.diameter_px),
+                           "residual_median": float(sl.residual.median()) if len(sl) else None,
+                           "poor_fit_slices": int(sl.poor_fit.sum()) if len(sl) else 0}
         return out
 
     def filaments_table(self):

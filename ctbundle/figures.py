@@ -187,6 +187,26 @@ def plot_contacts(profiles, summary, path) -> Path:
     return _save(fig, path)
 
 
+def plot_model_fit(slices, summary, path) -> Path:
+    """How well the tracked sections explain each slice (``slices.csv``): the residual in noise units
+    along z, with the slices that raise ``model_residual`` marked, and the uncovered filament."""
+    fig, ax, dz = _along_z(summary, height=3.4)
+    z = slices.z * dz
+    ax.plot(z, slices.residual, color="k", lw=1, label="residual (noise deviations)")
+    poor = slices[slices.poor_fit.astype(bool)]
+    if len(poor):
+        ax.plot(poor.z * dz, poor.residual, "o", color="C3", ms=3, label="not explained (model_residual)")
+    ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
+    ax.set(xlabel="z (mm)", ylabel="RMS residual / noise", title="model of the tracked sections against the data",
+           ylim=(0, max(3.0, float(slices.residual.max()) * 1.05)))
+    twin = ax.twinx()
+    twin.plot(z, slices.unexplained, color="C0", lw=0.8, alpha=0.8)
+    twin.set_ylabel("filament uncovered (sections)", color="C0")
+    twin.set_ylim(0, max(2.0, float(slices.unexplained.max()) * 1.1))
+    ax.legend(frameon=False, loc="upper left", fontsize=8)
+    return _save(fig, path)
+
+
 def axis_frame(summary):
     """Origin (z, y, x mm) and orthonormal (u, v) of the plane perpendicular to the twist axis."""
     spacing = np.array(summary["voxel_size_mm"], float)
@@ -244,11 +264,11 @@ def _central_radius(tracks):
     return near.groupby("filament").r_mm.mean()
 
 
-def plot_all(tracks, filaments, profiles, summary, folder, *, highlight=None) -> dict:
+def plot_all(tracks, filaments, profiles, summary, folder, *, highlight=None, slices=None) -> dict:
     """Every per-scan figure into ``folder``: {file name: (caption, path)}.
 
     ``highlight``: the filaments drawn in colour in the view along the axis (default: innermost,
-    median and outermost).
+    median and outermost). ``slices``: the table of ``slices.csv``, for the model-fit figure.
     """
     folder = Path(folder)
     figures = {
@@ -265,4 +285,7 @@ def plot_all(tracks, filaments, profiles, summary, folder, *, highlight=None) ->
         "axis_view.png": ("trajectories seen along the twist axis",
                           plot_axis_view(tracks, summary, folder / "axis_view.png", highlight=highlight)),
     }
+    if slices is not None and len(slices):
+        figures["model_fit.png"] = ("the tracked sections' model against the data, per slice",
+                                    plot_model_fit(slices, summary, folder / "model_fit.png"))
     return figures

@@ -42,6 +42,7 @@ class SavedResults:
     tracks: pd.DataFrame
     filaments: pd.DataFrame
     profiles: pd.DataFrame
+    slices: pd.DataFrame | None = None   # slices.csv, where the folder has it
 
 
 def load_results(folder) -> SavedResults:
@@ -59,8 +60,9 @@ def load_results(folder) -> SavedResults:
         if col not in tracks:
             raise ValueError(f"{folder / 'tracks.csv'}: no {col} column; it comes from ctbundle analyze, "
                              f"not ctbundle track")
+    slices = pd.read_csv(folder / "slices.csv") if (folder / "slices.csv").is_file() else None
     return SavedResults(folder, summary, tracks, pd.read_csv(folder / "filaments.csv"),
-                        pd.read_csv(folder / "profiles.csv"))
+                        pd.read_csv(folder / "profiles.csv"), slices)
 
 
 def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 900), turntable: str | None = None,
@@ -82,7 +84,8 @@ def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 9
     d_mm = float(s["diameter_mm"])
     timing = {}
     start = time.perf_counter()
-    figs = figures.plot_all(res.tracks, res.filaments, res.profiles, s, folder / "figures", highlight=highlight)
+    figs = figures.plot_all(res.tracks, res.filaments, res.profiles, s, folder / "figures", highlight=highlight,
+                            slices=res.slices)
     timing["figures"] = time.perf_counter() - start
     renders, files, notes = {}, [], []
     if render_3d:
