@@ -100,7 +100,7 @@ def _cmd_phantom(args) -> int:
         migration_amplitude_mm=args.migration_amplitude, migration_wavelength_mm=args.migration_wavelength,
         tilt_deg=args.tilt, tilt_azimuth_deg=args.tilt_azimuth, offset_mm=tuple(args.offset_mm),
         voxel_size_mm=args.voxel_size, fov_mm=None if args.fov is None else tuple(args.fov),
-        clamp_thickness_mm=args.clamp_thickness, psf_sigma_mm=args.psf_sigma or None,
+        clamp_thickness_mm=args.clamp_thickness, crop_fraction=args.crop_fraction, psf_sigma_mm=args.psf_sigma or None,
         cnr=None if args.cnr == 0 else args.cnr, ring_amplitude=args.rings, fbp=args.fbp,
         n_angles=args.angles, dtype=args.out_dtype)
     start = time.perf_counter()
@@ -510,6 +510,8 @@ def _phantom_parser(sub) -> None:
                    help="range along the axis in view, mm from the bundle centre (default: clamp to clamp)")
     s.add_argument("--clamp-thickness", type=float, default=0.0, metavar="MM",
                    help="show clamp discs this thick beyond each clamp plane (0: none)")
+    s.add_argument("--crop-fraction", type=float, metavar="F",
+                   help="shrink the image's half-widths by F (0.2-1): the fan-outs leave the image")
     d = p.add_argument_group("degradation")
     d.add_argument("--psf-sigma", type=float, default=0.1, metavar="MM", help="Gaussian blur (0.1; 0 for none)")
     d.add_argument("--cnr", type=float, default=8.0, help="contrast-to-noise ratio (8; 0 for no noise)")
