@@ -390,8 +390,9 @@ def _validate_phantom_cases(args) -> int:
                   f"recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, all tracks complete")
     missed = table[~table.meets.astype(bool)]
     silent = missed[~missed.flagged.astype(bool)]
+    which = f" (cases {', '.join(str(int(c)) for c in silent.case)})" if len(silent) else ""
     print(f"missed       {len(missed)} of {len(table)}; {len(missed) - len(silent)} of them raised a failure flag, "
-          f"{len(silent)} silently" + (f" (cases {', '.join(str(int(c)) for c in silent.case)})" if len(silent) else ""))
+          f"{len(silent)} silently{which}")
     if args.out:
         table.to_csv(args.out, index=False, float_format="%.4f")
         print(f"wrote        {args.out}")

@@ -1044,7 +1044,8 @@ def _repair_swaps(cross: pd.DataFrame, runs, start_z: int, d_px: float) -> list:
 
 
 QUALITY_COLUMNS = ["filament", "z_first", "z_last", "n_slices", "n_detected", "fraction_detected", "longest_gap",
-                   "largest_jump_px", "end_low", "end_high", "n_expected", "coverage", "residual_median", "residual_max"]
+                   "largest_jump_px", "end_low", "end_high", "n_expected", "coverage", "residual_median",
+                   "residual_max"]
 
 
 def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px) -> pd.DataFrame:

@@ -375,8 +375,9 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
             if not near.any():
                 continue
             box = w[near, 1:] / h
-            y0, y1 = max(0, int(box[:, 0].min() - (a + 2 * h) / h) - 1), min(ny, int(box[:, 0].max() + (a + 2 * h) / h) + 2)
-            x0, x1 = max(0, int(box[:, 1].min() - (a + 2 * h) / h) - 1), min(nx, int(box[:, 1].max() + (a + 2 * h) / h) + 2)
+            pad = (a + 2 * h) / h
+            y0, y1 = max(0, int(box[:, 0].min() - pad) - 1), min(ny, int(box[:, 0].max() + pad) + 2)
+            x0, x1 = max(0, int(box[:, 1].min() - pad) - 1), min(nx, int(box[:, 1].max() + pad) + 2)
             if y0 >= y1 or x0 >= x1:
                 continue
             pts = np.column_stack([np.full((y1 - y0) * (x1 - x0), k * h), yy[y0:y1, x0:x1].ravel() * h,

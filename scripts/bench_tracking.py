@@ -75,9 +75,7 @@ def main(argv=None) -> None:
                        clamp_radius_mm=params.clamp_radius_mm)
         t_measure = min(t_measure, time.perf_counter() - start)
 
-    print(f"(a)        gaussian + threshold + label + centroid, every whole slice: {t_base:.2f} s (best of {args.repeat})")
-    print(f"(b)        ctbundle segmentation + tracking: {t_track:.2f} s (best of {args.repeat})")
-    print(f"ratio      b/a = {t_track / t_base:.2f}  (target <= 2)")
+    print_times(t_base, t_track, args.repeat, target=2)
     print(f"(c)        analyze = (b) + bundle measurements ({t_measure:.2f} s): c/b = "
           f"{(t_track + t_measure) / t_track:.2f}  (target <= 1.2)")
     d_px = params.diameter_mm / truth.voxel_size_mm[1]
@@ -112,6 +110,13 @@ def timed(volume, voxel_size_mm, n, repeat, workers):
     return t_track, t_base, result
 
 
+def print_times(t_base, t_track, repeat, *, target) -> None:
+    print(f"(a)        gaussian + threshold + label + centroid, every whole slice: {t_base:.2f} s "
+          f"(best of {repeat})")
+    print(f"(b)        ctbundle segmentation + tracking: {t_track:.2f} s (best of {repeat})")
+    print(f"ratio      b/a = {t_track / t_base:.2f}  (target <= {target})")
+
+
 def tight(args) -> None:
     volume, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, cnr=8.0, tilt_deg=2.0, tilt_azimuth_deg=30.0,
                                       migration_amplitude_mm=0.25, z_range_mm=(-55.0, 55.0), fov_radius_mm=36.75,
@@ -119,9 +124,7 @@ def tight(args) -> None:
     print(f"phantom    tight bundle {volume.shape} voxels, n=16, 940 deg inside the bundle, tilt 2 deg, "
           f"migration 0.25 mm")
     t_track, t_base, result = timed(volume, truth.voxel_size_mm, 16, args.repeat, args.workers)
-    print(f"(a)        gaussian + threshold + label + centroid, every whole slice: {t_base:.2f} s (best of {args.repeat})")
-    print(f"(b)        ctbundle segmentation + tracking: {t_track:.2f} s (best of {args.repeat})")
-    print(f"ratio      b/a = {t_track / t_base:.2f}  (target <= 3)")
+    print_times(t_base, t_track, args.repeat, target=3)
     score = score_tracks(result.tracks, truth.centres, 2.5 / truth.voxel_size_mm[1])
     print(f"accuracy   recall {score['recall']:.4f}, RMS {score['rms_px']:.3f} px, purity {score['purity']:.4f}, "
           f"switches {score['switches']}, complete {score['complete']}/16; flags {', '.join(result.flags) or 'none'}")
