@@ -915,7 +915,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
                      f"residual up to {bad.residual.max():.1f} noise deviations, up to "
                      f"{bad.unexplained.max():.1f} sections' worth of filament uncovered, up to "
                      f"{int(bad.unsupported.max())} sections off the filaments): filaments may be lost, "
-                     f"doubled or misplaced there")
+                     f"doubled or misplaced there, or their sections' shapes poorly modelled; see slices.csv")
     if len(quality) < n_filaments:
         flags.append("filaments_missing")
         found.append(f"{n_filaments - len(quality)} of {n_filaments} filaments were never found")
