@@ -68,8 +68,9 @@ def test_tube_phantom_truth_and_degradations():
 
 def test_helical_sections_are_fitted_as_curved_tubes(tight16):
     """The section of a helical filament is curved along its circle; fitted as a straight ellipse the
-    centres of a tight 16-filament bundle come out 0.77 px off, as a tube about a parabolic centreline
-    (curvature omega^2 r towards the axis) 0.11 px (noise-free, started on the truth)."""
+    centres of a tight 16-filament bundle (940 deg over 48 mm) come out 0.57 px off, as a tube about a
+    parabolic centreline (curvature omega^2 r towards the axis) 0.11 px (noise-free, started on the
+    truth; measured 2026-12)."""
     vol, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, bundle_length_mm=48.0, length_mm=80.0, cnr=None,
                                    rng=1)
     sp = truth.voxel_size_mm
