@@ -39,6 +39,20 @@ def _tube_point(vy, vx, sy, sx, ky, kx):
 
 
 @njit(cache=True, nogil=True)
+def _inplane_bounds(slopes, curvatures, reach_mm):
+    """Squared in-plane radius (mm^2) beyond which no pixel lies within ``reach_mm`` (3D) of a section's
+    centreline: such a pixel's nearest centreline point has ``|t| <= reach``, so its offset from the
+    centre is at most ``(|s| + 1) reach + |k| reach^2 / 2``. A cheap test before the Newton steps."""
+    m = slopes.shape[0]
+    out = np.empty(m)
+    for i in range(m):
+        r = (math.hypot(slopes[i, 0], slopes[i, 1]) + 1.0) * reach_mm \
+            + 0.5 * math.hypot(curvatures[i, 0], curvatures[i, 1]) * reach_mm * reach_mm
+        out[i] = r * r
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _pairs(pts, centres, slopes, curvatures, a_mm, margin_mm, scale):
     """Pixel-major (pixel, section) pairs: the pixels within ``margin_mm`` (3D) of each section's tube;
     the section of each pair and pointers."""
@@ -47,10 +61,13 @@ def _pairs(pts, centres, slopes, curvatures, a_mm, margin_mm, scale):
     ptr = np.zeros(n_pix + 1, np.int64)
     n = 0
     reach2 = (a_mm + margin_mm) ** 2
+    bound2 = _inplane_bounds(slopes, curvatures, a_mm + margin_mm)
     for p in range(n_pix):
         for i in range(m):
-            t, dy, dx = _tube_point((pts[p, 0] - centres[i, 0]) * scale[0], (pts[p, 1] - centres[i, 1]) * scale[1],
-                                    slopes[i, 0], slopes[i, 1], curvatures[i, 0], curvatures[i, 1])
+            vy, vx = (pts[p, 0] - centres[i, 0]) * scale[0], (pts[p, 1] - centres[i, 1]) * scale[1]
+            if vy * vy + vx * vx > bound2[i]:
+                continue
+            t, dy, dx = _tube_point(vy, vx, slopes[i, 0], slopes[i, 1], curvatures[i, 0], curvatures[i, 1])
             if t * t + dy * dy + dx * dx <= reach2:
                 sec[n] = i
                 n += 1
@@ -196,12 +213,15 @@ def union_occupancy(pts, data, centres, slopes, curvatures, a_mm, scale, edge_px
     model = np.zeros(n_pix)
     owner = np.full(n_pix, -1, np.int64)
     reach2 = (a_mm + 4.0 * edge_px * h) ** 2
+    bound2 = _inplane_bounds(slopes, curvatures, a_mm + 4.0 * edge_px * h)
     for p in range(n_pix):
         empty = 1.0
         best = 0.02
         for i in range(m):
-            t, dy, dx = _tube_point((pts[p, 0] - centres[i, 0]) * scale[0], (pts[p, 1] - centres[i, 1]) * scale[1],
-                                    slopes[i, 0], slopes[i, 1], curvatures[i, 0], curvatures[i, 1])
+            vy, vx = (pts[p, 0] - centres[i, 0]) * scale[0], (pts[p, 1] - centres[i, 1]) * scale[1]
+            if vy * vy + vx * vx > bound2[i]:
+                continue
+            t, dy, dx = _tube_point(vy, vx, slopes[i, 0], slopes[i, 1], curvatures[i, 0], curvatures[i, 1])
             d2 = t * t + dy * dy + dx * dx
             if d2 > reach2:
                 continue
