@@ -212,8 +212,7 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
     halo_starts = np.searchsorted(hlab, np.arange(n + 1)).astype(np.int64)
     halo_weights = ((smooth.ravel()[hflat] - plan.background) / scale).astype(np.float32)
     return SliceBlobs(z=int(z), coords=coords, weights=weights, levels=levels, labels=lab.astype(np.int32),
-                      starts=starts,
-                      clamp=largest > plan.clamp_area_px, largest_area_px=largest,
+                      starts=starts, clamp=largest > plan.clamp_area_px, largest_area_px=largest,
                       halo_coords=np.column_stack([hy + y0, hx + x0]).astype(np.int32), halo_weights=halo_weights,
                       halo_starts=halo_starts)
 
@@ -312,10 +311,10 @@ def _sure_level(sample, smooth, step):
     median, and the brightest (99.9th percentile) not 5 above it, so the median is the filament's
     level; dark ring artefacts alone leave the filaments far brighter), the threshold is Otsu's of
     the pixels around those surely dark ones. Otherwise (filaments a few percent of the slice) the
-    background is the median, and what is brighter than
-    the median plus 5 robust sigma, and half-way to the filament level (the median over slices of
-    the 99.9th percentile; ring artefacts can pass the first), is surely filament; the threshold is
-    then taken from the pixels around it (see :func:`plan_segmentation`).
+    background is the median, and what is brighter than the median plus 5 robust sigma, and half-way
+    to the filament level (the median over slices of the 99.9th percentile; ring artefacts can pass
+    the first), is surely filament; the threshold is then taken from the pixels around it (see
+    :func:`plan_segmentation`). Returns ``(sure, threshold or None)``.
     """
     otsu = float(threshold_otsu(sample))
     low, high = sample[sample <= otsu], sample[sample > otsu]
@@ -353,10 +352,11 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     voxel_size_mm : (dz, dy, dx)
     threshold : float, optional
         Intensity level; default Otsu's threshold of the denoised subsample when
-        its histogram is plainly bimodal (filaments fill 20-95% of it), else Otsu's
-        threshold of the pixels within 4 pixels of surely bright ones (brighter
-        than the median plus 5 robust sigma and half-way to the filament level),
-        excluding slices that show clamps (see :func:`_sure_level`).
+        its histogram is plainly bimodal (filaments fill 20-95% of it), of the
+        pixels around surely dark ones where filament is the majority (a crop inside
+        a dense packing), else of the pixels within 4 pixels of surely bright ones
+        (brighter than the median plus 5 robust sigma and half-way to the filament
+        level), excluding slices that show clamps (see :func:`_sure_level`).
     denoise : {"gaussian", "median", "none"}
     sigma_px : float
         Gaussian sigma (or median half-size) in pixels.

@@ -26,7 +26,10 @@ the positions predicted from the slices already tracked as markers instead:
    d/2, semi-major (d/2)/cos(tilt) along the direction of motion); then refine
    the centres, and the sections' shapes, by fitting the blurred union of those
    sections to the pixel occupancies of the blob and of its halo below the
-   threshold (:func:`_fit_union`). That fit stays exact where long oblique
+   threshold (:func:`_fit_union`). Each section is the cut of a tube about a
+   locally parabolic centreline, so a helical filament's section is curved along
+   the circle it turns on (the curvature comes from the turning rate of step 2);
+   fitted centres are kept 0.7 d apart. That fit stays exact where long oblique
    sections overlap (a partition is biased there by pixels, up to 3 pixels in
    the fan-outs), and it corrects the shape the motion implies where a filament
    bends, which a fit of the last slices' motion gives late.
@@ -40,6 +43,11 @@ the positions predicted from the slices already tracked as markers instead:
    by side (:meth:`_Tracker._note_ambiguous`) are flagged ``identities_uncertain``
    and, after the loop, checked against the straight fan-outs beyond them; an
    exchange of the two identities there is undone (:func:`_repair_swaps`).
+7. **Say when unsure**: every slice is compared with the model of its tracked
+   sections (:meth:`_Tracker._residual`: ``slices``, flag ``model_residual``),
+   and each track's ends are classified (:func:`_track_ends`: ``volume``,
+   ``clamp``, ``left_field_of_view`` or ``lost``), its detections counted over
+   every slice where it must be (flags ``filaments_lost``, ``tracks_incomplete``).
 
 The loop runs from the start slice to both ends; slices that show clamps (a
 blob far larger than any bundle section) end the pass and are reported. The
