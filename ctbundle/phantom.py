@@ -161,7 +161,7 @@ class PhantomParams:
 
 
 def benchmark_params(**overrides) -> PhantomParams:
-    """The benchmark phantom of the tracking issue: n = 16, 720 deg, about 530 x 350 x 350 voxels.
+    """The tracking benchmark phantom: n = 16, 720 deg, about 530 x 350 x 350 voxels.
 
     Clamp to clamp (L = 105 mm, elastic filaments contract less than the
     inextensible default) with 2.5 mm clamp discs at both ends, 0.21 mm voxels

@@ -36,7 +36,7 @@ from scipy.optimize import linear_sum_assignment
 __all__ = ["score_tracks", "run_validation", "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS",
            "PhantomCase", "draw_case", "random_cases", "tight_cases", "run_phantom_cases", "RANDOM_RANGES"]
 
-# the issue's targets with d about 12 voxels
+# ctbundle's tracking targets on the grid, with d about 12 voxels
 TARGETS = {8.0: dict(recall=0.995, rms_px=0.3, switches=0, complete=True),
            4.0: dict(recall=0.98, rms_px=0.6, switches=0, complete=False)}
 
@@ -108,7 +108,7 @@ class ValidationCase:
 
 
 def validation_grid(*, quick: bool = False) -> list[ValidationCase]:
-    """The issue's grid: n in {2, 4, 8, 16}, theta in {120, 360, 720, 1080}, cnr {8, 4}, tilt {0, 3},
+    """The validation grid: n in {2, 4, 8, 16}, theta in {120, 360, 720, 1080}, cnr {8, 4}, tilt {0, 3},
     migration and rings off/on (256 cases); ``quick`` keeps a representative 12."""
     if quick:
         return [ValidationCase(n, th, cnr, tilt, mig, rings) for n, th, cnr, tilt, mig, rings in (
@@ -304,7 +304,7 @@ def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress
 
 # -- measurements of the bundle against phantom truth ----------------------------------------------------
 
-# the measurement issue's targets (d about 12 voxels, contrast-to-noise 8)
+# ctbundle's targets for the bundle measurements (d about 12 voxels, contrast-to-noise 8)
 BUNDLE_TARGETS = dict(R_err_rel=0.02, phi_err_deg=1.0, omega_err_rel=0.02, alpha_err_deg=1.0, L_B_err_rel=0.05,
                       tilt_err_deg=0.3, migration_err=0.02)
 

@@ -2,7 +2,7 @@
 
     python scripts/bench_tracking.py [--workers N] [--tight]
 
-In one process, on the benchmark phantom of the tracking issue (n = 16, 720 deg,
+In one process, on the tracking benchmark phantom (n = 16, 720 deg,
 about 530 x 350 x 350 voxels, 2 deg tilt, slow migration, clamps), times
 
   (a) the floor any per-slice segmentation pays: a plain pass of Gaussian

@@ -44,7 +44,7 @@ def main() -> None:
     ax.axvspan(z0 * dz, z1 * dz, color="0.9", zorder=0, label="bundle (truth)")
     ax.set_xlabel("z (mm)")
     ax.set_ylabel("r_i (mm)")
-    ax.set_title("true r_i(z), n = 16, theta = 720 deg")  # measured profiles: the bundle-metrics issue
+    ax.set_title("true r_i(z), n = 16, theta = 720 deg")  # the measured profiles: figures/radii.png of analyze
     ax.legend(loc="upper center", fontsize=8)
     fig.tight_layout()
     out = ROOT / "docs" / "sample_n16.png"

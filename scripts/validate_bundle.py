@@ -1,4 +1,4 @@
-"""Accuracy of the bundle measurements against phantom truth (the measurement issue's targets).
+"""Accuracy of the bundle measurements against phantom truth (ctbundle's measurement targets).
 
     python scripts/validate_bundle.py [--from-truth] [--out docs/validation_bundle.csv]
 

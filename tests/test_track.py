@@ -57,7 +57,7 @@ def test_disordered_tilted_migrating_bundle():
     assert score["recall"] >= 0.99
     assert score["switches"] == 0
     assert score["complete"] == 8
-    assert score["rms_px"] <= 0.5  # the 0.3 is not met inside tight bundles yet: see the README
+    assert score["rms_px"] <= 0.5  # the grid's 0.3 is not met inside tight bundles yet: see the README
 
 
 def test_hyperboloid_at_cnr4():
