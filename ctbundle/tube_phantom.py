@@ -43,6 +43,8 @@ import pandas as pd
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from .phantom import _tilt_rotation  # the scanner frame: the same for both generators
+
 __all__ = ["TubePhantomParams", "TubeTruth", "make_tube_phantom", "tight_packing"]
 
 
@@ -206,20 +208,6 @@ def tight_packing(diameters, omega, rng, *, n_iter=1500):
     return pos, float((D - need[iu]).min())
 
 
-def _rotation(tilt, azimuth):
-    """Rotation of (z, y, x) vectors taking +z to the tilted axis (Rodrigues)."""
-    if tilt == 0:
-        return np.eye(3)
-    axis = np.array([0.0, math.cos(azimuth), -math.sin(azimuth)])  # in-plane, perpendicular to the tilt
-    # the rotation about ``axis`` by ``tilt`` moves +z towards (sin(az), cos(az)) in (y, x)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    R = np.eye(3) + math.sin(tilt) * K + (1 - math.cos(tilt)) * K @ K
-    target = np.array([math.cos(tilt), math.sin(tilt) * math.sin(azimuth), math.sin(tilt) * math.cos(azimuth)])
-    if not np.allclose(R @ [1.0, 0.0, 0.0], target):
-        R = np.eye(3) - math.sin(tilt) * K + (1 - math.cos(tilt)) * K @ K
-    return R
-
-
 def _smoothstep(x):
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3 - 2 * x)
@@ -341,7 +329,7 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     phase = rng.uniform(0, 2 * np.pi, n)
     lines = _separated_fanouts(p, pos, omega, amp, phase, diam)
 
-    R = _rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
+    R = _tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
     view = min(p.length_mm / 2 - 1, 60.0)
     z_lo, z_hi = p.z_range_mm if p.z_range_mm is not None else (-view, view)
     nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
@@ -395,7 +383,6 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     axis_yx = np.array([origin[1] + R[1, 0] * (np.arange(nz) * h - origin[0]) / R[0, 0],
                         origin[2] + R[2, 0] * (np.arange(nz) * h - origin[0]) / R[0, 0]]).T / h
     signal_radius = (radii.max() + diam.max()) / h
-    rng_noise = rng
     out = np.empty(volume.shape, np.uint16)
     contrast, background = 20000.0, 10000.0
     for k in range(nz):
@@ -406,7 +393,7 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
             signal = signal * (1 - p.cupping * np.clip(1 - rho2, 0, 1))
         image = background + 0.1 * p.drift * frac * contrast + contrast * (1 + p.drift * frac) * signal
         if p.cnr:
-            image = image + (contrast / p.cnr) * rng_noise.standard_normal(image.shape)
+            image = image + (contrast / p.cnr) * rng.standard_normal(image.shape)
         out[k] = np.clip(np.round(image), 0, 65535)
     ends = [(origin[0] + R[0, 0] * e) / h for e in (-p.bundle_length_mm / 2, p.bundle_length_mm / 2)]
     truth = TubeTruth(params=p, shape=out.shape, voxel_size_mm=(h, h, h), diameters_mm=diam, radii_mm=radii,

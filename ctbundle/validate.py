@@ -181,20 +181,16 @@ def draw_case(rng: np.random.Generator) -> PhantomCase:
     crop = u("crop") if rng.random() < 0.3 else None
     base = dict(n_filaments=n, cnr=round(cnr, 2), tilt_deg=round(tilt, 2), migration_amplitude_mm=round(migration, 3),
                 voxel_size_mm=0.21)
+    base["tilt_azimuth_deg"] = round(float(rng.uniform(0.0, 360.0)), 1)
     if generator == "paper":
-        kw = dict(base, theta_deg=round(theta, 1), tilt_azimuth_deg=round(u("tilt_deg") * 72, 1),
-                  ring_amplitude=round(u("rings"), 3), clamp_thickness_mm=2.0,
+        kw = dict(base, theta_deg=round(theta, 1), ring_amplitude=round(u("rings"), 3), clamp_thickness_mm=2.0,
                   length_mm=None if theta <= 180 else 80.0)
-        if crop is not None:
-            kw["crop_fraction"] = round(crop, 3)
     else:
-        twist = max(90.0, theta - 140.0)
-        kw = dict(base, twist_deg=round(twist, 1), tilt_azimuth_deg=round(u("tilt_deg") * 72, 1),
-                  cupping=round(u("cupping"), 3), drift=round(u("drift"), 3),
-                  diameter_spread=round(float(rng.uniform(0, 0.05)), 3),
+        kw = dict(base, twist_deg=round(max(90.0, theta - 140.0), 1), cupping=round(u("cupping"), 3),
+                  drift=round(u("drift"), 3), diameter_spread=round(float(rng.uniform(0, 0.05)), 3),
                   max_inclination_deg=round(u("max_inclination_deg"), 1))
-        if crop is not None:
-            kw["crop_fraction"] = round(crop, 3)
+    if crop is not None:
+        kw["crop_fraction"] = round(crop, 3)
     return PhantomCase(generator, tuple(sorted(kw.items())))
 
 
