@@ -356,6 +356,7 @@ class _Tracker:
         """
         z = blobs.z
         index = {f.id: k for k, f in enumerate(active)}
+        predicted = _slopes_of(metrics, self.d_mm / 2) if len(metrics) else np.zeros((0, 2))
         ids, centres, slopes, curves = [], [], [], []
         for f in self.filaments:
             if not f.zs or f.last[0] != z or not (f.active or f.missing == 0):
@@ -366,7 +367,7 @@ class _Tracker:
             if f.id in self.slice_slopes:
                 slopes.append(self.slice_slopes[f.id])
             elif k is not None:
-                slopes.append(_slopes_of(metrics[k:k + 1], self.d_mm / 2)[0])
+                slopes.append(predicted[k])
             elif f.shape is not None:  # found in this slice: the shape of its pixels
                 slopes.append(_slopes_of(f.shape[None], self.d_mm / 2)[0])
             else:
