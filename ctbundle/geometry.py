@@ -179,7 +179,7 @@ class BundleGeometry:
 def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, L: float | None = None,
                      L_B: float | None = None, theta_c: float | None = None, packing: str = "auto",
                      migration_amplitude: float = 0.0, migration_wavelength: float = 20.0,
-                     rng: np.random.Generator) -> BundleGeometry:
+                     max_inclination: float | None = None, rng: np.random.Generator) -> BundleGeometry:
     """Fill in the geometry that the given parameters leave open.
 
     Defaults follow the paper: ``theta_c`` is the exact contact angle of the
@@ -190,6 +190,12 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
     with the curvilinear length fixed at ``L_0``), and ``L_B = L R_B (theta - theta_c) / W``, the bundle length
     at which the bundle and fan-out inclinations agree (the equilibrium of
     Eq. (19), ``eq:normalforcebalance``, with ``delta L = 0``; Eq. (21)). ``R_B`` is the radius of gyration of the packing.
+
+    With ``max_inclination`` (radians) the lengths follow from the outermost filament's inclination
+    instead of from an inextensible ``L_0`` (the paper's filaments stretch, and twisted far an inextensible
+    model runs out of length): ``L_B = (theta - theta_c) R_max / tan(max_inclination)``, and the fan-outs
+    are as long as makes their inclination at ``R_B`` equal the bundle's there (the same equilibrium),
+    ``L = L_B + 2 (R_0 - R_B) / (Omega R_B)``.
     """
     if theta_c is None:
         theta_c = contact_angle(n, d, R_0, L_0)
@@ -227,14 +233,18 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
             psi0 = np.arctan2(pos[:, 0], pos[:, 1])
         R_B = float(np.sqrt(np.mean(r0**2)))
         W = 2.0 * np.sqrt(R_0**2 - R_B**2) + R_B * dtheta
-        if L is None:
+        if max_inclination is not None and L is None and L_B is None:
+            L_B_res = dtheta * float(r0.max()) / np.tan(max_inclination)
+            L_res = L_B_res + 2.0 * (R_0 - R_B) * L_B_res / (dtheta * R_B)
+        elif L is None:
             if W >= L_0:
                 raise ValueError(f"filaments of length L_0 = {L_0} mm are too short to be twisted by "
                                  f"{np.degrees(theta):.0f} deg on clamps of radius {R_0} mm")
             L_res = float(np.sqrt(L_0**2 - W**2))
         else:
             L_res = float(L)
-        L_B_res = L_res * R_B * dtheta / W if L_B is None else float(L_B)
+        if max_inclination is None or L is not None or L_B is not None:
+            L_B_res = L_res * R_B * dtheta / W if L_B is None else float(L_B)
         new_omega = dtheta / L_B_res
         if abs(new_omega - omega) < 1e-6 * new_omega:
             break

@@ -64,6 +64,9 @@ class PhantomParams:
         :func:`ctbundle.geometry.resolve_geometry`).
     bundle_length_mm : bundle length L_B; default from the paper's equilibrium
         condition (bundle and fan-out inclinations equal).
+    max_inclination_deg : instead of L_0, the outermost filament's inclination in
+        the bundle, from which L_B and L follow (see
+        :func:`ctbundle.geometry.resolve_geometry`); ignored when L or L_B is given.
     theta_c_deg : contact angle theta_c; default the exact contact angle of the
         straight filaments.
     packing : ``"auto"`` (ring for n <= 4, else disordered), ``"ring"`` or
@@ -82,6 +85,9 @@ class PhantomParams:
     fov_mm : (low, high) range along the twist axis covered by the volume,
         relative to the bundle centre; default clamp to clamp (with the clamp
         slabs when ``clamp_thickness_mm > 0``).
+    max_view_mm : with the default ``fov_mm``, cover at most this far along the
+        axis on either side of the bundle centre (a long bundle seen as a scan
+        of limited height sees it).
     shape_yx : image size; default just large enough for the filaments in view.
     crop_fraction : with the default image size, shrink both half-widths by this factor (the
         fan-outs leave the image: a tight crop).
@@ -109,6 +115,7 @@ class PhantomParams:
     filament_length_mm: float = 110.0
     length_mm: float | None = None
     bundle_length_mm: float | None = None
+    max_inclination_deg: float | None = None
     theta_c_deg: float | None = None
     packing: str = "auto"
     migration_amplitude_mm: float = 0.0
@@ -118,6 +125,7 @@ class PhantomParams:
     offset_mm: tuple[float, float] = (0.0, 0.0)
     voxel_size_mm: float | tuple[float, float, float] = 0.23
     fov_mm: tuple[float, float] | None = None
+    max_view_mm: float | None = None
     shape_yx: tuple[int, int] | None = None
     crop_fraction: float | None = None
     clamp_thickness_mm: float = 0.0
@@ -141,6 +149,8 @@ class PhantomParams:
         for name in ("length_mm", "bundle_length_mm"):
             value = getattr(self, name)
             check(name, value is None or (np.isfinite(value) and value > 0), "positive or None")
+        check("max_inclination_deg", self.max_inclination_deg is None or 0 < self.max_inclination_deg < 85,
+              "None or between 0 and 85 degrees")
         check("migration_amplitude_mm", self.migration_amplitude_mm >= 0, ">= 0")
         check("tilt_deg", 0 <= abs(self.tilt_deg) < 45, "between -45 and 45 degrees")
         check("clamp_thickness_mm", self.clamp_thickness_mm >= 0, ">= 0")
@@ -152,6 +162,7 @@ class PhantomParams:
         check("offset_mm", len(self.offset_mm) == 2, "two numbers (y, x)")
         if self.fov_mm is not None:
             check("fov_mm", len(self.fov_mm) == 2 and self.fov_mm[0] < self.fov_mm[1], "(low, high) with low < high")
+        check("max_view_mm", self.max_view_mm is None or self.max_view_mm > 0, "None or positive")
         check("crop_fraction", self.crop_fraction is None or 0.2 <= self.crop_fraction <= 1.0, "None or in [0.2, 1]")
         parse_voxel_size(self.voxel_size_mm, name="voxel_size_mm")
 
@@ -357,7 +368,9 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
         L_0=params.filament_length_mm, L=params.length_mm, L_B=params.bundle_length_mm,
         theta_c=None if params.theta_c_deg is None else np.radians(params.theta_c_deg),
         packing=params.packing, migration_amplitude=params.migration_amplitude_mm,
-        migration_wavelength=params.migration_wavelength_mm, rng=rng)
+        migration_wavelength=params.migration_wavelength_mm,
+        max_inclination=None if params.max_inclination_deg is None else np.radians(params.max_inclination_deg),
+        rng=rng)
     step = min(dz, dy, dx) / 4.0
     lines = geometry.sample_centrelines(g, step)
     sep = geometry.min_separation(lines, region=1) if g.bundled else float("nan")
@@ -371,6 +384,8 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     half = g.L / 2.0
     fov = params.fov_mm if params.fov_mm is not None else (-half - params.clamp_thickness_mm,
                                                            half + params.clamp_thickness_mm)
+    if params.fov_mm is None and params.max_view_mm is not None:
+        fov = (max(fov[0], -params.max_view_mm), min(fov[1], params.max_view_mm))
     nz = int(round((fov[1] - fov[0]) * axis_dir[0] / dz)) + 1
     world = [p @ R.T for p in lines.points]  # (s, y', x') -> tilted (z, y, x), origin at the bundle centre
     world_t = [t @ R.T for t in lines.tangents]

@@ -64,6 +64,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
+from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
 from . import _kernels
@@ -87,6 +88,8 @@ _KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion cha
 _PARALLEL_COS = math.cos(math.radians(35.0))  # sections closer than this to parallel slide along each other
 _AMBIGUOUS_RUN = 5       # consecutive slices of such a pair that make its identities uncertain
 _SWAP_MARGIN = 3         # slices between an ambiguous run and the positions that judge a swap in it
+_START_RESTARTS = 3     # k-means starts of the start slice's split (a farthest-point one, then k-means++)
+_START_MOVES = 3        # sections tried for each move of the start slice's split (cheapest removals first)
 _MIN_SEPARATION = 0.7    # diameters: fitted centres in one blob are kept at least this far apart
 
 
@@ -747,16 +750,86 @@ def _choose_start(candidates: list[SliceBlobs], n_filaments, d_px, spacing_yx, n
     return best
 
 
-def _split_blob(coords, weights, k, spacing_yx):
-    """k centres of a k-means (Lloyd) partition of one blob, from a farthest-point start."""
-    pts = coords.astype(float)
-    seeds = [_centroid(coords, weights)]
-    for _ in range(k - 1):
-        dist = np.min([((pts - np.array(c)) ** 2).sum(1) for c in seeds], axis=0)
-        seeds.append(tuple(pts[int(np.argmax(dist))]))
-    metrics = np.repeat(np.eye(2)[None], k, axis=0)
-    centres, _ = _partition(coords, weights, np.array(seeds), metrics, spacing_yx, q_max=np.inf)
-    return centres
+def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
+    """Centres (k, 2) and slopes (k, 2) of the k sections that best explain one merged blob, where no
+    motion tells where they are (the start slice).
+
+    First round sections alone (the union fit without shapes, which cannot stretch a section over
+    its neighbours' pixels): from a k-means (Lloyd) partition of the blob, the section whose removal
+    costs the model least is moved to the peak of the smoothed occupancy that the others leave
+    unexplained, and the union refitted, while that lowers the misfit (at most 3k moves). A k-means
+    start alone leaves a tight packing of 16 with several centres a diameter or more from the truth;
+    the moves bring all within 0.8 px (tube phantom, n = 16, CNR 8). Then the shapes: each section's
+    slope from the second moments of its cell, refitted with the centres.
+    """
+    hc, hw = halo
+    a_mm = d_px * math.sqrt(spacing_yx[0] * spacing_yx[1]) / 2
+    pts = np.vstack([coords, hc]).astype(np.float64)
+    data = np.clip(np.concatenate([weights, hw]), 0.0, 1.0).astype(np.float64)
+    scale = np.asarray(spacing_yx, np.float64)
+    flat = np.zeros((k, 2))
+
+    def misfit(c):
+        model = _kernels.union_occupancy(pts, data, c, flat[:len(c)], flat[:len(c)], a_mm, scale, edge_px)[0]
+        return model, float(((model - data) ** 2).sum())
+
+    def round_fit(c):
+        c = _fit_union(pts, data, c, flat[:len(c)], a_mm, spacing_yx, edge_px, fit_shape=False, iterations=20,
+                       min_separation_px=_MIN_SEPARATION * d_px)[0]
+        return c, misfit(c)[1]
+
+    origin = pts.min(axis=0).astype(int)
+    grid = tuple(pts.max(axis=0).astype(int) - origin + 1)
+    index = tuple((pts.astype(int) - origin).T)
+
+    inside = np.zeros(grid, bool)
+    inside[index] = data > 0.5
+    # a section's centre lies half a diameter inside the blob; the tips of oblique sections that round ones
+    # leave uncovered lie at its boundary and must not draw a section there
+    depth = np.clip(ndimage.distance_transform_edt(np.pad(inside, 1))[1:-1, 1:-1] / (0.5 * d_px), 0.0, 1.0)
+
+    def peak_left_by(others):  # where the smoothed occupancy that the sections ``others`` leave is largest
+        gap = np.zeros(grid)
+        np.add.at(gap, index, data - misfit(others)[0])
+        gap = ndimage.gaussian_filter(gap, d_px / 4) * depth
+        return np.array(np.unravel_index(int(np.argmax(gap)), grid), float) + origin
+
+    def settle(centres):
+        centres, best = round_fit(centres)
+        for _ in range(3 * k if k > 1 else 0):
+            removal = np.argsort([misfit(np.delete(centres, i, axis=0))[1] for i in range(k)])
+            for worst in removal[:_START_MOVES]:
+                others = np.delete(centres, worst, axis=0)
+                moved, cost = round_fit(np.vstack([others, peak_left_by(others)]))
+                if cost < best * (1.0 - 1e-3):
+                    centres, best = moved, cost
+                    break
+            else:
+                break
+        _, member = _partition(coords, weights, centres, np.repeat(np.eye(2)[None], k, axis=0), spacing_yx,
+                               q_max=np.inf, iterations=0)
+        metrics = [_measured_metric(coords[m], spacing_yx) for m in member]
+        slopes = _slopes_of(np.array([m if m is not None else np.eye(2) / a_mm**2 for m in metrics]), a_mm)
+        centres, slopes = _fit_union(pts, data, centres, slopes, a_mm, spacing_yx, edge_px, iterations=20,
+                                     min_separation_px=_MIN_SEPARATION * d_px)
+        model = _kernels.union_occupancy(pts, data, centres, slopes, flat, a_mm, scale, edge_px)[0]
+        return float(((model - data) ** 2).sum()), centres, slopes
+
+    pts0 = coords.astype(np.float64)
+    rng = np.random.default_rng(len(coords))  # the same blob gives the same split
+    starts = []
+    for restart in range(_START_RESTARTS):  # k-means from a farthest-point start, then k-means++ starts
+        seeds = [pts0[int(np.argmax(weights))] if restart == 0 else pts0[rng.integers(len(pts0))]]
+        for _ in range(k - 1):
+            dist = np.min([((pts0 - c) ** 2).sum(1) for c in seeds], axis=0)
+            seeds.append(pts0[int(np.argmax(dist))] if restart == 0 else pts0[rng.choice(len(pts0), p=dist / dist.sum())])
+        starts.append(_partition(coords, weights, np.array(seeds), np.repeat(np.eye(2)[None], k, axis=0),
+                                 spacing_yx, q_max=np.inf)[0])
+    inserted = np.zeros((0, 2))  # and sections put one at a time where the others leave most filament
+    for _ in range(k):
+        inserted = round_fit(np.vstack([inserted, peak_left_by(inserted)]))[0]
+    starts.append(inserted)
+    return min((settle(c) for c in starts), key=lambda found: found[0])[1:]
 
 
 def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
@@ -830,10 +903,18 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
             f = tracker.new_filament(coords, weights, start.z)
             tracker.rows.append(_cell_row(start.z, coords, weights, spacing_yx, b, 1, len(coords), f.id))
             continue
-        for c in _split_blob(coords, weights, int(chosen.counts[b]), spacing_yx):
-            f = _Filament(id=len(tracker.filaments))
-            f.add(start.z, float(c[0]), float(c[1]))
+        centres, slopes = _split_blob(coords, weights, start.halo(b), int(chosen.counts[b]), spacing_yx, d_px,
+                                      tracker.edge_px)
+        metrics = _metrics_of(slopes, tracker.d_mm / 2)
+        _, member = _partition(coords, weights, centres, metrics, spacing_yx, iterations=0)
+        ids = list(range(len(tracker.filaments), len(tracker.filaments) + len(centres)))
+        for row, (y, x), shape, fid in zip(_cell_rows(start.z, coords, weights, member, spacing_yx, b, len(coords),
+                                                      ids), centres, metrics, ids):
+            row["y"], row["x"] = float(y), float(x)  # the centre of the fitted section, not of the cell
+            f = _Filament(id=fid)
+            f.add(start.z, row["y"], row["x"], shape)
             tracker.filaments.append(f)
+            tracker.rows.append(row)
     tracker._residual(start, [], np.zeros((0, 2, 2)), np.zeros((0, 2)))
     tracker._record_centre(start.z)
     # a blob larger than all filaments together is a clamp reaching into the slice

@@ -165,10 +165,12 @@ def draw_case(rng: np.random.Generator) -> PhantomCase:
     """A case drawn from :data:`RANDOM_RANGES`: either generator; n, theta, contrast-to-noise, tilt,
     migration uniform; in-plane crop (a field of view of 0.6-1.0 of what holds every filament) in
     3 of 10 draws; cupping and drift (tube generator) and rings (paper generator) uniform.
-    d = 2.5 mm at 0.21 mm voxels (12 voxels). The paper generator twists by theta between clamps
-    80 mm apart (theta_c follows); the tube generator turns each filament by theta - 140 deg inside
-    the bundle (at least 90) with the outermost inclination drawn from 35-60 deg, and shows at most
-    120 mm along the axis. Filtered back-projection is left out (minutes per case)."""
+    d = 2.5 mm at 0.21 mm voxels (12 voxels). In both generators the outermost filament's inclination
+    in the bundle is drawn from 35-60 deg and sets the bundle's length (the paper's bundles grow with
+    the twist; a fixed length would make them steeper than any measured); the paper generator twists
+    by theta (theta_c follows), the tube generator turns each filament by theta - 140 deg inside the
+    bundle (at least 90); both show at most 120 mm along the axis. Filtered back-projection is left out
+    (minutes per case)."""
     R = RANDOM_RANGES
 
     def u(key):
@@ -184,7 +186,7 @@ def draw_case(rng: np.random.Generator) -> PhantomCase:
     base["tilt_azimuth_deg"] = round(float(rng.uniform(0.0, 360.0)), 1)
     if generator == "paper":
         kw = dict(base, theta_deg=round(theta, 1), ring_amplitude=round(u("rings"), 3), clamp_thickness_mm=2.0,
-                  length_mm=None if theta <= 180 else 80.0)
+                  max_inclination_deg=round(u("max_inclination_deg"), 1), max_view_mm=60.0)
     else:
         kw = dict(base, twist_deg=round(max(90.0, theta - 140.0), 1), cupping=round(u("cupping"), 3),
                   drift=round(u("drift"), 3), diameter_spread=round(float(rng.uniform(0, 0.05)), 3),

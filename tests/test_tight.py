@@ -109,6 +109,36 @@ def test_tight_bundle_is_tracked_and_explained(tight16):
     assert sl.unexplained.max() < 0.75
 
 
+def test_a_bundle_only_view_starts_inside_the_bundle():
+    """No slice shows an isolated section: the start slice's one blob is split into 16 sections by the
+    model fit (round sections moved to where the others leave filament, then shaped), every centre
+    within a pixel of the truth, and the tracks hold from there both ways."""
+    vol, truth = make_tube_phantom(n_filaments=16, twist_deg=1300.0, cnr=8.0, z_range_mm=(-10, 10), rng=5)
+    result = _quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=16, diameter_mm=2.5)
+    assert "start_not_clean" in result.flags
+    start = result.cross_sections[result.cross_sections.z == result.start_slice]
+    true = truth.centres[truth.centres.z == result.start_slice]
+    dist = np.hypot(true.y.to_numpy()[:, None] - start.y.to_numpy()[None], true.x.to_numpy()[:, None] -
+                    start.x.to_numpy()[None])
+    assert len(start) == 16 and dist.min(axis=1).max() < 1.0
+    score = score_tracks(result.tracks, truth.centres, 2.5 / truth.voxel_size_mm[1])
+    assert score["recall"] >= 0.995 and score["switches"] == 0 and score["complete"] == 16
+    assert "tracks_incomplete" not in result.flags
+
+
+def test_tube_fanouts_do_not_pass_through_each_other():
+    """Straight fan-outs to staggered clamp points crossed (two centrelines 0.54 mm apart, d = 2.5 mm, in
+    a 16-filament case); bent apart they keep within 0.2 d of touching, measured on the truth."""
+    vol, truth = make_tube_phantom(n_filaments=16, twist_deg=440.0, cnr=None, voxel_size_mm=0.3, rng=8)
+    assert truth.fanout_gap_mm > -0.2 * 2.5
+    h = truth.voxel_size_mm[0]
+    c = truth.centres
+    for z, g in c[c.region != "bundle"].groupby("z"):
+        yx = g[["y", "x"]].to_numpy() * h
+        d = np.hypot(*(yx[:, None] - yx[None]).transpose(2, 0, 1))[np.triu_indices(len(g), 1)]
+        assert d.min() > 0.75 * 2.5, z   # in-plane distance >= 3D distance
+
+
 def test_a_filament_left_out_is_unexplained_and_flagged(tight16):
     """Tracking 15 of 16 filaments leaves one section of filament uncovered in every slice."""
     vol, truth, _ = tight16
