@@ -90,7 +90,6 @@ def union_fit(pts, w, centres, slopes, curvatures, a_mm, scale, edge_px, fit_sha
     # pairs found once: room for the edge band and a pixel more (the centre moving, the section lengthening)
     sec, ptr = _pairs(pts, c, s, curvatures, a_mm, (3.0 * edge_px + 1.0) * h, scale)
     jac = np.empty((m, 4))
-    outside = np.empty(m)
     edge_sec = np.empty(m, np.int64)
     band = 3.0 * edge_px  # beyond 3 edge widths from an edge, erfc and its gradient are below 0.005
     for _ in range(iterations):
@@ -100,7 +99,7 @@ def union_fit(pts, w, centres, slopes, curvatures, a_mm, scale, edge_px, fit_sha
             start, stop = ptr[p], ptr[p + 1]
             if start == stop:
                 continue
-            empty = 1.0
+            total = 0.0
             n_edge = 0  # pairs on the blurred edge of their section: the only ones with a gradient
             for q_ in range(start, stop):
                 i = sec[q_]
@@ -114,13 +113,11 @@ def union_fit(pts, w, centres, slopes, curvatures, a_mm, scale, edge_px, fit_sha
                 if sd > band:  # far outside this section: E_i = 0, no gradient
                     continue
                 if sd < -band:  # deep inside: the union is 1 here whatever the centres, no gradient
-                    empty = 0.0
+                    total = 1.0
                     break
-                out = min(max(1.0 - 0.5 * math.erfc(sd / root2e), 1e-9), 1.0)
-                empty *= out
+                total += 0.5 * math.erfc(sd / root2e)
                 j = n_edge
                 n_edge += 1
-                outside[j] = out
                 edge_sec[j] = i
                 # d E / d sd times d sd / d (centre, slope): moving the centre by dc moves the nearest
                 # centreline point by dc, and the slope by ds moves it by t ds (envelope theorem)
@@ -131,13 +128,9 @@ def union_fit(pts, w, centres, slopes, curvatures, a_mm, scale, edge_px, fit_sha
                 if fit_shape:
                     jac[j, 2] = factor * uy * t
                     jac[j, 3] = factor * ux * t
-            if empty == 0.0 or n_edge == 0:
+            if total >= 1.0 or n_edge == 0:  # clipped (filament throughout): no gradient
                 continue
-            resid = (1.0 - empty) - w[p]
-            for j in range(n_edge):  # d E / d p_i carries the product of the other sections
-                others = empty / outside[j]
-                for col in range(k):
-                    jac[j, col] *= others
+            resid = total - w[p]
             for ja in range(n_edge):  # J^T J: the lower triangle here, mirrored after the pixels
                 ia = edge_sec[ja]
                 for ca in range(k):
@@ -202,7 +195,7 @@ def union_fit(pts, w, centres, slopes, curvatures, a_mm, scale, edge_px, fit_sha
 
 @njit(cache=True, nogil=True)
 def union_occupancy(pts, data, centres, slopes, curvatures, a_mm, scale, edge_px):
-    """The model of ``union_fit`` at pixels: the blurred union ``1 - prod(1 - E_i)`` of the tube sections,
+    """The model of ``union_fit`` at pixels: the blurred occupancies of the tube sections added, clipped at 1,
     the section with the largest ``E_i`` at each pixel (-1 where every ``E_i`` is below 0.02), and for
     each section the sum over the pixels of ``E_i`` times the data clipped to [0, 1] (its area where
     the data show filament)."""
@@ -215,7 +208,7 @@ def union_occupancy(pts, data, centres, slopes, curvatures, a_mm, scale, edge_px
     reach2 = (a_mm + 4.0 * edge_px * h) ** 2
     bound2 = _inplane_bounds(slopes, curvatures, a_mm + 4.0 * edge_px * h)
     for p in range(n_pix):
-        empty = 1.0
+        total = 0.0
         best = 0.02
         for i in range(m):
             vy, vx = (pts[p, 0] - centres[i, 0]) * scale[0], (pts[p, 1] - centres[i, 1]) * scale[1]
@@ -228,11 +221,11 @@ def union_occupancy(pts, data, centres, slopes, curvatures, a_mm, scale, edge_px
             dist = math.sqrt(d2)
             sd = (dist - a_mm) * dist / max(math.hypot(dy, dx), 1e-12) / h
             e = 0.5 * math.erfc(sd / root2e)
-            empty *= 1.0 - e
+            total += e
             mass[i] += e * min(max(data[p], 0.0), 1.0)
             if e > best:
                 best, owner[p] = e, i
-        model[p] = 1.0 - empty
+        model[p] = min(total, 1.0)
     return model, owner, mass
 
 

@@ -223,9 +223,11 @@ def _fit_union(coords, weights, centres, slopes, a_mm, spacing_yx, edge_px, *, c
     Each filament's section is the cut of a cylinder of radius ``a_mm`` whose axis has the
     in-plane slope ``s`` (mm per mm of z): an ellipse of semi-minor a and semi-major
     a sqrt(1 + |s|^2) along s. Alone it gives the occupancy ``E_i = erfc(d_i / (sqrt(2) edge_px)) / 2``
-    at a pixel whose signed distance from its edge is ``d_i``; the union gives ``1 - prod_i (1 - E_i)``
-    (exact for straight edges crossing at right angles, where the larger of the ``E_i`` would miss
-    the blur that fills the corners between touching sections). The centres, and with
+    at a pixel whose signed distance from its edge is ``d_i``; the union gives ``min(1, sum_i E_i)``:
+    two sections touching share a pixel's volume, and their partial occupancies add (the product
+    union ``1 - prod_i (1 - E_i)`` leaves a dip along every contact that the data do not show; fitted
+    to touching pairs it biased their centres 0.1 px towards each other, 0.03 px with the sum,
+    measured 2026-12-16). The centres, and with
     ``fit_shape`` the slopes too, are fitted to the pixel occupancies (pass the halo below the
     threshold with the blob: the edge profile is then seen whole) by Gauss-Newton steps on all
     sections together. The slopes are pulled towards the given ones (the motion's) with
