@@ -384,7 +384,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
         raise ValueError("the volume holds NaN or infinite values; replace them before segmenting")
     if np.ptp(sample) == 0:
         raise ValueError(f"the volume is constant (every sampled voxel is {sample[0]:g}); nothing to segment")
-    sure, bimodal = _sure_level(sample, smooth, step)
+    sure, bimodal = _sure_level(sample, smooth, step) if threshold is None else (float(threshold), None)
     largest = []
     for sm in smooth:
         labels, n = _foreground(sm, sure, 1)

@@ -5,6 +5,7 @@ import warnings
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from ctbundle import _kernels, make_phantom
 from ctbundle.cli import main
@@ -188,6 +189,17 @@ def test_planning_holds_for_a_tight_crop():
     guessed = plan_segmentation(vol, truth.voxel_size_mm)   # a rough guess, and said to be one
     assert guessed.diameter_px == pytest.approx(2.5 / 0.21, rel=0.35)
     assert any("distance map" in note for note in guessed.notes)
+
+
+def test_a_given_threshold_is_used_where_no_level_is_sure():
+    """A dense, blurred, low-contrast crop (CNR 1.5) leaves no pixel surely brighter than the noise: the
+    automatic planning says so and asks for a threshold; given one, it plans with it."""
+    vol, truth = make_tube_phantom(n_filaments=12, twist_deg=200.0, cnr=1.5, fov_radius_mm=4.0, z_range_mm=(-8, 8),
+                                   rng=3)
+    vol = ndimage.gaussian_filter(vol.astype(np.float32), (0, 1.5, 1.5))
+    with pytest.raises(ValueError, match="give a threshold"):
+        plan_segmentation(vol, truth.voxel_size_mm, diameter_mm=2.5)
+    assert plan_segmentation(vol, truth.voxel_size_mm, diameter_mm=2.5, threshold=20000).threshold == 20000
 
 
 def test_analyze_refuses_incomplete_tracks(tmp_path, capsys):
