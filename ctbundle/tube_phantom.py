@@ -130,8 +130,9 @@ class TubeTruth:
     """What a tube phantom was made from: centres per slice (voxels) and the bundle's parameters.
 
     ``min_separation_mm`` is the packing's closest approach of two filaments' surfaces in the helix,
-    ``fanout_gap_mm`` the same anywhere after the fan-outs were bent apart (both about 0 when jammed,
-    negative where two would overlap by that much).
+    ``fanout_gap_mm`` the same anywhere along the filaments (negative where two overlap by that much:
+    straight fan-outs to staggered clamp points can cross where an exit delay runs out; in the tight
+    validation set two centrelines came 0.54 mm apart, d = 2.5 mm).
     """
 
     params: TubePhantomParams
@@ -318,63 +319,18 @@ def _separated_fanouts(p, pos, omega, amp, phase, diam, *, ds=0.03, step=0.5, cl
     return lines
 
 
-def _relax_fanouts(lines, diam, p, *, spacing=0.25, iterations=150):
-    """Fan-outs bent aside until no two filaments come closer than their mean diameter (real filaments
-    cannot pass through each other; straight fan-outs staggered as in :func:`_separated_fanouts`
-    still cross where a long exit delay runs out). The centrelines are sampled every ``spacing`` mm of
-    ``s``; every pair of points of two filaments closer than their mean diameter is pushed apart across
-    the axis by the shortfall, shared by the two (a point's mean push over its pairs), and each filament's displacement is smoothed along
-    ``s`` over a diameter, tapered to nothing in the helix and at the clamp (the holes fix the ends).
-    Where a fan-out leaves the helix beside a neighbour that stays in it longer, the taper leaves an
-    overlap: on the tight validation set (2026-12-16) up to 0.2 d, against 0.8 d where two straight
-    fan-outs crossed before. Returns the centrelines and the closest approach of any two filaments'
-    surfaces (mm, negative where they overlap)."""
-    s_fine = lines[0][0][:, 0]
-    s = np.arange(s_fine[0], s_fine[-1] + spacing / 2, spacing)
-    n, m = len(lines), len(s)
-    yx = np.stack([np.column_stack([np.interp(s, c[:, 0], c[:, 1]), np.interp(s, c[:, 0], c[:, 2])])
-                   for c, _ in lines])
-    region = np.stack([r[np.clip(np.searchsorted(s_fine, s), 0, len(s_fine) - 1)] for _, r in lines])
-    to_clamp = np.clip((p.length_mm / 2 - np.abs(s)) / (2 * p.diameter_mm), 0.0, 1.0)
-    free = np.where(region == 1, 0.0, to_clamp[None, :])
-    free = np.minimum(free, ndimage.uniform_filter1d(free, int(round(2 * p.diameter_mm / spacing)), axis=1))
-    owner = np.repeat(np.arange(n), m)
-    need_max = float(diam.max())
-    shift = np.zeros_like(yx)
-
-    def closest():  # pairs of points of two filaments closer than their mean diameter, and the gap
-        pts = np.column_stack([np.tile(s, n), (yx + shift).reshape(-1, 2)])
-        pairs = cKDTree(pts).query_pairs(need_max, output_type="ndarray")
-        a, b = pairs[:, 0], pairs[:, 1]
-        other = owner[a] != owner[b]
-        a, b = a[other], b[other]
-        sep = pts[a] - pts[b]
-        dist = np.sqrt((sep**2).sum(axis=1))
-        need = 0.5 * (diam[owner[a]] + diam[owner[b]])
-        return a, b, sep, dist, need, float(np.min(dist - need)) if len(dist) else np.inf
-
-    for _ in range(iterations):
-        a, b, sep, dist, need, gap = closest()
-        close = dist < need
-        if gap > -0.01 * p.diameter_mm:
-            break
-        a, b, sep, dist, need = a[close], b[close], sep[close], dist[close], need[close]
-        across = sep[:, 1:] / np.maximum(np.hypot(sep[:, 1], sep[:, 2]), 1e-9)[:, None]
-        push = (0.5 * (need - dist))[:, None] * across
-        step = np.zeros((n * m, 2))
-        np.add.at(step, a, push)
-        np.add.at(step, b, -push)
-        step /= np.maximum(np.bincount(np.r_[a, b], minlength=n * m), 1)[:, None]  # the mean push, not the sum
-        step = ndimage.gaussian_filter1d(step.reshape(n, m, 2), p.diameter_mm / spacing, axis=1, mode="nearest")
-        shift += step * free[:, :, None]
-    gap = closest()[-1]
-    out = []
-    for (c, r), dyx in zip(lines, shift):
-        moved = c.copy()
-        moved[:, 1] += np.interp(s_fine, s, dyx[:, 0])
-        moved[:, 2] += np.interp(s_fine, s, dyx[:, 1])
-        out.append((moved, r))
-    return out, gap
+def _closest_surfaces(lines, diam, spacing=0.25) -> float:
+    """Closest approach of two filaments' surfaces anywhere (mm; negative where they overlap), from
+    their centrelines sampled every ``spacing`` mm."""
+    step = max(1, int(round(spacing / max(lines[0][0][1, 0] - lines[0][0][0, 0], 1e-12))))
+    pts = np.vstack([c[::step] for c, _ in lines])
+    owner = np.concatenate([np.full(len(c[::step]), i) for i, (c, _) in enumerate(lines)])
+    pairs = cKDTree(pts).query_pairs(float(diam.max()), output_type="ndarray")
+    pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
+    if not len(pairs):
+        return float("inf")
+    dist = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
+    return float(np.min(dist - 0.5 * (diam[owner[pairs[:, 0]]] + diam[owner[pairs[:, 1]]])))
 
 
 def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kwargs):
@@ -392,7 +348,7 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     radii = np.hypot(pos[:, 0], pos[:, 1])
     amp = np.minimum(p.migration_amplitude_mm, 0.8 * radii)
     phase = rng.uniform(0, 2 * np.pi, n)
-    lines, fanout_gap = _relax_fanouts(_separated_fanouts(p, pos, omega, amp, phase, diam), diam, p)
+    lines = _separated_fanouts(p, pos, omega, amp, phase, diam)
 
     R = _tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
     view = min(p.length_mm / 2 - 1, 60.0)
@@ -463,5 +419,5 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     ends = [(origin[0] + R[0, 0] * e) / h for e in (-p.bundle_length_mm / 2, p.bundle_length_mm / 2)]
     truth = TubeTruth(params=p, shape=out.shape, voxel_size_mm=(h, h, h), diameters_mm=diam, radii_mm=radii,
                       twist_rate_rad_per_mm=omega, bundle_z_vox=(float(ends[0]), float(ends[1])),
-                      min_separation_mm=float(gap), centres=centres, fanout_gap_mm=fanout_gap)
+                      min_separation_mm=float(gap), centres=centres, fanout_gap_mm=_closest_surfaces(lines, diam))
     return out, truth

@@ -219,7 +219,9 @@ def tight_cases() -> list[PhantomCase]:
 def run_phantom_cases(cases, *, seed: int = 0, workers: int | None = None, progress: bool = False) -> pd.DataFrame:
     """Generate (case k with ``rng = seed + k``), track and score :class:`PhantomCase` s; one row per case
     with its parameters, scores, flags, the CNR band's verdict (``meets``) and whether a miss was
-    flagged (``flagged``: one of :data:`FAILURE_FLAGS` raised)."""
+    flagged (``flagged``: one of :data:`FAILURE_FLAGS` raised). ``phantom_gap_mm`` (tube generator) is
+    the truth's closest approach of two filaments' surfaces: below about -0.25 d the phantom's
+    filaments pass through each other, which no scan shows and the tracker's non-overlap rules out."""
     from .track import track_volume
 
     rows = []
@@ -255,7 +257,8 @@ def run_phantom_cases(cases, *, seed: int = 0, workers: int | None = None, progr
                      and score["switches"] == 0 and score["complete"] >= score["n_true_filaments"])
         flagged = result is None or any(f in FAILURE_FLAGS for f in flags)
         rows.append({**row, "shape": "x".join(map(str, volume.shape)), **score, "meets": meets, "flagged": flagged,
-                     "flags": ",".join(flags), "phantom_s": t1 - t0, "track_s": t2 - t1})
+                     "flags": ",".join(flags), "phantom_s": t1 - t0, "track_s": t2 - t1,
+                     "phantom_gap_mm": getattr(truth, "fanout_gap_mm", np.nan)})
     return pd.DataFrame(rows)
 
 
