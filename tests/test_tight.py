@@ -69,9 +69,9 @@ def test_tube_phantom_truth_and_degradations():
 
 def test_helical_sections_are_fitted_as_curved_tubes(tight16):
     """The section of a helical filament is curved along its circle; fitted as a straight ellipse the
-    centres of a tight 16-filament bundle (940 deg over 48 mm) come out 0.57 px off, as a tube about a
-    parabolic centreline (curvature omega^2 r towards the axis) 0.11 px (noise-free, started on the
-    truth; measured 2026-12)."""
+    centres of a tight 16-filament bundle (940 deg over 48 mm) come out 0.56 px off, as a tube about a
+    parabolic centreline (curvature omega^2 r towards the axis) 0.03 px (noise-free, started on the
+    truth, additive partial volumes; measured 2026-12-16)."""
     vol, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, bundle_length_mm=48.0, length_mm=80.0, cnr=None,
                                    rng=1)
     sp = truth.voxel_size_mm
@@ -93,7 +93,7 @@ def test_helical_sections_are_fitted_as_curved_tubes(tight16):
         fitted, _ = _kernels.union_fit(pts, ww, true.copy(), slopes.copy(), k, 1.25, np.array(sp[1:]), 1.0, True,
                                        1.0, 20, 0.0, 4.0)
         errors[name] = float(np.sqrt(np.mean(np.sum((fitted - true) ** 2, axis=1))))
-    assert errors["curved"] < 0.2 < 0.5 < errors["straight"], errors
+    assert errors["curved"] < 0.1 < 0.5 < errors["straight"], errors
 
 
 def test_tight_bundle_is_tracked_and_explained(tight16):
