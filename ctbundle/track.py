@@ -345,11 +345,11 @@ class _Tracker:
         for k, f in enumerate(active):
             if k not in owner:
                 self._miss(f, z, preds[k])
-        self._unexplained(blobs, set(owner.values()))
-        self._residual(blobs, active, metrics, curvatures)
+        foreign = self._unexplained(blobs, set(owner.values()))
+        self._residual(blobs, active, metrics, curvatures, foreign)
         self._record_centre(z)
 
-    def _residual(self, blobs: SliceBlobs, active, metrics, curvatures):
+    def _residual(self, blobs: SliceBlobs, active, metrics, curvatures, foreign=()):
         """How well the sections tracked in this slice explain its pixels, in units of the noise.
 
         The model is the fitted union of every filament's section where it is this slice (measured,
@@ -357,7 +357,8 @@ class _Tracker:
         turning), compared with the denoised occupancies of every blob's pixels and of their halo:
         ``sqrt(mean((data - model)^2)) / noise``, about 1 where the model explains the data, large
         where a filament was lost, doubled or put on the wrong pixels. Per filament over the
-        pixels its section dominates. Recorded in ``slice_quality`` and ``filament_residual``.
+        pixels its section dominates. Recorded in ``slice_quality`` and ``filament_residual``. The
+        pixels of ``foreign`` blobs (objects no filament explains, reported apart) are left out.
         """
         z = blobs.z
         index = {f.id: k for k, f in enumerate(active)}
@@ -382,6 +383,12 @@ class _Tracker:
             np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
         pts = np.vstack([blobs.coords, hc]).astype(np.float64)
         data = np.concatenate([blobs.levels, hw]).astype(np.float64)
+        if len(foreign):
+            keep = ~np.isin(np.concatenate([blobs.labels, np.repeat(np.arange(blobs.n_blobs),
+                                                                      np.diff(blobs.halo_starts))
+                                             if blobs.halo_starts is not None else np.zeros(0, int)]),
+                            np.asarray(foreign))
+            pts, data = pts[keep], data[keep]
         if not len(pts):
             return
         slopes = np.array(slopes, np.float64).reshape(-1, 2)
@@ -450,6 +457,11 @@ class _Tracker:
         if len(members) == 1 and area_b <= 1.5 * expected[0]:
             member = np.ones((1, area_b), bool)
             rows = [_cell_row(z, coords, weights, self.spacing_yx, b, 1, area_b, active[members[0]].id)]
+            seen = _measured_metric(coords, self.spacing_yx)
+            if seen is not None and _single_like(coords, self.d_px, self.spacing_yx):
+                # an isolated section shows its own shape: the model residual takes it, not the motion's,
+                # which lags where a fan-out straightens into its clamp
+                slopes = _slopes_of(seen[None], self.d_mm / 2)
         else:
             centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
             hc, hw = blobs.halo(b)
@@ -646,10 +658,12 @@ class _Tracker:
         expected (its prediction, or its last centre when lost) with a gate of 4 d: with N
         filaments known, a section nobody claims next to a filament nobody found is that filament,
         even after its prediction drifted. Else, while fewer than N are known, a new filament.
+        Returns the blobs left unexplained that are larger than two sections (a clamp reaching into
+        the slice, another object: reported as ``unexplained_blobs``, and left out of the residual).
         """
         spare = [b for b in range(blobs.n_blobs) if b not in seen]
         if not spare:
-            return
+            return []
         self.unexplained_slices += 1
         singles = [b for b in spare if _single_like(blobs.blob(b)[0], self.d_px, self.spacing_yx)]
         centres = {b: _centroid(*blobs.blob(b)) for b in singles}
@@ -674,6 +688,8 @@ class _Tracker:
                 fid = self.new_filament(coords, weights, blobs.z).id
             self.rows.append(_cell_row(blobs.z, coords, weights, self.spacing_yx, b, int(fid >= 0),
                                        len(coords), fid))
+        return [b for b in spare if b not in claimed and b not in centres and
+                blobs.areas[b] > 2.0 * self.plan.single_area_px]
 
     def new_filament(self, coords, weights, z) -> _Filament:
         f = _Filament(id=len(self.filaments))
