@@ -234,3 +234,15 @@ def test_migration_truth():
         amp = f.migration_amplitude_mm[fid]
         assert np.ptp(rows.r_mm) == pytest.approx(2 * amp, rel=0.05)  # the bundle spans several wavelengths
     assert truth.min_separation_mm > 0.7 * 2.5
+
+
+def test_bundle_length_from_the_outermost_inclination_and_a_limited_view():
+    """max_inclination_deg sets L_B (and L through the fan-outs' equilibrium) instead of L_0;
+    max_view_mm limits the volume along the axis, as a scan of limited height does."""
+    vol, truth = make_phantom(n_filaments=8, theta_deg=1080, max_inclination_deg=45, max_view_mm=30, cnr=None,
+                              voxel_size_mm=0.3, rng=0)
+    assert truth.filaments.phi_deg.max() == pytest.approx(45.0, abs=0.5)
+    assert truth.length_mm > 60 and vol.shape[0] == pytest.approx(60 / 0.3 + 1, abs=2)
+    steeper, t2 = make_phantom(n_filaments=8, theta_deg=1080, max_inclination_deg=60, max_view_mm=30, cnr=None,
+                               voxel_size_mm=0.3, rng=0)
+    assert t2.bundle_length_mm < truth.bundle_length_mm
