@@ -405,6 +405,9 @@ class _Tracker:
         # sections' worth of plain filament that no tracked section covers, and tracked sections of which
         # less than half the area (pi a^2 / cos(tilt)) lies on filament
         area = single * np.sqrt(1.0 + (slopes**2).sum(axis=1))
+        if ids:  # of a section that leaves the image only the part inside can lie on filament
+            area = area * _inside_fraction(np.array(centres, np.float64), slopes, self.d_px / 2, self.spacing_yx,
+                                           self.plan.roi)
         self.slice_quality.append({
             "z": int(z), "n_sections": len(ids), "n_pixels": len(pts),
             "residual": float(np.sqrt(sq.mean()) / noise),
@@ -455,7 +458,7 @@ class _Tracker:
                 self._miss(active[k], z, preds[k])
             return
         slopes = _slopes_of(metrics[members], self.d_mm / 2)
-        if len(members) == 1 and area_b <= 1.5 * expected[0]:
+        if len(members) == 1 and area_b <= 1.5 * expected[0] and not self._cut_by_edge(coords):
             member = np.ones((1, area_b), bool)
             rows = [_cell_row(z, coords, weights, self.spacing_yx, b, 1, area_b, active[members[0]].id)]
             seen = _measured_metric(coords, self.spacing_yx)
@@ -488,6 +491,15 @@ class _Tracker:
             f.add(z, row["y"], row["x"], shape)
             self.rows.append(row)
             self.slice_slopes[f.id] = slopes[j]
+
+    def _cut_by_edge(self, coords) -> bool:
+        """The blob reaches the edge of the segmented region (the image's, or the region of interest's):
+        its centroid would be pulled inside, and the model fit, which sees only the pixels there are,
+        is not (paper phantoms cropped to 0.7 of the field, 2026-12-16: RMS 0.7-1.2 px within a
+        diameter of the edge by centroid)."""
+        y0, y1, x0, x1 = self.plan.roi
+        lo, hi = coords.min(axis=0), coords.max(axis=0)
+        return bool(lo[0] <= y0 or lo[1] <= x0 or hi[0] >= y1 - 1 or hi[1] >= x1 - 1)
 
     def _note_ambiguous(self, z, ids, centres, slopes):
         """Record pairs of sections in one blob whose positions along their long axes the pixels hardly fix.
@@ -665,7 +677,10 @@ class _Tracker:
         spare = [b for b in range(blobs.n_blobs) if b not in seen]
         if not spare:
             return []
-        self.unexplained_slices += 1
+        # the tip of a section leaving (or entering) the image, too small to measure, is not an extra object
+        if any(blobs.areas[b] >= 0.5 * self.plan.single_area_px or not self._cut_by_edge(blobs.blob(b)[0])
+               for b in spare):
+            self.unexplained_slices += 1
         singles = [b for b in spare if _single_like(blobs.blob(b)[0], self.d_px, self.spacing_yx)]
         centres = {b: _centroid(*blobs.blob(b)) for b in singles}
         wanting = [f for f in self.filaments if f.zs and (not f.active or f.missing > 0)]
@@ -697,6 +712,28 @@ class _Tracker:
         f.add(z, *_centroid(coords, weights), _measured_metric(coords, self.spacing_yx))
         self.filaments.append(f)
         return f
+
+
+def _inside_fraction(centres, slopes, a_px, spacing_yx, roi) -> np.ndarray:
+    """Fraction of each oblique section (semi-minor ``a_px``, longer by sqrt(1 + |s|^2) along its slope
+    s, mm per mm) that lies inside the region ``roi`` = (y0, y1, x0, x1), from 128 points spread
+    evenly over the ellipse."""
+    y0, y1, x0, x1 = roi
+    rho = np.sqrt((np.arange(8) + 0.5) / 8)[:, None]                  # equal-area rings
+    ang = 2 * np.pi * (np.arange(16) + 0.5) / 16
+    u, v = (rho * np.cos(ang)).ravel(), (rho * np.sin(ang)).ravel()   # unit disc
+    out = np.empty(len(centres))
+    for i, (c, sl) in enumerate(zip(centres, slopes)):
+        length = math.hypot(sl[0], sl[1])
+        e = sl / length if length > 1e-12 else np.array([1.0, 0.0])
+        major = a_px * math.sqrt(1.0 + length**2)
+        # the slope's direction is in mm; in pixels it is scaled by the spacing (square pixels: unchanged)
+        e = e / np.asarray(spacing_yx) * math.sqrt(spacing_yx[0] * spacing_yx[1])
+        e = e / np.hypot(*e)
+        y = c[0] + major * u * e[0] - a_px * v * e[1]
+        x = c[1] + major * u * e[1] + a_px * v * e[0]
+        out[i] = np.mean((y >= y0 - 0.5) & (y <= y1 - 0.5) & (x >= x0 - 0.5) & (x <= x1 - 0.5))
+    return out
 
 
 def _centroid(coords, weights) -> tuple[float, float]:

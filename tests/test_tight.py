@@ -179,6 +179,23 @@ def test_fanouts_leaving_the_image_end_at_the_field_of_view():
     assert "tracks_incomplete" not in result.flags and (q.coverage > 0.95).all()
 
 
+def test_sections_cut_by_the_image_edge_are_fitted_not_averaged():
+    """The centroid of what is left of a section the image edge cuts is pulled inside (RMS 0.73 px within
+    a diameter of the edge, 4 filaments cropped to 0.7 of the field); the fit of the model to the
+    visible pixels is not (0.28 px measured 2026-12-16; 0.09 px away from the edge)."""
+    vol, truth = make_phantom(n_filaments=4, theta_deg=720, voxel_size_mm=0.25, cnr=8.0, crop_fraction=0.7, rng=0)
+    result = _quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
+    d, (ny, nx) = 10.0, vol.shape[1:]
+    found = result.tracks[~result.tracks.interpolated].merge(truth.centres_outside_clamps(), on="z",
+                                                           suffixes=("", "_true"))
+    found["err"] = np.hypot(found.y - found.y_true, found.x - found.x_true)
+    found = found[found.err < d / 2]                              # each tracked centre with its true one
+    edge = np.minimum.reduce([found.y_true, found.x_true, ny - 1 - found.y_true, nx - 1 - found.x_true])
+    near = found[edge < d]
+    assert len(near) > 50 and np.sqrt(np.mean(near.err**2)) < 0.45
+    assert "unexplained_blobs" not in result.flags and "model_residual" not in result.flags
+
+
 def test_planning_holds_for_a_tight_crop():
     """A bundle filling most of a tightly cropped slice: bimodal levels, no clamp, a diameter from the
     packing's distance map when nothing is isolated."""
