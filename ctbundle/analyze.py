@@ -225,20 +225,31 @@ def _write_folder(out, writers: dict, force: bool) -> Path:
     return out
 
 
+def _worst_slice_writer(result: TrackingResult) -> dict:
+    """``worst_slice.npz`` (see :attr:`TrackingResult.worst_slice`), where a slice was compared."""
+    w = result.worst_slice
+    if w is None:
+        return {}
+    return {"worst_slice.npz": lambda p: np.savez_compressed(p, z=w["z"], yx=w["yx"], data=w["data"],
+                                                             model=w["model"], noise=w["noise"])}
+
+
 def write_tracking(result: TrackingResult, out, *, force: bool = False) -> Path:
-    """``cross_sections.csv``, ``tracks.csv``, ``quality.csv``, ``slices.csv`` in ``out`` (written whole or not
-    at all)."""
+    """``cross_sections.csv``, ``tracks.csv``, ``quality.csv``, ``slices.csv`` and ``worst_slice.npz`` in
+    ``out`` (written whole or not at all)."""
     return _write_folder(out, {
         "cross_sections.csv": lambda p: result.cross_sections.to_csv(p, index=False, float_format="%.4f"),
         "tracks.csv": lambda p: result.tracks.to_csv(p, index=False, float_format="%.4f"),
         "quality.csv": lambda p: result.quality.to_csv(p, index=False, float_format="%.4f"),
         "slices.csv": lambda p: result.slices.to_csv(p, index=False, float_format="%.4f"),
+        **_worst_slice_writer(result),
     }, force)
 
 
 def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict | None = None) -> Path:
     """The analysis files in ``out``: ``summary.json``, ``filaments.csv``, ``tracks.csv`` (with ``s_mm, r_mm,
-    phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``slices.csv``, ``profiles.csv``, ``contacts.csv``;
+    phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``slices.csv``, ``worst_slice.npz``,
+    ``profiles.csv``, ``contacts.csv``;
     written to a temporary folder and moved into place only when complete. ``run`` (for example the
     volume's path and the options) goes into ``summary.json`` under ``"run"``."""
     b = result.bundle
@@ -253,5 +264,6 @@ def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict
         "profiles.csv": lambda p: b.profiles.to_csv(p, index=False, float_format="%.4f"),
         "contacts.csv": lambda p: b.contacts.to_csv(p, index=False, float_format="%.4f"),
         "filaments.csv": lambda p: result.filaments_table().to_csv(p, index=False, float_format="%.4f"),
+        **_worst_slice_writer(result.tracking),
         "summary.json": lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"),
     }, force)

@@ -163,7 +163,7 @@ def _cmd_track(args) -> int:
     _tracking_summary(result, vol, elapsed)
     if result.flags:
         print(f"flags        {', '.join(result.flags)}")
-    print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv, slices.csv")
+    print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv, slices.csv, worst_slice.npz")
     return 0
 
 
@@ -186,7 +186,8 @@ def _cmd_analyze(args) -> int:
     except IncompleteTracking as exc:  # the tracks are still worth looking at: written as `track` writes them
         write_tracking(exc.tracking, out, force=args.force)
         _tracking_summary(exc.tracking, vol, time.perf_counter() - start)
-        print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv, slices.csv (tracking only)")
+        print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv, slices.csv, worst_slice.npz "
+              f"(tracking only)")
         print(f"ctbundle: {exc}", file=sys.stderr)
         return 1
     elapsed = time.perf_counter() - start
@@ -219,7 +220,7 @@ def _cmd_analyze(args) -> int:
     if result.flags:
         print(f"flags        {', '.join(result.flags)}")
     print(f"wrote        {out}/summary.json, filaments.csv, tracks.csv, cross_sections.csv, quality.csv, "
-          f"slices.csv, profiles.csv, contacts.csv")
+          f"slices.csv, worst_slice.npz, profiles.csv, contacts.csv")
     _report(out, args, volume=vol.data, parameters={"volume": str(vol.path), **run["options"]})
     return 0
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["plot_model", "plot_radii", "plot_bundle_radii", "plot_phi_r", "plot_phi_predicted", "plot_alpha",
-           "plot_migration", "plot_contacts", "plot_axis_view", "plot_all"]
+           "plot_migration", "plot_contacts", "plot_axis_view", "plot_model_fit", "plot_worst_slice", "plot_all"]
 
 
 def _pyplot():
@@ -207,6 +207,36 @@ def plot_model_fit(slices, summary, path) -> Path:
     return _save(fig, path)
 
 
+def plot_worst_slice(worst, tracks, path) -> Path:
+    """The slice the tracked sections explain worst (``worst_slice.npz``): the data's occupancies,
+    the model of the tracked sections, and the residual in noise units, with the tracked centres."""
+    plt = _pyplot()
+    yx = np.asarray(worst["yx"])
+    lo = yx.min(axis=0)
+    shape = tuple(yx.max(axis=0) - lo + 1)
+    images = []
+    for values in (worst["data"], worst["model"], (worst["data"] - worst["model"]) / max(float(worst["noise"]), 1e-12)):
+        image = np.full(shape, np.nan)
+        image[yx[:, 0] - lo[0], yx[:, 1] - lo[1]] = values
+        images.append(image)
+    z = int(worst["z"])
+    here = tracks[tracks.z == z]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4.3), constrained_layout=True)
+    extent = (lo[1] - 0.5, lo[1] + shape[1] - 0.5, lo[0] + shape[0] - 0.5, lo[0] - 0.5)
+    titles = ("data (occupancy)", "model of the tracked sections", "residual / noise")
+    for ax, image, title in zip(axes, images, titles):
+        if title.startswith("residual"):
+            shown = ax.imshow(image, cmap="RdBu_r", vmin=-5, vmax=5, extent=extent, interpolation="nearest")
+        else:
+            shown = ax.imshow(image, cmap="gray", vmin=0, vmax=1, extent=extent, interpolation="nearest")
+        ax.plot(here.x, here.y, "+", color="C1", ms=6, mew=1)
+        ax.set(title=title, xlabel="x (voxels)", ylabel="y (voxels)")
+        fig.colorbar(shown, ax=ax, shrink=0.8)
+    fig.suptitle(f"slice {z}: the tracked sections explain it worst (RMS residual "
+                 f"{np.sqrt(np.nanmean(images[2] ** 2)):.1f} noise deviations); + tracked centres")
+    return _save(fig, path)
+
+
 def axis_frame(summary):
     """Origin (z, y, x mm) and orthonormal (u, v) of the plane perpendicular to the twist axis."""
     spacing = np.array(summary["voxel_size_mm"], float)
@@ -264,11 +294,12 @@ def _central_radius(tracks):
     return near.groupby("filament").r_mm.mean()
 
 
-def plot_all(tracks, filaments, profiles, summary, folder, *, highlight=None, slices=None) -> dict:
+def plot_all(tracks, filaments, profiles, summary, folder, *, highlight=None, slices=None, worst=None) -> dict:
     """Every per-scan figure into ``folder``: {file name: (caption, path)}.
 
     ``highlight``: the filaments drawn in colour in the view along the axis (default: innermost,
-    median and outermost). ``slices``: the table of ``slices.csv``, for the model-fit figure.
+    median and outermost). ``slices``: the table of ``slices.csv``, for the model-fit figure;
+    ``worst``: the arrays of ``worst_slice.npz``, for the figure of the worst-explained slice.
     """
     folder = Path(folder)
     figures = {
@@ -288,4 +319,7 @@ def plot_all(tracks, filaments, profiles, summary, folder, *, highlight=None, sl
     if slices is not None and len(slices):
         figures["model_fit.png"] = ("the tracked sections' model against the data, per slice",
                                     plot_model_fit(slices, summary, folder / "model_fit.png"))
+    if worst is not None:
+        figures["worst_slice.png"] = ("the slice the tracked sections explain worst, its model and residual",
+                                      plot_worst_slice(worst, tracks, folder / "worst_slice.png"))
     return figures

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from . import figures
@@ -43,6 +44,7 @@ class SavedResults:
     filaments: pd.DataFrame
     profiles: pd.DataFrame
     slices: pd.DataFrame | None = None   # slices.csv, where the folder has it
+    worst: dict | None = None            # the arrays of worst_slice.npz, where the folder has it
 
 
 def load_results(folder) -> SavedResults:
@@ -61,8 +63,12 @@ def load_results(folder) -> SavedResults:
             raise ValueError(f"{folder / 'tracks.csv'}: no {col} column; it comes from ctbundle analyze, "
                              f"not ctbundle track")
     slices = pd.read_csv(folder / "slices.csv") if (folder / "slices.csv").is_file() else None
+    worst = None
+    if (folder / "worst_slice.npz").is_file():
+        with np.load(folder / "worst_slice.npz") as npz:
+            worst = {key: npz[key] for key in npz.files}
     return SavedResults(folder, summary, tracks, pd.read_csv(folder / "filaments.csv"),
-                        pd.read_csv(folder / "profiles.csv"), slices)
+                        pd.read_csv(folder / "profiles.csv"), slices, worst)
 
 
 def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 900), turntable: str | None = None,
@@ -85,7 +91,7 @@ def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 9
     timing = {}
     start = time.perf_counter()
     figs = figures.plot_all(res.tracks, res.filaments, res.profiles, s, folder / "figures", highlight=highlight,
-                            slices=res.slices)
+                            slices=res.slices, worst=res.worst)
     timing["figures"] = time.perf_counter() - start
     renders, files, notes = {}, [], []
     if render_3d:

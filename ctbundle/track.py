@@ -124,6 +124,9 @@ class TrackingResult:
         filament), ``poor_fit`` (the slice counts towards the flag ``model_residual``).
         ``tracks`` carries the residual per filament and slice (``residual``, over the pixels its
         section dominates) and ``quality`` its median and maximum.
+    worst_slice : the slice with the largest residual, as compared: ``z``, ``yx`` (pixels, (P, 2)),
+        ``data`` and ``model`` (occupancies at those pixels) and ``noise`` (occupancy units); None
+        when nothing was compared.
     """
 
     cross_sections: pd.DataFrame
@@ -136,6 +139,7 @@ class TrackingResult:
     warnings: tuple[str, ...] = ()
     flags: tuple[str, ...] = ()
     slices: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=SLICE_COLUMNS))
+    worst_slice: dict | None = None
 
 
 @dataclass
@@ -331,6 +335,7 @@ class _Tracker:
         self.slice_slopes: dict[int, np.ndarray] = {}       # filament -> slope of its section in this slice
         self.slice_quality: list[dict] = []                 # see _residual
         self.filament_residual: dict[tuple[int, int], float] = {}
+        self.worst_slice: dict | None = None                # see TrackingResult.worst_slice
         self.foreign_area = np.inf
 
     # -- one slice -------------------------------------------------------------------------------
@@ -408,9 +413,13 @@ class _Tracker:
         if ids:  # of a section that leaves the image only the part inside can lie on filament
             area = area * _inside_fraction(np.array(centres, np.float64), slopes, self.d_px / 2, self.spacing_yx,
                                            self.plan.roi)
+        residual = float(np.sqrt(sq.mean()) / noise)
+        if self.worst_slice is None or residual > self.worst_slice["residual"]:
+            self.worst_slice = {"z": int(z), "yx": pts.astype(np.int32), "data": data.astype(np.float32),
+                                "model": np.asarray(model, np.float32), "noise": float(noise), "residual": residual}
         self.slice_quality.append({
             "z": int(z), "n_sections": len(ids), "n_pixels": len(pts),
-            "residual": float(np.sqrt(sq.mean()) / noise),
+            "residual": residual,
             "unexplained": float(np.count_nonzero((data > 0.5) & (model < 0.25)) / single),
             "unsupported": int(np.count_nonzero(mass < 0.5 * area)) if ids else 0})
         if ids:
@@ -1082,7 +1091,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         warnings.warn(message, stacklevel=2)
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
                           start_slice=start.z, excluded=tuple(excluded), plan=plan, warnings=tuple(found),
-                          flags=tuple(flags), slices=slices)
+                          flags=tuple(flags), slices=slices, worst_slice=tracker.worst_slice)
 
 
 def _poor_fit(slices: pd.DataFrame) -> np.ndarray:

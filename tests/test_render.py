@@ -162,7 +162,7 @@ def test_report_embeds_every_figure_and_rendering(analysed):
     parser = _Collect()
     parser.feed((out / "report.html").read_text())
     names = list(done["figures"]) + list(done["renders"])
-    assert len(done["figures"]) == 9 and "model_fit.png" in done["figures"]
+    assert len(done["figures"]) == 10 and {"model_fit.png", "worst_slice.png"} <= set(done["figures"])
     assert {"tubes.png", "slab.png"} <= set(done["renders"])
     assert sorted(parser.ids) == sorted(names)
     assert len(parser.images) == len(names) and all(s.startswith("data:image/png;base64,") for s in parser.images)

@@ -108,6 +108,10 @@ def test_tight_bundle_is_tracked_and_explained(tight16):
     assert len(sl) == vol.shape[0] and sl.n_sections.median() == 16
     assert 0.8 < sl.residual.median() < 2.5     # the model of the tracked sections explains the data
     assert sl.unexplained.quantile(0.99) < 0.6 and not sl.poor_fit.any()   # a slice or two where fan-outs bend
+    worst = result.worst_slice                      # the arrays behind the report's worst-slice figure
+    assert worst["z"] == sl.z[sl.residual.idxmax()]
+    rms = np.sqrt(np.mean((worst["data"] - worst["model"]) ** 2)) / worst["noise"]
+    assert rms == pytest.approx(sl.residual.max(), rel=1e-4) and len(worst["yx"]) == len(worst["data"])
 
 
 def test_a_bundle_only_view_starts_inside_the_bundle():
@@ -230,7 +234,8 @@ def test_analyze_refuses_incomplete_tracks(tmp_path, capsys):
         assert main(["analyze", str(path), "--filaments", "4", "--diameter", "2.5", "--out", str(out),
                      "--no-render"]) == 1
     assert "tracks_incomplete" in capsys.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == ["cross_sections.csv", "quality.csv", "slices.csv", "tracks.csv"]
+    assert sorted(p.name for p in out.iterdir()) == ["cross_sections.csv", "quality.csv", "slices.csv", "tracks.csv",
+                                                     "worst_slice.npz"]
     out2 = tmp_path / "res2"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
