@@ -132,7 +132,7 @@ class TubeTruth:
     ``min_separation_mm`` is the packing's closest approach of two filaments' surfaces in the helix,
     ``fanout_gap_mm`` the same anywhere along the filaments (negative where two overlap by that much:
     straight fan-outs to staggered clamp points can cross where an exit delay runs out; in the tight
-    validation set two centrelines came 0.54 mm apart, d = 2.5 mm).
+    validation set of 2026-12-16 centrelines came as close as 0.05 mm, d = 2.5 mm).
     """
 
     params: TubePhantomParams
