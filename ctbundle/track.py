@@ -470,11 +470,13 @@ class _Tracker:
         if len(members) == 1 and area_b <= 1.5 * expected[0] and not self._cut_by_edge(coords):
             member = np.ones((1, area_b), bool)
             rows = [_cell_row(z, coords, weights, self.spacing_yx, b, 1, area_b, active[members[0]].id)]
-            seen = _measured_metric(coords, self.spacing_yx)
-            if seen is not None and _single_like(coords, self.d_px, self.spacing_yx):
+            row = rows[0]
+            if 0.8 * self.d_px <= row["minor"] <= 1.25 * self.d_px and np.isfinite(row["tilt_deg"]):
                 # an isolated section shows its own shape: the model residual takes it, not the motion's,
                 # which lags where a fan-out straightens into its clamp
-                slopes = _slopes_of(seen[None], self.d_mm / 2)
+                direction = math.radians(row["tilt_direction_deg"])
+                slopes = math.tan(math.radians(row["tilt_deg"])) * np.array([[math.sin(direction),
+                                                                              math.cos(direction)]])
         else:
             centres, member = _partition(coords, weights, preds[members], metrics[members], self.spacing_yx)
             hc, hw = blobs.halo(b)
@@ -730,19 +732,15 @@ def _inside_fraction(centres, slopes, a_px, spacing_yx, roi) -> np.ndarray:
     y0, y1, x0, x1 = roi
     rho = np.sqrt((np.arange(8) + 0.5) / 8)[:, None]                  # equal-area rings
     ang = 2 * np.pi * (np.arange(16) + 0.5) / 16
-    u, v = (rho * np.cos(ang)).ravel(), (rho * np.sin(ang)).ravel()   # unit disc
-    out = np.empty(len(centres))
-    for i, (c, sl) in enumerate(zip(centres, slopes)):
-        length = math.hypot(sl[0], sl[1])
-        e = sl / length if length > 1e-12 else np.array([1.0, 0.0])
-        major = a_px * math.sqrt(1.0 + length**2)
-        # the slope's direction is in mm; in pixels it is scaled by the spacing (square pixels: unchanged)
-        e = e / np.asarray(spacing_yx) * math.sqrt(spacing_yx[0] * spacing_yx[1])
-        e = e / np.hypot(*e)
-        y = c[0] + major * u * e[0] - a_px * v * e[1]
-        x = c[1] + major * u * e[1] + a_px * v * e[0]
-        out[i] = np.mean((y >= y0 - 0.5) & (y <= y1 - 0.5) & (x >= x0 - 0.5) & (x <= x1 - 0.5))
-    return out
+    u, v = (rho * np.cos(ang)).ravel(), (rho * np.sin(ang)).ravel()   # the unit disc
+    length = np.hypot(slopes[:, 0], slopes[:, 1])
+    # the slope's direction in pixels (the spacing scales it), the major axis along it
+    e = np.where(length[:, None] > 1e-12, slopes, [1.0, 0.0]) / np.asarray(spacing_yx, float)
+    e = e / np.hypot(e[:, 0], e[:, 1])[:, None]
+    major = a_px * np.sqrt(1.0 + length**2)
+    y = centres[:, :1] + major[:, None] * u * e[:, :1] - a_px * v * e[:, 1:]
+    x = centres[:, 1:] + major[:, None] * u * e[:, 1:] + a_px * v * e[:, :1]
+    return np.mean((y >= y0 - 0.5) & (y <= y1 - 0.5) & (x >= x0 - 0.5) & (x <= x1 - 0.5), axis=1)
 
 
 def _centroid(coords, weights) -> tuple[float, float]:
