@@ -88,8 +88,8 @@ _KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion cha
 _PARALLEL_COS = math.cos(math.radians(35.0))  # sections closer than this to parallel slide along each other
 _AMBIGUOUS_RUN = 5       # consecutive slices of such a pair that make its identities uncertain
 _SWAP_MARGIN = 3         # slices between an ambiguous run and the positions that judge a swap in it
-_START_RESTARTS = 3     # k-means starts of the start slice's split (a farthest-point one, then k-means++)
-_START_MOVES = 3        # sections tried for each move of the start slice's split (cheapest removals first)
+_START_RESTARTS = 3      # k-means starts of the start slice's split (a farthest-point one, then k-means++)
+_START_MOVES = 3         # sections tried for each move of the start slice's split (cheapest removals first)
 _START_MOVES_MAX_K = 48  # blobs of more sections are split without moves (each move refits all of them)
 _MIN_SEPARATION = 0.7    # diameters: fitted centres in one blob are kept at least this far apart
 
