@@ -952,8 +952,9 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     if merged.any() or not chosen.singles.all():
         flags.append("start_not_clean")
         found.append(f"no slice near the ends shows every filament isolated; tracking starts from slice "
-                     f"{start.z}, splitting {int(merged.sum())} merged blob(s) by area, so the identities "
-                     f"of those filaments at the start are less certain")
+                     f"{start.z}, splitting {int(merged.sum())} merged blob(s) into as many sections as their "
+                     f"areas hold, placed by the model of the sections alone, so the identities of those "
+                     f"filaments at the start are less certain")
     use = np.ones(start.n_blobs, bool)
     if n_filaments and chosen.counts.sum() > n_filaments:  # more sections than filaments: keep the typical ones
         excess = int(chosen.counts.sum() - n_filaments)
