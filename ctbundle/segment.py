@@ -122,6 +122,13 @@ class SliceBlobs:
         s, e = self.starts[b], self.starts[b + 1]
         return self.coords[s:e], self.weights[s:e]
 
+    @property
+    def halo_labels(self) -> np.ndarray:
+        """The blob label of every halo pixel (empty without a halo)."""
+        if self.halo_starts is None:
+            return np.zeros(0, np.int64)
+        return np.repeat(np.arange(self.n_blobs), np.diff(self.halo_starts))
+
     def halo(self, b: int) -> tuple[np.ndarray, np.ndarray]:
         if self.halo_starts is None:
             return np.zeros((0, 2), np.int32), np.zeros(0, np.float32)

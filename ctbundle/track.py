@@ -390,10 +390,7 @@ class _Tracker:
         pts = np.vstack([blobs.coords, hc]).astype(np.float64)
         data = np.concatenate([blobs.levels, hw]).astype(np.float64)
         if len(foreign):
-            keep = ~np.isin(np.concatenate([blobs.labels, np.repeat(np.arange(blobs.n_blobs),
-                                                                      np.diff(blobs.halo_starts))
-                                             if blobs.halo_starts is not None else np.zeros(0, int)]),
-                            np.asarray(foreign))
+            keep = ~np.isin(np.concatenate([blobs.labels, blobs.halo_labels]), np.asarray(foreign))
             pts, data = pts[keep], data[keep]
         if not len(pts):
             return
@@ -836,6 +833,7 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
     data = np.clip(np.concatenate([weights, hw]), 0.0, 1.0).astype(np.float64)
     scale = np.asarray(spacing_yx, np.float64)
     flat = np.zeros((k, 2))
+    round_metrics = np.repeat(np.eye(2)[None], k, axis=0)  # the partition's metric for round sections
 
     def misfit(c):
         model = _kernels.union_occupancy(pts, data, c, flat[:len(c)], flat[:len(c)], a_mm, scale, edge_px)[0]
@@ -874,8 +872,7 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
                     break
             else:
                 break
-        _, member = _partition(coords, weights, centres, np.repeat(np.eye(2)[None], k, axis=0), spacing_yx,
-                               q_max=np.inf, iterations=0)
+        _, member = _partition(coords, weights, centres, round_metrics, spacing_yx, q_max=np.inf, iterations=0)
         metrics = [_measured_metric(coords[m], spacing_yx) for m in member]
         slopes = _slopes_of(np.array([m if m is not None else np.eye(2) / a_mm**2 for m in metrics]), a_mm)
         centres, slopes = _fit_union(pts, data, centres, slopes, a_mm, spacing_yx, edge_px, iterations=20,
@@ -892,8 +889,7 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
             dist = np.min([((pts0 - c) ** 2).sum(1) for c in seeds], axis=0)
             pick = int(np.argmax(dist)) if restart == 0 else int(rng.choice(len(pts0), p=dist / dist.sum()))
             seeds.append(pts0[pick])
-        starts.append(_partition(coords, weights, np.array(seeds), np.repeat(np.eye(2)[None], k, axis=0),
-                                 spacing_yx, q_max=np.inf)[0])
+        starts.append(_partition(coords, weights, np.array(seeds), round_metrics, spacing_yx, q_max=np.inf)[0])
     inserted = np.zeros((0, 2))  # and sections put one at a time where the others leave most filament
     for _ in range(k):
         inserted = round_fit(np.vstack([inserted, peak_left_by(inserted)]))[0]
