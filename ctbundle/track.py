@@ -735,9 +735,16 @@ def _inside_fraction(centres, slopes, a_px, spacing_yx, roi) -> np.ndarray:
     e = np.where(length[:, None] > 1e-12, slopes, [1.0, 0.0]) / np.asarray(spacing_yx, float)
     e = e / np.hypot(e[:, 0], e[:, 1])[:, None]
     major = a_px * np.sqrt(1.0 + length**2)
-    y = centres[:, :1] + major[:, None] * u * e[:, :1] - a_px * v * e[:, 1:]
-    x = centres[:, 1:] + major[:, None] * u * e[:, 1:] + a_px * v * e[:, :1]
-    return np.mean((y >= y0 - 0.5) & (y <= y1 - 0.5) & (x >= x0 - 0.5) & (x <= x1 - 0.5), axis=1)
+    out = np.ones(len(centres))
+    # only sections within a semi-major axis of the region's edge can reach out of it
+    edge = np.minimum.reduce([centres[:, 0] - y0, y1 - 1 - centres[:, 0], centres[:, 1] - x0, x1 - 1 - centres[:, 1]])
+    near = edge < major + 1.0
+    if near.any():
+        c, e, mj = centres[near], e[near], major[near]
+        y = c[:, :1] + mj[:, None] * u * e[:, :1] - a_px * v * e[:, 1:]
+        x = c[:, 1:] + mj[:, None] * u * e[:, 1:] + a_px * v * e[:, :1]
+        out[near] = np.mean((y >= y0 - 0.5) & (y <= y1 - 0.5) & (x >= x0 - 0.5) & (x <= x1 - 0.5), axis=1)
+    return out
 
 
 def _centroid(coords, weights) -> tuple[float, float]:
