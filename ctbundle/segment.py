@@ -29,7 +29,7 @@ import numpy as np
 from scipy import ndimage
 from skimage.filters import threshold_otsu
 
-__all__ = ["SegmentationPlan", "SliceBlobs", "plan_segmentation", "segment_slice", "iter_segmented",
+__all__ = ["NothingBrighter", "SegmentationPlan", "SliceBlobs", "plan_segmentation", "segment_slice", "iter_segmented",
            "ellipse_from_moments", "pixel_covariance", "default_workers"]
 
 
@@ -37,6 +37,11 @@ def default_workers() -> int:
     import os
 
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+class NothingBrighter(ValueError):
+    """No sampled slice holds anything surely brighter than the background: the median is not the
+    background (a crop inside a low-contrast packing), or the volume holds no filament."""
 
 
 HALO_PX = 3  # how far below-threshold pixels around a blob are kept for fitting section shapes
@@ -398,8 +403,8 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
         largest.append(np.bincount(labels.ravel())[1:].max() if n else 0)
     largest = np.array(largest)
     if not (largest > 0).any():
-        raise ValueError("no sampled slice holds anything brighter than the background noise; "
-                         "check the volume, or give a threshold")
+        raise NothingBrighter("no sampled slice holds anything brighter than the background noise; "
+                              "check the volume, or give a threshold")
     typical = np.median(largest[largest > 0])
     # a clamp is a disc far larger than any bundle section: larger than 8 times the typical largest
     # blob, and (when n is known) than n oblique sections of twice the area of a cross-section; without

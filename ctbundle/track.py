@@ -60,7 +60,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -68,8 +68,8 @@ from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
 from . import _kernels
-from .segment import (SegmentationPlan, SliceBlobs, ellipse_from_moments, iter_segmented, pixel_covariance,
-                      plan_segmentation)
+from .segment import (NothingBrighter, SegmentationPlan, SliceBlobs, ellipse_from_moments, iter_segmented,
+                      pixel_covariance, plan_segmentation)
 
 __all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS"]
 
@@ -81,6 +81,9 @@ SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsu
 # POOR_FIT_RUN or more, are flagged ``model_residual`` (see _poor_fit)
 RESIDUAL_LEVEL = 5.0
 POOR_FIT_RUN = 3
+
+# more sections than this in the start slice (and no n given): a dense packing, tracked by ctbundle.packing
+PACKING_COUNT = 64
 
 _HISTORY = 10         # detected centres used for the prediction fit
 _LLOYD_ITERATIONS = 5
@@ -127,6 +130,8 @@ class TrackingResult:
     worst_slice : the slice with the largest residual, as compared: ``z``, ``yx`` (pixels, (P, 2)),
         ``data`` and ``model`` (occupancies at those pixels) and ``noise`` (occupancy units); None
         when nothing was compared.
+    mode : ``"bundle"`` (n filaments followed from clamp to clamp) or ``"packing"`` (the fibres of a
+        dense packing detected and linked, :mod:`ctbundle.packing`).
     """
 
     cross_sections: pd.DataFrame
@@ -140,6 +145,7 @@ class TrackingResult:
     flags: tuple[str, ...] = ()
     slices: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=SLICE_COLUMNS))
     worst_slice: dict | None = None
+    mode: str = "bundle"
 
 
 @dataclass
@@ -906,8 +912,15 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
 
 def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
                  threshold: float | None = None, denoise: str = "gaussian", sigma_px: float = 1.0,
-                 workers: int | None = None, progress: bool = False) -> TrackingResult:
+                 workers: int | None = None, progress: bool = False, mode: str = "auto") -> TrackingResult:
     """Segment every slice and track every filament through z.
+
+    ``mode="bundle"`` follows n filaments from clamp to clamp (this module); ``mode="packing"``
+    detects and links the fibres of a dense packing (:func:`ctbundle.packing.track_packing`).
+    ``"auto"`` (without ``n_filaments``) takes a packing where nothing in the volume is surely
+    brighter than its median (a crop inside a low-contrast packing: the median lies inside the
+    fibres) or where the start slice holds more than ``PACKING_COUNT`` sections (more than the
+    bundles ctbundle is validated for), and says so in the warnings.
 
     Parameters
     ----------
@@ -934,8 +947,21 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     spacing = tuple(float(s) for s in voxel_size_mm)
     if n_filaments is not None and n_filaments < 1:
         raise ValueError(f"n_filaments must be at least 1, got {n_filaments}")
-    plan = plan_segmentation(volume, spacing, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
-                             diameter_mm=diameter_mm, n_filaments=n_filaments)
+    if mode not in ("auto", "bundle", "packing"):
+        raise ValueError(f"mode must be 'auto', 'bundle' or 'packing', got {mode!r}")
+    packing = dict(diameter_mm=diameter_mm, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
+                   progress=progress)
+    if mode == "packing":
+        return _as_packing(volume, spacing, packing, None)
+    try:
+        plan = plan_segmentation(volume, spacing, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
+                                 diameter_mm=diameter_mm, n_filaments=n_filaments)
+    except NothingBrighter as error:
+        if mode != "auto" or n_filaments is not None:
+            raise
+        return _as_packing(volume, spacing, packing, "tracked as a dense packing of fibres: no sampled slice holds "
+                                                      "anything brighter than its median (the median lies inside "
+                                                      "the fibres)")
     found: list[str] = list(plan.notes)
     flags: list[str] = []
     d_px = plan.diameter_px
@@ -950,6 +976,9 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     if chosen is None:
         raise ValueError("no slice without clamps holds any filament; check the threshold and the volume")
     start = chosen.blobs
+    if mode == "auto" and n_filaments is None and chosen.counts.sum() > PACKING_COUNT:
+        return _as_packing(volume, spacing, packing, f"tracked as a dense packing of fibres: the start slice {start.z} "
+                                                      f"holds {int(chosen.counts.sum())} sections")
     tracker = _Tracker(plan, spacing, (ny, nx), n_filaments or 0)
     merged = chosen.counts > 1
     if merged.any() or not chosen.singles.all():
@@ -1094,6 +1123,17 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
                           start_slice=start.z, excluded=tuple(excluded), plan=plan, warnings=tuple(found),
                           flags=tuple(flags), slices=slices, worst_slice=tracker.worst_slice)
+
+
+def _as_packing(volume, spacing, options, reason) -> TrackingResult:
+    """:func:`ctbundle.packing.track_packing` with ``reason`` first among its warnings."""
+    from .packing import track_packing
+
+    if reason is None:
+        return track_packing(volume, spacing, **options)
+    warnings.warn(reason, stacklevel=3)
+    result = track_packing(volume, spacing, **options)
+    return replace(result, warnings=(reason,) + result.warnings)
 
 
 def _poor_fit(slices: pd.DataFrame) -> np.ndarray:

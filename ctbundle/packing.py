@@ -1,0 +1,520 @@
+"""Track the fibres of a dense packing: detect every centre in every slice, then link them through z.
+
+:func:`ctbundle.track.track_volume` follows n filaments from clamp to clamp and
+splits merged blobs with what it knows of their motion. A measured volume of a
+fibre composite, or a crop inside a dense packing, is another scene: hundreds
+of fibres a few voxels across, nearly parallel to z, touching, entering and
+leaving through the sides of the image, with one connected foreground in every
+slice and a contrast of two or three noise deviations. There the fibres' own
+straightness is the strongest evidence, so this tracker works the way fibre
+trackers for composites do (detection, then linking, as trackpy does for
+particles):
+
+1. **Detect** (:func:`detect_centres`): the volume is smoothed by a Gaussian of
+   ``d / 4`` in the plane and ``d / 2`` along z (a fibre is nearly straight over
+   a diameter, the noise is not), read in slabs of slices; every local maximum
+   of a slice brighter than the threshold and at least ``0.6 d`` from a brighter
+   one is a centre, placed to a fraction of a pixel by a quadratic fit of its
+   3 x 3 neighbourhood.
+2. **Link** (:func:`link_centres`): slice by slice, each track's centre is
+   predicted by a straight-line fit over its last eight detections and matched to
+   the detections by one global assignment whose cost is the distance, none
+   farther than ``0.4 d`` (neighbouring fibres lie a diameter apart, so a match
+   cannot jump to a neighbour). A track missed in up to three slices is kept on
+   its prediction and bridged (``interpolated``); a detection no track claims
+   starts a track. Tracks shorter than two diameters are kept as ``filament = -1``.
+3. **Say when unsure**: every slice is compared with the model of its tracked
+   sections (round sections of diameter d moving as their tracks do, the
+   model of :mod:`ctbundle.track`) in units of the noise, which here is measured
+   from the differences between neighbouring slices (the fibres barely move, the
+   noise is independent); each track end is classified (``volume``,
+   ``left_field_of_view`` or ``lost``). The flags are those of
+   :class:`ctbundle.track.TrackingResult`.
+
+Cross-section rows carry the centre, the pixels above the threshold within d/2
+of it (``area``, ``intensity_area``), ``major = minor = d`` and the tilt of the
+track (``tilt_deg``, ``tilt_direction_deg``); ``blob`` is -1, since sections
+are not split from blobs.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pandas as pd
+from scipy import ndimage
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from . import _kernels
+from .segment import SegmentationPlan, _denoise, _robust_sigma
+from .track import (CROSS_SECTION_COLUMNS, SLICE_COLUMNS, TrackingResult, _close_gaps, _poor_fit, _ranges,
+                    _track_ends)
+
+__all__ = ["track_packing", "plan_packing", "detect_centres", "link_centres", "fibre_direction"]
+
+_HISTORY = 8          # detections used for a track's prediction
+_GATE = 0.4           # diameters: farthest a detection may lie from a track's prediction
+_MEMORY = 3           # slices a track may be missed in before it ends
+_MIN_LENGTH = 2.0     # diameters: shorter tracks are kept as filament -1
+_PEAK_SEPARATION = 0.6  # diameters: a local maximum closer than this to a brighter one is dropped
+_ALONG = 1.5          # diameters: sigma of the detection filter along the fibres
+
+
+def _smoothing(d_px: float) -> tuple[float, float]:
+    """(sigma along the fibres, sigma in the plane) of the detection filter, pixels."""
+    return _ALONG * d_px, 0.25 * d_px
+
+
+def _peaks(image: np.ndarray, level: float, d_px: float) -> np.ndarray:
+    """Sub-pixel local maxima (P, 2) (y, x) of one smoothed slice above ``level``."""
+    radius = max(1, int(round(_PEAK_SEPARATION * d_px)))
+    yy, xx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    footprint = yy**2 + xx**2 <= radius**2
+    top = (image == ndimage.maximum_filter(image, footprint=footprint, mode="nearest")) & (image > level)
+    ys, xs = np.nonzero(top)
+    ny, nx = image.shape
+    inner = (ys > 0) & (ys < ny - 1) & (xs > 0) & (xs < nx - 1)
+    ys, xs = ys[inner], xs[inner]
+    c = image[ys, xs]
+    # a parabola through each maximum and its neighbours along y and along x
+    dyy = image[ys + 1, xs] - 2 * c + image[ys - 1, xs]
+    dxx = image[ys, xs + 1] - 2 * c + image[ys, xs - 1]
+    dy = 0.5 * (image[ys + 1, xs] - image[ys - 1, xs])
+    dx = 0.5 * (image[ys, xs + 1] - image[ys, xs - 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        oy = np.where(dyy < 0, -dy / dyy, 0.0).clip(-0.5, 0.5)
+        ox = np.where(dxx < 0, -dx / dxx, 0.0).clip(-0.5, 0.5)
+    return np.column_stack([ys + oy, xs + ox])
+
+
+def fibre_direction(volume, n_samples: int = 4, half_depth: int = 6) -> np.ndarray:
+    """The fibres' mean direction as an in-plane slope (dy/dz, dx/dz, pixels per slice).
+
+    The eigenvector of the smallest eigenvalue of the structure tensor (gradients at sigma 1 pixel,
+    averaged over ``n_samples`` slabs of ``2 half_depth + 1`` slices): intensity changes least
+    along the fibres. Infinite where the fibres lie in the slice plane.
+    """
+    nz = volume.shape[0]
+    tensor = np.zeros((3, 3))
+    for k in np.unique(np.linspace(0, nz - 1, min(nz, n_samples)).round().astype(int)):
+        lo, hi = max(0, k - half_depth), min(nz, k + half_depth + 1)
+        block = np.asarray(volume[lo:hi], dtype=np.float32)
+        if block.shape[0] < 3:
+            continue
+        grads = np.gradient(ndimage.gaussian_filter(block, 1.0, mode="nearest"))
+        tensor += np.array([[np.mean(a * b) for b in grads] for a in grads])
+    _, vectors = np.linalg.eigh(tensor)
+    axis = vectors[:, 0]
+    if abs(axis[0]) < 1e-9:
+        return np.array([np.inf, np.inf])
+    return axis[1:] / axis[0]
+
+
+def _sheared(block: np.ndarray, z_first: int, slope: np.ndarray, z_ref: float) -> np.ndarray:
+    """Each slice of ``block`` (its first is slice ``z_first``) shifted by ``-(z - z_ref) * slope``, so that
+    fibres along ``slope`` stand parallel to z (linear interpolation)."""
+    out = np.empty_like(block)
+    for k in range(block.shape[0]):
+        out[k] = ndimage.shift(block[k], -(z_first + k - z_ref) * slope, order=1, mode="nearest")
+    return out
+
+
+def detect_centres(volume, plan: SegmentationPlan, slope=(0.0, 0.0), *, slab: int = 32,
+                   progress: bool = False) -> list[np.ndarray]:
+    """Fibre centres (P_z, 2) (y, x, voxels) in every slice, from the volume smoothed along the fibres.
+
+    Slices are sheared so that fibres of in-plane ``slope`` (pixels per slice, see
+    :func:`fibre_direction`) run along z, smoothed by ``_ALONG d`` along z and ``d / 4`` in the
+    plane, searched for local maxima (see the module's docstring), and the centres shifted back.
+    The volume is read ``slab`` slices at a time plus the filter's reach either side, so a
+    memory-mapped volume is never loaded whole.
+    """
+    nz = volume.shape[0]
+    y0, y1, x0, x1 = plan.roi
+    slope = np.asarray(slope, float)
+    z_ref = (nz - 1) / 2
+    sz, sxy = _smoothing(plan.diameter_px)
+    reach = int(math.ceil(3 * sz))
+    rings = None if plan.rings is None else plan.rings[y0:y1, x0:x1]
+    out = []
+    starts = range(0, nz, slab)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc="detecting", unit="slab")
+    for z0 in starts:
+        z1 = min(nz, z0 + slab)
+        lo, hi = max(0, z0 - reach), min(nz, z1 + reach)
+        block = np.asarray(volume[lo:hi, y0:y1, x0:x1], dtype=np.float32)
+        if rings is not None:
+            block = block - rings
+        smooth = ndimage.gaussian_filter(_sheared(block, lo, slope, z_ref), (sz, sxy, sxy), mode="nearest")
+        for z in range(z0, z1):
+            found = _peaks(smooth[z - lo], plan.threshold, plan.diameter_px)
+            out.append(found + [y0, x0] + (z - z_ref) * slope)
+    return out
+
+
+def _filtered_sample(volume, slope, d_px, picks):
+    """The detection filter's output (see :func:`detect_centres`) at slices ``picks``."""
+    nz = volume.shape[0]
+    sz, sxy = _smoothing(d_px)
+    reach = int(math.ceil(3 * sz))
+    out = []
+    for k in picks:
+        lo, hi = max(0, k - reach), min(nz, k + reach + 1)
+        block = np.asarray(volume[lo:hi], dtype=np.float32)
+        out.append(ndimage.gaussian_filter(_sheared(block, lo, slope, k), (sz, sxy, sxy), mode="nearest")[k - lo])
+    return out
+
+
+def _extrema_levels(sample, d_px) -> tuple[float, float]:
+    """(fibre, matrix) levels of the detection filter's output: the medians of its local maxima and
+    of its local minima within ``_PEAK_SEPARATION d``. In a packing nearly every such maximum is a
+    fibre's centre and every minimum a gap between fibres."""
+    radius = max(1, int(round(_PEAK_SEPARATION * d_px)))
+    yy, xx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    footprint = yy**2 + xx**2 <= radius**2
+    tops, bottoms = [], []
+    for s in sample:
+        tops.append(s[s == ndimage.maximum_filter(s, footprint=footprint, mode="nearest")])
+        bottoms.append(s[s == ndimage.minimum_filter(s, footprint=footprint, mode="nearest")])
+    return float(np.median(np.concatenate(tops))), float(np.median(np.concatenate(bottoms)))
+
+
+def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, threshold: float | None = None,
+                 denoise: str = "gaussian", sigma_px: float = 1.0, n_samples: int = 8):
+    """The fibres' direction, diameter and threshold for :func:`track_packing`.
+
+    The threshold lies half-way between the fibres' and the gaps' levels in the detection filter's
+    output (the volume smoothed along the fibres, see :func:`detect_centres`): the medians of its
+    local maxima and minima (:func:`_extrema_levels`). A histogram does not serve: in a packing of
+    fibres a few pixels across most pixels are partial volumes, and fibre and matrix overlap in it
+    (the qim3d fibre volume: Ashman's D 1.8-1.9 for a two-Gaussian mixture). The diameter, unless given, is the median distance from each
+    detected centre to its nearest neighbour (the diameter of a touching packing, larger by the
+    typical gap where fibres do not touch), detected with a guess of 6 pixels and again with each
+    answer until it changes by less than 5% (at most five rounds).
+
+    Returns
+    -------
+    plan : SegmentationPlan
+        The whole image as the region of interest; ``background, foreground`` the gaps' and the
+        fibres' levels (refitted to the tracked sections later); no ring correction.
+    slope : (2,) in-plane slope of the fibres (pixels per slice), see :func:`fibre_direction`.
+    notes : what had to be guessed, for the run's warnings.
+
+    Raises
+    ------
+    ValueError
+        If the fibres lie closer to the slice plane than to z, or no centre is found.
+    """
+    nz, ny, nx = volume.shape
+    _, dy, dx = voxel_size_mm
+    slope = fibre_direction(volume)
+    if not np.all(np.abs(slope) <= 1.0):
+        raise ValueError(f"the fibres run closer to the slice plane than to z (mean slope "
+                         f"{float(np.hypot(*slope)):.2f} pixels per slice); reslice the volume so that z runs along them")
+    picks = np.unique(np.linspace(0, nz - 1, min(nz, n_samples)).round().astype(int))
+    given = diameter_mm is not None
+    d = diameter_mm / math.sqrt(dy * dx) if given else 6.0
+    notes = []
+    for _ in range(1 if given else 5):
+        sample = _filtered_sample(volume, slope, d, picks)
+        if all(np.ptp(s) == 0 for s in sample):
+            raise ValueError("the volume is constant; nothing to track")
+        fibre, matrix = _extrema_levels(sample, d)
+        level = float(threshold) if threshold is not None else 0.5 * (fibre + matrix)
+        if given:
+            break
+        gaps = []
+        for s in sample:
+            pts = _peaks(s, level, d)
+            if len(pts) > 2:
+                gaps.extend(cKDTree(pts).query(pts, 2)[0][:, 1])
+        if not gaps:
+            raise ValueError(f"no fibre centre brighter than the threshold {level:.4g} was found; give a threshold")
+        new = float(np.median(gaps))
+        done = abs(new - d) < 0.05 * d
+        d = new
+        if done:
+            break
+    if not given:
+        notes.append(f"fibre diameter {d:.2f} px ({d * math.sqrt(dy * dx):.3g} mm) from the spacing of neighbouring "
+                     f"centres (a touching packing); give --diameter to be sure")
+    means = (matrix, fibre)
+    plan = SegmentationPlan(threshold=float(level), background=float(means[0]), foreground=float(means[1]),
+                            denoise=denoise, sigma_px=float(sigma_px), roi=(0, ny, 0, nx), diameter_px=float(d),
+                            min_area_px=0.1 * math.pi * d**2 / 4, clamp_area_px=math.inf, notes=tuple(notes))
+    return plan, slope, notes
+
+
+def link_centres(centres: list[np.ndarray], d_px: float) -> pd.DataFrame:
+    """Tracks through z from the detections of every slice: ``z, y, x, filament`` (one row per detection).
+
+    See the module's docstring (step 2). Detections left unclaimed start tracks; tracks shorter
+    than ``_MIN_LENGTH`` diameters get ``filament = -1``.
+    """
+    gate = _GATE * d_px
+    tracks: list[dict] = []          # zs, ys, xs lists and missing count
+    active: list[int] = []
+    rows = []
+    for z, pts in enumerate(centres):
+        if active:
+            preds = np.array([_predict(tracks[t], z) for t in active])
+            cost = np.hypot(preds[:, None, 0] - pts[None, :, 0], preds[:, None, 1] - pts[None, :, 1]) \
+                if len(pts) else np.zeros((len(active), 0))
+            big = 1e6
+            cost = np.where(cost <= gate, cost, big)
+            r, c = linear_sum_assignment(cost) if cost.size else (np.zeros(0, int), np.zeros(0, int))
+            ok = cost[r, c] < big
+            matched = dict(zip(r[ok], c[ok]))
+        else:
+            matched = {}
+        claimed = set(matched.values())
+        still = []
+        for k, t in enumerate(active):
+            tr = tracks[t]
+            if k in matched:
+                y, x = pts[matched[k]]
+                tr["zs"].append(z), tr["ys"].append(float(y)), tr["xs"].append(float(x))
+                tr["missing"] = 0
+                still.append(t)
+            else:
+                tr["missing"] += 1
+                if tr["missing"] <= _MEMORY:
+                    still.append(t)
+        for j in range(len(pts)):
+            if j not in claimed:
+                tracks.append({"zs": [z], "ys": [float(pts[j, 0])], "xs": [float(pts[j, 1])], "missing": 0})
+                still.append(len(tracks) - 1)
+        active = still
+    fid = 0
+    for tr in tracks:
+        long_enough = tr["zs"][-1] - tr["zs"][0] + 1 >= _MIN_LENGTH * d_px
+        label = fid if long_enough else -1
+        fid += long_enough
+        rows.extend({"z": z, "y": y, "x": x, "filament": label} for z, y, x in zip(tr["zs"], tr["ys"], tr["xs"]))
+    return pd.DataFrame(rows, columns=["z", "y", "x", "filament"])
+
+
+def _predict(track: dict, z: int) -> np.ndarray:
+    zs = np.array(track["zs"][-_HISTORY:], float)
+    yx = np.column_stack([track["ys"][-_HISTORY:], track["xs"][-_HISTORY:]])
+    if len(zs) < 3:
+        return yx[-1]
+    a = np.polyfit(zs - zs[-1], yx, 1)
+    return a[1] + a[0] * (z - zs[-1])
+
+
+def _slice_noise(volume, plan: SegmentationPlan, n_pairs: int = 8, lag: int = 2) -> float:
+    """Noise of the denoised slices (intensity units), from the differences between slices ``lag``
+    apart (robust deviation over sqrt 2): the fibres barely move over two slices, and the noise of
+    slices two apart is independent (a reconstruction often correlates the noise of neighbouring
+    slices: in the qim3d fibre volume, lag 1 gives 0.73 of lags 2-3)."""
+    nz = volume.shape[0]
+    y0, y1, x0, x1 = plan.roi
+    lag = min(lag, nz - 1)
+    if lag < 1:
+        return plan.noise * (plan.foreground - plan.background)
+    picks = np.unique(np.linspace(0, nz - 1 - lag, min(nz - lag, n_pairs)).round().astype(int))
+    diffs = [(_denoise(volume[k][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
+              - _denoise(volume[k + lag][y0:y1, x0:x1], plan.denoise, plan.sigma_px)).ravel() for k in picks]
+    return _robust_sigma(np.concatenate(diffs)) / math.sqrt(2)
+
+
+def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, noise: float):
+    """Per slice and per filament, the RMS misfit of the round-section model of the tracks, in noise units.
+
+    In each slice the levels are fitted with the model: ``I = background + contrast * M`` by least
+    squares over the slice's pixels, M the model occupancy of the tracked sections (the classes of a
+    low-contrast packing overlap too much for their medians to be the levels). A lost or doubled
+    fibre leaves a section's worth of pixels that two levels cannot explain. Returns the slice
+    table, the per-filament residuals and the worst slice (occupancies on the fitted levels), and
+    the median fitted (background, foreground).
+    """
+    y0, y1, x0, x1 = plan.roi
+    # sections whose centre lies within a pixel of the image's side have no maximum there and are not
+    # always detected: pixels within a diameter and a pixel of the sides are left out of the comparison
+    band = int(math.ceil(plan.diameter_px)) + 1
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    inner = ((yy >= y0 + band) & (yy < y1 - band) & (xx >= x0 + band) & (xx < x1 - band)).ravel()
+    if not inner.any():
+        inner[:] = True
+    pts = np.column_stack([yy.ravel(), xx.ravel()])[inner].astype(np.float64)
+    d_mm = plan.diameter_px * math.sqrt(spacing[1] * spacing[2])
+    single = math.pi * plan.diameter_px**2 / 4
+    scale = np.asarray(spacing[1:], np.float64)
+    half = plan.diameter_px / 2
+    by_z = dict(tuple(tracks.groupby("z")))
+
+    def slice_model(z, edge):
+        smooth = _denoise(volume[z][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
+        if plan.rings is not None:
+            smooth = smooth - plan.rings[y0:y1, x0:x1]
+        intensity = smooth.ravel()[inner].astype(np.float64)
+        t = by_z.get(z)
+        if t is None or not len(t):
+            ids, centres, slopes = np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2))
+        else:
+            ids = t.filament.to_numpy()
+            centres = t[["y", "x"]].to_numpy(np.float64)
+            slopes = t[["slope_y", "slope_x"]].to_numpy(np.float64) * scale / spacing[0]
+        model, own, _ = _kernels.union_occupancy(pts, np.zeros(len(pts)), centres, slopes, np.zeros((len(ids), 2)),
+                                                 d_mm / 2, scale, edge)
+        if np.ptp(model) > 0:
+            contrast, background = np.polyfit(model, intensity, 1)
+        else:
+            contrast, background = plan.foreground - plan.background, plan.background
+        misfit = float(np.mean((intensity - background - contrast * model) ** 2))
+        return intensity, ids, centres, slopes, model, own, contrast, background, misfit
+
+    # the blur of the sections' edges (the scanner's and the denoising's together), fitted on a few slices
+    nz = volume.shape[0]
+    picks = np.unique(np.linspace(0, nz - 1, min(nz, 4)).round().astype(int))
+    edges = [0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0]
+    edge = edges[int(np.argmin([sum(slice_model(int(z), e)[-1] for z in picks) for e in edges]))]
+    rows, per_filament, worst, levels = [], {}, None, []
+    for z in range(nz):
+        intensity, ids, centres, slopes, model, own, contrast, background, _ = slice_model(z, edge)
+        contrast = max(float(contrast), 1e-12)
+        levels.append((background, background + contrast))
+        data = (intensity - background) / contrast
+        _, _, mass = _kernels.union_occupancy(pts, data, centres, slopes, np.zeros((len(ids), 2)), d_mm / 2, scale,
+                                              edge)
+        sq = (intensity - background - contrast * model) ** 2
+        residual = float(np.sqrt(sq.mean()) / noise)
+        area = single * np.sqrt(1.0 + (slopes**2).sum(axis=1))
+        near_side = ((centres[:, 0] - y0 < band + half) | (y1 - 1 - centres[:, 0] < band + half)
+                     | (centres[:, 1] - x0 < band + half) | (x1 - 1 - centres[:, 1] < band + half))
+        rows.append({"z": z, "n_sections": len(ids), "n_pixels": len(pts), "residual": residual,
+                     "unexplained": float(np.count_nonzero((data > 0.5) & (model < 0.25)) / single),
+                     "unsupported": int(np.count_nonzero((mass < 0.5 * area) & ~near_side))})
+        if worst is None or residual > worst["residual"]:
+            worst = {"z": z, "yx": pts.astype(np.int32), "data": data.astype(np.float32),
+                     "model": np.asarray(model, np.float32), "noise": float(noise / contrast), "residual": residual}
+        if len(ids):
+            total = np.bincount(own[own >= 0], sq[own >= 0], len(ids))
+            count = np.bincount(own[own >= 0], minlength=len(ids))
+            for j, fid in enumerate(ids):
+                if count[j]:
+                    per_filament[(int(fid), z)] = float(np.sqrt(total[j] / count[j]) / noise)
+    background, foreground = np.median(np.array(levels), axis=0)
+    return pd.DataFrame(rows, columns=SLICE_COLUMNS[:-1]), per_filament, worst, (background, foreground), edge
+
+
+def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, threshold: float | None = None,
+                  denoise: str = "gaussian", sigma_px: float = 1.0, progress: bool = False) -> TrackingResult:
+    """Detect and link every fibre of a dense packing (see the module's docstring).
+
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+        Read a slab of slices at a time.
+    voxel_size_mm : (dz, dy, dx)
+    diameter_mm, threshold : optional; default from :func:`plan_packing` (said so in the warnings).
+        The threshold applies to the detection filter's output.
+    denoise, sigma_px : how single slices are denoised for the model residual (see
+        :func:`ctbundle.segment.plan_segmentation`).
+
+    Returns
+    -------
+    TrackingResult
+        ``n_filaments`` is the number of tracks; ``start_slice`` is 0.
+    """
+    nz, ny, nx = volume.shape
+    spacing = tuple(float(s) for s in voxel_size_mm)
+    plan, slope, notes = plan_packing(volume, spacing, diameter_mm=diameter_mm, threshold=threshold,
+                                      denoise=denoise, sigma_px=sigma_px)
+    found, flags = list(notes), []
+    d_px = plan.diameter_px
+    centres = detect_centres(volume, plan, slope, progress=progress)
+    linked = link_centres(centres, d_px)
+    tracks, quality = _close_gaps(linked.assign(area=np.nan, major=np.nan, minor=np.nan, tilt_deg=np.nan)
+                                  [linked.filament >= 0])
+    # each track's local slope (px per slice) from a centred difference of its smoothed path
+    tracks = tracks.sort_values(["filament", "z"], ignore_index=True)
+    for axis in ("y", "x"):
+        smooth = tracks.groupby("filament")[axis].transform(
+            lambda s: s.rolling(int(max(3, d_px)), center=True, min_periods=1).mean())
+        tracks[f"slope_{axis}"] = smooth.groupby(tracks.filament).transform(
+            lambda s: np.gradient(s.to_numpy()) if len(s) > 1 else 0.0)
+    noise = _slice_noise(volume, plan)
+    slices, per_filament, worst, (background, foreground), edge = _residuals(volume, plan, tracks, spacing, noise)
+    plan = replace(plan, background=float(background), foreground=float(foreground),
+                   noise=float(noise / max(foreground - background, 1e-12)))
+    tracks["residual"] = [per_filament.get((int(f), int(z)), np.nan) for f, z in zip(tracks.filament, tracks.z)]
+    cross = _cross_sections(linked, tracks, plan, spacing, volume)
+    tracks = tracks.drop(columns=["slope_y", "slope_x"])
+    by_filament = tracks.groupby("filament").residual
+    quality["residual_median"] = quality.filament.map(by_filament.median()).to_numpy(float)
+    quality["residual_max"] = quality.filament.map(by_filament.max()).to_numpy(float)
+    quality = _track_ends(quality, tracks, (0, nz - 1), [], (ny, nx), d_px)
+    # a packing's tracks start and end at the image's sides; inside it they end only where lost
+    short = int((linked.filament < 0).sum())
+    if short:
+        flags.append("unexplained_blobs")
+        found.append(f"{short} detections belong to tracks shorter than {_MIN_LENGTH:g} diameters; they are kept "
+                     f"with filament = -1")
+    poor = quality[quality.coverage < 0.95]
+    if len(poor):
+        flags.append("filaments_lost")
+        found.append(f"{len(poor)} of {len(quality)} fibres detected in less than 95% of the slices where they "
+                     f"must be")
+    slices["poor_fit"] = _poor_fit(slices)
+    bad = slices[slices.poor_fit]
+    if len(bad):
+        flags.append("model_residual")
+        found.append(f"the tracked sections do not explain {len(bad)} slices ({_ranges(bad.z.to_numpy())}; "
+                     f"residual up to {bad.residual.max():.1f} noise deviations); see slices.csv")
+    lost = quality[(quality.end_low == "lost") | (quality.end_high == "lost")]
+    if len(lost):
+        flags.append("tracks_incomplete")
+        found.append(f"{len(lost)} of {len(quality)} tracks end inside the image, away from its sides and ends "
+                     f"(the fibre was lost there, or a track was broken in two)")
+    for message in found:
+        warnings.warn(message, stacklevel=2)
+    return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=len(quality),
+                          start_slice=0, excluded=(), plan=plan, warnings=tuple(found), flags=tuple(flags),
+                          slices=slices, worst_slice=worst, mode="packing")
+
+
+def _cross_sections(linked: pd.DataFrame, tracks: pd.DataFrame, plan, spacing, volume) -> pd.DataFrame:
+    """Cross-section rows of the detections (see the module's docstring)."""
+    slope = tracks.set_index(["filament", "z"])[["slope_y", "slope_x"]]
+    key = pd.MultiIndex.from_arrays([linked.filament, linked.z])
+    s = slope.reindex(key).fillna(0.0).to_numpy()
+    sy, sx = s[:, 0] * spacing[1] / spacing[0], s[:, 1] * spacing[2] / spacing[0]
+    d = plan.diameter_px
+    out = linked.copy()
+    out["area"], out["intensity_area"] = _section_areas(volume, plan, linked)
+    out["major"] = d * np.sqrt(1 + sy**2 + sx**2)
+    out["minor"] = d
+    out["orientation"] = np.arctan2(sx, sy)
+    out["tilt_deg"] = np.degrees(np.arctan(np.hypot(sy, sx)))
+    out["tilt_direction_deg"] = np.degrees(np.arctan2(sy, sx)) % 180.0
+    out["blob"], out["blob_filaments"], out["blob_area"] = -1, 0, 0
+    return out[CROSS_SECTION_COLUMNS].sort_values(["z", "filament"], kind="stable", ignore_index=True)
+
+
+def _section_areas(volume, plan, linked):
+    """Pixels above the threshold within d/2 of each detection, and the sum of their occupancies."""
+    y0, y1, x0, x1 = plan.roi
+    r = plan.diameter_px / 2
+    area = np.zeros(len(linked))
+    mass = np.zeros(len(linked))
+    for z, rows in linked.groupby("z"):
+        smooth = _denoise(volume[int(z)][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
+        occ = np.clip((smooth - plan.background) / (plan.foreground - plan.background), 0, 1)
+        above = smooth > plan.threshold
+        for i, (cy, cx) in zip(rows.index, rows[["y", "x"]].to_numpy()):
+            ya, yb = max(0, int(cy - r) - y0), min(y1 - y0, int(cy + r) + 2 - y0)
+            xa, xb = max(0, int(cx - r) - x0), min(x1 - x0, int(cx + r) + 2 - x0)
+            yy, xx = np.mgrid[ya:yb, xa:xb]
+            disc = (yy + y0 - cy) ** 2 + (xx + x0 - cx) ** 2 <= r * r
+            area[i] = np.count_nonzero(above[ya:yb, xa:xb] & disc)
+            mass[i] = occ[ya:yb, xa:xb][disc].sum()
+    return area, mass
