@@ -58,29 +58,46 @@ __all__ = ["track_packing", "plan_packing", "detect_centres", "link_centres", "f
 
 _HISTORY = 8          # detections used for a track's prediction
 _GATE = 0.4           # diameters: farthest a detection may lie from a track's prediction
-_MEMORY = 3           # slices a track may be missed in before it ends
+_MEMORY = 8           # slices a track may be missed in before it ends
 _MIN_LENGTH = 2.0     # diameters: shorter tracks are kept as filament -1
 _PEAK_SEPARATION = 0.6  # diameters: a local maximum closer than this to a brighter one is dropped
 _ALONG = 1.5          # diameters: sigma of the detection filter along the fibres
+_ACROSS = 0.2         # diameters: its sigma across them (d/4 merged close neighbours' peaks: 2026-12-16)
+_JOIN_GAP = 8.0       # diameters: longest gap (in slices) across which broken tracks are joined
 
 
 def _smoothing(d_px: float) -> tuple[float, float]:
     """(sigma along the fibres, sigma in the plane) of the detection filter, pixels."""
-    return _ALONG * d_px, 0.25 * d_px
+    return _ALONG * d_px, _ACROSS * d_px
 
 
 def _peaks(image: np.ndarray, level: float, d_px: float) -> np.ndarray:
-    """Sub-pixel local maxima (P, 2) (y, x) of one smoothed slice above ``level``."""
-    radius = max(1, int(round(_PEAK_SEPARATION * d_px)))
-    yy, xx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
-    footprint = yy**2 + xx**2 <= radius**2
-    top = (image == ndimage.maximum_filter(image, footprint=footprint, mode="nearest")) & (image > level)
+    """Sub-pixel local maxima (P, 2) (y, x) of one smoothed slice above ``level``.
+
+    Maxima of 3 x 3 neighbourhoods, then, brightest first, every maximum closer than
+    ``_PEAK_SEPARATION d`` to a brighter one kept is dropped (a wide maximum filter would also drop
+    a fibre beside a brighter one whose shoulder outshines its peak); each is placed by a parabola
+    through it and its neighbours along y and along x.
+    """
+    top = (image == ndimage.maximum_filter(image, size=3, mode="nearest")) & (image > level)
     ys, xs = np.nonzero(top)
     ny, nx = image.shape
     inner = (ys > 0) & (ys < ny - 1) & (xs > 0) & (xs < nx - 1)
     ys, xs = ys[inner], xs[inner]
     c = image[ys, xs]
-    # a parabola through each maximum and its neighbours along y and along x
+    order = np.argsort(-c, kind="stable")
+    ys, xs, c = ys[order], xs[order], c[order]
+    if len(ys) > 1:
+        pairs = cKDTree(np.column_stack([ys, xs])).query_pairs(_PEAK_SEPARATION * d_px, output_type="ndarray")
+        keep = np.ones(len(ys), bool)
+        later = {}
+        for i, j in pairs:                          # i < j: j is the dimmer of the two
+            later.setdefault(int(min(i, j)), []).append(int(max(i, j)))
+        for i in range(len(ys)):
+            if keep[i]:
+                for j in later.get(i, ()):
+                    keep[j] = False
+        ys, xs, c = ys[keep], xs[keep], c[keep]
     dyy = image[ys + 1, xs] - 2 * c + image[ys - 1, xs]
     dxx = image[ys, xs + 1] - 2 * c + image[ys, xs - 1]
     dy = 0.5 * (image[ys + 1, xs] - image[ys - 1, xs])
@@ -123,12 +140,19 @@ def _sheared(block: np.ndarray, z_first: int, slope: np.ndarray, z_ref: float) -
     return out
 
 
+def _filtered(block, sz, sxy):
+    """The detection filter on a sheared block: a Gaussian cut at 3 sigma (the reach read either side
+    of a slab, so that a slice's result does not depend on where the slabs begin); mirrored at
+    the volume's ends along z, so that the end slices average as many slices as the others."""
+    return ndimage.gaussian_filter(block, (sz, sxy, sxy), mode=("mirror", "nearest", "nearest"), truncate=3.0)
+
+
 def detect_centres(volume, plan: SegmentationPlan, slope=(0.0, 0.0), *, slab: int = 32,
                    progress: bool = False) -> list[np.ndarray]:
     """Fibre centres (P_z, 2) (y, x, voxels) in every slice, from the volume smoothed along the fibres.
 
     Slices are sheared so that fibres of in-plane ``slope`` (pixels per slice, see
-    :func:`fibre_direction`) run along z, smoothed by ``_ALONG d`` along z and ``d / 4`` in the
+    :func:`fibre_direction`) run along z, smoothed by ``_ALONG d`` along z and ``_ACROSS d`` in the
     plane, searched for local maxima (see the module's docstring), and the centres shifted back.
     The volume is read ``slab`` slices at a time plus the filter's reach either side, so a
     memory-mapped volume is never loaded whole.
@@ -152,10 +176,11 @@ def detect_centres(volume, plan: SegmentationPlan, slope=(0.0, 0.0), *, slab: in
         block = np.asarray(volume[lo:hi, y0:y1, x0:x1], dtype=np.float32)
         if rings is not None:
             block = block - rings
-        smooth = ndimage.gaussian_filter(_sheared(block, lo, slope, z_ref), (sz, sxy, sxy), mode="nearest")
+        smooth = _filtered(_sheared(block, lo, slope, z_ref), sz, sxy)
         for z in range(z0, z1):
-            found = _peaks(smooth[z - lo], plan.threshold, plan.diameter_px)
-            out.append(found + [y0, x0] + (z - z_ref) * slope)
+            found = _peaks(smooth[z - lo], plan.threshold, plan.diameter_px) + [y0, x0] + (z - z_ref) * slope
+            inside = ((found[:, 0] >= y0) & (found[:, 0] <= y1 - 1) & (found[:, 1] >= x0) & (found[:, 1] <= x1 - 1))
+            out.append(found[inside])
     return out
 
 
@@ -168,7 +193,7 @@ def _filtered_sample(volume, slope, d_px, picks):
     for k in picks:
         lo, hi = max(0, k - reach), min(nz, k + reach + 1)
         block = np.asarray(volume[lo:hi], dtype=np.float32)
-        out.append(ndimage.gaussian_filter(_sheared(block, lo, slope, k), (sz, sxy, sxy), mode="nearest")[k - lo])
+        out.append(_filtered(_sheared(block, lo, slope, k), sz, sxy)[k - lo])
     return out
 
 
@@ -292,6 +317,7 @@ def link_centres(centres: list[np.ndarray], d_px: float) -> pd.DataFrame:
                 tracks.append({"zs": [z], "ys": [float(pts[j, 0])], "xs": [float(pts[j, 1])], "missing": 0})
                 still.append(len(tracks) - 1)
         active = still
+    tracks = _join_broken(tracks, d_px)
     fid = 0
     for tr in tracks:
         long_enough = tr["zs"][-1] - tr["zs"][0] + 1 >= _MIN_LENGTH * d_px
@@ -299,6 +325,72 @@ def link_centres(centres: list[np.ndarray], d_px: float) -> pd.DataFrame:
         fid += long_enough
         rows.extend({"z": z, "y": y, "x": x, "filament": label} for z, y, x in zip(tr["zs"], tr["ys"], tr["xs"]))
     return pd.DataFrame(rows, columns=["z", "y", "x", "filament"])
+
+
+def _line_at(track: dict, z: float, head: bool) -> np.ndarray:
+    """A track's centre at slice z extrapolated by a straight line through its first (``head``) or
+    last ``_HISTORY`` detections."""
+    part = slice(0, _HISTORY) if head else slice(-_HISTORY, None)
+    zs = np.array(track["zs"][part], float)
+    yx = np.column_stack([track["ys"][part], track["xs"][part]])
+    if len(zs) < 3:
+        return yx[0] if head else yx[-1]
+    a = np.polyfit(zs, yx, 1)
+    return a[1] + a[0] * z
+
+
+def _join_broken(tracks: list[dict], d_px: float) -> list[dict]:
+    """Join tracks broken where a fibre's detections vanished for longer than ``_MEMORY`` slices.
+
+    A track that ends and another that begins up to ``_JOIN_GAP`` diameters of slices later are the
+    same fibre when one's straight-line extrapolation across the gap (from its last, or first,
+    ``_HISTORY`` detections; a track shorter than ``_MIN_LENGTH`` diameters is only extrapolated
+    onto) meets the other within ``_GATE d`` plus 2% of the gap, and the other's within twice that
+    (the last detections before a fibre fades are often pulled aside): neighbouring fibres lie a
+    diameter apart. Pairs are chosen by one global assignment on the mean of those distances;
+    chains (a then b then c) are followed.
+    """
+    max_gap = _JOIN_GAP * d_px
+    long_enough = [tr["zs"][-1] - tr["zs"][0] + 1 >= _MIN_LENGTH * d_px for tr in tracks]
+    first = np.array([tr["zs"][0] for tr in tracks])
+    last = np.array([tr["zs"][-1] for tr in tracks])
+    big = 1e6
+    ends = [a for a in range(len(tracks))]
+    cost = np.full((len(tracks), len(tracks)), big)
+    for a in ends:
+        gaps = first - last[a]
+        for b in np.flatnonzero((gaps > 0) & (gaps <= max_gap)):
+            if not (long_enough[a] or long_enough[b]):
+                continue
+            gate = _GATE * d_px + 0.02 * gaps[b]
+            misses = []
+            if long_enough[a]:
+                misses.append(np.hypot(*(_line_at(tracks[a], first[b], head=False)
+                                         - [tracks[b]["ys"][0], tracks[b]["xs"][0]])))
+            if long_enough[b]:
+                misses.append(np.hypot(*(_line_at(tracks[b], last[a], head=True)
+                                         - [tracks[a]["ys"][-1], tracks[a]["xs"][-1]])))
+            if min(misses) <= gate and max(misses) <= 2 * gate:
+                cost[a, b] = float(np.mean(misses))
+    if not (cost < big).any():
+        return tracks
+    rows, cols = linear_sum_assignment(cost)
+    after = {int(a): int(b) for a, b in zip(rows, cols) if cost[a, b] < big}
+    before = set(after.values())
+    joined = []
+    for a in range(len(tracks)):
+        if a in before:
+            continue                                   # part of a chain begun earlier
+        chain = {"zs": [], "ys": [], "xs": []}
+        k = a
+        while True:
+            for key in chain:
+                chain[key].extend(tracks[k][key])
+            if k not in after:
+                break
+            k = after[k]
+        joined.append(chain)
+    return joined
 
 
 def _predict(track: dict, z: int) -> np.ndarray:
@@ -344,6 +436,10 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
     inner = ((yy >= y0 + band) & (yy < y1 - band) & (xx >= x0 + band) & (xx < x1 - band)).ravel()
     if not inner.any():
         inner[:] = True
+        band = 0
+    inner_shape = (y1 - y0 - 2 * band, x1 - x0 - 2 * band)
+    r = plan.diameter_px / 2
+    disc = np.add.outer(np.arange(-int(r), int(r) + 1) ** 2, np.arange(-int(r), int(r) + 1) ** 2) <= r * r
     pts = np.column_stack([yy.ravel(), xx.ravel()])[inner].astype(np.float64)
     d_mm = plan.diameter_px * math.sqrt(spacing[1] * spacing[2])
     single = math.pi * plan.diameter_px**2 / 4
@@ -391,7 +487,7 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
         near_side = ((centres[:, 0] - y0 < band + half) | (y1 - 1 - centres[:, 0] < band + half)
                      | (centres[:, 1] - x0 < band + half) | (x1 - 1 - centres[:, 1] < band + half))
         rows.append({"z": z, "n_sections": len(ids), "n_pixels": len(pts), "residual": residual,
-                     "unexplained": float(np.count_nonzero((data > 0.5) & (model < 0.25)) / single),
+                     "unexplained": _missing_sections(data - model, inner_shape, disc),
                      "unsupported": int(np.count_nonzero((mass < 0.5 * area) & ~near_side))})
         if worst is None or residual > worst["residual"]:
             worst = {"z": z, "yx": pts.astype(np.int32), "data": data.astype(np.float32),
@@ -404,6 +500,14 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
                     per_filament[(int(fid), z)] = float(np.sqrt(total[j] / count[j]) / noise)
     background, foreground = np.median(np.array(levels), axis=0)
     return pd.DataFrame(rows, columns=SLICE_COLUMNS[:-1]), per_filament, worst, (background, foreground), edge
+
+
+def _missing_sections(residual: np.ndarray, shape, disc) -> int:
+    """Sections the model leaves out: places where the residual (data less model, occupancy units),
+    averaged over a section's disc, exceeds half a section (a matched filter: one pixel's noise
+    does not reach it, a lost fibre's section does). Counted as connected regions."""
+    mean = ndimage.correlate(residual.reshape(shape), disc / disc.sum(), mode="constant")
+    return int(ndimage.label(mean > 0.5)[1])
 
 
 def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, threshold: float | None = None,
@@ -459,11 +563,16 @@ def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, th
         flags.append("unexplained_blobs")
         found.append(f"{short} detections belong to tracks shorter than {_MIN_LENGTH:g} diameters; they are kept "
                      f"with filament = -1")
-    poor = quality[quality.coverage < 0.95]
+    # within a diameter of the image's sides a section is cut and often missed; judge the detection
+    # of every fibre over the slices where its centre lies farther inside
+    inside = ((tracks.y >= d_px) & (tracks.y <= ny - 1 - d_px) & (tracks.x >= d_px) & (tracks.x <= nx - 1 - d_px))
+    seen = (~tracks.interpolated)[inside].groupby(tracks.filament[inside]).agg(["mean", "size"])
+    poor = seen[(seen["size"] >= _MIN_LENGTH * d_px) & (seen["mean"] < 0.95)]
     if len(poor):
         flags.append("filaments_lost")
-        found.append(f"{len(poor)} of {len(quality)} fibres detected in less than 95% of the slices where they "
-                     f"must be")
+        found.append(f"{len(poor)} of {len(quality)} fibres detected in less than 95% of their slices more than a "
+                     f"diameter inside the image: " + ", ".join(f"{int(f)} ({100 * m:.0f}%)"
+                                                                for f, m in poor["mean"].items()))
     slices["poor_fit"] = _poor_fit(slices)
     bad = slices[slices.poor_fit]
     if len(bad):
