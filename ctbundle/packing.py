@@ -131,20 +131,25 @@ def fibre_direction(volume, n_samples: int = 4, half_depth: int = 6) -> np.ndarr
     return axis[1:] / axis[0]
 
 
-def _sheared(block: np.ndarray, z_first: int, slope: np.ndarray, z_ref: float) -> np.ndarray:
+def _sheared(block: np.ndarray, z_first: int, slope: np.ndarray, z_ref: float):
     """Each slice of ``block`` (its first is slice ``z_first``) shifted by ``-(z - z_ref) * slope``, so that
-    fibres along ``slope`` stand parallel to z (linear interpolation)."""
-    out = np.empty_like(block)
+    fibres along ``slope`` stand parallel to z (linear interpolation), on a canvas padded (by
+    mirroring) by the largest shift so that nothing near the sides is shifted out of it. Returns the
+    canvas and its padding ``(py, px)``: pixel (y, x) of slice ``z_ref`` lies at ``(y + py, x + px)``."""
+    reach = max(abs(z_first - z_ref), abs(z_first + block.shape[0] - 1 - z_ref))
+    py, px = (int(math.ceil(reach * abs(s))) + 1 for s in slope)
+    padded = np.pad(block, ((0, 0), (py, py), (px, px)), mode="reflect")
+    out = np.empty_like(padded)
     for k in range(block.shape[0]):
-        out[k] = ndimage.shift(block[k], -(z_first + k - z_ref) * slope, order=1, mode="nearest")
-    return out
+        out[k] = ndimage.shift(padded[k], -(z_first + k - z_ref) * slope, order=1, mode="mirror")
+    return out, (py, px)
 
 
 def _filtered(block, sz, sxy):
     """The detection filter on a sheared block: a Gaussian cut at 3 sigma (the reach read either side
     of a slab, so that a slice's result does not depend on where the slabs begin); mirrored at
-    the volume's ends along z, so that the end slices average as many slices as the others."""
-    return ndimage.gaussian_filter(block, (sz, sxy, sxy), mode=("mirror", "nearest", "nearest"), truncate=3.0)
+    the volume's ends and sides, so that a section near them is not stretched into the border."""
+    return ndimage.gaussian_filter(block, (sz, sxy, sxy), mode="mirror", truncate=3.0)
 
 
 def detect_centres(volume, plan: SegmentationPlan, slope=(0.0, 0.0), *, slab: int = 32,
@@ -176,9 +181,11 @@ def detect_centres(volume, plan: SegmentationPlan, slope=(0.0, 0.0), *, slab: in
         block = np.asarray(volume[lo:hi, y0:y1, x0:x1], dtype=np.float32)
         if rings is not None:
             block = block - rings
-        smooth = _filtered(_sheared(block, lo, slope, z_ref), sz, sxy)
+        canvas, (py, px) = _sheared(block, lo, slope, z_ref)
+        smooth = _filtered(canvas, sz, sxy)
         for z in range(z0, z1):
-            found = _peaks(smooth[z - lo], plan.threshold, plan.diameter_px) + [y0, x0] + (z - z_ref) * slope
+            found = (_peaks(smooth[z - lo], plan.threshold, plan.diameter_px) + [y0 - py, x0 - px]
+                     + (z - z_ref) * slope)
             inside = ((found[:, 0] >= y0) & (found[:, 0] <= y1 - 1) & (found[:, 1] >= x0) & (found[:, 1] <= x1 - 1))
             out.append(found[inside])
     return out
@@ -193,7 +200,8 @@ def _filtered_sample(volume, slope, d_px, picks):
     for k in picks:
         lo, hi = max(0, k - reach), min(nz, k + reach + 1)
         block = np.asarray(volume[lo:hi], dtype=np.float32)
-        out.append(_filtered(_sheared(block, lo, slope, k), sz, sxy)[k - lo])
+        canvas, (py, px) = _sheared(block, lo, slope, k)
+        out.append(_filtered(canvas, sz, sxy)[k - lo, py:py + block.shape[1], px:px + block.shape[2]])
     return out
 
 
@@ -211,6 +219,43 @@ def _extrema_levels(sample, d_px) -> tuple[float, float]:
     return float(np.median(np.concatenate(tops))), float(np.median(np.concatenate(bottoms)))
 
 
+def _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, spacing_yx) -> float:
+    """The diameter (pixels) whose round sections at ``centres`` best explain slices ``picks``.
+
+    The union model of :mod:`ctbundle.track` (sections added, clipped at 1, edges blurred) with
+    levels fitted by least squares, over diameters from 0.5 to 1.05 times the spacing of
+    neighbouring centres (2.5% steps) and edge widths of 0.5-3 pixels; the sum of squared misfits
+    over the slices is least at the answer. Pixels within a spacing of the sides are left out.
+    """
+    band = int(math.ceil(spacing_px)) + 1
+    scale = np.asarray(spacing_yx, np.float64)
+    h = math.sqrt(spacing_yx[0] * spacing_yx[1])
+    slices = []
+    for k, pts_k in zip(picks, centres):
+        image = _denoise(volume[int(k)], denoise, sigma_px)
+        ny, nx = image.shape
+        if ny <= 2 * band or nx <= 2 * band or not len(pts_k):
+            continue
+        yy, xx = np.mgrid[band:ny - band, band:nx - band]
+        slices.append((np.column_stack([yy.ravel(), xx.ravel()]).astype(np.float64),
+                       image[band:ny - band, band:nx - band].ravel().astype(np.float64), pts_k.astype(np.float64)))
+    if not slices:
+        return spacing_px
+    best, best_d = np.inf, spacing_px
+    for d in spacing_px * np.arange(0.5, 1.0501, 0.025):
+        for edge in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0):
+            total = 0.0
+            for pts, intensity, c in slices:
+                model, _, _ = _kernels.union_occupancy(pts, np.zeros(len(pts)), c, np.zeros((len(c), 2)),
+                                                       np.zeros((len(c), 2)), d * h / 2, scale, edge)
+                design = np.column_stack([model, np.ones(len(model))])
+                coef = np.linalg.lstsq(design, intensity, rcond=None)[0]
+                total += float(np.sum((intensity - design @ coef) ** 2))
+            if total < best:
+                best, best_d = total, float(d)
+    return best_d
+
+
 def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, threshold: float | None = None,
                  denoise: str = "gaussian", sigma_px: float = 1.0, n_samples: int = 8):
     """The fibres' direction, diameter and threshold for :func:`track_packing`.
@@ -222,7 +267,9 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
     (the qim3d fibre volume: Ashman's D 1.8-1.9 for a two-Gaussian mixture). The diameter, unless given, is the median distance from each
     detected centre to its nearest neighbour (the diameter of a touching packing, larger by the
     typical gap where fibres do not touch), detected with a guess of 6 pixels and again with each
-    answer until it changes by less than 5% (at most five rounds).
+    answer until it changes by less than 5% (at most five rounds), then refined by fitting the
+    model of round sections at those centres to the slices (:func:`_fitted_diameter`): where the
+    fibres do not touch, their spacing exceeds their diameter.
 
     Returns
     -------
@@ -268,8 +315,11 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
         if done:
             break
     if not given:
-        notes.append(f"fibre diameter {d:.2f} px ({d * math.sqrt(dy * dx):.3g} mm) from the spacing of neighbouring "
-                     f"centres (a touching packing); give --diameter to be sure")
+        spacing_px = d
+        centres = [_peaks(s, level, d) for s in sample]
+        d = _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, (dy, dx))
+        notes.append(f"fibre diameter {d:.2f} px ({d * math.sqrt(dy * dx):.3g} mm) fitted to the sections "
+                     f"(neighbouring centres lie {spacing_px:.2f} px apart); give --diameter to be sure")
     means = (matrix, fibre)
     plan = SegmentationPlan(threshold=float(level), background=float(means[0]), foreground=float(means[1]),
                             denoise=denoise, sigma_px=float(sigma_px), roi=(0, ny, 0, nx), diameter_px=float(d),

@@ -34,7 +34,8 @@ import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
 __all__ = ["score_tracks", "run_validation", "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS",
-           "PhantomCase", "draw_case", "random_cases", "tight_cases", "run_phantom_cases", "RANDOM_RANGES"]
+           "PhantomCase", "draw_case", "random_cases", "tight_cases", "run_phantom_cases", "RANDOM_RANGES",
+           "PACKING_TARGETS", "PACKING_RANGES", "draw_packing_case", "score_packing", "run_packing_cases"]
 
 # ctbundle's tracking targets on the grid, with d about 12 voxels
 TARGETS = {8.0: dict(recall=0.995, rms_px=0.3, switches=0, complete=True),
@@ -300,6 +301,100 @@ def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress
         rows.append({"case": k if indices is None else int(indices[k]), **case.__dict__,
                      "shape": "x".join(map(str, volume.shape)), **score,
                      "flags": ",".join(result.flags), "phantom_s": t1 - t0, "track_s": t2 - t1})
+    return pd.DataFrame(rows)
+
+
+# -- dense fibre packings (ctbundle.packing) ---------------------------------------------------------------
+
+# targets for packings of fibres a few voxels across, by contrast-to-noise band; scored over the truth more
+# than half a diameter inside the image (a section cut by the side has no maximum); ``inside`` is the
+# fraction of the fibres that stay a diameter inside the image in every slice followed end to end
+PACKING_TARGETS = {"high": dict(recall=0.98, rms_px=0.4, switches=0, inside=0.95),   # cnr >= 3
+                   "low": dict(recall=0.95, rms_px=0.6, switches=0, inside=0.90)}    # 2 <= cnr < 3
+# the ranges packing cases are drawn from (uniform): see draw_packing_case
+PACKING_RANGES = dict(diameter_px=(4.0, 12.0), cnr=(2.0, 6.0), tilt_deg=(0.0, 12.0), tilt_spread_deg=(0.0, 1.5),
+                      wave_px=(0.0, 1.5), gap=(0.0, 0.15), fill_attempts=(5, 60), psf_px=(0.5, 1.2),
+                      diameter_spread=(0.0, 0.06), depth_d=(10.0, 20.0), side_d=(8.0, 16.0))
+
+
+def draw_packing_case(rng: np.random.Generator) -> dict:
+    """Keyword arguments of :func:`ctbundle.packing_phantom.make_packing_phantom` drawn from
+    :data:`PACKING_RANGES`: diameter, contrast-to-noise, common tilt (any azimuth), each fibre's
+    deviation from it, waviness (period 10-30 d), clearance, packing density (placement attempts),
+    point-spread function and diameter spread uniform; the volume 10-20 d deep and 8-16 d across."""
+    R = PACKING_RANGES
+
+    def u(key):
+        lo, hi = R[key]
+        return float(rng.uniform(lo, hi))
+
+    d = round(u("diameter_px"), 2)
+    shape = (int(u("depth_d") * d), int(u("side_d") * d), int(u("side_d") * d))
+    return dict(shape=shape, diameter_px=d, cnr=round(u("cnr"), 2), tilt_deg=round(u("tilt_deg"), 2),
+                tilt_azimuth_deg=round(float(rng.uniform(0, 360)), 1), tilt_spread_deg=round(u("tilt_spread_deg"), 2),
+                wave_px=round(u("wave_px"), 2), wave_period=round(float(rng.uniform(10, 30)) * d, 1),
+                gap=round(u("gap"), 3), fill_attempts=int(rng.integers(*R["fill_attempts"])),
+                psf_px=round(u("psf_px"), 2), diameter_spread=round(u("diameter_spread"), 3))
+
+
+def score_packing(tracks: pd.DataFrame, truth: pd.DataFrame, shape, diameter_px: float) -> dict:
+    """:func:`score_tracks` over the true centres more than d/2 inside the image, and ``inside``:
+    the fraction of the fibres that stay a diameter inside it in every slice that one track follows
+    over 95% of them without a switch (``n_inside`` of them)."""
+    nz, ny, nx = shape
+    d = diameter_px
+
+    def within(t, margin):
+        return (t.y >= margin) & (t.y <= ny - 1 - margin) & (t.x >= margin) & (t.x <= nx - 1 - margin)
+
+    score = score_tracks(tracks, truth[within(truth, d / 2)], d)
+    per = truth.groupby("filament")
+    stay = [f for f, t in per if len(t) == nz and within(t, d).all()]
+    inner = score_tracks(tracks, truth[truth.filament.isin(stay)], d) if stay else dict(complete=0, switches=0)
+    return {**score, "n_inside": len(stay), "inside": inner["complete"] / len(stay) if stay else np.nan,
+            "inside_switches": inner["switches"]}
+
+
+def run_packing_cases(k: int, *, seed: int = 0, progress: bool = False) -> pd.DataFrame:
+    """Draw ``k`` packing phantoms (:func:`draw_packing_case`, case j with ``rng = seed + j``), track
+    them as :func:`ctbundle.packing.track_packing` does with defaults (diameter learned) and score
+    them; one row per case with its parameters, scores, the CNR band's verdict (``meets``) and
+    whether a miss was flagged (``flagged``)."""
+    from .packing import track_packing
+    from .packing_phantom import make_packing_phantom
+
+    rng = np.random.default_rng(seed)
+    cases = [draw_packing_case(rng) for _ in range(k)]
+    iterator = enumerate(cases)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, total=k, desc="validating packings", unit="case")
+    rows = []
+    for j, kw in iterator:
+        row = {"case": j, **{key: ("x".join(map(str, v)) if isinstance(v, tuple) else v) for key, v in kw.items()}}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = time.perf_counter()
+            volume, truth = make_packing_phantom(rng=seed + j, **kw)
+            t1 = time.perf_counter()
+            try:
+                result = track_packing(volume, (1.0, 1.0, 1.0))
+                flags = result.flags
+            except ValueError as exc:
+                result, flags = None, (f"error: {exc}",)
+            t2 = time.perf_counter()
+        if result is None:
+            rows.append({**row, "recall": 0.0, "meets": False, "flagged": True, "flags": flags[0]})
+            continue
+        score = score_packing(result.tracks, truth, volume.shape, kw["diameter_px"])
+        target = PACKING_TARGETS["high" if kw["cnr"] >= 3 else "low"]
+        meets = bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"]
+                     and score["switches"] == 0 and not (score["inside"] < target["inside"]))
+        rows.append({**row, **score, "diameter_found_px": result.plan.diameter_px, "n_tracks": result.n_filaments,
+                     "residual": float(result.slices.residual.median()), "meets": meets,
+                     "flagged": any(f in FAILURE_FLAGS for f in flags), "flags": ",".join(flags),
+                     "phantom_s": t1 - t0, "track_s": t2 - t1})
     return pd.DataFrame(rows)
 
 
