@@ -110,6 +110,9 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
     tracking = track_volume(volume, voxel_size_mm, n_filaments=n_filaments, diameter_mm=diameter_mm,
                             threshold=threshold, denoise=denoise, sigma_px=sigma_px, workers=workers,
                             progress=progress)
+    if tracking.mode == "packing":
+        raise ValueError("the volume is a dense packing of fibres, not a bundle between clamps (see the warnings); "
+                         "analyze measures bundles: track its fibres with `ctbundle track`")
     if "tracks_incomplete" in tracking.flags and not allow_incomplete:
         raise IncompleteTracking(tracking)
     d_mm = diameter_mm if diameter_mm is not None else tracking.plan.diameter_px * (

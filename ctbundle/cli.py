@@ -130,9 +130,15 @@ def _cmd_phantom(args) -> int:
 
 def _tracking_summary(result, vol, elapsed) -> None:
     q = result.quality
-    print(f"tracked      {len(q)} filaments in {vol.shape[0]} slices of {vol.path} ({elapsed:.1f} s)")
-    print(f"start slice  {result.start_slice}; threshold {result.plan.threshold:.4g}; "
-          f"diameter {result.plan.diameter_px:.2f} px")
+    if result.mode == "packing":
+        print(f"tracked      {len(q)} fibres of a dense packing in {vol.shape[0]} slices of {vol.path} "
+              f"({elapsed:.1f} s; detected along the fibres and linked)")
+        print(f"packing      threshold {result.plan.threshold:.4g} (along the fibres); "
+              f"diameter {result.plan.diameter_px:.2f} px")
+    else:
+        print(f"tracked      {len(q)} filaments in {vol.shape[0]} slices of {vol.path} ({elapsed:.1f} s)")
+        print(f"start slice  {result.start_slice}; threshold {result.plan.threshold:.4g}; "
+              f"diameter {result.plan.diameter_px:.2f} px")
     for z0, z1 in result.excluded:
         print(f"left out     slices {z0}-{z1} (clamp)")
     if len(q):
@@ -157,7 +163,7 @@ def _cmd_track(args) -> int:
     out = check_output(args.out, args.force)  # before the work, not after
     vol = _open(args)
     start = time.perf_counter()
-    result = track_volume(vol.data, vol.voxel_size_mm, **_tracking_kwargs(args))
+    result = track_volume(vol.data, vol.voxel_size_mm, mode=args.mode, **_tracking_kwargs(args))
     elapsed = time.perf_counter() - start
     write_tracking(result, out, force=args.force)
     _tracking_summary(result, vol, elapsed)
@@ -548,6 +554,10 @@ def build_parser() -> argparse.ArgumentParser:
                            description="Segment every slice, split touching filaments, and track each filament "
                                        "through z. Writes DIR/cross_sections.csv, DIR/tracks.csv, DIR/quality.csv, "
                                        "DIR/slices.csv.")
+    track.add_argument("--mode", choices=("auto", "bundle", "packing"), default="auto",
+                       help="bundle: n filaments from clamp to clamp; packing: the fibres of a dense packing, "
+                            "detected along the fibres and linked; auto (default) takes a packing where the "
+                            "volume's median lies inside the fibres or the start slice holds more than 64 sections")
     track.set_defaults(func=_cmd_track)
 
     ana = sub.add_parser("analyze", parents=[_volume_options(), _tracking_options()],

@@ -47,6 +47,8 @@ import numpy as np
 import pandas as pd
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import _kernels
@@ -219,6 +221,33 @@ def _extrema_levels(sample, d_px) -> tuple[float, float]:
     return float(np.median(np.concatenate(tops))), float(np.median(np.concatenate(bottoms)))
 
 
+def _occupancy(pts, data, centres, slopes, a_mm, scale, edge, tile: int = 48):
+    """:func:`ctbundle._kernels.union_occupancy` over a whole slice, tile by tile: each square tile of
+    ``tile`` pixels sees only the sections whose centres lie within the tile plus a section's reach,
+    so the cost grows with the pixels, not with pixels times sections. Returns the same
+    ``(model, owner, mass)``."""
+    model = np.zeros(len(pts))
+    owner = np.full(len(pts), -1, np.int64)
+    mass = np.zeros(len(centres))
+    if not len(pts):
+        return model, owner, mass
+    h = math.sqrt(scale[0] * scale[1])
+    slope_len = np.hypot(slopes[:, 0], slopes[:, 1]) if len(slopes) else np.zeros(0)
+    reach = (a_mm / h) * (1.0 + (slope_len.max() if len(slope_len) else 0.0)) + 4.0 * edge + 2.0
+    keys = np.floor(pts / tile).astype(np.int64)
+    order = np.lexsort((keys[:, 1], keys[:, 0]))
+    bounds = np.flatnonzero(np.any(np.diff(keys[order], axis=0) != 0, axis=1)) + 1
+    for part in np.split(order, bounds):
+        lo, hi = pts[part].min(axis=0) - reach, pts[part].max(axis=0) + reach
+        near = np.flatnonzero(np.all((centres >= lo) & (centres <= hi), axis=1)) if len(centres) else np.zeros(0, int)
+        m, own, ms = _kernels.union_occupancy(pts[part], data[part], centres[near], slopes[near],
+                                              np.zeros((len(near), 2)), a_mm, scale, edge)
+        model[part] = m
+        owner[part] = np.where(own >= 0, near[np.maximum(own, 0)], -1)
+        mass[near] += ms
+    return model, owner, mass
+
+
 def _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, spacing_yx) -> float:
     """The diameter (pixels) whose round sections at ``centres`` best explain slices ``picks``.
 
@@ -246,8 +275,7 @@ def _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, spac
         for edge in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0):
             total = 0.0
             for pts, intensity, c in slices:
-                model, _, _ = _kernels.union_occupancy(pts, np.zeros(len(pts)), c, np.zeros((len(c), 2)),
-                                                       np.zeros((len(c), 2)), d * h / 2, scale, edge)
+                model = _occupancy(pts, np.zeros(len(pts)), c, np.zeros((len(c), 2)), d * h / 2, scale, edge)[0]
                 design = np.column_stack([model, np.ones(len(model))])
                 coef = np.linalg.lstsq(design, intensity, rcond=None)[0]
                 total += float(np.sum((intensity - design @ coef) ** 2))
@@ -338,17 +366,7 @@ def link_centres(centres: list[np.ndarray], d_px: float) -> pd.DataFrame:
     active: list[int] = []
     rows = []
     for z, pts in enumerate(centres):
-        if active:
-            preds = np.array([_predict(tracks[t], z) for t in active])
-            cost = np.hypot(preds[:, None, 0] - pts[None, :, 0], preds[:, None, 1] - pts[None, :, 1]) \
-                if len(pts) else np.zeros((len(active), 0))
-            big = 1e6
-            cost = np.where(cost <= gate, cost, big)
-            r, c = linear_sum_assignment(cost) if cost.size else (np.zeros(0, int), np.zeros(0, int))
-            ok = cost[r, c] < big
-            matched = dict(zip(r[ok], c[ok]))
-        else:
-            matched = {}
+        matched = _match(np.array([_predict(tracks[t], z) for t in active]).reshape(-1, 2), pts, gate)
         claimed = set(matched.values())
         still = []
         for k, t in enumerate(active):
@@ -375,6 +393,35 @@ def link_centres(centres: list[np.ndarray], d_px: float) -> pd.DataFrame:
         fid += long_enough
         rows.extend({"z": z, "y": y, "x": x, "filament": label} for z, y, x in zip(tr["zs"], tr["ys"], tr["xs"]))
     return pd.DataFrame(rows, columns=["z", "y", "x", "filament"])
+
+
+def _match(preds: np.ndarray, pts: np.ndarray, gate: float) -> dict:
+    """Predictions matched to detections (index -> index) by least total distance, none farther than
+    ``gate``: one assignment per group of predictions and detections linked by candidate pairs
+    (a k-d tree finds them), so the cost grows with the number of fibres, not with its square."""
+    if not len(preds) or not len(pts):
+        return {}
+    pairs = cKDTree(preds).sparse_distance_matrix(cKDTree(pts), gate, output_type="ndarray")
+    if not len(pairs):
+        return {}
+    i, j, dist = pairs["i"], pairs["j"], pairs["v"]
+    n = len(preds)
+    graph = coo_matrix((np.ones(len(i)), (i, n + j)), shape=(n + len(pts), n + len(pts)))
+    _, group = connected_components(graph, directed=False)
+    matched = {}
+    for g in np.unique(group[i]):
+        sel = group[i] == g
+        rows, cols = np.unique(i[sel]), np.unique(j[sel])
+        if len(rows) == 1 and len(cols) == 1:
+            matched[int(rows[0])] = int(cols[0])
+            continue
+        cost = np.full((len(rows), len(cols)), 1e6)
+        cost[np.searchsorted(rows, i[sel]), np.searchsorted(cols, j[sel])] = dist[sel]
+        r, c = linear_sum_assignment(cost)
+        for a, b in zip(r, c):
+            if cost[a, b] < 1e6:
+                matched[int(rows[a])] = int(cols[b])
+    return matched
 
 
 def _line_at(track: dict, z: float, head: bool) -> np.ndarray:
@@ -404,28 +451,31 @@ def _join_broken(tracks: list[dict], d_px: float) -> list[dict]:
     long_enough = [tr["zs"][-1] - tr["zs"][0] + 1 >= _MIN_LENGTH * d_px for tr in tracks]
     first = np.array([tr["zs"][0] for tr in tracks])
     last = np.array([tr["zs"][-1] for tr in tracks])
-    big = 1e6
-    ends = [a for a in range(len(tracks))]
-    cost = np.full((len(tracks), len(tracks)), big)
-    for a in ends:
-        gaps = first - last[a]
-        for b in np.flatnonzero((gaps > 0) & (gaps <= max_gap)):
-            if not (long_enough[a] or long_enough[b]):
+    heads = np.array([[tr["ys"][0], tr["xs"][0]] for tr in tracks]).reshape(-1, 2)
+    tails = np.array([[tr["ys"][-1], tr["xs"][-1]] for tr in tracks]).reshape(-1, 2)
+    # candidate pairs: a start within the farthest a fibre can drift over the longest gap of an end
+    drift = 2 * (_GATE * d_px + 0.02 * max_gap) + max_gap * 0.25
+    candidates = cKDTree(tails).query_ball_tree(cKDTree(heads), drift) if len(tracks) else []
+    options = []
+    for a, near in enumerate(candidates):
+        for b in near:
+            gap = first[b] - last[a]
+            if not (0 < gap <= max_gap) or not (long_enough[a] or long_enough[b]):
                 continue
-            gate = _GATE * d_px + 0.02 * gaps[b]
+            gate = _GATE * d_px + 0.02 * gap
             misses = []
             if long_enough[a]:
-                misses.append(np.hypot(*(_line_at(tracks[a], first[b], head=False)
-                                         - [tracks[b]["ys"][0], tracks[b]["xs"][0]])))
+                misses.append(float(np.hypot(*(_line_at(tracks[a], first[b], head=False) - heads[b]))))
             if long_enough[b]:
-                misses.append(np.hypot(*(_line_at(tracks[b], last[a], head=True)
-                                         - [tracks[a]["ys"][-1], tracks[a]["xs"][-1]])))
+                misses.append(float(np.hypot(*(_line_at(tracks[b], last[a], head=True) - tails[a]))))
             if min(misses) <= gate and max(misses) <= 2 * gate:
-                cost[a, b] = float(np.mean(misses))
-    if not (cost < big).any():
-        return tracks
-    rows, cols = linear_sum_assignment(cost)
-    after = {int(a): int(b) for a, b in zip(rows, cols) if cost[a, b] < big}
+                options.append((float(np.mean(misses)), a, b))
+    after: dict[int, int] = {}
+    taken = set()
+    for _, a, b in sorted(options):                    # best first; each end and each start once
+        if a not in after and b not in taken:
+            after[a] = b
+            taken.add(b)
     before = set(after.values())
     joined = []
     for a in range(len(tracks)):
@@ -509,8 +559,7 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
             ids = t.filament.to_numpy()
             centres = t[["y", "x"]].to_numpy(np.float64)
             slopes = t[["slope_y", "slope_x"]].to_numpy(np.float64) * scale / spacing[0]
-        model, own, _ = _kernels.union_occupancy(pts, np.zeros(len(pts)), centres, slopes, np.zeros((len(ids), 2)),
-                                                 d_mm / 2, scale, edge)
+        model, own, _ = _occupancy(pts, np.zeros(len(pts)), centres, slopes, d_mm / 2, scale, edge)
         if np.ptp(model) > 0:
             contrast, background = np.polyfit(model, intensity, 1)
         else:
@@ -529,8 +578,7 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
         contrast = max(float(contrast), 1e-12)
         levels.append((background, background + contrast))
         data = (intensity - background) / contrast
-        _, _, mass = _kernels.union_occupancy(pts, data, centres, slopes, np.zeros((len(ids), 2)), d_mm / 2, scale,
-                                              edge)
+        _, _, mass = _occupancy(pts, data, centres, slopes, d_mm / 2, scale, edge)
         sq = (intensity - background - contrast * model) ** 2
         residual = float(np.sqrt(sq.mean()) / noise)
         area = single * np.sqrt(1.0 + (slopes**2).sum(axis=1))
