@@ -343,6 +343,8 @@ def _cmd_validate(args) -> int:
 
     from .validate import TARGETS, run_validation, validation_grid
 
+    if args.packing is not None:
+        return _validate_packings(args)
     if args.random is not None or args.tight:
         return _validate_phantom_cases(args)
     indices = None
@@ -400,6 +402,34 @@ def _validate_phantom_cases(args) -> int:
     which = f" (cases {', '.join(str(int(c)) for c in silent.case)})" if len(silent) else ""
     print(f"missed       {len(missed)} of {len(table)}; {len(missed) - len(silent)} of them raised a failure flag, "
           f"{len(silent)} silently{which}")
+    if args.out:
+        table.to_csv(args.out, index=False, float_format="%.4f")
+        print(f"wrote        {args.out}")
+    return 0
+
+
+def _validate_packings(args) -> int:
+    """``validate --packing K``: dense fibre packings drawn at random, judged by their CNR band."""
+    import pandas as pd
+
+    from .validate import PACKING_TARGETS, run_packing_cases
+
+    if args.packing < 1:
+        raise ValueError(f"--packing {args.packing}: give the number of cases to draw (1 or more)")
+    table = run_packing_cases(args.packing, seed=args.seed, progress=args.progress)
+    cols = ["case", "shape", "diameter_px", "diameter_found_px", "cnr", "tilt_deg", "gap", "recall", "rms_px",
+            "switches", "n_inside", "inside", "residual", "meets", "flags"]
+    with pd.option_context("display.width", 250, "display.max_rows", 1000, "display.max_colwidth", 60):
+        print(table[[c for c in cols if c in table]].round(3).to_string(index=False))
+    for band, target in PACKING_TARGETS.items():
+        part = table[(table.cnr >= 3) == (band == "high")]
+        if len(part):
+            print(f"cnr {'>= 3' if band == 'high' else '2-3'}: {int(part.meets.sum())} of {len(part)} cases meet "
+                  f"recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, "
+                  f"{100 * target['inside']:.0f}% of the fibres inside followed end to end")
+    missed = table[~table.meets.astype(bool)]
+    silent = missed[~missed.flagged.astype(bool)]
+    print(f"missed       {len(missed)} of {len(table)}; {len(silent)} silently")
     if args.out:
         table.to_csv(args.out, index=False, float_format="%.4f")
         print(f"wrote        {args.out}")
@@ -609,6 +639,8 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--random", type=int, metavar="K", help="K cases drawn at random from wide ranges of every "
                      "parameter, from both phantom generators (see ctbundle.validate.RANDOM_RANGES)")
     val.add_argument("--tight", action="store_true", help="the tight-bundle set (n = 8, 16, 24 at 720-1800 deg)")
+    val.add_argument("--packing", type=int, metavar="K", help="K dense fibre packings drawn at random (see "
+                     "ctbundle.validate.PACKING_RANGES), tracked as a packing")
     val.add_argument("--out", metavar="CSV", help="write the table")
     val.add_argument("--seed", type=int, default=0)
     val.add_argument("--workers", type=int)

@@ -66,6 +66,7 @@ _PEAK_SEPARATION = 0.6  # diameters: a local maximum closer than this to a brigh
 _ALONG = 1.5          # diameters: sigma of the detection filter along the fibres
 _ACROSS = 0.2         # diameters: its sigma across them (d/4 merged close neighbours' peaks: 2026-12-16)
 _JOIN_GAP = 8.0       # diameters: longest gap (in slices) across which broken tracks are joined
+_FIT_WINDOW = 128     # pixels: the central window of a slice in which diameter and edge blur are fitted
 
 
 def _smoothing(d_px: float) -> tuple[float, float]:
@@ -221,7 +222,7 @@ def _extrema_levels(sample, d_px) -> tuple[float, float]:
     return float(np.median(np.concatenate(tops))), float(np.median(np.concatenate(bottoms)))
 
 
-def _occupancy(pts, data, centres, slopes, a_mm, scale, edge, tile: int = 48):
+def _occupancy(pts, data, centres, slopes, a_mm, scale, edge, tile: int = 24):
     """:func:`ctbundle._kernels.union_occupancy` over a whole slice, tile by tile: each square tile of
     ``tile`` pixels sees only the sections whose centres lie within the tile plus a section's reach,
     so the cost grows with the pixels, not with pixels times sections. Returns the same
@@ -248,13 +249,34 @@ def _occupancy(pts, data, centres, slopes, a_mm, scale, edge, tile: int = 48):
     return model, owner, mass
 
 
+def _central_window(shape, margin: int, size: int = _FIT_WINDOW):
+    """Slices (rows, columns) of the central square of at most ``size`` pixels, ``margin`` from the sides."""
+    out = []
+    for n in shape:
+        lo, hi = margin, n - margin
+        if hi - lo > size:
+            lo = (n - size) // 2
+            hi = lo + size
+        out.append(slice(lo, max(lo, hi)))
+    return tuple(out)
+
+
+def _section_misfit(pts, intensity, centres, slopes, a_mm, scale, edge) -> float:
+    """Sum of squared misfits of the union model at ``pts`` with least-squares levels."""
+    model = _occupancy(pts, np.zeros(len(pts)), centres, slopes, a_mm, scale, edge)[0]
+    design = np.column_stack([model, np.ones(len(model))])
+    coef = np.linalg.lstsq(design, intensity, rcond=None)[0]
+    return float(np.sum((intensity - design @ coef) ** 2))
+
+
 def _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, spacing_yx) -> float:
     """The diameter (pixels) whose round sections at ``centres`` best explain slices ``picks``.
 
     The union model of :mod:`ctbundle.track` (sections added, clipped at 1, edges blurred) with
     levels fitted by least squares, over diameters from 0.5 to 1.05 times the spacing of
-    neighbouring centres (2.5% steps) and edge widths of 0.5-3 pixels; the sum of squared misfits
-    over the slices is least at the answer. Pixels within a spacing of the sides are left out.
+    neighbouring centres (10% steps, then 1.25% about the best) and edge widths of 0.5-3 pixels; the
+    sum of squared misfits over the slices is least at the answer. Each slice is compared in its
+    central window of at most ``_FIT_WINDOW`` pixels, a spacing or more from the sides.
     """
     band = int(math.ceil(spacing_px)) + 1
     scale = np.asarray(spacing_yx, np.float64)
@@ -262,26 +284,26 @@ def _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, spac
     slices = []
     for k, pts_k in zip(picks, centres):
         image = _denoise(volume[int(k)], denoise, sigma_px)
-        ny, nx = image.shape
-        if ny <= 2 * band or nx <= 2 * band or not len(pts_k):
+        rows, cols = _central_window(image.shape, band)
+        if rows.stop - rows.start < 4 or cols.stop - cols.start < 4 or not len(pts_k):
             continue
-        yy, xx = np.mgrid[band:ny - band, band:nx - band]
+        yy, xx = np.mgrid[rows, cols]
         slices.append((np.column_stack([yy.ravel(), xx.ravel()]).astype(np.float64),
-                       image[band:ny - band, band:nx - band].ravel().astype(np.float64), pts_k.astype(np.float64)))
+                       image[rows, cols].ravel().astype(np.float64), pts_k.astype(np.float64)))
     if not slices:
         return spacing_px
-    best, best_d = np.inf, spacing_px
-    for d in spacing_px * np.arange(0.5, 1.0501, 0.025):
-        for edge in (0.5, 0.75, 1.0, 1.5, 2.0, 3.0):
-            total = 0.0
-            for pts, intensity, c in slices:
-                model = _occupancy(pts, np.zeros(len(pts)), c, np.zeros((len(c), 2)), d * h / 2, scale, edge)[0]
-                design = np.column_stack([model, np.ones(len(model))])
-                coef = np.linalg.lstsq(design, intensity, rcond=None)[0]
-                total += float(np.sum((intensity - design @ coef) ** 2))
-            if total < best:
-                best, best_d = total, float(d)
-    return best_d
+
+    def misfit(d, edge):
+        return sum(_section_misfit(pts, inten, c, np.zeros((len(c), 2)), d * h / 2, scale, edge)
+                   for pts, inten, c in slices)
+
+    edges = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
+    coarse = [(misfit(d, e), d, e) for d in spacing_px * np.arange(0.5, 1.0501, 0.1) for e in edges]
+    _, d0, e0 = min(coarse)
+    near = [e for e in edges if abs(edges.index(e) - edges.index(e0)) <= 1]
+    fine = [(misfit(d, e), d, e) for d in d0 + spacing_px * np.arange(-0.075, 0.0751, 0.0125) for e in near
+            if 0.5 * spacing_px <= d <= 1.05 * spacing_px]
+    return float(min(fine + coarse)[1])
 
 
 def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, threshold: float | None = None,
@@ -344,8 +366,9 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
             break
     if not given:
         spacing_px = d
-        centres = [_peaks(s, level, d) for s in sample]
-        d = _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, (dy, dx))
+        fit = picks[np.unique(np.linspace(0, len(picks) - 1, min(len(picks), 3)).round().astype(int))]
+        centres = [_peaks(sample[list(picks).index(k)], level, d) for k in fit]
+        d = _fitted_diameter(volume, fit, centres, spacing_px, denoise, sigma_px, (dy, dx))
         notes.append(f"fibre diameter {d:.2f} px ({d * math.sqrt(dy * dx):.3g} mm) fitted to the sections "
                      f"(neighbouring centres lie {spacing_px:.2f} px apart); give --diameter to be sure")
     means = (matrix, fibre)
@@ -366,7 +389,7 @@ def link_centres(centres: list[np.ndarray], d_px: float) -> pd.DataFrame:
     active: list[int] = []
     rows = []
     for z, pts in enumerate(centres):
-        matched = _match(np.array([_predict(tracks[t], z) for t in active]).reshape(-1, 2), pts, gate)
+        matched = _match(_predictions(tracks, active, z) if active else np.zeros((0, 2)), pts, gate)
         claimed = set(matched.values())
         still = []
         for k, t in enumerate(active):
@@ -406,15 +429,19 @@ def _match(preds: np.ndarray, pts: np.ndarray, gate: float) -> dict:
         return {}
     i, j, dist = pairs["i"], pairs["j"], pairs["v"]
     n = len(preds)
+    # a prediction and a detection that are each other's only candidate: matched at once
+    alone = (np.bincount(i, minlength=n)[i] == 1) & (np.bincount(j, minlength=len(pts))[j] == 1)
+    matched = {int(a): int(b) for a, b in zip(i[alone], j[alone])}
+    i, j, dist = i[~alone], j[~alone], dist[~alone]
+    if not len(i):
+        return matched
     graph = coo_matrix((np.ones(len(i)), (i, n + j)), shape=(n + len(pts), n + len(pts)))
     _, group = connected_components(graph, directed=False)
-    matched = {}
-    for g in np.unique(group[i]):
-        sel = group[i] == g
+    order = np.argsort(group[i], kind="stable")
+    i, j, dist = i[order], j[order], dist[order]
+    bounds = np.flatnonzero(np.diff(group[i])) + 1
+    for sel in np.split(np.arange(len(i)), bounds):
         rows, cols = np.unique(i[sel]), np.unique(j[sel])
-        if len(rows) == 1 and len(cols) == 1:
-            matched[int(rows[0])] = int(cols[0])
-            continue
         cost = np.full((len(rows), len(cols)), 1e6)
         cost[np.searchsorted(rows, i[sel]), np.searchsorted(cols, j[sel])] = dist[sel]
         r, c = linear_sum_assignment(cost)
@@ -493,13 +520,30 @@ def _join_broken(tracks: list[dict], d_px: float) -> list[dict]:
     return joined
 
 
-def _predict(track: dict, z: int) -> np.ndarray:
-    zs = np.array(track["zs"][-_HISTORY:], float)
-    yx = np.column_stack([track["ys"][-_HISTORY:], track["xs"][-_HISTORY:]])
-    if len(zs) < 3:
-        return yx[-1]
-    a = np.polyfit(zs - zs[-1], yx, 1)
-    return a[1] + a[0] * (z - zs[-1])
+def _predictions(tracks: list[dict], active: list[int], z: int) -> np.ndarray:
+    """Each active track's centre at slice z (A, 2): a straight line through its last ``_HISTORY``
+    detections, least squares for all tracks at once; the last detection where there are fewer than 3."""
+    n = len(active)
+    zs = np.full((n, _HISTORY), np.nan)
+    yx = np.zeros((n, _HISTORY, 2))
+    for row, t in enumerate(active):
+        tr = tracks[t]
+        m = min(_HISTORY, len(tr["zs"]))
+        zs[row, :m] = tr["zs"][-m:]
+        yx[row, :m, 0] = tr["ys"][-m:]
+        yx[row, :m, 1] = tr["xs"][-m:]
+    have = np.isfinite(zs)
+    count = have.sum(axis=1)
+    last = yx[np.arange(n), np.maximum(count - 1, 0)]
+    w = have.astype(float)
+    zc = np.where(have, zs, 0.0)
+    mz = (w * zc).sum(axis=1) / np.maximum(count, 1)
+    dz = np.where(have, zc - mz[:, None], 0.0)
+    myx = (w[:, :, None] * yx).sum(axis=1) / np.maximum(count, 1)[:, None]
+    var = (dz**2).sum(axis=1)
+    slope = (dz[:, :, None] * (yx - myx[:, None, :])).sum(axis=1) / np.where(var > 0, var, 1.0)[:, None]
+    line = myx + slope * (z - mz)[:, None]
+    return np.where((count >= 3)[:, None] & (var > 0)[:, None], line, last)
 
 
 def _slice_noise(volume, plan: SegmentationPlan, n_pairs: int = 8, lag: int = 2) -> float:
@@ -564,21 +608,35 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
             contrast, background = np.polyfit(model, intensity, 1)
         else:
             contrast, background = plan.foreground - plan.background, plan.background
-        misfit = float(np.mean((intensity - background - contrast * model) ** 2))
-        return intensity, ids, centres, slopes, model, own, contrast, background, misfit
+        return intensity, ids, centres, slopes, model, own, contrast, background
 
     # the blur of the sections' edges (the scanner's and the denoising's together), fitted on a few slices
     nz = volume.shape[0]
     picks = np.unique(np.linspace(0, nz - 1, min(nz, 4)).round().astype(int))
+    rows, cols = _central_window((y1 - y0, x1 - x0), band)
+    window = np.zeros((y1 - y0, x1 - x0), bool)
+    window[rows, cols] = True
+    window = window.ravel()[inner]
     edges = [0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0]
-    edge = edges[int(np.argmin([sum(slice_model(int(z), e)[-1] for z in picks) for e in edges]))]
+    samples = []
+    for z in picks:
+        smooth = _denoise(volume[int(z)][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
+        t = by_z.get(int(z))
+        if t is not None and len(t) and window.any():
+            samples.append((smooth.ravel()[inner][window].astype(np.float64), t[["y", "x"]].to_numpy(np.float64),
+                            t[["slope_y", "slope_x"]].to_numpy(np.float64) * scale / spacing[0]))
+    edge = 1.0
+    if samples:
+        edge = edges[int(np.argmin([sum(_section_misfit(pts[window], inten, c, s, d_mm / 2, scale, e)
+                                        for inten, c, s in samples) for e in edges]))]
     rows, per_filament, worst, levels = [], {}, None, []
     for z in range(nz):
-        intensity, ids, centres, slopes, model, own, contrast, background, _ = slice_model(z, edge)
+        intensity, ids, centres, slopes, model, own, contrast, background = slice_model(z, edge)
         contrast = max(float(contrast), 1e-12)
         levels.append((background, background + contrast))
         data = (intensity - background) / contrast
-        _, _, mass = _occupancy(pts, data, centres, slopes, d_mm / 2, scale, edge)
+        # each section's filament: the data (clipped to [0, 1]) over the pixels where it is the largest term
+        mass = np.bincount(own[own >= 0], np.clip(data[own >= 0], 0.0, 1.0), len(ids))
         sq = (intensity - background - contrast * model) ** 2
         residual = float(np.sqrt(sq.mean()) / noise)
         area = single * np.sqrt(1.0 + (slopes**2).sum(axis=1))
@@ -708,20 +766,24 @@ def _cross_sections(linked: pd.DataFrame, tracks: pd.DataFrame, plan, spacing, v
 
 
 def _section_areas(volume, plan, linked):
-    """Pixels above the threshold within d/2 of each detection, and the sum of their occupancies."""
+    """Pixels above the threshold within d/2 of each detection's nearest pixel, and the sum of their
+    occupancies (each slice at once, from a disc of offsets)."""
     y0, y1, x0, x1 = plan.roi
     r = plan.diameter_px / 2
+    k = int(math.ceil(r))
+    oy, ox = np.mgrid[-k:k + 1, -k:k + 1]
+    inside = oy**2 + ox**2 <= r * r
+    oy, ox = oy[inside], ox[inside]
     area = np.zeros(len(linked))
     mass = np.zeros(len(linked))
     for z, rows in linked.groupby("z"):
         smooth = _denoise(volume[int(z)][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
         occ = np.clip((smooth - plan.background) / (plan.foreground - plan.background), 0, 1)
         above = smooth > plan.threshold
-        for i, (cy, cx) in zip(rows.index, rows[["y", "x"]].to_numpy()):
-            ya, yb = max(0, int(cy - r) - y0), min(y1 - y0, int(cy + r) + 2 - y0)
-            xa, xb = max(0, int(cx - r) - x0), min(x1 - x0, int(cx + r) + 2 - x0)
-            yy, xx = np.mgrid[ya:yb, xa:xb]
-            disc = (yy + y0 - cy) ** 2 + (xx + x0 - cx) ** 2 <= r * r
-            area[i] = np.count_nonzero(above[ya:yb, xa:xb] & disc)
-            mass[i] = occ[ya:yb, xa:xb][disc].sum()
+        cy = np.round(rows.y.to_numpy()).astype(int)[:, None] + oy[None, :] - y0
+        cx = np.round(rows.x.to_numpy()).astype(int)[:, None] + ox[None, :] - x0
+        ok = (cy >= 0) & (cy < y1 - y0) & (cx >= 0) & (cx < x1 - x0)
+        cy, cx = np.where(ok, cy, 0), np.where(ok, cx, 0)
+        area[rows.index] = (above[cy, cx] & ok).sum(axis=1)
+        mass[rows.index] = np.where(ok, occ[cy, cx], 0.0).sum(axis=1)
     return area, mass
