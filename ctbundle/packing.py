@@ -241,6 +241,8 @@ def _occupancy(pts, data, centres, slopes, a_mm, scale, edge, tile: int = 24):
     for part in np.split(order, bounds):
         lo, hi = pts[part].min(axis=0) - reach, pts[part].max(axis=0) + reach
         near = np.flatnonzero(np.all((centres >= lo) & (centres <= hi), axis=1)) if len(centres) else np.zeros(0, int)
+        if not len(near):
+            continue                                   # no section reaches this tile: model 0, no owner
         m, own, ms = _kernels.union_occupancy(pts[part], data[part], centres[near], slopes[near],
                                               np.zeros((len(near), 2)), a_mm, scale, edge)
         model[part] = m

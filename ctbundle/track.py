@@ -49,6 +49,10 @@ the positions predicted from the slices already tracked as markers instead:
    ``clamp``, ``left_field_of_view`` or ``lost``), its detections counted over
    every slice where it must be (flags ``filaments_lost``, ``tracks_incomplete``).
 
+A dense packing of many fibres (a composite's ply, a crop inside a packing) is another scene,
+tracked by :mod:`ctbundle.packing` (detection along the fibres, then linking); :func:`track_volume`
+hands a volume to it where its ``mode`` says so (see there).
+
 The loop runs from the start slice to both ends; slices that show clamps (a
 blob far larger than any bundle section) end the pass and are reported. The
 per-slice segmentation it consumes is computed in parallel

@@ -35,7 +35,8 @@ from scipy.optimize import linear_sum_assignment
 
 __all__ = ["score_tracks", "run_validation", "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS",
            "PhantomCase", "draw_case", "random_cases", "tight_cases", "run_phantom_cases", "RANDOM_RANGES",
-           "PACKING_TARGETS", "PACKING_RANGES", "draw_packing_case", "score_packing", "run_packing_cases"]
+           "PACKING_TARGETS", "PACKING_RANGES", "draw_packing_case", "score_packing", "run_packing_cases",
+           "fibres_staying_inside"]
 
 # ctbundle's tracking targets on the grid, with d about 12 voxels
 TARGETS = {8.0: dict(recall=0.995, rms_px=0.3, switches=0, complete=True),
@@ -353,6 +354,24 @@ def score_packing(tracks: pd.DataFrame, truth: pd.DataFrame, shape, diameter_px:
     inner = score_tracks(tracks, truth[truth.filament.isin(stay)], d) if stay else dict(complete=0, switches=0)
     return {**score, "n_inside": len(stay), "inside": inner["complete"] / len(stay) if stay else np.nan,
             "inside_switches": inner["switches"]}
+
+
+def fibres_staying_inside(tracks: pd.DataFrame, shape, diameter_px: float) -> list[int]:
+    """Tracked fibres whose straight-line fit (over their detected centres) stays a diameter inside the
+    image from the first slice to the last: on a measured volume without truth, the fibres that a
+    tracker must follow from end to end."""
+    nz, ny, nx = shape
+    d = diameter_px
+    out = []
+    for f, t in tracks[~tracks.interpolated.astype(bool)].groupby("filament"):
+        if len(t) < 2:
+            continue
+        a = np.polyfit(t.z.to_numpy(float), t[["y", "x"]].to_numpy(float), 1)
+        ends = np.array([a[1], a[1] + a[0] * (nz - 1)])
+        if ends[:, 0].min() >= d and ends[:, 0].max() <= ny - 1 - d and ends[:, 1].min() >= d \
+                and ends[:, 1].max() <= nx - 1 - d:
+            out.append(int(f))
+    return out
 
 
 def run_packing_cases(k: int, *, seed: int = 0, progress: bool = False) -> pd.DataFrame:

@@ -10,7 +10,7 @@ from ctbundle.cli import main
 from ctbundle.packing import _occupancy, track_packing
 from ctbundle.packing_phantom import PackingPhantomParams, make_packing_phantom
 from ctbundle.track import track_volume
-from ctbundle.validate import PACKING_TARGETS, run_packing_cases, score_packing
+from ctbundle.validate import PACKING_TARGETS, fibres_staying_inside, run_packing_cases, score_packing
 
 MEASURED = Path(__file__).resolve().parents[1] / "sample_volumes" / "measured" / "qim3d_fibres_ply.tif"
 FAILURES = ("tracks_incomplete", "filaments_lost", "model_residual")
@@ -105,10 +105,12 @@ def test_the_tiled_model_equals_the_kernel():
     centres = rng.uniform(0, 90, (120, 2))
     slopes = rng.normal(0, 0.2, (120, 2))
     data = rng.normal(0.5, 0.3, len(pts))
-    whole = _kernels.union_occupancy(pts, data, centres, slopes, np.zeros((120, 2)), 3.0, np.ones(2), 1.0)
-    tiled = _occupancy(pts, data, centres, slopes, 3.0, np.ones(2), 1.0, tile=16)
-    for a, b in zip(whole, tiled):
-        np.testing.assert_allclose(a, b, atol=1e-12)
+    for n in (120, 6):  # everywhere, and in one corner (tiles that no section reaches)
+        c = centres[:n] if n == 120 else rng.uniform(0, 12, (n, 2))
+        whole = _kernels.union_occupancy(pts, data, c, slopes[:n], np.zeros((n, 2)), 3.0, np.ones(2), 1.0)
+        tiled = _occupancy(pts, data, c, slopes[:n], 3.0, np.ones(2), 1.0, tile=16)
+        for a, b in zip(whole, tiled):
+            np.testing.assert_allclose(a, b, atol=1e-12)
 
 
 def test_fibres_in_the_slice_plane_are_refused():
@@ -122,28 +124,15 @@ def test_fibres_in_the_slice_plane_are_refused():
 # -- a measured volume: no truth, so what can be checked without one ---------------------------------------
 
 
-def _stay_inside(tracks, shape, d_px):
-    """Fibres whose straight-line fit stays a diameter inside the image from the first slice to the last."""
-    nz, ny, nx = shape
-    out = []
-    for f, t in tracks[~tracks.interpolated].groupby("filament"):
-        a = np.polyfit(t.z, t[["y", "x"]].to_numpy(), 1)
-        ends = np.array([a[1], a[1] + a[0] * (nz - 1)])
-        if ends[:, 0].min() >= d_px and ends[:, 0].max() <= ny - 1 - d_px and ends[:, 1].min() >= d_px \
-                and ends[:, 1].max() <= nx - 1 - d_px:
-            out.append(f)
-    return out
-
-
 def test_measured_fibres_are_tracked_end_to_end(measured):
     volume, result = measured
     assert result.mode == "packing"
     q = result.quality.set_index("filament")
     d = result.plan.diameter_px
-    assert 4.5 < d < 6.5  # fitted: 5.24 px (2026-12-16); the fibres' spacing is 5.4
-    inside = _stay_inside(result.tracks, volume.shape, d)
+    assert 4.5 < d < 6.5  # fitted: 5.31 px (2026-12-16); neighbouring centres lie 5.5 px apart
+    inside = fibres_staying_inside(result.tracks, volume.shape, d)
     end_to_end = [f for f in inside if q.end_low[f] == "volume" and q.end_high[f] == "volume"]
-    # measured 2026-12-16: 41 of 42 fibres that stay inside (98%); about 90 fibres cross each slice
+    # measured 2026-12-16: 42 of 42 fibres that stay inside; about 100 fibres cross each slice
     assert len(inside) >= 35
     assert len(end_to_end) >= 0.95 * len(inside)
     assert result.slices.n_sections.median() >= 80
