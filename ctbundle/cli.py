@@ -380,8 +380,6 @@ def _cmd_validate(args) -> int:
 
 def _validate_phantom_cases(args) -> int:
     """``validate --random K`` / ``--tight``: cases from both generators, judged by their CNR band."""
-    import pandas as pd
-
     from .validate import BAND_TARGETS, random_cases, run_phantom_cases, tight_cases
 
     if args.random is not None and args.random < 1:
@@ -390,28 +388,38 @@ def _validate_phantom_cases(args) -> int:
     table = run_phantom_cases(cases, seed=args.seed, workers=args.workers, progress=args.progress)
     cols = ["case", "generator", "n_filaments", "theta_deg", "twist_deg", "cnr", "tilt_deg", "migration_amplitude_mm",
             "crop_fraction", "recall", "rms_px", "switches", "complete", "meets", "flags"]
-    with pd.option_context("display.width", 250, "display.max_rows", 1000, "display.max_colwidth", 60):
-        print(table[[c for c in cols if c in table]].round(3).to_string(index=False))
+    bands = []
     for band, target in BAND_TARGETS.items():
         part = table[(table.cnr >= 6) == (band == "high")]
         if len(part):
-            print(f"cnr {'>= 6' if band == 'high' else '3-6'}: {int(part.meets.sum())} of {len(part)} cases meet "
-                  f"recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, all tracks complete")
+            bands.append(f"cnr {'>= 6' if band == 'high' else '3-6'}: {int(part.meets.sum())} of {len(part)} cases "
+                         f"meet recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, all tracks "
+                         f"complete")
+    return _print_cases(table, cols, bands, args.out)
+
+
+def _print_cases(table, cols, bands, out) -> int:
+    """A validation table (the columns ``cols``), one line per contrast band, the misses and whether each
+    raised a failure flag; the table written to ``out`` when given."""
+    import pandas as pd
+
+    with pd.option_context("display.width", 250, "display.max_rows", 1000, "display.max_colwidth", 60):
+        print(table[[c for c in cols if c in table]].round(3).to_string(index=False))
+    for line in bands:
+        print(line)
     missed = table[~table.meets.astype(bool)]
     silent = missed[~missed.flagged.astype(bool)]
     which = f" (cases {', '.join(str(int(c)) for c in silent.case)})" if len(silent) else ""
     print(f"missed       {len(missed)} of {len(table)}; {len(missed) - len(silent)} of them raised a failure flag, "
           f"{len(silent)} silently{which}")
-    if args.out:
-        table.to_csv(args.out, index=False, float_format="%.4f")
-        print(f"wrote        {args.out}")
+    if out:
+        table.to_csv(out, index=False, float_format="%.4f")
+        print(f"wrote        {out}")
     return 0
 
 
 def _validate_packings(args) -> int:
     """``validate --packing K``: dense fibre packings drawn at random, judged by their CNR band."""
-    import pandas as pd
-
     from .validate import PACKING_TARGETS, run_packing_cases
 
     if args.packing < 1:
@@ -419,21 +427,14 @@ def _validate_packings(args) -> int:
     table = run_packing_cases(args.packing, seed=args.seed, progress=args.progress)
     cols = ["case", "shape", "diameter_px", "diameter_found_px", "cnr", "tilt_deg", "gap", "recall", "rms_px",
             "switches", "n_inside", "inside", "residual", "meets", "flags"]
-    with pd.option_context("display.width", 250, "display.max_rows", 1000, "display.max_colwidth", 60):
-        print(table[[c for c in cols if c in table]].round(3).to_string(index=False))
+    bands = []
     for band, target in PACKING_TARGETS.items():
         part = table[(table.cnr >= 3) == (band == "high")]
         if len(part):
-            print(f"cnr {'>= 3' if band == 'high' else '2-3'}: {int(part.meets.sum())} of {len(part)} cases meet "
-                  f"recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, "
-                  f"{100 * target['inside']:.0f}% of the fibres inside followed end to end")
-    missed = table[~table.meets.astype(bool)]
-    silent = missed[~missed.flagged.astype(bool)]
-    print(f"missed       {len(missed)} of {len(table)}; {len(silent)} silently")
-    if args.out:
-        table.to_csv(args.out, index=False, float_format="%.4f")
-        print(f"wrote        {args.out}")
-    return 0
+            bands.append(f"cnr {'>= 3' if band == 'high' else '2-3'}: {int(part.meets.sum())} of {len(part)} cases "
+                         f"meet recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, "
+                         f"{100 * target['inside']:.0f}% of the fibres inside followed end to end")
+    return _print_cases(table, cols, bands, args.out)
 
 
 def _theta_range(text: str) -> np.ndarray:

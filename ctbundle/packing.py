@@ -1,40 +1,54 @@
-"""Track the fibres of a dense packing: detect every centre in every slice, then link them through z.
+"""Track the fibres of a dense packing: detect them along their direction, then link them through z.
 
 :func:`ctbundle.track.track_volume` follows n filaments from clamp to clamp and
 splits merged blobs with what it knows of their motion. A measured volume of a
 fibre composite, or a crop inside a dense packing, is another scene: hundreds
 of fibres a few voxels across, nearly parallel to z, touching, entering and
 leaving through the sides of the image, with one connected foreground in every
-slice and a contrast of two or three noise deviations. There the fibres' own
-straightness is the strongest evidence, so this tracker works the way fibre
-trackers for composites do (detection, then linking, as trackpy does for
-particles):
+slice and a contrast of two or three noise deviations per voxel. There the
+fibres' own straightness is the strongest evidence, so this tracker works the
+way fibre trackers for composites do, detection then linking (as trackpy does
+for particles):
 
-1. **Detect** (:func:`detect_centres`): the volume is smoothed by a Gaussian of
-   ``d / 4`` in the plane and ``d / 2`` along z (a fibre is nearly straight over
-   a diameter, the noise is not), read in slabs of slices; every local maximum
-   of a slice brighter than the threshold and at least ``0.6 d`` from a brighter
-   one is a centre, placed to a fraction of a pixel by a quadratic fit of its
-   3 x 3 neighbourhood.
-2. **Link** (:func:`link_centres`): slice by slice, each track's centre is
-   predicted by a straight-line fit over its last eight detections and matched to
-   the detections by one global assignment whose cost is the distance, none
-   farther than ``0.4 d`` (neighbouring fibres lie a diameter apart, so a match
-   cannot jump to a neighbour). A track missed in up to three slices is kept on
-   its prediction and bridged (``interpolated``); a detection no track claims
-   starts a track. Tracks shorter than two diameters are kept as ``filament = -1``.
-3. **Say when unsure**: every slice is compared with the model of its tracked
-   sections (round sections of diameter d moving as their tracks do, the
-   model of :mod:`ctbundle.track`) in units of the noise, which here is measured
-   from the differences between neighbouring slices (the fibres barely move, the
-   noise is independent); each track end is classified (``volume``,
-   ``left_field_of_view`` or ``lost``). The flags are those of
-   :class:`ctbundle.track.TrackingResult`.
+1. **Plan** (:func:`plan_packing`): the fibres' mean direction from the
+   structure tensor (:func:`fibre_direction`); the threshold half-way between
+   the fibres' and the gaps' levels in the detection filter's output (the
+   medians of its local maxima and minima: in a packing of fibres a few pixels
+   across most pixels are partial volumes and a histogram does not separate
+   them); the diameter from the spacing of neighbouring centres, refined by
+   fitting the model of round sections (:func:`_fitted_diameter`).
+2. **Detect** (:func:`detect_centres`): slabs of slices are sheared so that the
+   fibres stand along z, smoothed by a Gaussian of ``_ALONG d`` along them and
+   ``_ACROSS d`` across; the 3 x 3 maxima above the threshold of every slice,
+   the dimmer of any two closer than ``_PEAK_SEPARATION d`` dropped, placed by
+   a parabola, are the centres (averaged along the fibre over about 1.5 d either
+   way).
+3. **Link** (:func:`link_centres`): slice by slice, each track's straight-line
+   prediction from its last ``_HISTORY`` detections is matched to the detections
+   by least total distance within ``_GATE d`` (neighbours lie a diameter apart);
+   a track missed for up to ``_MEMORY`` slices is kept on its prediction; a
+   detection no track claims starts one; tracks broken for longer are joined
+   where their extrapolations meet (:func:`_join_broken`); tracks shorter than
+   ``_MIN_LENGTH`` diameters are kept as ``filament = -1``. Gaps are bridged by
+   interpolation (``interpolated``).
+4. **Say when unsure** (:func:`_residuals`): every slice is compared with the
+   model of its tracked sections (the union model of :mod:`ctbundle.track`,
+   round sections moving as their tracks, edge blur fitted), its two levels
+   fitted by least squares, in units of the noise measured from slices two
+   apart; pixels within a diameter of the image's sides are left out. A lost
+   fibre leaves a section's worth of residual (``unexplained``, by a matched
+   filter), a track across matrix a section off the fibres (``unsupported``);
+   runs of such slices raise ``model_residual``. Track ends are classified
+   (``volume``, ``left_field_of_view``, ``lost``) as in :mod:`ctbundle.track`,
+   and detection is judged over the slices where a fibre lies more than a
+   diameter inside the image (``filaments_lost``).
 
 Cross-section rows carry the centre, the pixels above the threshold within d/2
-of it (``area``, ``intensity_area``), ``major = minor = d`` and the tilt of the
-track (``tilt_deg``, ``tilt_direction_deg``); ``blob`` is -1, since sections
-are not split from blobs.
+of it (``area``, ``intensity_area``), ``minor = d``, ``major`` and the tilt
+from the track's slope; ``blob`` is -1, since sections are not split from blobs.
+Validated on random phantoms (:func:`ctbundle.validate.run_packing_cases`) and
+on a measured fibre composite (``sample_volumes/measured``, README "Dense
+packings and a measured volume").
 """
 
 from __future__ import annotations
@@ -383,7 +397,7 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
 def link_centres(centres: list[np.ndarray], d_px: float) -> pd.DataFrame:
     """Tracks through z from the detections of every slice: ``z, y, x, filament`` (one row per detection).
 
-    See the module's docstring (step 2). Detections left unclaimed start tracks; tracks shorter
+    See the module's docstring (step 3). Detections left unclaimed start tracks; tracks shorter
     than ``_MIN_LENGTH`` diameters get ``filament = -1``.
     """
     gate = _GATE * d_px
@@ -715,7 +729,6 @@ def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, th
     quality["residual_median"] = quality.filament.map(by_filament.median()).to_numpy(float)
     quality["residual_max"] = quality.filament.map(by_filament.max()).to_numpy(float)
     quality = _track_ends(quality, tracks, (0, nz - 1), [], (ny, nx), d_px)
-    # a packing's tracks start and end at the image's sides; inside it they end only where lost
     short = int((linked.filament < 0).sum())
     if short:
         flags.append("unexplained_blobs")
@@ -760,9 +773,12 @@ def _cross_sections(linked: pd.DataFrame, tracks: pd.DataFrame, plan, spacing, v
     out["area"], out["intensity_area"] = _section_areas(volume, plan, linked)
     out["major"] = d * np.sqrt(1 + sy**2 + sx**2)
     out["minor"] = d
-    out["orientation"] = np.arctan2(sx, sy)
+    # regionprops' orientation (major axis from the row axis, -pi/2 to pi/2) and the bundle tracker's
+    # tilt direction from it
+    orientation = (np.arctan2(sx, sy) + np.pi / 2) % np.pi - np.pi / 2
+    out["orientation"] = orientation
     out["tilt_deg"] = np.degrees(np.arctan(np.hypot(sy, sx)))
-    out["tilt_direction_deg"] = np.degrees(np.arctan2(sy, sx)) % 180.0
+    out["tilt_direction_deg"] = np.degrees(np.arctan2(np.cos(orientation), np.sin(orientation))) % 180.0
     out["blob"], out["blob_filaments"], out["blob_area"] = -1, 0, 0
     return out[CROSS_SECTION_COLUMNS].sort_values(["z", "filament"], kind="stable", ignore_index=True)
 

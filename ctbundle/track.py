@@ -960,7 +960,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     try:
         plan = plan_segmentation(volume, spacing, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
                                  diameter_mm=diameter_mm, n_filaments=n_filaments)
-    except NothingBrighter as error:
+    except NothingBrighter:
         if mode != "auto" or n_filaments is not None:
             raise
         return _as_packing(volume, spacing, packing, "tracked as a dense packing of fibres: no sampled slice holds "

@@ -63,8 +63,9 @@ def test_touching_fibres_at_low_contrast_are_tracked_and_explained(touching):
     assert result.plan.diameter_px == pytest.approx(6.0, rel=0.15)
     assert result.slices.residual.median() < 1.3
     assert not set(FAILURES) & set(result.flags)
-    # the tables keep the columns of the bundle tracker
+    # the tables keep the columns of the bundle tracker; the sections' tilt is the fibres' (6 deg)
     assert {"z", "y", "x", "filament", "tilt_deg", "area"} <= set(result.cross_sections.columns)
+    assert result.cross_sections[result.cross_sections.filament >= 0].tilt_deg.median() == pytest.approx(6.0, abs=0.5)
     assert {"end_low", "end_high", "coverage", "residual_median"} <= set(result.quality.columns)
 
 
