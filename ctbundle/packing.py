@@ -81,6 +81,9 @@ _ALONG = 1.5          # diameters: sigma of the detection filter along the fibre
 _ACROSS = 0.2         # diameters: its sigma across them (d/4 merged close neighbours' peaks: 2026-12-16)
 _JOIN_GAP = 8.0       # diameters: longest gap (in slices) across which broken tracks are joined
 _FIT_WINDOW = 128     # pixels: the central window of a slice in which diameter and edge blur are fitted
+# filter-noise deviations between the fibres' and the gaps' levels below which there are no fibres: pure
+# noise gives 3-4, the random packings of validate 44 and more, the measured volume 72 (2026-12-16)
+_MIN_CONTRAST = 10.0
 
 
 def _smoothing(d_px: float) -> tuple[float, float]:
@@ -220,6 +223,23 @@ def _filtered_sample(volume, slope, d_px, picks):
         canvas, (py, px) = _sheared(block, lo, slope, k)
         out.append(_filtered(canvas, sz, sxy)[k - lo, py:py + block.shape[1], px:px + block.shape[2]])
     return out
+
+
+def _filter_noise(volume, picks, d_px) -> float:
+    """The noise of the detection filter's output: the noise of single voxels (robust deviation of the
+    differences of slices two apart, over sqrt 2) times the L2 norm of the filter's kernel."""
+    nz = volume.shape[0]
+    pairs = [int(k) for k in picks if k + 2 < nz]
+    if not pairs:
+        return 0.0
+    diffs = np.concatenate([(np.asarray(volume[k], np.float32) - np.asarray(volume[k + 2], np.float32)).ravel()
+                            for k in pairs])
+    norm = 1.0
+    for sigma in (_smoothing(d_px)[0], _smoothing(d_px)[1], _smoothing(d_px)[1]):
+        x = np.arange(-int(3 * sigma + 0.5), int(3 * sigma + 0.5) + 1)
+        g = np.exp(-0.5 * (x / sigma) ** 2)
+        norm *= math.sqrt(float(np.sum((g / g.sum()) ** 2)))
+    return _robust_sigma(diffs) / math.sqrt(2) * norm
 
 
 def _extrema_levels(sample, d_px) -> tuple[float, float]:
@@ -365,6 +385,11 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
         if all(np.ptp(s) == 0 for s in sample):
             raise ValueError("the volume is constant; nothing to track")
         fibre, matrix = _extrema_levels(sample, d)
+        contrast = (fibre - matrix) / max(_filter_noise(volume, picks, d), 1e-12)
+        if contrast < _MIN_CONTRAST:
+            raise ValueError(f"no fibres: along the fibres' direction the maxima and minima of the volume differ by "
+                             f"{contrast:.1f} noise deviations, as noise alone would (at least {_MIN_CONTRAST:g} "
+                             f"expected); check the volume")
         level = float(threshold) if threshold is not None else 0.5 * (fibre + matrix)
         if given:
             break

@@ -960,12 +960,15 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     try:
         plan = plan_segmentation(volume, spacing, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
                                  diameter_mm=diameter_mm, n_filaments=n_filaments)
-    except NothingBrighter:
+    except NothingBrighter as error:
         if mode != "auto" or n_filaments is not None:
             raise
-        return _as_packing(volume, spacing, packing, "tracked as a dense packing of fibres: no sampled slice holds "
-                                                      "anything brighter than its median (the median lies inside "
-                                                      "the fibres)")
+        try:
+            return _as_packing(volume, spacing, packing, "tracked as a dense packing of fibres: no sampled slice "
+                                                          "holds anything brighter than its median (the median lies "
+                                                          "inside the fibres)")
+        except ValueError as packing_error:
+            raise ValueError(f"{str(error).split(';')[0]}, and as a dense packing: {packing_error}") from None
     found: list[str] = list(plan.notes)
     flags: list[str] = []
     d_px = plan.diameter_px

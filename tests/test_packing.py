@@ -122,6 +122,17 @@ def test_fibres_in_the_slice_plane_are_refused():
         track_volume(volume, (1.0, 1.0, 1.0), mode="fibres")
 
 
+def test_noise_is_no_packing():
+    # noise alone: the filter's maxima and minima differ by 3-4 of its noise deviations (5.2-5.6 where
+    # neighbouring slices share noise, as reconstructions do), fibres by 44 or more
+    noise = np.random.default_rng(3).normal(100.0, 10.0, (61, 48, 48)).astype(np.float32)
+    with pytest.raises(ValueError, match="no fibres|slice plane"):
+        track_packing(noise[1:], (1.0, 1.0, 1.0))
+    shared = noise[1:] + 0.6 * noise[:-1]  # smoothest along z: the structure tensor does not refuse it
+    with pytest.raises(ValueError, match="no fibres"):
+        track_packing(shared, (1.0, 1.0, 1.0))
+
+
 # -- a measured volume: no truth, so what can be checked without one ---------------------------------------
 
 
