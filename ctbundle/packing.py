@@ -347,15 +347,17 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
     """The fibres' direction, diameter and threshold for :func:`track_packing`.
 
     The threshold lies half-way between the fibres' and the gaps' levels in the detection filter's
-    output (the volume smoothed along the fibres, see :func:`detect_centres`): the medians of its
-    local maxima and minima (:func:`_extrema_levels`). A histogram does not serve: in a packing of
-    fibres a few pixels across most pixels are partial volumes, and fibre and matrix overlap in it
-    (the qim3d fibre volume: Ashman's D 1.8-1.9 for a two-Gaussian mixture). The diameter, unless given, is the median distance from each
-    detected centre to its nearest neighbour (the diameter of a touching packing, larger by the
-    typical gap where fibres do not touch), detected with a guess of 6 pixels and again with each
-    answer until it changes by less than 5% (at most five rounds), then refined by fitting the
-    model of round sections at those centres to the slices (:func:`_fitted_diameter`): where the
-    fibres do not touch, their spacing exceeds their diameter.
+    output (the volume smoothed along the fibres, see :func:`detect_centres`, at the scale of the
+    fibres' spacing): the medians of its local maxima and minima (:func:`_extrema_levels`). A
+    histogram does not serve: in a packing of fibres a few pixels across most pixels are partial
+    volumes, and fibre and matrix overlap in it (the qim3d fibre volume: Ashman's D 1.8-1.9 for a
+    two-Gaussian mixture). Where those levels differ by less than ``_MIN_CONTRAST`` noise deviations
+    of the filter (:func:`_filter_noise`) there are no fibres. The diameter, unless given, is first
+    the median distance from each detected centre to its nearest neighbour (the diameter of a
+    touching packing, larger by the typical gap where fibres do not touch), detected with a guess of
+    6 pixels and again with each answer until it changes by less than 5% (at most five rounds), then
+    refined by fitting the model of round sections at those centres to the slices
+    (:func:`_fitted_diameter`): where the fibres do not touch, their spacing exceeds their diameter.
 
     Returns
     -------
@@ -368,7 +370,8 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
     Raises
     ------
     ValueError
-        If the fibres lie closer to the slice plane than to z, or no centre is found.
+        If the fibres lie closer to the slice plane than to z, the volume shows no fibres, or no
+        centre is found.
     """
     nz, ny, nx = volume.shape
     _, dy, dx = voxel_size_mm
