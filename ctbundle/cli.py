@@ -143,8 +143,9 @@ def _tracking_summary(result, vol, elapsed) -> None:
         print(f"left out     slices {z0}-{z1} (clamp)")
     if len(q):
         missing = max(0, (result.n_filaments - len(q))) * int(q.n_expected.max())
+        things = "fibres" if result.mode == "packing" else "filaments"
         print(f"detected     {100 * q.n_detected.sum() / max(q.n_expected.sum() + missing, 1):.1f}% of the slices "
-              f"where the {result.n_filaments} filaments must be (worst filament {100 * q.coverage.min():.1f}%), "
+              f"where the {result.n_filaments} {things} must be (worst {things[:-1]} {100 * q.coverage.min():.1f}%), "
               f"longest gap {q.longest_gap.max()} slices, largest jump {q.largest_jump_px.max():.2f} px")
         sl = result.slices
         if len(sl):
