@@ -589,7 +589,7 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--mode", choices=("auto", "bundle", "packing"), default="auto",
                        help="bundle: n filaments from clamp to clamp; packing: the fibres of a dense packing, "
                             "detected along the fibres and linked; auto (default) takes a packing where the "
-                            "volume's median lies inside the fibres or the start slice holds more than 64 sections")
+                            "volume's median lies inside the fibres")
     track.set_defaults(func=_cmd_track)
 
     ana = sub.add_parser("analyze", parents=[_volume_options(), _tracking_options()],

@@ -352,7 +352,8 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
     histogram does not serve: in a packing of fibres a few pixels across most pixels are partial
     volumes, and fibre and matrix overlap in it (the qim3d fibre volume: Ashman's D 1.8-1.9 for a
     two-Gaussian mixture). Where those levels differ by less than ``_MIN_CONTRAST`` noise deviations
-    of the filter (:func:`_filter_noise`) there are no fibres. The diameter, unless given, is first
+    of the filter (:func:`_filter_noise`) there are no fibres (or too few among the maxima: a sparse
+    field); a given threshold is used as it is. The diameter, unless given, is first
     the median distance from each detected centre to its nearest neighbour (the diameter of a
     touching packing, larger by the typical gap where fibres do not touch), detected with a guess of
     6 pixels and again with each answer until it changes by less than 5% (at most five rounds), then
@@ -389,10 +390,11 @@ def plan_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, thr
             raise ValueError("the volume is constant; nothing to track")
         fibre, matrix = _extrema_levels(sample, d)
         contrast = (fibre - matrix) / max(_filter_noise(volume, picks, d), 1e-12)
-        if contrast < _MIN_CONTRAST:
+        if threshold is None and contrast < _MIN_CONTRAST:
             raise ValueError(f"no fibres: along the fibres' direction the maxima and minima of the volume differ by "
                              f"{contrast:.1f} noise deviations, as noise alone would (at least {_MIN_CONTRAST:g} "
-                             f"expected); check the volume")
+                             f"expected in a packing, where most maxima lie on fibres); check the volume, or give "
+                             f"a threshold")
         level = float(threshold) if threshold is not None else 0.5 * (fibre + matrix)
         if given:
             break

@@ -86,9 +86,6 @@ SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsu
 RESIDUAL_LEVEL = 5.0
 POOR_FIT_RUN = 3
 
-# more sections than this in the start slice (and no n given): a dense packing, tracked by ctbundle.packing
-PACKING_COUNT = 64
-
 _HISTORY = 10         # detected centres used for the prediction fit
 _LLOYD_ITERATIONS = 5
 _KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion changed (a kink)
@@ -923,8 +920,8 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     detects and links the fibres of a dense packing (:func:`ctbundle.packing.track_packing`).
     ``"auto"`` (without ``n_filaments``) takes a packing where nothing in the volume is surely
     brighter than its median (a crop inside a low-contrast packing: the median lies inside the
-    fibres) or where the start slice holds more than ``PACKING_COUNT`` sections (more than the
-    bundles ctbundle is validated for), and says so in the warnings.
+    fibres), and says so in the warnings. A sparse field of many isolated fibres stays with the
+    bundle tracker: the packing's threshold assumes that most local maxima lie on fibres.
 
     Parameters
     ----------
@@ -983,9 +980,6 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     if chosen is None:
         raise ValueError("no slice without clamps holds any filament; check the threshold and the volume")
     start = chosen.blobs
-    if mode == "auto" and n_filaments is None and chosen.counts.sum() > PACKING_COUNT:
-        return _as_packing(volume, spacing, packing, f"tracked as a dense packing of fibres: the start slice {start.z} "
-                                                      f"holds {int(chosen.counts.sum())} sections")
     tracker = _Tracker(plan, spacing, (ny, nx), n_filaments or 0)
     merged = chosen.counts > 1
     if merged.any() or not chosen.singles.all():

@@ -53,7 +53,7 @@ def test_packing_phantom_keeps_its_fibres_apart_and_inside_the_truth(touching):
 def test_touching_fibres_at_low_contrast_are_tracked_and_explained(touching):
     volume, truth = touching
     with pytest.warns(UserWarning):
-        result = track_volume(volume, (1.0, 1.0, 1.0))  # auto: the start slice holds far more than 64
+        result = track_volume(volume, (1.0, 1.0, 1.0))  # auto: nothing surely brighter than the median
     assert result.mode == "packing"
     score = score_packing(result.tracks, truth, volume.shape, 6.0)
     target = PACKING_TARGETS["low"]  # cnr 2.5; measured 2026-12-16: recall 1.0, RMS 0.19 px, 53 of 53 inside
