@@ -953,6 +953,9 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     packing = dict(diameter_mm=diameter_mm, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
                    progress=progress)
     if mode == "packing":
+        if n_filaments is not None:
+            raise ValueError(f"n_filaments={n_filaments} applies to bundles: a packing's fibres are counted, not "
+                             f"given (leave --filaments out, or track with --mode bundle)")
         return _as_packing(volume, spacing, packing, None)
     try:
         plan = plan_segmentation(volume, spacing, threshold=threshold, denoise=denoise, sigma_px=sigma_px,

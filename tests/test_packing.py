@@ -120,6 +120,8 @@ def test_fibres_in_the_slice_plane_are_refused():
         track_packing(np.ascontiguousarray(volume.transpose(2, 1, 0)), (1.0, 1.0, 1.0))
     with pytest.raises(ValueError, match="mode must be"):
         track_volume(volume, (1.0, 1.0, 1.0), mode="fibres")
+    with pytest.raises(ValueError, match="applies to bundles"):
+        track_volume(volume, (1.0, 1.0, 1.0), mode="packing", n_filaments=12)
 
 
 def test_noise_is_no_packing():
