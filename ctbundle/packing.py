@@ -67,8 +67,8 @@ from scipy.spatial import cKDTree
 
 from . import _kernels
 from .segment import SegmentationPlan, _denoise, _robust_sigma
-from .track import (CROSS_SECTION_COLUMNS, SLICE_COLUMNS, TrackingResult, _close_gaps, _poor_fit, _ranges,
-                    _track_ends)
+from .track import (CROSS_SECTION_COLUMNS, SLICE_COLUMNS, TrackingResult, _close_gaps, _linear_fit, _poor_fit,
+                    _ranges, _track_ends)
 
 __all__ = ["track_packing", "plan_packing", "detect_centres", "link_centres", "fibre_direction"]
 
@@ -111,8 +111,8 @@ def _peaks(image: np.ndarray, level: float, d_px: float) -> np.ndarray:
         pairs = cKDTree(np.column_stack([ys, xs])).query_pairs(_PEAK_SEPARATION * d_px, output_type="ndarray")
         keep = np.ones(len(ys), bool)
         later = {}
-        for i, j in pairs:                          # i < j: j is the dimmer of the two
-            later.setdefault(int(min(i, j)), []).append(int(max(i, j)))
+        for i, j in pairs:                          # i < j (query_pairs): j is the dimmer of the two
+            later.setdefault(int(i), []).append(int(j))
         for i in range(len(ys)):
             if keep[i]:
                 for j in later.get(i, ()):
@@ -188,7 +188,6 @@ def detect_centres(volume, plan: SegmentationPlan, slope=(0.0, 0.0), *, slab: in
     z_ref = (nz - 1) / 2
     sz, sxy = _smoothing(plan.diameter_px)
     reach = int(math.ceil(3 * sz))
-    rings = None if plan.rings is None else plan.rings[y0:y1, x0:x1]
     out = []
     starts = range(0, nz, slab)
     if progress:
@@ -199,8 +198,6 @@ def detect_centres(volume, plan: SegmentationPlan, slope=(0.0, 0.0), *, slab: in
         z1 = min(nz, z0 + slab)
         lo, hi = max(0, z0 - reach), min(nz, z1 + reach)
         block = np.asarray(volume[lo:hi, y0:y1, x0:x1], dtype=np.float32)
-        if rings is not None:
-            block = block - rings
         canvas, (py, px) = _sheared(block, lo, slope, z_ref)
         smooth = _filtered(canvas, sz, sxy)
         for z in range(z0, z1):
@@ -234,8 +231,9 @@ def _filter_noise(volume, picks, d_px) -> float:
         return 0.0
     diffs = np.concatenate([(np.asarray(volume[k], np.float32) - np.asarray(volume[k + 2], np.float32)).ravel()
                             for k in pairs])
+    sz, sxy = _smoothing(d_px)
     norm = 1.0
-    for sigma in (_smoothing(d_px)[0], _smoothing(d_px)[1], _smoothing(d_px)[1]):
+    for sigma in (sz, sxy, sxy):
         x = np.arange(-int(3 * sigma + 0.5), int(3 * sigma + 0.5) + 1)
         g = np.exp(-0.5 * (x / sigma) ** 2)
         norm *= math.sqrt(float(np.sum((g / g.sum()) ** 2)))
@@ -297,12 +295,17 @@ def _central_window(shape, margin: int, size: int = _FIT_WINDOW):
     return tuple(out)
 
 
+def _levels(model, intensity) -> tuple[float, float]:
+    """(background, contrast) of ``intensity = background + contrast * model`` by least squares."""
+    background, contrast = _linear_fit(np.asarray(model, np.float64), np.asarray(intensity, np.float64)[:, None])[:, 0]
+    return float(background), float(contrast)
+
+
 def _section_misfit(pts, intensity, centres, slopes, a_mm, scale, edge) -> float:
     """Sum of squared misfits of the union model at ``pts`` with least-squares levels."""
     model = _occupancy(pts, np.zeros(len(pts)), centres, slopes, a_mm, scale, edge)[0]
-    design = np.column_stack([model, np.ones(len(model))])
-    coef = np.linalg.lstsq(design, intensity, rcond=None)[0]
-    return float(np.sum((intensity - design @ coef) ** 2))
+    background, contrast = _levels(model, intensity)
+    return float(np.sum((intensity - background - contrast * model) ** 2))
 
 
 def _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, spacing_yx) -> float:
@@ -505,8 +508,8 @@ def _line_at(track: dict, z: float, head: bool) -> np.ndarray:
     yx = np.column_stack([track["ys"][part], track["xs"][part]])
     if len(zs) < 3:
         return yx[0] if head else yx[-1]
-    a = np.polyfit(zs, yx, 1)
-    return a[1] + a[0] * z
+    intercept, slope = _linear_fit(zs, yx)
+    return intercept + slope * z
 
 
 def _join_broken(tracks: list[dict], d_px: float) -> list[dict]:
@@ -517,8 +520,8 @@ def _join_broken(tracks: list[dict], d_px: float) -> list[dict]:
     ``_HISTORY`` detections; a track shorter than ``_MIN_LENGTH`` diameters is only extrapolated
     onto) meets the other within ``_GATE d`` plus 2% of the gap, and the other's within twice that
     (the last detections before a fibre fades are often pulled aside): neighbouring fibres lie a
-    diameter apart. Pairs are chosen by one global assignment on the mean of those distances;
-    chains (a then b then c) are followed.
+    diameter apart. Pairs are taken best first (the mean of those distances), each end and each
+    start once; chains (a then b then c) are followed.
     """
     max_gap = _JOIN_GAP * d_px
     long_enough = [tr["zs"][-1] - tr["zs"][0] + 1 >= _MIN_LENGTH * d_px for tr in tracks]
@@ -637,47 +640,37 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
     half = plan.diameter_px / 2
     by_z = dict(tuple(tracks.groupby("z")))
 
-    def slice_model(z, edge):
-        smooth = _denoise(volume[z][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
-        if plan.rings is not None:
-            smooth = smooth - plan.rings[y0:y1, x0:x1]
-        intensity = smooth.ravel()[inner].astype(np.float64)
+    def slice_data(z):
+        """The compared pixels' denoised intensities and the slice's sections (ids, centres, slopes)."""
+        intensity = _denoise(volume[z][y0:y1, x0:x1], plan.denoise, plan.sigma_px).ravel()[inner]
         t = by_z.get(z)
         if t is None or not len(t):
-            ids, centres, slopes = np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2))
-        else:
-            ids = t.filament.to_numpy()
-            centres = t[["y", "x"]].to_numpy(np.float64)
-            slopes = t[["slope_y", "slope_x"]].to_numpy(np.float64) * scale / spacing[0]
-        model, own, _ = _occupancy(pts, np.zeros(len(pts)), centres, slopes, d_mm / 2, scale, edge)
-        if np.ptp(model) > 0:
-            contrast, background = np.polyfit(model, intensity, 1)
-        else:
-            contrast, background = plan.foreground - plan.background, plan.background
-        return intensity, ids, centres, slopes, model, own, contrast, background
+            return intensity.astype(np.float64), np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2))
+        return (intensity.astype(np.float64), t.filament.to_numpy(), t[["y", "x"]].to_numpy(np.float64),
+                t[["slope_y", "slope_x"]].to_numpy(np.float64) * scale / spacing[0])
 
     # the blur of the sections' edges (the scanner's and the denoising's together), fitted on a few slices
     nz = volume.shape[0]
     picks = np.unique(np.linspace(0, nz - 1, min(nz, 4)).round().astype(int))
-    rows, cols = _central_window((y1 - y0, x1 - x0), band)
+    win_rows, win_cols = _central_window((y1 - y0, x1 - x0), band)
     window = np.zeros((y1 - y0, x1 - x0), bool)
-    window[rows, cols] = True
+    window[win_rows, win_cols] = True
     window = window.ravel()[inner]
     edges = [0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0]
-    samples = []
-    for z in picks:
-        smooth = _denoise(volume[int(z)][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
-        t = by_z.get(int(z))
-        if t is not None and len(t) and window.any():
-            samples.append((smooth.ravel()[inner][window].astype(np.float64), t[["y", "x"]].to_numpy(np.float64),
-                            t[["slope_y", "slope_x"]].to_numpy(np.float64) * scale / spacing[0]))
+    samples = [(intensity[window], centres, slopes) for intensity, ids, centres, slopes in map(slice_data, picks)
+               if len(ids) and window.any()]
     edge = 1.0
     if samples:
         edge = edges[int(np.argmin([sum(_section_misfit(pts[window], inten, c, s, d_mm / 2, scale, e)
                                         for inten, c, s in samples) for e in edges]))]
     rows, per_filament, worst, levels = [], {}, None, []
     for z in range(nz):
-        intensity, ids, centres, slopes, model, own, contrast, background = slice_model(z, edge)
+        intensity, ids, centres, slopes = slice_data(z)
+        model, own, _ = _occupancy(pts, np.zeros(len(pts)), centres, slopes, d_mm / 2, scale, edge)
+        if np.ptp(model) > 0:
+            background, contrast = _levels(model, intensity)
+        else:
+            contrast, background = plan.foreground - plan.background, plan.background
         contrast = max(float(contrast), 1e-12)
         levels.append((background, background + contrast))
         data = (intensity - background) / contrast
