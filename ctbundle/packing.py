@@ -225,19 +225,16 @@ def _filtered_sample(volume, slope, d_px, picks):
 def _filter_noise(volume, picks, d_px) -> float:
     """The noise of the detection filter's output: the noise of single voxels (robust deviation of the
     differences of slices two apart, over sqrt 2) times the L2 norm of the filter's kernel."""
-    nz = volume.shape[0]
-    pairs = [int(k) for k in picks if k + 2 < nz]
+    pairs = [int(k) for k in picks if k + 2 < volume.shape[0]]
     if not pairs:
         return 0.0
-    diffs = np.concatenate([(np.asarray(volume[k], np.float32) - np.asarray(volume[k + 2], np.float32)).ravel()
-                            for k in pairs])
     sz, sxy = _smoothing(d_px)
     norm = 1.0
     for sigma in (sz, sxy, sxy):
         x = np.arange(-int(3 * sigma + 0.5), int(3 * sigma + 0.5) + 1)
         g = np.exp(-0.5 * (x / sigma) ** 2)
         norm *= math.sqrt(float(np.sum((g / g.sum()) ** 2)))
-    return _robust_sigma(diffs) / math.sqrt(2) * norm
+    return _noise_between(volume, pairs, 2, lambda image: np.asarray(image, np.float32)) * norm
 
 
 def _extrema_levels(sample, d_px) -> tuple[float, float]:
@@ -606,8 +603,14 @@ def _slice_noise(volume, plan: SegmentationPlan, n_pairs: int = 8, lag: int = 2)
     if lag < 1:
         return plan.noise * (plan.foreground - plan.background)
     picks = np.unique(np.linspace(0, nz - 1 - lag, min(nz - lag, n_pairs)).round().astype(int))
-    diffs = [(_denoise(volume[k][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
-              - _denoise(volume[k + lag][y0:y1, x0:x1], plan.denoise, plan.sigma_px)).ravel() for k in picks]
+    return _noise_between(volume, picks, lag,
+                          lambda image: _denoise(image[y0:y1, x0:x1], plan.denoise, plan.sigma_px))
+
+
+def _noise_between(volume, picks, lag, prepare) -> float:
+    """The robust deviation of ``prepare(slice k) - prepare(slice k + lag)`` over ``picks``, over sqrt 2:
+    the noise of one prepared slice where the structure barely changes over ``lag`` slices."""
+    diffs = [(prepare(volume[int(k)]) - prepare(volume[int(k) + lag])).ravel() for k in picks]
     return _robust_sigma(np.concatenate(diffs)) / math.sqrt(2)
 
 

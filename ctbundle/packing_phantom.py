@@ -24,7 +24,7 @@ image (``filament, z, y, x`` in voxels).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -142,8 +142,6 @@ def make_packing_phantom(params: PackingPhantomParams | None = None, *, rng=None
     truth : DataFrame ``filament, z, y, x`` (voxels): every fibre in every slice where its centre
         is inside the image.
     """
-    from dataclasses import replace
-
     p = replace(params or PackingPhantomParams(), **kwargs)
     rng = np.random.default_rng(rng)
     nz, ny, nx = p.shape
