@@ -13,11 +13,15 @@ way, so that the two can check each other:
   pushes apart every pair with ``D`` below the mean of their diameters, until
   it is jammed: a tight bundle, every filament touching its neighbours in 3D.
 * **Fan-outs**: at each bundle end every filament leaves along the projection
-  of its helix's tangent and goes straight to the point where that line reaches
-  the clamp radius ``R_0`` at the clamp plane (clamp points where tangency puts
-  them, not uniform, but moved apart where two would be closer than 1.2 d), so
-  ``tan(alpha_i) = sqrt(R_0^2 - r_i^2) / ((L - L_B)/2)`` holds but where clamp
-  points had to move. The kink is rounded over one diameter.
+  of its helix's tangent towards the point where that line reaches the clamp
+  radius ``R_0`` at the clamp plane (clamp points where tangency puts them, not
+  uniform, but moved apart where two would be closer than 1.2 d), the kink
+  rounded over one diameter. Straight lines from a jammed bundle pass through
+  each other, so the fan-outs are then bent smoothly around each other (a few
+  sine modes per fan-out, zero with zero slope at the bundle's end, and a slide
+  of the clamp point along the clamp circle) until their surfaces no longer
+  overlap: ``tan(alpha_i) = sqrt(R_0^2 - r_i^2) / ((L - L_B)/2)`` holds on
+  average, not along each fan-out.
 * **Rendering**: a voxel's occupancy is a one-voxel ramp of its 3D distance
   to the centreline (found by a k-d tree over densely sampled centreline
   points), not of an in-plane ellipse; the occupancies of all filaments add
@@ -41,6 +45,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pandas as pd
 from scipy import ndimage
+from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
 from .phantom import _tilt_rotation  # the scanner frame: the same for both generators
@@ -111,6 +116,9 @@ class TubePhantomParams:
         if self.length_mm is not None and self.bundle_length_mm is not None and \
                 not self.bundle_length_mm < self.length_mm:
             raise ValueError(f"bundle_length_mm ({self.bundle_length_mm}) must be below length_mm ({self.length_mm})")
+        if not 0 <= self.cupping < 1 or not 0 <= self.diameter_spread < 0.2:
+            raise ValueError(f"cupping must lie in [0, 1) and diameter_spread in [0, 0.2), got {self.cupping!r} "
+                             f"and {self.diameter_spread!r}")
 
     def resolved(self) -> "TubePhantomParams":
         """These parameters with L_B and L filled in (see the class docstring)."""
@@ -121,8 +129,6 @@ class TubePhantomParams:
             LB = math.radians(self.twist_deg) / omega
         L = self.length_mm if self.length_mm is not None else max(80.0, LB / 0.6)
         return replace(self, bundle_length_mm=float(LB), length_mm=float(L))
-        if not 0 <= self.cupping < 1 or not 0 <= self.diameter_spread < 0.2:
-            raise ValueError("cupping must lie in [0, 1) and diameter_spread in [0, 0.2)")
 
 
 @dataclass(frozen=True)
@@ -130,9 +136,11 @@ class TubeTruth:
     """What a tube phantom was made from: centres per slice (voxels) and the bundle's parameters.
 
     ``min_separation_mm`` is the packing's closest approach of two filaments' surfaces in the helix,
-    ``fanout_gap_mm`` the same anywhere along the filaments (negative where two overlap by that much:
-    straight fan-outs to staggered clamp points can cross where an exit delay runs out; in the tight
-    validation set of 2026-12-16 centrelines came as close as 0.05 mm, d = 2.5 mm).
+    ``fanout_gap_mm`` the same anywhere in the image (negative where two overlap by that much). On the
+    tight and random validation sets (2026-12-16, d = 2.5 mm) it is -0.31 mm at worst without
+    migration (surfaces pressed into each other just past the bundle's ends, where the helix does not
+    move) and down to -0.58 mm with it (the migration, up to 0.3 mm, moves neighbours' radii
+    independently); straight fan-outs had reached -2.4 mm.
     """
 
     params: TubePhantomParams
@@ -238,13 +246,14 @@ def _spread_on_circle(angles, min_gap):
     return out
 
 
-def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds, exits):
-    """Centreline samples (s, y', x') per filament in the axis frame, and their region codes.
+def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds):
+    """Straight fan-outs: centreline samples (s, y', x') per filament in the axis frame, and their
+    region codes.
 
-    Filament i leaves the helix at ``s = -(L_B/2 + exits[i, 0])`` and ``s = L_B/2 + exits[i, 1]``
-    along the projection of its tangent, towards the clamp point where that line meets the clamp
-    radius; clamp points closer than 1.2 diameters along the clamp circle are moved apart (holes in a
-    clamp cannot overlap), which turns those fan-outs slightly away from the tangent.
+    Filament i leaves the helix at ``s = -+L_B/2`` along the projection of its tangent, towards the
+    clamp point where that line meets the clamp radius; clamp points closer than 1.2 diameters across
+    their inclined lines are moved apart along the clamp circle (holes in a clamp cannot overlap),
+    which turns those fan-outs slightly away from the tangent.
     """
     L, LB, R0 = p.length_mm, p.bundle_length_mm, p.clamp_radius_mm
     n = len(pos)
@@ -254,34 +263,33 @@ def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds, exits):
     width = p.diameter_mm  # the kink at each bundle end is rounded over this length of s
     r0, psi0 = np.hypot(pos[:, 0], pos[:, 1]), np.arctan2(pos[:, 0], pos[:, 1])
 
-    def helix(i, q):
-        r = r0[i] + amp[i] * np.sin(k * q + phase[i])
-        a = psi0[i] + omega * q
-        return np.column_stack([r * np.sin(a), r * np.cos(a)])
+    def helix(q):
+        r = r0[:, None] + amp[:, None] * np.sin(k * q + phase[:, None])
+        a = psi0[:, None] + omega * q
+        return np.stack([r * np.sin(a), r * np.cos(a)], axis=-1)  # (n, len(q), 2)
 
     ends = {}
     for end in (-1, 1):
-        se = end * (hb + exits[:, (end + 1) // 2])
-        e = np.array([helix(i, np.array([se[i]]))[0] for i in range(n)])
+        e = helix(np.array([end * hb]))[:, 0]
         h = 1e-4
-        tan = np.array([(helix(i, np.array([se[i] + h]))[0] - helix(i, np.array([se[i] - h]))[0]) / (2 * h) * end
-                        for i in range(n)])
+        tan = (helix(np.array([end * hb + h]))[:, 0] - helix(np.array([end * hb - h]))[:, 0]) * end
         u = tan / np.maximum(np.hypot(tan[:, 0], tan[:, 1]), 1e-12)[:, None]
         eu = (e * u).sum(axis=1)
         t_clamp = -eu + np.sqrt(eu * eu - (e * e).sum(axis=1) + R0 * R0)
         clamp = e + t_clamp[:, None] * u
-        angle = _spread_on_circle(np.arctan2(clamp[:, 0], clamp[:, 1]), 1.2 * p.diameter_mm / R0)
-        ends[end] = (se, e, R0 * np.column_stack([np.sin(angle), np.cos(angle)]))
+        # neighbours at the clamp must be 1.2 d apart across their (inclined) lines, not only along the circle
+        incline = np.hypot(*(clamp - e).T) / (L / 2 - hb)
+        gap = min(1.2 * p.diameter_mm * math.sqrt(1 + incline.max() ** 2) / R0, 0.95 * 2 * np.pi / n)
+        angle = _spread_on_circle(np.arctan2(clamp[:, 0], clamp[:, 1]), gap)
+        ends[end] = (e, R0 * np.column_stack([np.sin(angle), np.cos(angle)]))
 
     out = []
-    for i in range(n):
-        yx = helix(i, s)
+    for i, yx in enumerate(helix(s)):
         region = np.ones(len(s), np.int8)
         for end, code in ((-1, 0), (1, 2)):
-            se, e, clamp = ends[end][0][i], ends[end][1][i], ends[end][2][i]
-            frac = np.clip(np.abs(s - se) / (L / 2 - abs(se)), 0.0, None)[:, None]
-            line = e + frac * (clamp - e)
-            beyond = end * (s - se)
+            e, clamp = ends[end][0][i], ends[end][1][i]
+            beyond = end * s - hb
+            line = e + np.clip(beyond / (L / 2 - hb), 0.0, None)[:, None] * (clamp - e)
             blend = _smoothstep((beyond + width / 2) / width)[:, None]  # 0 inside, 1 a half-width past
             near = beyond > -width / 2
             yx[near] = (1 - blend[near]) * yx[near] + blend[near] * line[near]
@@ -290,41 +298,98 @@ def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds, exits):
     return out
 
 
-def _separated_fanouts(p, pos, omega, amp, phase, diam, *, ds=0.03, step=0.5, clearance=0.9):
-    """Centrelines whose fan-outs keep apart: where two come closer than ``clearance`` times their
-    mean diameter, the one that leaves from the smaller radius stays in the helix ``step`` mm longer
-    (as real filaments do: the inner ones wait until the outer ones have spread), at most a third of
-    its fan-out's length."""
-    n = len(pos)
-    exits = np.zeros((n, 2))
-    limit = (p.length_mm - p.bundle_length_mm) / 6
-    need = clearance * 0.5 * (diam[:, None] + diam[None, :])
-    for _ in range(60):
-        lines = _centrelines(p, pos, omega, amp, phase, ds, exits)
-        moved = False
-        for end in (0, 1):
-            sign = 2 * end - 1
-            parts = [c[sign * c[:, 0] >= p.bundle_length_mm / 2] for c, _ in lines]
-            trees = [cKDTree(q) for q in parts]
-            r_exit = np.array([np.hypot(*q[np.argmin(np.abs(q[:, 0])), 1:]) for q in parts])
-            for i in range(n):
-                for j in range(i + 1, n):
-                    if trees[i].query(parts[j], distance_upper_bound=need[i, j])[0].min() < np.inf:
-                        inner = i if r_exit[i] < r_exit[j] else j
-                        if exits[inner, end] + step <= limit:
-                            exits[inner, end] += step
-                            moved = True
-        if not moved:
-            break
-    return lines
+def _bend(u, tangent, coef, slide):
+    """In-plane displacement (y, x) of fan-out samples at fraction ``u`` of the way from the bundle's
+    end (u <= 0: in the helix, not moved) to the clamp: ``sum_k coef_k u sin(k pi u)``, zero with zero
+    slope at the bundle's end (no kink) and zero at the clamp, plus ``slide u^2`` along the clamp
+    circle's ``tangent`` (the clamp point moves along the circle). Returns the modes, the slide's
+    direction and the displacement, each per sample."""
+    uc = np.clip(u, 0.0, 1.0)
+    k = np.arange(1, coef.shape[-1] + 1)
+    modes = np.where((u > 0)[:, None], uc[:, None] * np.sin(np.pi * k * uc[:, None]), 0.0)
+    ramp = np.where(u > 0, uc**2, 0.0)[:, None] * tangent
+    return modes, ramp, np.einsum("pk,pck->pc", modes, coef) + ramp * slide[:, None]
 
 
-def _closest_surfaces(lines, diam, spacing=0.25) -> float:
-    """Closest approach of two filaments' surfaces anywhere (mm; negative where they overlap), from
-    their centrelines sampled every ``spacing`` mm."""
+def _relaxed_fanouts(p, lines, diam, s_range, *, n_modes=6, spacing=0.5, clearance=0.04, stay=0.01,
+                     max_iter=300):
+    """Fan-outs bent smoothly around each other until no two surfaces overlap.
+
+    Straight fan-outs from a jammed bundle cross: the inner filaments' lines pass through the outer
+    ones' (surfaces up to 2.4 mm into each other for d = 2.5 mm, n = 20-32). Each fan-out is bent in
+    plane by :func:`_bend` (``n_modes`` smooth modes and a slide of its clamp point along the clamp
+    circle); the coefficients minimise, by L-BFGS, the squared overlaps of surfaces closer than their
+    mean diameter plus ``clearance`` d (centrelines sampled every ``spacing`` mm, pairs from a k-d
+    tree), plus ``stay`` times the squared displacements (the least change that separates them) and a
+    small bending penalty (k^4), over the part inside ``s_range`` (the image: clamps
+    crowded by 24 or more filaments touch outside it). The helix does not move, so overlaps just past
+    the bundle's ends remain (up to about 0.1 d) and so do those of the migration inside the bundle
+    (up to about twice its amplitude).
+    """
+    L, hb = p.length_mm, p.bundle_length_mm / 2
+    n = len(lines)
+    out = [(c.copy(), region) for c, region in lines]
+    bend_cost = 1e-4 * np.arange(1, n_modes + 1, dtype=float) ** 4
+    need = 0.5 * (diam[:, None] + diam[None, :]) + clearance * diam.mean()
+    step = max(1, int(round(spacing / (lines[0][0][1, 0] - lines[0][0][0, 0]))))
+    nm = n * 2 * n_modes
+    for end in (-1, 1):
+        clamps = np.array([c[np.argmax(end * c[:, 0]), 1:] for c, _ in lines])
+        tangent = np.column_stack([clamps[:, 1], -clamps[:, 0]]) / np.hypot(*clamps.T)[:, None]
+        # samples from two diameters inside the bundle to where the image ends
+        sel = [np.flatnonzero((end * c[:, 0] >= hb - 2 * diam.max()) & (c[:, 0] >= s_range[0])
+                              & (c[:, 0] <= s_range[1]))[::step] for c, _ in lines]
+        owner = np.concatenate([np.full(len(q), i) for i, q in enumerate(sel)])
+        base = np.vstack([c[q] for (c, _), q in zip(lines, sel)])
+        u = (end * base[:, 0] - hb) / (L / 2 - hb)
+        if not (u > 0).any():
+            continue  # this end's fan-outs are outside the image
+        worst = [np.inf]
+
+        def energy(x):
+            coef, slide = x[:nm].reshape(n, 2, n_modes), x[nm:]
+            modes, ramp, disp = _bend(u, tangent[owner], coef[owner], slide[owner])
+            pts = base.copy()
+            pts[:, 1:] += disp
+            a, b = cKDTree(pts).query_pairs(float(need.max()), output_type="ndarray").T
+            sep = pts[a] - pts[b]
+            dist = np.linalg.norm(sep, axis=1)
+            over = need[owner[a], owner[b]] - dist
+            hit = (owner[a] != owner[b]) & (over > 0) & ((u[a] > 0) | (u[b] > 0))
+            a, b, sep, dist, over = a[hit], b[hit], sep[hit], dist[hit], over[hit]
+            worst[0] = over.max(initial=0.0)
+            push = (-2 * over / np.maximum(dist, 1e-9))[:, None] * sep[:, 1:]  # d(over^2)/d(y, x of a)
+            force = np.zeros((len(pts), 2))
+            np.add.at(force, a, push)
+            np.add.at(force, b, -push)
+            force += 2 * stay * disp
+            g_coef = 2 * bend_cost * coef
+            np.add.at(g_coef, owner, force[:, :, None] * modes[:, None, :])
+            g_slide = np.bincount(owner, (force * ramp).sum(axis=1), minlength=n)
+            cost = (bend_cost * coef**2).sum() + (over**2).sum() + stay * (disp**2).sum()
+            return float(cost), np.r_[g_coef.ravel(), g_slide]
+
+        def stop_when_apart(intermediate_result):
+            if worst[0] < clearance * diam.mean():  # no two surfaces overlap any more
+                raise StopIteration
+
+        x = minimize(energy, np.zeros(nm + n), jac=True, method="L-BFGS-B", callback=stop_when_apart,
+                     options=dict(maxiter=max_iter)).x
+        coef, slide = x[:nm].reshape(n, 2, n_modes), x[nm:]
+        for i, (c, _) in enumerate(out):
+            ui = (end * c[:, 0] - hb) / (L / 2 - hb)
+            c[:, 1:] += _bend(ui, np.broadcast_to(tangent[i], (len(c), 2)), np.broadcast_to(coef[i], (len(c), 2, n_modes)),
+                              np.full(len(c), slide[i]))[2]
+    return out
+
+
+def _closest_surfaces(lines, diam, s_range, spacing=0.25) -> float:
+    """Closest approach of two filaments' surfaces in the image (``s_range`` along the axis; mm,
+    negative where they overlap), from their centrelines sampled every ``spacing`` mm."""
     step = max(1, int(round(spacing / max(lines[0][0][1, 0] - lines[0][0][0, 0], 1e-12))))
-    pts = np.vstack([c[::step] for c, _ in lines])
-    owner = np.concatenate([np.full(len(c[::step]), i) for i, (c, _) in enumerate(lines)])
+    kept = [c[::step][(c[::step, 0] >= s_range[0]) & (c[::step, 0] <= s_range[1])] for c, _ in lines]
+    pts = np.vstack(kept)
+    owner = np.concatenate([np.full(len(c), i) for i, c in enumerate(kept)])
     pairs = cKDTree(pts).query_pairs(float(diam.max()), output_type="ndarray")
     pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
     if not len(pairs):
@@ -348,11 +413,11 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     radii = np.hypot(pos[:, 0], pos[:, 1])
     amp = np.minimum(p.migration_amplitude_mm, 0.8 * radii)
     phase = rng.uniform(0, 2 * np.pi, n)
-    lines = _separated_fanouts(p, pos, omega, amp, phase, diam)
-
-    R = _tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
     view = min(p.length_mm / 2 - 1, 60.0)
     z_lo, z_hi = p.z_range_mm if p.z_range_mm is not None else (-view, view)
+    lines = _relaxed_fanouts(p, _centrelines(p, pos, omega, amp, phase, ds=0.03), diam, (z_lo, z_hi))
+
+    R = _tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
     nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
     if p.fov_radius_mm is not None:
         half = p.fov_radius_mm
@@ -419,5 +484,5 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     ends = [(origin[0] + R[0, 0] * e) / h for e in (-p.bundle_length_mm / 2, p.bundle_length_mm / 2)]
     truth = TubeTruth(params=p, shape=out.shape, voxel_size_mm=(h, h, h), diameters_mm=diam, radii_mm=radii,
                       twist_rate_rad_per_mm=omega, bundle_z_vox=(float(ends[0]), float(ends[1])),
-                      min_separation_mm=float(gap), centres=centres, fanout_gap_mm=_closest_surfaces(lines, diam))
+                      min_separation_mm=float(gap), centres=centres, fanout_gap_mm=_closest_surfaces(lines, diam, (z_lo, z_hi)))
     return out, truth
