@@ -42,7 +42,9 @@ the positions predicted from the slices already tracked as markers instead:
 6. **Ambiguous stretches**: pairs of long, nearly parallel sections merged side
    by side (:meth:`_Tracker._note_ambiguous`) are flagged ``identities_uncertain``
    and, after the loop, checked against the straight fan-outs beyond them; an
-   exchange of the two identities there is undone (:func:`_repair_swaps`).
+   exchange of the two identities there is undone (:func:`_repair_swaps`). Tracks
+   whose detected centres come closer than the fit allows (:func:`_crowded_runs`)
+   raise the same flag.
 7. **Say when unsure**: every slice is compared with the model of its tracked
    sections (:meth:`_Tracker._residual`: ``slices``, flag ``model_residual``),
    and each track's ends are classified (:func:`_track_ends`: ``volume``,
@@ -70,6 +72,7 @@ import numpy as np
 import pandas as pd
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 
 from . import _kernels
 from .segment import (NothingBrighter, SegmentationPlan, SliceBlobs, ellipse_from_moments, iter_segmented,
@@ -96,6 +99,7 @@ _START_RESTARTS = 3      # k-means starts of the start slice's split (a farthest
 _START_MOVES = 3         # sections tried for each move of the start slice's split (cheapest removals first)
 _START_MOVES_MAX_K = 48  # blobs of more sections are split without moves (each move refits all of them)
 _MIN_SEPARATION = 0.7    # diameters: fitted centres in one blob are kept at least this far apart
+_CROWDED_RUN = 2         # slices in which two detected centres closer than _MIN_SEPARATION make identities uncertain
 
 
 @dataclass(frozen=True)
@@ -1088,10 +1092,16 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
                      f"lay merged side by side; their straight fan-outs beyond tell them apart, and their rows "
                      f"beyond were exchanged back")
     if runs:
-        flags.append("identities_uncertain")
         found.append("pairs of long, nearly parallel oblique sections merged side by side, where the identities "
                      "rest on the motion's prediction: " + ", ".join(f"filaments {a} and {b} in slices {z0}-{z1}"
                                                                      for a, b, z0, z1 in runs))
+    crowded = _crowded_runs(tracks, d_px)
+    if crowded:
+        found.append(f"pairs of tracked centres closer than {_MIN_SEPARATION} diameters (two filaments' sections "
+                     "overlapping by more than the fit allows: one track may follow the other's filament): "
+                     + ", ".join(f"filaments {a} and {b} in slices {z0}-{z1}" for a, b, z0, z1 in crowded))
+    if runs or crowded:
+        flags.append("identities_uncertain")
     clamped = np.zeros(nz, bool)
     for z0, z1 in excluded:
         clamped[z0:z1 + 1] = True
@@ -1171,6 +1181,12 @@ def _ranges(zs) -> str:
 def _ambiguous_runs(records) -> list[tuple[int, int, int, int]]:
     """(filament, filament, z_first, z_last) of every run of at least ``_AMBIGUOUS_RUN`` slices (gaps of one
     slice bridged) in which the pair was recorded by :meth:`_Tracker._note_ambiguous`."""
+    return _pair_runs(records, _AMBIGUOUS_RUN)
+
+
+def _pair_runs(records, min_run: int) -> list[tuple[int, int, int, int]]:
+    """(filament, filament, z_first, z_last) of every run of at least ``min_run`` slices (gaps of one slice
+    bridged) among ``records`` of (z, filament, filament)."""
     by_pair: dict[tuple[int, int], list[int]] = {}
     for z, a, b in records:
         by_pair.setdefault((min(a, b), max(a, b)), []).append(z)
@@ -1179,9 +1195,30 @@ def _ambiguous_runs(records) -> list[tuple[int, int, int, int]]:
         zs = np.unique(zs)
         breaks = np.flatnonzero(np.diff(zs) > 2)
         for first, last in zip(np.r_[0, breaks + 1], np.r_[breaks, len(zs) - 1]):
-            if zs[last] - zs[first] + 1 >= _AMBIGUOUS_RUN:
+            if zs[last] - zs[first] + 1 >= min_run:
                 runs.append((a, b, int(zs[first]), int(zs[last])))
     return runs
+
+
+def _crowded_runs(tracks: pd.DataFrame, d_px: float) -> list[tuple[int, int, int, int]]:
+    """(filament, filament, z_first, z_last) of every run of at least ``_CROWDED_RUN`` slices (gaps of
+    one slice bridged) in which the two filaments' detected centres lie closer than ``_MIN_SEPARATION``
+    diameters.
+
+    Two filaments that do not overlap have centres at least their closest 3D approach apart in any
+    slice (about d where they touch), and the fit keeps the centres of one blob 0.7 d apart; tracks
+    closer than that come from a prediction or a step that left the fit's guard, as where one track
+    takes over a neighbour's section and leaves its own filament uncovered (tube phantoms of 28
+    filaments, 2026-12-16: two such exchanges at a volume's end, 3-4 slices within 0.6-0.7 d; true
+    centres came no closer than 0.76 d there, with migration).
+    """
+    detected = tracks[~tracks.interpolated]
+    records = []
+    for z, part in detected.groupby("z"):
+        yx, ids = part[["y", "x"]].to_numpy(), part.filament.to_numpy()
+        for i, j in cKDTree(yx).query_pairs(_MIN_SEPARATION * d_px):
+            records.append((int(z), int(ids[i]), int(ids[j])))
+    return _pair_runs(records, _CROWDED_RUN)
 
 
 def _fanout_line_at(seg: pd.DataFrame, z: float, d_px: float):
