@@ -143,6 +143,9 @@ def test_tube_truth_reports_how_close_filaments_come():
             seen = min(seen, np.hypot(*(yx[:, None] - yx[None]).transpose(2, 0, 1))[np.triu_indices(len(g), 1)].min())
     assert truth.fanout_gap_mm <= truth.min_separation_mm + 0.05
     assert truth.fanout_gap_mm <= seen - 2.5 + 0.05
+    # the fan-outs bend around each other: surfaces pressed together (-0.28 mm here), never passing
+    # through each other as straight lines from a jammed bundle do (-2.4 mm at worst in the validation sets)
+    assert truth.fanout_gap_mm > -0.15 * 2.5
 
 
 def test_a_filament_left_out_is_unexplained_and_flagged(tight16):

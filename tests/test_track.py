@@ -209,6 +209,23 @@ def test_long_parallel_merged_sections_make_identities_uncertain():
     assert _ambiguous_runs(records) == [(3, 5, 100, 108)]
 
 
+def test_tracks_closer_than_the_fit_allows_make_identities_uncertain():
+    """Two detected centres within 0.7 d of each other in two or more slices are reported as a run;
+    one such slice, pairs 0.8 d apart, and interpolated rows are not."""
+    from ctbundle.track import _crowded_runs
+
+    d = 12.0
+    rows = []
+    for z in range(20):
+        gap = 0.6 * d if z in (5, 6, 7, 12) else 0.8 * d       # too close in 5-7 (a run) and 12 (alone)
+        rows += [dict(filament=0, z=z, y=0.0, x=0.0, interpolated=False),
+                 dict(filament=1, z=z, y=gap, x=0.0, interpolated=False),
+                 dict(filament=2, z=z, y=0.0, x=0.5 * d, interpolated=z in (15, 16))]   # bridged, not seen
+    tracks = pd.DataFrame(rows)
+    tracks.loc[(tracks.filament == 2) & ~tracks.z.isin([15, 16]), "x"] = 5 * d
+    assert _crowded_runs(tracks, d) == [(0, 1, 5, 7)]
+
+
 def test_an_exchange_inside_an_ambiguous_run_is_undone_by_the_fan_outs_beyond():
     """Two fan-outs whose tracks exchanged identities in a run get them back where they passed closest."""
     from ctbundle.track import CROSS_SECTION_COLUMNS, _repair_swaps
