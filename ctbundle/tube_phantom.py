@@ -323,7 +323,7 @@ def _relaxed_fanouts(p, lines, diam, s_range, *, n_modes=6, spacing=0.5, clearan
     tree), plus ``stay`` times the squared displacements (the least change that separates them) and a
     small bending penalty (k^4), over the part inside ``s_range`` (the image: clamps
     crowded by 24 or more filaments touch outside it). The helix does not move, so overlaps just past
-    the bundle's ends remain (up to about 0.1 d) and so do those of the migration inside the bundle
+    the bundle's ends remain (up to 0.12 d measured) and so do those of the migration inside the bundle
     (up to about twice its amplitude).
     """
     L, hb = p.length_mm, p.bundle_length_mm / 2
@@ -377,9 +377,9 @@ def _relaxed_fanouts(p, lines, diam, s_range, *, n_modes=6, spacing=0.5, clearan
                      options=dict(maxiter=max_iter)).x
         coef, slide = x[:nm].reshape(n, 2, n_modes), x[nm:]
         for i, (c, _) in enumerate(out):
-            ui = (end * c[:, 0] - hb) / (L / 2 - hb)
-            c[:, 1:] += _bend(ui, np.broadcast_to(tangent[i], (len(c), 2)), np.broadcast_to(coef[i], (len(c), 2, n_modes)),
-                              np.full(len(c), slide[i]))[2]
+            m = len(c)
+            c[:, 1:] += _bend((end * c[:, 0] - hb) / (L / 2 - hb), np.broadcast_to(tangent[i], (m, 2)),
+                              np.broadcast_to(coef[i], (m, 2, n_modes)), np.full(m, slide[i]))[2]
     return out
 
 
@@ -484,5 +484,6 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     ends = [(origin[0] + R[0, 0] * e) / h for e in (-p.bundle_length_mm / 2, p.bundle_length_mm / 2)]
     truth = TubeTruth(params=p, shape=out.shape, voxel_size_mm=(h, h, h), diameters_mm=diam, radii_mm=radii,
                       twist_rate_rad_per_mm=omega, bundle_z_vox=(float(ends[0]), float(ends[1])),
-                      min_separation_mm=float(gap), centres=centres, fanout_gap_mm=_closest_surfaces(lines, diam, (z_lo, z_hi)))
+                      min_separation_mm=float(gap), centres=centres,
+                      fanout_gap_mm=_closest_surfaces(lines, diam, (z_lo, z_hi)))
     return out, truth
