@@ -344,6 +344,8 @@ def _cmd_validate(args) -> int:
 
     from .validate import TARGETS, run_validation, validation_grid
 
+    if args.processes < 1:
+        raise ValueError(f"--processes {args.processes}: give the number of processes to run the cases in (1 or more)")
     if args.packing is not None:
         return _validate_packings(args)
     if args.random is not None or args.tight:
@@ -359,7 +361,8 @@ def _cmd_validate(args) -> int:
                              f"separated by commas") from None
     else:
         cases = validation_grid(quick=args.quick)
-    table = run_validation(cases, seed=args.seed, workers=args.workers, progress=args.progress, indices=indices)
+    table = run_validation(cases, seed=args.seed, workers=args.workers, progress=args.progress, indices=indices,
+                           processes=args.processes)
     cols = ["case", "n_filaments", "theta_deg", "cnr", "tilt_deg", "migration", "rings", "recall", "rms_px", "purity",
             "switches", "complete", "flags"]
     with pd.option_context("display.width", 200, "display.max_rows", 1000, "display.max_colwidth", 40):
@@ -386,7 +389,8 @@ def _validate_phantom_cases(args) -> int:
     if args.random is not None and args.random < 1:
         raise ValueError(f"--random {args.random}: give the number of cases to draw (1 or more)")
     cases = tight_cases() if args.tight else random_cases(args.random, seed=args.seed)
-    table = run_phantom_cases(cases, seed=args.seed, workers=args.workers, progress=args.progress)
+    table = run_phantom_cases(cases, seed=args.seed, workers=args.workers, progress=args.progress,
+                              processes=args.processes)
     cols = ["case", "generator", "n_filaments", "theta_deg", "twist_deg", "cnr", "tilt_deg", "migration_amplitude_mm",
             "crop_fraction", "recall", "rms_px", "switches", "complete", "meets", "flags"]
     bands = []
@@ -646,6 +650,8 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--out", metavar="CSV", help="write the table")
     val.add_argument("--seed", type=int, default=0)
     val.add_argument("--workers", type=int)
+    val.add_argument("--processes", type=int, default=1, metavar="N",
+                     help="run the phantom cases in N processes (the same table; not for --packing)")
     val.add_argument("--progress", action="store_true")
     val.set_defaults(func=_cmd_validate)
     return parser

@@ -218,91 +218,111 @@ def tight_cases() -> list[PhantomCase]:
     return out
 
 
-def run_phantom_cases(cases, *, seed: int = 0, workers: int | None = None, progress: bool = False) -> pd.DataFrame:
-    """Generate (case k with ``rng = seed + k``), track and score :class:`PhantomCase` s; one row per case
-    with its parameters, scores, flags, the CNR band's verdict (``meets``) and whether a miss was
-    flagged (``flagged``: one of :data:`FAILURE_FLAGS` raised). ``phantom_gap_mm`` (tube generator) is
-    the truth's closest approach of two filaments' surfaces: below about -0.25 d the phantom's
-    filaments pass through each other, which no scan shows and the tracker's non-overlap rules out."""
-    from .track import track_volume
+def _each_case(score_one, items, processes: int, progress: bool) -> pd.DataFrame:
+    """``score_one`` (a module-level function, so that it pickles) applied to every item, in this process
+    or in ``processes`` processes (each case is independent: the same phantoms and rows either way);
+    one row per item, in order."""
+    if processes > 1:
+        from concurrent.futures import ProcessPoolExecutor
 
-    rows = []
-    iterator = cases
+        pool = ProcessPoolExecutor(processes)
+        rows = pool.map(score_one, items)
+    else:
+        pool, rows = None, map(score_one, items)
     if progress:
         from tqdm import tqdm
 
-        iterator = tqdm(cases, desc="validating", unit="case")
-    for k, case in enumerate(iterator):
-        row = {"case": k, **case.describe()}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            t0 = time.perf_counter()
-            try:
-                volume, truth = case.make(seed + k)
-            except ValueError as exc:  # a draw the generator cannot build
-                rows.append({**row, "flags": f"phantom refused: {exc}"})
-                continue
-            t1 = time.perf_counter()
-            try:
-                result = track_volume(volume, truth.voxel_size_mm, n_filaments=case.n_filaments, diameter_mm=2.5,
-                                      workers=workers)
-                flags = result.flags
-            except ValueError as exc:
-                result, flags = None, (f"error: {exc}",)
-            t2 = time.perf_counter()
-        d_px = 2.5 / truth.voxel_size_mm[1]
-        score = (score_tracks(result.tracks, truth.centres_outside_clamps(), d_px) if result is not None else
-                 dict(recall=0.0, rms_px=np.nan, switches=0, complete=0,
-                      n_true_filaments=int(truth.centres.filament.nunique())))
-        target = BAND_TARGETS["high" if case.cnr >= 6 else "low"]
-        meets = bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"]
-                     and score["switches"] == 0 and score["complete"] >= score["n_true_filaments"])
-        flagged = result is None or any(f in FAILURE_FLAGS for f in flags)
-        rows.append({**row, "shape": "x".join(map(str, volume.shape)), **score, "meets": meets, "flagged": flagged,
-                     "flags": ",".join(flags), "phantom_s": t1 - t0, "track_s": t2 - t1,
-                     "phantom_gap_mm": getattr(truth, "fanout_gap_mm", np.nan)})
-    return pd.DataFrame(rows)
+        rows = tqdm(rows, total=len(items), desc="validating", unit="case")
+    try:
+        return pd.DataFrame(list(rows))
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def _phantom_case_row(item) -> dict:
+    """Generate, track and score one :class:`PhantomCase`: ``item`` is (case number, case, rng, workers)."""
+    from .track import track_volume
+
+    k, case, rng, workers = item
+    row = {"case": k, **case.describe()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        try:
+            volume, truth = case.make(rng)
+        except ValueError as exc:  # a draw the generator cannot build
+            return {**row, "flags": f"phantom refused: {exc}"}
+        t1 = time.perf_counter()
+        try:
+            result = track_volume(volume, truth.voxel_size_mm, n_filaments=case.n_filaments, diameter_mm=2.5,
+                                  workers=workers)
+            flags = result.flags
+        except ValueError as exc:
+            result, flags = None, (f"error: {exc}",)
+        t2 = time.perf_counter()
+    d_px = 2.5 / truth.voxel_size_mm[1]
+    score = (score_tracks(result.tracks, truth.centres_outside_clamps(), d_px) if result is not None else
+             dict(recall=0.0, rms_px=np.nan, switches=0, complete=0,
+                  n_true_filaments=int(truth.centres.filament.nunique())))
+    target = BAND_TARGETS["high" if case.cnr >= 6 else "low"]
+    meets = bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"]
+                 and score["switches"] == 0 and score["complete"] >= score["n_true_filaments"])
+    flagged = result is None or any(f in FAILURE_FLAGS for f in flags)
+    return {**row, "shape": "x".join(map(str, volume.shape)), **score, "meets": meets, "flagged": flagged,
+            "flags": ",".join(flags), "phantom_s": t1 - t0, "track_s": t2 - t1,
+            "phantom_gap_mm": getattr(truth, "fanout_gap_mm", np.nan)}
+
+
+def run_phantom_cases(cases, *, seed: int = 0, workers: int | None = None, progress: bool = False,
+                      processes: int = 1) -> pd.DataFrame:
+    """Generate (case k with ``rng = seed + k``), track and score :class:`PhantomCase` s; one row per case
+    with its parameters, scores, flags, the CNR band's verdict (``meets``) and whether a miss was
+    flagged (``flagged``: one of :data:`FAILURE_FLAGS` raised). ``phantom_gap_mm`` (tube generator) is
+    the truth's closest approach of two filaments' surfaces in the image (negative where they overlap).
+    ``processes`` > 1 runs the cases in that many processes (the same table; ``workers`` is per case)."""
+    items = [(k, case, seed + k, workers) for k, case in enumerate(cases)]
+    return _each_case(_phantom_case_row, items, processes, progress)
+
+
+def _grid_case_row(item) -> dict:
+    """Generate, track and score one grid :class:`ValidationCase`: ``item`` is (case number, case, rng,
+    workers, phantom overrides)."""
+    from .phantom import make_phantom
+    from .track import track_volume
+
+    k, case, rng, workers, overrides = item
+    params = case.params(**overrides)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        volume, truth = make_phantom(params, rng=rng)
+        t1 = time.perf_counter()
+        try:
+            result = track_volume(volume, truth.voxel_size_mm, n_filaments=case.n_filaments,
+                                  diameter_mm=params.diameter_mm, workers=workers)
+        except ValueError as exc:  # a failed case is a result of the validation, not its end
+            return {"case": k, **case.__dict__, "shape": "x".join(map(str, volume.shape)), "recall": 0.0,
+                    "flags": f"error: {exc}", "phantom_s": t1 - t0}
+        t2 = time.perf_counter()
+    d_px = params.diameter_mm / truth.voxel_size_mm[1]
+    score = score_tracks(result.tracks, truth.centres_outside_clamps(), d_px)
+    return {"case": k, **case.__dict__, "shape": "x".join(map(str, volume.shape)), **score,
+            "flags": ",".join(result.flags), "phantom_s": t1 - t0, "track_s": t2 - t1}
 
 
 def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress: bool = False,
-                   indices=None, **phantom_overrides) -> pd.DataFrame:
+                   indices=None, processes: int = 1, **phantom_overrides) -> pd.DataFrame:
     """Generate, track and score every case; one row per case with its scores and times.
 
     Case k is generated with ``rng = seed + k``, or ``seed + indices[k]`` when ``indices`` (the
     cases' positions in a larger grid) are given, so that a case of the whole grid can be rerun
-    alone with the same phantom.
+    alone with the same phantom. ``processes`` > 1 runs the cases in that many processes (the same
+    table).
     """
-    from .phantom import make_phantom
-    from .track import track_volume
-
-    rows = []
-    iterator = cases
-    if progress:
-        from tqdm import tqdm
-
-        iterator = tqdm(cases, desc="validating", unit="case")
-    for k, case in enumerate(iterator):
-        params = case.params(**phantom_overrides)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            t0 = time.perf_counter()
-            volume, truth = make_phantom(params, rng=seed + (k if indices is None else int(indices[k])))
-            t1 = time.perf_counter()
-            try:
-                result = track_volume(volume, truth.voxel_size_mm, n_filaments=case.n_filaments,
-                                      diameter_mm=params.diameter_mm, workers=workers)
-            except ValueError as exc:  # a failed case is a result of the validation, not its end
-                rows.append({"case": k if indices is None else int(indices[k]), **case.__dict__,
-                             "shape": "x".join(map(str, volume.shape)), "recall": 0.0,
-                             "flags": f"error: {exc}", "phantom_s": t1 - t0})
-                continue
-            t2 = time.perf_counter()
-        d_px = params.diameter_mm / truth.voxel_size_mm[1]
-        score = score_tracks(result.tracks, truth.centres_outside_clamps(), d_px)
-        rows.append({"case": k if indices is None else int(indices[k]), **case.__dict__,
-                     "shape": "x".join(map(str, volume.shape)), **score,
-                     "flags": ",".join(result.flags), "phantom_s": t1 - t0, "track_s": t2 - t1})
-    return pd.DataFrame(rows)
+    numbers = range(len(cases)) if indices is None else [int(i) for i in indices]
+    items = [(k, case, seed + k, workers, phantom_overrides) for k, case in zip(numbers, cases)]
+    return _each_case(_grid_case_row, items, processes, progress)
 
 
 # -- dense fibre packings (ctbundle.packing) ---------------------------------------------------------------

@@ -176,6 +176,13 @@ def test_validation_harness_scores_a_case():
     row = table.iloc[0]
     assert row.recall >= 0.99 and row.switches == 0 and row.complete == 4
     assert {"rms_px", "purity", "phantom_s", "track_s"} <= set(table.columns)
+    # cases run in two processes give the same rows (the same phantoms), in order
+    cases = [ValidationCase(4, 360, 8.0, 0.0, False, False), ValidationCase(2, 120, 4.0, 0.0, False, False)]
+    kw = dict(voxel_size_mm=0.3, clamp_thickness_mm=0.0, fov_mm=(-30, 0), indices=[0, 5])
+    one, two = run_validation(cases, **kw), run_validation(cases, processes=2, **kw)
+    timing = ["phantom_s", "track_s"]
+    pd.testing.assert_frame_equal(one.drop(columns=timing), two.drop(columns=timing))
+    assert one.case.tolist() == [0, 5] and one.iloc[0].recall == row.recall
 
 
 def test_score_counts_switches_and_misses():
