@@ -393,14 +393,20 @@ def _validate_phantom_cases(args) -> int:
                               processes=args.processes)
     cols = ["case", "generator", "n_filaments", "theta_deg", "twist_deg", "cnr", "tilt_deg", "migration_amplitude_mm",
             "crop_fraction", "recall", "rms_px", "switches", "complete", "meets", "flags"]
-    bands = []
-    for band, target in BAND_TARGETS.items():
-        part = table[(table.cnr >= 6) == (band == "high")]
-        if len(part):
-            bands.append(f"cnr {'>= 6' if band == 'high' else '3-6'}: {int(part.meets.sum())} of {len(part)} cases "
-                         f"meet recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, all tracks "
-                         f"complete")
+    bands = _band_lines(table, BAND_TARGETS, 6, {"high": ">= 6", "low": "3-6"}, "all tracks complete")
     return _print_cases(table, cols, bands, args.out)
+
+
+def _band_lines(table, targets, split, labels, also) -> list[str]:
+    """One line per contrast band of ``targets`` ("high": cnr >= ``split``, "low": below it): how many of
+    its cases meet the band's targets, named by ``labels``; ``also`` (formatted with the target) ends the line."""
+    lines = []
+    for band, target in targets.items():
+        part = table[(table.cnr >= split) == (band == "high")]
+        if len(part):
+            lines.append(f"cnr {labels[band]}: {int(part.meets.sum())} of {len(part)} cases meet recall >= "
+                         f"{target['recall']}, RMS <= {target['rms_px']} px, 0 switches, {also.format(**target)}")
+    return lines
 
 
 def _print_cases(table, cols, bands, out) -> int:
@@ -432,13 +438,8 @@ def _validate_packings(args) -> int:
     table = run_packing_cases(args.packing, seed=args.seed, progress=args.progress)
     cols = ["case", "shape", "diameter_px", "diameter_found_px", "cnr", "tilt_deg", "gap", "recall", "rms_px",
             "switches", "n_inside", "inside", "residual", "meets", "flags"]
-    bands = []
-    for band, target in PACKING_TARGETS.items():
-        part = table[(table.cnr >= 3) == (band == "high")]
-        if len(part):
-            bands.append(f"cnr {'>= 3' if band == 'high' else '2-3'}: {int(part.meets.sum())} of {len(part)} cases "
-                         f"meet recall >= {target['recall']}, RMS <= {target['rms_px']} px, 0 switches, "
-                         f"{100 * target['inside']:.0f}% of the fibres inside followed end to end")
+    bands = _band_lines(table, PACKING_TARGETS, 3, {"high": ">= 3", "low": "2-3"},
+                        "{inside:.0%} of the fibres inside followed end to end")
     return _print_cases(table, cols, bands, args.out)
 
 

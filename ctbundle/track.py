@@ -1143,11 +1143,10 @@ def _as_packing(volume, spacing, options, reason) -> TrackingResult:
     """:func:`ctbundle.packing.track_packing` with ``reason`` first among its warnings."""
     from .packing import track_packing
 
-    if reason is None:
-        return track_packing(volume, spacing, **options)
-    warnings.warn(reason, stacklevel=3)
+    if reason is not None:
+        warnings.warn(reason, stacklevel=3)
     result = track_packing(volume, spacing, **options)
-    return replace(result, warnings=(reason,) + result.warnings)
+    return result if reason is None else replace(result, warnings=(reason,) + result.warnings)
 
 
 def _poor_fit(slices: pd.DataFrame) -> np.ndarray:

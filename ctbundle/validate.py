@@ -218,7 +218,7 @@ def tight_cases() -> list[PhantomCase]:
     return out
 
 
-def _each_case(score_one, items, processes: int, progress: bool) -> pd.DataFrame:
+def _each_case(score_one, items, processes: int, progress: bool, desc: str = "validating") -> pd.DataFrame:
     """``score_one`` (a module-level function, so that it pickles) applied to every item, in this process
     or in ``processes`` processes (each case is independent: the same phantoms and rows either way);
     one row per item, in order."""
@@ -232,7 +232,7 @@ def _each_case(score_one, items, processes: int, progress: bool) -> pd.DataFrame
     if progress:
         from tqdm import tqdm
 
-        rows = tqdm(rows, total=len(items), desc="validating", unit="case")
+        rows = tqdm(rows, total=len(items), desc=desc, unit="case")
     try:
         return pd.DataFrame(list(rows))
     finally:
@@ -399,42 +399,37 @@ def run_packing_cases(k: int, *, seed: int = 0, progress: bool = False) -> pd.Da
     them as :func:`ctbundle.packing.track_packing` does with defaults (diameter learned) and score
     them; one row per case with its parameters, scores, the CNR band's verdict (``meets``) and
     whether a miss was flagged (``flagged``)."""
+    rng = np.random.default_rng(seed)
+    items = [(j, draw_packing_case(rng), seed + j) for j in range(k)]
+    return _each_case(_packing_case_row, items, 1, progress, desc="validating packings")
+
+
+def _packing_case_row(item) -> dict:
+    """Generate, track and score one packing: ``item`` is (case number, phantom keywords, rng)."""
     from .packing import track_packing
     from .packing_phantom import make_packing_phantom
 
-    rng = np.random.default_rng(seed)
-    cases = [draw_packing_case(rng) for _ in range(k)]
-    iterator = enumerate(cases)
-    if progress:
-        from tqdm import tqdm
-
-        iterator = tqdm(iterator, total=k, desc="validating packings", unit="case")
-    rows = []
-    for j, kw in iterator:
-        row = {"case": j, **{key: ("x".join(map(str, v)) if isinstance(v, tuple) else v) for key, v in kw.items()}}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            t0 = time.perf_counter()
-            volume, truth = make_packing_phantom(rng=seed + j, **kw)
-            t1 = time.perf_counter()
-            try:
-                result = track_packing(volume, (1.0, 1.0, 1.0))
-                flags = result.flags
-            except ValueError as exc:
-                result, flags = None, (f"error: {exc}",)
-            t2 = time.perf_counter()
-        if result is None:
-            rows.append({**row, "recall": 0.0, "meets": False, "flagged": True, "flags": flags[0]})
-            continue
-        score = score_packing(result.tracks, truth, volume.shape, kw["diameter_px"])
-        target = PACKING_TARGETS["high" if kw["cnr"] >= 3 else "low"]
-        meets = bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"]
-                     and score["switches"] == 0 and not (score["inside"] < target["inside"]))
-        rows.append({**row, **score, "diameter_found_px": result.plan.diameter_px, "n_tracks": result.n_filaments,
-                     "residual": float(result.slices.residual.median()), "meets": meets,
-                     "flagged": any(f in FAILURE_FLAGS for f in flags), "flags": ",".join(flags),
-                     "phantom_s": t1 - t0, "track_s": t2 - t1})
-    return pd.DataFrame(rows)
+    j, kw, rng = item
+    row = {"case": j, **{key: ("x".join(map(str, v)) if isinstance(v, tuple) else v) for key, v in kw.items()}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        volume, truth = make_packing_phantom(rng=rng, **kw)
+        t1 = time.perf_counter()
+        try:
+            result = track_packing(volume, (1.0, 1.0, 1.0))
+            flags = result.flags
+        except ValueError as exc:
+            return {**row, "recall": 0.0, "meets": False, "flagged": True, "flags": f"error: {exc}"}
+        t2 = time.perf_counter()
+    score = score_packing(result.tracks, truth, volume.shape, kw["diameter_px"])
+    target = PACKING_TARGETS["high" if kw["cnr"] >= 3 else "low"]
+    meets = bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"]
+                 and score["switches"] == 0 and not (score["inside"] < target["inside"]))
+    return {**row, **score, "diameter_found_px": result.plan.diameter_px, "n_tracks": result.n_filaments,
+            "residual": float(result.slices.residual.median()), "meets": meets,
+            "flagged": any(f in FAILURE_FLAGS for f in flags), "flags": ",".join(flags),
+            "phantom_s": t1 - t0, "track_s": t2 - t1}
 
 
 # -- measurements of the bundle against phantom truth ----------------------------------------------------
