@@ -45,9 +45,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pandas as pd
 from scipy import ndimage
-from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
+from ._separation import closest_surfaces, helix_gaps, push_apart_helices, relax_fanouts
 from .phantom import _tilt_rotation  # the scanner frame: the same for both generators
 
 __all__ = ["TubePhantomParams", "TubeTruth", "make_tube_phantom", "tight_packing"]
@@ -160,25 +160,6 @@ class TubeTruth:
         return self.centres
 
 
-def _helix_distance(r_i, psi_i, r_j, psi_j, omega, reach):
-    """Closest 3D distance between pairs of helices (one twist rate), and the axial offset t where it is."""
-    t = np.linspace(-reach, reach, 161)
-    shape = np.broadcast(r_i, r_j).shape
-    dpsi = (psi_j - psi_i)[..., None] + omega * t
-    d2 = r_i[..., None] ** 2 + r_j[..., None] ** 2 - 2 * r_i[..., None] * r_j[..., None] * np.cos(dpsi) + t**2
-    k = np.argmin(d2, axis=-1)
-    # refine the grid minimum by a parabola through its neighbours
-    k = np.clip(k, 1, len(t) - 2)
-    idx = np.indices(shape)
-    lo, mid, hi = (d2[(*idx, k + o)] for o in (-1, 0, 1))
-    denom = lo - 2 * mid + hi
-    shift = np.where(denom > 0, 0.5 * (lo - hi) / np.where(denom > 0, denom, 1.0), 0.0)
-    best = t[k] + np.clip(shift, -1, 1) * (t[1] - t[0])
-    dpsi = (psi_j - psi_i) + omega * best
-    d2 = r_i**2 + r_j**2 - 2 * r_i * r_j * np.cos(dpsi) + best**2
-    return np.sqrt(np.maximum(d2, 0.0)), best
-
-
 def tight_packing(diameters, omega, rng, *, n_iter=1500):
     """Jammed positions (y, x) in mm of helices of these diameters turning at ``omega`` rad/mm about (0, 0).
 
@@ -195,32 +176,16 @@ def tight_packing(diameters, omega, rng, *, n_iter=1500):
     rr = radius * np.sqrt(rng.uniform(0, 1, n))
     pos = np.column_stack([rr * np.sin(a), rr * np.cos(a)])
     reach = 2.5 * d.max()
-    iu = np.triu_indices(n, 1)
+    tolerance = 1e-3 * d.mean()
     for it in range(n_iter):
         pull = 0.01 * max(0.0, 1.0 - it / (0.8 * n_iter))
         pos *= 1.0 - pull
         for _ in range(10):
-            r = np.hypot(pos[:, 0], pos[:, 1])
-            psi = np.arctan2(pos[:, 0], pos[:, 1])
-            D, t = _helix_distance(r[iu[0]], psi[iu[0]], r[iu[1]], psi[iu[1]], omega, reach)
-            overlap = need[iu] - D
-            hit = overlap > 1e-3 * d.mean()
-            if not hit.any():
+            if not push_apart_helices(pos, need, omega, reach, tolerance):
                 break
-            for i, j, o, tt in zip(iu[0][hit], iu[1][hit], overlap[hit], t[hit]):
-                # j's point at its closest approach, seen in slice s = 0 of i: rotate it back by omega t
-                c, s = math.cos(omega * tt), math.sin(omega * tt)
-                qj = np.array([c * pos[j, 0] + s * pos[j, 1], -s * pos[j, 0] + c * pos[j, 1]])
-                sep = pos[i] - qj
-                norm = max(math.hypot(*sep), 1e-9)
-                push = 0.5 * (o + 1e-4) * sep / norm
-                pos[i] += push
-                pos[j] -= np.array([c * push[0] - s * push[1], s * push[0] + c * push[1]])  # rotated back
         pos -= pos.mean(axis=0)
-    r = np.hypot(pos[:, 0], pos[:, 1])
-    psi = np.arctan2(pos[:, 0], pos[:, 1])
-    D, _ = _helix_distance(r[iu[0]], psi[iu[0]], r[iu[1]], psi[iu[1]], omega, reach)
-    return pos, float((D - need[iu]).min())
+    gap, _, _ = helix_gaps(pos, need, omega, reach)
+    return pos, float(gap.min())
 
 
 def _smoothstep(x):
@@ -298,106 +263,6 @@ def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds):
     return out
 
 
-def _bend(u, tangent, coef, slide):
-    """In-plane displacement (y, x) of fan-out samples at fraction ``u`` of the way from the bundle's
-    end (u <= 0: in the helix, not moved) to the clamp: ``sum_k coef_k u sin(k pi u)``, zero with zero
-    slope at the bundle's end (no kink) and zero at the clamp, plus ``slide u^2`` along the clamp
-    circle's ``tangent`` (the clamp point moves along the circle). Returns the modes, the slide's
-    direction and the displacement, each per sample."""
-    uc = np.clip(u, 0.0, 1.0)
-    k = np.arange(1, coef.shape[-1] + 1)
-    modes = np.where((u > 0)[:, None], uc[:, None] * np.sin(np.pi * k * uc[:, None]), 0.0)
-    ramp = np.where(u > 0, uc**2, 0.0)[:, None] * tangent
-    return modes, ramp, np.einsum("pk,pck->pc", modes, coef) + ramp * slide[:, None]
-
-
-def _relaxed_fanouts(p, lines, diam, s_range, *, n_modes=6, spacing=0.5, clearance=0.04, stay=0.01,
-                     max_iter=300):
-    """Fan-outs bent smoothly around each other until no two surfaces overlap.
-
-    Straight fan-outs from a jammed bundle cross: the inner filaments' lines pass through the outer
-    ones' (surfaces up to 2.4 mm into each other for d = 2.5 mm, n = 20-32). Each fan-out is bent in
-    plane by :func:`_bend` (``n_modes`` smooth modes and a slide of its clamp point along the clamp
-    circle); the coefficients minimise, by L-BFGS, the squared overlaps of surfaces closer than their
-    mean diameter plus ``clearance`` d (centrelines sampled every ``spacing`` mm, pairs from a k-d
-    tree), plus ``stay`` times the squared displacements (the least change that separates them) and a
-    small bending penalty (k^4), over the part inside ``s_range`` (the image: clamps
-    crowded by 24 or more filaments touch outside it). The helix does not move, so overlaps just past
-    the bundle's ends remain (up to 0.12 d measured) and so do those of the migration inside the bundle
-    (up to about twice its amplitude).
-    """
-    L, hb = p.length_mm, p.bundle_length_mm / 2
-    n = len(lines)
-    out = [(c.copy(), region) for c, region in lines]
-    bend_cost = 1e-4 * np.arange(1, n_modes + 1, dtype=float) ** 4
-    need = 0.5 * (diam[:, None] + diam[None, :]) + clearance * diam.mean()
-    step = max(1, int(round(spacing / (lines[0][0][1, 0] - lines[0][0][0, 0]))))
-    nm = n * 2 * n_modes
-    for end in (-1, 1):
-        clamps = np.array([c[np.argmax(end * c[:, 0]), 1:] for c, _ in lines])
-        tangent = np.column_stack([clamps[:, 1], -clamps[:, 0]]) / np.hypot(*clamps.T)[:, None]
-        # samples from two diameters inside the bundle to where the image ends
-        sel = [np.flatnonzero((end * c[:, 0] >= hb - 2 * diam.max()) & (c[:, 0] >= s_range[0])
-                              & (c[:, 0] <= s_range[1]))[::step] for c, _ in lines]
-        owner = np.concatenate([np.full(len(q), i) for i, q in enumerate(sel)])
-        base = np.vstack([c[q] for (c, _), q in zip(lines, sel)])
-        u = (end * base[:, 0] - hb) / (L / 2 - hb)
-        if not (u > 0).any():
-            continue  # this end's fan-outs are outside the image
-        worst = [np.inf]
-
-        def energy(x):
-            coef, slide = x[:nm].reshape(n, 2, n_modes), x[nm:]
-            modes, ramp, disp = _bend(u, tangent[owner], coef[owner], slide[owner])
-            pts = base.copy()
-            pts[:, 1:] += disp
-            a, b = cKDTree(pts).query_pairs(float(need.max()), output_type="ndarray").T
-            sep = pts[a] - pts[b]
-            dist = np.linalg.norm(sep, axis=1)
-            over = need[owner[a], owner[b]] - dist
-            hit = (owner[a] != owner[b]) & (over > 0) & ((u[a] > 0) | (u[b] > 0))
-            a, b, sep, dist, over = a[hit], b[hit], sep[hit], dist[hit], over[hit]
-            worst[0] = over.max(initial=0.0)
-            push = (-2 * over / np.maximum(dist, 1e-9))[:, None] * sep[:, 1:]  # d(over^2)/d(y, x of a)
-            force = np.zeros((len(pts), 2))
-            np.add.at(force, a, push)
-            np.add.at(force, b, -push)
-            force += 2 * stay * disp
-            g_coef = 2 * bend_cost * coef
-            np.add.at(g_coef, owner, force[:, :, None] * modes[:, None, :])
-            g_slide = np.bincount(owner, (force * ramp).sum(axis=1), minlength=n)
-            cost = (bend_cost * coef**2).sum() + (over**2).sum() + stay * (disp**2).sum()
-            return float(cost), np.r_[g_coef.ravel(), g_slide]
-
-        def stop_when_apart(intermediate_result):
-            if worst[0] < clearance * diam.mean():  # no two surfaces overlap any more
-                raise StopIteration
-
-        x = minimize(energy, np.zeros(nm + n), jac=True, method="L-BFGS-B", callback=stop_when_apart,
-                     options=dict(maxiter=max_iter)).x
-        coef, slide = x[:nm].reshape(n, 2, n_modes), x[nm:]
-        for i, (c, _) in enumerate(out):
-            m = len(c)
-            c[:, 1:] += _bend((end * c[:, 0] - hb) / (L / 2 - hb), np.broadcast_to(tangent[i], (m, 2)),
-                              np.broadcast_to(coef[i], (m, 2, n_modes)), np.full(m, slide[i]))[2]
-    return out
-
-
-def _closest_surfaces(lines, diam, s_range, spacing=0.25) -> float:
-    """Closest approach of two filaments' surfaces in the image (``s_range`` along the axis; mm,
-    negative where they overlap), from their centrelines sampled every ``spacing`` mm."""
-    step = max(1, int(round(spacing / max(lines[0][0][1, 0] - lines[0][0][0, 0], 1e-12))))
-    kept = [c[::step][(c[::step, 0] >= s_range[0]) & (c[::step, 0] <= s_range[1])] for c, _ in lines]
-    pts = np.vstack(kept)
-    owner = np.concatenate([np.full(len(c), i) for i, c in enumerate(kept)])
-    pairs = cKDTree(pts).query_pairs(float(diam.max()), output_type="ndarray")
-    pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
-    if not len(pairs):
-        return float("inf")
-    dist = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
-    return float(np.min(dist - 0.5 * (diam[owner[pairs[:, 0]]] + diam[owner[pairs[:, 1]]])))
-
-
 def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kwargs):
     """A CT volume of n tubes in a tight twisted bundle, and its truth (see the module docstring).
 
@@ -415,7 +280,8 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     phase = rng.uniform(0, 2 * np.pi, n)
     view = min(p.length_mm / 2 - 1, 60.0)
     z_lo, z_hi = p.z_range_mm if p.z_range_mm is not None else (-view, view)
-    lines = _relaxed_fanouts(p, _centrelines(p, pos, omega, amp, phase, ds=0.03), diam, (z_lo, z_hi))
+    hb = np.full((n, 2), p.bundle_length_mm / 2)
+    lines = relax_fanouts(_centrelines(p, pos, omega, amp, phase, ds=0.03), diam, (z_lo, z_hi), p.length_mm / 2, hb)
 
     R = _tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
     nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
@@ -485,5 +351,5 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     truth = TubeTruth(params=p, shape=out.shape, voxel_size_mm=(h, h, h), diameters_mm=diam, radii_mm=radii,
                       twist_rate_rad_per_mm=omega, bundle_z_vox=(float(ends[0]), float(ends[1])),
                       min_separation_mm=float(gap), centres=centres,
-                      fanout_gap_mm=_closest_surfaces(lines, diam, (z_lo, z_hi)))
+                      fanout_gap_mm=closest_surfaces(lines, diam, (z_lo, z_hi)))
     return out, truth

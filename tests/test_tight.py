@@ -12,7 +12,8 @@ from ctbundle.cli import main
 from ctbundle.io import write_volume
 from ctbundle.segment import plan_segmentation, segment_slice
 from ctbundle.track import track_volume
-from ctbundle.tube_phantom import _helix_distance, make_tube_phantom, tight_packing
+from ctbundle._separation import helix_distance
+from ctbundle.tube_phantom import make_tube_phantom, tight_packing
 from ctbundle.validate import RANDOM_RANGES, random_cases, score_tracks
 
 
@@ -35,7 +36,7 @@ def test_tight_packing_touches_in_3d_without_overlap():
     pos, gap = tight_packing(np.full(10, 2.5), omega, np.random.default_rng(4))
     r, psi = np.hypot(*pos.T), np.arctan2(pos[:, 0], pos[:, 1])
     iu = np.triu_indices(10, 1)
-    dist, _ = _helix_distance(r[iu[0]], psi[iu[0]], r[iu[1]], psi[iu[1]], omega, 6.0)
+    dist, _ = helix_distance(r[iu[0]], psi[iu[0]], r[iu[1]], psi[iu[1]], omega, 6.0)
     assert gap > -0.005 and dist.min() > 2.5 * 0.995          # no two helices overlap
     nearest = np.full(10, np.inf)
     for i, j, d in zip(*iu, dist):
