@@ -171,7 +171,7 @@ def closest_surfaces(lines, diam, s_range, spacing=0.25) -> float:
     kept = [c[(c[:, 0] >= s_range[0]) & (c[:, 0] <= s_range[1])] for c in kept]
     pts = np.vstack(kept)
     owner = np.concatenate([np.full(len(c), i) for i, c in enumerate(kept)])
-    pairs = cKDTree(pts).query_pairs(float(diam.max()), output_type="ndarray")
+    pairs = cKDTree(pts).query_pairs(2.0 * float(diam.max()), output_type="ndarray")
     pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
     if not len(pairs):
         return float("inf")

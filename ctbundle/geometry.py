@@ -41,6 +41,7 @@ import numpy as np
 from scipy import optimize
 from scipy.spatial import cKDTree
 
+from ._separation import push_apart_helices, relax_fanouts
 from .model import _helix_gap, contact_angle, hyperboloid_length
 
 __all__ = [
@@ -51,6 +52,7 @@ __all__ = [
     "BundleGeometry",
     "resolve_geometry",
     "sample_centrelines",
+    "separate_fanouts",
     "Centrelines",
     "min_separation",
 ]
@@ -111,20 +113,32 @@ def compact_packing(n: int, d: float, omega: float, start: np.ndarray, *, n_iter
     """A disordered, compact packing of n oblique filament cross-sections.
 
     Starting from positions ``start`` (shape (n, 2), mm), alternately pulls every
-    filament towards the axis and pushes apart every overlapping pair until the
-    packing is jammed. Returns positions (y', x') in mm, centred on their mean
-    so that the twist axis passes through the bundle's centroid.
+    filament towards the axis and pushes apart every pair whose oblique sections
+    overlap in the slice or whose helices (twist rate ``omega``) come closer than
+    ``d`` in 3D (two helices at different radii are closer somewhere along the
+    axis than in any one slice: judged in the slice only, the packing let them
+    pass through each other by up to 0.9 mm for d = 2.5 mm, n = 17-32), until
+    the packing is jammed. Returns positions (y', x') in mm, centred on their
+    mean so that the twist axis passes through the bundle's centroid.
     """
     pos = np.array(start, dtype=float)
     tolerance = 1e-4 * d
+    need = np.full((n, n), float(d))
+
+    def push_apart():
+        moved = _push_apart(pos, d, omega, tolerance)
+        if omega > 0:
+            moved = push_apart_helices(pos, need, omega, 2.5 * d, 1e-3 * d) or moved
+        return moved
+
     for it in range(n_iter):
         pos -= 0.02 * (1.0 - it / n_iter) * pos
         for _ in range(8):
-            if not _push_apart(pos, d, omega, tolerance):
+            if not push_apart():
                 break
         pos -= pos.mean(axis=0)
     for _ in range(200):  # final clean-up: no overlap left beyond a hair
-        if not _push_apart(pos, d, omega, tolerance):
+        if not push_apart():
             break
     return pos - pos.mean(axis=0)
 
@@ -419,6 +433,41 @@ def sample_centrelines(g: BundleGeometry, step: float) -> Centrelines:
         regions.append(region)
         radii.append(np.hypot(pts[:, 1], pts[:, 2]))
     return Centrelines(points, tangents, regions, radii, clamp_low, clamp_high)
+
+
+def separate_fanouts(lines: Centrelines, g: BundleGeometry, s_range) -> Centrelines:
+    """The fan-outs bent smoothly around each other where straight ones would overlap.
+
+    Straight fan-outs from a disordered packing cross each other near the bundle's ends even after
+    :func:`_stagger_exits` (surfaces up to 1.3 mm into each other for d = 2.5 mm at n = 17-32):
+    :func:`ctbundle._separation.relax_fanouts` bends them (no kink where they leave the helix, the clamp
+    points sliding along the clamp circle) over the part inside ``s_range`` (the image, mm along the
+    axis). Fan-outs that do not overlap are left exactly straight. Tangents follow the bent paths.
+    """
+    if not g.bundled:
+        return lines
+    # bent from where the rounding of the junction begins: the rounding itself moves the path outwards,
+    # towards the fan-out, and pressed neighbours there into each other by up to 0.6 mm (d = 2.5 mm)
+    ends = np.array([[-lo, hi] for lo, hi in (g.exits(i) for i in range(g.n))])
+    ends = np.maximum(ends - 3.0 * g.junction_mm, 0.0)
+    moved = relax_fanouts(list(zip(lines.points, lines.region)), np.full(g.n, g.d), s_range, g.L / 2.0, ends)
+    points, tangents = [], []
+    for (new, _), old, tan in zip(moved, lines.points, lines.tangents):
+        disp = new[:, 1:] - old[:, 1:]
+        points.append(new)
+        if not disp.any():
+            tangents.append(tan)
+            continue
+        t = tan / tan[:, :1]
+        t[:, 1:] += np.gradient(disp, old[:, 0], axis=0)
+        tangents.append(t / np.linalg.norm(t, axis=1, keepdims=True))
+
+    def turned(angle, end):  # a clamp point that slid along the circle, unwrapped next to where it was
+        moved_to = np.array([np.arctan2(p[end, 1], p[end, 2]) for p in points])
+        return angle + _wrap(moved_to - angle)
+
+    return replace(lines, points=points, tangents=tangents, radius=[np.hypot(p[:, 1], p[:, 2]) for p in points],
+                   clamp_angle_low=turned(lines.clamp_angle_low, 0), clamp_angle_high=turned(lines.clamp_angle_high, -1))
 
 
 def _round_junctions(pts, tan, junctions, width):

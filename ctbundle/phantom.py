@@ -42,6 +42,7 @@ import pandas as pd
 from scipy import ndimage
 
 from . import geometry
+from ._separation import closest_surfaces
 from .io import parse_voxel_size
 
 __all__ = ["PhantomParams", "PhantomTruth", "make_phantom", "benchmark_params", "REGION_NAMES"]
@@ -205,6 +206,10 @@ class PhantomTruth:
         filament radius at the bundle centre (s = 0).
     min_separation_mm : shortest distance between two filament axes in the
         bundle (d where neighbours just touch; less where they are pressed).
+    fanout_gap_mm : closest approach of two filaments' surfaces anywhere in
+        the image, fan-outs included (negative where they overlap by that much:
+        the junctions and the migration leave up to about 0.5 mm for d = 2.5 mm;
+        NaN where no two come within 2 d).
     clamp_slices : ranges (first, last) of slices that show any part of a clamp.
     centres : DataFrame, one row per filament and slice in which its centre lies
         inside the image: ``filament, z, y, x`` (voxels), ``s_mm`` (position
@@ -218,7 +223,9 @@ class PhantomTruth:
         inclination), ``r_low_mm``/``r_high_mm`` where it leaves the helix at
         each end (``exit_low_mm``/``exit_high_mm``, the s where it does: inner
         filaments leave a little beyond the bundle ends), ``alpha_low_deg`` /
-        ``alpha_high_deg`` the exact inclinations of its straight fan-outs,
+        ``alpha_high_deg`` the mean inclinations of its fan-outs past the
+        rounded junction (exact for a straight fan-out; fan-outs that would
+        overlap are bent around each other: :func:`geometry.separate_fanouts`),
         ``clamp_angle_low_deg``/``clamp_angle_high_deg``, ``twist_deg`` (its
         total turn about the axis between the clamps), the migration amplitude
         and phase.
@@ -245,6 +252,7 @@ class PhantomTruth:
     filaments: pd.DataFrame = field(repr=False)
     clamp_slices: tuple = ()
     warnings: tuple[str, ...] = ()
+    fanout_gap_mm: float = float("nan")
 
     def centres_outside_clamps(self) -> pd.DataFrame:
         """True centres in the slices that show no clamp: what tracking is scored against."""
@@ -294,8 +302,9 @@ class PhantomTruth:
         for key in ("shape", "voxel_size_mm", "axis_point_vox", "axis_direction", "bundle_z_vox", "warnings"):
             if isinstance(data.get(key), list):
                 data[key] = tuple(data[key])
-        if data.get("min_separation_mm") is None:  # NaN (no bundle) is stored as JSON null
-            data["min_separation_mm"] = float("nan")
+        for key in ("min_separation_mm", "fanout_gap_mm"):
+            if data.get(key) is None:  # NaN (no bundle, or an older truth) is stored as JSON null
+                data[key] = float("nan")
         return cls(params=PhantomParams(**params), centres=pd.read_csv(csv_path), filaments=filaments, **data)
 
 
@@ -372,7 +381,14 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
         max_inclination=None if params.max_inclination_deg is None else np.radians(params.max_inclination_deg),
         rng=rng)
     step = min(dz, dy, dx) / 4.0
-    lines = geometry.sample_centrelines(g, step)
+    half = g.L / 2.0
+    fov = params.fov_mm if params.fov_mm is not None else (-half - params.clamp_thickness_mm,
+                                                           half + params.clamp_thickness_mm)
+    if params.fov_mm is None and params.max_view_mm is not None:
+        fov = (max(fov[0], -params.max_view_mm), min(fov[1], params.max_view_mm))
+    # fan-outs bent apart where they would overlap in the image (a tilt moves its ends by R_0 sin(tilt))
+    margin = d + params.clamp_radius_mm * np.sin(np.radians(params.tilt_deg))
+    lines = geometry.separate_fanouts(geometry.sample_centrelines(g, step), g, (fov[0] - margin, fov[1] + margin))
     sep = geometry.min_separation(lines, region=1) if g.bundled else float("nan")
     if g.bundled and sep < 0.7 * d:
         found_warnings.append(f"filament axes come within {sep:.2f} mm (d = {d} mm) in the bundle: "
@@ -381,11 +397,6 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     # ---- scanner frame: slice k lies at world z = k dz
     R = _tilt_rotation(np.radians(params.tilt_deg), np.radians(params.tilt_azimuth_deg))
     axis_dir = R @ np.array([1.0, 0.0, 0.0])
-    half = g.L / 2.0
-    fov = params.fov_mm if params.fov_mm is not None else (-half - params.clamp_thickness_mm,
-                                                           half + params.clamp_thickness_mm)
-    if params.fov_mm is None and params.max_view_mm is not None:
-        fov = (max(fov[0], -params.max_view_mm), min(fov[1], params.max_view_mm))
     nz = int(round((fov[1] - fov[0]) * axis_dir[0] / dz)) + 1
     world = [p @ R.T for p in lines.points]  # (s, y', x') -> tilted (z, y, x), origin at the bundle centre
     world_t = [t @ R.T for t in lines.tangents]
@@ -466,6 +477,8 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
 
     truth = _make_truth(params, g, lines, centres, (nz, ny, nx), (dz, dy, dx), origin, axis_dir, sep,
                         found_warnings, clamp_slices)
+    gap = closest_surfaces(list(zip(lines.points, lines.region)), np.full(g.n, d), fov)
+    truth = replace(truth, fanout_gap_mm=gap if np.isfinite(gap) else float("nan"))
     for message in found_warnings:
         warnings.warn(message, stacklevel=2)
     return volume, truth
@@ -615,6 +628,17 @@ def _quantise(volume: np.ndarray, dtype: str) -> tuple[np.ndarray, float]:
     return out, clipped / volume.size
 
 
+def _fanout_inclination(points, inclination, region, code, exit_s, junction_mm) -> float:
+    """The mean inclination of a fan-out (region ``code``) to the twist axis, past the rounded junction
+    where it leaves the helix at ``s = exit_s`` (three bending lengths): the paper's alpha, "the average
+    angle of inclination of the filaments in the fan out region"; for a straight fan-out its exact
+    inclination."""
+    beyond = (region == code) & (np.abs(points[:, 0]) >= abs(exit_s) + 3.0 * junction_mm)
+    if not beyond.any():  # a fan-out shorter than its rounding: its clamp end
+        beyond = np.flatnonzero(region == code)[[0 if code == 0 else -1]]
+    return float(np.mean(inclination[beyond]))
+
+
 def _make_truth(params, g, lines, centres, shape, spacing, origin, axis_dir, sep, found_warnings, clamp_slices):
     dz, dy, dx = spacing
     n = g.n
@@ -623,9 +647,10 @@ def _make_truth(params, g, lines, centres, shape, spacing, origin, axis_dir, sep
         exits = np.array([g.exits(i) for i in range(n)])
         r_low = np.array([g.radius(i, exits[i, 0]) for i in range(n)])
         r_high = np.array([g.radius(i, exits[i, 1]) for i in range(n)])
-        # the exact inclination of each straight fan-out segment
-        alpha_low = np.array([np.degrees(inc[reg == 0][0]) for inc, reg in zip(lines.inclination, lines.region)])
-        alpha_high = np.array([np.degrees(inc[reg == 2][-1]) for inc, reg in zip(lines.inclination, lines.region)])
+        alpha_low, alpha_high = (np.degrees([_fanout_inclination(p, inc, reg, code, exits[i, side], g.junction_mm)
+                                             for i, (p, inc, reg) in enumerate(zip(lines.points, lines.inclination,
+                                                                                   lines.region))])
+                                 for side, code in ((0, 0), (1, 2)))
         r_mid = np.array([g.radius(i, 0.0) for i in range(n)])
         slope = np.array([g.radius_slope(i, 0.0) for i in range(n)])
         phi = np.degrees(np.arctan(np.hypot(g.omega_B * r_mid, slope)))

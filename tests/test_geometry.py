@@ -91,11 +91,25 @@ def test_clamps_are_uniform_and_turned_by_theta():
 
 
 def test_filaments_never_pass_through_each_other():
-    # inner filaments stay in the helix until the outer fan-outs have spread (staggered exits)
+    # inner filaments stay in the helix until the outer fan-outs have spread (staggered exits), and
+    # fan-outs that still cross are bent around each other (straight: 0.94 mm apart for 16 at 720 deg)
     for n, theta, seed in ((8, 720, 1), (16, 360, 2), (16, 720, 3)):
         geo = g.resolve_geometry(n, np.radians(theta), d=D, R_0=R0, L_0=L0, rng=np.random.default_rng(seed))
-        lines = g.sample_centrelines(geo, 0.05)
-        assert g.min_separation(lines, region=None) >= 0.89 * D
+        lines = g.separate_fanouts(g.sample_centrelines(geo, 0.05), geo, (-geo.L / 2, geo.L / 2))
+        assert g.min_separation(lines, region=None) >= 0.95 * D  # measured 0.975-0.999 D
+
+
+def test_bundle_packing_apart_in_3d():
+    # two helices at different radii are closer somewhere along the axis than in the slice
+    from ctbundle._separation import helix_gaps
+
+    for n, theta, seed in ((16, 720, 3), (24, 1080, 1)):
+        geo = g.resolve_geometry(n, np.radians(theta), d=D, R_0=R0, L_0=L0, max_inclination=np.radians(50),
+                                 rng=np.random.default_rng(seed))
+        pos = np.column_stack([geo.r0 * np.sin(geo.psi0), geo.r0 * np.cos(geo.psi0)])
+        gap, _, _ = helix_gaps(pos, np.full((n, n), D), geo.omega_B, 2.5 * D)
+        assert gap.min() > -0.01 * D
+        assert np.sort(gap)[n] < 0.05 * D  # jammed: many pairs touch
 
 
 def test_ring_is_uniform_tangent_and_twists_by_theta():

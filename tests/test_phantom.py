@@ -79,9 +79,14 @@ def test_bundled_truth_follows_eq2_and_fanout_formula():
     paper = np.degrees(np.arctan(2 * np.sqrt(R0**2 - f.r_low_mm**2) / (L - 2 * np.abs(f.exit_low_mm))))
     np.testing.assert_allclose(f.alpha_low_deg, paper, atol=6.0)
     assert np.all(np.abs(f.exit_low_mm) >= LB / 2)
+    # fan-outs that would overlap are bent around each other: alpha is their mean inclination
     for region, col in (("fanout_low", "alpha_low_deg"), ("fanout_high", "alpha_high_deg")):
         fan = c[(c.region == region) & away.to_numpy()].merge(f[["filament", col]], on="filament")
-        assert np.mean(np.abs(fan.inclination_deg - fan[col]) < 1e-3) > 0.99  # but the slices at the kink
+        mean = fan.groupby("filament").agg(seen=("inclination_deg", "mean"), truth=(col, "first"))
+        np.testing.assert_allclose(mean.seen, mean.truth, atol=0.3)  # slices vs samples along s
+        assert np.abs(fan.inclination_deg - fan[col]).max() < 5.0  # gently bent, not kinked
+    # no two surfaces overlap by more than a tenth of d (at the junctions; measured -0.004 mm here)
+    assert truth.fanout_gap_mm > -0.1 * 2.5
     assert truth.R_g_mm == pytest.approx(np.sqrt(np.mean(f.r_mm**2)))
     assert truth.R_min_mm <= truth.R_g_mm <= truth.R_max_mm
     # the bundle ends lie L_B apart along z (no tilt)
