@@ -58,6 +58,10 @@ __all__ = [
 ]
 
 
+class _RingTooTwisted(ValueError):
+    """An ordered ring cannot twist this fast: neighbours one turn apart along the axis would collide."""
+
+
 def ring_radius(n: int, d: float, omega: float) -> float:
     """Radius of an ordered ring of n helices of diameter d whose neighbours touch.
 
@@ -69,8 +73,8 @@ def ring_radius(n: int, d: float, omega: float) -> float:
     lo, hi = 1e-6, n * d
     if _helix_gap(hi, delta, omega) < d:
         # neighbours one turn apart along the axis collide: the ring would have to be flatter
-        raise ValueError(f"no ring of {n} filaments of diameter {d} mm can twist at {omega:.3g} rad/mm; "
-                         f"use the disordered packing")
+        raise _RingTooTwisted(f"no ring of {n} filaments of diameter {d} mm can twist at {omega:.3g} rad/mm; "
+                              f"use the disordered packing")
     return float(optimize.brentq(lambda r: _helix_gap(r, delta, omega) - d, lo, hi, xtol=1e-10))
 
 
@@ -210,11 +214,21 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
     model runs out of length): ``L_B = (theta - theta_c) R_max / tan(max_inclination)``, and the fan-outs
     are as long as makes their inclination at ``R_B`` equal the bundle's there (the same equilibrium),
     ``L = L_B + 2 (R_0 - R_B) / (Omega R_B)``.
+
+    ``packing="auto"`` is an ordered ring for n <= 4 and a disordered packing above, or where a ring
+    twisted that hard would collide with itself one turn along the axis.
     """
     if theta_c is None:
         theta_c = contact_angle(n, d, R_0, L_0)
     if packing == "auto":
-        packing = "ring" if n <= 4 else "disordered"
+        args = dict(d=d, R_0=R_0, L_0=L_0, L=L, L_B=L_B, theta_c=theta_c, migration_amplitude=migration_amplitude,
+                    migration_wavelength=migration_wavelength, max_inclination=max_inclination, rng=rng)
+        if n <= 4:
+            try:
+                return resolve_geometry(n, theta, packing="ring", **args)
+            except _RingTooTwisted:
+                pass
+        return resolve_geometry(n, theta, packing="disordered", **args)
     if packing not in ("ring", "disordered"):
         raise ValueError(f"packing must be 'auto', 'ring' or 'disordered', got {packing!r}")
     zeros = np.zeros(n)
