@@ -17,7 +17,8 @@ Two regimes (sections "Experimental System" and "Bundle structure"):
   ``Omega_B = (theta - theta_c) / L_B`` at radius ``r_i(s)``, so that
   ``tan(phi_i) = Omega_B r_i`` (Eq. (2)). Between the bundle ends and the clamps
   each filament is a straight fan-out segment from its clamp point to where it
-  enters the bundle.
+  enters the bundle, bent smoothly around its neighbours where straight ones
+  would cross (:func:`separate_fanouts`).
 
 The clamp points are uniform on the clamp circle, as on the apparatus, and the
 top ones are turned by ``theta``. A straight segment from a clamp point at
@@ -29,8 +30,8 @@ turns by ``arccos(r / R_0)`` about the axis and has projected length
 exactly only for the ordered ring; in a disordered packing each filament's
 entry azimuth is set by the packing, so the filaments are given the clamp
 slots (and the packing the rotation) that bring every fan-out as close to
-tangential as the packing allows. The truth records the exact inclination of
-every segment.
+tangential as the packing allows. The phantom's truth records every fan-out's
+mean inclination.
 """
 
 from __future__ import annotations

@@ -1,10 +1,11 @@
 """A second phantom generator: tubes rendered from their 3D distance field, packed by 3D contact.
 
 :mod:`ctbundle.phantom` builds the paper's geometry (uniform clamps, staggered
-exits, packings judged by the in-plane ellipses of the sections) and draws each
-slice as ellipses about the local tangent. A tracker validated only there can
-learn that generator's habits. This module makes the same kind of scene another
-way, so that the two can check each other:
+exits, a packing collapsed from the contact ring, the clamps in the image, ring
+artefacts or a simulated acquisition). A tracker validated only there can learn
+that generator's habits. This module makes the same kind of scene another way,
+so that the two can check each other (the 3D separation of helices and fan-outs,
+:mod:`ctbundle._separation`, is shared):
 
 * **Packing**: the filaments are helices about one axis with one twist rate
   ``Omega``; two helices at radii ``r_i, r_j`` and azimuths ``psi_i, psi_j``
