@@ -828,6 +828,44 @@ def _choose_start(candidates: list[SliceBlobs], n_filaments, d_px, spacing_yx, n
     return best
 
 
+def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_total: bool):
+    """Split the start slice's merged blobs: the counts and, per merged blob, (centres, slopes).
+
+    A blob's area miscounts its sections where they overlap or leave it (tube phantoms of 28
+    filaments at the volume's first slice, 2026-12-16: one blob given a section too many, its
+    neighbour one too few, and two tracks then shared a filament for 12 slices). Where the total
+    is fixed (the counts add up to the n filaments given), one section is moved from one merged
+    blob to another while that lowers the summed misfit of their model fits
+    (:func:`_split_blob`) by more than a quarter of a section's area, each blob keeping two or more.
+    """
+    cache = {}
+
+    def split(b, k):
+        if (b, k) not in cache:
+            coords, weights = start.blob(b)
+            cache[b, k] = _split_blob(coords, weights, start.halo(b), k, spacing_yx, d_px, edge_px)
+        return cache[b, k]
+
+    counts = np.array(counts, int)
+    merged = [b for b in range(start.n_blobs) if counts[b] > 1]
+    margin = 0.25 * math.pi * d_px**2 / 4
+    for _ in range(len(merged) if fixed_total else 0):
+        best = None
+        for a in merged:
+            for b in merged:
+                if a == b or counts[a] <= 2:
+                    continue
+                gain = (split(a, counts[a])[0] + split(b, counts[b])[0]
+                        - split(a, counts[a] - 1)[0] - split(b, counts[b] + 1)[0])
+                if gain > margin and (best is None or gain > best[0]):
+                    best = (gain, a, b)
+        if best is None:
+            break
+        counts[best[1]] -= 1
+        counts[best[2]] += 1
+    return counts, {b: split(b, counts[b])[1:] for b in merged}
+
+
 def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
     """Centres (k, 2) and slopes (k, 2) of the k sections that best explain one merged blob, where no
     motion tells where they are (the start slice).
@@ -843,7 +881,8 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
     k-means++ draws, and sections inserted one at a time where the others leave most filament) the
     one with the least misfit is kept. Measured on the tight tube bundles (2026-12-16, n = 16 and 24
     at CNR 8 and 4, views inside the bundle): all centres within a pixel of the truth, where one
-    k-means start with no moves left several a diameter or more off.
+    k-means start with no moves left several a diameter or more off. Returns the misfit (the summed
+    squared difference of model and occupancies over the blob and its halo), centres and slopes.
     """
     hc, hw = halo
     a_mm = d_px * math.sqrt(spacing_yx[0] * spacing_yx[1]) / 2
@@ -912,7 +951,7 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
     for _ in range(k):
         inserted = round_fit(np.vstack([inserted, peak_left_by(inserted)]))[0]
     starts.append(inserted)
-    return min((settle(c) for c in starts), key=lambda found: found[0])[1:]
+    return min((settle(c) for c in starts), key=lambda found: found[0])
 
 
 def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
@@ -1003,18 +1042,25 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         flags.append("more_objects_at_start")
         found.append(f"slice {start.z} holds {int(chosen.counts.sum())} sections for {n_filaments} filaments; "
                      f"the {excess} least typical are left untracked")
+    counts, splits = _split_start(start, chosen.counts, spacing_yx, d_px, tracker.edge_px,
+                                  fixed_total=bool(n_filaments) and chosen.counts.sum() == n_filaments)
+    moved = np.flatnonzero(counts != chosen.counts)
+    if len(moved):
+        found.append(f"the areas of slice {start.z}'s merged blobs miscounted their sections; the model fit "
+                     f"counts " + ", ".join(f"{counts[b]} (not {chosen.counts[b]}) in the blob at y, x = "
+                                            f"{start.blob(b)[0].mean(axis=0).round().astype(int).tolist()}"
+                                            for b in moved))
     for b in range(start.n_blobs):
         coords, weights = start.blob(b)
         if not use[b]:
             tracker.rows.append(_cell_row(start.z, coords, weights, spacing_yx, b, 0, len(coords), -1))
             tracker.unexplained_slices += 1
             continue
-        if chosen.counts[b] == 1:
+        if counts[b] == 1:
             f = tracker.new_filament(coords, weights, start.z)
             tracker.rows.append(_cell_row(start.z, coords, weights, spacing_yx, b, 1, len(coords), f.id))
             continue
-        centres, slopes = _split_blob(coords, weights, start.halo(b), int(chosen.counts[b]), spacing_yx, d_px,
-                                      tracker.edge_px)
+        centres, slopes = splits[b]
         metrics = _metrics_of(slopes, tracker.d_mm / 2)
         _, member = _partition(coords, weights, centres, metrics, spacing_yx, iterations=0)
         ids = list(range(len(tracker.filaments), len(tracker.filaments) + len(centres)))
