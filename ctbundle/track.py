@@ -836,7 +836,10 @@ def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_
     neighbour one too few, and two tracks then shared a filament for 12 slices). Where the total
     is fixed (the counts add up to the n filaments given), one section is moved from one merged
     blob to another while that lowers the summed misfit of their model fits
-    (:func:`_split_blob`) by more than a quarter of a section's area, each blob keeping two or more.
+    (:func:`_split_blob`) by more than 5% of a section's area, each blob keeping two or more. (On
+    a blob of three round sections counted as two beside two oblique ones counted as three, at CNR
+    4-8 and noise-free: the right move gains 7-10% of a section; an extra section in a blob whose
+    count is right gains nothing, -1.3 to -2%: the sections cannot come closer than 0.7 d.)
     """
     cache = {}
 
@@ -848,7 +851,7 @@ def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_
 
     counts = np.array(counts, int)
     merged = [b for b in range(start.n_blobs) if counts[b] > 1]
-    margin = 0.25 * math.pi * d_px**2 / 4
+    margin = 0.05 * math.pi * d_px**2 / 4
     for _ in range(len(merged) if fixed_total else 0):
         best = None
         for a in merged:

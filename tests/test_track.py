@@ -260,3 +260,39 @@ def test_an_exchange_inside_an_ambiguous_run_is_undone_by_the_fan_outs_beyond():
     good = table(swapped=False)
     assert _repair_swaps(good, [(0, 1, 25, 35)], start_z=0, d_px=12.0) == []
     np.testing.assert_allclose(good[good.filament == 0][["y", "x"]].to_numpy(), true_a)
+
+
+def test_start_counts_of_merged_blobs_follow_the_model_fit():
+    """Two oblique sections (60 deg) counted as three by their area beside three round ones counted as
+    two: the start slice's split moves one section across, at CNR 4 and 8, and finds every centre."""
+    import math
+
+    from scipy import ndimage
+
+    from ctbundle.phantom import _render_sections
+    from ctbundle.segment import SegmentationPlan
+    from ctbundle.track import _blob_counts, _split_start
+
+    d = 12.0
+    s, c = math.sin(math.radians(60)), math.cos(math.radians(60))
+    sections = [(40, 30, 0, s, c), (52, 30, 0, s, c), (100, 80, 0, 0, 1), (100, 92, 0, 0, 1), (110.4, 86, 0, 0, 1)]
+    volume = np.zeros((1, 140, 140), np.float32)
+    t = np.linspace(-3 * d, 3 * d, 1201)[:, None]
+    _render_sections(volume, [np.array([0.0, y, x]) + t * np.array([tz, ty, tx]) for y, x, ty, tx, tz in sections],
+                     d, (1.0, 1.0, 1.0), progress=False)
+    clean = ndimage.gaussian_filter(volume[0], 1.0)
+    plan = SegmentationPlan(threshold=0.5, background=0.0, foreground=1.0, denoise="gaussian", sigma_px=1.0,
+                            roi=(0, 140, 0, 140), diameter_px=d, min_area_px=5.0, clamp_area_px=1e9)
+    for cnr in (4.0, 8.0):
+        image = (clean + np.random.default_rng(int(cnr)).normal(0, 1 / cnr, clean.shape)).astype(np.float32)
+        blobs = segment_slice(image, 0, plan)
+        counts, _, _ = _blob_counts(blobs, d, (1.0, 1.0), 5)
+        oblique = int(np.argmin([blobs.blob(b)[0][:, 0].mean() for b in range(blobs.n_blobs)]))
+        assert blobs.n_blobs == 2 and counts[oblique] == 3  # the areas miscount
+        counts, splits = _split_start(blobs, counts, (1.0, 1.0), d, 1.0, fixed_total=True)
+        assert counts[oblique] == 2 and counts[1 - oblique] == 3
+        found = np.vstack([splits[b][0] for b in range(2)])
+        dist = np.hypot(*(found[:, None] - np.array(sections)[None, :, :2]).transpose(2, 0, 1)).min(axis=0)
+        assert dist.max() < 1.5
+        # counts that are right stay
+        assert np.array_equal(_split_start(blobs, counts, (1.0, 1.0), d, 1.0, fixed_total=True)[0], counts)
