@@ -92,20 +92,22 @@ def _subsample(c, spacing):
     return max(1, int(round(spacing / max(float(np.median(np.diff(c[:, 0]))), 1e-12))))
 
 
-def relax_fanouts(lines, diam, s_range, half_length, bundle_ends, *, n_modes=6, spacing=0.5, clearance=0.04,
-                  stay=0.01, max_iter=300):
+def relax_fanouts(lines, diam, s_range, half_length, bundle_ends, *, slide=True, whole=False, n_modes=6,
+                  spacing=0.5, clearance=0.04, stay=0.01, max_iter=300):
     """Fan-outs bent smoothly around each other until no two surfaces overlap.
 
     ``lines`` are (points (m, 3) as (s, y', x') increasing in s, region) per filament; filament i's
     fan-outs begin at ``s = -bundle_ends[i, 0]`` and ``s = +bundle_ends[i, 1]`` and end at the clamps,
-    ``s = -+half_length``. Each fan-out is bent in plane by :func:`bend` (``n_modes`` smooth modes and
-    a slide of its clamp point along the clamp circle); the coefficients minimise, by L-BFGS, the squared
-    overlaps of surfaces closer than their mean diameter plus ``clearance`` d (centrelines sampled
-    every ``spacing`` mm, pairs from a k-d tree), plus ``stay`` times the squared displacements (the
-    least change that separates them) and a small bending penalty (k^4), over the part inside
-    ``s_range`` (the image: clamps crowded by 24 or more filaments touch outside it). The helix does
-    not move, so overlaps just past the bundle's ends remain (up to 0.12 d measured) and so do those of
-    the migration inside the bundle (up to about twice its amplitude). Returns new (points, region).
+    ``s = -+half_length``. Each fan-out is bent in plane by :func:`bend` (``n_modes`` smooth modes and,
+    with ``slide``, a slide of its clamp point along the clamp circle); the coefficients minimise, by
+    L-BFGS, the squared overlaps of surfaces closer than their mean diameter plus ``clearance`` d
+    (centrelines sampled every ``spacing`` mm, pairs from a k-d tree) over the part inside ``s_range``
+    (the image: clamps crowded by 24 or more filaments touch outside it), plus ``stay`` times the
+    squared displacements (the least change that separates them) over the same part, or with ``whole``
+    over the whole fan-out (a fan-out seen only near the bundle is otherwise free to swing beyond the
+    image), and a small bending penalty (k^4). The helix does not move, so overlaps just past the
+    bundle's ends remain (up to 0.12 d measured) and so do those of the migration inside the bundle (up
+    to about twice its amplitude). Returns new (points, region).
     """
     L2 = half_length
     n = len(lines)
@@ -117,22 +119,24 @@ def relax_fanouts(lines, diam, s_range, half_length, bundle_ends, *, n_modes=6, 
         hb = np.asarray(bundle_ends, float)[:, column]
         clamps = np.array([c[np.argmax(end * c[:, 0]), 1:] for c, _ in lines])
         tangent = np.column_stack([clamps[:, 1], -clamps[:, 0]]) / np.hypot(*clamps.T)[:, None]
-        # samples from two diameters inside the bundle to where the image ends
-        sel = [np.flatnonzero((end * c[:, 0] >= hb[i] - 2 * diam.max()) & (c[:, 0] >= s_range[0])
-                              & (c[:, 0] <= s_range[1]))[::_subsample(c, spacing)] for i, (c, _) in enumerate(lines)]
+        # samples from two diameters inside the bundle to where the image ends (or to the clamp)
+        in_view = [(c[:, 0] >= s_range[0]) & (c[:, 0] <= s_range[1]) for c, _ in lines]
+        sel = [np.flatnonzero((end * c[:, 0] >= hb[i] - 2 * diam.max()) & (True if whole else seen))
+               [::_subsample(c, spacing)] for i, ((c, _), seen) in enumerate(zip(lines, in_view))]
         owner = np.concatenate([np.full(len(q), i) for i, q in enumerate(sel)])
         base = np.vstack([c[q] for (c, _), q in zip(lines, sel)])
+        seen = np.flatnonzero(np.concatenate([v[q] for v, q in zip(in_view, sel)]))
         u = (end * base[:, 0] - hb[owner]) / (L2 - hb[owner])
-        if not (u > 0).any():
+        if not (u[seen] > 0).any():
             continue  # this end's fan-outs are outside the image
         worst = [np.inf]
 
         def energy(x):
-            coef, slide = x[:nm].reshape(n, 2, n_modes), x[nm:]
-            modes, ramp, disp = bend(u, tangent[owner], coef[owner], slide[owner])
+            coef, shift = x[:nm].reshape(n, 2, n_modes), x[nm:]
+            modes, ramp, disp = bend(u, tangent[owner], coef[owner], shift[owner])
             pts = base.copy()
             pts[:, 1:] += disp
-            a, b = cKDTree(pts).query_pairs(float(need.max()), output_type="ndarray").T
+            a, b = seen[cKDTree(pts[seen]).query_pairs(float(need.max()), output_type="ndarray").T]
             sep = pts[a] - pts[b]
             dist = np.linalg.norm(sep, axis=1)
             over = need[owner[a], owner[b]] - dist
@@ -146,7 +150,7 @@ def relax_fanouts(lines, diam, s_range, half_length, bundle_ends, *, n_modes=6, 
             force += 2 * stay * disp
             g_coef = 2 * bend_cost * coef
             np.add.at(g_coef, owner, force[:, :, None] * modes[:, None, :])
-            g_slide = np.bincount(owner, (force * ramp).sum(axis=1), minlength=n)
+            g_slide = np.bincount(owner, (force * ramp).sum(axis=1), minlength=n) if slide else np.zeros(n)
             cost = (bend_cost * coef**2).sum() + (over**2).sum() + stay * (disp**2).sum()
             return float(cost), np.r_[g_coef.ravel(), g_slide]
 
@@ -156,11 +160,11 @@ def relax_fanouts(lines, diam, s_range, half_length, bundle_ends, *, n_modes=6, 
 
         x = minimize(energy, np.zeros(nm + n), jac=True, method="L-BFGS-B", callback=stop_when_apart,
                      options=dict(maxiter=max_iter)).x
-        coef, slide = x[:nm].reshape(n, 2, n_modes), x[nm:]
+        coef, shift = x[:nm].reshape(n, 2, n_modes), x[nm:]
         for i, (c, _) in enumerate(out):
             m = len(c)
             c[:, 1:] += bend((end * c[:, 0] - hb[i]) / (L2 - hb[i]), np.broadcast_to(tangent[i], (m, 2)),
-                             np.broadcast_to(coef[i], (m, 2, n_modes)), np.full(m, slide[i]))[2]
+                             np.broadcast_to(coef[i], (m, 2, n_modes)), np.full(m, shift[i]))[2]
     return out
 
 

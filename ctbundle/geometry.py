@@ -42,7 +42,7 @@ import numpy as np
 from scipy import optimize
 from scipy.spatial import cKDTree
 
-from ._separation import push_apart_helices, relax_fanouts
+from ._separation import closest_surfaces, push_apart_helices, relax_fanouts
 from .model import _helix_gap, contact_angle, hyperboloid_length
 
 __all__ = [
@@ -455,17 +455,22 @@ def separate_fanouts(lines: Centrelines, g: BundleGeometry, s_range) -> Centreli
 
     Straight fan-outs from a disordered packing cross each other near the bundle's ends even after
     :func:`_stagger_exits` (surfaces up to 1.3 mm into each other for d = 2.5 mm at n = 17-32):
-    :func:`ctbundle._separation.relax_fanouts` bends them (no kink where they leave the helix, the clamp
-    points sliding along the clamp circle) over the part inside ``s_range`` (the image, mm along the
-    axis). Fan-outs that do not overlap are left exactly straight. Tangents follow the bent paths.
+    :func:`ctbundle._separation.relax_fanouts` bends them (no kink where they leave the helix; the
+    clamp points stay in their uniform slots, as on the apparatus) until no two surfaces inside
+    ``s_range`` (the image, mm along the axis) overlap, by the least change over the whole fan-out.
+    Where no two surfaces overlap by more than 0.1 d every fan-out is left exactly straight. Tangents
+    follow the bent paths.
     """
-    if not g.bundled:
+    lines_in = list(zip(lines.points, lines.region))
+    if not g.bundled or closest_surfaces(lines_in, np.full(g.n, g.d), s_range) > -0.1 * g.d:
+        # pressed by up to 0.1 d where the rounded junctions meet (ordered rings: 0.13-0.24 mm for d = 2.5 mm):
+        # bending for that would tilt whole fan-outs away from Eq. (9) (0.34 deg for the ordered pair)
         return lines
     # bent from where the rounding of the junction begins: the rounding itself moves the path outwards,
     # towards the fan-out, and pressed neighbours there into each other by up to 0.6 mm (d = 2.5 mm)
     ends = np.array([[-lo, hi] for lo, hi in (g.exits(i) for i in range(g.n))])
     ends = np.maximum(ends - 3.0 * g.junction_mm, 0.0)
-    moved = relax_fanouts(list(zip(lines.points, lines.region)), np.full(g.n, g.d), s_range, g.L / 2.0, ends)
+    moved = relax_fanouts(lines_in, np.full(g.n, g.d), s_range, g.L / 2.0, ends, slide=False, whole=True)
     points, tangents = [], []
     for (new, _), old, tan in zip(moved, lines.points, lines.tangents):
         disp = new[:, 1:] - old[:, 1:]
@@ -476,13 +481,7 @@ def separate_fanouts(lines: Centrelines, g: BundleGeometry, s_range) -> Centreli
         t = tan / tan[:, :1]
         t[:, 1:] += np.gradient(disp, old[:, 0], axis=0)
         tangents.append(t / np.linalg.norm(t, axis=1, keepdims=True))
-
-    def turned(angle, end):  # a clamp point that slid along the circle, unwrapped next to where it was
-        moved_to = np.array([np.arctan2(p[end, 1], p[end, 2]) for p in points])
-        return angle + _wrap(moved_to - angle)
-
-    return replace(lines, points=points, tangents=tangents, radius=[np.hypot(p[:, 1], p[:, 2]) for p in points],
-                   clamp_angle_low=turned(lines.clamp_angle_low, 0), clamp_angle_high=turned(lines.clamp_angle_high, -1))
+    return replace(lines, points=points, tangents=tangents, radius=[np.hypot(p[:, 1], p[:, 2]) for p in points])
 
 
 def _round_junctions(pts, tan, junctions, width):

@@ -96,7 +96,7 @@ def test_filaments_never_pass_through_each_other():
     for n, theta, seed in ((8, 720, 1), (16, 360, 2), (16, 720, 3)):
         geo = g.resolve_geometry(n, np.radians(theta), d=D, R_0=R0, L_0=L0, rng=np.random.default_rng(seed))
         lines = g.separate_fanouts(g.sample_centrelines(geo, 0.05), geo, (-geo.L / 2, geo.L / 2))
-        assert g.min_separation(lines, region=None) >= 0.95 * D  # measured 0.975-0.999 D
+        assert g.min_separation(lines, region=None) >= 0.9 * D  # pressed up to 0.1 d at the junctions: measured 0.90-0.98 D
 
 
 def test_bundle_packing_apart_in_3d():
