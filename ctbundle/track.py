@@ -1261,12 +1261,12 @@ def _crowded_runs(tracks: pd.DataFrame, d_px: float) -> list[tuple[int, int, int
     centres came no closer than 0.76 d there, with migration).
     """
     detected = tracks[~tracks.interpolated]
-    records = []
-    for z, part in detected.groupby("z"):
-        yx, ids = part[["y", "x"]].to_numpy(), part.filament.to_numpy()
-        for i, j in cKDTree(yx).query_pairs(_MIN_SEPARATION * d_px):
-            records.append((int(z), int(ids[i]), int(ids[j])))
-    return _pair_runs(records, _CROWDED_RUN)
+    reach = _MIN_SEPARATION * d_px
+    # one tree for all slices: z spread out by more than the reach, so only pairs within a slice are found
+    pts = np.column_stack([detected.z.to_numpy(float) * (2.0 * reach + 1.0), detected[["y", "x"]].to_numpy(float)])
+    pairs = cKDTree(pts).query_pairs(reach, output_type="ndarray")
+    z, ids = detected.z.to_numpy(), detected.filament.to_numpy()
+    return _pair_runs([(int(z[i]), int(ids[i]), int(ids[j])) for i, j in pairs], _CROWDED_RUN)
 
 
 def _fanout_line_at(seg: pd.DataFrame, z: float, d_px: float):
