@@ -870,8 +870,8 @@ def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_
 
 
 def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
-    """Centres (k, 2) and slopes (k, 2) of the k sections that best explain one merged blob, where no
-    motion tells where they are (the start slice).
+    """The misfit, centres (k, 2) and slopes (k, 2) of the k sections that best explain one merged
+    blob, where no motion tells where they are (the start slice).
 
     First round sections alone (the union fit without shapes, which cannot stretch a section over
     its neighbours' pixels): from a start, the section whose removal costs the model least (or the
@@ -884,8 +884,8 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
     k-means++ draws, and sections inserted one at a time where the others leave most filament) the
     one with the least misfit is kept. Measured on the tight tube bundles (2026-12-16, n = 16 and 24
     at CNR 8 and 4, views inside the bundle): all centres within a pixel of the truth, where one
-    k-means start with no moves left several a diameter or more off. Returns the misfit (the summed
-    squared difference of model and occupancies over the blob and its halo), centres and slopes.
+    k-means start with no moves left several a diameter or more off. The misfit is the summed squared
+    difference of model and occupancies over the blob and its halo.
     """
     hc, hw = halo
     a_mm = d_px * math.sqrt(spacing_yx[0] * spacing_yx[1]) / 2
