@@ -168,19 +168,15 @@ def relax_fanouts(lines, diam, s_range, half_length, bundle_ends, *, slide=True,
     return out
 
 
-def closest_surfaces(lines, diam, s_range, spacing=0.25, *, involving=None) -> float:
+def closest_surfaces(lines, diam, s_range, spacing=0.25) -> float:
     """Closest approach of two filaments' surfaces in ``s_range`` along the axis (mm, negative where they
-    overlap), from their centrelines (``lines`` as in :func:`relax_fanouts`) sampled every ``spacing`` mm;
-    with ``involving`` (a boolean mask per line), only over pairs of which one sample is in the mask."""
-    step = [_subsample(c, spacing) for c, _ in lines]
-    masks = [np.ones(len(c), bool) if involving is None else np.asarray(m, bool) for (c, _), m in
-             zip(lines, involving or [None] * len(lines))]
-    keep = [np.flatnonzero((c[::k, 0] >= s_range[0]) & (c[::k, 0] <= s_range[1])) * k for (c, _), k in zip(lines, step)]
-    pts = np.vstack([c[q] for (c, _), q in zip(lines, keep)])
-    marked = np.concatenate([m[q] for m, q in zip(masks, keep)])
-    owner = np.concatenate([np.full(len(q), i) for i, q in enumerate(keep)])
+    overlap), from their centrelines (``lines`` as in :func:`relax_fanouts`) sampled every ``spacing`` mm."""
+    kept = [c[::_subsample(c, spacing)] for c, _ in lines]
+    kept = [c[(c[:, 0] >= s_range[0]) & (c[:, 0] <= s_range[1])] for c in kept]
+    pts = np.vstack(kept)
+    owner = np.concatenate([np.full(len(c), i) for i, c in enumerate(kept)])
     pairs = cKDTree(pts).query_pairs(2.0 * float(diam.max()), output_type="ndarray")
-    pairs = pairs[(owner[pairs[:, 0]] != owner[pairs[:, 1]]) & (marked[pairs[:, 0]] | marked[pairs[:, 1]])]
+    pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
     if not len(pairs):
         return float("inf")
     dist = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)

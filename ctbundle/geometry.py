@@ -458,23 +458,18 @@ def separate_fanouts(lines: Centrelines, g: BundleGeometry, s_range) -> Centreli
     :func:`ctbundle._separation.relax_fanouts` bends them (no kink where they leave the helix; the
     clamp points stay in their uniform slots, as on the apparatus) until no two surfaces inside
     ``s_range`` (the image, mm along the axis) overlap, by the least change over the whole fan-out.
-    Where no fan-out past its junction overlaps another filament by more than 0.1 d every fan-out is
-    left exactly straight. Tangents follow the bent paths.
+    Where no two surfaces overlap by more than 0.1 d every fan-out is left exactly straight. Tangents
+    follow the bent paths.
     """
-    if not g.bundled:
-        return lines
     lines_in = list(zip(lines.points, lines.region))
-    exits = [g.exits(i) for i in range(g.n)]
-    # only where a fan-out past its rounded junction crosses another filament: pressed by up to 0.1 d there,
-    # or at the junctions and in the bundle (the ordered rings: 0.13-0.24 mm for d = 2.5 mm; the migration),
-    # they are left straight (bending for that would tilt whole fan-outs: 0.34 deg for the ordered pair)
-    proper = [(r != 1) & ((p[:, 0] <= lo - 3.0 * g.junction_mm) | (p[:, 0] >= hi + 3.0 * g.junction_mm))
-              for (p, r), (lo, hi) in zip(lines_in, exits)]
-    if closest_surfaces(lines_in, np.full(g.n, g.d), s_range, involving=proper) > -0.1 * g.d:
+    if not g.bundled or closest_surfaces(lines_in, np.full(g.n, g.d), s_range) > -0.1 * g.d:
+        # pressed by up to 0.1 d where the rounded junctions meet (ordered rings: 0.13-0.24 mm for d = 2.5 mm):
+        # bending for that would tilt whole fan-outs away from Eq. (9) (0.34 deg for the ordered pair)
         return lines
     # bent from where the rounding of the junction begins: the rounding itself moves the path outwards,
     # towards the fan-out, and pressed neighbours there into each other by up to 0.6 mm (d = 2.5 mm)
-    ends = np.maximum(np.array([[-lo, hi] for lo, hi in exits]) - 3.0 * g.junction_mm, 0.0)
+    ends = np.array([[-lo, hi] for lo, hi in (g.exits(i) for i in range(g.n))])
+    ends = np.maximum(ends - 3.0 * g.junction_mm, 0.0)
     moved = relax_fanouts(lines_in, np.full(g.n, g.d), s_range, g.L / 2.0, ends, slide=False, whole=True)
     points, tangents = [], []
     for (new, _), old, tan in zip(moved, lines.points, lines.tangents):
