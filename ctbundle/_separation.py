@@ -121,8 +121,8 @@ def relax_fanouts(lines, diam, s_range, half_length, bundle_ends, *, slide=True,
         tangent = np.column_stack([clamps[:, 1], -clamps[:, 0]]) / np.hypot(*clamps.T)[:, None]
         # samples from two diameters inside the bundle to where the image ends (or to the clamp)
         in_view = [(c[:, 0] >= s_range[0]) & (c[:, 0] <= s_range[1]) for c, _ in lines]
-        sel = [np.flatnonzero((end * c[:, 0] >= hb[i] - 2 * diam.max()) & (True if whole else seen))
-               [::_subsample(c, spacing)] for i, ((c, _), seen) in enumerate(zip(lines, in_view))]
+        sel = [np.flatnonzero((end * c[:, 0] >= hb[i] - 2 * diam.max()) & (True if whole else view))
+               [::_subsample(c, spacing)] for i, ((c, _), view) in enumerate(zip(lines, in_view))]
         owner = np.concatenate([np.full(len(q), i) for i, q in enumerate(sel)])
         base = np.vstack([c[q] for (c, _), q in zip(lines, sel)])
         seen = np.flatnonzero(np.concatenate([v[q] for v, q in zip(in_view, sel)]))
