@@ -10,8 +10,8 @@ tracker's rule that two sections never overlap would be wrong there. Two places 
   apart at its closest approach.
 * **In the fan-outs** straight lines from a jammed bundle to the clamps cross: the inner filaments' lines
   pass through the outer ones'. :func:`relax_fanouts` bends each fan-out smoothly around its neighbours
-  (a few sine modes, zero with zero slope where it leaves the helix, and a slide of its clamp point along
-  the clamp circle) by the least change that separates the surfaces.
+  (a few sine modes, zero with zero slope where it leaves the helix, and, where clamp points may move, a
+  slide of its clamp point along the clamp circle) by the least change that separates the surfaces.
 
 Everything is in mm, in the axis frame ``(s, y', x')`` of :mod:`ctbundle.geometry`.
 """
