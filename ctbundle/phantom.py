@@ -455,7 +455,10 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     # ---- render
     volume = np.zeros((nz, ny, nx), np.float32)
     clamp_level = 1.5
-    _render_sections(volume, world, d, (dz, dy, dx), progress=progress)
+    # the filaments go on into their clamps: drawn ending at the clamp plane, an oblique section there was cut
+    # short on one side for (d/2) tan(tilt) along z (1-3 px off in the slices beside the clamps at 63 deg)
+    _render_sections(volume, [_continued(w, t, 3.0 * d) for w, t in zip(world, world_t)], d, (dz, dy, dx),
+                     progress=progress)
     clamp_slices = ()
     if params.clamp_thickness_mm > 0:
         clamp_slices = _render_clamps(volume, R, origin, half, params.clamp_thickness_mm,
@@ -482,6 +485,16 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     for message in found_warnings:
         warnings.warn(message, stacklevel=2)
     return volume, truth
+
+
+def _continued(points: np.ndarray, tangents: np.ndarray, length: float) -> np.ndarray:
+    """A centreline's samples (z, y, x) continued straight along its end tangents by ``length`` (mm) at both
+    ends, at the spacing of its samples."""
+    step = float(np.median(np.linalg.norm(np.diff(points, axis=0), axis=1)))
+    t = np.arange(1, int(np.ceil(length / step)) + 1)[:, None] * step
+    low = points[0] - t[::-1] * tangents[0] / np.linalg.norm(tangents[0])
+    high = points[-1] + t * tangents[-1] / np.linalg.norm(tangents[-1])
+    return np.vstack([low, points, high])
 
 
 def _render_sections(volume: np.ndarray, world: list, d: float, spacing, *, progress: bool) -> None:
