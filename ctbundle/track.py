@@ -854,10 +854,8 @@ def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_
     margin = 0.05 * math.pi * d_px**2 / 4
     for _ in range(len(merged) if fixed_total else 0):
         best = None
-        for a in merged:
-            for b in merged:
-                if a == b or counts[a] <= 2:
-                    continue
+        for a in (a for a in merged if counts[a] > 2):  # a donor keeps two sections or more
+            for b in (b for b in merged if b != a):
                 gain = (split(a, counts[a])[0] + split(b, counts[b])[0]
                         - split(a, counts[a] - 1)[0] - split(b, counts[b] + 1)[0])
                 if gain > margin and (best is None or gain > best[0]):

@@ -218,6 +218,11 @@ def tight_cases() -> list[PhantomCase]:
     return out
 
 
+def _tracks_meet(score: dict, target: dict) -> bool:
+    """Recall and RMS within a band's ``target`` and no identity switch."""
+    return bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"] and score["switches"] == 0)
+
+
 def _each_case(score_one, items, processes: int, progress: bool, desc: str = "validating") -> pd.DataFrame:
     """``score_one`` (a module-level function, so that it pickles) applied to every item, in this process
     or in ``processes`` processes (each case is independent: the same phantoms and rows either way);
@@ -265,9 +270,8 @@ def _phantom_case_row(item) -> dict:
     score = (score_tracks(result.tracks, truth.centres_outside_clamps(), d_px) if result is not None else
              dict(recall=0.0, rms_px=np.nan, switches=0, complete=0,
                   n_true_filaments=int(truth.centres.filament.nunique())))
-    target = BAND_TARGETS["high" if case.cnr >= 6 else "low"]
-    meets = bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"]
-                 and score["switches"] == 0 and score["complete"] >= score["n_true_filaments"])
+    meets = _tracks_meet(score, BAND_TARGETS["high" if case.cnr >= 6 else "low"]) and \
+        score["complete"] >= score["n_true_filaments"]
     flagged = result is None or any(f in FAILURE_FLAGS for f in flags)
     return {**row, "shape": "x".join(map(str, volume.shape)), **score, "meets": meets, "flagged": flagged,
             "flags": ",".join(flags), "phantom_s": t1 - t0, "track_s": t2 - t1,
@@ -278,7 +282,7 @@ def run_phantom_cases(cases, *, seed: int = 0, workers: int | None = None, progr
                       processes: int = 1) -> pd.DataFrame:
     """Generate (case k with ``rng = seed + k``), track and score :class:`PhantomCase` s; one row per case
     with its parameters, scores, flags, the CNR band's verdict (``meets``) and whether a miss was
-    flagged (``flagged``: one of :data:`FAILURE_FLAGS` raised). ``phantom_gap_mm`` (tube generator) is
+    flagged (``flagged``: one of :data:`FAILURE_FLAGS` raised). ``phantom_gap_mm`` (either generator) is
     the truth's closest approach of two filaments' surfaces in the image (negative where they overlap).
     ``processes`` > 1 runs the cases in that many processes (the same table; ``workers`` is per case)."""
     items = [(k, case, seed + k, workers) for k, case in enumerate(cases)]
@@ -424,8 +428,7 @@ def _packing_case_row(item) -> dict:
         t2 = time.perf_counter()
     score = score_packing(result.tracks, truth, volume.shape, kw["diameter_px"])
     target = PACKING_TARGETS["high" if kw["cnr"] >= 3 else "low"]
-    meets = bool(score["recall"] >= target["recall"] and score["rms_px"] <= target["rms_px"]
-                 and score["switches"] == 0 and not (score["inside"] < target["inside"]))
+    meets = _tracks_meet(score, target) and not (score["inside"] < target["inside"])
     return {**row, **score, "diameter_found_px": result.plan.diameter_px, "n_tracks": result.n_filaments,
             "residual": float(result.slices.residual.median()), "meets": meets,
             "flagged": any(f in FAILURE_FLAGS for f in flags), "flags": ",".join(flags),
