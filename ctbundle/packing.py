@@ -806,6 +806,7 @@ def _cross_sections(linked: pd.DataFrame, tracks: pd.DataFrame, plan, spacing, v
     out["tilt_deg"] = np.degrees(np.arctan(np.hypot(sy, sx)))
     out["tilt_direction_deg"] = np.degrees(np.arctan2(np.cos(orientation), np.sin(orientation))) % 180.0
     out["blob"], out["blob_filaments"], out["blob_area"] = -1, 0, 0
+    out["centreline_shift_px"] = 0.0  # detected centres are not moved (a packing's fibres are nearly straight)
     return out[CROSS_SECTION_COLUMNS].sort_values(["z", "filament"], kind="stable", ignore_index=True)
 
 

@@ -296,3 +296,61 @@ def test_start_counts_of_merged_blobs_follow_the_model_fit():
         assert dist.max() < 1.5
         # counts that are right stay
         assert np.array_equal(_split_start(blobs, counts, (1.0, 1.0), d, 1.0, fixed_total=True)[0], counts)
+
+
+def _curved_tube_section(slope, curvature, a, h=0.015):
+    """Centroid (mm) of the section z = 0 of the tube of radius a about c(t) = slope t + curvature t^2 / 2,
+    from its points on a fine grid (the exact 3D distance to the densely sampled centreline)."""
+    from scipy.spatial import cKDTree
+
+    t = np.linspace(-4 * a, 4 * a, 4001)
+    line = np.column_stack([t, slope[0] * t + 0.5 * curvature[0] * t * t, slope[1] * t + 0.5 * curvature[1] * t * t])
+    reach = 1.3 * a * (1 + np.hypot(*slope))
+    yy, xx = np.mgrid[-reach:reach:h, -reach:reach:h]
+    dist, _ = cKDTree(line).query(np.column_stack([np.zeros(yy.size), yy.ravel(), xx.ravel()]),
+                                  distance_upper_bound=a)
+    inside = np.isfinite(dist)
+    return np.array([yy.ravel()[inside].mean(), xx.ravel()[inside].mean()])
+
+
+@pytest.mark.parametrize("slope, curvature", [((0.0, 1.5), (0.0, 0.06)), ((0.0, 1.5), (0.06, 0.0)),
+                                              ((0.6, 0.6), (-0.04, 0.05)), ((0.0, 0.3), (0.0, 0.08))])
+def test_section_offset_is_the_curved_tube_centroid(slope, curvature):
+    # the first-order centroid shift of a curved tube's section (what a centroid or a straight fit misses)
+    from ctbundle.track import _section_offset
+
+    a = 1.25
+    exact = _curved_tube_section(slope, curvature, a)
+    formula = _section_offset(np.array([slope]), np.array([curvature]), a)[0]
+    assert np.hypot(*(formula - exact)) <= 0.1 * np.hypot(*exact) + 0.002
+    assert np.allclose(_section_offset(np.array([slope]), np.zeros((1, 2)), a), 0.0)
+
+
+def test_bent_filament_tracked_on_its_centreline():
+    # one filament bending in the plane of its motion (x = 0.9 t + 0.125 t^2 mm, d = 2.5 mm): its sections'
+    # centroids lie up to 0.4 px off the centreline (RMS 0.27); the tracked centres are within 0.09 px RMS
+    from scipy.spatial import cKDTree
+
+    spacing, a, n = 0.25, 1.25, 40
+    t = (np.arange(n) - (n - 1) / 2) * spacing
+
+    def path(t):
+        return 16.0 + 0.9 * t + 0.125 * t * t
+
+    fine = np.linspace(t[0] - 5, t[-1] + 5, 20000)
+    centreline = np.column_stack([fine - t[0], np.full_like(fine, 10.0), path(fine)])
+    zz, yy, xx = np.mgrid[:n, :80, :160] * spacing
+    dist, _ = cKDTree(centreline).query(np.column_stack([zz.ravel(), yy.ravel(), xx.ravel()]),
+                                        distance_upper_bound=a + spacing)
+    occupancy = np.clip(0.5 - (np.minimum(dist, a + spacing).reshape(zz.shape) - a) / spacing, 0, 1)
+    volume = (40 + 160 * occupancy + np.random.default_rng(0).normal(0, 20, zz.shape)).astype(np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = track_volume(volume, (spacing,) * 3, n_filaments=1, diameter_mm=2 * a, workers=1)
+    assert not result.flags and not result.excluded
+    tracks = result.tracks.set_index("z")
+    zs = np.arange(8, n - 8)  # away from the track's ends (no parabola is fitted there)
+    err = np.hypot(tracks.loc[zs, "y"] - 10.0 / spacing, tracks.loc[zs, "x"] - path(t[zs]) / spacing)
+    shift = result.cross_sections.set_index("z").loc[zs, "centreline_shift_px"]
+    assert shift.max() > 0.3  # what the centroid alone misses by
+    assert np.sqrt(np.mean(err**2)) < 0.4 * np.sqrt(np.mean(shift**2))
