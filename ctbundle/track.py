@@ -45,7 +45,10 @@ the positions predicted from the slices already tracked as markers instead:
    exchange of the two identities there is undone (:func:`_repair_swaps`). Tracks
    whose detected centres come closer than the fit allows (:func:`_crowded_runs`)
    raise the same flag.
-7. **Say when unsure**: every slice is compared with the model of its tracked
+7. **Centreline**: a curved filament's section is off-centre (up to 2.6 px on a sharply
+   bending fan-out), so every centre is moved onto the centreline by the curvature its
+   measurement did not assume, taken from the track (:func:`_centreline_correction`).
+8. **Say when unsure**: every slice is compared with the model of its tracked
    sections (:meth:`_Tracker._residual`: ``slices``, flag ``model_residual``),
    and each track's ends are classified (:func:`_track_ends`: ``volume``,
    ``clamp``, ``left_field_of_view`` or ``lost``), its detections counted over
@@ -107,13 +110,15 @@ _CROWDED_RUN = 2         # slices in which two detected centres closer than _MIN
 class TrackingResult:
     """Cross-sections and tracks of one volume (voxel units).
 
-    cross_sections : one row per measured section: ``z, y, x`` (intensity-weighted
-        centroid), ``area`` (pixels), ``intensity_area`` (sum of occupancy
+    cross_sections : one row per measured section: ``z, y, x`` (where the filament's centreline
+        crosses the slice: the section's intensity-weighted centroid, or the centre of its fitted
+        model in a merged blob, moved by ``centreline_shift_px`` where the centreline curves, see
+        :func:`_centreline_correction`), ``area`` (pixels), ``intensity_area`` (sum of occupancy
         weights, the partial-volume area), ``major, minor, orientation`` (ellipse
         by regionprops' definitions), ``tilt_deg`` = arccos(minor/major) and
         ``tilt_direction_deg``, ``blob`` (label of the connected blob in its
         slice), ``blob_filaments`` (how many filaments that blob held),
-        ``blob_area``, ``filament`` (-1 for a blob no filament explains).
+        ``blob_area``, ``filament`` (-1 for a blob no filament explains), ``centreline_shift_px``.
     tracks : one row per filament and slice from its first to its last detection:
         ``filament, z, y, x, interpolated`` and the section's ``area, major,
         minor, tilt_deg`` where it was measured.
@@ -222,9 +227,12 @@ def _slopes_of(metrics, a_mm):
     A section of a cylinder of radius a whose axis has slope s has the metric
     ``M = (I - s s^T / (1 + |s|^2)) / a^2``; the sign of s is immaterial.
     """
-    ev, evec = np.linalg.eigh(metrics)                                # ascending: major axis first
-    length = np.sqrt(np.maximum(ev[:, 1] / np.maximum(ev[:, 0], 1e-300) - 1.0, 0.0))
-    return evec[:, :, 0] * length[:, None]
+    p, q, r = metrics[:, 0, 0], metrics[:, 0, 1], metrics[:, 1, 1]       # the 2 x 2 eigenproblem in closed form
+    root = np.hypot(0.5 * (p - r), q)
+    small, large = 0.5 * (p + r) - root, 0.5 * (p + r) + root          # the major axis has the small eigenvalue
+    angle = 0.5 * np.arctan2(2.0 * q, p - r)                           # the large eigenvalue's eigenvector
+    length = np.sqrt(np.maximum(large / np.maximum(small, 1e-300) - 1.0, 0.0))
+    return np.column_stack([-np.sin(angle), np.cos(angle)]) * length[:, None]
 
 
 def _metrics_of(slopes, a_mm):
@@ -320,9 +328,38 @@ def _cell_rows(z, coords, weights, member, spacing_yx, blob, blob_area, filament
 
 
 def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, filament):
-    """The cross-section row of one whole blob (see :func:`_cell_rows`)."""
-    return _cell_rows(z, coords, weights, np.ones((1, len(coords)), bool), spacing_yx, blob, blob_area, [filament],
-                      blob_filaments)[0]
+    """The cross-section row of one whole blob: :func:`_cell_rows` for a single cell, in scalars (the
+    tracker measures an isolated section this way in most slices; the matrix form costs 5 times more)."""
+    pts = coords.astype(np.float64)
+    w = weights.astype(np.float64)
+    sy, sx = (float(v) for v in spacing_yx)
+    y, x = pts[:, 0], pts[:, 1]
+    yy, yx, xx = y * y, y * x, x * x
+    n = len(pts)
+    area = float(n)
+    my, mx = y.sum() / max(area, 1e-300), x.sum() / max(area, 1e-300)
+    major, minor, orientation = _axes_scalar(yy.sum() / max(area, 1e-300) - my * my,
+                                             yx.sum() / max(area, 1e-300) - my * mx,
+                                             xx.sum() / max(area, 1e-300) - mx * mx)
+    mass = float(w.sum())
+    safe = max(mass, 1e-300)
+    cy, cx = float(w @ y) / safe, float(w @ x) / safe
+    pmaj, pmin, porient = _axes_scalar((float(w @ yy) / safe - cy * cy) * sy * sy,
+                                       (float(w @ yx) / safe - cy * cx) * sy * sx,
+                                       (float(w @ xx) / safe - cx * cx) * sx * sx)
+    tilt = math.degrees(math.acos(min(max(pmin / pmaj, 0.0), 1.0))) if pmaj > 0 else math.nan
+    direction = math.degrees(math.atan2(math.cos(porient), math.sin(porient))) % 180.0
+    return {"z": z, "y": cy, "x": cx, "area": n, "intensity_area": mass, "major": major, "minor": minor,
+            "orientation": orientation, "tilt_deg": tilt, "tilt_direction_deg": direction, "blob": blob,
+            "blob_filaments": blob_filaments, "blob_area": blob_area, "filament": filament}
+
+
+def _axes_scalar(cyy, cyx, cxx):
+    """:func:`_axes_batch` for one covariance."""
+    half_trace = 0.5 * (cyy + cxx)
+    root = math.sqrt(max(0.0, (0.5 * (cyy - cxx)) ** 2 + cyx * cyx))
+    l1, l2 = half_trace + root, max(0.0, half_trace - root)
+    return 4.0 * math.sqrt(max(l1, 0.0)), 4.0 * math.sqrt(l2), 0.5 * math.atan2(2.0 * cyx, cyy - cxx)
 
 
 class _Tracker:
@@ -444,7 +481,8 @@ class _Tracker:
         fits = self._fits(active, z, centre)
         rates = [fit[3] for fit in fits if fit is not None and fit[2] > self.d_px]
         common_rate = float(np.median(rates)) if rates else 0.0
-        preds, metrics, curvatures = [], [], []
+        preds, metrics, curvatures, velocities = [], [], [], []
+        round_section = np.eye(2) / (self.d_mm / 2) ** 2
         for f, fit in zip(active, fits):
             if fit is None:  # no history: turn with the others about the centre
                 zl, yl, xl = f.last
@@ -456,13 +494,18 @@ class _Tracker:
             else:
                 p, v = fit[0], fit[1]
             preds.append(p)
-            metrics.append(_metric(v, self.d_mm, self.spacing) if v is not None else
-                           (f.shape if f.shape is not None else _metric(None, self.d_mm, self.spacing)))
+            velocities.append(v)
+            metrics.append(f.shape if f.shape is not None else round_section)
             # a filament turning about the centre at rate w (rad per mm of z) curves towards it by w^2 rel
             rate = fit[3] / self.spacing[0] if fit is not None else 0.0
             curvatures.append(rate**2 * (centre - p) * np.asarray(self.spacing_yx))
-        return (np.array(preds).reshape(-1, 2), np.array(metrics).reshape(-1, 2, 2),
-                np.array(curvatures).reshape(-1, 2))
+        metrics = np.array(metrics).reshape(-1, 2, 2)
+        moving = [k for k, v in enumerate(velocities) if v is not None]
+        if moving:  # the oblique section each motion implies (slope in mm per mm of z)
+            dz, dy, dx = self.spacing
+            slopes = np.array([velocities[k] for k in moving], float) * np.array([dy / dz, dx / dz])
+            metrics[moving] = _metrics_of(slopes, self.d_mm / 2)
+        return np.array(preds).reshape(-1, 2), metrics, np.array(curvatures).reshape(-1, 2)
 
     def _measure(self, blobs: SliceBlobs, b: int, members: list, active, preds, metrics, curvatures):
         """Measure the filaments ``members`` (indices into ``active``) assigned to blob ``b``."""
@@ -1416,31 +1459,36 @@ def _centreline_correction(cross: pd.DataFrame, spacing, d_mm: float) -> pd.Data
     dz, dy, dx = spacing
     half = max(3, int(round(0.8 * d_mm / dz)))
     offsets = np.arange(-half, half + 1)
-    cross["centreline_shift_px"] = 0.0
-    assumed_all = cross[["_ky", "_kx"]].fillna(0.0).to_numpy()
-    for _, rows in cross[cross.filament >= 0].groupby("filament"):
-        rows = rows.drop_duplicates("z").sort_values("z")
+    t = offsets * dz
+    basis = np.stack(np.broadcast_arrays(1.0, t, 0.5 * t * t), axis=1)          # (W, 3)
+    fil, z = cross.filament.to_numpy(), cross.z.to_numpy(np.int64)
+    y, x = cross.y.to_numpy(float).copy(), cross.x.to_numpy(float).copy()
+    assumed = cross[["_ky", "_kx"]].fillna(0.0).to_numpy(float)
+    moved = np.zeros(len(cross))
+    for fid in np.unique(fil[fil >= 0]):
+        rows = np.flatnonzero(fil == fid)
+        rows = rows[np.argsort(z[rows], kind="stable")]
+        rows = rows[np.r_[True, np.diff(z[rows]) > 0]]                           # one detection per slice
         n = len(rows)
         if n < 5:
             continue
-        z = rows.z.to_numpy(np.int64)
-        pts = np.column_stack([rows.y.to_numpy() * dy, rows.x.to_numpy() * dx])
-        want = z[:, None] + offsets[None, :]                               # (n, W) slices of each window
-        idx = np.minimum(np.searchsorted(z, want), n - 1)
-        seen = z[idx] == want
-        sides = (seen & (offsets < 0)).sum(axis=1) >= 2, (seen & (offsets > 0)).sum(axis=1) >= 2
-        t = offsets * dz
-        basis = np.stack(np.broadcast_arrays(1.0, t, 0.5 * t * t), axis=1)[None] * seen[..., None]  # (n, W, 3)
-        normal = np.einsum("nwi,nwj->nij", basis, basis)
-        fit = sides[0] & sides[1]
-        coef = np.linalg.solve(normal[fit], np.einsum("nwi,nwc->nic", basis[fit], pts[idx[fit]]))  # (m, 3, 2)
+        zf = z[rows]
+        want = zf[:, None] + offsets[None, :]                                     # (n, W) slices of each window
+        idx = np.minimum(np.searchsorted(zf, want), n - 1)
+        seen = zf[idx] == want
+        fit = ((seen & (offsets < 0)).sum(axis=1) >= 2) & ((seen & (offsets > 0)).sum(axis=1) >= 2)
+        if not fit.any():
+            continue
+        A = basis[None] * seen[fit][..., None]                                    # (m, W, 3)
+        pts = np.stack([y[rows] * dy, x[rows] * dx], axis=1)[idx[fit]]            # (m, W, 2) mm
+        coef = np.linalg.solve(np.einsum("mwi,mwj->mij", A, A), np.einsum("mwi,mwc->mic", A, pts))
         slopes, curvatures = coef[:, 1], coef[:, 2]
-        index = rows.index[fit]
-        assumed = assumed_all[cross.index.get_indexer(index)]
-        shift = _section_offset(slopes, curvatures, d_mm / 2) - _section_offset(slopes, assumed, d_mm / 2)
-        cross.loc[index, "y"] = cross.loc[index, "y"].to_numpy() - shift[:, 0] / dy
-        cross.loc[index, "x"] = cross.loc[index, "x"].to_numpy() - shift[:, 1] / dx
-        cross.loc[index, "centreline_shift_px"] = np.hypot(shift[:, 0] / dy, shift[:, 1] / dx)
+        at = rows[fit]
+        shift = _section_offset(slopes, curvatures, d_mm / 2) - _section_offset(slopes, assumed[at], d_mm / 2)
+        y[at] -= shift[:, 0] / dy
+        x[at] -= shift[:, 1] / dx
+        moved[at] = np.hypot(shift[:, 0] / dy, shift[:, 1] / dx)
+    cross["y"], cross["x"], cross["centreline_shift_px"] = y, x, moved
     return cross.drop(columns=["_ky", "_kx"])
 
 
