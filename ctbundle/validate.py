@@ -517,6 +517,43 @@ def bundle_cases() -> list[dict]:
     return cases
 
 
+def truth_torque_Nmm(truth, model_params) -> float:
+    """Eq. (12) from a phantom's true entry radii, clamp distance and bundle length (the reference for the
+    torque that :func:`ctbundle.analyze.compare_with_model` forms from measured ones)."""
+    from . import model
+
+    r_entry = 0.5 * (truth.filaments.r_low_mm + truth.filaments.r_high_mm)
+    tension = model_params.F_1_N + model_params.F_mu_N / model_params.n
+    return float(model.torque_bundle(r_entry, tension, truth.params.clamp_radius_mm, truth.length_mm,
+                                     truth.bundle_length_mm))
+
+
+def score_model_comparison(measurement, truth) -> dict:
+    """The model comparison of a measured bundle (the phantom's own L_0, d and R_0 given to the model):
+    ``omega_model_ratio`` (measured Omega_B over (theta - theta_c)/L_B with the measured L_B),
+    ``torque_err_rel`` (Eq. (12) from the measured entry radii, L and L_B against it on the truth),
+    ``alpha_f_deg`` and ``alpha_f_eq9_deg`` (the measured mean fan-out inclination and Eq. (9)'s at the
+    measured entry radii). NaN where the comparison cannot be formed (no bundle, no fan-out in view)."""
+    from .analyze import compare_with_model
+    from .model import ModelParams
+
+    p = truth.params
+    nan = dict(omega_model_ratio=np.nan, torque_err_rel=np.nan, alpha_f_deg=np.nan, alpha_f_eq9_deg=np.nan)
+    if measurement.bundle is None or truth.bundle_length_mm is None:
+        return nan
+    mp = ModelParams.xray(p.n_filaments, R_0_mm=p.clamp_radius_mm, L_0_mm=p.filament_length_mm, d_mm=p.diameter_mm)
+    cmp_ = compare_with_model(measurement, mp, p.theta_deg, truth.theta_c_deg)
+    twist, torque, alpha = cmp_["twist_rate"], cmp_["torque_Nmm"], cmp_["alpha_f_deg"]
+    out = dict(nan)
+    if twist and twist["ratio"] is not None:
+        out["omega_model_ratio"] = float(twist["ratio"])
+    if torque and "eq12" in torque:
+        out["torque_err_rel"] = float(torque["eq12"] / truth_torque_Nmm(truth, mp) - 1.0)
+    for key, value in (("alpha_f_deg", alpha["measured"]), ("alpha_f_eq9_deg", alpha["predicted"])):
+        out[key] = np.nan if value is None else float(value)
+    return out
+
+
 def run_bundle_validation(cases=None, *, seed: int = 0, workers: int | None = None, progress: bool = False,
                           from_truth: bool = False) -> pd.DataFrame:
     """Generate, track, measure and score every case (``from_truth``: measure the true centres instead of
@@ -553,5 +590,5 @@ def run_bundle_validation(cases=None, *, seed: int = 0, workers: int | None = No
         rows.append({"case": k, "n_filaments": params.n_filaments, "theta_deg": params.theta_deg,
                      "tilt_deg": params.tilt_deg, "offset_mm": "%g,%g" % tuple(params.offset_mm),
                      "migration": params.migration_amplitude_mm > 0, **score_bundle(m, truth),
-                     "contacts": m.contacts_mean_per_section, "track_s": t1 - t0, "measure_s": t2 - t1})
+                     **score_model_comparison(m, truth), "contacts": m.contacts_mean_per_section, "track_s": t1 - t0, "measure_s": t2 - t1})
     return pd.DataFrame(rows)

@@ -5,7 +5,9 @@
 Generates the 13 phantoms of ``ctbundle.validate.bundle_cases`` (n = 2, 4, 8, 16; aligned, tilted
 5 deg and off-centre, 3 deg at another twist; migration 0.25 mm; one hyperboloid), tracks them
 (or, with ``--from-truth``, measures the exact centres, which isolates the measurement's own error),
-measures the bundle and prints each error against its target.
+measures the bundle and prints each error against its target, then the comparison with the model
+(``ctbundle.validate.score_model_comparison``: Omega_B against (theta - theta_c)/L_B, the torque of
+Eq. (12) against the truth's, alpha_f against Eq. (9)).
 """
 
 from __future__ import annotations
@@ -27,6 +29,11 @@ def main(argv=None) -> None:
             "track_s", "measure_s"]
     with pd.option_context("display.width", 250, "display.max_columns", 30):
         print(table[cols].round(4).to_string(index=False))
+    print("\nthe model comparison (the phantom's L_0, d and R_0 given to the model):")
+    model_cols = ["case", "n_filaments", "theta_deg", "tilt_deg", "migration", "omega_model_ratio", "torque_err_rel",
+                  "alpha_f_deg", "alpha_f_eq9_deg"]
+    with pd.option_context("display.width", 250, "display.max_columns", 30):
+        print(table[model_cols].round(4).to_string(index=False))
     for key, limit in BUNDLE_TARGETS.items():
         values = table[key].dropna()
         print(f"{key:<14} target <= {limit:<5g} worst {values.max():.4f}  met in {int((values <= limit).sum())} "

@@ -11,7 +11,7 @@ from ctbundle.cli import main
 from ctbundle.io import write_volume
 from ctbundle.measure import measure_bundle
 from ctbundle.phantom import PhantomParams, make_phantom
-from ctbundle.validate import BUNDLE_TARGETS, score_bundle
+from ctbundle.validate import BUNDLE_TARGETS, score_bundle, score_model_comparison, truth_torque_Nmm
 
 
 def _phantom(**kw):
@@ -48,6 +48,11 @@ def test_measurements_of_the_true_centres_meet_the_targets(tilted8):
     assert abs(m.length_mm - truth.length_mm) < 0.02 * truth.length_mm  # L from where the fan-outs reach R_0
     assert m.predicted_twist_rate_rad_per_mm == pytest.approx(np.radians(720 - truth.theta_c_deg)
                                                              / m.bundle["length_mm"])
+    # the model comparison of the validation table, on exact centres
+    cmp_ = score_model_comparison(m, truth)
+    assert abs(cmp_["omega_model_ratio"] - 1) <= BUNDLE_TARGETS["omega_err_rel"] + BUNDLE_TARGETS["L_B_err_rel"]
+    assert abs(cmp_["torque_err_rel"]) < 0.05
+    assert cmp_["alpha_f_deg"] == pytest.approx(m.alpha_f_deg) and cmp_["alpha_f_eq9_deg"] > 0
 
 
 def test_tracked_bundle_meets_the_targets(tilted8):
@@ -137,16 +142,6 @@ def test_a_bundle_cut_by_the_field_of_view_is_flagged_and_too_little_is_refused(
         measure_bundle(tracks[tracks.z < 4], truth.voxel_size_mm, params.diameter_mm)
 
 
-def _truth_torque(truth, params, model_params):
-    """Eq. (12) from the phantom's true entry radii, clamp distance and bundle length."""
-    from ctbundle import model
-
-    fil = truth.filaments
-    r_entry = 0.5 * (fil.r_low_mm + fil.r_high_mm)
-    tension = model_params.F_1_N + model_params.F_mu_N / model_params.n
-    return model.torque_bundle(r_entry, tension, params.clamp_radius_mm, truth.length_mm, truth.bundle_length_mm)
-
-
 @pytest.mark.parametrize("tracked", [False, True])
 def test_model_comparison_against_the_truth(tilted8, tracked):
     """theta_c, Omega_B, alpha_f and the torque of the comparison, from true centres and from tracking."""
@@ -178,7 +173,7 @@ def test_model_comparison_against_the_truth(tilted8, tracked):
     tw = cmp_["twist_rate"]
     assert abs(tw["ratio"] - 1) <= BUNDLE_TARGETS["omega_err_rel"] + BUNDLE_TARGETS["L_B_err_rel"]
     # the bundle torque from the measured radii and lengths against the same formula on the truth
-    assert cmp_["torque_Nmm"]["eq12"] == pytest.approx(_truth_torque(truth, params, mp), rel=0.10)
+    assert cmp_["torque_Nmm"]["eq12"] == pytest.approx(truth_torque_Nmm(truth, mp), rel=0.10)
     assert cmp_["torque_Nmm"]["eq13_tight"] > cmp_["torque_Nmm"]["eq12"]
     assert cmp_["alpha_f_deg"]["predicted"] > 0
 
