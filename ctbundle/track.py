@@ -1452,8 +1452,8 @@ def _centreline_correction(cross: pd.DataFrame, spacing, d_mm: float) -> pd.Data
     assume. The centreline's slope and curvature at each detection come from a parabola fitted to the
     filament's detected centres within 0.8 d along z either way (at least two detections on each
     side, else the centre is left as measured: the ends of a track). The centres' own offsets vary
-    slowly along z, so their curvature is the centreline's to first order. The shift applied is kept
-    in ``centreline_shift_px``. Validation grid (2026-12-16): n = 16 at 1080 deg, RMS 0.31-0.38 ->
+    slowly along z, so their curvature is the centreline's to first order. The shift is at most d/4
+    and is kept in ``centreline_shift_px``. Validation grid (2026-12-16): n = 16 at 1080 deg, RMS 0.31-0.38 ->
     0.16-0.20 px; no case worse by more than 0.001 px.
     """
     dz, dy, dx = spacing
@@ -1485,6 +1485,10 @@ def _centreline_correction(cross: pd.DataFrame, spacing, d_mm: float) -> pd.Data
         slopes, curvatures = coef[:, 1], coef[:, 2]
         at = rows[fit]
         shift = _section_offset(slopes, curvatures, d_mm / 2) - _section_offset(slopes, assumed[at], d_mm / 2)
+        # at most a quarter diameter (the sharpest fan-out bends move centres by 0.15 d): a track that
+        # steps to a neighbour and back is no curve to correct for
+        size = np.hypot(shift[:, 0], shift[:, 1])
+        shift *= np.minimum(1.0, 0.25 * d_mm / np.maximum(size, 1e-12))[:, None]
         y[at] -= shift[:, 0] / dy
         x[at] -= shift[:, 1] / dx
         moved[at] = np.hypot(shift[:, 0] / dy, shift[:, 1] / dx)
