@@ -1453,8 +1453,8 @@ def _centreline_correction(cross: pd.DataFrame, spacing, d_mm: float) -> pd.Data
     filament's detected centres within 0.8 d along z either way (at least two detections on each
     side, else the centre is left as measured: the ends of a track). The centres' own offsets vary
     slowly along z, so their curvature is the centreline's to first order. The shift is at most d/4
-    and is kept in ``centreline_shift_px``. Validation grid (2026-12-16): n = 16 at 1080 deg, RMS 0.31-0.38 ->
-    0.16-0.20 px; no case worse by more than 0.005 px.
+    and is kept in ``centreline_shift_px``. Validation grid (2026-12-16): n = 16 at 1080 deg, RMS
+    0.31-0.38 -> 0.16-0.20 px; no case worse by more than 0.005 px.
     """
     dz, dy, dx = spacing
     half = max(3, int(round(0.8 * d_mm / dz)))

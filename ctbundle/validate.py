@@ -590,5 +590,6 @@ def run_bundle_validation(cases=None, *, seed: int = 0, workers: int | None = No
         rows.append({"case": k, "n_filaments": params.n_filaments, "theta_deg": params.theta_deg,
                      "tilt_deg": params.tilt_deg, "offset_mm": "%g,%g" % tuple(params.offset_mm),
                      "migration": params.migration_amplitude_mm > 0, **score_bundle(m, truth),
-                     **score_model_comparison(m, truth), "contacts": m.contacts_mean_per_section, "track_s": t1 - t0, "measure_s": t2 - t1})
+                     **score_model_comparison(m, truth), "contacts": m.contacts_mean_per_section,
+                     "track_s": t1 - t0, "measure_s": t2 - t1})
     return pd.DataFrame(rows)
