@@ -1166,6 +1166,10 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     cross = cross.sort_values(["z", "filament"], kind="stable").reset_index(drop=True)
     runs = _ambiguous_runs(tracker.ambiguous)
     repaired = _repair_swaps(cross, runs, start.z, d_px)
+    # the crowding check judges the centres as measured (the fit keeps those apart), before the model
+    # of the centreline moves them
+    measured = cross.loc[cross.filament >= 0, ["z", "filament", "y", "x"]].drop_duplicates(["filament", "z"])
+    measured["interpolated"] = False
     cross = _centreline_correction(cross, spacing, tracker.d_mm)
     tracks, quality = _close_gaps(cross[cross.filament >= 0])
     tracks["residual"] = np.array([tracker.filament_residual.get((int(f), int(z)), np.nan)
@@ -1188,7 +1192,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         found.append("pairs of long, nearly parallel oblique sections merged side by side, where the identities "
                      "rest on the motion's prediction: " + ", ".join(f"filaments {a} and {b} in slices {z0}-{z1}"
                                                                      for a, b, z0, z1 in runs))
-    crowded = _crowded_runs(tracks, d_px)
+    crowded = _crowded_runs(measured, d_px)
     if crowded:
         found.append(f"pairs of tracked centres closer than {_MIN_SEPARATION} diameters (two filaments' sections "
                      "overlapping by more than the fit allows: one track may follow the other's filament): "
@@ -1294,8 +1298,8 @@ def _pair_runs(records, min_run: int) -> list[tuple[int, int, int, int]]:
 
 def _crowded_runs(tracks: pd.DataFrame, d_px: float) -> list[tuple[int, int, int, int]]:
     """(filament, filament, z_first, z_last) of every run of at least ``_CROWDED_RUN`` slices (gaps of
-    one slice bridged) in which the two filaments' detected centres lie closer than ``_MIN_SEPARATION``
-    diameters.
+    one slice bridged) in which the two filaments' detected centres (``tracks``: ``z, filament, y, x,
+    interpolated``) lie closer than ``_MIN_SEPARATION`` diameters.
 
     Two filaments that do not overlap have centres at least their closest 3D approach apart in any
     slice (about d where they touch), and the fit keeps the centres of one blob 0.7 d apart; tracks
