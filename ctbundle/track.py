@@ -336,11 +336,10 @@ def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, f
     y, x = pts[:, 0], pts[:, 1]
     yy, yx, xx = y * y, y * x, x * x
     n = len(pts)
-    area = float(n)
-    my, mx = y.sum() / max(area, 1e-300), x.sum() / max(area, 1e-300)
-    major, minor, orientation = _axes_scalar(yy.sum() / max(area, 1e-300) - my * my,
-                                             yx.sum() / max(area, 1e-300) - my * mx,
-                                             xx.sum() / max(area, 1e-300) - mx * mx)
+    area = max(float(n), 1e-300)
+    my, mx = y.sum() / area, x.sum() / area
+    major, minor, orientation = _axes_scalar(yy.sum() / area - my * my, yx.sum() / area - my * mx,
+                                             xx.sum() / area - mx * mx)
     mass = float(w.sum())
     safe = max(mass, 1e-300)
     cy, cx = float(w @ y) / safe, float(w @ x) / safe
@@ -1433,9 +1432,9 @@ def _section_offset(slopes, curvatures, a_mm):
     about it is the ellipse of the straight line, pushed out by ``t^2 (q - s t) . k`` where its pixels'
     nearest centreline points lie above or below the slice; integrated round the ellipse, its centroid
     moves by ``a^2 s^2 / (1 + s^2)`` times 3/8 of k along the slope's direction and 1/8 of k across it.
-    A section 1.8 times as long as wide (57 deg) on a fan-out bending at 1/(16 mm), d = 2.5 mm, moves
-    by about 0.2 mm: a centroid, or a fit of sections about straight lines, misses the centreline by
-    that much (the validation grid's n = 16, 1080 deg cases, 2026-12-16: up to 2.6 px in the fan-outs,
+    A section 1.8 times as long as wide (57 deg) on a fan-out bending in its plane with a radius of
+    16 mm (k = 0.39 / mm), d = 2.5 mm, moves by 0.16 mm: a centroid, or a fit of sections about
+    straight lines, misses the centreline by that much (the validation grid's n = 16, 1080 deg cases, 2026-12-16: up to 2.6 px in the fan-outs,
     0.95 correlated with this formula).
     """
     s2 = (slopes * slopes).sum(axis=1)
