@@ -443,6 +443,46 @@ def _validate_packings(args) -> int:
     return _print_cases(table, cols, bands, args.out)
 
 
+def _cmd_series(args) -> int:
+    from .series import draw_series, run_series
+
+    out = Path(args.out)
+    if args.redraw:
+        if args.manifest:
+            raise ValueError("--redraw redraws DIR from its saved results: give no manifest")
+        if not (out / "series.csv").is_file():
+            raise ValueError(f"{out}: no series.csv here; run `ctbundle series MANIFEST --out {out}` first")
+        written = draw_series(out)
+        print(f"wrote        {', '.join(str(p.relative_to(out)) for p in written)} in {out}")
+        return 0
+    if not args.manifest:
+        raise ValueError("give the manifest CSV (or --redraw DIR)")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: give at least 1 worker")
+    if out.exists() and any(out.iterdir()) and not (out / "scans").is_dir() and not args.force:
+        raise ValueError(f"{out}: exists, is not empty and holds no series; choose another --out or use --force")
+    client = None
+    if args.scheduler:
+        from dask.distributed import Client
+
+        client = Client(args.scheduler, timeout="10s")
+    start = time.perf_counter()
+    try:
+        table = run_series(args.manifest, out, client=client, workers=args.workers, force=args.force,
+                           progress=args.progress)
+    finally:
+        if client is not None:
+            client.close()
+    written = draw_series(out)
+    bad = table[table.status != "done"]
+    print(f"series       {len(table) - len(bad)} of {len(table)} scans analysed in {time.perf_counter() - start:.1f} s "
+          f"({out}/scans/)")
+    for row in bad.itertuples():
+        print(f"  {row.label}: {row.status}: {row.error or 'no results'} (log: {out}/logs/{row.label}.log)")
+    print(f"wrote        {out}/series.csv, {', '.join(str(p.relative_to(out)) for p in written)}")
+    return 1 if len(bad) else 0
+
+
 def _theta_range(text: str) -> np.ndarray:
     """``START:STOP:STEP`` (STOP included) or ``A,B,C`` in degrees."""
     try:
@@ -622,6 +662,22 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--show", action="store_true", help="also open an interactive window (needs a display)")
     _render_options(ren)
     ren.set_defaults(func=_cmd_render)
+
+    ser = sub.add_parser("series", help="analyse a series of scans in parallel (Dask): one table, the sweep figures",
+                         description="Analyse every scan of MANIFEST (a CSV: path, filaments, theta_deg, optionally "
+                                     "voxel_size_mm, clamp_radius_mm, label and any analyze option as a column) as "
+                                     "`ctbundle analyze` does, into DIR/scans/<label>/, in parallel on a local Dask "
+                                     "cluster or an existing one; write DIR/series.csv, DIR/figures/ and "
+                                     "DIR/series.html. Scans whose results and inputs are unchanged are not redone.")
+    ser.add_argument("manifest", nargs="?", help="the manifest CSV (not with --redraw)")
+    ser.add_argument("--out", required=True, metavar="DIR", help="series folder")
+    where = ser.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: one per core)")
+    where.add_argument("--scheduler", metavar="ADDRESS", help="submit to an existing Dask cluster, tcp://host:8786")
+    ser.add_argument("--force", action="store_true", help="analyse every scan again")
+    ser.add_argument("--redraw", action="store_true", help="only redraw the figures and series.html of DIR")
+    ser.add_argument("--progress", action="store_true", help="show a progress bar over scans")
+    ser.set_defaults(func=_cmd_series)
 
     mod = sub.add_parser("model", help="the paper's model along theta: length, torque, energies, theta_c",
                          description="Print (and with --out write, with --plot draw) the elastogeometric model "

@@ -1,0 +1,377 @@
+"""A series of scans over theta and n: one ``ctbundle analyze`` per scan, in parallel on Dask, one table.
+
+The paper's findings are about how the structure changes with the applied twist theta and with n
+(R_g, R_min and R_max against theta, phi_i against r_i, alpha_f and phi_f against theta, L_B and R_B).
+:func:`run_series` takes a manifest of scans, analyses each one exactly as ``ctbundle analyze``
+does (the same command, in a Dask worker) into ``DIR/scans/<label>/``, and gathers the scalars of
+every scan's ``summary.json`` into ``DIR/series.csv``; :func:`draw_series` draws the sweep figures
+and ``DIR/series.html`` from the saved table and per-scan results.
+
+The manifest is a CSV with one row per scan: ``path, filaments, theta_deg`` and optionally
+``voxel_size_mm, clamp_radius_mm, label`` (default: the volume's file name without its extension)
+and any option of ``ctbundle analyze`` as a column (its
+name without the dashes, ``-`` or ``_``: ``diameter``, ``threshold``, ``theta_c``, ``no_render``,
+...; flags take true/false). Relative paths are relative to the manifest. Every row is checked
+before any work starts (the file opens, the options parse), and a bad row is named by its line.
+
+A scan whose results are present and whose input (the volume's path, size and modification time,
+and its options) is unchanged is not analysed again (``DIR/inputs/<label>.json`` records the input
+of the results in ``DIR/scans/<label>/``), so an interrupted series resumes where it stopped. A
+scan that fails is in the table with its status and error, never dropped. The per-scan results do
+not depend on the scheduling: tracking gives identical results for any number of threads.
+
+>>> from ctbundle.series import run_series                      # doctest: +SKIP
+>>> table = run_series("scans.csv", "series_out", workers=2)    # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "SERIES_COLUMNS"]
+
+# manifest columns with a meaning of their own (the others are analyze options)
+REQUIRED = ("path", "filaments", "theta_deg")
+NAMED = {"voxel_size_mm": "voxel_size", "clamp_radius_mm": "clamp_radius", "filaments": "filaments",
+         "theta_deg": "theta"}
+# analyze options a series sets itself
+RESERVED = {"out", "force", "workers", "progress", "volume", "func", "command", "debug", "theta", "filaments"}
+
+SERIES_COLUMNS = ["label", "n", "theta_deg", "status", "error", "seconds", "tilt_deg", "L_B_mm", "L_mm",
+                  "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm", "diameter_mm", "omega_rad_per_mm",
+                  "omega_se_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "alpha_f_spread_deg",
+                  "phi_mean_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section", "migration_mean_position",
+                  "migration_rms_deviation", "migration_intensity_per_mm", "packing_state", "inner_filaments",
+                  "flags", "path"]
+
+
+def _analyze_parser():
+    """The argument parser of ``ctbundle analyze`` (the series runs exactly that command)."""
+    import argparse
+
+    from .cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices["analyze"]
+
+
+def _option_columns():
+    """Manifest column name -> the analyze option's (dest, option string, takes a value)."""
+    import argparse
+
+    out = {}
+    for action in _analyze_parser()._actions:
+        if not action.option_strings or action.dest in RESERVED or action.dest == "help":
+            continue
+        flag = isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction))
+        out[action.dest] = (action.option_strings[-1], not flag, action.nargs)
+    return out
+
+
+class ManifestError(ValueError):
+    """A manifest row (named by its line) that cannot be analysed."""
+
+
+def _truthy(text: str, where: str) -> bool:
+    value = str(text).strip().lower()
+    if value in ("1", "true", "yes", "y"):
+        return True
+    if value in ("", "0", "false", "no", "n", "nan"):
+        return False
+    raise ManifestError(f"{where}: {text!r} is not true or false")
+
+
+def read_manifest(path) -> pd.DataFrame:
+    """The manifest's rows, checked: ``label, path`` (absolute), ``argv`` (the analyze arguments after
+    the volume), ``line`` (in the file, the header being line 1), ``n``, ``theta_deg``.
+
+    Raises :class:`ManifestError` (a ValueError) naming the file and line of the first bad row: a
+    missing column or value, a theta or n that is not a number, an unknown option column, a volume
+    that does not exist or cannot be opened, two rows with one label.
+    """
+    from .io import read_volume
+
+    path = Path(path)
+    if not path.is_file():
+        raise ManifestError(f"{path}: no such manifest file")
+    with open(path, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+        header = [] if not rows else list(rows[0].keys())
+    if not rows:
+        raise ManifestError(f"{path}: the manifest has no scans (a header line and one row per scan: "
+                            f"{', '.join(REQUIRED)})")
+    header = [h.strip() for h in header]
+    missing = [c for c in REQUIRED if c not in header]
+    if missing:
+        raise ManifestError(f"{path}: line 1: missing column(s) {', '.join(missing)} (needed: "
+                            f"{', '.join(REQUIRED)})")
+    options = _option_columns()
+    known = set(REQUIRED) | set(NAMED) | {"label"}
+    columns = {}
+    for h in header:
+        key = h.replace("-", "_")
+        if key in known:
+            continue
+        if key not in options:
+            raise ManifestError(f"{path}: line 1: column {h!r} is neither a manifest column "
+                                f"({', '.join(sorted(known))}) nor an option of ctbundle analyze")
+        columns[h] = key
+    parser = _analyze_parser()
+    out, labels = [], {}
+    for i, raw in enumerate(rows, start=2):
+        row = {k.strip(): (v.strip() if isinstance(v, str) else "") for k, v in raw.items() if k is not None}
+        where = f"{path}: line {i}"
+        for c in REQUIRED:
+            if not row.get(c):
+                raise ManifestError(f"{where}: no {c}")
+        try:
+            theta = float(row["theta_deg"])
+            n = int(row["filaments"])
+        except ValueError:
+            raise ManifestError(f"{where}: theta_deg {row['theta_deg']!r} and filaments {row['filaments']!r} "
+                                f"must be numbers") from None
+        if not math.isfinite(theta) or theta < 0:
+            raise ManifestError(f"{where}: theta_deg must be a finite angle >= 0, got {row['theta_deg']}")
+        if n < 1:
+            raise ManifestError(f"{where}: filaments must be at least 1, got {n}")
+        volume = Path(row["path"])
+        volume = volume if volume.is_absolute() else (path.parent / volume)
+        argv = ["--filaments", str(n), "--theta", repr(theta)]
+        for column, flag in (("voxel_size_mm", "--voxel-size"), ("clamp_radius_mm", "--clamp-radius")):
+            if row.get(column):
+                argv += [flag, row[column]]
+        for h, key in columns.items():
+            value = row.get(h, "")
+            option, takes_value, nargs = options[key]
+            if not takes_value:
+                if _truthy(value, f"{where}: column {h}"):
+                    argv.append(option)
+            elif value:
+                argv += [option, *(value.split() if nargs not in (None, "?") else [value])]
+        try:
+            args = _parse(parser, [str(volume), *argv, "--out", "unused"])
+            vol = read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
+                              byteorder=args.byteorder, offset=args.offset, key=args.key)
+            del vol
+        except (ValueError, TypeError, OSError) as exc:
+            raise ManifestError(f"{where}: {exc}") from None
+        label = row.get("label") or volume.stem
+        if any(c in label for c in "/\\") or label in (".", ".."):
+            raise ManifestError(f"{where}: label {label!r} must be usable as a folder name")
+        if label in labels:
+            raise ManifestError(f"{where}: label {label!r} is already used on line {labels[label]} "
+                                f"(give each scan its own label)")
+        labels[label] = i
+        out.append({"label": label, "path": str(volume.resolve()), "argv": argv, "line": i, "n": n,
+                    "theta_deg": theta})
+    return pd.DataFrame(out)
+
+
+def _parse(parser, argv):
+    """``parser.parse_args`` that raises ValueError instead of exiting."""
+    def error(message):
+        raise ValueError(message)
+
+    previous = parser.error
+    parser.error = error
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            return parser.parse_args(argv)
+    except SystemExit:  # --help or --version in a manifest
+        raise ValueError("the options ask for help, not an analysis") from None
+    finally:
+        parser.error = previous
+
+
+def _fingerprint(row) -> dict:
+    """What decides a scan's results: the volume's files (size, modification time) and the options."""
+    p = Path(row["path"])
+    files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+    stats = [(str(q.relative_to(p)) if p.is_dir() else q.name, q.stat().st_size, q.stat().st_mtime_ns)
+             for q in files]
+    return {"path": row["path"], "files": stats, "argv": list(row["argv"])}
+
+
+def _analyze_scan(path: str, argv: list, out: str, log: str, threads: int) -> dict:
+    """Run ``ctbundle analyze`` on one scan (in a worker): its exit status, time and last error line."""
+    from .cli import main
+
+    start = time.perf_counter()
+    stream = io.StringIO()
+    with contextlib.redirect_stdout(stream), contextlib.redirect_stderr(stream):
+        try:
+            rc = main(["analyze", path, *argv, "--out", out, "--force", "--workers", str(threads)])
+        except Exception as exc:  # an unexpected failure is one scan's error, not the series'
+            print(f"ctbundle: error: {type(exc).__name__}: {exc}")
+            rc = 3
+    text = stream.getvalue()
+    Path(log).write_text(text)
+    errors = [line for line in text.splitlines() if line.startswith("ctbundle: error") or
+              line.startswith("ctbundle: tracking is incomplete")]
+    return {"rc": int(rc), "seconds": time.perf_counter() - start, "error": errors[-1] if errors else ""}
+
+
+def run_series(manifest, out, *, client=None, workers: int | None = None, force: bool = False,
+               progress: bool = False) -> pd.DataFrame:
+    """Analyse every scan of ``manifest`` into ``out/scans/<label>/`` and return the series table.
+
+    ``client``: a ``dask.distributed.Client`` to submit to (its workers must be able to read the
+    volumes' paths); by default a local cluster of ``workers`` processes (default: one per core) is
+    started and closed. ``force`` analyses every scan again. Writes ``out/series.csv`` (see
+    :data:`SERIES_COLUMNS`) and returns it; figures and ``series.html`` come from :func:`draw_series`.
+    """
+    scans = read_manifest(manifest)
+    out = Path(out)
+    for sub in ("scans", "inputs", "logs"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    todo, prints = [], {}
+    for row in scans.to_dict("records"):
+        prints[row["label"]] = _fingerprint(row)
+        saved = out / "inputs" / f"{row['label']}.json"
+        done = (out / "scans" / row["label"] / "summary.json").is_file() and saved.is_file() and \
+            json.loads(saved.read_text()) == json.loads(json.dumps(prints[row["label"]]))
+        if force or not done:
+            todo.append(row)
+    status = {}
+    if todo:
+        status = _run(todo, out, client, workers, progress)
+    for label, result in status.items():
+        target = out / "inputs" / f"{label}.json"
+        if result["rc"] == 0:
+            target.write_text(json.dumps(prints[label], indent=1) + "\n")
+        elif target.exists():
+            target.unlink()
+    previous = _previous_status(out)
+    previous.update(status)
+    table = series_table(scans, out, previous)
+    (out / "status.json").write_text(json.dumps(previous, indent=1) + "\n")
+    tmp = out / "series.csv.part"
+    table.to_csv(tmp, index=False, float_format="%.6g")
+    os.replace(tmp, out / "series.csv")
+    return table
+
+
+def _previous_status(out: Path) -> dict:
+    path = out / "status.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _run(todo: list, out: Path, client, workers, progress) -> dict:
+    """Submit the scans ``todo`` to Dask; returns label -> :func:`_analyze_scan`'s dict."""
+    import logging
+
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    own = client is None
+    if own:
+        n = workers or os.cpu_count() or 1
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
+        client = Client(cluster)
+    try:
+        n_workers = max(1, len(client.scheduler_info().get("workers", {})) or (workers or 1))
+        threads = max(1, (os.cpu_count() or 1) // n_workers)
+        futures = {client.submit(_analyze_scan, row["path"], row["argv"], str(out / "scans" / row["label"]),
+                                 str(out / "logs" / f"{row['label']}.log"), threads, key=f"ctbundle-scan-{row['label']}",
+                                 pure=False, retries=1): row["label"] for row in todo}
+        results = {}
+        iterator = as_completed(futures, with_results=True, raise_errors=False)
+        if progress:
+            from tqdm import tqdm
+
+            iterator = tqdm(iterator, total=len(futures), desc="series", unit="scan")
+        for future, result in iterator:
+            label = futures[future]
+            if future.status == "error" or not isinstance(result, dict):
+                results[label] = {"rc": 3, "seconds": float("nan"), "error": f"ctbundle: error: the worker failed: "
+                                                                            f"{future.exception()}"}
+            else:
+                results[label] = result
+        return results
+    finally:
+        if own:
+            client.close()
+            cluster.close()
+
+
+def packing_state(r_mm, diameter_mm: float) -> tuple[str, int]:
+    """``("ring", 0)`` when every filament of a section lies on its outer shell, else ``("disordered", k)``
+    with k filaments inside it: a filament is inside when its distance from the axis is more than half a
+    diameter below the largest (the radial instability moves filaments off the ring by about d)."""
+    r = np.asarray(r_mm, float)
+    r = r[np.isfinite(r)]
+    if not len(r):
+        return "unknown", 0
+    inner = int(np.count_nonzero(r < r.max() - 0.5 * diameter_mm))
+    return ("ring" if inner == 0 else "disordered"), inner
+
+
+def _scan_row(label, n, theta, summary: dict | None, result: dict | None) -> dict:
+    row = dict.fromkeys(SERIES_COLUMNS, np.nan)
+    row.update(label=label, n=n, theta_deg=theta, status="missing", error="", flags="")
+    if result is not None:
+        row["seconds"] = result.get("seconds", np.nan)
+        row["error"] = result.get("error", "")
+        row["status"] = {0: "done", 1: "incomplete"}.get(result.get("rc"), "failed")
+    if summary is None:
+        return row
+    if result is None or result.get("rc") == 0:
+        row["status"] = "done"
+    central, bundle = summary.get("central") or {}, summary.get("bundle") or {}
+    fil = pd.DataFrame(summary.get("filaments") or [])
+    d = summary.get("diameter_mm")
+    row.update(tilt_deg=(summary.get("axis") or {}).get("tilt_deg"), L_B_mm=bundle.get("length_mm"),
+               L_mm=summary.get("length_mm"), R_g_mm=central.get("R_g_mm"), R_min_mm=central.get("R_min_mm"),
+               R_max_mm=central.get("R_max_mm"), diameter_mm=d,
+               omega_rad_per_mm=summary.get("twist_rate_rad_per_mm"),
+               omega_se_rad_per_mm=summary.get("twist_rate_se_rad_per_mm"),
+               omega_predicted_rad_per_mm=summary.get("predicted_twist_rate_rad_per_mm"),
+               alpha_f_deg=summary.get("alpha_f_deg"), alpha_f_spread_deg=summary.get("alpha_f_spread_deg"),
+               contacts_per_section=(summary.get("contacts") or {}).get("mean_per_section"),
+               flags=",".join(summary.get("flags") or []))
+    if row["R_max_mm"] is not None and d is not None and np.isfinite(row["R_max_mm"]):
+        row["R_B_mm"] = row["R_max_mm"] + 0.5 * d  # the outer envelope, as a side image shows it
+    if len(fil):
+        if "phi_deg" in fil and fil.phi_deg.notna().any():
+            row.update(phi_mean_deg=fil.phi_deg.mean(), phi_min_deg=fil.phi_deg.min(), phi_max_deg=fil.phi_deg.max())
+        migration = pd.DataFrame([m if isinstance(m, dict) else {} for m in fil.get("migration", [])])
+        for key, col in (("migration_mean_position", "mean_position"), ("migration_rms_deviation", "rms_deviation"),
+                         ("migration_intensity_per_mm", "intensity_per_mm")):
+            if col in migration:
+                row[key] = pd.to_numeric(migration[col], errors="coerce").mean()
+        if "r_mm" in fil and d is not None:
+            row["packing_state"], row["inner_filaments"] = packing_state(fil.r_mm, d)
+    return {k: (np.nan if v is None else v) for k, v in row.items()}
+
+
+def series_table(scans: pd.DataFrame, out, status: dict | None = None) -> pd.DataFrame:
+    """The series table from the per-scan ``summary.json`` files in ``out/scans/`` (one row per scan of
+    the manifest, in its order), with each scan's run status where known."""
+    out = Path(out)
+    status = status or {}
+    rows = []
+    for scan in scans.to_dict("records"):
+        path = out / "scans" / scan["label"] / "summary.json"
+        summary = json.loads(path.read_text()) if path.is_file() else None
+        row = _scan_row(scan["label"], scan["n"], scan["theta_deg"], summary, status.get(scan["label"]))
+        row["path"] = scan["path"]
+        rows.append(row)
+    return pd.DataFrame(rows, columns=SERIES_COLUMNS)
+
+
+def draw_series(out) -> list[Path]:
+    """The sweep figures of a series folder (from ``series.csv`` and the per-scan ``filaments.csv``) and
+    ``series.html``; returns the files written."""
+    from .series_figures import draw_all
+
+    return draw_all(Path(out))

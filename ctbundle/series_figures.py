@@ -1,0 +1,183 @@
+"""The sweep figures of a series (as the paper draws them) and ``series.html``, from saved results only.
+
+Each figure has one colour per n and its units on the axes: R_g, R_min and R_max against theta
+(Fig. "rbundle"); phi_i against r_i for every scan with the lines of Eq. (2) (Fig.
+"x_ray_inclination" a); measured against Eq. (2) phi_i for all scans with the unit line (b);
+alpha_f and phi_f against theta with their ranges shaded (Fig. "alpha"); L_B and R_B/d against theta
+(Fig. 3 b, c). Scans without a bundle (before contact) have no L_B, Omega_B or phi and are left out
+of those panels, not drawn as zero.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+FIGURES = {"radii_vs_theta.png": "R_g, R_min and R_max at the central section against theta",
+           "phi_vs_r.png": "phi_i against r_i, with Eq. (2): tan(phi_i) = (theta - theta_c) r_i / L_B",
+           "phi_vs_eq2.png": "measured phi_i against Eq. (2), every scan",
+           "alpha_phi_vs_theta.png": "alpha_f and phi_f against theta (shaded: their ranges)",
+           "lengths_vs_theta.png": "L_B and R_B / d against theta"}
+
+
+def _colours(ns):
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
+    ns = sorted(set(int(n) for n in ns))
+    return {n: cmap(0.1 + 0.8 * k / max(len(ns) - 1, 1)) for k, n in enumerate(ns)}
+
+
+def _filaments(out: Path, label: str) -> pd.DataFrame | None:
+    path = out / "scans" / label / "filaments.csv"
+    return pd.read_csv(path) if path.is_file() else None
+
+
+def draw_all(out: Path) -> list[Path]:
+    """Every figure of :data:`FIGURES` into ``out/figures/`` and ``out/series.html``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = pd.read_csv(out / "series.csv")
+    done = table[table.status == "done"].sort_values(["n", "theta_deg"])
+    bundled = done[done.L_B_mm.notna()]  # phi_i and phi_f belong to a bundle (after contact)
+    colours = _colours(table.n)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    written = []
+
+    def save(fig, name):
+        path = fig_dir / name
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        written.append(path)
+
+    # R_g, R_min, R_max against theta
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for n, g in done.groupby("n"):
+        c = colours[n]
+        ax.plot(g.theta_deg, g.R_g_mm, "o-", color=c, label=f"n = {n}: R_g")
+        ax.fill_between(g.theta_deg, g.R_min_mm, g.R_max_mm, color=c, alpha=0.2, lw=0)
+        ax.plot(g.theta_deg, g.R_max_mm, "^", color=c, ms=4)
+        ax.plot(g.theta_deg, g.R_min_mm, "v", color=c, ms=4)
+    ax.set(xlabel="theta (deg)", ylabel="radius (mm)", title="R_g (line), R_max (^), R_min (v)")
+    ax.legend(fontsize=7)
+    save(fig, "radii_vs_theta.png")
+
+    # phi_i against r_i, with Eq. (2), one panel per n
+    ns = sorted(done.n.unique())
+    fig, axes = plt.subplots(1, max(len(ns), 1), figsize=(4 * max(len(ns), 1), 3.6), squeeze=False)
+    cmap = matplotlib.colormaps["plasma"]
+    thetas = done.theta_deg.to_numpy(float)
+    span = (thetas.min(), thetas.max()) if len(thetas) else (0.0, 1.0)
+    for ax, n in zip(axes[0], ns):
+        for scan in bundled[bundled.n == n].itertuples():
+            fil = _filaments(out, scan.label)
+            if fil is None or not fil.phi_deg.notna().any():
+                continue
+            c = cmap(0.85 * (scan.theta_deg - span[0]) / max(span[1] - span[0], 1e-9))
+            ax.plot(fil.r_mm, fil.phi_deg, "o", color=c, ms=4, label=f"{scan.theta_deg:g} deg")
+            omega = scan.omega_predicted_rad_per_mm if np.isfinite(scan.omega_predicted_rad_per_mm) else \
+                scan.omega_rad_per_mm
+            if np.isfinite(omega):
+                r = np.linspace(0, max(fil.r_mm.max(), 1e-3) * 1.05, 50)
+                ax.plot(r, np.degrees(np.arctan(omega * r)), ":", color=c)
+        ax.set(xlabel="r_i (mm)", ylabel="phi_i (deg)", title=f"n = {n}")
+        ax.legend(fontsize=7)
+    save(fig, "phi_vs_r.png")
+
+    # measured against Eq. (2)
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    top = 1.0
+    for scan in bundled.itertuples():
+        fil = _filaments(out, scan.label)
+        if fil is None or "phi_predicted_deg" not in fil or not fil.phi_predicted_deg.notna().any():
+            continue
+        ax.plot(fil.phi_predicted_deg, fil.phi_deg, "o", ms=3, color=colours[scan.n])
+        top = max(top, float(np.nanmax(fil[["phi_deg", "phi_predicted_deg"]].to_numpy())))
+    ax.plot([0, top], [0, top], "k--", lw=1)
+    for n, c in colours.items():
+        ax.plot([], [], "o", color=c, label=f"n = {n}")
+    ax.set(xlabel="phi_i from Eq. (2) (deg)", ylabel="measured phi_i (deg)")
+    ax.legend(fontsize=7)
+    save(fig, "phi_vs_eq2.png")
+
+    # alpha_f and phi_f against theta
+    fig, axes = plt.subplots(1, max(len(ns), 1), figsize=(4 * max(len(ns), 1), 3.6), squeeze=False)
+    for ax, n in zip(axes[0], ns):
+        g = done[done.n == n]
+        ax.plot(g.theta_deg, g.alpha_f_deg, "s-", color="tab:blue", label="alpha_f")
+        ax.fill_between(g.theta_deg, g.alpha_f_deg - g.alpha_f_spread_deg, g.alpha_f_deg + g.alpha_f_spread_deg,
+                        color="tab:blue", alpha=0.2, lw=0)
+        b = bundled[bundled.n == n]
+        ax.plot(b.theta_deg, b.phi_mean_deg, "o-", color="m", label="phi_f")
+        ax.fill_between(b.theta_deg, b.phi_min_deg, b.phi_max_deg, color="m", alpha=0.2, lw=0)
+        ax.set(xlabel="theta (deg)", ylabel="inclination (deg)", title=f"n = {n}")
+        ax.legend(fontsize=7)
+    save(fig, "alpha_phi_vs_theta.png")
+
+    # L_B and R_B / d against theta
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6))
+    for n, g in done.groupby("n"):
+        a1.plot(g.theta_deg, g.L_B_mm, "o-", color=colours[n], label=f"n = {n}")
+        a2.plot(g.theta_deg, g.R_B_mm / g.diameter_mm, "o-", color=colours[n], label=f"n = {n}")
+    a1.set(xlabel="theta (deg)", ylabel="L_B (mm)")
+    a2.set(xlabel="theta (deg)", ylabel="R_B / d")
+    a1.legend(fontsize=7)
+    save(fig, "lengths_vs_theta.png")
+
+    page = out / "series.html"
+    page.write_text(_html(table, fig_dir, out))
+    written.append(page)
+    return written
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return "" if not math.isfinite(value) else f"{value:.4g}"
+    return html.escape(str(value))
+
+
+def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
+    cols = ["label", "n", "theta_deg", "status", "L_B_mm", "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm",
+            "omega_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "phi_mean_deg", "packing_state",
+            "flags", "error"]
+    head = "".join(f"<th>{c}</th>" for c in cols)
+    body = []
+    for row in table.itertuples(index=False):
+        cells = []
+        for c in cols:
+            value = getattr(row, c)
+            text = _fmt(value if not (isinstance(value, float) and np.isnan(value)) else float("nan"))
+            if c == "label" and (out / "scans" / str(value) / "report.html").is_file():
+                text = f'<a href="scans/{html.escape(str(value))}/report.html">{text}</a>'
+            cells.append(f"<td>{text}</td>")
+        cls = "" if row.status == "done" else ' class="bad"'
+        body.append(f"<tr{cls}>{''.join(cells)}</tr>")
+    figures = []
+    for name, caption in FIGURES.items():
+        path = fig_dir / name
+        if path.is_file():
+            data = base64.b64encode(path.read_bytes()).decode()
+            figures.append(f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(caption)}">'
+                           f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    n_done = int((table.status == "done").sum())
+    return f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>ctbundle series</title>
+<style>body{{font-family:sans-serif;margin:1.5em;max-width:1200px}} table{{border-collapse:collapse;font-size:12px}}
+td,th{{border:1px solid #ccc;padding:2px 5px;text-align:right}} tr.bad{{background:#fde}}
+figure{{display:inline-block;margin:0.5em}} img{{max-width:560px}}</style></head><body>
+<h1>ctbundle series</h1>
+<p>{n_done} of {len(table)} scans analysed; scans without a bundle (before contact) have no L_B, Omega_B or phi.
+Each label links to the scan's own report.</p>
+<div style="overflow-x:auto"><table><tr>{head}</tr>{''.join(body)}</table></div>
+{''.join(figures)}
+</body></html>
+"""

@@ -1,0 +1,143 @@
+"""A series of scans: the manifest's checks, the table against per-scan analyze and the truth, reuse,
+failures kept in the table, the same table for 1 and 2 workers, the command line."""
+
+import json
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ctbundle.cli import main
+from ctbundle.io import write_volume
+from ctbundle.phantom import PhantomParams, make_phantom
+from ctbundle.series import ManifestError, packing_state, read_manifest, run_series
+
+# coarse voxels (d = 8 px) so that the whole series runs in seconds per scan
+SCANS = [(4, 120.0), (4, 720.0), (8, 720.0)]
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    """Three phantoms (a hyperboloid, an ordered ring, a disordered bundle) and their manifest."""
+    folder = tmp_path_factory.mktemp("scans")
+    truths = {}
+    rows = ["path,filaments,theta_deg,clamp_radius_mm,no_render,label"]
+    for n, theta in SCANS:
+        params = PhantomParams(n_filaments=n, theta_deg=theta, voxel_size_mm=0.3, cnr=8.0, tilt_deg=1.0,
+                               length_mm=None if theta <= 180 else 80.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            volume, truth = make_phantom(params, rng=n + int(theta))
+        name = f"n{n}_t{theta:g}.tif"
+        write_volume(folder / name, volume, truth.voxel_size_mm)
+        label = f"n{n}_{theta:g}"
+        truths[label] = truth
+        rows.append(f"{name},{n},{theta:g},20,true,{label}")
+    (folder / "manifest.csv").write_text("\n".join(rows) + "\n")
+    return folder, truths
+
+
+@pytest.fixture(scope="module")
+def series(scans, tmp_path_factory):
+    folder, truths = scans
+    out = tmp_path_factory.mktemp("series") / "out"
+    table = run_series(folder / "manifest.csv", out, workers=2)
+    return folder, truths, out, table
+
+
+def test_series_table_is_the_per_scan_summaries(series):
+    folder, _, out, table = series
+    assert list(table.label) == ["n4_120", "n4_720", "n8_720"] and (table.status == "done").all()
+    saved = pd.read_csv(out / "series.csv")
+    assert list(saved.label) == list(table.label)
+    for row in table.itertuples():
+        summary = json.loads((out / "scans" / row.label / "summary.json").read_text())
+        assert row.R_g_mm == summary["central"]["R_g_mm"] and row.tilt_deg == summary["axis"]["tilt_deg"]
+        if summary["bundle"]:
+            assert row.L_B_mm == summary["bundle"]["length_mm"]
+            assert row.omega_rad_per_mm == summary["twist_rate_rad_per_mm"]
+        # every scan is analysed as `ctbundle analyze` does: its options reach the scan's run record
+        assert summary["run"]["options"]["theta"] == row.theta_deg and summary["run"]["options"]["no_render"]
+        assert (out / "scans" / row.label / "report.html").is_file()
+
+
+def test_series_measures_the_phantoms(series):
+    _, truths, _, table = series
+    for row in table.itertuples():
+        truth = truths[row.label]
+        assert abs(row.R_g_mm / truth.R_g_mm - 1) < 0.02, row.label
+        state, _ = packing_state([np.nan], 2.5)
+        assert state == "unknown"
+        expected = "disordered" if truth.packing == "disordered" else "ring"
+        assert row.packing_state == expected, row.label
+        if truth.bundled:
+            assert abs(row.L_B_mm / truth.bundle_length_mm - 1) < 0.05
+            assert abs(row.omega_rad_per_mm / truth.twist_rate_rad_per_mm - 1) < 0.02
+            assert row.R_B_mm == pytest.approx(row.R_max_mm + row.diameter_mm / 2)
+        else:
+            assert np.isnan(row.L_B_mm) and "no_bundle" in row.flags
+
+
+def test_a_rerun_reuses_every_scan_and_a_changed_input_is_redone(series):
+    folder, _, out, table = series
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "scans").glob("*/summary.json")}
+    again = run_series(folder / "manifest.csv", out, workers=1)
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    pd.testing.assert_frame_equal(again.drop(columns="seconds"), table.drop(columns="seconds"))
+    # an option changed in the manifest: that scan, and only it, is analysed again
+    text = (folder / "manifest.csv").read_text().replace("n8_t720.tif,8,720,20,true", "n8_t720.tif,8,720,21,true")
+    changed = folder / "changed.csv"
+    changed.write_text(text)
+    run_series(changed, out, workers=1)
+    redone = [p.parent.name for p, t in stamps.items() if p.stat().st_mtime_ns != t]
+    assert redone == ["n8_720"]
+
+
+def test_one_worker_gives_the_same_table(series, tmp_path):
+    folder, _, _, table = series
+    one = run_series(folder / "manifest.csv", tmp_path / "one", workers=1)
+    pd.testing.assert_frame_equal(one.drop(columns=["seconds"]), table.drop(columns=["seconds"]))
+
+
+def test_a_failing_scan_is_in_the_table_and_the_others_are_done(scans, tmp_path):
+    folder, _ = scans
+    write_volume(tmp_path / "empty.tif", np.zeros((40, 64, 64), np.uint8), (0.3, 0.3, 0.3))
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"path,filaments,theta_deg,no_render\n{folder / 'n4_t720.tif'},4,720,true\n"
+                        f"empty.tif,4,720,true\n")
+    table = run_series(manifest, tmp_path / "out", workers=2)
+    assert list(table.status) == ["done", "failed"]
+    assert table.error.iloc[1] == "ctbundle: error: the volume is constant (every sampled voxel is 0); nothing to segment"
+    assert (tmp_path / "out" / "logs" / f"{table.label.iloc[1]}.log").is_file()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("path,filaments\nx.tif,4\n", "line 1: missing column(s) theta_deg"),
+    ("path,filaments,theta_deg\nmissing.tif,4,720\n", "line 2"),
+    ("path,filaments,theta_deg\n{good},4,seven\n", "line 2: theta_deg 'seven'"),
+    ("path,filaments,theta_deg,colour\n{good},4,720,red\n", "column 'colour'"),
+    ("path,filaments,theta_deg,threshold\n{good},4,720,high\n", "line 2: argument --threshold"),
+    ("path,filaments,theta_deg,label\n{good},4,720,a\n{good},4,360,a\n", "line 3: label 'a' is already used"),
+])
+def test_a_bad_manifest_row_is_named_before_any_work(scans, tmp_path, text, message):
+    folder, _ = scans
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(text.format(good=folder / "n4_t720.tif"))
+    with pytest.raises(ManifestError, match=None) as info:
+        read_manifest(manifest)
+    assert message in str(info.value) and str(manifest) in str(info.value)
+
+
+def test_series_command_line(series, tmp_path, capsys):
+    folder, _, out, _ = series
+    assert main(["series", "--redraw", "--out", str(out)]) == 0
+    page = (out / "series.html").read_text()
+    assert page.count("<img") == 5 and 'href="scans/n4_720/report.html"' in page
+    bad = tmp_path / "bad.csv"
+    bad.write_text("path,filaments\nx.tif,4\n")
+    capsys.readouterr()
+    assert main(["series", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing column(s) theta_deg" in err[0]
+    assert not (tmp_path / "o").exists()  # nothing written for a manifest that fails its checks
