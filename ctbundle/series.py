@@ -4,7 +4,8 @@ The paper's findings are about how the structure changes with the applied twist 
 (R_g, R_min and R_max against theta, phi_i against r_i, alpha_f and phi_f against theta, L_B and R_B).
 :func:`run_series` takes a manifest of scans, analyses each one exactly as ``ctbundle analyze``
 does (the same command, in a Dask worker) into ``DIR/scans/<label>/``, and gathers the scalars of
-every scan's ``summary.json`` into ``DIR/series.csv``; :func:`draw_series` draws the sweep figures
+every scan's ``summary.json`` into ``DIR/series.csv`` and the contact angle and radial instability
+per n into ``DIR/contact.csv`` (:func:`contact_from_series`); :func:`draw_series` draws the sweep figures
 and ``DIR/series.html`` from the saved table and per-scan results.
 
 The manifest is a CSV with one row per scan: ``path, filaments, theta_deg`` and optionally
@@ -38,7 +39,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "SERIES_COLUMNS"]
+__all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "contact_from_series",
+           "SERIES_COLUMNS"]
 
 # manifest columns with a meaning of their own (the others are analyze options)
 REQUIRED = ("path", "filaments", "theta_deg")
@@ -258,6 +260,9 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
     tmp = out / "series.csv.part"
     table.to_csv(tmp, index=False, float_format="%.6g")
     os.replace(tmp, out / "series.csv")
+    contact = contact_from_series(table)
+    contact.to_csv(tmp, index=False, float_format="%.6g")
+    os.replace(tmp, out / "contact.csv")
     return table
 
 
@@ -352,6 +357,51 @@ def _scan_row(label, n, theta, summary: dict | None, result: dict | None) -> dic
         if "r_mm" in fil and d is not None:
             row["packing_state"], row["inner_filaments"] = packing_state(fil.r_mm, d)
     return {k: (np.nan if v is None else v) for k, v in row.items()}
+
+
+def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
+    """Contact and the radial instability, per n, from the scans of a series table.
+
+    Before contact (scans without a bundle) the filaments' closest approach, the radius of the central
+    section (``R_g_mm``: all filaments at one radius there), follows the hyperboloid's waist
+    ``R_0 cos(theta/2)``; ``R0_fit_mm`` is its least-squares R_0 over those scans (``R0_se_mm`` its
+    standard error, from the scatter about the fit, with two scans or more). The ring of n touching
+    filaments closes where neighbours are a diameter apart, ``2 R sin(pi/n) = d``: ``theta_c_deg`` =
+    2 arccos(d / (2 sin(pi/n) R0_fit)), with ``theta_c_se_deg`` propagated from R0_se and the scans'
+    mean measured diameter. ``ring_last_deg`` and ``disordered_first_deg``: the largest theta whose
+    central section is a ring (:func:`packing_state`) and the smallest beyond it that is disordered,
+    between which the ring gives way.
+    """
+    rows = []
+    for n, g in table[table.status == "done"].groupby("n"):
+        row = {"n": int(n), "scans_before_contact": 0, "R0_fit_mm": np.nan, "R0_se_mm": np.nan,
+               "theta_c_deg": np.nan, "theta_c_se_deg": np.nan, "ring_last_deg": np.nan,
+               "disordered_first_deg": np.nan}
+        before = g[g.L_B_mm.isna() & g.R_g_mm.notna()]
+        row["scans_before_contact"] = len(before)
+        d = float(g.diameter_mm.mean())
+        if len(before):
+            c = np.cos(np.radians(before.theta_deg.to_numpy(float)) / 2.0)
+            r = before.R_g_mm.to_numpy(float)
+            R0 = float(c @ r / (c @ c))
+            row["R0_fit_mm"] = R0
+            if len(before) >= 2:
+                row["R0_se_mm"] = float(np.sqrt(np.sum((r - R0 * c) ** 2) / (len(r) - 1) / (c @ c)))
+            ratio = d / (2.0 * math.sin(math.pi / n) * R0) if n >= 2 else np.nan
+            if 0 < ratio < 1:
+                row["theta_c_deg"] = math.degrees(2.0 * math.acos(ratio))
+                if np.isfinite(row["R0_se_mm"]):  # d theta_c / d R0 = 2 ratio / (R0 sqrt(1 - ratio^2))
+                    row["theta_c_se_deg"] = math.degrees(2.0 * ratio / (R0 * math.sqrt(1 - ratio**2))
+                                                         * row["R0_se_mm"])
+        states = g[g.packing_state.isin(["ring", "disordered"])].sort_values("theta_deg")
+        rings = states[states.packing_state == "ring"]
+        if len(rings):
+            row["ring_last_deg"] = float(rings.theta_deg.max())
+            later = states[(states.packing_state == "disordered") & (states.theta_deg > row["ring_last_deg"])]
+            if len(later):
+                row["disordered_first_deg"] = float(later.theta_deg.min())
+        rows.append(row)
+    return pd.DataFrame(rows)
 
 
 def series_table(scans: pd.DataFrame, out, status: dict | None = None) -> pd.DataFrame:

@@ -169,6 +169,14 @@ def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
             figures.append(f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(caption)}">'
                            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
     n_done = int((table.status == "done").sum())
+    contact = ""
+    if (out / "contact.csv").is_file():
+        c = pd.read_csv(out / "contact.csv")
+        head_c = "".join(f"<th>{k}</th>" for k in c.columns)
+        rows_c = "".join("<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in r) + "</tr>" for r in c.itertuples(index=False))
+        contact = (f"<h2>Contact and the radial instability</h2><p>theta_c where the ring closes, 2 R sin(pi/n) = d, "
+                   f"with R = R0 cos(theta/2) fitted to the scans before contact; the ring gives way between "
+                   f"ring_last_deg and disordered_first_deg.</p><table><tr>{head_c}</tr>{rows_c}</table>")
     return f"""<!doctype html>
 <html><head><meta charset="utf-8"><title>ctbundle series</title>
 <style>body{{font-family:sans-serif;margin:1.5em;max-width:1200px}} table{{border-collapse:collapse;font-size:12px}}
@@ -178,6 +186,7 @@ figure{{display:inline-block;margin:0.5em}} img{{max-width:560px}}</style></head
 <p>{n_done} of {len(table)} scans analysed; scans without a bundle (before contact) have no L_B, Omega_B or phi.
 Each label links to the scan's own report.</p>
 <div style="overflow-x:auto"><table><tr>{head}</tr>{''.join(body)}</table></div>
+{contact}
 {''.join(figures)}
 </body></html>
 """

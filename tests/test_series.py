@@ -14,7 +14,7 @@ from ctbundle.phantom import PhantomParams, make_phantom
 from ctbundle.series import ManifestError, packing_state, read_manifest, run_series
 
 # coarse voxels (d = 8 px) so that the whole series runs in seconds per scan
-SCANS = [(4, 120.0), (4, 720.0), (8, 720.0)]
+SCANS = [(4, 60.0), (4, 120.0), (4, 720.0), (8, 720.0)]
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def series(scans, tmp_path_factory):
 
 def test_series_table_is_the_per_scan_summaries(series):
     folder, _, out, table = series
-    assert list(table.label) == ["n4_120", "n4_720", "n8_720"] and (table.status == "done").all()
+    assert list(table.label) == ["n4_60", "n4_120", "n4_720", "n8_720"] and (table.status == "done").all()
     saved = pd.read_csv(out / "series.csv")
     assert list(saved.label) == list(table.label)
     for row in table.itertuples():
@@ -77,6 +77,18 @@ def test_series_measures_the_phantoms(series):
             assert row.R_B_mm == pytest.approx(row.R_max_mm + row.diameter_mm / 2)
         else:
             assert np.isnan(row.L_B_mm) and "no_bundle" in row.flags
+
+
+def test_contact_angle_and_the_ring_from_the_series(series):
+    _, truths, out, _ = series
+    contact = pd.read_csv(out / "contact.csv").set_index("n")
+    four = contact.loc[4]
+    assert four.scans_before_contact == 2
+    assert four.R0_fit_mm == pytest.approx(20.0, rel=0.02)  # the clamp radius: the waist is R_0 cos(theta/2)
+    assert abs(four.theta_c_deg - truths["n4_720"].theta_c_deg) < 5.0 and np.isfinite(four.theta_c_se_deg)
+    assert four.ring_last_deg == 720 and np.isnan(four.disordered_first_deg)
+    eight = contact.loc[8]  # no scan before contact: nothing to fit, said by NaN, not a number made up
+    assert eight.scans_before_contact == 0 and np.isnan(eight.theta_c_deg)
 
 
 def test_a_rerun_reuses_every_scan_and_a_changed_input_is_redone(series):
@@ -133,7 +145,7 @@ def test_series_command_line(series, tmp_path, capsys):
     folder, _, out, _ = series
     assert main(["series", "--redraw", "--out", str(out)]) == 0
     page = (out / "series.html").read_text()
-    assert page.count("<img") == 5 and 'href="scans/n4_720/report.html"' in page
+    assert page.count("<img") == 5 and 'href="scans/n4_720/report.html"' in page and "theta_c" in page
     bad = tmp_path / "bad.csv"
     bad.write_text("path,filaments\nx.tif,4\n")
     capsys.readouterr()
