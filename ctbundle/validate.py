@@ -28,6 +28,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -593,3 +594,41 @@ def run_bundle_validation(cases=None, *, seed: int = 0, workers: int | None = No
                      **score_model_comparison(m, truth), "contacts": m.contacts_mean_per_section,
                      "track_s": t1 - t0, "measure_s": t2 - t1})
     return pd.DataFrame(rows)
+
+
+SERIES_SCANS = [(n, theta) for n in (4, 16) for theta in (60, 120, 180, 240, 360, 720, 1080)]
+
+
+def make_phantom_series(folder, scans=SERIES_SCANS, *, voxel_size_mm: float = 0.3, cnr: float = 8.0,
+                        tilt_deg: float = 1.0, clamp_radius_mm: float = 20.0, render: bool = False) -> Path:
+    """A series of phantoms, one per (n, theta) of ``scans``, with their truth and a manifest, in ``folder``.
+
+    Each scan ``n<n>_t<theta>.tif`` (ctbundle's paper generator, coarse voxels so that a series runs in
+    minutes: d = 2.5 mm is 8 voxels at 0.3 mm) and its ``.truth.json`` / ``.truth.csv``; scans already
+    there are kept (a cache). Before contact the whole hyperboloid is in view (clamp to clamp), after
+    it 80 mm about the middle. ``manifest.csv`` lists them with ``--theta``, the clamp radius and,
+    unless ``render``, ``no_render``. Returns the manifest's path.
+    """
+    from .io import write_volume
+    from .phantom import PhantomParams, make_phantom
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = ["path,filaments,theta_deg,clamp_radius_mm,no_render,label"]
+    for n, theta in scans:
+        name = f"n{n}_t{theta:g}"
+        path = folder / f"{name}.tif"
+        if not (path.is_file() and (folder / f"{name}.truth.json").is_file()):
+            params = PhantomParams(n_filaments=n, theta_deg=float(theta), voxel_size_mm=voxel_size_mm, cnr=cnr,
+                                   tilt_deg=tilt_deg, clamp_radius_mm=clamp_radius_mm,
+                                   length_mm=None if theta <= 180 else 80.0)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                volume, truth = make_phantom(params, rng=n * 10000 + int(theta))
+            write_volume(path, volume, truth.voxel_size_mm)
+            truth.save(path)
+        rows.append(f"{path.name},{n},{theta:g},{clamp_radius_mm:g},{'false' if render else 'true'},{name}")
+    manifest = folder / "manifest.csv"
+    manifest.write_text("\n".join(rows) + "\n")
+    return manifest
+

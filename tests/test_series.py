@@ -10,31 +10,19 @@ import pytest
 
 from ctbundle.cli import main
 from ctbundle.io import write_volume
-from ctbundle.phantom import PhantomParams, make_phantom
+from ctbundle.phantom import PhantomTruth
 from ctbundle.series import ManifestError, packing_state, read_manifest, run_series
+from ctbundle.validate import make_phantom_series
 
-# coarse voxels (d = 8 px) so that the whole series runs in seconds per scan
-SCANS = [(4, 60.0), (4, 120.0), (4, 720.0), (8, 720.0)]
+SCANS = [(4, 60), (4, 120), (4, 720), (8, 720)]  # two hyperboloids, an ordered ring, a disordered bundle
 
 
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
-    """Three phantoms (a hyperboloid, an ordered ring, a disordered bundle) and their manifest."""
+    """The phantoms (coarse voxels: d = 8 px, seconds per scan), their truth and their manifest."""
     folder = tmp_path_factory.mktemp("scans")
-    truths = {}
-    rows = ["path,filaments,theta_deg,clamp_radius_mm,no_render,label"]
-    for n, theta in SCANS:
-        params = PhantomParams(n_filaments=n, theta_deg=theta, voxel_size_mm=0.3, cnr=8.0, tilt_deg=1.0,
-                               length_mm=None if theta <= 180 else 80.0)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            volume, truth = make_phantom(params, rng=n + int(theta))
-        name = f"n{n}_t{theta:g}.tif"
-        write_volume(folder / name, volume, truth.voxel_size_mm)
-        label = f"n{n}_{theta:g}"
-        truths[label] = truth
-        rows.append(f"{name},{n},{theta:g},20,true,{label}")
-    (folder / "manifest.csv").write_text("\n".join(rows) + "\n")
+    make_phantom_series(folder, SCANS)
+    truths = {f"n{n}_t{theta}": PhantomTruth.load(folder / f"n{n}_t{theta}.tif") for n, theta in SCANS}
     return folder, truths
 
 
@@ -48,7 +36,7 @@ def series(scans, tmp_path_factory):
 
 def test_series_table_is_the_per_scan_summaries(series):
     folder, _, out, table = series
-    assert list(table.label) == ["n4_60", "n4_120", "n4_720", "n8_720"] and (table.status == "done").all()
+    assert list(table.label) == ["n4_t60", "n4_t120", "n4_t720", "n8_t720"] and (table.status == "done").all()
     saved = pd.read_csv(out / "series.csv")
     assert list(saved.label) == list(table.label)
     for row in table.itertuples():
@@ -85,7 +73,7 @@ def test_contact_angle_and_the_ring_from_the_series(series):
     four = contact.loc[4]
     assert four.scans_before_contact == 2
     assert four.R0_fit_mm == pytest.approx(20.0, rel=0.02)  # the clamp radius: the waist is R_0 cos(theta/2)
-    assert abs(four.theta_c_deg - truths["n4_720"].theta_c_deg) < 5.0 and np.isfinite(four.theta_c_se_deg)
+    assert abs(four.theta_c_deg - truths["n4_t720"].theta_c_deg) < 5.0 and np.isfinite(four.theta_c_se_deg)
     assert four.ring_last_deg == 720 and np.isnan(four.disordered_first_deg)
     eight = contact.loc[8]  # no scan before contact: nothing to fit, said by NaN, not a number made up
     assert eight.scans_before_contact == 0 and np.isnan(eight.theta_c_deg)
@@ -98,12 +86,12 @@ def test_a_rerun_reuses_every_scan_and_a_changed_input_is_redone(series):
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     pd.testing.assert_frame_equal(again.drop(columns="seconds"), table.drop(columns="seconds"))
     # an option changed in the manifest: that scan, and only it, is analysed again
-    text = (folder / "manifest.csv").read_text().replace("n8_t720.tif,8,720,20,true", "n8_t720.tif,8,720,21,true")
+    text = (folder / "manifest.csv").read_text().replace("n8_t720.tif,8,720,20,", "n8_t720.tif,8,720,21,")
     changed = folder / "changed.csv"
     changed.write_text(text)
     run_series(changed, out, workers=1)
     redone = [p.parent.name for p, t in stamps.items() if p.stat().st_mtime_ns != t]
-    assert redone == ["n8_720"]
+    assert redone == ["n8_t720"]
 
 
 def test_one_worker_gives_the_same_table(series, tmp_path):
@@ -145,7 +133,7 @@ def test_series_command_line(series, tmp_path, capsys):
     folder, _, out, _ = series
     assert main(["series", "--redraw", "--out", str(out)]) == 0
     page = (out / "series.html").read_text()
-    assert page.count("<img") == 5 and 'href="scans/n4_720/report.html"' in page and "theta_c" in page
+    assert page.count("<img") == 5 and 'href="scans/n4_t720/report.html"' in page and "theta_c" in page
     bad = tmp_path / "bad.csv"
     bad.write_text("path,filaments\nx.tif,4\n")
     capsys.readouterr()

@@ -1,0 +1,84 @@
+"""Speed and accuracy of a series: the paper's sweep on phantoms, on Dask against one scan after another.
+
+    python scripts/bench_series.py [--cache DIR] [--workers N]
+
+Generates (once, into the cache folder; default ``~/.cache/ctbundle/series_phantoms``) the validation
+series of ``ctbundle.validate.make_phantom_series`` (n = 4 and 16; theta = 60, 120, 180, 240, 360, 720,
+1080 deg; 0.3 mm voxels, d = 8 voxels, CNR 8, 1 deg tilt), then in one process times
+
+  (a) every scan analysed one after the other as ``ctbundle analyze`` does (the series' own options), and
+  (b) ``run_series`` on a local Dask cluster of ``--workers`` processes (default 2),
+
+and prints b/a (target <= 0.6 on 2 cores); then the series table against each phantom's truth (R_g,
+L_B, Omega_B, the ring or disordered state) and the contact angle from the series against the
+phantoms' own theta_c.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ctbundle.cli import main as ctbundle
+from ctbundle.phantom import PhantomTruth
+from ctbundle.series import read_manifest, run_series
+from ctbundle.validate import make_phantom_series
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", default=str(Path.home() / ".cache" / "ctbundle" / "series_phantoms"))
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+    start = time.perf_counter()
+    manifest = make_phantom_series(args.cache)
+    print(f"phantoms   {args.cache} ({time.perf_counter() - start:.0f} s, generated once)")
+    scans = read_manifest(manifest)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        start = time.perf_counter()
+        for row in scans.itertuples():
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                rc = ctbundle(["analyze", row.path, *row.argv, "--out", str(tmp / "one" / row.label)])
+            assert rc == 0, row.label
+        t_one = time.perf_counter() - start
+        start = time.perf_counter()
+        table = run_series(manifest, tmp / "series", workers=args.workers)
+        t_series = time.perf_counter() - start
+        contact = pd.read_csv(tmp / "series" / "contact.csv")
+    print(f"(a)        {len(scans)} scans one after the other: {t_one:.1f} s")
+    print(f"(b)        the series on {args.workers} Dask workers: {t_series:.1f} s")
+    print(f"ratio      b/a = {t_series / t_one:.2f}  (target <= 0.6)")
+
+    rows = []
+    for row in table.itertuples():
+        truth = PhantomTruth.load(Path(args.cache) / f"{row.label}.tif")
+        state = "disordered" if truth.packing == "disordered" else "ring"
+        rows.append({"label": row.label, "status": row.status, "R_g_err": row.R_g_mm / truth.R_g_mm - 1,
+                     "L_B_err": (row.L_B_mm / truth.bundle_length_mm - 1) if truth.bundled else np.nan,
+                     "omega_err": (row.omega_rad_per_mm / truth.twist_rate_rad_per_mm - 1) if truth.bundled
+                     else np.nan, "bundle_found": np.isfinite(row.L_B_mm) == truth.bundled,
+                     "state": row.packing_state, "state_truth": state, "theta_c_truth": truth.theta_c_deg})
+    acc = pd.DataFrame(rows)
+    with pd.option_context("display.width", 200):
+        print(acc.round(4).to_string(index=False))
+    print(f"R_g        worst {acc.R_g_err.abs().max():.4f} (target 0.02); L_B worst {acc.L_B_err.abs().max():.4f} "
+          f"(0.05); Omega_B worst {acc.omega_err.abs().max():.4f} (0.02)")
+    print(f"states     {int((acc.state == acc.state_truth).sum())} of {len(acc)} right; bundles found right in "
+          f"{int(acc.bundle_found.sum())} of {len(acc)}")
+    for c in contact.itertuples():
+        true = acc[acc.label.str.startswith(f"n{c.n}_")].theta_c_truth.iloc[0]
+        print(f"n = {c.n:<3}    theta_c from {c.scans_before_contact} scans before contact: {c.theta_c_deg:.1f} "
+              f"+- {c.theta_c_se_deg:.1f} deg (phantoms: {true:.1f}); ring up to {c.ring_last_deg:g} deg, "
+              f"disordered from {c.disordered_first_deg:g} deg")
+
+
+if __name__ == "__main__":
+    main()
