@@ -52,7 +52,8 @@ RESERVED = {"out", "force", "workers", "progress", "volume", "func", "command", 
 SERIES_COLUMNS = ["label", "n", "theta_deg", "status", "error", "seconds", "tilt_deg", "L_B_mm", "L_mm",
                   "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm", "diameter_mm", "omega_rad_per_mm",
                   "omega_se_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "alpha_f_spread_deg",
-                  "phi_mean_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section", "migration_mean_position",
+                  "phi_mean_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section", "contact_slices",
+                  "migration_mean_position",
                   "migration_rms_deviation", "migration_intensity_per_mm", "packing_state", "inner_filaments",
                   "flags", "path"]
 
@@ -362,37 +363,76 @@ def _scan_row(label, n, theta, summary: dict | None, result: dict | None) -> dic
 def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
     """Contact and the radial instability, per n, from the scans of a series table.
 
-    Before contact (scans without a bundle) the filaments' closest approach, the radius of the central
-    section (``R_g_mm``: all filaments at one radius there), follows the hyperboloid's waist
-    ``R_0 cos(theta/2)``; ``R0_fit_mm`` is its least-squares R_0 over those scans (``R0_se_mm`` its
-    standard error, from the scatter about the fit, with two scans or more). The ring of n touching
-    filaments closes where neighbours are a diameter apart, ``2 R sin(pi/n) = d``: ``theta_c_deg`` =
-    2 arccos(d / (2 sin(pi/n) R0_fit)), with ``theta_c_se_deg`` propagated from R0_se and the scans'
-    mean measured diameter. ``ring_last_deg`` and ``disordered_first_deg``: the largest theta whose
-    central section is a ring (:func:`packing_state`) and the smallest beyond it that is disordered,
-    between which the ring gives way.
+    Before contact (scans where no two filaments touch in any slice, ``contact_slices == 0``) the
+    filaments are straight generators of a hyperboloid: the radius of the central section (``R_g_mm``,
+    every filament at one radius there) is its waist ``R_0 cos(theta/2)`` and the clamp distance
+    ``L_mm`` is ``sqrt(L_0^2 - 4 R_0^2 sin^2(theta/2))`` (Eq. (5)). ``R0_fit_mm`` is R_0 by least
+    squares over those scans, ``L0_fit_mm`` the mean L_0 they imply (with the clamp radius given,
+    else NaN), each with its standard error from the scatter over two scans or more. Then:
+
+    * ``theta_c_deg``: the exact contact of straight filaments (:func:`ctbundle.model.contact_angle`)
+      with R0_fit, L0_fit and the scans' mean measured diameter, ``theta_c_se_deg`` propagated from
+      the three standard errors (the scatter only: a bias of the measured diameter is not in it; on
+      the validation series d came out 1.2% small at 8 voxels and theta_c 0.4 deg high for n = 16
+      against an error bar of 0.04 deg). This is the contact the phantoms are built with.
+    * ``theta_c_ring_deg``: where the ring closes in the slice, ``2 R sin(pi/n) = d`` with
+      R = R0_fit cos(theta/2) (ignores the filaments' inclination, which brings neighbours closer in
+      3D than in the slice: 2.8 deg late for n = 16 on the validation series, 0.4 deg for n = 4).
+    * ``no_contact_last_deg, contact_first_deg``: the scans that bracket the contact, model-free.
+    * ``ring_last_deg, disordered_first_deg``: the largest theta whose central section is a ring
+      (:func:`packing_state`) and the smallest beyond it that is disordered: the radial instability.
     """
+    from . import model
+
     rows = []
     for n, g in table[table.status == "done"].groupby("n"):
-        row = {"n": int(n), "scans_before_contact": 0, "R0_fit_mm": np.nan, "R0_se_mm": np.nan,
-               "theta_c_deg": np.nan, "theta_c_se_deg": np.nan, "ring_last_deg": np.nan,
-               "disordered_first_deg": np.nan}
-        before = g[g.L_B_mm.isna() & g.R_g_mm.notna()]
+        n = int(n)
+        row = dict.fromkeys(["scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm",
+                             "theta_c_deg", "theta_c_se_deg", "theta_c_ring_deg", "no_contact_last_deg",
+                             "contact_first_deg", "ring_last_deg", "disordered_first_deg"], np.nan)
+        row["n"] = n
+        touching = g.contact_slices.fillna(0) > 0
+        before = g[~touching & g.R_g_mm.notna()]
         row["scans_before_contact"] = len(before)
-        d = float(g.diameter_mm.mean())
         if len(before):
-            c = np.cos(np.radians(before.theta_deg.to_numpy(float)) / 2.0)
-            r = before.R_g_mm.to_numpy(float)
+            row["no_contact_last_deg"] = float(before.theta_deg.max())
+        after = g[touching & (g.theta_deg > (before.theta_deg.max() if len(before) else -1.0))]
+        if len(after):
+            row["contact_first_deg"] = float(after.theta_deg.min())
+        d = g.diameter_mm.to_numpy(float)
+        d_mean, d_se = float(np.mean(d)), (float(np.std(d, ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0)
+        if len(before) and n >= 2:
+            half = np.radians(before.theta_deg.to_numpy(float)) / 2.0
+            c, r = np.cos(half), before.R_g_mm.to_numpy(float)
             R0 = float(c @ r / (c @ c))
-            row["R0_fit_mm"] = R0
-            if len(before) >= 2:
-                row["R0_se_mm"] = float(np.sqrt(np.sum((r - R0 * c) ** 2) / (len(r) - 1) / (c @ c)))
-            ratio = d / (2.0 * math.sin(math.pi / n) * R0) if n >= 2 else np.nan
-            if 0 < ratio < 1:
-                row["theta_c_deg"] = math.degrees(2.0 * math.acos(ratio))
-                if np.isfinite(row["R0_se_mm"]):  # d theta_c / d R0 = 2 ratio / (R0 sqrt(1 - ratio^2))
-                    row["theta_c_se_deg"] = math.degrees(2.0 * ratio / (R0 * math.sqrt(1 - ratio**2))
-                                                         * row["R0_se_mm"])
+            R0_se = float(np.sqrt(np.sum((r - R0 * c) ** 2) / (len(r) - 1) / (c @ c))) if len(r) > 1 else np.nan
+            row.update(R0_fit_mm=R0, R0_se_mm=R0_se)
+            ring = d_mean / (2.0 * math.sin(math.pi / n) * R0)
+            if 0 < ring < 1:
+                row["theta_c_ring_deg"] = math.degrees(2.0 * math.acos(ring))
+            L = before.L_mm.to_numpy(float)
+            if np.isfinite(L).all():
+                L0s = np.sqrt(L**2 + 4.0 * R0**2 * np.sin(half) ** 2)
+                L0 = float(L0s.mean())
+                L0_se = float(np.std(L0s, ddof=1) / np.sqrt(len(L0s))) if len(L0s) > 1 else np.nan
+                row.update(L0_fit_mm=L0, L0_se_mm=L0_se)
+
+                def theta_c(dd, RR, LL):
+                    return math.degrees(model.contact_angle(n, dd, RR, LL))
+
+                try:
+                    value = theta_c(d_mean, R0, L0)
+                except ValueError:
+                    value = np.nan
+                row["theta_c_deg"] = value
+                if np.isfinite(value) and np.isfinite(R0_se) and np.isfinite(L0_se):
+                    parts = []
+                    for k, (x, se) in enumerate(((d_mean, d_se), (R0, R0_se), (L0, L0_se))):
+                        step = 1e-4 * x
+                        args = [d_mean, R0, L0]
+                        args[k] = x + step
+                        parts.append((theta_c(*args) - value) / step * se)
+                    row["theta_c_se_deg"] = float(np.sqrt(np.sum(np.square(parts))))
         states = g[g.packing_state.isin(["ring", "disordered"])].sort_values("theta_deg")
         rings = states[states.packing_state == "ring"]
         if len(rings):
@@ -401,7 +441,10 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
             if len(later):
                 row["disordered_first_deg"] = float(later.theta_deg.min())
         rows.append(row)
-    return pd.DataFrame(rows)
+    columns = ["n", "scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm", "theta_c_deg",
+               "theta_c_se_deg", "theta_c_ring_deg", "no_contact_last_deg", "contact_first_deg", "ring_last_deg",
+               "disordered_first_deg"]
+    return pd.DataFrame(rows, columns=columns)
 
 
 def series_table(scans: pd.DataFrame, out, status: dict | None = None) -> pd.DataFrame:
@@ -411,9 +454,13 @@ def series_table(scans: pd.DataFrame, out, status: dict | None = None) -> pd.Dat
     status = status or {}
     rows = []
     for scan in scans.to_dict("records"):
-        path = out / "scans" / scan["label"] / "summary.json"
-        summary = json.loads(path.read_text()) if path.is_file() else None
+        folder = out / "scans" / scan["label"]
+        summary = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else None
         row = _scan_row(scan["label"], scan["n"], scan["theta_deg"], summary, status.get(scan["label"]))
+        if summary is not None and (folder / "contacts.csv").is_file():
+            # slices where any two filaments touch, over the whole scan (a bundle shorter than 2 d is
+            # reported as none, but its filaments touch: the scan is past contact)
+            row["contact_slices"] = int(pd.read_csv(folder / "contacts.csv", usecols=["z"]).z.nunique())
         row["path"] = scan["path"]
         rows.append(row)
     return pd.DataFrame(rows, columns=SERIES_COLUMNS)

@@ -174,9 +174,12 @@ def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
         c = pd.read_csv(out / "contact.csv")
         head_c = "".join(f"<th>{k}</th>" for k in c.columns)
         rows_c = "".join("<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in r) + "</tr>" for r in c.itertuples(index=False))
-        contact = (f"<h2>Contact and the radial instability</h2><p>theta_c where the ring closes, 2 R sin(pi/n) = d, "
-                   f"with R = R0 cos(theta/2) fitted to the scans before contact; the ring gives way between "
-                   f"ring_last_deg and disordered_first_deg.</p><table><tr>{head_c}</tr>{rows_c}</table>")
+        contact = ("<h2>Contact and the radial instability</h2><p>From the scans before contact (no two "
+                   "filaments touching): the hyperboloid's R_0 and L_0 fitted to their waists and lengths, "
+                   "theta_c the exact contact of straight filaments with them and the measured diameter (its "
+                   "error bar from the fits' scatter only), theta_c_ring where the ring closes in the slice, "
+                   "2 R sin(pi/n) = d; the scans that bracket contact; the ring gives way between ring_last_deg "
+                   f"and disordered_first_deg.</p><table><tr>{head_c}</tr>{rows_c}</table>")
     return f"""<!doctype html>
 <html><head><meta charset="utf-8"><title>ctbundle series</title>
 <style>body{{font-family:sans-serif;margin:1.5em;max-width:1200px}} table{{border-collapse:collapse;font-size:12px}}

@@ -64,20 +64,21 @@ def main(argv=None) -> None:
         rows.append({"label": row.label, "status": row.status, "R_g_err": row.R_g_mm / truth.R_g_mm - 1,
                      "L_B_err": (row.L_B_mm / truth.bundle_length_mm - 1) if truth.bundled else np.nan,
                      "omega_err": (row.omega_rad_per_mm / truth.twist_rate_rad_per_mm - 1) if truth.bundled
-                     else np.nan, "bundle_found": np.isfinite(row.L_B_mm) == truth.bundled,
+                     else np.nan, "touching": row.contact_slices > 0, "bundled": truth.bundled,
                      "state": row.packing_state, "state_truth": state, "theta_c_truth": truth.theta_c_deg})
     acc = pd.DataFrame(rows)
     with pd.option_context("display.width", 200):
         print(acc.round(4).to_string(index=False))
     print(f"R_g        worst {acc.R_g_err.abs().max():.4f} (target 0.02); L_B worst {acc.L_B_err.abs().max():.4f} "
           f"(0.05); Omega_B worst {acc.omega_err.abs().max():.4f} (0.02)")
-    print(f"states     {int((acc.state == acc.state_truth).sum())} of {len(acc)} right; bundles found right in "
-          f"{int(acc.bundle_found.sum())} of {len(acc)}")
+    print(f"states     {int((acc.state == acc.state_truth).sum())} of {len(acc)} right; touching where the phantom "
+          f"is past contact in {int((acc.touching == acc.bundled).sum())} of {len(acc)}")
     for c in contact.itertuples():
         true = acc[acc.label.str.startswith(f"n{c.n}_")].theta_c_truth.iloc[0]
-        print(f"n = {c.n:<3}    theta_c from {c.scans_before_contact} scans before contact: {c.theta_c_deg:.1f} "
-              f"+- {c.theta_c_se_deg:.1f} deg (phantoms: {true:.1f}); ring up to {c.ring_last_deg:g} deg, "
-              f"disordered from {c.disordered_first_deg:g} deg")
+        print(f"n = {c.n:<3}    theta_c from {c.scans_before_contact} scans before contact: {c.theta_c_deg:.2f} "
+              f"+- {c.theta_c_se_deg:.2f} deg, ring closing {c.theta_c_ring_deg:.1f} deg (phantoms: {true:.2f}); "
+              f"contact between {c.no_contact_last_deg:g} and {c.contact_first_deg:g} deg; ring up to "
+              f"{c.ring_last_deg:g} deg, disordered from {c.disordered_first_deg:g} deg")
 
 
 if __name__ == "__main__":

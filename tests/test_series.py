@@ -73,7 +73,12 @@ def test_contact_angle_and_the_ring_from_the_series(series):
     four = contact.loc[4]
     assert four.scans_before_contact == 2
     assert four.R0_fit_mm == pytest.approx(20.0, rel=0.02)  # the clamp radius: the waist is R_0 cos(theta/2)
-    assert abs(four.theta_c_deg - truths["n4_t720"].theta_c_deg) < 5.0 and np.isfinite(four.theta_c_se_deg)
+    assert four.L0_fit_mm == pytest.approx(110.0, rel=0.01)  # the phantoms' filament length
+    # the exact contact of straight filaments, as the phantoms are built: within a degree; the ring
+    # closing in the slice (inclination ignored) within five
+    assert abs(four.theta_c_deg - truths["n4_t720"].theta_c_deg) < 1.0 and np.isfinite(four.theta_c_se_deg)
+    assert abs(four.theta_c_ring_deg - truths["n4_t720"].theta_c_deg) < 5.0
+    assert four.no_contact_last_deg == 120 and four.contact_first_deg == 720
     assert four.ring_last_deg == 720 and np.isnan(four.disordered_first_deg)
     eight = contact.loc[8]  # no scan before contact: nothing to fit, said by NaN, not a number made up
     assert eight.scans_before_contact == 0 and np.isnan(eight.theta_c_deg)
