@@ -44,10 +44,10 @@ __all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packin
 
 # manifest columns with a meaning of their own (the others are analyze options)
 REQUIRED = ("path", "filaments", "theta_deg")
-NAMED = {"voxel_size_mm": "voxel_size", "clamp_radius_mm": "clamp_radius", "filaments": "filaments",
-         "theta_deg": "theta"}
-# analyze options a series sets itself
-RESERVED = {"out", "force", "workers", "progress", "volume", "func", "command", "debug", "theta", "filaments"}
+OPTIONAL = ("voxel_size_mm", "clamp_radius_mm", "label")
+# analyze options a series sets itself, or takes from the columns above
+RESERVED = {"out", "force", "workers", "progress", "volume", "func", "command", "debug", "theta", "filaments",
+            "voxel_size", "clamp_radius"}
 
 SERIES_COLUMNS = ["label", "n", "theta_deg", "status", "error", "seconds", "tilt_deg", "L_B_mm", "L_mm",
                   "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm", "diameter_mm", "omega_rad_per_mm",
@@ -119,7 +119,7 @@ def read_manifest(path) -> pd.DataFrame:
         raise ManifestError(f"{path}: line 1: missing column(s) {', '.join(missing)} (needed: "
                             f"{', '.join(REQUIRED)})")
     options = _option_columns()
-    known = set(REQUIRED) | set(NAMED) | {"label"}
+    known = set(REQUIRED) | set(OPTIONAL)
     columns = {}
     for h in header:
         key = h.replace("-", "_")
@@ -230,8 +230,10 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
 
     ``client``: a ``dask.distributed.Client`` to submit to (its workers must be able to read the
     volumes' paths); by default a local cluster of ``workers`` processes (default: one per core) is
-    started and closed. ``force`` analyses every scan again. Writes ``out/series.csv`` (see
-    :data:`SERIES_COLUMNS`) and returns it; figures and ``series.html`` come from :func:`draw_series`.
+    started and closed (in a script, call this under ``if __name__ == "__main__":``, as Dask starts
+    worker processes that import the main module). ``force`` analyses every scan again. Writes
+    ``out/series.csv`` (see :data:`SERIES_COLUMNS`) and ``out/contact.csv``, and returns the table;
+    figures and ``series.html`` come from :func:`draw_series`.
     """
     scans = read_manifest(manifest)
     out = Path(out)
@@ -254,6 +256,7 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
             target.write_text(json.dumps(prints[label], indent=1) + "\n")
         elif target.exists():
             target.unlink()
+    _remove_stale(out, scans.label)
     previous = _previous_status(out)
     previous.update(status)
     table = series_table(scans, out, previous)
@@ -265,6 +268,17 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
     contact.to_csv(tmp, index=False, float_format="%.6g")
     os.replace(tmp, out / "contact.csv")
     return table
+
+
+def _remove_stale(out: Path, labels) -> None:
+    """Temporary folders that analyze left in ``out/scans/`` when its worker was killed mid-write (analyze
+    writes ``<label>.XXXXXXXX/`` and moves it into place only when complete; a retried scan writes anew)."""
+    import shutil
+
+    for label in labels:
+        for stale in (out / "scans").glob(f"{label}.*"):
+            if stale.is_dir() and stale.name != label:
+                shutil.rmtree(stale, ignore_errors=True)
 
 
 def _previous_status(out: Path) -> dict:
@@ -280,13 +294,21 @@ def _run(todo: list, out: Path, client, workers, progress) -> dict:
 
     own = client is None
     if own:
+        import dask
+
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+        # the workers' statistical profiler samples the running task's stack every 10 ms, which slows a
+        # Python-heavy scan by several per cent; nothing here reads it
+        with dask.config.set({"distributed.worker.profile.enabled": False}):
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   silence_logs=logging.ERROR)
         client = Client(cluster)
     try:
         n_workers = max(1, len(client.scheduler_info().get("workers", {})) or (workers or 1))
         threads = max(1, (os.cpu_count() or 1) // n_workers)
+        # the largest scans first (voxels times filaments, roughly their cost), so that no long scan is
+        # left to run alone at the end
+        todo = sorted(todo, key=lambda row: -_size(row["path"]) * row["n"])
         futures = {client.submit(_analyze_scan, row["path"], row["argv"], str(out / "scans" / row["label"]),
                                  str(out / "logs" / f"{row['label']}.log"), threads, key=f"ctbundle-scan-{row['label']}",
                                  pure=False, retries=1): row["label"] for row in todo}
@@ -308,6 +330,11 @@ def _run(todo: list, out: Path, client, workers, progress) -> dict:
         if own:
             client.close()
             cluster.close()
+
+
+def _size(path) -> int:
+    p = Path(path)
+    return sum(q.stat().st_size for q in p.rglob("*") if q.is_file()) if p.is_dir() else p.stat().st_size
 
 
 def packing_state(r_mm, diameter_mm: float) -> tuple[str, int]:

@@ -36,26 +36,33 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", default=str(Path.home() / ".cache" / "ctbundle" / "series_phantoms"))
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=2, help="timed runs of each, interleaved; the best counts (2)")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     manifest = make_phantom_series(args.cache)
     print(f"phantoms   {args.cache} ({time.perf_counter() - start:.0f} s, generated once)")
     scans = read_manifest(manifest)
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        start = time.perf_counter()
-        for row in scans.itertuples():
-            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-                rc = ctbundle(["analyze", row.path, *row.argv, "--out", str(tmp / "one" / row.label)])
-            assert rc == 0, row.label
-        t_one = time.perf_counter() - start
-        start = time.perf_counter()
-        table = run_series(manifest, tmp / "series", workers=args.workers)
-        t_series = time.perf_counter() - start
-        contact = pd.read_csv(tmp / "series" / "contact.csv")
-    print(f"(a)        {len(scans)} scans one after the other: {t_one:.1f} s")
-    print(f"(b)        the series on {args.workers} Dask workers: {t_series:.1f} s")
-    print(f"ratio      b/a = {t_series / t_one:.2f}  (target <= 0.6)")
+    # this machine's speed drifts by tens of per cent between minutes: (a) and (b) alternate, best of each
+    t_one, t_series = [], []
+    for k in range(args.repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            start = time.perf_counter()
+            for row in scans.itertuples():
+                with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                    rc = ctbundle(["analyze", row.path, *row.argv, "--out", str(tmp / "one" / row.label)])
+                assert rc == 0, row.label
+            t_one.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            table = run_series(manifest, tmp / "series", workers=args.workers)
+            t_series.append(time.perf_counter() - start)
+            contact = pd.read_csv(tmp / "series" / "contact.csv")
+    print(f"(a)        {len(scans)} scans one after the other: {min(t_one):.1f} s (runs: "
+          f"{', '.join(f'{t:.1f}' for t in t_one)})")
+    print(f"(b)        the series on {args.workers} Dask workers: {min(t_series):.1f} s (runs: "
+          f"{', '.join(f'{t:.1f}' for t in t_series)})")
+    print(f"ratio      b/a = {min(t_series) / min(t_one):.2f}  (target <= 0.6; per pair "
+          f"{', '.join(f'{b / a:.2f}' for a, b in zip(t_one, t_series))})")
 
     rows = []
     for row in table.itertuples():

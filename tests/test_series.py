@@ -117,6 +117,37 @@ def test_a_failing_scan_is_in_the_table_and_the_others_are_done(scans, tmp_path)
     assert (tmp_path / "out" / "logs" / f"{table.label.iloc[1]}.log").is_file()
 
 
+def test_a_worker_killed_during_a_scan_does_not_lose_the_series(scans, tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    from dask.distributed import Client, LocalCluster
+
+    folder, _ = scans
+    killed = []
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        def kill_one_busy_worker():
+            deadline = time.time() + 60
+            while time.time() < deadline and not killed:
+                busy = [w for w, keys in client.processing().items() if keys]
+                if busy:
+                    time.sleep(1.0)  # into the scan's work
+                    pid = client.run(os.getpid, workers=busy[:1])[busy[0]]
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+                time.sleep(0.2)
+
+        thread = threading.Thread(target=kill_one_busy_worker)
+        thread.start()
+        table = run_series(folder / "manifest.csv", tmp_path / "out", client=client)
+        thread.join()
+    assert killed and (table.status == "done").all()
+    assert sorted(p.name for p in (tmp_path / "out" / "scans").iterdir()) == sorted(table.label)
+
+
 @pytest.mark.parametrize("text, message", [
     ("path,filaments\nx.tif,4\n", "line 1: missing column(s) theta_deg"),
     ("path,filaments,theta_deg\nmissing.tif,4,720\n", "line 2"),
