@@ -216,3 +216,13 @@ def test_model_comparison_says_why_the_torque_is_missing(tilted8):
     cut = compare_with_model(measure_bundle(inside, truth.voxel_size_mm, params.diameter_mm,
                                             clamp_radius_mm=params.clamp_radius_mm), mp, 720.0)
     assert cut["torque_Nmm"] is None and "no fan-out is in view" in cut["notes"][0]
+
+
+def test_just_past_contact_is_not_called_before_contact():
+    # n = 4 at 180 deg (contact at 169 deg): the filaments touch, but over 0.9 mm, less than 2 d
+    params, _, truth = _phantom(n_filaments=4, theta_deg=180.0, length_mm=None)
+    assert truth.bundled and truth.bundle_length_mm < 2 * params.diameter_mm
+    m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
+                       params.diameter_mm)
+    assert m.bundle is None and "no_bundle" in m.flags and "bundle_too_short" in m.flags
+    assert any("just past contact" in w for w in m.warnings)
