@@ -140,7 +140,8 @@ def draw_all(out: Path) -> list[Path]:
 
 
 def _fmt(value) -> str:
-    if isinstance(value, float):
+    """A table cell: numbers to 4 significant digits, missing values empty."""
+    if isinstance(value, (float, np.floating)):
         return "" if not math.isfinite(value) else f"{value:.4g}"
     return html.escape(str(value))
 
@@ -155,7 +156,7 @@ def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
         cells = []
         for c in cols:
             value = getattr(row, c)
-            text = _fmt(value if not (isinstance(value, float) and np.isnan(value)) else float("nan"))
+            text = _fmt(value)
             if c == "label" and (out / "scans" / str(value) / "report.html").is_file():
                 text = f'<a href="scans/{html.escape(str(value))}/report.html">{text}</a>'
             cells.append(f"<td>{text}</td>")
