@@ -479,7 +479,7 @@ def _cmd_series(args) -> int:
           f"({out}/scans/)")
     for row in bad.itertuples():
         print(f"  {row.label}: {row.status}: {row.error or 'no results'} (log: {out}/logs/{row.label}.log)")
-    print(f"wrote        {out}/series.csv, {', '.join(str(p.relative_to(out)) for p in written)}")
+    print(f"wrote        {out}/series.csv, contact.csv, {', '.join(str(p.relative_to(out)) for p in written)}")
     return 1 if len(bad) else 0
 
 
@@ -667,8 +667,8 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Analyse every scan of MANIFEST (a CSV: path, filaments, theta_deg, optionally "
                                      "voxel_size_mm, clamp_radius_mm, label and any analyze option as a column) as "
                                      "`ctbundle analyze` does, into DIR/scans/<label>/, in parallel on a local Dask "
-                                     "cluster or an existing one; write DIR/series.csv, DIR/figures/ and "
-                                     "DIR/series.html. Scans whose results and inputs are unchanged are not redone.")
+                                     "cluster or an existing one; write DIR/series.csv, DIR/contact.csv, DIR/figures/ "
+                                     "and DIR/series.html. Scans whose results and inputs are unchanged are not redone.")
     ser.add_argument("manifest", nargs="?", help="the manifest CSV (not with --redraw)")
     ser.add_argument("--out", required=True, metavar="DIR", help="series folder")
     where = ser.add_mutually_exclusive_group()

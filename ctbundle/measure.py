@@ -473,18 +473,19 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
             fil["alpha_predicted_deg"] = math.degrees(math.atan(2 * R0 * math.sin(math.radians(theta_deg) / 2)
                                                                 / length_mm))
 
-    touching = int((per_slice_contacts > 0).sum())
-    if bundle is None and touching:
-        # past contact, but the filaments touch over too short a stretch for a bundle region: say so, not
-        # "before contact" (series phantoms just past contact, 2026-12-16: true L_B 0.9-6.6 mm)
-        flags += ["no_bundle", "bundle_too_short"]
-        found.append(f"filaments touch in {touching} slices, but no region where they are wrapped together is "
-                     f"longer than 2 d = {2 * d:.1f} mm along the axis (just past contact): no bundle region is "
-                     f"measured, and L_B is below that")
-    elif bundle is None:
+    if bundle is None:
         flags.append("no_bundle")
-        found.append("no two filaments touch in the central third of the tracked slices: no bundle region "
-                     "(the hyperboloid regime, before contact)")
+        touching = int((per_slice_contacts > 0).sum())
+        if touching:
+            # past contact, but the filaments touch over too short a stretch for a bundle region: say so, not
+            # "before contact" (series phantoms just past contact, 2026-12-16: true L_B 0.9-6.6 mm)
+            flags.append("bundle_too_short")
+            found.append(f"filaments touch in {touching} slices, but no region where they are wrapped together "
+                         f"is longer than 2 d = {2 * d:.1f} mm along the axis (just past contact): no bundle "
+                         f"region is measured, and L_B is below that")
+        else:
+            found.append("no two filaments touch in the central third of the tracked slices: no bundle region "
+                         "(the hyperboloid regime, before contact)")
     elif bundle.pop("cut"):
         flags.append("bundle_cut_by_field_of_view")
         found.append(f"the bundle region reaches the end of the tracked slices ({bundle['z_start']}-"

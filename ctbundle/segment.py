@@ -303,13 +303,18 @@ def pixel_covariance(pts: np.ndarray, weights: np.ndarray | None = None) -> np.n
 
 
 def _axes(cov: np.ndarray) -> tuple[float, float, float]:
-    c_rr, c_rc, c_cc = cov[0, 0], cov[0, 1], cov[1, 1]
+    return axes_of(cov[0, 0], cov[0, 1], cov[1, 1])
+
+
+def axes_of(c_rr: float, c_rc: float, c_cc: float) -> tuple[float, float, float]:
+    """regionprops' major and minor axis lengths (4 sqrt of the eigenvalues) and orientation of the
+    covariance ``[[c_rr, c_rc], [c_rc, c_cc]]``."""
     half_trace = (c_rr + c_cc) / 2
     root = math.sqrt(max(0.0, ((c_rr - c_cc) / 2) ** 2 + c_rc**2))
     l1, l2 = half_trace + root, max(0.0, half_trace - root)
     orientation = 0.5 * math.atan2(2 * c_rc, c_rr - c_cc) if (c_rr != c_cc or c_rc != 0) else 0.0
     # scikit-image returns orientation in [-pi/2, pi/2] measured from the row axis
-    return 4 * math.sqrt(l1), 4 * math.sqrt(l2), orientation
+    return 4 * math.sqrt(max(l1, 0.0)), 4 * math.sqrt(l2), orientation
 
 
 def _sure_level(sample, smooth, step):

@@ -10,13 +10,13 @@ and ``DIR/series.html`` from the saved table and per-scan results.
 
 The manifest is a CSV with one row per scan: ``path, filaments, theta_deg`` and optionally
 ``voxel_size_mm, clamp_radius_mm, label`` (default: the volume's file name without its extension)
-and any option of ``ctbundle analyze`` as a column (its
-name without the dashes, ``-`` or ``_``: ``diameter``, ``threshold``, ``theta_c``, ``no_render``,
-...; flags take true/false). Relative paths are relative to the manifest. Every row is checked
+and any option of ``ctbundle analyze`` as a column (its name without the leading dashes, inner
+dashes as ``-`` or ``_``: ``diameter``, ``threshold``, ``theta_c``, ``no_render``, ...; flags take
+true/false). Relative paths are relative to the manifest. Every row is checked
 before any work starts (the file opens, the options parse), and a bad row is named by its line.
 
-A scan whose results are present and whose input (the volume's path, size and modification time,
-and its options) is unchanged is not analysed again (``DIR/inputs/<label>.json`` records the input
+A scan whose results are present and whose input (the volume's files, their sizes and modification
+times, and its options) is unchanged is not analysed again (``DIR/inputs/<label>.json`` records the input
 of the results in ``DIR/scans/<label>/``), so an interrupted series resumes where it stopped. A
 scan that fails is in the table with its status and error, never dropped. The per-scan results do
 not depend on the scheduling: tracking gives identical results for any number of threads.
@@ -53,9 +53,8 @@ SERIES_COLUMNS = ["label", "n", "theta_deg", "status", "error", "seconds", "tilt
                   "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm", "diameter_mm", "omega_rad_per_mm",
                   "omega_se_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "alpha_f_spread_deg",
                   "phi_mean_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section", "contact_slices",
-                  "migration_mean_position",
-                  "migration_rms_deviation", "migration_intensity_per_mm", "packing_state", "inner_filaments",
-                  "flags", "path"]
+                  "migration_mean_position", "migration_rms_deviation", "migration_intensity_per_mm",
+                  "packing_state", "inner_filaments", "flags", "path"]
 
 
 def _analyze_parser():
@@ -68,12 +67,12 @@ def _analyze_parser():
     return sub.choices["analyze"]
 
 
-def _option_columns():
-    """Manifest column name -> the analyze option's (dest, option string, takes a value)."""
+def _option_columns(parser):
+    """The analyze options a manifest column may set: dest -> (option string, takes a value, nargs)."""
     import argparse
 
     out = {}
-    for action in _analyze_parser()._actions:
+    for action in parser._actions:
         if not action.option_strings or action.dest in RESERVED or action.dest == "help":
             continue
         flag = isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction))
@@ -118,7 +117,8 @@ def read_manifest(path) -> pd.DataFrame:
     if missing:
         raise ManifestError(f"{path}: line 1: missing column(s) {', '.join(missing)} (needed: "
                             f"{', '.join(REQUIRED)})")
-    options = _option_columns()
+    parser = _analyze_parser()
+    options = _option_columns(parser)
     known = set(REQUIRED) | set(OPTIONAL)
     columns = {}
     for h in header:
@@ -129,7 +129,6 @@ def read_manifest(path) -> pd.DataFrame:
             raise ManifestError(f"{path}: line 1: column {h!r} is neither a manifest column "
                                 f"({', '.join(sorted(known))}) nor an option of ctbundle analyze")
         columns[h] = key
-    parser = _analyze_parser()
     out, labels = [], {}
     for i, raw in enumerate(rows, start=2):
         row = {k.strip(): (v.strip() if isinstance(v, str) else "") for k, v in raw.items() if k is not None}
@@ -197,12 +196,20 @@ def _parse(parser, argv):
 
 
 def _fingerprint(row) -> dict:
-    """What decides a scan's results: the volume's files (size, modification time) and the options."""
+    """What decides a scan's results, as saved in ``inputs/<label>.json``: the volume's files ([name, size,
+    modification time]) and the options."""
     p = Path(row["path"])
     files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
-    stats = [(str(q.relative_to(p)) if p.is_dir() else q.name, q.stat().st_size, q.stat().st_mtime_ns)
+    stats = [[str(q.relative_to(p)) if p.is_dir() else q.name, q.stat().st_size, q.stat().st_mtime_ns]
              for q in files]
     return {"path": row["path"], "files": stats, "argv": list(row["argv"])}
+
+
+def _write_csv(table: pd.DataFrame, path: Path) -> None:
+    """``table`` to ``path``, written beside it and moved into place (never half written)."""
+    tmp = path.with_name(path.name + ".part")
+    table.to_csv(tmp, index=False, float_format="%.6g")
+    os.replace(tmp, path)
 
 
 def _analyze_scan(path: str, argv: list, out: str, log: str, threads: int) -> dict:
@@ -244,11 +251,14 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
         prints[row["label"]] = _fingerprint(row)
         saved = out / "inputs" / f"{row['label']}.json"
         done = (out / "scans" / row["label"] / "summary.json").is_file() and saved.is_file() and \
-            json.loads(saved.read_text()) == json.loads(json.dumps(prints[row["label"]]))
+            json.loads(saved.read_text()) == prints[row["label"]]
         if force or not done:
             todo.append(row)
     status = {}
     if todo:
+        # the largest scans first (bytes times filaments, roughly their cost), so that no long scan is left
+        # to run alone at the end
+        todo.sort(key=lambda row: -sum(f[1] for f in prints[row["label"]]["files"]) * row["n"])
         status = _run(todo, out, client, workers, progress)
     for label, result in status.items():
         target = out / "inputs" / f"{label}.json"
@@ -261,12 +271,8 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
     previous.update(status)
     table = series_table(scans, out, previous)
     (out / "status.json").write_text(json.dumps(previous, indent=1) + "\n")
-    tmp = out / "series.csv.part"
-    table.to_csv(tmp, index=False, float_format="%.6g")
-    os.replace(tmp, out / "series.csv")
-    contact = contact_from_series(table)
-    contact.to_csv(tmp, index=False, float_format="%.6g")
-    os.replace(tmp, out / "contact.csv")
+    _write_csv(table, out / "series.csv")
+    _write_csv(contact_from_series(table), out / "contact.csv")
     return table
 
 
@@ -287,7 +293,7 @@ def _previous_status(out: Path) -> dict:
 
 
 def _run(todo: list, out: Path, client, workers, progress) -> dict:
-    """Submit the scans ``todo`` to Dask; returns label -> :func:`_analyze_scan`'s dict."""
+    """Submit the scans ``todo`` to Dask, in their order; returns label -> :func:`_analyze_scan`'s dict."""
     import logging
 
     from dask.distributed import Client, LocalCluster, as_completed
@@ -306,12 +312,13 @@ def _run(todo: list, out: Path, client, workers, progress) -> dict:
     try:
         n_workers = max(1, len(client.scheduler_info().get("workers", {})) or (workers or 1))
         threads = max(1, (os.cpu_count() or 1) // n_workers)
-        # the largest scans first (voxels times filaments, roughly their cost), so that no long scan is
-        # left to run alone at the end
-        todo = sorted(todo, key=lambda row: -_size(row["path"]) * row["n"])
-        futures = {client.submit(_analyze_scan, row["path"], row["argv"], str(out / "scans" / row["label"]),
-                                 str(out / "logs" / f"{row['label']}.log"), threads, key=f"ctbundle-scan-{row['label']}",
-                                 pure=False, retries=1): row["label"] for row in todo}
+        futures = {}
+        for row in todo:
+            label = row["label"]
+            future = client.submit(_analyze_scan, row["path"], row["argv"], str(out / "scans" / label),
+                                   str(out / "logs" / f"{label}.log"), threads, key=f"ctbundle-scan-{label}",
+                                   pure=False, retries=1)
+            futures[future] = label
         results = {}
         iterator = as_completed(futures, with_results=True, raise_errors=False)
         if progress:
@@ -321,20 +328,14 @@ def _run(todo: list, out: Path, client, workers, progress) -> dict:
         for future, result in iterator:
             label = futures[future]
             if future.status == "error" or not isinstance(result, dict):
-                results[label] = {"rc": 3, "seconds": float("nan"), "error": f"ctbundle: error: the worker failed: "
-                                                                            f"{future.exception()}"}
-            else:
-                results[label] = result
+                result = {"rc": 3, "seconds": float("nan"),
+                          "error": f"ctbundle: error: the worker failed: {future.exception()}"}
+            results[label] = result
         return results
     finally:
         if own:
             client.close()
             cluster.close()
-
-
-def _size(path) -> int:
-    p = Path(path)
-    return sum(q.stat().st_size for q in p.rglob("*") if q.is_file()) if p.is_dir() else p.stat().st_size
 
 
 def packing_state(r_mm, diameter_mm: float) -> tuple[str, int]:

@@ -71,15 +71,20 @@ def draw_all(out: Path) -> list[Path]:
     ax.legend(fontsize=7)
     save(fig, "radii_vs_theta.png")
 
-    # phi_i against r_i, with Eq. (2), one panel per n
     ns = sorted(done.n.unique())
-    fig, axes = plt.subplots(1, max(len(ns), 1), figsize=(4 * max(len(ns), 1), 3.6), squeeze=False)
+    fils = {label: _filaments(out, label) for label in bundled.label}  # each scan's filaments.csv, read once
+
+    def panels():  # one panel per n
+        return plt.subplots(1, max(len(ns), 1), figsize=(4 * max(len(ns), 1), 3.6), squeeze=False)
+
+    # phi_i against r_i, with Eq. (2)
+    fig, axes = panels()
     cmap = matplotlib.colormaps["plasma"]
     thetas = done.theta_deg.to_numpy(float)
     span = (thetas.min(), thetas.max()) if len(thetas) else (0.0, 1.0)
     for ax, n in zip(axes[0], ns):
         for scan in bundled[bundled.n == n].itertuples():
-            fil = _filaments(out, scan.label)
+            fil = fils[scan.label]
             if fil is None or not fil.phi_deg.notna().any():
                 continue
             c = cmap(0.85 * (scan.theta_deg - span[0]) / max(span[1] - span[0], 1e-9))
@@ -97,7 +102,7 @@ def draw_all(out: Path) -> list[Path]:
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     top = 1.0
     for scan in bundled.itertuples():
-        fil = _filaments(out, scan.label)
+        fil = fils[scan.label]
         if fil is None or "phi_predicted_deg" not in fil or not fil.phi_predicted_deg.notna().any():
             continue
         ax.plot(fil.phi_predicted_deg, fil.phi_deg, "o", ms=3, color=colours[scan.n])
@@ -110,7 +115,7 @@ def draw_all(out: Path) -> list[Path]:
     save(fig, "phi_vs_eq2.png")
 
     # alpha_f and phi_f against theta
-    fig, axes = plt.subplots(1, max(len(ns), 1), figsize=(4 * max(len(ns), 1), 3.6), squeeze=False)
+    fig, axes = panels()
     for ax, n in zip(axes[0], ns):
         g = done[done.n == n]
         ax.plot(g.theta_deg, g.alpha_f_deg, "s-", color="tab:blue", label="alpha_f")
@@ -174,7 +179,8 @@ def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
     if (out / "contact.csv").is_file():
         c = pd.read_csv(out / "contact.csv")
         head_c = "".join(f"<th>{k}</th>" for k in c.columns)
-        rows_c = "".join("<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in r) + "</tr>" for r in c.itertuples(index=False))
+        rows_c = "".join("<tr>" + "".join(f"<td>{_fmt(v)}</td>" for v in r) + "</tr>"
+                         for r in c.itertuples(index=False))
         contact = ("<h2>Contact and the radial instability</h2><p>From the scans before contact (no two "
                    "filaments touching): the hyperboloid's R_0 and L_0 fitted to their waists and lengths, "
                    "theta_c the exact contact of straight filaments with them and the measured diameter (its "

@@ -78,8 +78,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from . import _kernels
-from .segment import (NothingBrighter, SegmentationPlan, SliceBlobs, ellipse_from_moments, iter_segmented,
-                      pixel_covariance, plan_segmentation)
+from .segment import (NothingBrighter, SegmentationPlan, SliceBlobs, axes_of, ellipse_from_moments,
+                      iter_segmented, pixel_covariance, plan_segmentation)
 
 __all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS"]
 
@@ -191,19 +191,13 @@ def _linear_fit(t: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def _metric(velocity, d_mm, spacing):
-    """Inverse-squared-axes matrix (mm^-2) of the oblique section implied by a velocity (px/slice)."""
+    """Inverse-squared-axes matrix (mm^-2) of the oblique section implied by a velocity (px/slice): semi-minor
+    d/2, semi-major (d/2) sqrt(1 + |s|^2) along the in-plane slope s (see :func:`_metrics_of`)."""
     dz, dy, dx = spacing
-    a = d_mm / 2.0
     if velocity is None:
-        return np.eye(2) / a**2
-    slope = np.array([velocity[0] * dy / dz, velocity[1] * dx / dz])
-    s = float(np.hypot(*slope))
-    if s < 1e-9:
-        return np.eye(2) / a**2
-    u = slope / s
-    b = a * math.sqrt(1.0 + s * s)
-    perp = np.array([-u[1], u[0]])
-    return np.outer(u, u) / b**2 + np.outer(perp, perp) / a**2
+        return np.eye(2) / (d_mm / 2.0) ** 2
+    slope = np.array([[velocity[0] * dy / dz, velocity[1] * dx / dz]])
+    return _metrics_of(slope, d_mm / 2.0)[0]
 
 
 def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6, iterations=_LLOYD_ITERATIONS):
@@ -338,27 +332,19 @@ def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, f
     n = len(pts)
     area = max(float(n), 1e-300)
     my, mx = y.sum() / area, x.sum() / area
-    major, minor, orientation = _axes_scalar(yy.sum() / area - my * my, yx.sum() / area - my * mx,
-                                             xx.sum() / area - mx * mx)
+    major, minor, orientation = axes_of(yy.sum() / area - my * my, yx.sum() / area - my * mx,
+                                        xx.sum() / area - mx * mx)
     mass = float(w.sum())
     safe = max(mass, 1e-300)
     cy, cx = float(w @ y) / safe, float(w @ x) / safe
-    pmaj, pmin, porient = _axes_scalar((float(w @ yy) / safe - cy * cy) * sy * sy,
-                                       (float(w @ yx) / safe - cy * cx) * sy * sx,
-                                       (float(w @ xx) / safe - cx * cx) * sx * sx)
+    pmaj, pmin, porient = axes_of((float(w @ yy) / safe - cy * cy) * sy * sy,
+                                  (float(w @ yx) / safe - cy * cx) * sy * sx,
+                                  (float(w @ xx) / safe - cx * cx) * sx * sx)
     tilt = math.degrees(math.acos(min(max(pmin / pmaj, 0.0), 1.0))) if pmaj > 0 else math.nan
     direction = math.degrees(math.atan2(math.cos(porient), math.sin(porient))) % 180.0
     return {"z": z, "y": cy, "x": cx, "area": n, "intensity_area": mass, "major": major, "minor": minor,
             "orientation": orientation, "tilt_deg": tilt, "tilt_direction_deg": direction, "blob": blob,
             "blob_filaments": blob_filaments, "blob_area": blob_area, "filament": filament}
-
-
-def _axes_scalar(cyy, cyx, cxx):
-    """:func:`_axes_batch` for one covariance."""
-    half_trace = 0.5 * (cyy + cxx)
-    root = math.sqrt(max(0.0, (0.5 * (cyy - cxx)) ** 2 + cyx * cyx))
-    l1, l2 = half_trace + root, max(0.0, half_trace - root)
-    return 4.0 * math.sqrt(max(l1, 0.0)), 4.0 * math.sqrt(l2), 0.5 * math.atan2(2.0 * cyx, cyy - cxx)
 
 
 class _Tracker:
@@ -1434,8 +1420,8 @@ def _section_offset(slopes, curvatures, a_mm):
     moves by ``a^2 s^2 / (1 + s^2)`` times 3/8 of k along the slope's direction and 1/8 of k across it.
     A section 1.8 times as long as wide (57 deg) on a fan-out bending in its plane with a radius of
     16 mm (k = 0.39 / mm), d = 2.5 mm, moves by 0.16 mm: a centroid, or a fit of sections about
-    straight lines, misses the centreline by that much (the validation grid's n = 16, 1080 deg cases, 2026-12-16: up to 2.6 px in the fan-outs,
-    0.95 correlated with this formula).
+    straight lines, misses the centreline by that much (the validation grid's n = 16, 1080 deg cases,
+    2026-12-16: up to 2.6 px in the fan-outs, 0.95 correlated with this formula).
     """
     s2 = (slopes * slopes).sum(axis=1)
     s = np.sqrt(s2)
