@@ -304,8 +304,13 @@ def _run(todo: list, out: Path, client, workers, progress) -> dict:
 
         n = workers or os.cpu_count() or 1
         # the workers' statistical profiler samples the running task's stack every 10 ms, which slows a
-        # Python-heavy scan by several per cent; nothing here reads it
-        with dask.config.set({"distributed.worker.profile.enabled": False}):
+        # Python-heavy scan by several per cent; nothing here reads it. Dask's nanny starts workers with
+        # MALLOC_TRIM_THRESHOLD_=65536, so that glibc hands freed memory back at once: a scan, which
+        # allocates and frees slice-sized arrays all the time, then faults its pages in again and again
+        # (measured 2026-12-16: 250 000 page faults and 1.3x the CPU time of the same scan in-process);
+        # glibc's own default (128 KiB, adapting upwards) is kept instead
+        with dask.config.set({"distributed.worker.profile.enabled": False,
+                              "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                    silence_logs=logging.ERROR)
         client = Client(cluster)
