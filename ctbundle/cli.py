@@ -232,6 +232,49 @@ def _cmd_analyze(args) -> int:
     return 0
 
 
+def _cmd_radiogram(args) -> int:
+    from .analyze import check_output
+    from .radiogram import measure_radiogram, read_radiogram, write_results
+
+    out = check_output(args.out, args.force)
+    if args.filaments < 1:
+        raise ValueError(f"--filaments {args.filaments}: give the number of filaments (1 or more)")
+    for name in ("diameter", "clamp_radius"):
+        value = getattr(args, name)
+        if value is not None and not (np.isfinite(value) and value > 0):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: give a positive length in mm")
+    rad = read_radiogram(args.radiogram, pixel_size=args.pixel_size)
+    m = measure_radiogram(rad, n_filaments=args.filaments, diameter_mm=args.diameter,
+                          clamp_radius_mm=args.clamp_radius)
+    inputs = {"radiogram": rad.path, "pixel_size_mm": list(rad.pixel_size_mm),
+              "pixel_size_source": rad.pixel_size_source, "theta_deg": args.theta,
+              "clamp_radius_mm": args.clamp_radius}
+    write_results(m, out, force=args.force, inputs=inputs, image=rad.data)
+    dz, dx = rad.pixel_size_mm
+    print(f"radiogram    {rad.path}: {rad.data.shape[0]} x {rad.data.shape[1]} px of {dz:g} x {dx:g} mm "
+          f"({rad.pixel_size_source}); filaments {'brighter' if m.polarity > 0 else 'darker'} than the background")
+    print(f"silhouette   edges in {int(m.silhouette.left_px.notna().sum())} (left) and "
+          f"{int(m.silhouette.right_px.notna().sum())} (right) of {len(m.silhouette)} rows; axis tilt "
+          f"{m.tilt_deg:.2f} deg in the image")
+    if m.regime == "hyperboloid":
+        line = (f"hyperboloid  waist {m.waist_mm:.3f} +- {m.waist_se_mm:.3f} mm, generators at {m.alpha_deg:.2f} deg "
+                f"to the axis (fit RMS {m.hyperboloid_rms_px:.2f} px)")
+        if np.isfinite(m.theta_deg):
+            line += f"; with R_0 = {args.clamp_radius:g} mm: theta = {m.theta_deg:.1f} deg, L = {m.length_mm:.2f} mm"
+        print(line)
+    elif m.regime == "bundle":
+        print(f"bundle       rows {m.bundle_rows[0]}-{m.bundle_rows[1]}, L_B = {m.bundle_length_mm:.2f} mm, "
+              f"R_B = {m.bundle_radius_mm:.3f} mm (R_B/d = {m.bundle_radius_mm / m.diameter_mm:.2f})")
+    else:
+        print("regime       unclear: neither a hyperboloid nor a bundle between two fan-outs")
+    for message in m.warnings:
+        print(f"ctbundle: warning: {message}", file=sys.stderr)
+    if m.flags:
+        print(f"flags        {', '.join(m.flags)}")
+    print(f"wrote        {out}/radiogram.json, silhouette.csv, radiogram.png")
+    return 0
+
+
 def _check_render_options(args) -> None:
     """Refuse render options that would fail only after the analysis."""
     if min(args.size) < 16:
@@ -662,6 +705,22 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--show", action="store_true", help="also open an interactive window (needs a display)")
     _render_options(ren)
     ren.set_defaults(func=_cmd_render)
+
+    rad = sub.add_parser("radiogram", help="a side image: the hyperboloid before contact, L_B and R_B after",
+                         description="Find the silhouette of the filaments in a radiogram (a 2D projection, rows "
+                                     "along the twist axis) and fit the hyperboloid's straight generators before "
+                                     "contact (waist, inclination, and with --clamp-radius theta and L) or the bundle "
+                                     "between its fan-outs after (L_B, R_B). Writes DIR/radiogram.json, "
+                                     "DIR/silhouette.csv and DIR/radiogram.png.")
+    rad.add_argument("radiogram", help="2D TIFF (pixel size from its ImageJ, OME or resolution tags) or .npy")
+    rad.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    rad.add_argument("--filaments", type=int, required=True, metavar="N", help="number of filaments")
+    rad.add_argument("--diameter", type=float, required=True, metavar="MM", help="filament diameter")
+    rad.add_argument("--pixel-size", metavar="MM", help="pixel size in mm: one number or dz,dx; overrides the file's")
+    rad.add_argument("--clamp-radius", type=float, metavar="MM", help="clamp radius R_0: theta and L before contact")
+    rad.add_argument("--theta", type=float, metavar="DEG", help="applied twist, recorded with the results")
+    rad.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
+    rad.set_defaults(func=_cmd_radiogram)
 
     ser = sub.add_parser("series", help="analyse a series of scans in parallel (Dask): one table, the sweep figures",
                          description="Analyse every scan of MANIFEST (a CSV: path, filaments, theta_deg, optionally "
