@@ -50,18 +50,22 @@ __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogr
            "project_volume", "phantom_radiogram", "measure_radiogram", "write_results", "SILHOUETTE_COLUMNS",
            "HYPERBOLOID_RMS_D"]
 
-# the edge is where the signal first rises to EDGE_FRACTION of the lower filament peaks (or 6 noise
-# deviations, if more): a filament's profile across the view is a semi-ellipse, sqrt(1 - (x/e)^2) for
-# a projected half-width e, so at a level c of its peak the edge lies e (1 - sqrt(1 - c^2)) inside
-# its surface: 0.5 % of e at c = 0.1, 2.5 % at c = 0.22 (where n = 16 filaments seen side by side
-# merge, the lower peaks are twice one filament's). The models below put the edge on the surface.
+# the edge is where the signal first rises to EDGE_FRACTION of the lower filament peaks or to
+# EDGE_NOISE noise deviations, whichever is more: a filament's profile across the view is a
+# semi-ellipse, sqrt(1 - (x/e)^2) for a projected half-width e, so at a level c of its peak the edge
+# lies e (1 - sqrt(1 - c^2)) inside its surface (0.5 % of e at c = 0.1, 4.6 % at c = 0.3). The rows
+# are first averaged along z over SMOOTH_ROWS_PX (a Gaussian), which lowers the noise but, the edges
+# being inclined, blurs them outwards. Measured on both phantom generators (2026-12-16, SNR 20, 0.3 mm
+# pixels, 10 hyperboloids): no smoothing and 6 deviations put the waist 0.3-0.9 % inside, 1.5 px and
+# 6 deviations 0.1-1.3 % outside, 0.7 px and 5 deviations 0.04-0.7 % outside (kept); 4 deviations
+# unsmoothed let noise through. The models below put the edge on the surface.
 EDGE_FRACTION = 0.1
+EDGE_NOISE = 5.0
+SMOOTH_ROWS_PX = 0.7
 # straight generators explain a hyperboloid's edges to the noise (0.10-0.23 px, 0.04-0.09 d, on the
 # validation series); a bundle's flat waist between fan-outs leaves 0.13 d (a bundle of 2.6 d just
 # after contact) to 1.3 d
 HYPERBOLOID_RMS_D = 0.1
-# rows averaged along z before the edges are found (the silhouette changes slowly along the axis)
-SMOOTH_ROWS_PX = 1.5
 
 SILHOUETTE_COLUMNS = ["z", "left_px", "right_px", "centre_px", "half_width_mm", "left_cut", "right_cut",
                       "model_left_px", "model_right_px"]
@@ -349,14 +353,16 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     dz, dx = pixel
     flags, found = [], []
     bg, noise, polarity = _background(image)
-    signal = ndimage.gaussian_filter1d(polarity * (image.astype(np.float32) - bg), SMOOTH_ROWS_PX, axis=0)
-    noise_rows = noise / math.sqrt(2.0 * math.sqrt(math.pi) * SMOOTH_ROWS_PX)
+    signal = polarity * (image.astype(np.float32) - bg)
+    if SMOOTH_ROWS_PX:
+        signal = ndimage.gaussian_filter1d(signal, SMOOTH_ROWS_PX, axis=0)
+    noise_rows = noise / math.sqrt(2.0 * math.sqrt(math.pi) * SMOOTH_ROWS_PX) if SMOOTH_ROWS_PX else noise
     coarse = max(6.0 * noise_rows, 0.05 * float(np.percentile(signal, 99.9)))
     peaks = _first_peaks(signal, coarse)
     if len(peaks) < 10:
         raise ValueError("the radiogram shows no filaments: no row rises above the background noise")
     peak = float(np.percentile(peaks, 20))
-    level = max(EDGE_FRACTION * peak, 6.0 * noise_rows)
+    level = max(EDGE_FRACTION * peak, EDGE_NOISE * noise_rows)
     if level > 0.3 * peak:
         found.append(f"the noise puts the edges at {level / peak:.2f} of the filaments' peak: they lie up to "
                      f"{100 * (1 - math.sqrt(1 - min(level / peak, 1) ** 2)):.0f}% of a radius inside the surface")
@@ -389,8 +395,10 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     if gen["rms_px"] * dx <= HYPERBOLOID_RMS_D * diameter_mm:
         silhouette["model_left_px"], silhouette["model_right_px"] = gen["model_left"], gen["model_right"]
         R_w, k = gen["waist_mm"], gen["slope"]
+        # the generators' own axis (for odd n the edges' midline is not the axis)
         result.update(regime="hyperboloid", waist_mm=R_w, waist_se_mm=gen["waist_se_mm"], slope=k,
-                      alpha_deg=math.degrees(math.atan(k)), bundle_length_mm=0.0)
+                      alpha_deg=math.degrees(math.atan(k)), bundle_length_mm=0.0,
+                      tilt_deg=math.degrees(math.atan(gen["axis_slope"])))
         ring = diameter_mm / (2.0 * math.sin(math.pi / n)) if n >= 2 else 0.0
         if R_w <= ring + 0.25 * diameter_mm:
             flags.append("at_contact")
@@ -498,6 +506,7 @@ def _fit_generators(z, left, right, both, n, a, dz, dx, line) -> dict:
     lo, hi = _generator_edges(best.x, z * dz, n, a)
     z_w = best.x[4] / dz
     return {"rms_px": rms, "waist_mm": float(best.x[2]), "waist_se_mm": se, "slope": float(best.x[3]),
+            "axis_slope": float(best.x[1]),
             "model_left": lo / dx, "model_right": hi / dx,
             "at_image_end": bool(z_w < z[both].min() + 2 or z_w > z[both].max() - 2)}
 

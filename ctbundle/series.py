@@ -9,11 +9,16 @@ per n into ``DIR/contact.csv`` (:func:`contact_from_series`); :func:`draw_series
 and ``DIR/series.html`` from the saved table and per-scan results.
 
 The manifest is a CSV with one row per scan: ``path, filaments, theta_deg`` and optionally
-``voxel_size_mm, clamp_radius_mm, label`` (default: the volume's file name without its extension)
-and any option of ``ctbundle analyze`` as a column (its name without the leading dashes, inner
+``voxel_size_mm, clamp_radius_mm, label`` (default: the volume's file name without its extension),
+``kind`` (``ct`` or ``radiogram``; default: a file holding one 2D image is a radiogram) and any
+option of ``ctbundle analyze`` as a column (its name without the leading dashes, inner
 dashes as ``-`` or ``_``: ``diameter``, ``threshold``, ``theta_c``, ``no_render``, ...; flags take
 true/false). Relative paths are relative to the manifest. Every row is checked
 before any work starts (the file opens, the options parse), and a bad row is named by its line.
+A radiogram row (a side image, :mod:`ctbundle.radiogram`) is measured as ``ctbundle radiogram``
+does: its ``voxel_size_mm`` is the pixel size, it needs a ``diameter`` (mm), and the analyze-only
+columns do not apply to it; its row in the table has ``source = radiogram`` and the side view's
+L_B, R_B, L and hyperboloid waist.
 
 A scan whose results are present and whose input (the volume's files, their sizes and modification
 times, and its options) is unchanged is not analysed again (``DIR/inputs/<label>.json`` records the input
@@ -44,12 +49,15 @@ __all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packin
 
 # manifest columns with a meaning of their own (the others are analyze options)
 REQUIRED = ("path", "filaments", "theta_deg")
-OPTIONAL = ("voxel_size_mm", "clamp_radius_mm", "label")
+OPTIONAL = ("voxel_size_mm", "clamp_radius_mm", "label", "kind")
+# the file each command writes last-but-whole: its presence means the scan's results are there
+RESULT_FILE = {"analyze": "summary.json", "radiogram": "radiogram.json"}
 # analyze options a series sets itself, or takes from the columns above
 RESERVED = {"out", "force", "workers", "progress", "volume", "func", "command", "debug", "theta", "filaments",
             "voxel_size", "clamp_radius"}
 
-SERIES_COLUMNS = ["label", "n", "theta_deg", "status", "error", "seconds", "tilt_deg", "L_B_mm", "L_mm",
+SERIES_COLUMNS = ["label", "source", "n", "theta_deg", "status", "error", "seconds", "regime", "tilt_deg",
+                  "L_B_mm", "L_mm", "waist_mm", "theta_waist_deg",
                   "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm", "diameter_mm", "omega_rad_per_mm",
                   "omega_se_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "alpha_f_spread_deg",
                   "phi_mean_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section", "contact_slices",
@@ -57,14 +65,14 @@ SERIES_COLUMNS = ["label", "n", "theta_deg", "status", "error", "seconds", "tilt
                   "packing_state", "inner_filaments", "flags", "path"]
 
 
-def _analyze_parser():
-    """The argument parser of ``ctbundle analyze`` (the series runs exactly that command)."""
+def _command_parser(command: str = "analyze"):
+    """The argument parser of ``ctbundle <command>`` (the series runs exactly that command)."""
     import argparse
 
     from .cli import build_parser
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    return sub.choices["analyze"]
+    return sub.choices[command]
 
 
 def _option_columns(parser):
@@ -117,7 +125,7 @@ def read_manifest(path) -> pd.DataFrame:
     if missing:
         raise ManifestError(f"{path}: line 1: missing column(s) {', '.join(missing)} (needed: "
                             f"{', '.join(REQUIRED)})")
-    parser = _analyze_parser()
+    parser = _command_parser()
     options = _option_columns(parser)
     known = set(REQUIRED) | set(OPTIONAL)
     columns = {}
@@ -148,23 +156,28 @@ def read_manifest(path) -> pd.DataFrame:
             raise ManifestError(f"{where}: filaments must be at least 1, got {n}")
         volume = Path(row["path"])
         volume = volume if volume.is_absolute() else (path.parent / volume)
-        argv = ["--filaments", str(n), "--theta", repr(theta)]
-        for column, flag in (("voxel_size_mm", "--voxel-size"), ("clamp_radius_mm", "--clamp-radius")):
-            if row.get(column):
-                argv += [flag, row[column]]
-        for h, key in columns.items():
-            value = row.get(h, "")
-            option, takes_value, nargs = options[key]
-            if not takes_value:
-                if _truthy(value, f"{where}: column {h}"):
-                    argv.append(option)
-            elif value:
-                argv += [option, *(value.split() if nargs not in (None, "?") else [value])]
+        kind = (row.get("kind") or "").lower()
+        if kind not in ("", "ct", "radiogram"):
+            raise ManifestError(f"{where}: kind {row['kind']!r}: give ct or radiogram (or leave it empty)")
+        if not kind:
+            from .radiogram import is_radiogram
+
+            kind = "radiogram" if is_radiogram(volume) else "ct"
+        if kind == "radiogram":
+            command, argv = "radiogram", _radiogram_argv(row, n, theta, columns, where)
+        else:
+            command, argv = "analyze", _analyze_argv(row, n, theta, columns, options, where)
         try:
-            args = _parse(parser, [str(volume), *argv, "--out", "unused"])
-            vol = read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
-                              byteorder=args.byteorder, offset=args.offset, key=args.key)
-            del vol
+            if command == "analyze":
+                args = _parse(parser, [str(volume), *argv, "--out", "unused"])
+                vol = read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
+                                  byteorder=args.byteorder, offset=args.offset, key=args.key)
+                del vol
+            else:
+                from .radiogram import read_radiogram
+
+                args = _parse(_command_parser("radiogram"), [str(volume), *argv, "--out", "unused"])
+                read_radiogram(volume, pixel_size=args.pixel_size)
         except (ValueError, TypeError, OSError) as exc:
             raise ManifestError(f"{where}: {exc}") from None
         label = row.get("label") or volume.stem
@@ -174,9 +187,39 @@ def read_manifest(path) -> pd.DataFrame:
             raise ManifestError(f"{where}: label {label!r} is already used on line {labels[label]} "
                                 f"(give each scan its own label)")
         labels[label] = i
-        out.append({"label": label, "path": str(volume.resolve()), "argv": argv, "line": i, "n": n,
-                    "theta_deg": theta})
+        out.append({"label": label, "path": str(volume.resolve()), "command": command, "argv": argv, "line": i,
+                    "n": n, "theta_deg": theta})
     return pd.DataFrame(out)
+
+
+def _analyze_argv(row: dict, n: int, theta: float, columns: dict, options: dict, where: str) -> list:
+    """The arguments of ``ctbundle analyze`` after the volume, from a manifest row."""
+    argv = ["--filaments", str(n), "--theta", repr(theta)]
+    for column, flag in (("voxel_size_mm", "--voxel-size"), ("clamp_radius_mm", "--clamp-radius")):
+        if row.get(column):
+            argv += [flag, row[column]]
+    for h, key in columns.items():
+        value = row.get(h, "")
+        option, takes_value, nargs = options[key]
+        if not takes_value:
+            if _truthy(value, f"{where}: column {h}"):
+                argv.append(option)
+        elif value:
+            argv += [option, *(value.split() if nargs not in (None, "?") else [value])]
+    return argv
+
+
+def _radiogram_argv(row: dict, n: int, theta: float, columns: dict, where: str) -> list:
+    """The arguments of ``ctbundle radiogram`` after the image, from a manifest row (the analyze-only
+    columns do not apply to a side image)."""
+    diameter = next((row.get(h) for h, key in columns.items() if key == "diameter" and row.get(h)), None)
+    if not diameter:
+        raise ManifestError(f"{where}: a radiogram needs the filaments' diameter: give it in a diameter column (mm)")
+    argv = ["--filaments", str(n), "--theta", repr(theta), "--diameter", diameter]
+    for column, flag in (("voxel_size_mm", "--pixel-size"), ("clamp_radius_mm", "--clamp-radius")):
+        if row.get(column):
+            argv += [flag, row[column]]
+    return argv
 
 
 def _parse(parser, argv):
@@ -202,7 +245,7 @@ def _fingerprint(row) -> dict:
     files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
     stats = [[str(q.relative_to(p)) if p.is_dir() else q.name, q.stat().st_size, q.stat().st_mtime_ns]
              for q in files]
-    return {"path": row["path"], "files": stats, "argv": list(row["argv"])}
+    return {"path": row["path"], "files": stats, "command": row["command"], "argv": list(row["argv"])}
 
 
 def _write_csv(table: pd.DataFrame, path: Path) -> None:
@@ -212,15 +255,17 @@ def _write_csv(table: pd.DataFrame, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _analyze_scan(path: str, argv: list, out: str, log: str, threads: int) -> dict:
-    """Run ``ctbundle analyze`` on one scan (in a worker): its exit status, time and last error line."""
+def _run_scan(command: str, path: str, argv: list, out: str, log: str, threads: int) -> dict:
+    """Run ``ctbundle <command>`` (analyze or radiogram) on one scan, in a worker: its exit status, time
+    and last error line."""
     from .cli import main
 
     start = time.perf_counter()
     stream = io.StringIO()
+    extra = ["--workers", str(threads)] if command == "analyze" else []
     with contextlib.redirect_stdout(stream), contextlib.redirect_stderr(stream):
         try:
-            rc = main(["analyze", path, *argv, "--out", out, "--force", "--workers", str(threads)])
+            rc = main([command, path, *argv, "--out", out, "--force", *extra])
         except Exception as exc:  # an unexpected failure is one scan's error, not the series'
             print(f"ctbundle: error: {type(exc).__name__}: {exc}")
             rc = 3
@@ -250,7 +295,7 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
     for row in scans.to_dict("records"):
         prints[row["label"]] = _fingerprint(row)
         saved = out / "inputs" / f"{row['label']}.json"
-        done = (out / "scans" / row["label"] / "summary.json").is_file() and saved.is_file() and \
+        done = (out / "scans" / row["label"] / RESULT_FILE[row["command"]]).is_file() and saved.is_file() and \
             json.loads(saved.read_text()) == prints[row["label"]]
         if force or not done:
             todo.append(row)
@@ -293,7 +338,7 @@ def _previous_status(out: Path) -> dict:
 
 
 def _run(todo: list, out: Path, client, workers, progress) -> dict:
-    """Submit the scans ``todo`` to Dask, in their order; returns label -> :func:`_analyze_scan`'s dict."""
+    """Submit the scans ``todo`` to Dask, in their order; returns label -> :func:`_run_scan`'s dict."""
     import logging
 
     from dask.distributed import Client, LocalCluster, as_completed
@@ -320,7 +365,7 @@ def _run(todo: list, out: Path, client, workers, progress) -> dict:
         futures = {}
         for row in todo:
             label = row["label"]
-            future = client.submit(_analyze_scan, row["path"], row["argv"], str(out / "scans" / label),
+            future = client.submit(_run_scan, row["command"], row["path"], row["argv"], str(out / "scans" / label),
                                    str(out / "logs" / f"{label}.log"), threads, key=f"ctbundle-scan-{label}",
                                    pure=False, retries=1)
             futures[future] = label
@@ -355,9 +400,12 @@ def packing_state(r_mm, diameter_mm: float) -> tuple[str, int]:
     return ("ring" if inner == 0 else "disordered"), inner
 
 
-def _scan_row(label, n, theta, summary: dict | None, result: dict | None) -> dict:
+def _scan_row(label, n, theta, command: str, summary: dict | None, result: dict | None) -> dict:
+    """One row of the series table from a scan's saved results (``summary``: its summary.json or
+    radiogram.json, None if absent) and its run status (``result``, None if not run now)."""
     row = dict.fromkeys(SERIES_COLUMNS, np.nan)
-    row.update(label=label, n=n, theta_deg=theta, status="missing", error="", flags="")
+    row.update(label=label, source="radiogram" if command == "radiogram" else "ct", n=n, theta_deg=theta,
+               status="missing", error="", flags="")
     if result is not None:
         row["seconds"] = result.get("seconds", np.nan)
         row["error"] = result.get("error", "")
@@ -366,10 +414,32 @@ def _scan_row(label, n, theta, summary: dict | None, result: dict | None) -> dic
         return row
     if result is None or result.get("rc") == 0:
         row["status"] = "done"
+    if command == "radiogram":
+        row.update(_radiogram_scalars(summary))
+    else:
+        row.update(_ct_scalars(summary))
+    return {k: (np.nan if v is None else v) for k, v in row.items()}
+
+
+def _radiogram_scalars(summary: dict) -> dict:
+    """A radiogram's row: the side view's regime, L_B and R_B after contact, the hyperboloid's waist,
+    theta from it, L and the generators' inclination (alpha_f before contact) before."""
+    return {"regime": summary.get("regime"), "tilt_deg": summary.get("tilt_deg"),
+            "L_B_mm": summary.get("bundle_length_mm"), "R_B_mm": summary.get("bundle_radius_mm"),
+            "L_mm": summary.get("length_mm"), "waist_mm": summary.get("waist_mm"),
+            "theta_waist_deg": summary.get("theta_deg"), "alpha_f_deg": summary.get("alpha_deg"),
+            "diameter_mm": summary.get("diameter_mm"), "flags": ",".join(summary.get("flags") or [])}
+
+
+def _ct_scalars(summary: dict) -> dict:
+    """A CT scan's row: the scalars of its summary.json, R_B, phi, migration and the packing state."""
+    row = {}
     central, bundle = summary.get("central") or {}, summary.get("bundle") or {}
     fil = pd.DataFrame(summary.get("filaments") or [])
     d = summary.get("diameter_mm")
-    row.update(tilt_deg=(summary.get("axis") or {}).get("tilt_deg"), L_B_mm=bundle.get("length_mm"),
+    flags = summary.get("flags") or []
+    row.update(regime="bundle" if bundle else ("contact" if "bundle_too_short" in flags else "hyperboloid"),
+               tilt_deg=(summary.get("axis") or {}).get("tilt_deg"), L_B_mm=bundle.get("length_mm"),
                L_mm=summary.get("length_mm"), R_g_mm=central.get("R_g_mm"), R_min_mm=central.get("R_min_mm"),
                R_max_mm=central.get("R_max_mm"), diameter_mm=d,
                omega_rad_per_mm=summary.get("twist_rate_rad_per_mm"),
@@ -377,8 +447,9 @@ def _scan_row(label, n, theta, summary: dict | None, result: dict | None) -> dic
                omega_predicted_rad_per_mm=summary.get("predicted_twist_rate_rad_per_mm"),
                alpha_f_deg=summary.get("alpha_f_deg"), alpha_f_spread_deg=summary.get("alpha_f_spread_deg"),
                contacts_per_section=(summary.get("contacts") or {}).get("mean_per_section"),
-               flags=",".join(summary.get("flags") or []))
-    if row["R_max_mm"] is not None and d is not None and np.isfinite(row["R_max_mm"]):
+               flags=",".join(flags))
+    if row["regime"] != "hyperboloid" and row["R_max_mm"] is not None and d is not None and \
+            math.isfinite(row["R_max_mm"]):
         row["R_B_mm"] = row["R_max_mm"] + 0.5 * d  # the outer envelope, as a side image shows it
     if len(fil):
         if "phi_deg" in fil and fil.phi_deg.notna().any():
@@ -390,7 +461,7 @@ def _scan_row(label, n, theta, summary: dict | None, result: dict | None) -> dic
                 row[key] = pd.to_numeric(migration[col], errors="coerce").mean()
         if "r_mm" in fil and d is not None:
             row["packing_state"], row["inner_filaments"] = packing_state(fil.r_mm, d)
-    return {k: (np.nan if v is None else v) for k, v in row.items()}
+    return row
 
 
 def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
@@ -418,7 +489,8 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
     from . import model
 
     rows = []
-    for n, g in table[table.status == "done"].groupby("n"):
+    done = table[(table.status == "done") & (table.source != "radiogram")]
+    for n, g in done.groupby("n"):
         n = int(n)
         row = dict.fromkeys(["scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm",
                              "theta_c_deg", "theta_c_se_deg", "theta_c_ring_deg", "no_contact_last_deg",
@@ -481,16 +553,19 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def series_table(scans: pd.DataFrame, out, status: dict | None = None) -> pd.DataFrame:
-    """The series table from the per-scan ``summary.json`` files in ``out/scans/`` (one row per scan of
-    the manifest, in its order), with each scan's run status where known."""
+    """The series table from the per-scan ``summary.json`` (CT) and ``radiogram.json`` files in
+    ``out/scans/`` (one row per scan of the manifest, in its order), with each scan's run status where
+    known."""
     out = Path(out)
     status = status or {}
     rows = []
     for scan in scans.to_dict("records"):
         folder = out / "scans" / scan["label"]
-        summary = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else None
-        row = _scan_row(scan["label"], scan["n"], scan["theta_deg"], summary, status.get(scan["label"]))
-        if summary is not None and (folder / "contacts.csv").is_file():
+        saved = folder / RESULT_FILE[scan["command"]]
+        summary = json.loads(saved.read_text()) if saved.is_file() else None
+        row = _scan_row(scan["label"], scan["n"], scan["theta_deg"], scan["command"], summary,
+                        status.get(scan["label"]))
+        if summary is not None and scan["command"] == "analyze" and (folder / "contacts.csv").is_file():
             # slices where any two filaments touch, over the whole scan (a bundle shorter than 2 d is
             # reported as none, but its filaments touch: the scan is past contact)
             row["contact_slices"] = int(pd.read_csv(folder / "contacts.csv", usecols=["z"]).z.nunique())

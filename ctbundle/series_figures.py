@@ -3,8 +3,10 @@
 Each figure has one colour per n and its units on the axes: R_g, R_min and R_max against theta
 (Fig. "rbundle"); phi_i against r_i for every scan with the lines of Eq. (2) (Fig.
 "x_ray_inclination" a); measured against Eq. (2) phi_i for all scans with the unit line (b);
-alpha_f and phi_f against theta with their ranges shaded (Fig. "alpha"); L_B and R_B/d against theta
-(Fig. 3 b, c). Scans without a bundle (before contact) have no L_B, Omega_B or phi and are left out
+alpha_f and phi_f against theta with their ranges shaded (Fig. "alpha"); L, L_B and R_B/d against
+theta (Fig. 3) with the energy model's curves; the hyperboloid's waist before contact against
+R_0 cos(theta/2) (Fig. 2a). CT scans are filled markers joined by lines, radiograms (side views)
+open markers. Scans without a bundle (before contact) have no L_B, Omega_B or phi and are left out
 of those panels, not drawn as zero.
 """
 
@@ -22,7 +24,10 @@ FIGURES = {"radii_vs_theta.png": "R_g, R_min and R_max at the central section ag
            "phi_vs_r.png": "phi_i against r_i, with Eq. (2): tan(phi_i) = (theta - theta_c) r_i / L_B",
            "phi_vs_eq2.png": "measured phi_i against Eq. (2), every scan",
            "alpha_phi_vs_theta.png": "alpha_f and phi_f against theta (shaded: their ranges)",
-           "lengths_vs_theta.png": "L_B and R_B / d against theta"}
+           "lengths_vs_theta.png": "L, L_B and R_B / d against theta (filled: CT, open: radiograms; lines: "
+                                   "the energy model with each n's model parameters)",
+           "envelope_vs_theta.png": "before contact: the hyperboloid's waist against R_0 cos(theta/2) "
+                                    "(filled: R_g of CT scans, open: radiograms)"}
 
 
 def _colours(ns):
@@ -46,9 +51,13 @@ def draw_all(out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     table = pd.read_csv(out / "series.csv")
-    done = table[table.status == "done"].sort_values(["n", "theta_deg"])
+    if "source" not in table:  # a table written before radiograms joined the series
+        table["source"] = "ct"
+    finished = table[table.status == "done"].sort_values(["n", "theta_deg"])
+    done, sides = finished[finished.source != "radiogram"], finished[finished.source == "radiogram"]
     bundled = done[done.L_B_mm.notna()]  # phi_i and phi_f belong to a bundle (after contact)
     colours = _colours(table.n)
+    models = _model_curves(out, done)
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     written = []
@@ -128,15 +137,51 @@ def draw_all(out: Path) -> list[Path]:
         ax.legend(fontsize=7)
     save(fig, "alpha_phi_vs_theta.png")
 
-    # L_B and R_B / d against theta
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6))
-    for n, g in done.groupby("n"):
-        a1.plot(g.theta_deg, g.L_B_mm, "o-", color=colours[n], label=f"n = {n}")
-        a2.plot(g.theta_deg, g.R_B_mm / g.diameter_mm, "o-", color=colours[n], label=f"n = {n}")
+    # L, L_B and R_B / d against theta (Fig. 3), with the energy model
+    fig, (a0, a1, a2) = plt.subplots(1, 3, figsize=(13, 3.6))
+    for n in sorted(set(done.n) | set(sides.n)):
+        c, g, side = colours[n], done[done.n == n], sides[sides.n == n]
+        a0.plot(g.theta_deg, g.L_mm, "o-", color=c, label=f"n = {n}")
+        a1.plot(g.theta_deg, g.L_B_mm, "o-", color=c, label=f"n = {n}")
+        a2.plot(g.theta_deg, g.R_B_mm / g.diameter_mm, "o-", color=c, label=f"n = {n}")
+        a0.plot(side.theta_deg, side.L_mm, "o", mfc="none", color=c)
+        a1.plot(side.theta_deg, side.L_B_mm.where(side.L_B_mm > 0), "o", mfc="none", color=c)
+        a2.plot(side.theta_deg, side.R_B_mm / side.diameter_mm, "o", mfc="none", color=c)
+        if n in models:
+            m = models[n]
+            a0.plot(m.theta_deg, m.L_mm, "-", color=c, lw=0.8, alpha=0.6)
+            a1.plot(m.theta_deg, m.L_B_mm, "-", color=c, lw=0.8, alpha=0.6)
+            a2.plot(m.theta_deg, m.R_B_over_d, "-", color=c, lw=0.8, alpha=0.6)
+    a0.set(xlabel="theta (deg)", ylabel="L (mm)")
     a1.set(xlabel="theta (deg)", ylabel="L_B (mm)")
     a2.set(xlabel="theta (deg)", ylabel="R_B / d")
-    a1.legend(fontsize=7)
+    a0.plot([], [], "k-", lw=0.8, alpha=0.6, label="energy model")
+    a0.plot([], [], "ko", mfc="none", label="radiogram")
+    a0.legend(fontsize=7)
     save(fig, "lengths_vs_theta.png")
+
+    # the hyperboloid's waist before contact (Fig. 2a)
+    before = done[done.regime == "hyperboloid"]
+    side_before = sides[sides.regime == "hyperboloid"]
+    if len(before) or len(side_before):
+        from .series import contact_from_series
+
+        fits = contact_from_series(table).set_index("n") if len(before) else pd.DataFrame()
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for n in sorted(set(before.n) | set(side_before.n)):
+            c, g, side = colours[n], before[before.n == n], side_before[side_before.n == n]
+            ax.plot(g.theta_deg, g.R_g_mm, "o", color=c, label=f"n = {n}: CT")
+            ax.plot(side.theta_deg, side.waist_mm, "s", mfc="none", color=c, label=f"n = {n}: radiogram")
+            R0 = fits.R0_fit_mm.get(n, np.nan) if len(fits) else np.nan
+            if not np.isfinite(R0):
+                R0 = _clamp_radius(out, side.label)
+            if np.isfinite(R0):
+                theta = np.linspace(0.0, 180.0, 100)
+                ax.plot(theta, R0 * np.cos(np.radians(theta) / 2), "-", color=c, lw=0.8,
+                        label=f"R_0 cos(theta/2), R_0 = {R0:.2f} mm")
+        ax.set(xlabel="theta (deg)", ylabel="waist radius (mm)", title="the hyperboloid before contact")
+        ax.legend(fontsize=7)
+        save(fig, "envelope_vs_theta.png")
 
     page = out / "series.html"
     page.write_text(_html(table, fig_dir, out))
@@ -151,8 +196,53 @@ def _fmt(value) -> str:
     return html.escape(str(value))
 
 
+def _model_curves(out: Path, done: pd.DataFrame) -> dict:
+    """Per n, the energy model along theta (:func:`ctbundle.model.model_table`) with the model parameters
+    of that n's first CT scan (its summary.json): ``theta_deg, L_mm, L_B_mm`` (the bundle's projected
+    length, ``cL_B L / cL``: the helix and the fan-outs share one inclination, Eq. (24)) and
+    ``R_B_over_d``; empty where a scan has none."""
+    import json
+
+    from .model import ModelParams, model_table
+
+    curves = {}
+    for n, g in done.groupby("n"):
+        for label in g.label:
+            path = out / "scans" / label / "summary.json"
+            params = (json.loads(path.read_text()).get("model") or {}).get("parameters") if path.is_file() else None
+            if params:
+                break
+        else:
+            continue
+        try:
+            p = ModelParams(**params)
+            theta = np.radians(np.linspace(0.0, max(float(g.theta_deg.max()), 1.0), 120))
+            t = model_table(p, theta)
+        except (ValueError, TypeError, ArithmeticError):
+            continue
+        after = t.regime == "bundle"
+        L_B = np.where(after, t.bundle_curvilinear_mm * t.L_mm / np.hypot(t.L_mm, t.W_mm), np.nan)
+        curves[int(n)] = pd.DataFrame({"theta_deg": t.theta_deg, "L_mm": t.L_mm, "L_B_mm": L_B,
+                                       "R_B_over_d": np.where(after, p.bundle_radius() / p.d_mm, np.nan)})
+    return curves
+
+
+def _clamp_radius(out: Path, labels) -> float:
+    """The clamp radius recorded with a radiogram's results, NaN if none."""
+    import json
+
+    for label in labels:
+        path = out / "scans" / label / "radiogram.json"
+        if path.is_file():
+            value = (json.loads(path.read_text()).get("inputs") or {}).get("clamp_radius_mm")
+            if value:
+                return float(value)
+    return float("nan")
+
+
 def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
-    cols = ["label", "n", "theta_deg", "status", "L_B_mm", "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm",
+    cols = ["label", "source", "n", "theta_deg", "status", "regime", "L_B_mm", "L_mm", "waist_mm", "R_g_mm",
+            "R_min_mm", "R_max_mm", "R_B_mm",
             "omega_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "phi_mean_deg", "packing_state",
             "flags", "error"]
     head = "".join(f"<th>{c}</th>" for c in cols)

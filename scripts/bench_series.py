@@ -4,14 +4,17 @@
 
 Generates (once, into the cache folder; default ``~/.cache/ctbundle/series_phantoms``) the validation
 series of ``ctbundle.validate.make_phantom_series`` (n = 4 and 16; theta = 60, 120, 180, 240, 360, 720,
-1080 deg; 0.3 mm voxels, d = 8 voxels, CNR 8, 1 deg tilt), then in one process times
+1080 deg; 0.3 mm voxels, d = 8 voxels, CNR 8, 1 deg tilt; and each one's radiogram, SNR 20), then in
+one process times
 
-  (a) every scan analysed one after the other as ``ctbundle analyze`` does (the series' own options), and
+  (a) every scan analysed one after the other as ``ctbundle analyze`` (or ``ctbundle radiogram``) does,
+      with the series' own options, and
   (b) ``run_series`` on a local Dask cluster of ``--workers`` processes (default 2),
 
 and prints b/a (target <= 0.6 on 2 cores); then the series table against each phantom's truth (R_g,
-L_B, Omega_B, the ring or disordered state) and the contact angle from the series against the
-phantoms' own theta_c.
+L_B, Omega_B, the ring or disordered state), the contact angle from the series against the
+phantoms' own theta_c, and the radiograms' waist, L_B and R_B against the truth (targets: waist 2 %,
+L_B 5 % where not flagged bundle_too_short).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -50,7 +54,7 @@ def main(argv=None) -> None:
             start = time.perf_counter()
             for row in scans.itertuples():
                 with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-                    rc = ctbundle(["analyze", row.path, *row.argv, "--out", str(tmp / "one" / row.label)])
+                    rc = ctbundle([row.command, row.path, *row.argv, "--out", str(tmp / "one" / row.label)])
                 assert rc == 0, row.label
             t_one.append(time.perf_counter() - start)
             start = time.perf_counter()
@@ -64,8 +68,18 @@ def main(argv=None) -> None:
     print(f"ratio      b/a = {min(t_series) / min(t_one):.2f}  (target <= 0.6; per pair "
           f"{', '.join(f'{b / a:.2f}' for a, b in zip(t_one, t_series))})")
 
-    rows = []
-    for row in table.itertuples():
+    rows, sides = [], []
+    for row in table[table.source == "radiogram"].itertuples():
+        truth = json.loads((Path(args.cache) / Path(row.path).name.replace(".tif", ".json")).read_text())
+        nan = float("nan")
+        short = "bundle_too_short" in str(row.flags)
+        sides.append({"label": row.label, "regime": row.regime, "flags": row.flags if isinstance(row.flags, str) else "",
+                      "waist_err": row.waist_mm / truth["waist_mm"] - 1 if truth["waist_mm"] is not None else nan,
+                      "L_B_err": row.L_B_mm / truth["bundle_length_mm"] - 1 if truth["bundled"] else nan,
+                      "R_B_err": row.R_B_mm / truth["bundle_radius_mm"] - 1 if truth["bundled"] else nan,
+                      "alpha_err_deg": row.alpha_f_deg - truth["alpha_f_deg"] if not truth["bundled"] else nan,
+                      "bundled": truth["bundled"], "short": short})
+    for row in table[table.source != "radiogram"].itertuples():
         truth = PhantomTruth.load(Path(args.cache) / f"{row.label}.tif")
         state = "disordered" if truth.packing == "disordered" else "ring"
         rows.append({"label": row.label, "status": row.status, "R_g_err": row.R_g_mm / truth.R_g_mm - 1,
@@ -80,6 +94,15 @@ def main(argv=None) -> None:
           f"(0.05); Omega_B worst {acc.omega_err.abs().max():.4f} (0.02)")
     print(f"states     {int((acc.state == acc.state_truth).sum())} of {len(acc)} right; touching where the phantom "
           f"is past contact in {int((acc.touching == acc.bundled).sum())} of {len(acc)}")
+    side = pd.DataFrame(sides)
+    if len(side):
+        with pd.option_context("display.width", 200):
+            print(side.round(4).to_string(index=False))
+        unflagged = side[side.bundled & ~side.short & (side.regime == "bundle")]
+        print(f"radiograms waist worst {side.waist_err.abs().max():.4f} (target 0.02); L_B worst where not "
+              f"flagged short {unflagged.L_B_err.abs().max():.4f} (0.05, {len(unflagged)} scans; flagged short: "
+              f"{int(side.short.sum())}); R_B worst {side.R_B_err.abs().max():.4f}; generators' inclination "
+              f"worst {side.alpha_err_deg.abs().max():.2f} deg")
     for c in contact.itertuples():
         true = acc[acc.label.str.startswith(f"n{c.n}_")].theta_c_truth.iloc[0]
         print(f"n = {c.n:<3}    theta_c from {c.scans_before_contact} scans before contact: {c.theta_c_deg:.2f} "
