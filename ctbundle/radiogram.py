@@ -82,15 +82,18 @@ class Radiogram:
 
 
 def _pixel_size(value, name: str) -> tuple[float, float]:
-    if isinstance(value, str):
-        value = [v for v in value.replace(",", " ").split()]
-    sizes = np.atleast_1d(np.asarray(value, dtype=float)) if not isinstance(value, (list, tuple)) else \
-        np.asarray([float(v) for v in value])
-    if sizes.size == 1:
-        sizes = np.repeat(sizes, 2)
-    if sizes.size != 2 or not np.all(np.isfinite(sizes)) or np.any(sizes <= 0):
-        raise ValueError(f"{name} {value!r}: give the pixel size in mm, one positive number or dz,dx")
-    return float(sizes[0]), float(sizes[1])
+    """``(dz, dx)`` in mm from one number, a pair, or text ``"0.2"`` / ``"0.2,0.25"``."""
+    given = value
+    try:
+        parts = value.replace(",", " ").split() if isinstance(value, str) else np.atleast_1d(value).tolist()
+        sizes = [float(v) for v in parts]
+    except (TypeError, ValueError):
+        sizes = []
+    if len(sizes) == 1:
+        sizes = sizes * 2
+    if len(sizes) != 2 or not all(math.isfinite(v) and v > 0 for v in sizes):
+        raise ValueError(f"{name} {given!r}: give the pixel size in mm, one positive number or dz,dx")
+    return sizes[0], sizes[1]
 
 
 def is_radiogram(path) -> bool:
@@ -553,19 +556,26 @@ def _bundle_region(z, half, both, a, dz_axis) -> dict | None:
     mid = float(np.median(zz[narrow]))
     c = float(np.percentile(w[narrow], 95))
     z1, z2, k1, k2 = float(zz.min()), float(zz.max()), 0.0, 0.0
+    c_low = c_high = c
+    margin, window = 2.0 * a / dz_axis, 8.0 * a / dz_axis  # a diameter in, four diameters long
     for _ in range(4):
         below, above = zz <= mid, zz >= mid
         if below.sum() < 3 or above.sum() < 3:
             return None
-        z1, k1 = _fanout_end(zz[below], w[below], c, -1)
-        z2, k2 = _fanout_end(zz[above], w[above], c, +1)
-        margin = 2.0 * a / dz_axis
+        z1, k1 = _fanout_end(zz[below], w[below], c_low, -1)
+        z2, k2 = _fanout_end(zz[above], w[above], c_high, +1)
         core = (zz >= z1 + margin) & (zz <= z2 - margin)
         if core.sum() < 3:
             core = (zz >= z1) & (zz <= z2)
         if core.sum() < 3:
             return None
         c = float(np.max(w[core]))
+        # each fan-out rises from the bundle's width near its own end (the outer filaments' radius
+        # changes along the bundle as they migrate)
+        near_low = core & (zz <= z1 + margin + window)
+        near_high = core & (zz >= z2 - margin - window)
+        c_low = float(np.max(w[near_low])) if near_low.any() else c
+        c_high = float(np.max(w[near_high])) if near_high.any() else c
         mid = 0.5 * (z1 + z2)
     opened = [name for name, k, ze, end in (("low", k1, z1, zz.min()), ("high", k2, z2, zz.max()))
               if k <= 0.0 or abs(ze - end) < 1.0]

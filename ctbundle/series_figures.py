@@ -252,8 +252,11 @@ def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
         for c in cols:
             value = getattr(row, c)
             text = _fmt(value)
-            if c == "label" and (out / "scans" / str(value) / "report.html").is_file():
-                text = f'<a href="scans/{html.escape(str(value))}/report.html">{text}</a>'
+            if c == "label":
+                page = next((name for name in ("report.html", "radiogram.png")
+                             if (out / "scans" / str(value) / name).is_file()), None)
+                if page:
+                    text = f'<a href="scans/{html.escape(str(value))}/{page}">{text}</a>'
             cells.append(f"<td>{text}</td>")
         cls = "" if row.status == "done" else ' class="bad"'
         body.append(f"<tr{cls}>{''.join(cells)}</tr>")
@@ -284,7 +287,8 @@ td,th{{border:1px solid #ccc;padding:2px 5px;text-align:right}} tr.bad{{backgrou
 figure{{display:inline-block;margin:0.5em}} img{{max-width:560px}}</style></head><body>
 <h1>ctbundle series</h1>
 <p>{n_done} of {len(table)} scans analysed; scans without a bundle (before contact) have no L_B, Omega_B or phi.
-Each label links to the scan's own report.</p>
+Radiograms (source radiogram) give the side view's L_B and R_B after contact, the hyperboloid's waist, theta
+from it and L before. Each label links to the scan's own report (a radiogram's: its silhouette figure).</p>
 <div style="overflow-x:auto"><table><tr>{head}</tr>{''.join(body)}</table></div>
 {contact}
 {''.join(figures)}
