@@ -24,8 +24,9 @@ FIGURES = {"radii_vs_theta.png": "R_g, R_min and R_max at the central section ag
            "phi_vs_r.png": "phi_i against r_i, with Eq. (2): tan(phi_i) = (theta - theta_c) r_i / L_B",
            "phi_vs_eq2.png": "measured phi_i against Eq. (2), every scan",
            "alpha_phi_vs_theta.png": "alpha_f and phi_f against theta (shaded: their ranges)",
-           "lengths_vs_theta.png": "L, L_B and R_B / d against theta (filled: CT, open: radiograms; lines: "
-                                   "the energy model with each n's model parameters)",
+           "lengths_vs_theta.png": "L, L_B and R_B / d against theta (filled: CT, open: radiograms; thin lines: "
+                                   "the energy model with each n's model parameters, its R_B being the helix "
+                                   "radius it is given, not the outer surface a side view sees)",
            "envelope_vs_theta.png": "before contact: the hyperboloid's waist against R_0 cos(theta/2) "
                                     "(filled: R_g of CT scans, open: radiograms)"}
 
@@ -151,10 +152,11 @@ def draw_all(out: Path) -> list[Path]:
             m = models[n]
             a0.plot(m.theta_deg, m.L_mm, "-", color=c, lw=0.8, alpha=0.6)
             a1.plot(m.theta_deg, m.L_B_mm, "-", color=c, lw=0.8, alpha=0.6)
-            a2.plot(m.theta_deg, m.R_B_over_d, "-", color=c, lw=0.8, alpha=0.6)
+            a2.plot(m.theta_deg, m.R_B_over_d, "--", color=c, lw=0.8, alpha=0.6)
     a0.set(xlabel="theta (deg)", ylabel="L (mm)")
     a1.set(xlabel="theta (deg)", ylabel="L_B (mm)")
-    a2.set(xlabel="theta (deg)", ylabel="R_B / d")
+    a2.set(xlabel="theta (deg)", ylabel="R_B / d", title="dashed: the energy model's helix radius (a parameter)")
+    a2.title.set_fontsize(8)
     a0.plot([], [], "k-", lw=0.8, alpha=0.6, label="energy model")
     a0.plot([], [], "ko", mfc="none", label="radiogram")
     a0.legend(fontsize=7)
