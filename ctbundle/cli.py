@@ -724,8 +724,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     ser = sub.add_parser("series", help="analyse a series of scans in parallel (Dask): one table, the sweep figures",
                          description="Analyse every scan of MANIFEST (a CSV: path, filaments, theta_deg, optionally "
-                                     "voxel_size_mm, clamp_radius_mm, label and any analyze option as a column) as "
-                                     "`ctbundle analyze` does, into DIR/scans/<label>/, in parallel on a local Dask "
+                                     "voxel_size_mm, clamp_radius_mm, label, kind (ct or radiogram) and any analyze "
+                                     "option as a column) as `ctbundle analyze` (a radiogram: `ctbundle radiogram`) "
+                                     "does, into DIR/scans/<label>/, in parallel on a local Dask "
                                      "cluster or an existing one; write DIR/series.csv, DIR/contact.csv, DIR/figures/ "
                                      "and DIR/series.html. Scans whose results and inputs are unchanged are not redone.")
     ser.add_argument("manifest", nargs="?", help="the manifest CSV (not with --redraw)")

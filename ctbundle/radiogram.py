@@ -39,7 +39,7 @@ import json
 import math
 import os
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +66,11 @@ SMOOTH_ROWS_PX = 0.7
 # validation series); a bundle's flat waist between fan-outs leaves 0.13 d (a bundle of 2.6 d just
 # after contact) to 1.3 d
 HYPERBOLOID_RMS_D = 0.1
+# the two readings of the bundle's ends (the half-width's hinges and the fan-outs' lines) agree to
+# this fraction of L_B where both hold; beyond it L_B is flagged. Measured 2026-12-16 on 29 bundles of
+# both series and random phantoms: every L_B more than 5 % off but two (5.5 %, 8.4 %) disagree by more
+# than 5 %, and 8 of the 19 within 5 % do too (false alarms, mostly the lines' fit failing)
+ENDS_AGREE = 0.05
 
 SILHOUETTE_COLUMNS = ["z", "left_px", "right_px", "centre_px", "half_width_mm", "left_cut", "right_cut",
                       "model_left_px", "model_right_px"]
@@ -237,11 +242,13 @@ class RadiogramMeasurement:
     tilt_deg : the axis' tilt against the image rows (in the image plane).
     waist_mm, waist_se_mm : the hyperboloid's waist (the filament axes' closest approach, R_0 cos(theta/2))
         and its standard error from the fit's scatter (statistical only: the edge's own offset, from the
-        image's blur, is not in it; +0.02 to +0.13 mm at 0.3 mm pixels on the validation series).
+        image's blur, is not in it; +0.004 to +0.07 mm at 0.3 mm pixels on the validation series).
     slope, alpha_deg : the generators' slope k and inclination atan(k) to the axis (alpha_f before contact).
     theta_deg, length_mm : twist from the waist and clamp distance, given the clamp radius.
     hyperboloid_rms_px : RMS of the generators' fit to both edges.
     bundle_length_mm, bundle_radius_mm : L_B and R_B (the outer surface) after contact.
+    bundle_length_lines_mm : L_B read a second way, from the fan-outs' straight filaments; where it
+        disagrees with ``bundle_length_mm`` by more than ``ENDS_AGREE``, the flag ``bundle_ends_uncertain``.
     bundle_rows : (first, last) image row of the bundle region.
     flags, warnings : what limits the numbers above.
     """
@@ -264,6 +271,7 @@ class RadiogramMeasurement:
     length_mm: float = float("nan")
     hyperboloid_rms_px: float = float("nan")
     bundle_length_mm: float = float("nan")
+    bundle_length_lines_mm: float = float("nan")
     bundle_radius_mm: float = float("nan")
     bundle_rows: tuple = ()
     flags: list = field(default_factory=list)
@@ -271,8 +279,8 @@ class RadiogramMeasurement:
 
     def summary(self) -> dict:
         """The scalars as a JSON-ready dict (NaN as null)."""
-        out = {k: v for k, v in asdict(self).items() if k != "silhouette"}
-        out["bundle_rows"] = list(self.bundle_rows)
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "silhouette"}
+        out.update(pixel_size_mm=list(self.pixel_size_mm), bundle_rows=list(self.bundle_rows))
         return json.loads(json.dumps(out, default=float).replace("NaN", "null"))
 
 
@@ -360,6 +368,7 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     if SMOOTH_ROWS_PX:
         signal = ndimage.gaussian_filter1d(signal, SMOOTH_ROWS_PX, axis=0)
     noise_rows = noise / math.sqrt(2.0 * math.sqrt(math.pi) * SMOOTH_ROWS_PX) if SMOOTH_ROWS_PX else noise
+    # the filaments' peaks, looked for inward of where a row is surely inside one
     coarse = max(6.0 * noise_rows, 0.05 * float(np.percentile(signal, 99.9)))
     peaks = _first_peaks(signal, coarse)
     if len(peaks) < 10:
@@ -426,6 +435,27 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
             found.append(f"neither straight generators (RMS {gen['rms_px']:.1f} px) nor a bundle between two "
                          f"fan-outs explain the silhouette")
         else:
+            # a second reading of the ends, from the fan-outs' straight filaments (a hyperboloid of n lines
+            # tangent to the bundle, :func:`_fanout_end_lines`); where it disagrees with the first, the
+            # ends are uncertain
+            core = (z >= bundle["core"][0]) & (z <= bundle["core"][1]) & both
+            line = _robust_line(z[core], centre[core]) if core.sum() >= 3 else fit
+            axis = (line[1] * dx, line[0] * dx / dz)
+            ends = []
+            for side, zs, k, c in ((-1, bundle["ends"][0], bundle["slopes"][0], bundle["levels"][0]),
+                                   (+1, bundle["ends"][1], bundle["slopes"][1], bundle["levels"][1])):
+                # fan-out rows from past the rounded junction: the half-width a radius above the bundle's
+                beyond = np.flatnonzero(both & (side * (z - zs) > 0) & (half > c + a))
+                start = (z[beyond].max() if side < 0 else z[beyond].min()) if len(beyond) else zs
+                ze, _ = _fanout_end_lines(z, left, right, n, a, max(c - a, 0.1 * a), dz, dx, axis, side, start,
+                                          k / dz)
+                ends.append(ze)
+            lines_length = (ends[1] - ends[0]) * dz / math.cos(tilt)
+            result["bundle_length_lines_mm"] = lines_length
+            if not abs(lines_length / bundle["length_mm"] - 1.0) <= ENDS_AGREE:
+                flags.append("bundle_ends_uncertain")
+                found.append(f"the bundle's ends read from the fan-outs' lines give L_B = {lines_length:.1f} mm against "
+                             f"{bundle['length_mm']:.1f} mm from the silhouette's width: L_B is uncertain by that much")
             result.update(regime="bundle", bundle_length_mm=bundle["length_mm"],
                           bundle_radius_mm=bundle["radius_mm"],
                           bundle_rows=bundle["rows"])
@@ -580,7 +610,40 @@ def _bundle_region(z, half, both, a, dz_axis) -> dict | None:
     opened = [name for name, k, ze, end in (("low", k1, z1, zz.min()), ("high", k2, z2, zz.max()))
               if k <= 0.0 or abs(ze - end) < 1.0]
     return {"length_mm": (z2 - z1) * dz_axis, "radius_mm": c, "rows": (int(round(z1)), int(round(z2))),
-            "open": opened}
+            "open": opened, "ends": (z1, z2), "slopes": (k1, k2), "levels": (c_low, c_high),
+            "core": (float(zz[core].min()), float(zz[core].max()))}
+
+
+def _fanout_end_lines(z, left, right, n, a, R_w, dz, dx, axis, side: int, z_start: float, slope: float):
+    """Where one fan-out leaves the bundle, from its straight filaments.
+
+    The paper's fan-outs are straight lines tangent to the bundle where they leave it: the n lines of
+    one fan-out are the generators of a hyperboloid whose waist, of radius R_w (the outer filaments'
+    radius), is the bundle's end. Fitted (:func:`_generator_edges`) to the edges of the rows beyond
+    ``z_start`` (on ``side``: -1 low z, +1 high z), with the axis (``axis``: x0 mm, slope) and R_w
+    fixed, free the slope k, the waist's height and the phase: a discrete fan-out (n = 2 to 5: lines
+    that cross in view) is modelled as it is, not as a smooth envelope. Returns ``(z_w, rms_px)``,
+    the end in rows."""
+    rows = (side * (z - z_start) > 0) & (np.isfinite(left) | np.isfinite(right))
+    if rows.sum() < 6:
+        return float("nan"), float("inf")
+    zmm = z[rows] * dz
+    lm, rm = left[rows] * dx, right[rows] * dx
+    has_l, has_r = np.isfinite(lm), np.isfinite(rm)
+    x0, tx = axis
+
+    def residual(p):
+        lo, hi = _generator_edges((x0, tx, R_w, p[0], p[1], p[2]), zmm, n, a)
+        return np.concatenate([(lo - lm)[has_l], (hi - rm)[has_r]]) / dx
+
+    best = None
+    span = 2.0 * np.pi / max(n, 1)
+    for psi0 in np.linspace(0.0, span, 12, endpoint=False):
+        sol = optimize.least_squares(residual, [max(slope, 0.05), z_start * dz, psi0], loss="soft_l1", f_scale=0.5,
+                                     bounds=([1e-3, -np.inf, -np.inf], [10.0, np.inf, np.inf]), max_nfev=300)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    return float(best.x[1] / dz), float(np.sqrt(np.mean(best.fun**2)))
 
 
 def write_results(measurement: RadiogramMeasurement, out, *, force: bool = False, inputs: dict | None = None,

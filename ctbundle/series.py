@@ -1,10 +1,10 @@
-"""A series of scans over theta and n: one ``ctbundle analyze`` per scan, in parallel on Dask, one table.
+"""A series of scans over theta and n: one ``ctbundle analyze`` (or ``radiogram``) per scan, on Dask, one table.
 
 The paper's findings are about how the structure changes with the applied twist theta and with n
 (R_g, R_min and R_max against theta, phi_i against r_i, alpha_f and phi_f against theta, L_B and R_B).
 :func:`run_series` takes a manifest of scans, analyses each one exactly as ``ctbundle analyze``
 does (the same command, in a Dask worker) into ``DIR/scans/<label>/``, and gathers the scalars of
-every scan's ``summary.json`` into ``DIR/series.csv`` and the contact angle and radial instability
+every scan's ``summary.json`` (a radiogram's ``radiogram.json``) into ``DIR/series.csv`` and the contact angle and radial instability
 per n into ``DIR/contact.csv`` (:func:`contact_from_series`); :func:`draw_series` draws the sweep figures
 and ``DIR/series.html`` from the saved table and per-scan results.
 
@@ -170,9 +170,8 @@ def read_manifest(path) -> pd.DataFrame:
         try:
             if command == "analyze":
                 args = _parse(parser, [str(volume), *argv, "--out", "unused"])
-                vol = read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
-                                  byteorder=args.byteorder, offset=args.offset, key=args.key)
-                del vol
+                read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
+                            byteorder=args.byteorder, offset=args.offset, key=args.key)  # it opens
             else:
                 from .radiogram import read_radiogram
 

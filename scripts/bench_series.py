@@ -1,6 +1,6 @@
 """Speed and accuracy of a series: the paper's sweep on phantoms, on Dask against one scan after another.
 
-    python scripts/bench_series.py [--cache DIR] [--workers N]
+    python scripts/bench_series.py [--cache DIR] [--workers N] [--no-radiograms]
 
 Generates (once, into the cache folder; default ``~/.cache/ctbundle/series_phantoms``) the validation
 series of ``ctbundle.validate.make_phantom_series`` (n = 4 and 16; theta = 60, 120, 180, 240, 360, 720,
@@ -41,9 +41,10 @@ def main(argv=None) -> None:
     parser.add_argument("--cache", default=str(Path.home() / ".cache" / "ctbundle" / "series_phantoms"))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=2, help="timed runs of each, interleaved; the best counts (2)")
+    parser.add_argument("--no-radiograms", action="store_true", help="the CT scans only")
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    manifest = make_phantom_series(args.cache)
+    manifest = make_phantom_series(args.cache, radiograms=not args.no_radiograms)
     print(f"phantoms   {args.cache} ({time.perf_counter() - start:.0f} s, generated once)")
     scans = read_manifest(manifest)
     # this machine's speed drifts by tens of per cent between minutes: (a) and (b) alternate, best of each

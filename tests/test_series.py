@@ -2,7 +2,6 @@
 truth, reuse, failures kept in the table, the same table for 1 and 2 workers, the command line."""
 
 import json
-import warnings
 
 import numpy as np
 import pandas as pd
@@ -75,13 +74,13 @@ def test_series_measures_the_phantoms(series):
         else:
             assert np.isnan(row.L_B_mm) and "no_bundle" in row.flags and row.regime == "hyperboloid"
             assert np.isnan(row.R_B_mm)  # no bundle, no bundle radius
-    # the side views: the waist before contact within 2 %; L_B after: ctbundle's target is 5 %, met for
-    # n = 4 and 16, missed for n = 8 (+5.3 % at 720 deg, +8.5 % at 360 on 2026-12-16: the ends are found
-    # up to a millimetre beyond the phantom's, where its fan-outs round into the bundle); asserted at 6 %
+    # the side views: the waist before contact within 2 %; L_B after within 5 % or flagged (n = 8 at 720
+    # deg is 5.3 % long on 2026-12-16, flagged bundle_ends_uncertain: its two readings disagree)
     for row in table[table.source == "radiogram"].itertuples():
         truth = truths[row.label]
         if truth["bundled"]:
-            assert row.regime == "bundle" and abs(row.L_B_mm / truth["bundle_length_mm"] - 1) < 0.06, row.label
+            assert row.regime == "bundle", row.label
+            assert abs(row.L_B_mm / truth["bundle_length_mm"] - 1) < 0.05 or "bundle_ends_uncertain" in row.flags
             assert abs(row.R_B_mm / truth["bundle_radius_mm"] - 1) < 0.06, row.label
         else:
             assert row.regime == "hyperboloid" and abs(row.waist_mm / truth["waist_mm"] - 1) < 0.02, row.label

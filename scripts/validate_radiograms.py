@@ -1,0 +1,124 @@
+"""Radiograms against their truth, on cases drawn at random from wide ranges, from both generators.
+
+    python scripts/validate_radiograms.py [--cases K] [--seed S] [--out table.csv]
+
+(1) K side views of straight filaments before contact built the second way
+(``ctbundle.validate.straight_filament_radiogram``: exact line integrals, no voxels): n 2-16, R_0
+12-30 mm, L 60-150 mm, d 1.5-3.5 mm, pixels of d/12 to d/5, tilts up to 3 deg, any phase, SNR 8-40,
+theta up to where the waist is a diameter outside the ring's contact radius;
+(2) K side views of ctbundle's voxel phantoms (``ctbundle.radiogram.phantom_radiogram``): n 2-16,
+theta 30-1440 deg, pixels of d/10 to d/6, tilts up to 3 deg, migration up to 0.3 mm, SNR 10-40.
+
+Prints per case the error of the waist (target 2 %) or L_B (target 5 %) and the flags, and counts
+the silent misses: a number outside its target with no flag saying why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import warnings
+
+import numpy as np
+import pandas as pd
+
+from ctbundle.phantom import PhantomParams
+from ctbundle.radiogram import measure_radiogram, phantom_radiogram
+from ctbundle.validate import straight_filament_radiogram
+
+WAIST_TARGET, LENGTH_TARGET = 0.02, 0.05
+# flags that say a number is uncertain (a silent miss is a miss without one of them)
+WARNING_FLAGS = {"bundle_too_short", "bundle_ends_uncertain", "at_contact", "noisy_edges", "cut_by_image_edge", "waist_at_image_end",
+                 "bundle_reaches_image_low", "bundle_reaches_image_high", "no_bundle_region"}
+
+
+def straight_case(rng) -> dict:
+    n = int(rng.integers(2, 17))
+    d = float(rng.uniform(1.5, 3.5))
+    R0 = float(rng.uniform(12, 30))
+    ring = d / (2 * math.sin(math.pi / n))
+    top = 2 * math.degrees(math.acos(min((ring + d) / R0, 1.0)))
+    return dict(n=n, theta_deg=float(rng.uniform(10, top)), clamp_radius_mm=R0, length_mm=float(rng.uniform(60, 150)),
+                diameter_mm=d, pixel_mm=d / float(rng.uniform(5, 12)), tilt_deg=float(rng.uniform(-3, 3)),
+                phase_deg=float(rng.uniform(0, 360)), snr=float(rng.uniform(8, 40)))
+
+
+def phantom_case(rng) -> dict:
+    d = 2.5
+    return dict(n=int(rng.integers(2, 17)), theta_deg=float(rng.uniform(30, 1440)), pixel_mm=d / float(rng.uniform(6, 10)),
+                tilt_deg=float(rng.uniform(0, 3)), migration_mm=float(rng.uniform(0, 0.3)), snr=float(rng.uniform(10, 40)))
+
+
+def score(m, truth) -> dict:
+    flags = set(m.flags)
+    if not truth["bundled"]:
+        err, target = m.waist_mm / truth["waist_mm"] - 1 if np.isfinite(m.waist_mm) else np.nan, WAIST_TARGET
+        quantity = "waist"
+    else:
+        err, target = (m.bundle_length_mm / truth["bundle_length_mm"] - 1 if truth["bundle_length_mm"] > 0
+                       else np.nan), LENGTH_TARGET
+        quantity = "L_B"
+    meets = bool(np.isfinite(err) and abs(err) <= target)
+    return {"quantity": quantity, "regime": m.regime, "error": err, "meets": meets,
+            "flagged": bool(flags & WARNING_FLAGS), "flags": ",".join(m.flags)}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", type=int, default=20, help="cases per generator (20)")
+    parser.add_argument("--seed", type=int, default=2026)
+    parser.add_argument("--out", help="write the table (CSV)")
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    rows = []
+    start = time.perf_counter()
+    for k in range(args.cases):
+        c = straight_case(rng)
+        image, pixel, truth = straight_filament_radiogram(
+            c["n"], c["theta_deg"], clamp_radius_mm=c["clamp_radius_mm"], length_mm=c["length_mm"],
+            diameter_mm=c["diameter_mm"], pixel_mm=c["pixel_mm"], tilt_deg=c["tilt_deg"], phase_deg=c["phase_deg"],
+            snr=c["snr"], rng=k)
+        try:
+            m = measure_radiogram(image, pixel, n_filaments=c["n"], diameter_mm=c["diameter_mm"],
+                                  clamp_radius_mm=c["clamp_radius_mm"])
+            rows.append({"generator": "straight", "case": k, **c, **score(m, truth)})
+        except ValueError as exc:
+            rows.append({"generator": "straight", "case": k, **c, "error": np.nan, "meets": False, "flagged": True,
+                         "flags": f"refused: {exc}"})
+    for k in range(args.cases):
+        c = phantom_case(rng)
+        params = PhantomParams(n_filaments=c["n"], theta_deg=c["theta_deg"], voxel_size_mm=c["pixel_mm"],
+                               tilt_deg=c["tilt_deg"], migration_amplitude_mm=c["migration_mm"],
+                               length_mm=None if c["theta_deg"] <= 180 else 80.0)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                image, pixel, truth = phantom_radiogram(params, rng=k, snr=c["snr"])
+        except ValueError as exc:  # a geometry the phantom cannot build (drawn out of its range)
+            print(f"phantom case {k}: not built ({exc})")
+            continue
+        try:
+            m = measure_radiogram(image, pixel, n_filaments=c["n"], diameter_mm=2.5, clamp_radius_mm=20.0)
+            rows.append({"generator": "voxel", "case": k, **c, **score(m, truth)})
+        except ValueError as exc:
+            rows.append({"generator": "voxel", "case": k, **c, "error": np.nan, "meets": False, "flagged": True,
+                         "flags": f"refused: {exc}"})
+    table = pd.DataFrame(rows)
+    with pd.option_context("display.width", 220, "display.max_columns", 30):
+        print(table.round(3).to_string(index=False))
+    for gen, g in table.groupby("generator"):
+        silent = g[~g.meets & ~g.flagged]
+        print(f"{gen:<9} {int(g.meets.sum())} of {len(g)} within target; flagged {int(g.flagged.sum())}; "
+              f"silent misses {len(silent)}" + (f" (cases {', '.join(str(c) for c in silent.case)})" if len(silent) else ""))
+        for q, h in g.groupby("quantity"):
+            ok = h[~h.flagged]
+            print(f"          {q}: unflagged {len(ok)}, |error| median {ok.error.abs().median():.4f}, "
+                  f"max {ok.error.abs().max():.4f}")
+    print(f"time       {time.perf_counter() - start:.0f} s")
+    if args.out:
+        table.to_csv(args.out, index=False)
+
+
+if __name__ == "__main__":
+    main()
