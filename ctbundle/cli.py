@@ -256,9 +256,12 @@ def _cmd_radiogram(args) -> int:
     print(f"silhouette   edges in {int(m.silhouette.left_px.notna().sum())} (left) and "
           f"{int(m.silhouette.right_px.notna().sum())} (right) of {len(m.silhouette)} rows; axis tilt "
           f"{m.tilt_deg:.2f} deg in the image")
-    if m.regime == "hyperboloid":
-        line = (f"hyperboloid  waist {m.waist_mm:.3f} +- {m.waist_se_mm:.3f} mm, generators at {m.alpha_deg:.2f} deg "
-                f"to the axis (fit RMS {m.hyperboloid_rms_px:.2f} px)")
+    if m.regime == "hyperboloid" and not np.isfinite(m.waist_mm):
+        print(f"hyperboloid  straight filaments (fit RMS {m.hyperboloid_rms_px:.2f} px); the waist is not measurable "
+              f"from one view of {m.n_filaments}")
+    elif m.regime == "hyperboloid":
+        line = (f"hyperboloid  waist {m.waist_mm:.3f} +- {m.waist_se_mm:.3f} mm (statistical), generators at "
+                f"{m.alpha_deg:.2f} deg to the axis (fit RMS {m.hyperboloid_rms_px:.2f} px)")
         if np.isfinite(m.theta_deg):
             line += f"; with R_0 = {args.clamp_radius:g} mm: theta = {m.theta_deg:.1f} deg, L = {m.length_mm:.2f} mm"
         print(line)

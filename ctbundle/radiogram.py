@@ -411,15 +411,23 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
         result.update(regime="hyperboloid", waist_mm=R_w, waist_se_mm=gen["waist_se_mm"], slope=k,
                       alpha_deg=math.degrees(math.atan(k)), bundle_length_mm=0.0,
                       tilt_deg=math.degrees(math.atan(gen["axis_slope"])))
+        if n < 3:
+            # two lines symmetric about the axis show only R_w cos(psi) and k sin(psi) from one side
+            result.update(waist_mm=float("nan"), waist_se_mm=float("nan"), slope=float("nan"),
+                          alpha_deg=float("nan"))
+            flags.append("waist_not_measurable")
+            found.append(f"{n} filament(s) seen from one side do not tell the waist from the view angle: the "
+                         f"waist needs a second view at another angle (or n >= 3)")
+            R_w = float("nan")
         ring = diameter_mm / (2.0 * math.sin(math.pi / n)) if n >= 2 else 0.0
-        if R_w <= ring + 0.25 * diameter_mm:
+        if R_w <= ring + 0.25 * diameter_mm:  # False for NaN
             flags.append("at_contact")
             found.append(f"the waist {R_w:.2f} mm is within d/4 of where the ring of {n} closes ({ring:.2f} mm): "
                          f"the filaments touch or nearly, a bundle may have begun")
         if gen["at_image_end"]:
             flags.append("waist_at_image_end")
             found.append("the waist lies at the image's end: the hyperboloid is fitted from one side only")
-        if clamp_radius_mm is not None:
+        if clamp_radius_mm is not None and math.isfinite(R_w):
             R0 = float(clamp_radius_mm)
             if R_w < R0:
                 result.update(theta_deg=math.degrees(2.0 * math.acos(R_w / R0)),

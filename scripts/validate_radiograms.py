@@ -29,7 +29,7 @@ from ctbundle.validate import straight_filament_radiogram
 
 WAIST_TARGET, LENGTH_TARGET = 0.02, 0.05
 # flags that say a number is uncertain (a silent miss is a miss without one of them)
-WARNING_FLAGS = {"bundle_too_short", "bundle_ends_uncertain", "at_contact", "noisy_edges", "cut_by_image_edge", "waist_at_image_end",
+WARNING_FLAGS = {"bundle_too_short", "bundle_ends_uncertain", "waist_not_measurable", "at_contact", "noisy_edges", "cut_by_image_edge", "waist_at_image_end",
                  "bundle_reaches_image_low", "bundle_reaches_image_high", "no_bundle_region"}
 
 

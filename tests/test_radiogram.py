@@ -78,6 +78,14 @@ def test_the_waist_from_straight_tubes_built_a_second_way(n, theta, tilt, phase)
     assert m.tilt_deg == pytest.approx(tilt, abs=0.3)  # from the generators, right for odd n too
 
 
+def test_two_filaments_seen_from_one_side_give_no_waist():
+    """Two lines symmetric about the axis show R_w cos(psi) only: NaN and a flag, not a number."""
+    image, pixel, truth = straight_filament_radiogram(2, 90, phase_deg=30, rng=3)
+    m = measure_radiogram(image, pixel, n_filaments=2, diameter_mm=2.5, clamp_radius_mm=20.0)
+    assert m.regime == "hyperboloid" and "waist_not_measurable" in m.flags
+    assert np.isnan(m.waist_mm) and np.isnan(m.theta_deg) and np.isnan(m.length_mm)
+
+
 def test_a_transmission_image_gives_the_same_waist():
     image, pixel, truth = straight_filament_radiogram(5, 120, rng=2)
     bright = measure_radiogram(image, pixel, n_filaments=5, diameter_mm=2.5)
