@@ -478,6 +478,7 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
       the three standard errors (the scatter only: a bias of the measured diameter is not in it; on
       the validation series d came out 1.2% small at 8 voxels and theta_c 0.4 deg high for n = 16
       against an error bar of 0.04 deg). This is the contact the phantoms are built with.
+    * ``theta_c_eq1_deg``: the paper's Eq. (1) with the same R0_fit, L0_fit and diameter, for comparison.
     * ``theta_c_ring_deg``: where the ring closes in the slice, ``2 R sin(pi/n) = d`` with
       R = R0_fit cos(theta/2) (ignores the filaments' inclination, which brings neighbours closer in
       3D than in the slice: 2.8 deg late for n = 16 on the validation series, 0.4 deg for n = 4).
@@ -492,8 +493,9 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
     for n, g in done.groupby("n"):
         n = int(n)
         row = dict.fromkeys(["scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm",
-                             "theta_c_deg", "theta_c_se_deg", "theta_c_ring_deg", "no_contact_last_deg",
-                             "contact_first_deg", "ring_last_deg", "disordered_first_deg"], np.nan)
+                             "theta_c_deg", "theta_c_se_deg", "theta_c_eq1_deg", "theta_c_ring_deg",
+                             "no_contact_last_deg", "contact_first_deg", "ring_last_deg", "disordered_first_deg"],
+                            np.nan)
         row["n"] = n
         touching = g.contact_slices.fillna(0) > 0
         before = g[~touching & g.R_g_mm.notna()]
@@ -529,6 +531,8 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
                 except ValueError:
                     value = np.nan
                 row["theta_c_deg"] = value
+                with contextlib.suppress(ValueError):
+                    row["theta_c_eq1_deg"] = math.degrees(model.contact_angle_eq1(n, d_mean, R0, L0))
                 if np.isfinite(value) and np.isfinite(R0_se) and np.isfinite(L0_se):
                     parts = []
                     for k, (x, se) in enumerate(((d_mean, d_se), (R0, R0_se), (L0, L0_se))):
@@ -546,8 +550,8 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
                 row["disordered_first_deg"] = float(later.theta_deg.min())
         rows.append(row)
     columns = ["n", "scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm", "theta_c_deg",
-               "theta_c_se_deg", "theta_c_ring_deg", "no_contact_last_deg", "contact_first_deg", "ring_last_deg",
-               "disordered_first_deg"]
+               "theta_c_se_deg", "theta_c_eq1_deg", "theta_c_ring_deg", "no_contact_last_deg", "contact_first_deg",
+               "ring_last_deg", "disordered_first_deg"]
     return pd.DataFrame(rows, columns=columns)
 
 

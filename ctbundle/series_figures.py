@@ -54,6 +54,7 @@ def draw_all(out: Path) -> list[Path]:
     table = pd.read_csv(out / "series.csv")
     if "source" not in table:  # a table written before radiograms joined the series
         table["source"] = "ct"
+        table["regime"] = np.where(table.L_B_mm.notna(), "bundle", "hyperboloid")
     finished = table[table.status == "done"].sort_values(["n", "theta_deg"])
     done, sides = finished[finished.source != "radiogram"], finished[finished.source == "radiogram"]
     bundled = done[done.L_B_mm.notna()]  # phi_i and phi_f belong to a bundle (after contact)
