@@ -436,48 +436,56 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
                 found.append(f"the waist {R_w:.2f} mm is not inside the clamp radius {R0:g} mm")
                 flags.append("waist_outside_clamps")
     else:
-        bundle = _bundle_region(z, half, both, a, dz / math.cos(tilt))
-        if bundle is None:
-            result["regime"] = "unclear"
-            flags.append("no_bundle_region")
-            found.append(f"neither straight generators (RMS {gen['rms_px']:.1f} px) nor a bundle between two "
-                         f"fan-outs explain the silhouette")
-        else:
-            # a second reading of the ends, from the fan-outs' straight filaments (a hyperboloid of n lines
-            # tangent to the bundle, :func:`_fanout_end_lines`); where it disagrees with the first, the
-            # ends are uncertain
-            core = (z >= bundle["core"][0]) & (z <= bundle["core"][1]) & both
-            line = _robust_line(z[core], centre[core]) if core.sum() >= 3 else fit
-            axis = (line[1] * dx, line[0] * dx / dz)
-            ends = []
-            for side, zs, k, c in ((-1, bundle["ends"][0], bundle["slopes"][0], bundle["levels"][0]),
-                                   (+1, bundle["ends"][1], bundle["slopes"][1], bundle["levels"][1])):
-                # fan-out rows from past the rounded junction: the half-width a radius above the bundle's
-                beyond = np.flatnonzero(both & (side * (z - zs) > 0) & (half > c + a))
-                start = (z[beyond].max() if side < 0 else z[beyond].min()) if len(beyond) else zs
-                ze, _ = _fanout_end_lines(z, left, right, n, a, max(c - a, 0.1 * a), dz, dx, axis, side, start,
-                                          k / dz)
-                ends.append(ze)
-            lines_length = (ends[1] - ends[0]) * dz / math.cos(tilt)
-            result["bundle_length_lines_mm"] = lines_length
-            if not abs(lines_length / bundle["length_mm"] - 1.0) <= ENDS_AGREE:
-                flags.append("bundle_ends_uncertain")
-                found.append(f"the bundle's ends read from the fan-outs' lines give L_B = {lines_length:.1f} mm against "
-                             f"{bundle['length_mm']:.1f} mm from the silhouette's width: L_B is uncertain by that much")
-            result.update(regime="bundle", bundle_length_mm=bundle["length_mm"],
-                          bundle_radius_mm=bundle["radius_mm"],
-                          bundle_rows=bundle["rows"])
-            for side in bundle["open"]:
-                flags.append(f"bundle_reaches_image_{side}")
-                found.append(f"the bundle runs to the image's {side} end: L_B is a lower bound")
-            if bundle["length_mm"] < 2.0 * bundle["radius_mm"]:
-                # a side view finds each end to about a bundle radius (the fan-outs rise slowly from it,
-                # and the filament leaving need not be at the silhouette): 4-31 % off on the validation
-                # series' bundles shorter than their diameter, 1-4 % on the longer ones
-                flags.append("bundle_too_short")
-                found.append(f"the bundle region is {bundle['length_mm']:.1f} mm, shorter than its diameter "
-                             f"{2 * bundle['radius_mm']:.1f} mm: its L_B is uncertain to about a radius")
+        updates, more_flags, more_found = _measure_bundle(z, left, right, half, both, centre, fit, n, a, dz, dx, tilt,
+                                                          gen["rms_px"])
+        result.update(updates)
+        flags += more_flags
+        found += more_found
     return RadiogramMeasurement(flags=flags, warnings=found, **result)
+
+
+def _measure_bundle(z, left, right, half, both, centre, fit, n, a, dz, dx, tilt, generators_rms_px):
+    """After contact: the bundle region (:func:`_bundle_region`), L_B read twice, R_B, and the flags.
+    Returns (the measurement's fields, flags, warnings)."""
+    flags, found = [], []
+    bundle = _bundle_region(z, half, both, a, dz / math.cos(tilt))
+    if bundle is None:
+        flags.append("no_bundle_region")
+        found.append(f"neither straight generators (RMS {generators_rms_px:.1f} px) nor a bundle between two "
+                     f"fan-outs explain the silhouette")
+        return {"regime": "unclear"}, flags, found
+    # a second reading of the ends, from the fan-outs' straight filaments (a hyperboloid of n lines
+    # tangent to the bundle, :func:`_fanout_end_lines`); where it disagrees with the first, the
+    # ends are uncertain
+    core = (z >= bundle["core"][0]) & (z <= bundle["core"][1]) & both
+    line = _robust_line(z[core], centre[core]) if core.sum() >= 3 else fit
+    axis = (line[1] * dx, line[0] * dx / dz)
+    ends = []
+    for side, zs, k, c in ((-1, bundle["ends"][0], bundle["slopes"][0], bundle["levels"][0]),
+                           (+1, bundle["ends"][1], bundle["slopes"][1], bundle["levels"][1])):
+        # fan-out rows from past the rounded junction: the half-width a radius above the bundle's
+        beyond = np.flatnonzero(both & (side * (z - zs) > 0) & (half > c + a))
+        start = (z[beyond].max() if side < 0 else z[beyond].min()) if len(beyond) else zs
+        ze, _ = _fanout_end_lines(z, left, right, n, a, max(c - a, 0.1 * a), dz, dx, axis, side, start, k / dz)
+        ends.append(ze)
+    lines_length = (ends[1] - ends[0]) * dz / math.cos(tilt)
+    if not abs(lines_length / bundle["length_mm"] - 1.0) <= ENDS_AGREE:
+        flags.append("bundle_ends_uncertain")
+        found.append(f"the bundle's ends read from the fan-outs' lines give L_B = {lines_length:.1f} mm against "
+                     f"{bundle['length_mm']:.1f} mm from the silhouette's width: L_B is uncertain by that much")
+    for side in bundle["open"]:
+        flags.append(f"bundle_reaches_image_{side}")
+        found.append(f"the bundle runs to the image's {side} end: L_B is a lower bound")
+    if bundle["length_mm"] < 2.0 * bundle["radius_mm"]:
+        # a side view finds each end to about a bundle radius (the fan-outs rise slowly from it, and the
+        # filament leaving need not be at the silhouette): 8-32 % off on the validation series' bundles
+        # shorter than their diameter, within 4 % on the longer ones
+        flags.append("bundle_too_short")
+        found.append(f"the bundle region is {bundle['length_mm']:.1f} mm, shorter than its diameter "
+                     f"{2 * bundle['radius_mm']:.1f} mm: its L_B is uncertain to about a radius")
+    fields_ = {"regime": "bundle", "bundle_length_mm": bundle["length_mm"], "bundle_length_lines_mm": lines_length,
+               "bundle_radius_mm": bundle["radius_mm"], "bundle_rows": bundle["rows"]}
+    return fields_, flags, found
 
 
 def _robust_line(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -523,17 +531,9 @@ def _fit_generators(z, left, right, both, n, a, dz, dx, line) -> dict:
         lo, hi = _generator_edges(p, zmm, n, a)
         return np.concatenate([(lo - lm)[has_l], (hi - rm)[has_r]]) / dx
 
-    best = None
-    span = 2.0 * np.pi / max(n, 1)
-    for psi0 in np.linspace(0.0, span, 12, endpoint=False):
-        try:
-            sol = optimize.least_squares(residual, [x0, tx, R_w0, k_start, z_w0, psi0], loss="soft_l1", f_scale=0.5,
-                                         bounds=([-np.inf, -np.inf, 0.0, 0.0, -np.inf, -np.inf],
-                                                 [np.inf, np.inf, np.inf, 10.0, np.inf, np.inf]), max_nfev=400)
-        except ValueError:
-            continue
-        if best is None or sol.cost < best.cost:
-            best = sol
+    best = _best_over_phases(residual, [x0, tx, R_w0, k_start, z_w0, 0.0], n,
+                             ([-np.inf, -np.inf, 0.0, 0.0, -np.inf, -np.inf], [np.inf, np.inf, np.inf, 10.0, np.inf, np.inf]),
+                             max_nfev=400)
     if best is None:
         return {"rms_px": float("inf")}
     res = best.fun
@@ -644,14 +644,26 @@ def _fanout_end_lines(z, left, right, n, a, R_w, dz, dx, axis, side: int, z_star
         lo, hi = _generator_edges((x0, tx, R_w, p[0], p[1], p[2]), zmm, n, a)
         return np.concatenate([(lo - lm)[has_l], (hi - rm)[has_r]]) / dx
 
+    best = _best_over_phases(residual, [max(slope, 0.05), z_start * dz, 0.0], n,
+                             ([1e-3, -np.inf, -np.inf], [10.0, np.inf, np.inf]), max_nfev=300)
+    if best is None:
+        return float("nan"), float("inf")
+    return float(best.x[1] / dz), float(np.sqrt(np.mean(best.fun**2)))
+
+
+def _best_over_phases(residual, start: list, n: int, bounds, *, max_nfev: int):
+    """``scipy.optimize.least_squares`` (soft L1, 0.5 px) from 12 phases of the n generators (the last
+    parameter of ``start``) over one period 2 pi / n; the solution of least cost, None if none ran."""
     best = None
-    span = 2.0 * np.pi / max(n, 1)
-    for psi0 in np.linspace(0.0, span, 12, endpoint=False):
-        sol = optimize.least_squares(residual, [max(slope, 0.05), z_start * dz, psi0], loss="soft_l1", f_scale=0.5,
-                                     bounds=([1e-3, -np.inf, -np.inf], [10.0, np.inf, np.inf]), max_nfev=300)
+    for psi0 in np.linspace(0.0, 2.0 * np.pi / max(n, 1), 12, endpoint=False):
+        try:
+            sol = optimize.least_squares(residual, [*start[:-1], psi0], loss="soft_l1", f_scale=0.5, bounds=bounds,
+                                         max_nfev=max_nfev)
+        except ValueError:
+            continue
         if best is None or sol.cost < best.cost:
             best = sol
-    return float(best.x[1] / dz), float(np.sqrt(np.mean(best.fun**2)))
+    return best
 
 
 def write_results(measurement: RadiogramMeasurement, out, *, force: bool = False, inputs: dict | None = None,
