@@ -249,14 +249,19 @@ def write_tracking(result: TrackingResult, out, *, force: bool = False) -> Path:
     }, force)
 
 
-def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict | None = None) -> Path:
+def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict | None = None,
+                  input_warnings=(), input_flags=()) -> Path:
     """The analysis files in ``out``: ``summary.json``, ``filaments.csv``, ``tracks.csv`` (with ``s_mm, r_mm,
     phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``slices.csv``, ``worst_slice.npz``,
     ``profiles.csv``, ``contacts.csv``;
     written to a temporary folder and moved into place only when complete. ``run`` (for example the
-    volume's path and the options) goes into ``summary.json`` under ``"run"``."""
+    volume's path and the options) goes into ``summary.json`` under ``"run"``; ``input_warnings`` and
+    ``input_flags`` (what reading the volume and checking the options found: :attr:`ctbundle.io.Volume.warnings`)
+    join the summary's own, first."""
     b = result.bundle
     summary = result.summary()
+    summary["warnings"] = list(input_warnings) + summary["warnings"]
+    summary["flags"] = list(dict.fromkeys(list(input_flags) + summary["flags"]))
     if run is not None:
         summary["run"] = run
     return _write_folder(out, {

@@ -199,8 +199,10 @@ def _cmd_analyze(args) -> int:
         return 1
     elapsed = time.perf_counter() - start
     run = {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items()
-                                                 if k not in ("func", "debug", "volume") and v is not None}}
-    write_results(result, out, force=args.force, run=run)
+                                                 if k not in ("func", "debug", "volume", "implausible") and v is not None}}
+    notes = list(vol.warnings) + list(args.implausible)
+    flags = list(vol.flags) + (["implausible_input"] if args.implausible else [])
+    write_results(result, out, force=args.force, run=run, input_warnings=notes, input_flags=flags)
     _tracking_summary(result.tracking, vol, elapsed)
     b = result.bundle
     print(f"twist axis   tilt {b.tilt_deg:.2f} deg, through (z, y, x) = "
@@ -534,16 +536,23 @@ def _theta_range(text: str) -> np.ndarray:
     try:
         if ":" in text:
             start, stop, step = (float(v) for v in text.split(":"))
-            if step <= 0 or stop < start:
+            if not all(np.isfinite([start, stop, step])) or step <= 0 or stop < start:
                 raise ValueError
+            if (stop - start) / step > 100_000:
+                raise ValueError(f"--theta {text!r}: {int((stop - start) / step) + 1} angles; give at most 100000 "
+                                 f"(a larger STEP)")
             values = np.arange(start, stop + step / 2, step)
         else:
             values = np.array([float(v) for v in text.split(",")])
-    except ValueError:
+    except ValueError as exc:
+        if str(exc).startswith("--theta"):
+            raise
         raise ValueError(f"--theta {text!r}: give START:STOP:STEP in degrees (STEP > 0), e.g. 0:1800:10, "
                          f"or a list such as 90,180,720") from None
-    if np.any(values < 0):
-        raise ValueError(f"--theta {text!r}: angles must be >= 0 degrees")
+    if not np.all(np.isfinite(values)) or np.any(values < 0):
+        raise ValueError(f"--theta {text!r}: angles must be finite and >= 0 degrees")
+    if np.any(values > 36000):
+        raise ValueError(f"--theta {text!r}: angles beyond 36000 degrees (100 turns) are outside the model's range")
     return values
 
 
@@ -785,10 +794,16 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.debug:
+        from ._validation import check_options
+
+        args.implausible = check_options(args)
         return args.func(args)
     previous = warnings.showwarning
     warnings.showwarning = _show_warning
     try:
+        from ._validation import check_options
+
+        args.implausible = check_options(args)  # every number, before any work
         return args.func(args)
     except (ValueError, TypeError, OSError) as exc:
         print(f"ctbundle: error: {exc}", file=sys.stderr)

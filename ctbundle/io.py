@@ -35,6 +35,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ._validation import PLAUSIBLE_VOXEL_MM
+
 __all__ = [
     "Volume",
     "SliceStack",
@@ -83,6 +85,9 @@ class Volume:
         Where the voxel size came from (``"argument"``, ``"ImageJ metadata"``, ...).
     warnings : tuple of str
         What looked suspicious while reading (already issued as warnings).
+    flags : tuple of str
+        The flags those warnings put on results (``slice_numbering_gap``, ``slice_numbering_duplicate``,
+        ``z_spacing_assumed``, ``implausible_voxel_size``); ``ctbundle analyze`` adds them to summary.json.
     """
 
     data: Any
@@ -92,6 +97,7 @@ class Volume:
     access: str
     voxel_size_source: str
     warnings: tuple[str, ...] = field(default=())
+    flags: tuple[str, ...] = field(default=())
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -280,13 +286,33 @@ def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
     if override is not None:
         voxel_size_mm, source = override, "argument"
     elif meta_vs is not None:
-        voxel_size_mm = meta_vs
+        values = np.asarray(meta_vs, dtype=float)
+        if not np.all(np.isfinite(values)) or np.any(values <= 0):
+            raise ValueError(f"{text}: the {source} give a voxel size of {tuple(float(v) for v in values)} mm, "
+                             f"not a positive length; {VOXEL_SIZE_HINT}")
+        voxel_size_mm = tuple(float(v) for v in values)
     else:
         raise ValueError(f"{text}: the file carries no voxel size; {VOXEL_SIZE_HINT}")
+    low, high = PLAUSIBLE_VOXEL_MM
+    if any(not low <= v <= high for v in voxel_size_mm):
+        found_warnings.append(f"{text}: a voxel size of {voxel_size_mm} mm ({source}) is implausible for a CT scan "
+                              f"of filaments ({low:g} to {high:g} mm): check the metadata or --voxel-size")
     for message in found_warnings:
         warnings.warn(message, stacklevel=2)
     return Volume(data=data, voxel_size_mm=voxel_size_mm, path=Path(text), format=fmt,
-                  access=access, voxel_size_source=source, warnings=tuple(found_warnings))
+                  access=access, voxel_size_source=source, warnings=tuple(found_warnings),
+                  flags=_reading_flags(found_warnings))
+
+
+# what a reading warning means for the results: the flag it puts on them
+_READING_FLAGS = {"gap in the slice numbering": "slice_numbering_gap",
+                  "carry the same number": "slice_numbering_duplicate",
+                  "no z spacing": "z_spacing_assumed",
+                  "is implausible for a CT scan": "implausible_voxel_size"}
+
+
+def _reading_flags(messages) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(flag for m in messages for key, flag in _READING_FLAGS.items() if key in m))
 
 
 def write_volume(path, volume, voxel_size, *, compression: str | None = None,

@@ -1019,9 +1019,24 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     TrackingResult
     """
     nz, ny, nx = volume.shape
-    spacing = tuple(float(s) for s in voxel_size_mm)
-    if n_filaments is not None and n_filaments < 1:
-        raise ValueError(f"n_filaments must be at least 1, got {n_filaments}")
+    from ._validation import RULES, check_number
+
+    if getattr(volume, "ndim", 3) != 3:
+        raise ValueError(f"volume: shape {getattr(volume, 'shape', '?')}; give a 3D (z, y, x) volume")
+    from .io import parse_voxel_size
+
+    spacing = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")
+    if n_filaments is not None:
+        n_filaments = int(check_number("n_filaments (--filaments)", n_filaments, RULES["filaments"]))
+    if diameter_mm is not None:
+        diameter_mm = check_number("diameter_mm (--diameter)", diameter_mm, RULES["diameter"])
+        width = min(volume.shape[1] * spacing[1], volume.shape[2] * spacing[2])
+        if diameter_mm > width:
+            raise ValueError(f"diameter_mm (--diameter) {diameter_mm:g} mm is wider than the image "
+                             f"({width:.3g} mm across): give the filaments' diameter in mm")
+    check_number("sigma_px (--sigma)", sigma_px, RULES["sigma"])
+    if threshold is not None:
+        check_number("threshold (--threshold)", threshold, RULES["threshold"])
     if mode not in ("auto", "bundle", "packing"):
         raise ValueError(f"mode must be 'auto', 'bundle' or 'packing', got {mode!r}")
     packing = dict(diameter_mm=diameter_mm, threshold=threshold, denoise=denoise, sigma_px=sigma_px,

@@ -1,0 +1,117 @@
+"""Every number that enters ctbundle from a user, checked in one place.
+
+A value outside its physical range (a diameter <= 0, a NaN, a negative count) is refused with one
+line naming the option (or the file's field) and the value, before any work starts; a value that is
+legal but implausible (a voxel size of a metre, a twist of a hundred turns) passes with a warning,
+and the results carry a flag. The command line checks every option it parsed with
+:func:`check_options`; the library's public functions check their own arguments with
+:func:`check_number`.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+__all__ = ["check_number", "check_options", "implausible", "Rule", "RULES", "PLAUSIBLE_VOXEL_MM"]
+
+# a voxel of a CT scan of mm-sized filaments: 0.1 um to 10 mm; outside, the metadata are likely wrong
+PLAUSIBLE_VOXEL_MM = (1e-4, 10.0)
+
+
+@dataclass(frozen=True)
+class Rule:
+    """What a number must be: ``low``/``high`` bounds (``open_low``: strictly above ``low``), a whole
+    number (``integer``), and the range beyond which it is implausible (warned, not refused)."""
+
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+    integer: bool = False
+    plausible_high: float | None = None
+    what: str = ""
+
+
+POSITIVE_MM = Rule(low=0.0, open_low=True, plausible_high=1000.0, what="a length in mm > 0")
+RULES = {
+    "filaments": Rule(low=1, integer=True, plausible_high=1000, what="a number of filaments >= 1"),
+    "diameter": POSITIVE_MM,
+    "clamp_radius": POSITIVE_MM,
+    "filament_length": POSITIVE_MM,
+    "relaxed_diameter": POSITIVE_MM,
+    "bundle_radius": POSITIVE_MM,
+    "length": POSITIVE_MM,
+    "bundle_length": POSITIVE_MM,
+    "migration_wavelength": POSITIVE_MM,
+    "migration_amplitude": Rule(low=0.0, what="an amplitude in mm >= 0"),
+    "clamp_thickness": Rule(low=0.0, what="a thickness in mm >= 0"),
+    "psf_sigma": Rule(low=0.0, what="a blur in mm >= 0"),
+    "sigma": Rule(low=0.0, plausible_high=20.0, what="a smoothing radius in pixels >= 0"),
+    "threshold": Rule(what="a finite intensity"),
+    "theta": Rule(low=0.0, plausible_high=36000.0, what="a twist angle in degrees >= 0 (up to 100 turns is usual)"),
+    "theta_c": Rule(low=0.0, high=180.0, open_low=True,
+                    what="a contact angle in degrees, above 0 and at most 180 (straight filaments cross the axis "
+                         "at 180)"),
+    "tilt": Rule(low=-89.0, high=89.0, what="a tilt in degrees between -89 and 89"),
+    "tilt_azimuth": Rule(what="an angle in degrees"),
+    "cnr": Rule(low=0.0, what="a contrast-to-noise ratio >= 0"),
+    "rings": Rule(low=0.0, what="a fraction >= 0"),
+    "crop_fraction": Rule(low=0.0, high=1.0, open_low=True, what="a fraction in (0, 1]"),
+    "shear_modulus": Rule(low=0.0, open_low=True, what="a modulus in MPa > 0"),
+    "poisson": Rule(low=0.0, high=0.5, what="a Poisson ratio between 0 and 0.5"),
+    "load": Rule(low=0.0, what="a load in N >= 0"),
+    "friction": Rule(low=0.0, what="a force in N >= 0"),
+    "contacts": Rule(low=0.0, open_low=True, what="a number of contacts > 0"),
+    "workers": Rule(low=1, integer=True, what="a number of threads >= 1"),
+    "processes": Rule(low=1, integer=True, what="a number of processes >= 1"),
+    "angles": Rule(low=2, integer=True, what="a number of projections >= 2"),
+    "random": Rule(low=1, integer=True, what="a number of cases >= 1"),
+    "packing": Rule(low=1, integer=True, what="a number of cases >= 1"),
+    "offset": Rule(low=0, integer=True, what="a number of bytes >= 0"),
+    "seed": Rule(low=0, integer=True, what="a seed >= 0"),
+    "size": Rule(low=16, high=8192, integer=True, what="an image size in pixels, 16 to 8192"),
+    "shape": Rule(low=1, integer=True, what="a number of voxels >= 1"),
+}
+
+
+def check_number(name: str, value, rule: Rule | None = None, **bounds) -> float:
+    """``value`` as a number if it obeys ``rule`` (or the keyword ``bounds`` of a :class:`Rule`), else a
+    ValueError naming ``name`` (an option such as ``--diameter`` or a file's field) and the value.
+    Beyond the rule's plausible range it warns (the caller flags the result)."""
+    rule = rule or Rule(**bounds)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} {value!r}: not a number; give {rule.what or 'a number'}") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{name} {value}: not a finite number; give {rule.what or 'a finite number'}")
+    if rule.integer and number != int(number):
+        raise ValueError(f"{name} {value}: give {rule.what or 'a whole number'}")
+    below = rule.low is not None and (number <= rule.low if rule.open_low else number < rule.low)
+    above = rule.high is not None and number > rule.high
+    if below or above:
+        raise ValueError(f"{name} {value}: out of range; give {rule.what}")
+    if implausible(number, rule):
+        warnings.warn(f"{name} {value} is implausibly large for {rule.what}", stacklevel=3)
+    return number
+
+
+def implausible(number: float, rule: Rule) -> bool:
+    return rule.plausible_high is not None and number > rule.plausible_high
+
+
+def check_options(args) -> list[str]:
+    """Check every number option parsed into the argparse namespace ``args`` against :data:`RULES`;
+    returns the warnings about implausible values (also issued), for the results to carry."""
+    notes = []
+    for dest, rule in RULES.items():
+        value = getattr(args, dest, None)
+        if value is None or isinstance(value, (str, bool)):
+            continue  # not given, or a text option parsed by its command (model --theta START:STOP:STEP)
+        name = f"--{dest.replace('_', '-')}"
+        for v in (value if isinstance(value, (list, tuple)) else [value]):
+            check_number(name, v, rule)
+            if implausible(float(v), rule):
+                notes.append(f"{name} {v} is implausibly large for {rule.what}")
+    return notes
