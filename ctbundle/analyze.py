@@ -10,8 +10,10 @@
 
 from __future__ import annotations
 
-import json
+import contextlib
+import glob
 import math
+import os
 import shutil
 import tempfile
 from dataclasses import asdict, dataclass
@@ -19,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import _json
 from . import model
 from .measure import BundleMeasurement, measure_bundle
 from .model import ModelParams
@@ -211,14 +214,81 @@ def check_output(out, force: bool = False) -> Path:
     return out
 
 
-def _write_folder(out, writers: dict, force: bool) -> Path:
-    """Write files into a temporary folder beside ``out``; move it into place only when all are written."""
+# a folder being written is "<name>.partial-<pid>.XXXXXXXX" beside its destination, until renamed into place
+PARTIAL = ".partial-"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's process
+    return True
+
+
+def _remove_stale_partials(out: Path) -> None:
+    """Folders ``<out>.partial-<pid>.*`` left by runs that died (their process is gone)."""
+    for stale in out.parent.glob(f"{glob.escape(out.name)}{PARTIAL}*"):
+        pid = stale.name[len(out.name) + len(PARTIAL):].split(".")[0]
+        if stale.is_dir() and pid.isdigit() and not _pid_alive(int(pid)):
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def output_lock(out):
+    """Hold ``<out>.lock`` (the process id) while a run computes and writes ``out``: a second run into the
+    same place is refused while the first lives; a lock left by a run that died is taken over."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lock = out.with_name(out.name + ".lock")
+    for _ in range(3):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+            break
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _pid_alive(pid):
+                raise ValueError(f"{out}: another ctbundle run (process {pid}) is writing it; wait for it to "
+                                 f"finish or choose another --out") from None
+            lock.unlink(missing_ok=True)  # left by a run that died
+    else:
+        raise ValueError(f"{out}: could not take the lock {lock}; remove it if no ctbundle run is writing {out}")
+    try:
+        os.write(fd, str(os.getpid()).encode())
+    finally:
+        os.close(fd)
+    try:
+        yield out
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _write_folder(out, writers: dict, force: bool, finish=None) -> Path:
+    """Write files into a temporary folder beside ``out`` (``<out>.partial-<pid>.XXXXXXXX``), then call
+    ``finish(folder)`` (figures and report drawn from the files), and move it into place only when all is
+    written: an output is complete or absent. Stale partial folders of dead runs are removed first; the
+    folder gets the permissions the umask gives (a temporary folder is created private)."""
     out = check_output(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=out.name + ".", dir=out.parent))
+    _remove_stale_partials(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}{PARTIAL}{os.getpid()}.", dir=out.parent))
     try:
+        os.chmod(tmp, 0o777 & ~_umask())
         for name, write in writers.items():
             write(tmp / name)
+        if finish is not None:
+            finish(tmp)
         if out.exists():
             shutil.rmtree(out) if out.is_dir() else out.unlink()
         tmp.rename(out)
@@ -250,14 +320,15 @@ def write_tracking(result: TrackingResult, out, *, force: bool = False) -> Path:
 
 
 def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict | None = None,
-                  input_warnings=(), input_flags=()) -> Path:
+                  input_warnings=(), input_flags=(), finish=None) -> Path:
     """The analysis files in ``out``: ``summary.json``, ``filaments.csv``, ``tracks.csv`` (with ``s_mm, r_mm,
     phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``slices.csv``, ``worst_slice.npz``,
     ``profiles.csv``, ``contacts.csv``;
     written to a temporary folder and moved into place only when complete. ``run`` (for example the
     volume's path and the options) goes into ``summary.json`` under ``"run"``; ``input_warnings`` and
     ``input_flags`` (what reading the volume and checking the options found: :attr:`ctbundle.io.Volume.warnings`)
-    join the summary's own, first."""
+    join the summary's own, first. ``finish(folder)`` draws into the temporary folder before it is
+    moved into place (figures, renderings, report: see :func:`_write_folder`)."""
     b = result.bundle
     summary = result.summary()
     summary["warnings"] = list(input_warnings) + summary["warnings"]
@@ -273,5 +344,5 @@ def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict
         "contacts.csv": lambda p: b.contacts.to_csv(p, index=False, float_format="%.4f"),
         "filaments.csv": lambda p: result.filaments_table().to_csv(p, index=False, float_format="%.4f"),
         **_worst_slice_writer(result.tracking),
-        "summary.json": lambda p: p.write_text(json.dumps(summary, indent=2) + "\n"),
-    }, force)
+        "summary.json": lambda p: p.write_text(_json.dumps(summary, indent=2) + "\n"),
+    }, force, finish)

@@ -158,15 +158,16 @@ def _tracking_summary(result, vol, elapsed) -> None:
 
 
 def _cmd_track(args) -> int:
-    from .analyze import check_output, write_tracking
+    from .analyze import check_output, output_lock, write_tracking
     from .track import track_volume
 
     out = check_output(args.out, args.force)  # before the work, not after
-    vol = _open(args)
-    start = time.perf_counter()
-    result = track_volume(vol.data, vol.voxel_size_mm, mode=args.mode, **_tracking_kwargs(args))
-    elapsed = time.perf_counter() - start
-    write_tracking(result, out, force=args.force)
+    with output_lock(out):
+        vol = _open(args)
+        start = time.perf_counter()
+        result = track_volume(vol.data, vol.voxel_size_mm, mode=args.mode, **_tracking_kwargs(args))
+        elapsed = time.perf_counter() - start
+        write_tracking(result, out, force=args.force)
     _tracking_summary(result, vol, elapsed)
     if result.flags:
         print(f"flags        {', '.join(result.flags)}")
@@ -179,10 +180,17 @@ def _fmt(value, spec=".3f", unit=""):
 
 
 def _cmd_analyze(args) -> int:
-    from .analyze import IncompleteTracking, analyze_volume, check_output, write_results, write_tracking
+    from .analyze import check_output, output_lock
 
     out = check_output(args.out, args.force)  # before the work, not after
     _check_render_options(args)
+    with output_lock(out):
+        return _analyze(args, out)
+
+
+def _analyze(args, out: Path) -> int:
+    from .analyze import IncompleteTracking, analyze_volume, write_results, write_tracking
+
     vol = _open(args)
     start = time.perf_counter()
     try:
@@ -200,9 +208,6 @@ def _cmd_analyze(args) -> int:
     elapsed = time.perf_counter() - start
     run = {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items()
                                                  if k not in ("func", "debug", "volume", "implausible") and v is not None}}
-    notes = list(vol.warnings) + list(args.implausible)
-    flags = list(vol.flags) + (["implausible_input"] if args.implausible else [])
-    write_results(result, out, force=args.force, run=run, input_warnings=notes, input_flags=flags)
     _tracking_summary(result.tracking, vol, elapsed)
     b = result.bundle
     print(f"twist axis   tilt {b.tilt_deg:.2f} deg, through (z, y, x) = "
@@ -226,19 +231,46 @@ def _cmd_analyze(args) -> int:
               f"mean I {fil.intensity_per_mm.mean():.4f} /mm")
     print(f"contacts     {b.contacts_mean_per_section:.1f} touching pairs per cross-section (bundle mean)")
     _print_comparison(result.model)
-    if result.flags:
-        print(f"flags        {', '.join(result.flags)}")
+    notes = list(vol.warnings) + list(args.implausible)
+    flags = list(vol.flags) + (["implausible_input"] if args.implausible else [])
+    if result.flags or flags:
+        print(f"flags        {', '.join(dict.fromkeys(flags + list(result.flags)))}")
+
+    def finish(folder):  # figures, renderings and report drawn in the temporary folder, before it moves into place
+        fallbacks = _report(folder, args, volume=vol.data, parameters={"volume": str(vol.path), **run["options"]},
+                            name=out.name)
+        if fallbacks:
+            _add_to_summary(folder / "summary.json", fallbacks, "render_failed")
+
+    write_results(result, out, force=args.force, run=run, input_warnings=notes, input_flags=flags, finish=finish)
     print(f"wrote        {out}/summary.json, filaments.csv, tracks.csv, cross_sections.csv, quality.csv, "
-          f"slices.csv, worst_slice.npz, profiles.csv, contacts.csv")
-    _report(out, args, volume=vol.data, parameters={"volume": str(vol.path), **run["options"]})
+          f"slices.csv, worst_slice.npz, profiles.csv, contacts.csv, figures, renderings and report.html")
     return 0
 
 
+def _add_to_summary(path: Path, messages: list, flag: str) -> None:
+    """``messages`` and ``flag`` added to the warnings and flags of ``summary.json`` at ``path``."""
+    import json
+
+    from . import _json
+
+    summary = json.loads(path.read_text())
+    summary["warnings"] = list(summary.get("warnings") or []) + list(messages)
+    summary["flags"] = list(dict.fromkeys(list(summary.get("flags") or []) + [flag]))
+    path.write_text(_json.dumps(summary, indent=2) + "\n")
+
+
 def _cmd_radiogram(args) -> int:
-    from .analyze import check_output
-    from .radiogram import measure_radiogram, read_radiogram, write_results
+    from .analyze import check_output, output_lock
 
     out = check_output(args.out, args.force)
+    with output_lock(out):
+        return _radiogram(args, out)
+
+
+def _radiogram(args, out: Path) -> int:
+    from .radiogram import measure_radiogram, read_radiogram, write_results
+
     if args.filaments < 1:
         raise ValueError(f"--filaments {args.filaments}: give the number of filaments (1 or more)")
     for name in ("diameter", "clamp_radius"):
@@ -294,23 +326,27 @@ def _check_render_options(args) -> None:
         require_ffmpeg()
 
 
-def _report(out, args, *, volume, parameters) -> None:
-    """Figures, renderings, meshes and report.html in ``out``; the 3D part falls back to none if VTK fails."""
+def _report(out, args, *, volume, parameters, name: str | None = None) -> list[str]:
+    """Figures, renderings, meshes and report.html in ``out``; the 3D part falls back to none if VTK fails.
+    Returns the warnings of such a fallback (also issued)."""
     from .report import render_results
 
     start = time.perf_counter()
     kw = dict(volume=volume, size=tuple(args.size), turntable=args.turntable, mesh_format=args.mesh_format,
-              color_by=args.color_by, highlight=args.highlight, parameters=parameters)
+              color_by=args.color_by, highlight=args.highlight, parameters=parameters, name=name)
+    fallbacks = []
     try:
         done = render_results(out, render_3d=not args.no_render, **kw)
     except (RuntimeError, OSError, ImportError) as exc:
         if args.no_render:
             raise
-        warnings.warn(f"3D rendering failed ({exc}); writing the report without it", stacklevel=2)
+        fallbacks.append(f"3D rendering failed ({exc}); the report has no renderings")
+        warnings.warn(fallbacks[-1], stacklevel=2)
         done = render_results(out, render_3d=False, **kw)
-    made = [f"figures/ ({len(done['figures'])})"] + [f"renders/{name}" for name in done["renders"]]
+    made = [f"figures/ ({len(done['figures'])})"] + [f"renders/{n}" for n in done["renders"]]
     made += [str(Path(f).relative_to(out)) for f in done["files"]]
     print(f"report       {', '.join(made)} in {time.perf_counter() - start:.1f} s")
+    return fallbacks
 
 
 def _id_list(text: str) -> list[int]:

@@ -41,6 +41,7 @@ import numpy as np
 import pandas as pd
 from scipy import ndimage
 
+from . import _json
 from . import geometry
 from ._separation import closest_surfaces
 from .io import parse_voxel_size
@@ -278,7 +279,7 @@ class PhantomTruth:
         stem = volume_path.with_suffix("")
         json_path = stem.with_name(stem.name + ".truth.json")
         csv_path = stem.with_name(stem.name + ".truth.csv")
-        json_path.write_text(json.dumps(self.summary(), indent=2) + "\n")
+        json_path.write_text(_json.dumps(self.summary(), indent=2) + "\n")
         self.centres.to_csv(csv_path, index=False, float_format="%.4f")
         return json_path, csv_path
 

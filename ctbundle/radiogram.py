@@ -35,7 +35,6 @@ Measured on the validation series (2026-12-16, n = 4 and 16, 0.3 mm pixels, SNR 
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import warnings
@@ -45,6 +44,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from scipy import ndimage, optimize
+
+from . import _json
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
            "project_volume", "phantom_radiogram", "measure_radiogram", "write_results", "SILHOUETTE_COLUMNS",
@@ -281,7 +282,7 @@ class RadiogramMeasurement:
         """The scalars as a JSON-ready dict (NaN as null)."""
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "silhouette"}
         out.update(pixel_size_mm=list(self.pixel_size_mm), bundle_rows=list(self.bundle_rows))
-        return json.loads(json.dumps(out, default=float).replace("NaN", "null"))
+        return _json.plain(out)
 
 
 def _background(image: np.ndarray) -> tuple[float, float, int]:
@@ -674,7 +675,7 @@ def write_results(measurement: RadiogramMeasurement, out, *, force: bool = False
     from .analyze import _write_folder
 
     def summary(path):
-        path.write_text(json.dumps({**measurement.summary(), "inputs": inputs or {}}, indent=1) + "\n")
+        path.write_text(_json.dumps({**measurement.summary(), "inputs": inputs or {}}, indent=1) + "\n")
 
     writers = {"radiogram.json": summary,
                "silhouette.csv": lambda path: measurement.silhouette.to_csv(path, index=False, float_format="%.4f")}

@@ -73,15 +73,16 @@ def load_results(folder) -> SavedResults:
 
 def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 900), turntable: str | None = None,
                    mesh_format: str = "stl", color_by: str = "phi", highlight=None,
-                   parameters: dict | None = None) -> dict:
+                   parameters: dict | None = None, name: str | None = None) -> dict:
     """Figures, renderings, geometry files and ``report.html`` for an analysis folder.
 
     ``volume`` (the scanned array, memory-mapped is fine) adds the segmented surface, at the
     threshold of ``summary.json``, to the tube rendering and the meshes. ``turntable`` is
     ``"gif"`` or ``"mp4"`` (MP4 needs imageio-ffmpeg). ``highlight``: filament ids drawn in colour in
     the view along the axis. ``parameters`` are shown in the report
-    (the command line's options). Returns {"figures": {...}, "renders": {...}, "files": [...],
-    "seconds": {...}}.
+    (the command line's options). ``name``: the results' name in the report's title (default the
+    folder's; ``ctbundle analyze`` draws into its temporary folder and gives the final one's).
+    Returns {"figures": {...}, "renders": {...}, "files": [...], "seconds": {...}}.
     """
     res = load_results(folder)
     folder = res.folder
@@ -124,7 +125,7 @@ def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 9
             files.append(render.export_mesh(surface, folder / "meshes" / f"surface.{mesh_format}"))
         timing["meshes"] = time.perf_counter() - start
     start = time.perf_counter()
-    files.append(write_report(res, figs, renders, folder / "report.html", parameters=parameters,
+    files.append(write_report(res, figs, renders, folder / "report.html", parameters=parameters, name=name,
                               notes=notes + ([] if render_3d else ["3D rendering skipped (--no-render)"])))
     timing["report"] = time.perf_counter() - start
     return {"figures": figs, "renders": renders, "files": files, "seconds": timing}
@@ -185,15 +186,16 @@ def _summary_rows(s: dict) -> list[tuple[str, str]]:
 
 
 def write_report(res: SavedResults, figs: dict, renders: dict, path, *, parameters: dict | None = None,
-                 notes=()) -> Path:
+                 notes=(), name: str | None = None) -> Path:
     """One self-contained HTML page: parameters, summary, per-filament table, figures, renderings, flags."""
     s = res.summary
+    name = name or res.folder.name
     parts = ["<!DOCTYPE html>", "<html lang=\"en\"><head><meta charset=\"utf-8\">",
-             f"<title>ctbundle report: {html.escape(res.folder.name)}</title>",
+             f"<title>ctbundle report: {html.escape(name)}</title>",
              "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}"
              "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}"
              "img{max-width:100%;margin:0.5em 0}figure{margin:1em 0}.flag{color:#a00}</style></head><body>",
-             f"<h1>ctbundle report: {html.escape(res.folder.name)}</h1>"]
+             f"<h1>ctbundle report: {html.escape(name)}</h1>"]
     if parameters:
         parts.append("<h2>Parameters</h2><table>")
         parts += [f"<tr><th>{html.escape(str(k))}</th><td>{_fmt(v)}</td></tr>" for k, v in parameters.items()]

@@ -44,6 +44,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from . import _json
+
 __all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "contact_from_series",
            "SERIES_COLUMNS"]
 
@@ -307,14 +309,14 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
     for label, result in status.items():
         target = out / "inputs" / f"{label}.json"
         if result["rc"] == 0:
-            target.write_text(json.dumps(prints[label], indent=1) + "\n")
+            target.write_text(_json.dumps(prints[label], indent=1) + "\n")
         elif target.exists():
             target.unlink()
     _remove_stale(out, scans.label)
     previous = _previous_status(out)
     previous.update(status)
     table = series_table(scans, out, previous)
-    (out / "status.json").write_text(json.dumps(previous, indent=1) + "\n")
+    (out / "status.json").write_text(_json.dumps(previous, indent=1) + "\n")
     _write_csv(table, out / "series.csv")
     _write_csv(contact_from_series(table), out / "contact.csv")
     return table

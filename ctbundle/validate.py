@@ -24,7 +24,6 @@ tracker leaves those slices out.
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import time
 import warnings
@@ -34,6 +33,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
+
+from . import _json
 
 __all__ = ["score_tracks", "run_validation", "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS",
            "PhantomCase", "draw_case", "random_cases", "tight_cases", "run_phantom_cases", "RANDOM_RANGES",
@@ -643,7 +644,7 @@ def make_phantom_series(folder, scans=SERIES_SCANS, *, voxel_size_mm: float = 0.
             if not (side.is_file() and facts.is_file()):
                 image, pixel, truth_side = phantom_radiogram(params, rng=seed, snr=radiogram_snr)
                 write_radiogram(side, image, pixel)
-                facts.write_text(json.dumps(truth_side, indent=1).replace("NaN", "null") + "\n")
+                facts.write_text(_json.dumps(truth_side, indent=1) + "\n")
             rows.append(f"{side.name},{n},{theta:g},{clamp_radius_mm:g},{no_render},{name}_side,radiogram,"
                         f"{params.diameter_mm:g}")
     manifest = folder / "manifest.csv"

@@ -213,7 +213,7 @@ def test_model_command(tmp_path, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["model", "--filaments", "16", "--theta", "0:1800"], "--theta"),
     (["model", "--filaments", "5"], "--bundle-radius"),
-    (["model", "--filaments", "4", "--shear-modulus", "0"], "mu_MPa"),
+    (["model", "--filaments", "4", "--shear-modulus", "0"], "--shear-modulus 0.0"),
 ])
 def test_model_command_bad_input(argv, message, capsys):
     assert main(argv) == 2

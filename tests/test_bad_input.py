@@ -1,0 +1,186 @@
+"""What ctbundle promises about bad input and faults, as a table of cases run through the command line.
+
+A bad input gets one line naming the option or file (exit status 2, no traceback) before any work, or
+a warning plus a flag in the results; a failed or killed run leaves no result that looks complete;
+concurrent runs into one folder are refused; output folders get the umask's permissions; summary.json
+is strict JSON. Each case runs in a child process under a time limit (a hang fails it).
+"""
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+
+SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
+N4, N16 = SAMPLES / "n04_theta720.tif", SAMPLES / "n16_theta720.tif"
+
+
+def run(*argv, timeout=120, cwd=None):
+    """``ctbundle argv`` in a child process: (exit status, stdout, stderr)."""
+    env = {**os.environ, "MPLBACKEND": "Agg", "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"}
+    done = subprocess.run([sys.executable, "-m", "ctbundle", *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=cwd)
+    return done.returncode, done.stdout, done.stderr
+
+
+def imagej_stack(path, spacing, shape=(40, 48, 48)):
+    """A small ImageJ stack with ``spacing`` (mm) as its z spacing and 0.23 mm pixels."""
+    data = np.zeros(shape, np.uint8)
+    data[:, 20:28, 20:28] = 200
+    tifffile.imwrite(path, data, imagej=True, resolution=(1 / 0.23, 1 / 0.23),
+                     metadata={"spacing": spacing, "unit": "mm", "axes": "ZYX"})
+    return path
+
+
+# (case, argv after the command, words the one error line must contain)
+REFUSED = [
+    ("diameter zero (hung for 300 s)", ["track", N4, "--filaments", "4", "--diameter", "0"], "--diameter 0.0"),
+    ("diameter negative (frozen tracks, exit 0)", ["track", N4, "--filaments", "4", "--diameter", "-2"],
+     "--diameter -2.0"),
+    ("diameter NaN", ["track", N4, "--filaments", "4", "--diameter", "nan"], "--diameter nan: not a finite"),
+    ("diameter wider than the image", ["track", N4, "--filaments", "4", "--diameter", "100"], "wider than the image"),
+    ("sigma negative", ["track", N4, "--filaments", "4", "--sigma", "-1"], "--sigma -1.0"),
+    ("filaments zero", ["track", N4, "--filaments", "0"], "--filaments 0"),
+    ("workers zero", ["track", N4, "--filaments", "4", "--workers", "0"], "--workers 0"),
+    ("threshold infinite", ["track", N4, "--filaments", "4", "--threshold", "inf"], "--threshold inf"),
+    ("theta NaN (NaN in summary.json)", ["analyze", N4, "--filaments", "4", "--theta", "nan", "--no-render"],
+     "--theta nan"),
+    ("theta negative", ["analyze", N4, "--filaments", "4", "--theta", "-720", "--no-render"], "--theta -720.0"),
+    ("theta_c beyond 180", ["analyze", N4, "--filaments", "4", "--theta", "720", "--theta-c", "200", "--no-render"],
+     "--theta-c 200.0"),
+    ("clamp radius zero", ["analyze", N4, "--filaments", "4", "--clamp-radius", "0", "--no-render"],
+     "--clamp-radius 0.0"),
+    ("voxel size negative", ["track", N4, "--filaments", "4", "--voxel-size", "-0.2"], "voxel"),
+    ("model theta range of 1e9 angles", ["model", "--filaments", "4", "--theta", "0:1e9:1"], "at most 100000"),
+    ("model theta NaN", ["model", "--filaments", "4", "--theta", "nan"], "finite"),
+    ("model Poisson ratio above 0.5", ["model", "--filaments", "4", "--poisson", "0.7"], "--poisson 0.7"),
+    ("render size too small", ["analyze", N4, "--filaments", "4", "--size", "2", "2"], "--size 2"),
+    ("radiogram diameter negative", ["radiogram", N4, "--filaments", "4", "--diameter", "-1"], "--diameter -1.0"),
+    ("phantom crop fraction above 1", ["phantom", "-o", "p.tif", "--crop-fraction", "1.5"], "--crop-fraction 1.5"),
+]
+
+
+@pytest.mark.parametrize("case, argv, words", REFUSED, ids=[c[0] for c in REFUSED])
+def test_a_bad_number_is_refused_in_one_line_before_any_work(tmp_path, case, argv, words):
+    out = tmp_path / "out"
+    extra = [] if argv[0] in ("model", "phantom") else ["--out", out]
+    start = time.perf_counter()
+    rc, stdout, stderr = run(*argv, *extra, cwd=tmp_path, timeout=60)
+    lines = stderr.strip().splitlines()
+    assert rc == 2, (case, stdout, stderr)
+    assert len(lines) == 1 and lines[0].startswith("ctbundle: error: ") and words in lines[0], lines
+    assert "Traceback" not in stderr and not out.exists() and not (tmp_path / "p.tif").exists()
+    assert time.perf_counter() - start < 30  # refused at once, not after the work
+
+
+@pytest.mark.parametrize("spacing", [-0.23, 0.0, float("nan")])
+def test_a_file_voxel_size_that_is_not_a_length_is_refused_naming_the_file(tmp_path, spacing):
+    path = imagej_stack(tmp_path / "bad.tif", spacing)
+    rc, _, stderr = run("track", path, "--filaments", "1", "--out", tmp_path / "out")
+    assert rc == 2 and "bad.tif" in stderr and "not a positive length" in stderr and "--voxel-size" in stderr
+    assert len(stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+def test_an_implausible_voxel_size_or_twist_is_warned_and_flagged(tmp_path):
+    out = tmp_path / "out"
+    rc, _, stderr = run("analyze", N4, "--filaments", "4", "--voxel-size", "1e9", "--theta", "1e9", "--no-render",
+                        "--out", out, "--allow-incomplete")
+    assert "implausible for a CT scan" in stderr and "--theta 1000000000.0 is implausibly large" in stderr
+    if rc == 0:  # the analysis may also refuse such a scan; if it ran, its results say so
+        summary = json.loads((out / "summary.json").read_text())
+        assert {"implausible_voxel_size", "implausible_input"} <= set(summary["flags"])
+        assert any("implausible" in w for w in summary["warnings"])
+
+
+def test_a_gap_in_the_slice_numbering_reaches_summary_json(tmp_path):
+    """Slices 90-94 missing from a folder: the warning and a flag are in the results, not only on screen."""
+    import ctbundle
+
+    vol = ctbundle.read_volume(N4)
+    folder = tmp_path / "slices"
+    folder.mkdir()
+    for k in range(vol.shape[0]):
+        if not 90 <= k <= 94:
+            tifffile.imwrite(folder / f"slice_{k:04d}.tif", np.asarray(vol.data[k]))
+    out = tmp_path / "out"
+    rc, _, stderr = run("analyze", folder, "--filaments", "4", "--voxel-size", "0.23", "--no-render", "--out", out)
+    assert rc == 0 and "gap in the slice numbering" in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert "slice_numbering_gap" in summary["flags"]
+    assert any("gap in the slice numbering" in w for w in summary["warnings"])
+
+
+def test_summary_json_is_strict_json(tmp_path):
+    out = tmp_path / "out"
+    rc, _, _ = run("analyze", N4, "--filaments", "4", "--theta", "720", "--no-render", "--out", out)
+    assert rc == 0
+    text = (out / "summary.json").read_text()
+    json.loads(text, parse_constant=lambda name: pytest.fail(f"summary.json holds {name}"))
+
+
+def test_output_folders_get_the_umask_permissions(tmp_path):
+    out = tmp_path / "out"
+    env_umask = os.umask(0o022)
+    try:
+        rc, _, _ = run("analyze", N4, "--filaments", "4", "--no-render", "--out", out)
+    finally:
+        os.umask(env_umask)
+    assert rc == 0
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755  # not the private 0700 of a temporary folder
+
+
+def _start_analyze(out, *extra):
+    env = {**os.environ, "MPLBACKEND": "Agg", "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"}
+    return subprocess.Popen([sys.executable, "-m", "ctbundle", "analyze", str(N16), "--filaments", "16", "--out",
+                             str(out), *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+
+
+def _wait_for(condition, timeout=120.0):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.parametrize("phase", ["tracking", "tables", "report"])
+def test_a_run_killed_at_any_point_leaves_no_result_and_the_next_run_cleans_up(tmp_path, phase):
+    out = tmp_path / "res"
+    proc = _start_analyze(out)
+    partial = lambda: [p for p in tmp_path.glob("res.partial-*") if p.is_dir()]  # noqa: E731
+    if phase == "tracking":
+        assert _wait_for(lambda: (tmp_path / "res.lock").exists())
+        time.sleep(1.0)
+    elif phase == "tables":
+        assert _wait_for(lambda: any((p / "cross_sections.csv").exists() for p in partial()))
+    else:  # the figures being drawn from the written tables
+        assert _wait_for(lambda: any((p / "figures").exists() for p in partial()))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()  # complete or absent: never tables without their report
+    rc, _, stderr = run("analyze", N16, "--filaments", "16", "--no-render", "--out", out)
+    assert rc == 0, stderr
+    assert (out / "report.html").is_file() and (out / "summary.json").is_file()
+    assert not partial() and not (tmp_path / "res.lock").exists()  # the dead run's leftovers are gone
+
+
+def test_a_second_run_into_the_same_folder_is_refused_while_the_first_runs(tmp_path):
+    out = tmp_path / "res"
+    first = _start_analyze(out, "--no-render")
+    try:
+        assert _wait_for(lambda: (tmp_path / "res.lock").exists())
+        rc, _, stderr = run("analyze", N16, "--filaments", "16", "--no-render", "--force", "--out", out)
+        assert rc == 2 and "another ctbundle run" in stderr and str(out) in stderr
+    finally:
+        assert first.wait(timeout=300) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_filaments"] == 16 and (out / "report.html").is_file()
