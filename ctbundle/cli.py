@@ -271,12 +271,6 @@ def _cmd_radiogram(args) -> int:
 def _radiogram(args, out: Path) -> int:
     from .radiogram import measure_radiogram, read_radiogram, write_results
 
-    if args.filaments < 1:
-        raise ValueError(f"--filaments {args.filaments}: give the number of filaments (1 or more)")
-    for name in ("diameter", "clamp_radius"):
-        value = getattr(args, name)
-        if value is not None and not (np.isfinite(value) and value > 0):
-            raise ValueError(f"--{name.replace('_', '-')} {value}: give a positive length in mm")
     rad = read_radiogram(args.radiogram, pixel_size=args.pixel_size)
     m = measure_radiogram(rad, n_filaments=args.filaments, diameter_mm=args.diameter,
                           clamp_radius_mm=args.clamp_radius)

@@ -56,7 +56,11 @@ def load_results(folder) -> SavedResults:
     missing = [name for name in needed if not (folder / name).is_file()]
     if missing:
         raise ValueError(f"{folder}: missing {', '.join(missing)}; run ctbundle analyze with --out {folder} first")
-    summary = json.loads((folder / "summary.json").read_text())
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{folder / 'summary.json'}: not readable JSON ({exc}); run ctbundle analyze with "
+                         f"--out {folder} again") from None
     tracks = pd.read_csv(folder / "tracks.csv")
     for col in ("s_mm", "r_mm", "phi_deg", "region"):
         if col not in tracks:

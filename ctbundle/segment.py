@@ -196,7 +196,12 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
     SliceBlobs
     """
     y0, y1, x0, x1 = plan.roi
-    smooth = _denoise(np.asarray(image)[y0:y1, x0:x1], plan.denoise, plan.sigma_px)
+    crop = np.asarray(image)[y0:y1, x0:x1]
+    if crop.dtype.kind == "f" and not np.isfinite(crop).all():
+        # the plan checked only its sample of slices; a NaN here would reach scipy's filters raw
+        raise ValueError(f"slice {z} holds {int(np.count_nonzero(~np.isfinite(crop)))} NaN or infinite voxels; "
+                         f"replace them (for example with the background level) before tracking")
+    smooth = _denoise(crop, plan.denoise, plan.sigma_px)
     if plan.rings is not None:
         smooth -= plan.rings[y0:y1, x0:x1]
     labels, n = _foreground(smooth, plan.threshold, plan.min_area_px)

@@ -1123,10 +1123,25 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     tracker.foreign_area = 2.5 * max(n_filaments or 0, len(tracker.filaments), 1) * max(chosen.unit_area,
                                                                                       plan.single_area_px)
     n_found = len(tracker.filaments)
+    totals = [int(_blob_counts(b, d_px, spacing_yx, None)[0].sum()) for b in candidates if not b.clamp and b.n_blobs]
+    values, times = np.unique(totals, return_counts=True)
+    usual = int(values[np.argmax(times)]) if len(values) else n_found
+    if n_filaments is not None and totals and usual != n_filaments and np.mean(np.asarray(totals) == usual) >= 0.5:
+        flags.append("filament_count_disagrees")
+        found.append(f"--filaments {n_filaments} given, but most of the {len(totals)} slices near the ends "
+                     f"({100 * np.mean(np.asarray(totals) == usual):.0f}%) show {usual} sections: check the count")
     if n_filaments is None:
         n_filaments = n_found
         tracker.n_target = n_found
         found.append(f"inferred {n_found} filaments from the isolated sections of slice {start.z}")
+        # the other slices near the ends, counted the same way, must agree: a count read from one
+        # unclean slice (merged blobs split by area) is a guess
+        agree = float(np.mean(np.asarray(totals) == n_found)) if totals else 1.0
+        if usual != n_found or agree < 0.5 or "start_not_clean" in flags:
+            flags.append("filament_count_uncertain")
+            found.append(f"the filament count {n_found} was inferred from slice {start.z}, but the {len(totals)} "
+                         f"slices near the ends count {usual} most often ({100 * agree:.0f}% of them {n_found}); "
+                         f"give --filaments")
     elif n_found < n_filaments:
         flags.append("fewer_filaments_at_start")
         found.append(f"only {n_found} of {n_filaments} filaments are isolated in the start slice {start.z}; "

@@ -118,6 +118,43 @@ def test_a_gap_in_the_slice_numbering_reaches_summary_json(tmp_path):
     assert any("gap in the slice numbering" in w for w in summary["warnings"])
 
 
+def test_a_nan_voxel_outside_the_sampled_slices_is_named(tmp_path):
+    import ctbundle
+
+    data = np.asarray(ctbundle.read_volume(N4).data[:], np.float32)
+    data[137, 48, 48] = np.nan  # not among the slices the plan samples
+    np.save(tmp_path / "nan.npy", data)
+    rc, _, stderr = run("track", tmp_path / "nan.npy", "--voxel-size", "0.23", "--filaments", "4",
+                        "--out", tmp_path / "out")
+    assert rc == 2 and "slice 137 holds 1 NaN or infinite voxels" in stderr
+    assert len(stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+def test_render_on_a_corrupt_summary_names_the_file(tmp_path):
+    out = tmp_path / "out"
+    assert run("analyze", N4, "--filaments", "4", "--no-render", "--out", out)[0] == 0
+    (out / "summary.json").write_text('{"n_filaments": 4,')
+    rc, _, stderr = run("render", out, "--no-render")
+    assert rc == 2 and "summary.json: not readable JSON" in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_a_filament_count_that_disagrees_with_the_volume_is_flagged():
+    import ctbundle
+    from ctbundle.track import track_volume
+
+    vol = ctbundle.read_volume(N4)
+    with pytest.warns(UserWarning, match="--filaments 1 given, but most of the 80 slices"):
+        one = track_volume(vol.data, vol.voxel_size_mm, n_filaments=1)
+    assert "filament_count_disagrees" in one.flags
+    with pytest.warns(UserWarning, match="inferred 4 filaments"):
+        four = track_volume(vol.data, vol.voxel_size_mm)
+    assert "filament_count_uncertain" not in four.flags and "filament_count_disagrees" not in four.flags
+    vol16 = ctbundle.read_volume(N16)
+    with pytest.warns(UserWarning, match="give --filaments"):
+        guessed = track_volume(vol16.data, vol16.voxel_size_mm)  # the tight n = 16 sample: a guess, said so
+    assert "filament_count_uncertain" in guessed.flags
+
+
 def test_summary_json_is_strict_json(tmp_path):
     out = tmp_path / "out"
     rc, _, _ = run("analyze", N4, "--filaments", "4", "--theta", "720", "--no-render", "--out", out)
