@@ -14,10 +14,12 @@ import math
 import warnings
 from dataclasses import dataclass
 
-__all__ = ["check_number", "check_options", "implausible", "Rule", "RULES", "PLAUSIBLE_VOXEL_MM"]
+__all__ = ["check_number", "check_options", "implausible", "Rule", "RULES", "PLAUSIBLE_VOXEL_MM", "POSSIBLE_VOXEL_MM"]
 
 # a voxel of a CT scan of mm-sized filaments: 0.1 um to 10 mm; outside, the metadata are likely wrong
 PLAUSIBLE_VOXEL_MM = (1e-4, 10.0)
+# and no scanner makes voxels outside 1 nm to 1 m: refused (the arithmetic on them overflows)
+POSSIBLE_VOXEL_MM = (1e-6, 1e3)
 
 
 @dataclass(frozen=True)
@@ -35,7 +37,7 @@ class Rule:
 
 POSITIVE_MM = Rule(low=0.0, open_low=True, plausible_high=1000.0, what="a length in mm > 0")
 RULES = {
-    "filaments": Rule(low=1, integer=True, plausible_high=1000, what="a number of filaments >= 1"),
+    "filaments": Rule(low=1, high=10000, integer=True, plausible_high=1000, what="a number of filaments, 1 to 10000"),
     "diameter": POSITIVE_MM,
     "clamp_radius": POSITIVE_MM,
     "filament_length": POSITIVE_MM,
@@ -47,7 +49,8 @@ RULES = {
     "migration_amplitude": Rule(low=0.0, what="an amplitude in mm >= 0"),
     "clamp_thickness": Rule(low=0.0, what="a thickness in mm >= 0"),
     "psf_sigma": Rule(low=0.0, what="a blur in mm >= 0"),
-    "sigma": Rule(low=0.0, plausible_high=20.0, what="a smoothing radius in pixels >= 0"),
+    # a Gaussian of hundreds of pixels takes minutes per slice: refused, not run
+    "sigma": Rule(low=0.0, high=50.0, plausible_high=10.0, what="a smoothing radius in pixels, 0 to 50"),
     "threshold": Rule(what="a finite intensity"),
     "theta": Rule(low=0.0, plausible_high=36000.0, what="a twist angle in degrees >= 0 (up to 100 turns is usual)"),
     "theta_c": Rule(low=0.0, high=180.0, open_low=True,
@@ -63,8 +66,8 @@ RULES = {
     "load": Rule(low=0.0, what="a load in N >= 0"),
     "friction": Rule(low=0.0, what="a force in N >= 0"),
     "contacts": Rule(low=0.0, open_low=True, what="a number of contacts > 0"),
-    "workers": Rule(low=1, integer=True, what="a number of threads >= 1"),
-    "processes": Rule(low=1, integer=True, what="a number of processes >= 1"),
+    "workers": Rule(low=1, high=1024, integer=True, what="a number of threads, 1 to 1024"),
+    "processes": Rule(low=1, high=1024, integer=True, what="a number of processes, 1 to 1024"),
     "angles": Rule(low=2, integer=True, what="a number of projections >= 2"),
     "random": Rule(low=1, integer=True, what="a number of cases >= 1"),
     "packing": Rule(low=1, integer=True, what="a number of cases >= 1"),
@@ -75,10 +78,10 @@ RULES = {
 }
 
 
-def check_number(name: str, value, rule: Rule | None = None, **bounds) -> float:
+def check_number(name: str, value, rule: Rule | None = None, *, warn: bool = True, **bounds) -> float:
     """``value`` as a number if it obeys ``rule`` (or the keyword ``bounds`` of a :class:`Rule`), else a
     ValueError naming ``name`` (an option such as ``--diameter`` or a file's field) and the value.
-    Beyond the rule's plausible range it warns (the caller flags the result)."""
+    Beyond the rule's plausible range it warns, unless ``warn`` is false (the command line has warned)."""
     rule = rule or Rule(**bounds)
     try:
         number = float(value)
@@ -92,7 +95,7 @@ def check_number(name: str, value, rule: Rule | None = None, **bounds) -> float:
     above = rule.high is not None and number > rule.high
     if below or above:
         raise ValueError(f"{name} {value}: out of range; give {rule.what}")
-    if implausible(number, rule):
+    if warn and implausible(number, rule):
         warnings.warn(f"{name} {value} is implausibly large for {rule.what}", stacklevel=3)
     return number
 

@@ -18,6 +18,13 @@ import numpy as np
 __all__ = ["main"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, as ctbundle's own (argparse prints the usage first)."""
+
+    def error(self, message):
+        self.exit(2, f"ctbundle: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def _volume_options() -> argparse.ArgumentParser:
     """Options shared by every command that opens a volume."""
     p = argparse.ArgumentParser(add_help=False)
@@ -698,13 +705,13 @@ def _phantom_parser(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="ctbundle", description="Analyse X-ray CT volumes of twisted filament bundles.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     from . import __version__
 
     parser.add_argument("--version", action="version", version=f"ctbundle {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
     info = sub.add_parser("info", parents=[_volume_options()], help="describe a volume: shape, voxel size, intensities",
                           description="Print shape, dtype, voxel size, physical extent, intensity percentiles and "
                                       "whether the volume is memory-mapped.")

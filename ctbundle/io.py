@@ -35,7 +35,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ._validation import PLAUSIBLE_VOXEL_MM
+from ._validation import PLAUSIBLE_VOXEL_MM, POSSIBLE_VOXEL_MM
 
 __all__ = [
     "Volume",
@@ -189,6 +189,10 @@ def parse_voxel_size(voxel_size, *, name: str = "voxel_size") -> tuple[float, fl
         raise ValueError(f"{name} must be one number or three numbers (dz, dy, dx) in mm, got {voxel_size!r}")
     if not np.all(np.isfinite(values)) or np.any(values <= 0):
         raise ValueError(f"{name} must be positive and finite (mm), got {voxel_size!r}")
+    low, high = POSSIBLE_VOXEL_MM
+    if np.any(values < low) or np.any(values > high):
+        raise ValueError(f"{name} {voxel_size!r}: no CT scan has voxels outside {low:g} to {high:g} mm; give the "
+                         f"voxel size in mm")
     return tuple(float(v) for v in values)  # type: ignore[return-value]
 
 
@@ -290,6 +294,10 @@ def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
         if not np.all(np.isfinite(values)) or np.any(values <= 0):
             raise ValueError(f"{text}: the {source} give a voxel size of {tuple(float(v) for v in values)} mm, "
                              f"not a positive length; {VOXEL_SIZE_HINT}")
+        if np.any(values < POSSIBLE_VOXEL_MM[0]) or np.any(values > POSSIBLE_VOXEL_MM[1]):
+            raise ValueError(f"{text}: the {source} give a voxel size of {tuple(float(v) for v in values)} mm, "
+                             f"outside what any scanner makes ({POSSIBLE_VOXEL_MM[0]:g} to {POSSIBLE_VOXEL_MM[1]:g} "
+                             f"mm); {VOXEL_SIZE_HINT}")
         voxel_size_mm = tuple(float(v) for v in values)
     else:
         raise ValueError(f"{text}: the file carries no voxel size; {VOXEL_SIZE_HINT}")

@@ -1026,17 +1026,21 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     from .io import parse_voxel_size
 
     spacing = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")
+    # (the command line has checked and warned already; these calls refuse the same values from Python)
     if n_filaments is not None:
-        n_filaments = int(check_number("n_filaments (--filaments)", n_filaments, RULES["filaments"]))
+        n_filaments = int(check_number("n_filaments (--filaments)", n_filaments, RULES["filaments"], warn=False))
     if diameter_mm is not None:
-        diameter_mm = check_number("diameter_mm (--diameter)", diameter_mm, RULES["diameter"])
+        diameter_mm = check_number("diameter_mm (--diameter)", diameter_mm, RULES["diameter"], warn=False)
         width = min(volume.shape[1] * spacing[1], volume.shape[2] * spacing[2])
         if diameter_mm > width:
             raise ValueError(f"diameter_mm (--diameter) {diameter_mm:g} mm is wider than the image "
                              f"({width:.3g} mm across): give the filaments' diameter in mm")
-    check_number("sigma_px (--sigma)", sigma_px, RULES["sigma"])
+        if diameter_mm < 2 * min(spacing[1:]):
+            raise ValueError(f"diameter_mm (--diameter) {diameter_mm:g} mm is less than two pixels of "
+                             f"{min(spacing[1:]):g} mm: a section must span a few pixels to be found")
+    check_number("sigma_px (--sigma)", sigma_px, RULES["sigma"], warn=False)
     if threshold is not None:
-        check_number("threshold (--threshold)", threshold, RULES["threshold"])
+        check_number("threshold (--threshold)", threshold, RULES["threshold"], warn=False)
     if mode not in ("auto", "bundle", "packing"):
         raise ValueError(f"mode must be 'auto', 'bundle' or 'packing', got {mode!r}")
     packing = dict(diameter_mm=diameter_mm, threshold=threshold, denoise=denoise, sigma_px=sigma_px,

@@ -10,6 +10,7 @@ import json
 import os
 import signal
 import stat
+import struct
 import subprocess
 import sys
 import time
@@ -48,6 +49,10 @@ REFUSED = [
     ("diameter NaN", ["track", N4, "--filaments", "4", "--diameter", "nan"], "--diameter nan: not a finite"),
     ("diameter wider than the image", ["track", N4, "--filaments", "4", "--diameter", "100"], "wider than the image"),
     ("sigma negative", ["track", N4, "--filaments", "4", "--sigma", "-1"], "--sigma -1.0"),
+    ("sigma of millions of pixels (ran for minutes)", ["track", N4, "--filaments", "4", "--sigma", "346361856"],
+     "--sigma 346361856.0"),
+    ("diameter under two pixels", ["track", N4, "--filaments", "4", "--diameter", "1e-9"], "less than two pixels"),
+    ("filaments beyond 10000", ["track", N4, "--filaments", "1000000000000"], "--filaments 1000000000000"),
     ("filaments zero", ["track", N4, "--filaments", "0"], "--filaments 0"),
     ("workers zero", ["track", N4, "--filaments", "4", "--workers", "0"], "--workers 0"),
     ("threshold infinite", ["track", N4, "--filaments", "4", "--threshold", "inf"], "--threshold inf"),
@@ -81,17 +86,18 @@ def test_a_bad_number_is_refused_in_one_line_before_any_work(tmp_path, case, arg
     assert time.perf_counter() - start < 30  # refused at once, not after the work
 
 
-@pytest.mark.parametrize("spacing", [-0.23, 0.0, float("nan")])
+@pytest.mark.parametrize("spacing", [-0.23, 0.0, float("nan"), 1e9])
 def test_a_file_voxel_size_that_is_not_a_length_is_refused_naming_the_file(tmp_path, spacing):
     path = imagej_stack(tmp_path / "bad.tif", spacing)
     rc, _, stderr = run("track", path, "--filaments", "1", "--out", tmp_path / "out")
-    assert rc == 2 and "bad.tif" in stderr and "not a positive length" in stderr and "--voxel-size" in stderr
+    assert rc == 2 and "bad.tif" in stderr and "--voxel-size" in stderr
+    assert "not a positive length" in stderr or "outside what any scanner makes" in stderr
     assert len(stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
 
 
 def test_an_implausible_voxel_size_or_twist_is_warned_and_flagged(tmp_path):
     out = tmp_path / "out"
-    rc, _, stderr = run("analyze", N4, "--filaments", "4", "--voxel-size", "1e9", "--theta", "1e9", "--no-render",
+    rc, _, stderr = run("analyze", N4, "--filaments", "4", "--voxel-size", "50", "--theta", "1e9", "--no-render",
                         "--out", out, "--allow-incomplete")
     assert "implausible for a CT scan" in stderr and "--theta 1000000000.0 is implausibly large" in stderr
     if rc == 0:  # the analysis may also refuse such a scan; if it ran, its results say so
@@ -221,3 +227,54 @@ def test_a_second_run_into_the_same_folder_is_refused_while_the_first_runs(tmp_p
         assert first.wait(timeout=300) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_filaments"] == 16 and (out / "report.html").is_file()
+
+
+# property-based: any value thrown at a number option, or at a TIFF's calibration, keeps the promise
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
+                   st.integers(min_value=-10**12, max_value=10**12),
+                   st.sampled_from(["", "abc", "1e309", "-0", "0x10", "1,2", "nan", "-inf"]))
+
+
+def _kept_promise(rc, stderr, out, expected_files):
+    assert "Traceback" not in stderr, stderr
+    if rc == 2:
+        lines = stderr.strip().splitlines()
+        errors = [line for line in lines if line.startswith("ctbundle: error: ")]
+        assert len(errors) == 1 and errors[0] == lines[-1], lines
+        assert not out.exists()
+    else:
+        assert rc in (0, 1), (rc, stderr)
+        assert all((out / name).is_file() for name in expected_files), sorted(p.name for p in out.iterdir())
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(option=st.sampled_from(["--diameter", "--sigma", "--threshold", "--voxel-size", "--filaments", "--workers"]),
+       value=VALUES)
+def test_any_value_of_a_number_option_keeps_the_promise(tmp_path_factory, option, value):
+    out = tmp_path_factory.mktemp("prop") / "out"
+    counts = [] if option == "--filaments" else ["--filaments", "4"]
+    rc, _, stderr = run("track", N4, "--out", out, *counts, f"{option}={value}", timeout=120)
+    _kept_promise(rc, stderr, out, ["tracks.csv", "cross_sections.csv", "quality.csv", "slices.csv"])
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(spacing=st.floats(allow_nan=True, allow_infinity=True, width=32),
+       resolution=st.floats(min_value=-1e6, max_value=1e9, allow_nan=False))
+def test_any_tiff_calibration_keeps_the_promise(tmp_path_factory, spacing, resolution):
+    folder = tmp_path_factory.mktemp("tiffprop")
+    data = np.zeros((12, 24, 24), np.uint8)
+    data[:, 8:14, 8:14] = 200
+    try:
+        tifffile.imwrite(folder / "v.tif", data, imagej=True, resolution=(resolution, resolution),
+                         metadata={"spacing": spacing, "unit": "mm", "axes": "ZYX"})
+    except (ValueError, OverflowError, ZeroDivisionError, struct.error):
+        return  # tifffile itself will not write such a file
+    rc, stdout, stderr = run("info", folder / "v.tif", timeout=60)
+    assert "Traceback" not in stderr and rc in (0, 2), (rc, stderr)
+    if rc == 2:
+        assert len(stderr.strip().splitlines()) == 1 and "v.tif" in stderr
+    else:
+        assert "voxel size" in stdout
