@@ -170,14 +170,18 @@ def read_manifest(path) -> pd.DataFrame:
         else:
             command, argv = "analyze", _analyze_argv(row, n, theta, columns, options, where)
         try:
+            from ._validation import check_options
+
             if command == "analyze":
                 args = _parse(parser, [str(volume), *argv, "--out", "unused"])
+                check_options(args)  # the numbers of the row, as the command line checks its own
                 read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
                             byteorder=args.byteorder, offset=args.offset, key=args.key)  # it opens
             else:
                 from .radiogram import read_radiogram
 
                 args = _parse(_command_parser("radiogram"), [str(volume), *argv, "--out", "unused"])
+                check_options(args)
                 read_radiogram(volume, pixel_size=args.pixel_size)
         except (ValueError, TypeError, OSError) as exc:
             raise ManifestError(f"{where}: {exc}") from None

@@ -178,6 +178,8 @@ def test_a_worker_killed_during_a_scan_does_not_lose_the_series(scans, tmp_path)
     ("path,filaments,theta_deg\n{side},4,720\n", "line 2: a radiogram needs the filaments' diameter"),
     ("path,filaments,theta_deg,kind\n{good},4,720,xray\n", "line 2: kind 'xray': give ct or radiogram"),
     ("path,filaments,theta_deg,kind,diameter\n{good},4,720,radiogram,2.5\n", "line 2: "),
+    ("path,filaments,theta_deg,diameter\n{good},4,720,-1\n", "line 2: --diameter -1.0: out of range"),
+    ("path,filaments,theta_deg\n{good},4,nan\n", "line 2: theta_deg must be a finite angle"),
 ])
 def test_a_bad_manifest_row_is_named_before_any_work(scans, tmp_path, text, message):
     folder, _ = scans
