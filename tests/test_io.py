@@ -61,10 +61,10 @@ def test_write_streams_from_a_slice_stack(tmp_path, stack):
                                           ("inch", 25.4), ("mm", 1.0)])
 def test_imagej_units(tmp_path, stack, unit, factor):
     path = tmp_path / "u.tif"
-    tifffile.imwrite(path, stack, imagej=True, resolution=(1 / 40.0, 1 / 50.0),
-                     metadata={"spacing": 60.0, "unit": unit, "axes": "ZYX"})
+    tifffile.imwrite(path, stack, imagej=True, resolution=(1 / 0.4, 1 / 0.5),
+                     metadata={"spacing": 0.6, "unit": unit, "axes": "ZYX"})
     vol = read_volume(path)
-    np.testing.assert_allclose(vol.voxel_size_mm, np.array([60.0, 50.0, 40.0]) * factor, rtol=1e-6)
+    np.testing.assert_allclose(vol.voxel_size_mm, np.array([0.6, 0.5, 0.4]) * factor, rtol=1e-6)
 
 
 @pytest.mark.parametrize("unit, per_mm", [("INCH", 1 / 25.4), ("CENTIMETER", 0.1)])
