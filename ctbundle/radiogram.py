@@ -467,7 +467,7 @@ def _measure_bundle(z, left, right, half, both, centre, fit, n, a, dz, dx, tilt,
         # fan-out rows from past the rounded junction: the half-width a radius above the bundle's
         beyond = np.flatnonzero(both & (side * (z - zs) > 0) & (half > c + a))
         start = (z[beyond].max() if side < 0 else z[beyond].min()) if len(beyond) else zs
-        ze, _ = _fanout_end_lines(z, left, right, n, a, max(c - a, 0.1 * a), dz, dx, axis, side, start, k / dz)
+        ze = _fanout_end_lines(z, left, right, n, a, max(c - a, 0.1 * a), dz, dx, axis, side, start, k / dz)
         ends.append(ze)
     lines_length = (ends[1] - ends[0]) * dz / math.cos(tilt)
     if not abs(lines_length / bundle["length_mm"] - 1.0) <= ENDS_AGREE:
@@ -631,11 +631,11 @@ def _fanout_end_lines(z, left, right, n, a, R_w, dz, dx, axis, side: int, z_star
     radius), is the bundle's end. Fitted (:func:`_generator_edges`) to the edges of the rows beyond
     ``z_start`` (on ``side``: -1 low z, +1 high z), with the axis (``axis``: x0 mm, slope) and R_w
     fixed, free the slope k, the waist's height and the phase: a discrete fan-out (n = 2 to 5: lines
-    that cross in view) is modelled as it is, not as a smooth envelope. Returns ``(z_w, rms_px)``,
-    the end in rows."""
+    that cross in view) is modelled as it is, not as a smooth envelope. Returns ``z_w``, the end in
+    rows (NaN where too few rows or no fit)."""
     rows = (side * (z - z_start) > 0) & (np.isfinite(left) | np.isfinite(right))
     if rows.sum() < 6:
-        return float("nan"), float("inf")
+        return float("nan")
     zmm = z[rows] * dz
     lm, rm = left[rows] * dx, right[rows] * dx
     has_l, has_r = np.isfinite(lm), np.isfinite(rm)
@@ -648,8 +648,8 @@ def _fanout_end_lines(z, left, right, n, a, R_w, dz, dx, axis, side: int, z_star
     best = _best_over_phases(residual, [max(slope, 0.05), z_start * dz, 0.0], n,
                              ([1e-3, -np.inf, -np.inf], [10.0, np.inf, np.inf]), max_nfev=300)
     if best is None:
-        return float("nan"), float("inf")
-    return float(best.x[1] / dz), float(np.sqrt(np.mean(best.fun**2)))
+        return float("nan")
+    return float(best.x[1] / dz)
 
 
 def _best_over_phases(residual, start: list, n: int, bounds, *, max_nfev: int):

@@ -199,10 +199,8 @@ def read_manifest(path) -> pd.DataFrame:
 
 def _analyze_argv(row: dict, n: int, theta: float, columns: dict, options: dict, where: str) -> list:
     """The arguments of ``ctbundle analyze`` after the volume, from a manifest row."""
-    argv = ["--filaments", str(n), "--theta", repr(theta)]
-    for column, flag in (("voxel_size_mm", "--voxel-size"), ("clamp_radius_mm", "--clamp-radius")):
-        if row.get(column):
-            argv += [flag, row[column]]
+    argv = ["--filaments", str(n), "--theta", repr(theta),
+            *_column_options(row, voxel_size_mm="--voxel-size", clamp_radius_mm="--clamp-radius")]
     for h, key in columns.items():
         value = row.get(h, "")
         option, takes_value, nargs = options[key]
@@ -220,11 +218,13 @@ def _radiogram_argv(row: dict, n: int, theta: float, columns: dict, where: str) 
     diameter = next((row.get(h) for h, key in columns.items() if key == "diameter" and row.get(h)), None)
     if not diameter:
         raise ManifestError(f"{where}: a radiogram needs the filaments' diameter: give it in a diameter column (mm)")
-    argv = ["--filaments", str(n), "--theta", repr(theta), "--diameter", diameter]
-    for column, flag in (("voxel_size_mm", "--pixel-size"), ("clamp_radius_mm", "--clamp-radius")):
-        if row.get(column):
-            argv += [flag, row[column]]
-    return argv
+    return ["--filaments", str(n), "--theta", repr(theta), "--diameter", diameter,
+            *_column_options(row, voxel_size_mm="--pixel-size", clamp_radius_mm="--clamp-radius")]
+
+
+def _column_options(row: dict, **flags) -> list:
+    """``[flag, value]`` for each manifest column of ``flags`` (column -> option) that the row fills."""
+    return [part for column, flag in flags.items() if row.get(column) for part in (flag, row[column])]
 
 
 def _parse(parser, argv):

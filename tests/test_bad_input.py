@@ -24,11 +24,13 @@ SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
 N4, N16 = SAMPLES / "n04_theta720.tif", SAMPLES / "n16_theta720.tif"
 
 
+ENV = {**os.environ, "MPLBACKEND": "Agg", "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"}
+
+
 def run(*argv, timeout=120, cwd=None):
     """``ctbundle argv`` in a child process: (exit status, stdout, stderr)."""
-    env = {**os.environ, "MPLBACKEND": "Agg", "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"}
     done = subprocess.run([sys.executable, "-m", "ctbundle", *map(str, argv)], capture_output=True, text=True,
-                          timeout=timeout, env=env, cwd=cwd)
+                          timeout=timeout, env=ENV, cwd=cwd)
     return done.returncode, done.stdout, done.stderr
 
 
@@ -181,9 +183,8 @@ def test_output_folders_get_the_umask_permissions(tmp_path):
 
 
 def _start_analyze(out, *extra):
-    env = {**os.environ, "MPLBACKEND": "Agg", "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"}
     return subprocess.Popen([sys.executable, "-m", "ctbundle", "analyze", str(N16), "--filaments", "16", "--out",
-                             str(out), *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                             str(out), *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
 
 
 def _wait_for(condition, timeout=120.0):
