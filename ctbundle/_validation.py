@@ -14,7 +14,7 @@ import math
 import warnings
 from dataclasses import dataclass
 
-__all__ = ["check_number", "check_options", "implausible", "Rule", "RULES", "PLAUSIBLE_VOXEL_MM", "POSSIBLE_VOXEL_MM"]
+__all__ = ["check_number", "check_options", "check_output_file", "implausible", "Rule", "RULES", "PLAUSIBLE_VOXEL_MM", "POSSIBLE_VOXEL_MM"]
 
 # a voxel of a CT scan of mm-sized filaments: 0.1 um to 10 mm; outside, the metadata are likely wrong
 PLAUSIBLE_VOXEL_MM = (1e-4, 10.0)
@@ -105,7 +105,8 @@ def implausible(number: float, rule: Rule) -> bool:
 
 
 def check_options(args) -> list[str]:
-    """Check every number option parsed into the argparse namespace ``args`` against :data:`RULES`;
+    """Check every number option parsed into the argparse namespace ``args`` against :data:`RULES`, and
+    the options made of numbers (``--voxel-size``, ``--fov``, ``--offset-mm``) and a ``--out`` name;
     returns the warnings about implausible values (also issued), for the results to carry."""
     notes = []
     for dest, rule in RULES.items():
@@ -117,4 +118,35 @@ def check_options(args) -> list[str]:
             check_number(name, v, rule)
             if implausible(float(v), rule):
                 notes.append(f"{name} {v} is implausibly large for {rule.what}")
+    voxel_size = getattr(args, "voxel_size", None)
+    if isinstance(voxel_size, str):
+        from .io import parse_voxel_size
+
+        parse_voxel_size(voxel_size, name="--voxel-size")
+    if getattr(args, "out", None) == "":
+        raise ValueError("--out '': give the name of the output")
+    fov = getattr(args, "fov", None)
+    if fov is not None and not fov[0] < fov[1]:  # also refuses NaN
+        raise ValueError(f"--fov {fov[0]:g} {fov[1]:g}: give LOW < HIGH (mm along the axis from the bundle's centre)")
+    for v in getattr(args, "offset_mm", None) or ():
+        check_number("--offset-mm", v)
     return notes
+
+
+# what matplotlib writes, by suffix
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".tif", ".tiff", ".eps", ".ps", ".webp")
+
+
+def check_output_file(option: str, path, suffixes=None):
+    """``path`` (an output file given as ``option``) as a Path, if it can be written: its folder exists, it is
+    not a folder, and its suffix is one of ``suffixes``; else a ValueError naming the option and the path."""
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise ValueError(f"{option} {path}: the folder {path.parent} does not exist; create it first")
+    if path.is_dir():
+        raise ValueError(f"{option} {path}: is a folder; give a file name")
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise ValueError(f"{option} {path}: give a name ending in {', '.join(suffixes)}")
+    return path

@@ -206,11 +206,25 @@ def compare_with_model(bundle: BundleMeasurement, params: ModelParams, theta_deg
     return out
 
 
+# every output folder ctbundle writes holds this file: ``--force`` replaces only such a folder (or an empty
+# one), never a file or a folder of someone's other work
+MARKER = ".ctbundle"
+
+
 def check_output(out, force: bool = False) -> Path:
-    """``out`` as a Path; a ValueError if it exists and is not an empty folder, unless ``force``."""
+    """``out`` as a Path, if a run may write it: absent, an empty folder, or (with ``force``) a folder
+    ctbundle wrote (it holds :data:`MARKER`); else a ValueError naming it and what to do."""
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
-        raise ValueError(f"{out}: exists and is not empty; use --force to overwrite")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: is a file, not an output folder; give another --out")
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise ValueError(f"{out}: exists and is not empty; use --force to overwrite")
+        if not (out / MARKER).is_file():
+            others = sorted(p.name for p in out.iterdir())
+            raise ValueError(f"{out}: holds files ctbundle did not write ({', '.join(others[:3])}"
+                             f"{', ...' if len(others) > 3 else ''}); --force replaces only ctbundle's own output "
+                             f"folders: give another --out")
     return out
 
 
@@ -279,12 +293,16 @@ def _write_folder(out, writers: dict, force: bool, finish=None) -> Path:
     ``finish(folder)`` (figures and report drawn from the files), and move it into place only when all is
     written: an output is complete or absent. Stale partial folders of dead runs are removed first; the
     folder gets the permissions the umask gives (a temporary folder is created private)."""
+    from . import __version__
+
     out = check_output(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale_partials(out)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}{PARTIAL}{os.getpid()}.", dir=out.parent))
     try:
         os.chmod(tmp, 0o777 & ~_umask())
+        (tmp / MARKER).write_text(f"written by ctbundle {__version__}; a run with --force may replace this "
+                                  f"folder\n")
         for name, write in writers.items():
             write(tmp / name)
         if finish is not None:
@@ -307,10 +325,27 @@ def _worst_slice_writer(result: TrackingResult) -> dict:
                                                              model=w["model"], noise=w["noise"])}
 
 
-def write_tracking(result: TrackingResult, out, *, force: bool = False) -> Path:
-    """``cross_sections.csv``, ``tracks.csv``, ``quality.csv``, ``slices.csv`` and ``worst_slice.npz`` in
+def tracking_summary(result: TrackingResult) -> dict:
+    """What ``tracking.json`` holds: the count, where tracking started, what it left out, the plan's
+    threshold and diameter, and the tracking's warnings and flags."""
+    return {"n_filaments": int(result.n_filaments), "mode": result.mode, "start_slice": int(result.start_slice),
+            "excluded_slices": [list(map(int, r)) for r in result.excluded],
+            "threshold": float(result.plan.threshold), "diameter_px": float(result.plan.diameter_px),
+            "warnings": list(result.warnings), "flags": list(result.flags)}
+
+
+def write_tracking(result: TrackingResult, out, *, force: bool = False, run: dict | None = None,
+                   input_warnings=(), input_flags=()) -> Path:
+    """``tracking.json`` (:func:`tracking_summary`, with ``run`` and what reading the volume found),
+    ``cross_sections.csv``, ``tracks.csv``, ``quality.csv``, ``slices.csv`` and ``worst_slice.npz`` in
     ``out`` (written whole or not at all)."""
+    summary = tracking_summary(result)
+    summary["warnings"] = list(input_warnings) + summary["warnings"]
+    summary["flags"] = list(dict.fromkeys(list(input_flags) + summary["flags"]))
+    if run is not None:
+        summary["run"] = run
     return _write_folder(out, {
+        "tracking.json": lambda p: p.write_text(_json.dumps(summary, indent=2) + "\n"),
         "cross_sections.csv": lambda p: result.cross_sections.to_csv(p, index=False, float_format="%.4f"),
         "tracks.csv": lambda p: result.tracks.to_csv(p, index=False, float_format="%.4f"),
         "quality.csv": lambda p: result.quality.to_csv(p, index=False, float_format="%.4f"),

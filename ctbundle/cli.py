@@ -8,12 +8,15 @@ instead. Warnings are printed as one line each.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from ._validation import FIGURE_SUFFIXES, check_output_file
 
 __all__ = ["main"]
 
@@ -95,9 +98,7 @@ def _cmd_phantom(args) -> int:
     from .io import write_volume
     from .phantom import PhantomParams, make_phantom
 
-    out = Path(args.output)
-    if out.suffix.lower() not in (".tif", ".tiff"):
-        raise ValueError(f"{out}: the phantom is written as TIFF; give an output name ending in .tif")
+    out = check_output_file("--output", args.output, (".tif", ".tiff"))
     if out.exists() and not args.force:
         raise ValueError(f"{out}: exists already; use --force to overwrite")
     params = PhantomParams(
@@ -164,6 +165,32 @@ def _tracking_summary(result, vol, elapsed) -> None:
                   + ", ".join(f"{int(r.filament)} ({int(r.z_first)}-{int(r.z_last)})" for r in ends.itertuples()))
 
 
+@contextlib.contextmanager
+def _about(path):
+    """What the tracking or the measurement finds wrong with a volume, said of its file."""
+    from .analyze import IncompleteTracking
+
+    try:
+        yield
+    except ValueError as exc:
+        if isinstance(exc, IncompleteTracking) or str(path) in str(exc):
+            raise
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def _run_record(args, vol) -> dict:
+    """The volume and the options of a run, for its JSON summary."""
+    return {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items()
+                                                 if k not in ("func", "debug", "volume", "implausible") and v is not None}}
+
+
+def _input_notes(args, vol) -> dict:
+    """What reading the volume and checking the options found, for the results (``input_warnings``,
+    ``input_flags`` of :func:`ctbundle.analyze.write_results`)."""
+    return {"input_warnings": list(vol.warnings) + list(args.implausible),
+            "input_flags": list(vol.flags) + (["implausible_input"] if args.implausible else [])}
+
+
 def _cmd_track(args) -> int:
     from .analyze import check_output, output_lock, write_tracking
     from .track import track_volume
@@ -172,13 +199,17 @@ def _cmd_track(args) -> int:
     with output_lock(out):
         vol = _open(args)
         start = time.perf_counter()
-        result = track_volume(vol.data, vol.voxel_size_mm, mode=args.mode, **_tracking_kwargs(args))
+        with _about(vol.path):
+            result = track_volume(vol.data, vol.voxel_size_mm, mode=args.mode, **_tracking_kwargs(args))
         elapsed = time.perf_counter() - start
-        write_tracking(result, out, force=args.force)
+        inputs = _input_notes(args, vol)
+        write_tracking(result, out, force=args.force, run=_run_record(args, vol), **inputs)
     _tracking_summary(result, vol, elapsed)
-    if result.flags:
-        print(f"flags        {', '.join(result.flags)}")
-    print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv, slices.csv, worst_slice.npz")
+    flags = list(dict.fromkeys(inputs["input_flags"] + list(result.flags)))
+    if flags:
+        print(f"flags        {', '.join(flags)}")
+    print(f"wrote        {out}/tracking.json, cross_sections.csv, tracks.csv, quality.csv, slices.csv, "
+          f"worst_slice.npz")
     return 0
 
 
@@ -189,6 +220,9 @@ def _fmt(value, spec=".3f", unit=""):
 def _cmd_analyze(args) -> int:
     from .analyze import check_output, output_lock
 
+    if args.filaments is not None and args.filaments < 2:
+        raise ValueError(f"--filaments {args.filaments}: a bundle needs at least two filaments "
+                         f"(`ctbundle track` follows a single one)")
     out = check_output(args.out, args.force)  # before the work, not after
     _check_render_options(args)
     with output_lock(out):
@@ -201,20 +235,21 @@ def _analyze(args, out: Path) -> int:
     vol = _open(args)
     start = time.perf_counter()
     try:
-        result = analyze_volume(vol.data, vol.voxel_size_mm, theta_deg=args.theta, theta_c_deg=args.theta_c,
-                                clamp_radius_mm=args.clamp_radius, setup=args.setup,
-                                model_options=_model_overrides(args), allow_incomplete=args.allow_incomplete,
-                                **_tracking_kwargs(args))
+        with _about(vol.path):
+            result = analyze_volume(vol.data, vol.voxel_size_mm, theta_deg=args.theta, theta_c_deg=args.theta_c,
+                                    clamp_radius_mm=args.clamp_radius, setup=args.setup,
+                                    model_options=_model_overrides(args), allow_incomplete=args.allow_incomplete,
+                                    **_tracking_kwargs(args))
     except IncompleteTracking as exc:  # the tracks are still worth looking at: written as `track` writes them
-        write_tracking(exc.tracking, out, force=args.force)
+        write_tracking(exc.tracking, out, force=args.force, run=_run_record(args, vol),
+                       **_input_notes(args, vol))
         _tracking_summary(exc.tracking, vol, time.perf_counter() - start)
-        print(f"wrote        {out}/cross_sections.csv, tracks.csv, quality.csv, slices.csv, worst_slice.npz "
-              f"(tracking only)")
+        print(f"wrote        {out}/tracking.json, cross_sections.csv, tracks.csv, quality.csv, slices.csv, "
+              f"worst_slice.npz (tracking only)")
         print(f"ctbundle: {exc}", file=sys.stderr)
         return 1
     elapsed = time.perf_counter() - start
-    run = {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items()
-                                                 if k not in ("func", "debug", "volume", "implausible") and v is not None}}
+    run = _run_record(args, vol)
     _tracking_summary(result.tracking, vol, elapsed)
     b = result.bundle
     print(f"twist axis   tilt {b.tilt_deg:.2f} deg, through (z, y, x) = "
@@ -238,10 +273,10 @@ def _analyze(args, out: Path) -> int:
               f"mean I {fil.intensity_per_mm.mean():.4f} /mm")
     print(f"contacts     {b.contacts_mean_per_section:.1f} touching pairs per cross-section (bundle mean)")
     _print_comparison(result.model)
-    notes = list(vol.warnings) + list(args.implausible)
-    flags = list(vol.flags) + (["implausible_input"] if args.implausible else [])
-    if result.flags or flags:
-        print(f"flags        {', '.join(dict.fromkeys(flags + list(result.flags)))}")
+    inputs = _input_notes(args, vol)
+    flags = list(dict.fromkeys(inputs["input_flags"] + list(result.flags)))
+    if flags:
+        print(f"flags        {', '.join(flags)}")
 
     def finish(folder):  # figures, renderings and report drawn in the temporary folder, before it moves into place
         fallbacks = _report(folder, args, volume=vol.data, parameters={"volume": str(vol.path), **run["options"]},
@@ -249,7 +284,7 @@ def _analyze(args, out: Path) -> int:
         if fallbacks:
             _add_to_summary(folder / "summary.json", fallbacks, "render_failed")
 
-    write_results(result, out, force=args.force, run=run, input_warnings=notes, input_flags=flags, finish=finish)
+    write_results(result, out, force=args.force, run=run, finish=finish, **inputs)
     print(f"wrote        {out}/summary.json, filaments.csv, tracks.csv, cross_sections.csv, quality.csv, "
           f"slices.csv, worst_slice.npz, profiles.csv, contacts.csv, figures, renderings and report.html")
     return 0
@@ -279,8 +314,11 @@ def _radiogram(args, out: Path) -> int:
     from .radiogram import measure_radiogram, read_radiogram, write_results
 
     rad = read_radiogram(args.radiogram, pixel_size=args.pixel_size)
-    m = measure_radiogram(rad, n_filaments=args.filaments, diameter_mm=args.diameter,
-                          clamp_radius_mm=args.clamp_radius)
+    try:
+        m = measure_radiogram(rad, n_filaments=args.filaments, diameter_mm=args.diameter,
+                              clamp_radius_mm=args.clamp_radius)
+    except ValueError as exc:  # what the image does not show: said of the file
+        raise ValueError(f"{rad.path}: {exc}") from None
     inputs = {"radiogram": rad.path, "pixel_size_mm": list(rad.pixel_size_mm),
               "pixel_size_source": rad.pixel_size_source, "theta_deg": args.theta,
               "clamp_radius_mm": args.clamp_radius}
@@ -431,6 +469,8 @@ def _cmd_validate(args) -> int:
 
     if args.processes < 1:
         raise ValueError(f"--processes {args.processes}: give the number of processes to run the cases in (1 or more)")
+    if args.out:
+        check_output_file("--out", args.out, (".csv",))
     if args.packing is not None:
         return _validate_packings(args)
     if args.random is not None or args.tight:
@@ -604,6 +644,10 @@ def _model_overrides(args) -> dict:
 def _cmd_model(args) -> int:
     from . import model
 
+    if args.out:
+        check_output_file("--out", args.out, (".csv",))
+    if args.plot:
+        check_output_file("--plot", args.plot, FIGURE_SUFFIXES)
     p = model.ModelParams.setup(args.setup, args.filaments, **_model_overrides(args))
     theta_deg = _theta_range(args.theta)
     table = model.model_table(p, np.radians(theta_deg))

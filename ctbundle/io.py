@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import glob
+import logging
 import math
 import os
 import re
@@ -176,22 +177,23 @@ def parse_voxel_size(voxel_size, *, name: str = "voxel_size") -> tuple[float, fl
     Accepts a number (isotropic), three numbers ``(dz, dy, dx)``, or a string
     ``"0.2"`` / ``"0.3,0.2,0.2"`` as typed on the command line.
     """
+    given = voxel_size.strip() if isinstance(voxel_size, str) else voxel_size
     if isinstance(voxel_size, str):
-        parts = [p for p in re.split(r"[,\s]+", voxel_size.strip()) if p]
+        parts = [p for p in re.split(r"[,\s]+", given) if p]
         try:
             voxel_size = [float(p) for p in parts]
         except ValueError:
-            raise ValueError(f"{name} {voxel_size!r} is not a number or three numbers dz,dy,dx in mm") from None
+            raise ValueError(f"{name} {given!r}: not a number or three numbers dz,dy,dx in mm") from None
     values = np.atleast_1d(np.asarray(voxel_size, dtype=float))
     if values.size == 1:
         values = np.repeat(values, 3)
     if values.shape != (3,):
-        raise ValueError(f"{name} must be one number or three numbers (dz, dy, dx) in mm, got {voxel_size!r}")
+        raise ValueError(f"{name} {given!r}: give one number or three numbers (dz, dy, dx) in mm")
     if not np.all(np.isfinite(values)) or np.any(values <= 0):
-        raise ValueError(f"{name} must be positive and finite (mm), got {voxel_size!r}")
+        raise ValueError(f"{name} {given!r}: must be positive and finite (mm)")
     low, high = POSSIBLE_VOXEL_MM
     if np.any(values < low) or np.any(values > high):
-        raise ValueError(f"{name} {voxel_size!r}: no CT scan has voxels outside {low:g} to {high:g} mm; give the "
+        raise ValueError(f"{name} {given!r}: no CT scan has voxels outside {low:g} to {high:g} mm; give the "
                          f"voxel size in mm")
     return tuple(float(v) for v in values)  # type: ignore[return-value]
 
@@ -445,6 +447,12 @@ def _check_3d(data, name: str):
         raise ValueError(f"{name}: has {len(shape)} dimensions {shape}; ctbundle needs a 3D (z, y, x) volume")
     if min(shape) < 1:
         raise ValueError(f"{name}: is empty (shape {shape})")
+    kind = np.dtype(data.dtype).kind
+    if kind == "c":
+        raise ValueError(f"{name}: holds complex samples ({data.dtype}); save the magnitude or the real part as a "
+                         f"real-valued volume")
+    if kind not in "biuf":
+        raise ValueError(f"{name}: holds samples of type {data.dtype}; ctbundle needs numbers (integers or floats)")
     return data
 
 
@@ -455,17 +463,37 @@ def _open_tiff(path: Path):
         return tifffile.TiffFile(path)
 
 
+class _Collect(logging.Handler):
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record):
+        self.messages.append(record.getMessage())
+
+
 @contextlib.contextmanager
-def _tiff_errors(path: Path):
-    """Turn tifffile's and struct's complaints about a broken file into one line naming it."""
+def _tiff_errors(path: Path, found_warnings: list[str] | None = None):
+    """Turn tifffile's and struct's complaints about a broken file into one line naming it; what tifffile
+    logs on the way (an invalid page offset, odd metadata) is kept off the terminal and, if the file is
+    read after all, joins ``found_warnings`` (named by the file)."""
     import tifffile
 
+    log = logging.getLogger("tifffile")
+    collect, propagate = _Collect(), log.propagate
+    log.addHandler(collect)
+    log.propagate = False
     try:
         yield
+        if found_warnings is not None:
+            found_warnings.extend(f"{path}: tifffile: {m}" for m in dict.fromkeys(collect.messages))
     except tifffile.TiffFileError as exc:
         raise ValueError(f"{path}: is not a readable TIFF file ({exc})") from None
     except (OSError, EOFError, struct.error, IndexError, KeyError) as exc:
         raise ValueError(f"{path}: could not be read as TIFF, it may be truncated ({exc})") from None
+    finally:
+        log.removeHandler(collect)
+        log.propagate = propagate
 
 
 def _tiff_series(tif, path: Path):
@@ -477,6 +505,10 @@ def _tiff_series(tif, path: Path):
     if "S" in axes and shape[axes.index("S")] > 1:
         raise ValueError(f"{path}: holds RGB data (axes {axes}, shape {shape}); convert it to a grayscale stack")
     if "C" in axes and shape[axes.index("C")] > 1:
+        if "Z" not in axes and "T" not in axes:  # tifffile.imwrite(imagej=True) of a 3D array without axes
+            raise ValueError(f"{path}: its ImageJ header calls its {shape[axes.index('C')]} images channels, not "
+                             f"z slices (axes {axes}); if they are slices, save it as a z stack (in Python: "
+                             f"tifffile.imwrite(..., imagej=True, metadata={{'axes': 'ZYX'}}))")
         raise ValueError(f"{path}: holds {shape[axes.index('C')]} channels (axes {axes}); "
                          f"save one channel as a grayscale stack")
     kept = [(a, s) for a, s in zip(axes, shape) if s > 1 or a in "YX"]
@@ -490,13 +522,17 @@ def _check_tiff_complete(tif, series, path: Path) -> None:
             raise ValueError(f"{path}: is truncated: the image data need {series.dataoffset + series.nbytes} "
                              f"bytes but the file has {size}")
         return
-    for k, page in enumerate(series.pages):
-        if page is None:
-            raise ValueError(f"{path}: is truncated: page {k} of {len(series.pages)} is missing")
-        ends = [o + c for o, c in zip(page.dataoffsets, page.databytecounts) if c]
-        if ends and max(ends) > size:
-            raise ValueError(f"{path}: is truncated: page {k} of {len(series.pages)} ends past the file's "
-                             f"end ({max(ends)} > {size} bytes)")
+    pages = list(series.pages)
+    whole = 0  # pages before the first missing or cut one
+    for page in pages:
+        ends = [] if page is None else [o + c for o, c in zip(page.dataoffsets, page.databytecounts) if c]
+        if page is None or (ends and max(ends) > size):
+            break
+        whole += 1
+    announced = max(len(pages), int((tif.imagej_metadata or {}).get("images") or 0))
+    if whole < announced:
+        raise ValueError(f"{path}: is truncated: it holds {whole} whole images of the {announced} it announces "
+                         f"(the file ends at {size} bytes); copy or export it again")
 
 
 def _tiff_voxel_size(tif, path: Path, found_warnings: list[str]):
@@ -550,7 +586,7 @@ def _ome_voxel_size(xml: str):
 def _read_tiff(path: Path, found_warnings: list[str]):
     import tifffile
 
-    with _open_tiff(path) as tif, _tiff_errors(path):
+    with _tiff_errors(path, found_warnings), _open_tiff(path) as tif:
         series, shape = _tiff_series(tif, path)
         _check_tiff_complete(tif, series, path)
         voxel_size, source = _tiff_voxel_size(tif, path, found_warnings)
@@ -723,7 +759,7 @@ def _read_zarr(path: Path, key: str | None):
         names = sorted(name for name, _ in node.arrays())
         if len(names) != 1:
             raise ValueError(f"{path}: the Zarr group holds {len(names)} arrays ({', '.join(names)}); "
-                             f"name one with key=")
+                             f"name one with --key (key= in Python)")
         key = names[0]
     try:
         array = node[key]

@@ -224,10 +224,12 @@ def contact_angle_eq1(n, d, R_0, L_0):
     else:
         s = 2.0 * R_0 / L_0
         if s >= 1:
-            raise ValueError(f"L_0 = {L_0} mm is shorter than the clamp diameter {2 * R_0} mm")
+            raise ValueError(f"L_0 = {L_0} mm is shorter than the clamp diameter {2 * R_0} mm; give a longer "
+                             f"filament length (--filament-length) or a smaller clamp radius (--clamp-radius)")
         c = n * d / (2.0 * math.pi * R_0 * math.sqrt(1.0 - s * s))
     if c >= 1:
-        raise ValueError(f"{n} filaments of diameter {d} mm do not fit on clamps of radius {R_0} mm")
+        raise ValueError(f"{n} filaments of diameter {d} mm do not fit on clamps of radius {R_0} mm; give a larger "
+                         f"clamp radius (--clamp-radius), fewer filaments or a smaller diameter")
     return 2.0 * math.acos(c)
 
 
@@ -240,7 +242,8 @@ def hyperboloid_length(L_0, R_0, theta):
     value = L_0**2 - 4.0 * R_0**2 * np.sin(np.asarray(theta, float) / 2.0) ** 2
     if np.any(value <= 0):
         raise ValueError(f"filaments of length {L_0} mm cannot span clamps of radius {R_0} mm "
-                         f"twisted by {np.degrees(np.max(theta)):.1f} deg")
+                         f"twisted by {np.degrees(np.max(theta)):.1f} deg; give a longer filament length "
+                         f"(--filament-length) or a smaller clamp radius (--clamp-radius)")
     out = np.sqrt(value)
     return float(out) if out.ndim == 0 else out
 
@@ -296,7 +299,8 @@ def contact_angle(n, d, R_0, L_0):
     if n < 2:
         raise ValueError(f"n must be at least 2 filaments, got {n}")
     if _generator_distance(1e-6, n, R_0, L_0) <= d:
-        raise ValueError(f"{n} filaments of diameter {d} mm do not fit on clamps of radius {R_0} mm")
+        raise ValueError(f"{n} filaments of diameter {d} mm do not fit on clamps of radius {R_0} mm; give a larger "
+                         f"clamp radius (--clamp-radius), fewer filaments or a smaller diameter")
     upper = min(np.pi, 2.0 * np.arcsin(min(1.0, L_0 / (2.0 * R_0))) - 1e-9)
     if _generator_distance(upper, n, R_0, L_0) > d:
         raise ValueError(f"{n} filaments of diameter {d} mm on clamps of radius {R_0} mm never touch")

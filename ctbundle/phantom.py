@@ -340,6 +340,25 @@ def _tilt_rotation(tilt: float, azimuth: float) -> np.ndarray:
     return R
 
 
+# a phantom is built in memory (several float32 working copies): beyond this it is refused before the work
+MAX_PHANTOM_VOXELS = 2 * 1024**3
+
+
+def _check_size(params: PhantomParams, fov, voxel_size) -> None:
+    """Refuse a phantom too large to build, from its extent (clamp discs and view) before any sampling."""
+    dz, dy, dx = voxel_size
+    half = params.clamp_radius_mm + params.diameter_mm + max(abs(v) for v in params.offset_mm)
+    crop = params.crop_fraction or 1.0
+    nz, ny, nx = (fov[1] - fov[0]) / dz + 1, 2 * crop * half / dy + 1, 2 * crop * half / dx + 1
+    if params.shape_yx is not None:
+        ny, nx = params.shape_yx
+    voxels = nz * ny * nx
+    if voxels > MAX_PHANTOM_VOXELS:
+        raise ValueError(f"a phantom of {nz:.0f} x {ny:.0f} x {nx:.0f} voxels ({voxels:.3g}, at voxel size "
+                         f"{params.voxel_size_mm} mm) is beyond the {MAX_PHANTOM_VOXELS:.3g} ctbundle builds in "
+                         f"memory; give a larger voxel size (--voxel-size) or a shorter view (--fov)")
+
+
 def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: bool = False,
                  **kwargs) -> tuple[np.ndarray, PhantomTruth]:
     """Generate a CT volume of n twisted filaments and its ground truth.
@@ -387,6 +406,7 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
                                                            half + params.clamp_thickness_mm)
     if params.fov_mm is None and params.max_view_mm is not None:
         fov = (max(fov[0], -params.max_view_mm), min(fov[1], params.max_view_mm))
+    _check_size(params, fov, (dz, dy, dx))
     # fan-outs bent apart where they would overlap in the image (a tilt moves its ends by R_0 sin(tilt))
     margin = d + params.clamp_radius_mm * np.sin(np.radians(params.tilt_deg))
     lines = geometry.separate_fanouts(geometry.sample_centrelines(g, step), g, (fov[0] - margin, fov[1] + margin))

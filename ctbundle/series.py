@@ -116,9 +116,12 @@ def read_manifest(path) -> pd.DataFrame:
     path = Path(path)
     if not path.is_file():
         raise ManifestError(f"{path}: no such manifest file")
-    with open(path, newline="") as handle:
-        rows = list(csv.DictReader(handle))
-        header = [] if not rows else list(rows[0].keys())
+    try:
+        with open(path, newline="") as handle:
+            rows = list(csv.DictReader(handle))
+            header = [] if not rows else list(rows[0].keys())
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ManifestError(f"{path}: is not a CSV text file ({exc})") from None
     if not rows:
         raise ManifestError(f"{path}: the manifest has no scans (a header line and one row per scan: "
                             f"{', '.join(REQUIRED)})")

@@ -985,6 +985,10 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
     return min((settle(c) for c in starts), key=lambda found: found[0])
 
 
+# a track's direction needs slices before and after: fewer than this is refused
+MIN_SLICES = 3
+
+
 def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
                  threshold: float | None = None, denoise: str = "gaussian", sigma_px: float = 1.0,
                  workers: int | None = None, progress: bool = False, mode: str = "auto") -> TrackingResult:
@@ -1018,11 +1022,14 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     -------
     TrackingResult
     """
-    nz, ny, nx = volume.shape
     from ._validation import RULES, check_number
 
-    if getattr(volume, "ndim", 3) != 3:
+    if len(getattr(volume, "shape", ())) != 3:
         raise ValueError(f"volume: shape {getattr(volume, 'shape', '?')}; give a 3D (z, y, x) volume")
+    nz, ny, nx = volume.shape
+    if nz < MIN_SLICES:
+        raise ValueError(f"the volume has {nz} slice(s): too few to follow filaments through z (at least "
+                         f"{MIN_SLICES})")
     from .io import parse_voxel_size
 
     spacing = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")

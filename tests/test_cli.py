@@ -62,7 +62,7 @@ def _bad_inputs(tmp):
         ([tmp / "short.raw", "--shape", 2, 3, 4, "--dtype", "uint16", "--voxel-size", 1], "short.raw: holds 100 bytes"),
         ([tmp / "plain.npy"], "--voxel-size"),
         ([tmp / "flat.tif", "--voxel-size", 1], "2D image"),
-        ([tmp / "plain.npy", "--voxel-size", "-1"], "voxel_size must be positive"),
+        ([tmp / "plain.npy", "--voxel-size", "-1"], "--voxel-size '-1': must be positive"),
     ]
 
 

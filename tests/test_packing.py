@@ -169,5 +169,6 @@ def test_the_command_line_tracks_a_packing_and_analyze_refuses_it(tmp_path, caps
     code = main(["analyze", str(MEASURED), "--out", str(tmp_path / "a"), "--voxel-size", "0.001"])
     out, err = capsys.readouterr()
     assert code == 2
-    assert err.strip().splitlines()[-1].startswith("ctbundle: error: the volume is a dense packing")
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("ctbundle: error: ") and "qim3d_fibres_ply.tif: the volume is a dense packing" in last
     assert not (tmp_path / "a" / "summary.json").exists()

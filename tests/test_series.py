@@ -133,7 +133,8 @@ def test_a_failing_scan_is_in_the_table_and_the_others_are_done(scans, tmp_path)
                         f"empty.tif,4,720,true\n")
     table = run_series(manifest, tmp_path / "out", workers=2)
     assert list(table.status) == ["done", "failed"]
-    assert table.error.iloc[1] == "ctbundle: error: the volume is constant (every sampled voxel is 0); nothing to segment"
+    assert table.error.iloc[1] == (f"ctbundle: error: {tmp_path / 'empty.tif'}: the volume is constant (every sampled "
+                                   f"voxel is 0); nothing to segment")
     assert (tmp_path / "out" / "logs" / f"{table.label.iloc[1]}.log").is_file()
 
 

@@ -239,8 +239,8 @@ def test_analyze_refuses_incomplete_tracks(tmp_path, capsys):
         assert main(["analyze", str(path), "--filaments", "4", "--diameter", "2.5", "--out", str(out),
                      "--no-render"]) == 1
     assert "tracks_incomplete" in capsys.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == ["cross_sections.csv", "quality.csv", "slices.csv", "tracks.csv",
-                                                     "worst_slice.npz"]
+    assert sorted(p.name for p in out.iterdir()) == [".ctbundle", "cross_sections.csv", "quality.csv", "slices.csv",
+                                                     "tracking.json", "tracks.csv", "worst_slice.npz"]
     out2 = tmp_path / "res2"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
