@@ -682,3 +682,15 @@ def test_the_matrix(tmp_path, case):
         summary = out / ("summary.json" if argv[0] == "analyze" else "tracking.json")
         flags = json.loads(summary.read_text())["flags"]
         assert set(case.flags) <= set(flags), flags
+
+
+def test_the_tables_do_not_depend_on_the_worker_count(tmp_path):
+    """The tight n = 16 sample analysed with 1 and 8 threads: every table byte-identical."""
+    tables = {}
+    for workers in (1, 8):
+        out = tmp_path / f"w{workers}"
+        rc, _, stderr = run("analyze", N16, "--filaments", "16", "--no-render", "--workers", workers, "--out", out,
+                            timeout=300)
+        assert rc == 0, stderr
+        tables[workers] = {p.name: p.read_bytes() for p in sorted(out.glob("*.csv"))}
+    assert len(tables[1]) >= 7 and tables[1] == tables[8]
