@@ -335,10 +335,10 @@ def tracking_summary(result: TrackingResult) -> dict:
 
 
 def write_tracking(result: TrackingResult, out, *, force: bool = False, run: dict | None = None,
-                   input_warnings=(), input_flags=()) -> Path:
+                   input_warnings=(), input_flags=(), extra: dict | None = None) -> Path:
     """``tracking.json`` (:func:`tracking_summary`, with ``run`` and what reading the volume found),
     ``cross_sections.csv``, ``tracks.csv``, ``quality.csv``, ``slices.csv`` and ``worst_slice.npz`` in
-    ``out`` (written whole or not at all)."""
+    ``out`` (written whole or not at all); ``extra`` maps more file names to their writers (the labels)."""
     summary = tracking_summary(result)
     summary["warnings"] = list(input_warnings) + summary["warnings"]
     summary["flags"] = list(dict.fromkeys(list(input_flags) + summary["flags"]))
@@ -351,11 +351,12 @@ def write_tracking(result: TrackingResult, out, *, force: bool = False, run: dic
         "quality.csv": lambda p: result.quality.to_csv(p, index=False, float_format="%.4f"),
         "slices.csv": lambda p: result.slices.to_csv(p, index=False, float_format="%.4f"),
         **_worst_slice_writer(result),
+        **(extra or {}),
     }, force)
 
 
 def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict | None = None,
-                  input_warnings=(), input_flags=(), finish=None) -> Path:
+                  input_warnings=(), input_flags=(), finish=None, extra: dict | None = None) -> Path:
     """The analysis files in ``out``: ``summary.json``, ``filaments.csv``, ``tracks.csv`` (with ``s_mm, r_mm,
     phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``slices.csv``, ``worst_slice.npz``,
     ``profiles.csv``, ``contacts.csv``;
@@ -363,7 +364,8 @@ def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict
     volume's path and the options) goes into ``summary.json`` under ``"run"``; ``input_warnings`` and
     ``input_flags`` (what reading the volume and checking the options found: :attr:`ctbundle.io.Volume.warnings`)
     join the summary's own, first. ``finish(folder)`` draws into the temporary folder before it is
-    moved into place (figures, renderings, report: see :func:`_write_folder`)."""
+    moved into place (figures, renderings, report: see :func:`_write_folder`); ``extra`` maps more
+    file names to their writers (the labels)."""
     b = result.bundle
     summary = result.summary()
     summary["warnings"] = list(input_warnings) + summary["warnings"]
@@ -379,5 +381,6 @@ def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict
         "contacts.csv": lambda p: b.contacts.to_csv(p, index=False, float_format="%.4f"),
         "filaments.csv": lambda p: result.filaments_table().to_csv(p, index=False, float_format="%.4f"),
         **_worst_slice_writer(result.tracking),
+        **(extra or {}),
         "summary.json": lambda p: p.write_text(_json.dumps(summary, indent=2) + "\n"),
     }, force, finish)

@@ -55,7 +55,23 @@ def _tracking_options() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="threads for the per-slice segmentation (default: all cores)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     p.add_argument("--progress", action="store_true", help="show a progress bar")
+    p.add_argument("--labels", action="store_true",
+                   help="also write the instance labels: every foreground voxel gets its filament's id + 1")
+    p.add_argument("--labels-format", choices=("zarr", "tif"), default="zarr",
+                   help="labels.zarr (OME-Zarr, default) or labels.tif (ImageJ stack)")
     return p
+
+
+def _labels_writer(args, vol, tracking) -> dict:
+    """``{"labels.zarr": writer}`` (or ``labels.tif``) when ``--labels`` was given, for the output folder."""
+    if not args.labels:
+        return {}
+    from .labels import write_labels
+
+    def write(path):
+        write_labels(path, vol.data, tracking.tracks, tracking.plan, vol.voxel_size_mm, progress=args.progress)
+
+    return {f"labels.{args.labels_format}": write}
 
 
 def _tracking_kwargs(args) -> dict:
@@ -203,13 +219,14 @@ def _cmd_track(args) -> int:
             result = track_volume(vol.data, vol.voxel_size_mm, mode=args.mode, **_tracking_kwargs(args))
         elapsed = time.perf_counter() - start
         inputs = _input_notes(args, vol)
-        write_tracking(result, out, force=args.force, run=_run_record(args, vol), **inputs)
+        write_tracking(result, out, force=args.force, run=_run_record(args, vol), extra=_labels_writer(args, vol, result),
+                       **inputs)
     _tracking_summary(result, vol, elapsed)
     flags = list(dict.fromkeys(inputs["input_flags"] + list(result.flags)))
     if flags:
         print(f"flags        {', '.join(flags)}")
     print(f"wrote        {out}/tracking.json, cross_sections.csv, tracks.csv, quality.csv, slices.csv, "
-          f"worst_slice.npz")
+          f"worst_slice.npz{', labels.' + args.labels_format if args.labels else ''}")
     return 0
 
 
@@ -284,7 +301,8 @@ def _analyze(args, out: Path) -> int:
         if fallbacks:
             _add_to_summary(folder / "summary.json", fallbacks, "render_failed")
 
-    write_results(result, out, force=args.force, run=run, finish=finish, **inputs)
+    write_results(result, out, force=args.force, run=run, finish=finish,
+                  extra=_labels_writer(args, vol, result.tracking), **inputs)
     print(f"wrote        {out}/summary.json, filaments.csv, tracks.csv, cross_sections.csv, quality.csv, "
           f"slices.csv, worst_slice.npz, profiles.csv, contacts.csv, figures, renderings and report.html")
     return 0
@@ -886,6 +904,11 @@ def main(argv=None) -> int:
 
         args.implausible = check_options(args)  # every number, before any work
         return args.func(args)
+    except BrokenPipeError:  # the reader of our output went away (`ctbundle info ... | head`): not an error
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except (ValueError, TypeError, OSError) as exc:
         print(f"ctbundle: error: {exc}", file=sys.stderr)
         return 2

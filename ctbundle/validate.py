@@ -695,3 +695,86 @@ def straight_filament_radiogram(n: int, theta_deg: float, *, clamp_radius_mm: fl
              "waist_mm": R0 * math.cos(theta / 2), "alpha_f_deg": math.degrees(math.atan(2 * R0 * math.sin(theta / 2) / L)),
              "bundled": False, "bundle_length_mm": 0.0, "bundle_radius_mm": float("nan")}
     return image.astype(np.float32), (pixel_mm, pixel_mm), truth
+
+
+def truth_sections(centres: pd.DataFrame, voxel_size_mm) -> pd.DataFrame:
+    """The phantom truth's sections: ``z, filament, y, x`` (voxels) and the path's slope ``slope_y,
+    slope_x`` (mm per mm along z), from its unit tangents ``ty, tx, tz`` where the truth has them (the
+    paper generator), else from its centres' change along z (the tube generator)."""
+    if {"ty", "tx", "tz"} <= set(centres.columns):
+        tz = centres.tz.to_numpy(float)
+        tz = np.where(np.abs(tz) < 0.17, np.copysign(0.17, tz), tz)  # at most 80 deg from z
+        return pd.DataFrame({"z": centres.z, "filament": centres.filament, "y": centres.y, "x": centres.x,
+                             "slope_y": centres.ty / tz, "slope_x": centres.tx / tz})
+    from .labels import track_sections
+
+    return track_sections(centres, voxel_size_mm)
+
+
+def truth_section_labels(rows: pd.DataFrame, radius_mm: float, spacing_yx, shape_yx):
+    """The true sections of one slice as labels: ``rows`` of :func:`truth_sections` in that slice, each
+    the ellipse of semi-minor ``radius_mm`` and semi-major ``radius_mm sqrt(1 + |s|^2)`` along the slope
+    s. Returns ``(labels, q1, q2)``: the label (filament + 1) of the section a pixel lies in (0 outside
+    all), and the pixel's depth in units of the nearest and second-nearest section (1 on a rim)."""
+    ny, nx = shape_yx
+    scale = np.asarray(spacing_yx, float)
+    yy, xx = np.mgrid[:ny, :nx]
+    pix = np.column_stack([yy.ravel(), xx.ravel()]) * scale
+    q = np.full((len(rows) + 1, len(pix)), np.inf)
+    for k, r in enumerate(rows.itertuples()):
+        slope = np.array([r.slope_y, r.slope_x])
+        norm = float(np.hypot(*slope))
+        u = slope / norm if norm > 1e-9 else np.array([1.0, 0.0])
+        v = np.array([u[1], -u[0]])
+        rel = pix - np.array([r.y, r.x]) * scale
+        q[k] = (rel @ u / (radius_mm * math.sqrt(1.0 + norm**2))) ** 2 + (rel @ v / radius_mm) ** 2
+    order = np.sort(q, axis=0)
+    ids = np.append(rows.filament.to_numpy(int), -1)[np.argmin(q, axis=0)] + 1
+    labels = np.where(order[0] <= 1.0, ids, 0).reshape(ny, nx)
+    return labels, order[0].reshape(ny, nx), order[1].reshape(ny, nx)
+
+
+# voxels deeper than this (in units of the section) are inside a filament whatever the blur; a section is
+# apart from the others where the second-nearest lies beyond this many of its own units
+CORE_DEPTH, APART = 0.8, 1.5
+
+
+def score_labels(labels, truth, diameter_mm: float = 2.5) -> dict:
+    """Agreement of a label volume with the phantom truth's sections (see :func:`truth_section_labels`;
+    slices that show a clamp left out), after matching the tracked filament ids to the truth's (the assignment of most shared voxels):
+    ``apart`` inside the cores of sections that touch no other (the promise), ``contact`` inside the
+    cores near another section, ``all`` inside every whole section, ``unexplained`` the fraction of the
+    cores labelled :data:`ctbundle.labels.UNEXPLAINED`, ``background`` the fraction labelled 0."""
+    from .labels import UNEXPLAINED
+
+    sections = truth_sections(truth.centres_outside_clamps(), truth.voxel_size_mm)
+    slices = [(int(z), rows) for z, rows in sections.groupby("z") if 0 <= int(z) < labels.shape[0]]
+    n = int(sections.filament.max()) + 2
+    radius, spacing = 0.5 * diameter_mm, truth.voxel_size_mm[1:]
+    overlap = np.zeros((UNEXPLAINED + 1, n), np.int64)
+    for z, rows in slices:  # which tracked id is which true filament
+        want, q1, _ = truth_section_labels(rows, radius, spacing, labels.shape[1:])
+        got = np.asarray(labels[z]).astype(np.int64)
+        core = (want > 0) & (q1 <= CORE_DEPTH**2)
+        np.add.at(overlap, (got[core], want[core]), 1)
+    used = np.flatnonzero(overlap[1:UNEXPLAINED].sum(axis=1)) + 1
+    mapping = np.full(UNEXPLAINED + 1, -1, np.int64)  # tracked label -> true label (-1: none)
+    if len(used):
+        rows_, cols = linear_sum_assignment(-overlap[used][:, 1:])
+        mapping[used[rows_]] = cols + 1
+    counts = {name: [0, 0] for name in ("apart", "contact", "all", "unexplained", "background")}
+    for z, rows in slices:
+        want, q1, q2 = truth_section_labels(rows, radius, spacing, labels.shape[1:])
+        got = np.asarray(labels[z]).astype(np.int64)
+        core = (want > 0) & (q1 <= CORE_DEPTH**2)
+        same = mapping[got] == want
+        for name, mask in (("apart", core & (q2 > APART**2)), ("contact", core & (q2 <= APART**2)),
+                           ("all", want > 0)):
+            counts[name][0] += int(np.count_nonzero(same & mask))
+            counts[name][1] += int(np.count_nonzero(mask))
+        for name, value in (("unexplained", UNEXPLAINED), ("background", 0)):
+            counts[name][0] += int(np.count_nonzero((got == value) & core))
+            counts[name][1] += int(np.count_nonzero(core))
+    out = {name: (hit / total if total else float("nan")) for name, (hit, total) in counts.items()}
+    out["voxels_apart"], out["voxels_contact"] = counts["apart"][1], counts["contact"][1]
+    return out
