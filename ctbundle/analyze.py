@@ -335,11 +335,14 @@ def tracking_summary(result: TrackingResult) -> dict:
 
 
 def write_tracking(result: TrackingResult, out, *, force: bool = False, run: dict | None = None,
-                   input_warnings=(), input_flags=(), extra: dict | None = None) -> Path:
+                   input_warnings=(), input_flags=(), extra: dict | None = None, voxel_size_mm=None) -> Path:
     """``tracking.json`` (:func:`tracking_summary`, with ``run`` and what reading the volume found),
     ``cross_sections.csv``, ``tracks.csv``, ``quality.csv``, ``slices.csv`` and ``worst_slice.npz`` in
-    ``out`` (written whole or not at all); ``extra`` maps more file names to their writers (the labels)."""
+    ``out`` (written whole or not at all); ``extra`` maps more file names to their writers (the labels);
+    ``voxel_size_mm`` (dz, dy, dx) goes into ``tracking.json`` when given."""
     summary = tracking_summary(result)
+    if voxel_size_mm is not None:
+        summary = {"voxel_size_mm": [float(v) for v in voxel_size_mm], **summary}
     summary["warnings"] = list(input_warnings) + summary["warnings"]
     summary["flags"] = list(dict.fromkeys(list(input_flags) + summary["flags"]))
     if run is not None:

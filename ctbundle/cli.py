@@ -220,7 +220,7 @@ def _cmd_track(args) -> int:
         elapsed = time.perf_counter() - start
         inputs = _input_notes(args, vol)
         write_tracking(result, out, force=args.force, run=_run_record(args, vol), extra=_labels_writer(args, vol, result),
-                       **inputs)
+                       voxel_size_mm=vol.voxel_size_mm, **inputs)
     _tracking_summary(result, vol, elapsed)
     flags = list(dict.fromkeys(inputs["input_flags"] + list(result.flags)))
     if flags:
@@ -259,7 +259,7 @@ def _analyze(args, out: Path) -> int:
                                     **_tracking_kwargs(args))
     except IncompleteTracking as exc:  # the tracks are still worth looking at: written as `track` writes them
         write_tracking(exc.tracking, out, force=args.force, run=_run_record(args, vol),
-                       **_input_notes(args, vol))
+                       voxel_size_mm=vol.voxel_size_mm, **_input_notes(args, vol))
         _tracking_summary(exc.tracking, vol, time.perf_counter() - start)
         print(f"wrote        {out}/tracking.json, cross_sections.csv, tracks.csv, quality.csv, slices.csv, "
               f"worst_slice.npz (tracking only)")
@@ -451,6 +451,28 @@ def _cmd_render(args) -> int:
 
         show_tubes(saved.tracks, tuple(saved.summary["voxel_size_mm"]), float(saved.summary["diameter_mm"]),
                    color_by=args.color_by)
+    return 0
+
+
+def _cmd_view(args) -> int:
+    import os
+
+    from .viewer import results_layers
+
+    results_layers(args.folder, volume=args.volume)  # a bad folder or volume: one line, before napari starts
+    try:
+        import napari
+
+        from .napari_plugin import open_viewer  # needs a Qt binding
+    except ImportError as exc:
+        raise ValueError(f'ctbundle view needs napari and a Qt binding ({exc}): pip install "ctbundle[napari]"') \
+            from None
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ValueError("ctbundle view needs a display (no DISPLAY or WAYLAND_DISPLAY); on a headless machine "
+                         "run it under xvfb-run, or open the folder in napari on your desktop")
+
+    open_viewer(args.folder, volume=args.volume)
+    napari.run()
     return 0
 
 
@@ -816,6 +838,15 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--show", action="store_true", help="also open an interactive window (needs a display)")
     _render_options(ren)
     ren.set_defaults(func=_cmd_render)
+
+    view = sub.add_parser("view", help="open napari on a results folder: volume, tracks, sections, labels",
+                          description="Open napari with the layers of a track or analyze results folder: the "
+                                      "volume, the label volume, the tracked sections (with their table's "
+                                      "columns), the tracks (a trail per slice) and the flagged slices. Needs "
+                                      "napari (pip install \"ctbundle[napari]\") and a display.")
+    view.add_argument("folder", metavar="DIR", help="output folder of ctbundle track or analyze")
+    view.add_argument("--volume", help="the scanned volume (default: the one the results name)")
+    view.set_defaults(func=_cmd_view)
 
     rad = sub.add_parser("radiogram", help="a side image: the hyperboloid before contact, L_B and R_B after",
                          description="Find the silhouette of the filaments in a radiogram (a 2D projection, rows "
