@@ -204,3 +204,18 @@ def test_series_command_line(series, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing column(s) theta_deg" in err[0]
     assert not (tmp_path / "o").exists()  # nothing written for a manifest that fails its checks
+
+
+def test_series_page_reads_well_in_a_browser(series, tmp_path):
+    from ctbundle._browser import find_browser
+
+    if find_browser() is None:
+        pytest.skip("no Chromium (Debian: apt-get install chromium)")
+    from test_browser import assert_reads_well
+
+    from ctbundle.series import draw_series
+
+    _, _, out, _ = series
+    draw_series(out)
+    assert_reads_well(out / "series.html", tmp_path, min_images=6)
+    assert_reads_well(out / "scans" / "n8_t720" / "report.html", tmp_path, min_images=5)
