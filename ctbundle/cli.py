@@ -43,6 +43,19 @@ def _volume_options() -> argparse.ArgumentParser:
     return p
 
 
+def _progress_options(p, what: str = "") -> None:
+    """``--progress`` and ``--quiet``: a progress bar is shown by default when stderr is a terminal."""
+    p.add_argument("--progress", action="store_true", default=None,
+                   help=f"show a progress bar{' ' + what if what else ''} (the default on a terminal)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _resolve_progress(args) -> None:
+    """``args.progress``: asked for, or by default on a terminal, unless ``--quiet``."""
+    if hasattr(args, "progress"):
+        args.progress = not getattr(args, "quiet", False) and (bool(args.progress) or sys.stderr.isatty())
+
+
 def _tracking_options() -> argparse.ArgumentParser:
     """Options of the commands that track (track, analyze)."""
     p = argparse.ArgumentParser(add_help=False)
@@ -54,7 +67,7 @@ def _tracking_options() -> argparse.ArgumentParser:
     p.add_argument("--sigma", type=float, default=1.0, metavar="PX", help="denoising sigma in pixels (1)")
     p.add_argument("--workers", type=int, help="threads for the per-slice segmentation (default: all cores)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
-    p.add_argument("--progress", action="store_true", help="show a progress bar")
+    _progress_options(p)
     p.add_argument("--labels", action="store_true",
                    help="also write the instance labels: every foreground voxel gets its filament's id + 1")
     p.add_argument("--labels-format", choices=("zarr", "tif"), default="zarr",
@@ -784,7 +797,7 @@ def _phantom_parser(sub) -> None:
     o.add_argument("--out-dtype", choices=("uint8", "uint16", "float32"), default="uint8", help="(uint8)")
     o.add_argument("--no-compress", action="store_true", help="write uncompressed (memory-mappable) TIFF")
     o.add_argument("--seed", type=int, default=0, help="random seed (0); the same seed gives the same bytes")
-    o.add_argument("--progress", action="store_true", help="show a progress bar")
+    _progress_options(o)
     p.set_defaults(func=_cmd_phantom)
 
 
@@ -878,7 +891,7 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--scheduler", metavar="ADDRESS", help="submit to an existing Dask cluster, tcp://host:8786")
     ser.add_argument("--force", action="store_true", help="analyse every scan again")
     ser.add_argument("--redraw", action="store_true", help="only redraw the figures and series.html of DIR")
-    ser.add_argument("--progress", action="store_true", help="show a progress bar over scans")
+    _progress_options(ser, "over scans")
     ser.set_defaults(func=_cmd_series)
 
     mod = sub.add_parser("model", help="the paper's model along theta: length, torque, energies, theta_c",
@@ -911,7 +924,7 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--workers", type=int)
     val.add_argument("--processes", type=int, default=1, metavar="N",
                      help="run the phantom cases in N processes (the same table; not for --packing)")
-    val.add_argument("--progress", action="store_true")
+    _progress_options(val)
     val.set_defaults(func=_cmd_validate)
     return parser
 
@@ -923,6 +936,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _resolve_progress(args)
     if args.debug:
         from ._validation import check_options
 

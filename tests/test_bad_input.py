@@ -443,7 +443,7 @@ def R(name, argv, words):  # refused in one line, nothing written
 
 
 MATRIX = [
-    # numbers given on the command line (and the ones the reproductions found)
+    # numbers given on the command line (the first 22: values an adversarial trial found to hang, freeze or mislead)
     *[R(*c) for c in REFUSED],
     R("diameter infinite", [*T, "--diameter", "inf"], "--diameter inf: not a finite"),
     R("diameter not a number", [*T, "--diameter", "2.5mm"], "--diameter"),

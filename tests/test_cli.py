@@ -98,3 +98,17 @@ def test_debug_shows_the_traceback(tmp_path):
 def test_validate_names_bad_case_numbers(capsys):
     code, _, err = _run(capsys, "validate", "--cases", "999")
     assert code == 2 and "--cases '999'" in err
+
+
+def test_progress_bars_are_on_by_default_on_a_terminal_only(monkeypatch):
+    from ctbundle.cli import _resolve_progress, build_parser
+
+    def parsed(*extra, tty):
+        monkeypatch.setattr(sys.stderr, "isatty", lambda: tty)
+        args = build_parser().parse_args(["track", "v.tif", "--out", "o", *extra])
+        _resolve_progress(args)
+        return args.progress
+
+    assert parsed(tty=True) is True and parsed(tty=False) is False
+    assert parsed("--progress", tty=False) is True and parsed("--quiet", tty=True) is False
+    assert parsed("--progress", "--quiet", tty=True) is False
