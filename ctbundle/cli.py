@@ -472,7 +472,8 @@ def _cmd_view(args) -> int:
 
     from .viewer import results_layers
 
-    results_layers(args.folder, volume=args.volume)  # a bad folder or volume: one line, before napari starts
+    color_by = {"phi": "phi_deg", "r": "r_mm", "filament": "filament", None: None}[args.color_by]
+    results_layers(args.folder, volume=args.volume, color_by=color_by)  # a bad folder or volume: one line, first
     try:
         import napari
 
@@ -484,7 +485,7 @@ def _cmd_view(args) -> int:
         raise ValueError("ctbundle view needs a display (no DISPLAY or WAYLAND_DISPLAY); on a headless machine "
                          "run it under xvfb-run, or open the folder in napari on your desktop")
 
-    open_viewer(args.folder, volume=args.volume)
+    open_viewer(args.folder, volume=args.volume, color_by=color_by)
     napari.run()
     return 0
 
@@ -859,6 +860,9 @@ def build_parser() -> argparse.ArgumentParser:
                                       "napari (pip install \"ctbundle[napari]\") and a display.")
     view.add_argument("folder", metavar="DIR", help="output folder of ctbundle track or analyze")
     view.add_argument("--volume", help="the scanned volume (default: the one the results name)")
+    view.add_argument("--color-by", choices=("phi", "r", "filament"),
+                      help="colour the tracks by inclination, radius (analyze results) or id (default: phi after "
+                           "analyze, id after track)")
     view.set_defaults(func=_cmd_view)
 
     rad = sub.add_parser("radiogram", help="a side image: the hyperboloid before contact, L_B and R_B after",

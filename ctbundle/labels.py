@@ -90,12 +90,11 @@ def iter_labels(volume, tracks: pd.DataFrame, plan: SegmentationPlan, voxel_size
     nz, ny, nx = volume.shape
     spacing_yx = tuple(float(v) for v in voxel_size_mm[1:])
     radius_mm = 0.5 * float(plan.diameter_px) * min(spacing_yx)
-    sections = track_sections(tracks, voxel_size_mm)
-    by_z = {int(z): rows for z, rows in sections.groupby("z")}
-    empty = sections.iloc[:0]
+    sections = track_sections(tracks, voxel_size_mm).sort_values("z", kind="stable", ignore_index=True)
+    bounds = np.searchsorted(sections.z.to_numpy(), np.arange(nz + 1))  # slice z: rows bounds[z]:bounds[z + 1]
     for z in tqdm(range(nz), desc="labels", unit="slice", disable=not progress):
         blobs = segment_slice(np.asarray(volume[z]), z, plan)
-        yield slice_labels(blobs.coords, by_z.get(z, empty), radius_mm, spacing_yx, (ny, nx))
+        yield slice_labels(blobs.coords, sections.iloc[bounds[z]:bounds[z + 1]], radius_mm, spacing_yx, (ny, nx))
 
 
 def write_labels(path, volume, tracks: pd.DataFrame, plan: SegmentationPlan, voxel_size_mm, *,

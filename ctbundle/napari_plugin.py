@@ -41,12 +41,13 @@ def get_volume_reader(path):
     return lambda _: [volume_layer(vol)]
 
 
-def open_viewer(folder, volume=None, *, show: bool = True):
-    """A napari viewer with the layers of a results folder (``ctbundle view``)."""
+def open_viewer(folder, volume=None, *, color_by: str | None = None, show: bool = True):
+    """A napari viewer with the layers of a results folder (``ctbundle view``); ``color_by`` a column
+    of tracks.csv for the tracks' colours."""
     import napari
 
     viewer = napari.Viewer(title=f"ctbundle: {Path(folder).name}", show=show)
-    for data, kwargs, kind in results_layers(folder, volume=volume):
+    for data, kwargs, kind in results_layers(folder, volume=volume, color_by=color_by):
         getattr(viewer, f"add_{kind}")(data, **kwargs)
     return viewer
 

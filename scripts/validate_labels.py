@@ -4,8 +4,9 @@ For each phantom: track it (the true n and d = 2.5 mm), label it slice by slice
 (:func:`ctbundle.labels.iter_labels`) and score the labels against the truth's sections
 (:func:`ctbundle.validate.score_labels`): agreement inside the cores of sections apart from the others
 (ctbundle's target: >= 0.97), near another section, over whole sections, and the fractions of the cores
-left unexplained or background. Prints one row per phantom, then the summary, and the labelling time
-as a ratio to the tracking time of the same volume.
+left unexplained or background. Prints one row per phantom, then the summary, the labelling time
+as a ratio to the tracking time of the same volume, and the peak memory (tracemalloc) of writing the
+labels of the n = 4 sample repeated 1, 4 and 16 times along z (flat in nz: labelling streams).
 
     python scripts/validate_labels.py [--random K] [--seed S]
 """
@@ -74,7 +75,36 @@ def main(argv=None) -> int:
     print(f"whole sections (rims included): median {table['all'].median():.4f}; unexplained cores: max "
           f"{table.unexplained.max():.4f}")
     print(f"labelling time: median {table.ratio_to_tracking.median():.2f} x the tracking time of the same volume")
+    _memory()
     return 0
+
+
+def _memory():
+    import tempfile
+    import tracemalloc
+
+    from ctbundle.io import SliceStack
+    from ctbundle.labels import write_labels
+
+    vol = ctbundle.read_volume(ROOT / "sample_volumes" / "n04_theta720.tif")
+    data = np.asarray(vol.data[:])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = track_volume(data, vol.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
+    with tempfile.TemporaryDirectory() as tmp:
+        for fmt in ("zarr", "tif"):
+            write_labels(Path(tmp) / f"warm.{fmt}", data, result.tracks, result.plan, vol.voxel_size_mm)
+            for reps in (1, 4, 16):
+                nz = data.shape[0] * reps
+                stack = SliceStack(lambda k: data[k % data.shape[0]], nz, data.shape[1:], data.dtype)
+                tracks = pd.concat([result.tracks.assign(z=result.tracks.z + r * data.shape[0]) for r in range(reps)],
+                                   ignore_index=True)
+                tracemalloc.start()
+                write_labels(Path(tmp) / f"labels_{reps}.{fmt}", stack, tracks, result.plan, vol.voxel_size_mm)
+                peak = tracemalloc.get_traced_memory()[1]
+                tracemalloc.stop()
+                print(f"memory: {fmt} labels of {nz} slices ({nz * data.shape[1] * data.shape[2] * 2 / 2**20:.1f} MiB "
+                      f"of labels): peak {peak / 2**20:.1f} MiB allocated")
 
 
 if __name__ == "__main__":

@@ -51,6 +51,7 @@ def test_the_layers_of_a_results_folder_match_its_tables(results):
     assert np.array_equal(data, tracks[["filament", "z", "y", "x"]].to_numpy(float))
     assert kw["color_by"] == "phi_deg" and kw["tail_length"] > 0
     assert np.allclose(kw["features"].phi_deg, tracks.phi_deg, equal_nan=True)
+    assert _by_name(results_layers(results, color_by="r_mm"))["tracks"][1]["color_by"] == "r_mm"
     cross = pd.read_csv(results / "cross_sections.csv")
     data, kw, kind = layers["sections"]
     assert kind == "points" and np.array_equal(data, cross[["z", "y", "x"]].to_numpy(float))
