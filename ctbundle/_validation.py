@@ -14,7 +14,8 @@ import math
 import warnings
 from dataclasses import dataclass
 
-__all__ = ["check_number", "check_options", "check_output_file", "implausible", "Rule", "RULES", "PLAUSIBLE_VOXEL_MM", "POSSIBLE_VOXEL_MM"]
+__all__ = ["check_number", "check_options", "check_output_file", "implausible", "Rule", "RULES",
+           "PLAUSIBLE_VOXEL_MM", "POSSIBLE_VOXEL_MM", "FIGURE_SUFFIXES"]
 
 # a voxel of a CT scan of mm-sized filaments: 0.1 um to 10 mm; outside, the metadata are likely wrong
 PLAUSIBLE_VOXEL_MM = (1e-4, 10.0)

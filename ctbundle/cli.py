@@ -209,8 +209,8 @@ def _about(path):
 
 def _run_record(args, vol) -> dict:
     """The volume and the options of a run, for its JSON summary."""
-    return {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items()
-                                                 if k not in ("func", "debug", "volume", "implausible") and v is not None}}
+    skip = ("func", "debug", "volume", "implausible")
+    return {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items() if k not in skip and v is not None}}
 
 
 def _input_notes(args, vol) -> dict:
@@ -232,8 +232,8 @@ def _cmd_track(args) -> int:
             result = track_volume(vol.data, vol.voxel_size_mm, mode=args.mode, **_tracking_kwargs(args))
         elapsed = time.perf_counter() - start
         inputs = _input_notes(args, vol)
-        write_tracking(result, out, force=args.force, run=_run_record(args, vol), extra=_labels_writer(args, vol, result),
-                       voxel_size_mm=vol.voxel_size_mm, **inputs)
+        write_tracking(result, out, force=args.force, run=_run_record(args, vol), voxel_size_mm=vol.voxel_size_mm,
+                       extra=_labels_writer(args, vol, result), **inputs)
     _tracking_summary(result, vol, elapsed)
     flags = list(dict.fromkeys(inputs["input_flags"] + list(result.flags)))
     if flags:
