@@ -49,7 +49,8 @@ RULES = {
     "migration_wavelength": POSITIVE_MM,
     "migration_amplitude": Rule(low=0.0, what="an amplitude in mm >= 0"),
     "clamp_thickness": Rule(low=0.0, what="a thickness in mm >= 0"),
-    "psf_sigma": Rule(low=0.0, what="a blur in mm >= 0"),
+    # a blur wider than a phantom is pointless, and scipy's kernel for a sigma of 3e7 mm took 12 GB
+    "psf_sigma": Rule(low=0.0, high=10.0, plausible_high=1.0, what="a blur in mm, 0 to 10"),
     # a Gaussian of hundreds of pixels takes minutes per slice: refused, not run
     "sigma": Rule(low=0.0, high=50.0, plausible_high=10.0, what="a smoothing radius in pixels, 0 to 50"),
     "threshold": Rule(what="a finite intensity"),

@@ -961,6 +961,10 @@ def main(argv=None) -> int:
     except (ValueError, TypeError, OSError) as exc:
         print(f"ctbundle: error: {exc}", file=sys.stderr)
         return 2
+    except MemoryError:
+        print("ctbundle: error: out of memory; try fewer --workers, a crop of the volume, or a larger machine",
+              file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("ctbundle: interrupted", file=sys.stderr)
         return 130

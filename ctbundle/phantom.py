@@ -157,7 +157,7 @@ class PhantomParams:
         check("tilt_deg", 0 <= abs(self.tilt_deg) < 45, "between -45 and 45 degrees")
         check("clamp_thickness_mm", self.clamp_thickness_mm >= 0, ">= 0")
         check("cnr", self.cnr is None or self.cnr > 0, "positive or None")
-        check("psf_sigma_mm", self.psf_sigma_mm is None or self.psf_sigma_mm >= 0, ">= 0 or None")
+        check("psf_sigma_mm", self.psf_sigma_mm is None or 0 <= self.psf_sigma_mm <= 10.0, "None or 0 to 10 mm")
         check("ring_amplitude", self.ring_amplitude >= 0, ">= 0")
         check("dtype", self.dtype in ("uint8", "uint16", "float32"), "'uint8', 'uint16' or 'float32'")
         check("packing", self.packing in ("auto", "ring", "disordered"), "'auto', 'ring' or 'disordered'")

@@ -28,10 +28,21 @@ N4, N16 = SAMPLES / "n04_theta720.tif", SAMPLES / "n16_theta720.tif"
 ENV = {**os.environ, "MPLBACKEND": "Agg", "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"}
 
 
+# a child may take this much address space: a value that makes ctbundle allocate without bound (a blur of
+# 3e7 mm once took 12 GB) ends in a MemoryError, not in a machine out of memory
+MEMORY_LIMIT = 8 * 2**30
+
+
+def _limit_memory():
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
+
+
 def run(*argv, timeout=120, cwd=None):
-    """``ctbundle argv`` in a child process: (exit status, stdout, stderr)."""
+    """``ctbundle argv`` in a child process under :data:`MEMORY_LIMIT`: (exit status, stdout, stderr)."""
     done = subprocess.run([sys.executable, "-m", "ctbundle", *map(str, argv)], capture_output=True, text=True,
-                          timeout=timeout, env=ENV, cwd=cwd)
+                          timeout=timeout, env=ENV, cwd=cwd, preexec_fn=_limit_memory)
     return done.returncode, done.stdout, done.stderr
 
 
