@@ -15,5 +15,38 @@ Conventions, written once:
 from .io import Volume, read_volume, write_volume
 from .phantom import PhantomParams, PhantomTruth, make_phantom
 
-__all__ = ["Volume", "read_volume", "write_volume", "PhantomParams", "PhantomTruth", "make_phantom"]
 __version__ = "0.1.0"
+
+# the public surface, in the order of the work: read -> track -> measure -> compare -> write -> view;
+# the stages load on first use (``import ctbundle`` stays quick for the command line)
+_LAZY = {
+    "track_volume": "track", "TrackingResult": "track",
+    "measure_bundle": "measure", "BundleMeasurement": "measure",
+    "analyze_volume": "analyze", "AnalysisResult": "analyze", "IncompleteTracking": "analyze",
+    "write_results": "analyze", "write_tracking": "analyze",
+    "ModelParams": "model", "model_table": "model",
+    "run_series": "series", "read_manifest": "series", "draw_series": "series",
+    "read_radiogram": "radiogram", "measure_radiogram": "radiogram",
+    "write_labels": "labels", "iter_labels": "labels",
+    "load_results": "report", "render_results": "report",
+    "results_layers": "viewer",
+    "make_tube_phantom": "tube_phantom",
+    "TABLES": "columns",
+    "score_tracks": "validate", "run_validation": "validate",
+}
+
+__all__ = ["Volume", "read_volume", "write_volume", "PhantomParams", "PhantomTruth", "make_phantom", *_LAZY]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value  # once found, an ordinary attribute
+        return value
+    raise AttributeError(f"module 'ctbundle' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

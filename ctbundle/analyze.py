@@ -23,6 +23,7 @@ import numpy as np
 
 from . import _json
 from . import model
+from .columns import FILAMENT_COLUMNS
 from .measure import BundleMeasurement, measure_bundle
 from .model import ModelParams
 from .track import TrackingResult, track_volume
@@ -47,9 +48,6 @@ class IncompleteTracking(ValueError):
                          f"such tracks; give --allow-incomplete to measure it anyway")
 
 # the per-filament table, filaments.csv
-FILAMENT_COLUMNS = ["filament", "r_mm", "phi_deg", "phi_ellipse_deg", "alpha_deg", "alpha_low_deg", "alpha_high_deg",
-                    "mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm", "r_core_mm",
-                    "r_entry_mm", "eq2_residual_deg", "phi_predicted_deg", "alpha_predicted_deg"]
 
 MODEL_SKIPPED = "give --theta (the applied twist) to compare with the model, and --clamp-radius for alpha_f and torque"
 

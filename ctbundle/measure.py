@@ -69,6 +69,7 @@ import pandas as pd
 from scipy.signal import savgol_filter
 
 from . import model
+from .columns import CONTACT_COLUMNS, MIGRATION_COLUMNS, PROFILE_COLUMNS
 
 __all__ = ["BundleMeasurement", "measure_bundle"]
 
@@ -635,7 +636,7 @@ def _contacts(tr, spacing, d, tolerance) -> pd.DataFrame:
             touch = pair <= limit
         for a, b, dd in zip(fids[iu[touch]], fids[ju[touch]], pair[touch]):
             out.append((z0 + k, int(a), int(b), float(dd)))
-    return pd.DataFrame(out, columns=["z", "filament_a", "filament_b", "distance_mm"])
+    return pd.DataFrame(out, columns=CONTACT_COLUMNS)
 
 
 def _profiles(tr, per_slice_contacts) -> pd.DataFrame:
@@ -644,7 +645,7 @@ def _profiles(tr, per_slice_contacts) -> pd.DataFrame:
                  region=("region", lambda v: v.mode().iloc[0]))
     prof["R_g_mm"] = np.sqrt(g.r_mm.apply(lambda v: np.mean(v**2)))
     prof["contacts"] = per_slice_contacts.reindex(prof.index, fill_value=0).astype(int)
-    return prof.reset_index()[["z", "s_mm", "n", "R_g_mm", "R_min_mm", "R_max_mm", "contacts", "region"]]
+    return prof.reset_index()[PROFILE_COLUMNS]
 
 
 def _ellipse_estimates(tr, tangents, direction, central_z, cross_sections) -> dict:
@@ -717,7 +718,7 @@ def _fanout_alphas(ft, bundle, direction, point, spacing, d, profiles, clamp_rad
 def _migration(tr, d, dz) -> pd.DataFrame:
     """Migration statistics of each filament over the rows of ``tr`` in the bundle (``region == "bundle"``;
     none before contact): Ybar, D, I (per mm, from Y smoothed over d) and F."""
-    cols = ["filament", "mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm"]
+    cols = MIGRATION_COLUMNS
     inb = tr[tr.region == "bundle"]
     if not len(inb):
         return pd.DataFrame(columns=cols)

@@ -46,6 +46,7 @@ import pandas as pd
 from scipy import ndimage, optimize
 
 from . import _json
+from .columns import SILHOUETTE_COLUMNS
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
            "project_volume", "phantom_radiogram", "measure_radiogram", "write_results", "SILHOUETTE_COLUMNS",
@@ -73,8 +74,6 @@ HYPERBOLOID_RMS_D = 0.1
 # than 5 %, and 8 of the 19 within 5 % do too (false alarms, mostly the lines' fit failing)
 ENDS_AGREE = 0.05
 
-SILHOUETTE_COLUMNS = ["z", "left_px", "right_px", "centre_px", "half_width_mm", "left_cut", "right_cut",
-                      "model_left_px", "model_right_px"]
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ import numpy as np
 import pandas as pd
 
 from . import _json
+from .columns import SERIES_COLUMNS
 
 __all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "contact_from_series",
            "SERIES_COLUMNS"]
@@ -58,13 +59,6 @@ RESULT_FILE = {"analyze": "summary.json", "radiogram": "radiogram.json"}
 RESERVED = {"out", "force", "workers", "progress", "volume", "func", "command", "debug", "theta", "filaments",
             "voxel_size", "clamp_radius"}
 
-SERIES_COLUMNS = ["label", "source", "n", "theta_deg", "status", "error", "seconds", "regime", "tilt_deg",
-                  "L_B_mm", "L_mm", "waist_mm", "theta_waist_deg",
-                  "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm", "diameter_mm", "omega_rad_per_mm",
-                  "omega_se_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "alpha_f_spread_deg",
-                  "phi_mean_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section", "contact_slices",
-                  "migration_mean_position", "migration_rms_deviation", "migration_intensity_per_mm",
-                  "packing_state", "inner_filaments", "flags", "path"]
 
 
 def _command_parser(command: str = "analyze"):

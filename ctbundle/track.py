@@ -78,16 +78,12 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from . import _kernels
+from .columns import CROSS_SECTION_COLUMNS, QUALITY_COLUMNS, SLICE_COLUMNS, TRACK_COLUMNS, TRACK_SECTION_COLUMNS
 from .segment import (NothingBrighter, SegmentationPlan, SliceBlobs, axes_of, ellipse_from_moments,
                       iter_segmented, pixel_covariance, plan_segmentation)
 
-__all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS"]
+__all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS"]  # columns: ctbundle.columns
 
-CROSS_SECTION_COLUMNS = ["z", "y", "x", "area", "intensity_area", "major", "minor", "orientation", "tilt_deg",
-                         "tilt_direction_deg", "blob", "blob_filaments", "blob_area", "filament",
-                         "centreline_shift_px"]
-TRACK_COLUMNS = ["filament", "z", "y", "x", "interpolated"]
-SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsupported", "poor_fit"]
 # slices whose tracked sections leave more than this many noise deviations (RMS) unexplained, in runs of
 # POOR_FIT_RUN or more, are flagged ``model_residual`` (see _poor_fit)
 RESIDUAL_LEVEL = 5.0
@@ -1409,9 +1405,6 @@ def _repair_swaps(cross: pd.DataFrame, runs, start_z: int, d_px: float) -> list:
     return repaired
 
 
-QUALITY_COLUMNS = ["filament", "z_first", "z_last", "n_slices", "n_detected", "fraction_detected", "longest_gap",
-                   "largest_jump_px", "end_low", "end_high", "n_expected", "coverage", "residual_median",
-                   "residual_max"]
 
 
 def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px) -> pd.DataFrame:
@@ -1545,8 +1538,6 @@ def _close_gaps(cross: pd.DataFrame):
                         "fraction_detected": float(detected.mean()),
                         "longest_gap": int(gaps.max()) if len(gaps) else 0,
                         "largest_jump_px": float(steps.max()) if len(steps) else 0.0})
-    columns = TRACK_COLUMNS + ["area", "major", "minor", "tilt_deg"]
-    tracks = pd.concat(tracks, ignore_index=True) if tracks else pd.DataFrame(columns=columns)
-    quality = pd.DataFrame(quality, columns=["filament", "z_first", "z_last", "n_slices", "n_detected",
-                                             "fraction_detected", "longest_gap", "largest_jump_px"])
+    tracks = pd.concat(tracks, ignore_index=True) if tracks else pd.DataFrame(columns=TRACK_SECTION_COLUMNS)
+    quality = pd.DataFrame(quality, columns=QUALITY_COLUMNS[:8])  # the ends and the residual come later
     return tracks, quality

@@ -112,3 +112,14 @@ def test_progress_bars_are_on_by_default_on_a_terminal_only(monkeypatch):
     assert parsed(tty=True) is True and parsed(tty=False) is False
     assert parsed("--progress", tty=False) is True and parsed("--quiet", tty=True) is False
     assert parsed("--progress", "--quiet", tty=True) is False
+
+
+def test_the_public_surface_is_one_import():
+    import ctbundle as cb
+
+    for name in cb.__all__:
+        assert getattr(cb, name) is not None, name
+    assert {"track_volume", "measure_bundle", "analyze_volume", "run_series", "make_phantom"} <= set(cb.__all__)
+    assert cb.track_volume.__module__ == "ctbundle.track" and "track_volume" in dir(cb)
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        cb.nope
