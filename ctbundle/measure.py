@@ -328,11 +328,18 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     -------
     BundleMeasurement
     """
+    from ._validation import RULES, check_number
+    from .io import parse_voxel_size
+
     if tracks is None or not len(tracks):
         raise ValueError("no tracks to measure")
-    spacing = tuple(float(v) for v in voxel_size_mm)
+    missing = [c for c in ("filament", "z", "y", "x") if c not in getattr(tracks, "columns", ())]
+    if missing:
+        raise ValueError(f"tracks: no {', '.join(missing)} column(s); give the tracks of ctbundle.track_volume "
+                         f"(tracks.csv)")
+    spacing = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")
     dz, dy, dx = spacing
-    d = float(diameter_mm)
+    d = check_number("diameter_mm", diameter_mm, RULES["diameter"], warn=False)
     found: list[str] = []
     flags: list[str] = []
     tr = tracks.sort_values(["filament", "z"]).reset_index(drop=True).copy()

@@ -4,6 +4,7 @@ import json
 import warnings
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from ctbundle.analyze import FILAMENT_COLUMNS, analyze_volume
@@ -226,3 +227,16 @@ def test_just_past_contact_is_not_called_before_contact():
                        params.diameter_mm)
     assert m.bundle is None and "no_bundle" in m.flags and "bundle_too_short" in m.flags
     assert any("just past contact" in w for w in m.warnings)
+
+
+@pytest.mark.parametrize("call, words", [
+    (lambda m: m(pd.DataFrame({"z": [0], "y": [1.0]}), (1, 1, 1), 2.5), r"no filament, x column\(s\)"),
+    (lambda m: m(pd.DataFrame({"filament": [0], "z": [0], "y": [1.0], "x": [1.0]}), (1, 1), 2.5), "voxel_size_mm"),
+    (lambda m: m(pd.DataFrame({"filament": [0], "z": [0], "y": [1.0], "x": [1.0]}), (1, 1, 1), -2.5),
+     "diameter_mm -2.5"),
+])
+def test_measure_bundle_names_a_bad_argument(call, words):
+    from ctbundle.measure import measure_bundle
+
+    with pytest.raises(ValueError, match=words):
+        call(measure_bundle)
