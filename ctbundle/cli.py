@@ -519,7 +519,7 @@ def _print_comparison(cmp_) -> None:
 def _cmd_validate(args) -> int:
     import pandas as pd
 
-    from .validate import TARGETS, run_validation, validation_grid
+    from .validate import grid_verdicts, run_validation, validation_grid
 
     if args.processes < 1:
         raise ValueError(f"--processes {args.processes}: give the number of processes to run the cases in (1 or more)")
@@ -546,15 +546,8 @@ def _cmd_validate(args) -> int:
             "switches", "complete", "flags"]
     with pd.option_context("display.width", 200, "display.max_rows", 1000, "display.max_colwidth", 40):
         print(table[[c for c in cols if c in table]].round(3).to_string(index=False))
-    for cnr, target in TARGETS.items():
-        part = table[table.cnr == cnr]
-        if not len(part):
-            continue
-        ok = (part.recall >= target["recall"]) & (part.rms_px <= target["rms_px"]) & (part.switches == 0)
-        if target["complete"]:
-            ok &= part.complete == part.n_filaments
-        print(f"cnr {cnr:g}: {int(ok.sum())} of {len(part)} cases meet recall >= {target['recall']}, "
-              f"RMS <= {target['rms_px']} px, 0 switches" + (", all tracks complete" if target["complete"] else ""))
+    for line in grid_verdicts(table):
+        print(line)
     if args.out:
         table.to_csv(args.out, index=False, float_format="%.4f")
         print(f"wrote        {args.out}")
@@ -714,8 +707,7 @@ def _cmd_model(args) -> int:
     print(f"contact      theta_c = {np.degrees(p.theta_c(exact=False)):.1f} deg (Eq. 1), "
           f"{np.degrees(p.theta_c()):.1f} deg (exact, straight filaments), "
           f"{np.degrees(p.theta_c_energy()):.1f} deg (energy model, R_B = {p.bundle_radius():g} mm)")
-    theta_c = p.theta_c()
-    at_contact = float(model.torque_hyperboloid(theta_c, p.load_N, p.R_0_mm, p.L_0_mm))
+    theta_c, at_contact = model.torque_at_contact(p)
     print(f"torque peak  {peak_M:.2f} N mm at {np.degrees(peak_theta):.1f} deg (Eq. 4); at contact "
           f"{at_contact:.2f} N mm (Eq. 6, theta_c = {np.degrees(theta_c):.1f} deg)")
     cols = ["theta_deg", "regime", "L_mm", "L_over_L0", "epsilon_L", "M_Nmm", "M_eq4_Nmm", "E_s_mJ", "E_t_mJ",

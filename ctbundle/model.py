@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize
 
-__all__ = ["ModelParams", "SETUPS", "prestretch", "prestretch_neo_hookean", "thinned_diameter",
+__all__ = ["ModelParams", "SETUPS", "torque_at_contact", "prestretch", "prestretch_neo_hookean", "thinned_diameter",
            "contact_angle_eq1", "contact_angle", "hyperboloid_length", "closest_approach", "fanout_inclination",
            "fanout_inclination_bundle", "torque_hyperboloid", "torque_peak", "torque_bundle",
            "torque_bundle_tight", "bundle_inclination", "phi_bound_paper", "phi_bound_pair", "contact_number",
@@ -231,6 +231,13 @@ def contact_angle_eq1(n, d, R_0, L_0):
         raise ValueError(f"{n} filaments of diameter {d} mm do not fit on clamps of radius {R_0} mm; give a larger "
                          f"clamp radius (--clamp-radius), fewer filaments or a smaller diameter")
     return 2.0 * math.acos(c)
+
+
+def torque_at_contact(p) -> tuple[float, float]:
+    """``(theta_c, M)``: the exact contact angle of straight filaments (radians) and the torque there,
+    Eq. (6) (Eq. (4) at theta_c, N mm), for the apparatus ``p`` (:class:`ModelParams`)."""
+    theta_c = p.theta_c()
+    return theta_c, float(torque_hyperboloid(theta_c, p.load_N, p.R_0_mm, p.L_0_mm))
 
 
 def hyperboloid_length(L_0, R_0, theta):

@@ -36,7 +36,7 @@ from scipy.optimize import linear_sum_assignment
 
 from . import _json
 
-__all__ = ["score_tracks", "run_validation", "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS",
+__all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "truth_sections", "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS",
            "PhantomCase", "draw_case", "random_cases", "tight_cases", "run_phantom_cases", "RANDOM_RANGES",
            "PACKING_TARGETS", "PACKING_RANGES", "draw_packing_case", "score_packing", "run_packing_cases",
            "fibres_staying_inside"]
@@ -219,6 +219,23 @@ def tight_cases() -> list[PhantomCase]:
             kw["crop_fraction"] = 0.7
         out.append(PhantomCase("tube", tuple(sorted(kw.items()))))
     return out
+
+
+def grid_verdicts(table: pd.DataFrame) -> list[str]:
+    """One line per contrast-to-noise level of a :func:`run_validation` table: how many of its cases meet
+    :data:`TARGETS` (recall, RMS, no identity switch, all tracks complete at the higher CNR)."""
+    lines = []
+    for cnr, target in TARGETS.items():
+        part = table[table.cnr == cnr]
+        if not len(part):
+            continue
+        ok = (part.recall >= target["recall"]) & (part.rms_px <= target["rms_px"]) & (part.switches == 0)
+        if target["complete"]:
+            ok &= part.complete == part.n_filaments
+        lines.append(f"cnr {cnr:g}: {int(ok.sum())} of {len(part)} cases meet recall >= {target['recall']}, "
+                     f"RMS <= {target['rms_px']} px, 0 switches" + (", all tracks complete" if target["complete"]
+                                                                      else ""))
+    return lines
 
 
 def _tracks_meet(score: dict, target: dict) -> bool:
