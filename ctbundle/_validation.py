@@ -36,7 +36,8 @@ class Rule:
     what: str = ""
 
 
-POSITIVE_MM = Rule(low=0.0, open_low=True, plausible_high=1000.0, what="a length in mm > 0")
+# lengths from a nanometre to 100 m: beyond, the model's arithmetic overflows (a clamp radius of 1e300 mm)
+POSITIVE_MM = Rule(low=1e-6, high=1e5, plausible_high=1000.0, what="a length in mm, 1e-6 to 1e5")
 RULES = {
     "filaments": Rule(low=1, high=10000, integer=True, plausible_high=1000, what="a number of filaments, 1 to 10000"),
     "diameter": POSITIVE_MM,
@@ -47,8 +48,8 @@ RULES = {
     "length": POSITIVE_MM,
     "bundle_length": POSITIVE_MM,
     "migration_wavelength": POSITIVE_MM,
-    "migration_amplitude": Rule(low=0.0, what="an amplitude in mm >= 0"),
-    "clamp_thickness": Rule(low=0.0, what="a thickness in mm >= 0"),
+    "migration_amplitude": Rule(low=0.0, high=1e5, what="an amplitude in mm, 0 to 1e5"),
+    "clamp_thickness": Rule(low=0.0, high=1e5, what="a thickness in mm, 0 to 1e5"),
     # a blur wider than a phantom is pointless, and scipy's kernel for a sigma of 3e7 mm took 12 GB
     "psf_sigma": Rule(low=0.0, high=10.0, plausible_high=1.0, what="a blur in mm, 0 to 10"),
     # a Gaussian of hundreds of pixels takes minutes per slice: refused, not run
@@ -60,14 +61,14 @@ RULES = {
                          "at 180)"),
     "tilt": Rule(low=-89.0, high=89.0, what="a tilt in degrees between -89 and 89"),
     "tilt_azimuth": Rule(what="an angle in degrees"),
-    "cnr": Rule(low=0.0, what="a contrast-to-noise ratio >= 0"),
-    "rings": Rule(low=0.0, what="a fraction >= 0"),
+    "cnr": Rule(low=0.0, high=1e6, what="a contrast-to-noise ratio, 0 to 1e6"),
+    "rings": Rule(low=0.0, high=100.0, what="a fraction, 0 to 100"),
     "crop_fraction": Rule(low=0.0, high=1.0, open_low=True, what="a fraction in (0, 1]"),
-    "shear_modulus": Rule(low=0.0, open_low=True, what="a modulus in MPa > 0"),
+    "shear_modulus": Rule(low=0.0, high=1e6, open_low=True, what="a modulus in MPa, above 0 and at most 1e6"),
     "poisson": Rule(low=0.0, high=0.5, what="a Poisson ratio between 0 and 0.5"),
-    "load": Rule(low=0.0, what="a load in N >= 0"),
-    "friction": Rule(low=0.0, what="a force in N >= 0"),
-    "contacts": Rule(low=0.0, open_low=True, what="a number of contacts > 0"),
+    "load": Rule(low=0.0, high=1e6, what="a load in N, 0 to 1e6"),
+    "friction": Rule(low=0.0, high=1e6, what="a force in N, 0 to 1e6"),
+    "contacts": Rule(low=0.0, high=1000.0, open_low=True, what="a number of contacts, above 0 and at most 1000"),
     "workers": Rule(low=1, high=1024, integer=True, what="a number of threads, 1 to 1024"),
     "processes": Rule(low=1, high=1024, integer=True, what="a number of processes, 1 to 1024"),
     "angles": Rule(low=2, integer=True, what="a number of projections >= 2"),

@@ -953,6 +953,10 @@ def main(argv=None) -> int:
     except (ValueError, TypeError, OSError) as exc:
         print(f"ctbundle: error: {exc}", file=sys.stderr)
         return 2
+    except ArithmeticError as exc:  # an overflow or a division by zero that no range check foresaw
+        print(f"ctbundle: error: the arithmetic failed ({exc}); check the magnitudes of the options given",
+              file=sys.stderr)
+        return 2
     except MemoryError:
         print("ctbundle: error: out of memory; try fewer --workers, a crop of the volume, or a larger machine",
               file=sys.stderr)

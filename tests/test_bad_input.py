@@ -71,7 +71,7 @@ REFUSED = [
     ("sigma negative", ["track", N4, "--filaments", "4", "--sigma", "-1"], "--sigma -1.0"),
     ("sigma of millions of pixels (ran for minutes)", ["track", N4, "--filaments", "4", "--sigma", "346361856"],
      "--sigma 346361856.0"),
-    ("diameter under two pixels", ["track", N4, "--filaments", "4", "--diameter", "1e-9"], "less than two pixels"),
+    ("diameter under two pixels", ["track", N4, "--filaments", "4", "--diameter", "1e-5"], "less than two pixels"),
     ("filaments beyond 10000", ["track", N4, "--filaments", "1000000000000"], "--filaments 1000000000000"),
     ("filaments zero", ["track", N4, "--filaments", "0"], "--filaments 0"),
     ("workers zero", ["track", N4, "--filaments", "4", "--workers", "0"], "--workers 0"),
