@@ -17,7 +17,6 @@ back by :func:`ctbundle.read_volume` with their voxel size.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -103,7 +102,7 @@ def write_labels(path, volume, tracks: pd.DataFrame, plan: SegmentationPlan, vox
     TIFF stack. Returns the path."""
     path = Path(path)
     dz, dy, dx = (float(v) for v in voxel_size_mm)
-    if int(tracks.filament.max()) + 1 >= UNEXPLAINED if len(tracks) else False:
+    if len(tracks) and int(tracks.filament.max()) + 1 >= UNEXPLAINED:
         raise ValueError(f"{tracks.filament.nunique()} filaments do not fit uint16 labels")
     slices = iter_labels(volume, tracks, plan, voxel_size_mm, progress=progress)
     nz, ny, nx = volume.shape

@@ -4,10 +4,8 @@ a virtual X server when Xvfb is installed (Debian: xvfb and the libxcb libraries
 offscreen platform has no OpenGL context for vispy."""
 
 import os
-import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 napari = pytest.importorskip("napari")
