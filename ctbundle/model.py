@@ -216,6 +216,25 @@ def contact_angle_eq1(n, d, R_0, L_0):
     through ``+-P`` at the waist are closest there (``P`` is perpendicular to
     both), so they touch when ``2 R_0 cos(theta/2) = d``: ``R_c = d / 2``, which
     is used here. :func:`contact_angle` solves the same condition exactly.
+
+    Parameters
+    ----------
+    n : int
+        Number of filaments (2 or more).
+    d : float
+        Filament diameter, mm.
+    R_0, L_0 : float
+        Clamp radius and filament length, mm.
+
+    Returns
+    -------
+    float
+        theta_c, radians; a ValueError if the filaments do not fit on the clamps.
+
+    Examples
+    --------
+    >>> round(math.degrees(contact_angle_eq1(16, 2.5, 20.0, 110.0)), 1)
+    140.0
     """
     if n < 2:
         raise ValueError(f"n must be at least 2 filaments, got {n}")
@@ -245,6 +264,25 @@ def hyperboloid_length(L_0, R_0, theta):
 
     Inextensible filaments of length ``L_0`` between clamps of radius ``R_0`` twisted by ``theta``
     (radians, scalar or array) before contact.
+
+    Parameters
+    ----------
+    L_0 : float
+        Filament length between the clamps, mm.
+    R_0 : float
+        Clamp radius, mm.
+    theta : float or array
+        Applied twist, radians.
+
+    Returns
+    -------
+    float or ndarray
+        L in mm; a ValueError where the filaments cannot span the clamps (``L^2 <= 0``).
+
+    Examples
+    --------
+    >>> round(hyperboloid_length(110.0, 20.0, math.radians(90)), 2)
+    106.3
     """
     value = L_0**2 - 4.0 * R_0**2 * np.sin(np.asarray(theta, float) / 2.0) ** 2
     if np.any(value <= 0):
@@ -256,12 +294,48 @@ def hyperboloid_length(L_0, R_0, theta):
 
 
 def closest_approach(R_0, theta):
-    """Waist of the hyperboloid, ``R_0 cos(theta/2)`` (mm): the filaments' closest approach to the axis."""
+    """Waist of the hyperboloid, ``R_0 cos(theta/2)`` (mm): the filaments' closest approach to the axis.
+
+    Parameters
+    ----------
+    R_0 : float
+        Clamp radius, mm.
+    theta : float or array
+        Applied twist, radians.
+
+    Returns
+    -------
+    float or ndarray
+        The waist radius, mm.
+
+    Examples
+    --------
+    >>> round(float(closest_approach(20.0, math.radians(120))), 6)
+    10.0
+    """
     return R_0 * np.cos(np.asarray(theta, float) / 2.0)
 
 
 def fanout_inclination(L_0, R_0, theta):
-    """Inclination before contact, ``alpha_f = arctan(2 R_0 sin(theta/2) / L)`` (radians; section "Fan out region")."""
+    """Inclination before contact, ``alpha_f = arctan(2 R_0 sin(theta/2) / L)`` (radians; section "Fan out region").
+
+    Parameters
+    ----------
+    L_0, R_0 : float
+        Filament length and clamp radius, mm.
+    theta : float or array
+        Applied twist, radians.
+
+    Returns
+    -------
+    float or ndarray
+        alpha_f, radians.
+
+    Examples
+    --------
+    >>> round(math.degrees(fanout_inclination(110.0, 20.0, math.radians(90))), 2)
+    14.9
+    """
     theta = np.asarray(theta, float)
     return np.arctan2(2.0 * R_0 * np.sin(theta / 2.0), hyperboloid_length(L_0, R_0, theta))
 
@@ -271,6 +345,25 @@ def fanout_inclination_bundle(r, R_0, L, L_B):
 
     ``alpha_i = arctan(2 sqrt(R_0^2 - r^2) / (L - L_B))``: a straight segment from the clamp at R_0
     that meets the bundle tangentially, in projection, at radius r.
+
+    Parameters
+    ----------
+    r : float or array
+        Radius at which the filament enters the bundle, mm.
+    R_0 : float
+        Clamp radius, mm.
+    L, L_B : float
+        Clamp distance and bundle length, mm (``L > L_B``).
+
+    Returns
+    -------
+    float or ndarray
+        alpha_i, radians.
+
+    Examples
+    --------
+    >>> round(math.degrees(fanout_inclination_bundle(3.0, 20.0, 80.0, 40.0)), 2)
+    44.67
     """
     if np.any(np.asarray(L - L_B) <= 0):
         raise ValueError(f"the bundle (L_B = {L_B} mm) must be shorter than the clamp distance L = {L} mm")
@@ -302,6 +395,25 @@ def contact_angle(n, d, R_0, L_0):
     (with ``L`` from Eq. (5)) equals the diameter ``d``. Eq. (1) approximates the
     same condition (:func:`contact_angle_eq1`); for ``n = 2`` they agree exactly,
     for the X-ray apparatus with n = 16 within 1 degree.
+
+    Parameters
+    ----------
+    n : int
+        Number of filaments (2 or more).
+    d : float
+        Filament diameter, mm.
+    R_0, L_0 : float
+        Clamp radius and filament length, mm.
+
+    Returns
+    -------
+    float
+        theta_c, radians.
+
+    Examples
+    --------
+    >>> round(math.degrees(contact_angle(16, 2.5, 20.0, 110.0)), 1)
+    140.2
     """
     if n < 2:
         raise ValueError(f"n must be at least 2 filaments, got {n}")
@@ -325,13 +437,51 @@ def torque_hyperboloid(theta, load, R_0, L_0):
     tensions ``T = (F_1 + F_mu / n) / cos(alpha)``: zero at 0 and 180 degrees, its
     peak near 90 degrees for ``L_0 >> R_0`` (:func:`torque_peak`). Eq. (6), the
     torque at contact, is this at ``theta_c``.
+
+    Parameters
+    ----------
+    theta : float or array
+        Applied twist, radians.
+    load : float
+        ``n F_1 + F_mu``, N.
+    R_0, L_0 : float
+        Clamp radius and filament length, mm.
+
+    Returns
+    -------
+    float or ndarray
+        M, N mm.
+
+    Examples
+    --------
+    >>> round(float(torque_hyperboloid(math.radians(90), 16 * 0.735 + 1.0, 20.0, 110.0)), 2)
+    48.01
     """
     theta = np.asarray(theta, float)
     return load * R_0**2 * np.sin(theta) / hyperboloid_length(L_0, R_0, theta)
 
 
 def torque_peak(load, R_0, L_0):
-    """(theta, M) of the peak of Eq. (4) on 0 < theta < 180 degrees (radians, N mm)."""
+    """(theta, M) of the peak of Eq. (4) on 0 < theta < 180 degrees (radians, N mm).
+
+    Parameters
+    ----------
+    load : float
+        ``n F_1 + F_mu``, N.
+    R_0, L_0 : float
+        Clamp radius and filament length, mm.
+
+    Returns
+    -------
+    (float, float)
+        The twist at the peak (radians) and the peak torque (N mm).
+
+    Examples
+    --------
+    >>> theta, M = torque_peak(16 * 0.735 + 1.0, 20.0, 110.0)
+    >>> round(math.degrees(theta), 1), round(M, 2)
+    (92.0, 48.04)
+    """
     res = optimize.minimize_scalar(lambda t: -torque_hyperboloid(t, load, R_0, L_0), bounds=(0.0, math.pi),
                                    method="bounded", options={"xatol": 1e-10})
     return float(res.x), float(-res.fun)
@@ -343,13 +493,52 @@ def torque_bundle(r, F_1, R_0, L, L_B):
     ``= 2 F_1 / (L - L_B) sum_i r_i sqrt(R_0^2 - r_i^2)``, ``r`` the radii (mm) at which
     the filaments enter the bundle, equal tensions ``F_1 / cos(alpha_i)``; give
     ``F_1 + F_mu / n`` to include the sliders' friction as the paper's figure does.
+
+    Parameters
+    ----------
+    r : array
+        Entry radii of the filaments, mm.
+    F_1 : float
+        Load per filament, N.
+    R_0, L, L_B : float
+        Clamp radius, clamp distance and bundle length, mm.
+
+    Returns
+    -------
+    float
+        M, N mm.
+
+    Examples
+    --------
+    >>> round(torque_bundle([3.0, 3.0, 3.0, 3.0], 0.735, 20.0, 80.0, 40.0), 3)
+    8.72
     """
     r = np.asarray(r, float)
     return float(F_1 * np.sum(r * np.tan(fanout_inclination_bundle(r, R_0, L, L_B))))
 
 
 def torque_bundle_tight(r, F_1, R_0, L, L_B):
-    """Tight-bundle torque ``M = 2 R_0 F_1 sum_i r_i / (L - L_B)`` for ``r_i << R_0`` (Eq. (13)), N mm."""
+    """Tight-bundle torque ``M = 2 R_0 F_1 sum_i r_i / (L - L_B)`` for ``r_i << R_0`` (Eq. (13)), N mm.
+
+    Parameters
+    ----------
+    r : array
+        Entry radii of the filaments, mm.
+    F_1 : float
+        Load per filament, N.
+    R_0, L, L_B : float
+        Clamp radius, clamp distance and bundle length, mm.
+
+    Returns
+    -------
+    float
+        M, N mm.
+
+    Examples
+    --------
+    >>> round(torque_bundle_tight([3.0, 3.0, 3.0, 3.0], 0.735, 20.0, 80.0, 40.0), 3)
+    8.82
+    """
     if L - L_B <= 0:
         raise ValueError(f"the bundle (L_B = {L_B} mm) must be shorter than the clamp distance L = {L} mm")
     return float(2.0 * R_0 * F_1 * np.sum(np.asarray(r, float)) / (L - L_B))
@@ -359,6 +548,25 @@ def bundle_inclination(theta, theta_c, L_B, r):
     """Inclination phi_i of a filament at radius r in the bundle: ``tan(phi_i) = (theta - theta_c) r / L_B`` (Eq. (2)).
 
     ``Omega_B = (theta - theta_c) / L_B`` is the bundle's twist rate (rad/mm); radians in and out.
+
+    Parameters
+    ----------
+    theta, theta_c : float
+        Applied twist and contact angle, radians.
+    L_B : float
+        Bundle length, mm.
+    r : float or array
+        Distance from the twist axis, mm.
+
+    Returns
+    -------
+    float or ndarray
+        phi_i, radians.
+
+    Examples
+    --------
+    >>> round(float(math.degrees(bundle_inclination(math.radians(720), math.radians(140), 40.0, 3.0))), 2)
+    37.21
     """
     return np.arctan((theta - theta_c) * np.asarray(r, float) / L_B)
 
