@@ -65,6 +65,11 @@ def prestretch(F_1, L_f, d_0, mu, nu):
     law the energy model uses stiffens less, ``F_1 = mu A_0 (lambda - 1/lambda^2)``
     gives 5.40 mm (:func:`prestretch_neo_hookean`), and mu = 1.43 +- 0.1 MPa
     spans 5.0-5.8 mm.
+
+    Examples
+    --------
+    >>> round(prestretch(0.735, 162.0, 2.60, 1.43, 0.5), 2)
+    5.23
     """
     return 2.0 * F_1 * L_f / (math.pi * mu * (1.0 + nu) * d_0**2)
 
@@ -74,6 +79,11 @@ def prestretch_neo_hookean(F_1, L_f, d_0, mu):
 
     The uniaxial nominal stress of the stretching energy ``E_s`` (Eq. (24)); the
     energy model's equilibrium at ``theta = 0`` is this length.
+
+    Examples
+    --------
+    >>> round(prestretch_neo_hookean(0.735, 162.0, 2.60, 1.43), 2)
+    5.4
     """
     s = F_1 / (mu * math.pi * d_0**2 / 4.0)
     lam = optimize.brentq(lambda x: x - x**-2 - s, 1.0, 10.0 + s, xtol=1e-14)
@@ -85,6 +95,11 @@ def thinned_diameter(d_0, nu, delta_L, L_f):
 
     2.56 mm with the paper's values (the paper rounds to 2.5 mm); the incompressible
     exact ``d_0 / sqrt(lambda)`` agrees to 0.01 mm.
+
+    Examples
+    --------
+    >>> round(thinned_diameter(2.60, 0.5, 5.40, 162.0), 2)
+    2.56
     """
     return d_0 * (1.0 - nu * delta_L / L_f)
 
@@ -201,6 +216,11 @@ def contact_number(n: int) -> float:
 
     Another n needs ``n_c`` given: the paper counted them on its tomograms (ctbundle's
     ``contacts_mean_per_section`` measures it).
+
+    Examples
+    --------
+    >>> contact_number(8)
+    12.0
     """
     if n not in PAPER_CONTACTS:
         raise ValueError(f"the paper gives n_c for n = 2, 4, 8, 16 only; give n_c (--contacts) for n = {n}")
@@ -580,6 +600,11 @@ def phi_bound_paper(n, r, d):
     axis (``2 pi / Omega >= n d``) with ``tan(phi) = Omega r``. That stacking
     ignores the filaments' inclination; :func:`phi_bound_pair` gives the exact
     bound for the pair.
+
+    Examples
+    --------
+    >>> round(math.degrees(phi_bound_paper(2, 1.25, 2.5)), 1)
+    57.5
     """
     return np.arctan(2.0 * np.pi * np.asarray(r, float) / (n * d))
 
@@ -595,6 +620,11 @@ def phi_bound_pair(r, d):
     filaments must move apart, ``r > d/2``. Beyond ``r > d/2`` (filaments not
     touching in the cross-section) the bound is where the minimum distance over
     ``Delta s`` reaches ``d``.
+
+    Examples
+    --------
+    >>> round(math.degrees(phi_bound_pair(1.25, 2.5)), 1)
+    45.0
     """
     if r < d / 2.0 - 1e-12:
         raise ValueError(f"two filaments of diameter {d} mm cannot lie at r = {r} mm < d/2 from the axis")
@@ -708,6 +738,25 @@ def equilibrium_length(p: ModelParams, theta, load: float | None = None):
     """End-to-end length L (mm) at which ``dE_el/dL = F`` at each theta (radians): force balance at constant load.
 
     ``load`` defaults to ``p.load_N`` (n F_1 + F_mu). Scalar in, scalar out.
+
+    Parameters
+    ----------
+    p : ModelParams
+        The apparatus and filaments.
+    theta : float or array
+        Applied twist, radians.
+    load : float, optional
+        The force F (N); default ``p.load_N``.
+
+    Returns
+    -------
+    float or ndarray
+        L, mm.
+
+    Examples
+    --------
+    >>> round(float(equilibrium_length(ModelParams.xray(16), math.radians(720))), 1)
+    76.4
     """
     F = p.load_N if load is None else float(load)
     thetas = np.atleast_1d(np.asarray(theta, float))
@@ -724,7 +773,15 @@ def equilibrium_length(p: ModelParams, theta, load: float | None = None):
 
 
 def energy_torque(p: ModelParams, theta, L):
-    """Torque ``M = dE_el/dtheta`` at fixed L (Eq. (16)), N mm, by a central difference (one-sided at theta_c)."""
+    """Torque ``M = dE_el/dtheta`` at fixed L (Eq. (16)), N mm, by a central difference (one-sided at theta_c).
+
+    Examples
+    --------
+    >>> p = ModelParams.xray(16)
+    >>> L = equilibrium_length(p, math.radians(720))
+    >>> round(float(energy_torque(p, math.radians(720), L)), 1)
+    102.7
+    """
     thetas, Ls = np.broadcast_arrays(np.atleast_1d(np.asarray(theta, float)), np.atleast_1d(np.asarray(L, float)))
     h = 1e-6
     theta_c = p.theta_c_energy()
@@ -746,6 +803,12 @@ def model_table(p: ModelParams, theta) -> pd.DataFrame:
     ``M_Nmm`` (dE_el/dtheta at the equilibrium L), ``M_eq4_Nmm`` (Eq. (4) with the
     hyperboloid L, before contact), the energies ``E_s_mJ, E_t_mJ, E_b_mJ, E_c_mJ,
     E_el_mJ`` and the geometry ``W_mm, bundle_curvilinear_mm, kappa_per_mm``.
+
+    Examples
+    --------
+    >>> table = model_table(ModelParams.xray(16), radians([0, 360, 720]))
+    >>> table.regime.tolist(), table.L_mm.round(1).tolist()
+    (['hyperboloid', 'bundle', 'bundle'], [114.0, 99.6, 76.4])
     """
     theta = np.atleast_1d(np.asarray(theta, float))
     if np.any(theta < 0):

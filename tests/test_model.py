@@ -227,4 +227,4 @@ def test_the_model_docstrings_examples_run():
     import ctbundle.model
 
     result = doctest.testmod(ctbundle.model)
-    assert result.attempted >= 11 and result.failed == 0
+    assert result.attempted >= 20 and result.failed == 0
