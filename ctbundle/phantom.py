@@ -4,7 +4,7 @@ A phantom is a generator, in the sense of PoreSpy's ``generators``: a function
 that returns an image and, here, the truth it was made from, so that every
 measurement ctbundle makes can be checked against known values.
 
-:func:`make_phantom` builds the paper's geometry (:mod:`ctbundle.geometry`),
+:func:`make_phantom` builds the paper's geometry (:mod:`ctbundle.phantom_geometry`),
 places it in the scanner frame (optional tilt of the twist axis against z, and
 an offset from the image centre), renders every slice and degrades it like a
 CT scan:
@@ -42,7 +42,7 @@ import pandas as pd
 from scipy import ndimage
 
 from . import _json
-from . import geometry
+from . import phantom_geometry as geometry
 from ._separation import closest_surfaces
 from .io import parse_voxel_size
 
@@ -63,12 +63,12 @@ class PhantomParams:
     clamp_radius_mm : clamp radius R_0 (20 mm: the paper's X-ray apparatus).
     filament_length_mm : filament length L_0 between the clamps (110 mm).
     length_mm : end-to-end distance L; default from L_0 (see
-        :func:`ctbundle.geometry.resolve_geometry`).
+        :func:`ctbundle.phantom_geometry.resolve_geometry`).
     bundle_length_mm : bundle length L_B; default from the paper's equilibrium
         condition (bundle and fan-out inclinations equal).
     max_inclination_deg : instead of L_0, the outermost filament's inclination in
         the bundle, from which L_B and L follow (see
-        :func:`ctbundle.geometry.resolve_geometry`); ignored when L or L_B is given.
+        :func:`ctbundle.phantom_geometry.resolve_geometry`); ignored when L or L_B is given.
     theta_c_deg : contact angle theta_c; default the exact contact angle of the
         straight filaments.
     packing : ``"auto"`` (ring for n <= 4, else disordered), ``"ring"`` or

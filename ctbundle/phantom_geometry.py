@@ -1,4 +1,4 @@
-"""Centreline geometry of n twisted filaments, after the paper's model.
+"""The phantoms' forward model: centreline geometry of n twisted filaments, after the paper's model.
 
 All lengths are in mm and angles in radians unless a name says ``_deg``. The
 frame is the twist-axis frame: ``s`` runs along the twist axis with ``s = 0`` at

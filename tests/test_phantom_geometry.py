@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ctbundle import geometry as g
+from ctbundle import phantom_geometry as g
 
 D, R0, L0 = 2.5, 20.0, 110.0
 
