@@ -134,7 +134,7 @@ def test_radiogram_command(tmp_path, side_views, capsys):
     # bad input: one line, exit status 2, nothing written
     assert main(["radiogram", str(path), "--out", str(tmp_path / "bad"), "--filaments", "4",
                  "--diameter", "-1"]) == 2
-    assert "--diameter -1.0: out of range; give a length in mm > 0" in capsys.readouterr().err
+    assert "--diameter -1.0: out of range; give a length in mm, 1e-6 to 1e5" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
     assert main(["radiogram", str(tmp_path / "none.tif"), "--out", str(tmp_path / "bad"), "--filaments", "4",
                  "--diameter", "2.5"]) == 2
