@@ -196,7 +196,7 @@ def _tracking_summary(result, vol, elapsed) -> None:
 
 @contextlib.contextmanager
 def _about(path):
-    """What the tracking or the measurement finds wrong with a volume, said of its file."""
+    """What the tracking or the measurement finds wrong with a volume (or a radiogram), said of its file."""
     from .analyze import IncompleteTracking
 
     try:
@@ -345,11 +345,9 @@ def _radiogram(args, out: Path) -> int:
     from .radiogram import measure_radiogram, read_radiogram, write_results
 
     rad = read_radiogram(args.radiogram, pixel_size=args.pixel_size)
-    try:
+    with _about(rad.path):  # what the image does not show: said of the file
         m = measure_radiogram(rad, n_filaments=args.filaments, diameter_mm=args.diameter,
                               clamp_radius_mm=args.clamp_radius)
-    except ValueError as exc:  # what the image does not show: said of the file
-        raise ValueError(f"{rad.path}: {exc}") from None
     inputs = {"radiogram": rad.path, "pixel_size_mm": list(rad.pixel_size_mm),
               "pixel_size_source": rad.pixel_size_source, "theta_deg": args.theta,
               "clamp_radius_mm": args.clamp_radius}
@@ -473,7 +471,7 @@ def _cmd_view(args) -> int:
     from .viewer import results_layers
 
     color_by = {"phi": "phi_deg", "r": "r_mm", "filament": "filament", None: None}[args.color_by]
-    results_layers(args.folder, volume=args.volume, color_by=color_by)  # a bad folder or volume: one line, first
+    layers = results_layers(args.folder, volume=args.volume, color_by=color_by)  # a bad folder: one line, first
     try:
         import napari
 
@@ -485,7 +483,7 @@ def _cmd_view(args) -> int:
         raise ValueError("ctbundle view needs a display (no DISPLAY or WAYLAND_DISPLAY); on a headless machine "
                          "run it under xvfb-run, or open the folder in napari on your desktop")
 
-    open_viewer(args.folder, volume=args.volume, color_by=color_by)
+    open_viewer(args.folder, layers=layers)
     napari.run()
     return 0
 

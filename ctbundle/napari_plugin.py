@@ -41,13 +41,15 @@ def get_volume_reader(path):
     return lambda _: [volume_layer(vol)]
 
 
-def open_viewer(folder, volume=None, *, color_by: str | None = None, show: bool = True):
+def open_viewer(folder, volume=None, *, color_by: str | None = None, show: bool = True, layers=None):
     """A napari viewer with the layers of a results folder (``ctbundle view``); ``color_by`` a column
-    of tracks.csv for the tracks' colours."""
+    of tracks.csv for the tracks' colours; ``layers`` the folder's layers if already built."""
     import napari
 
     viewer = napari.Viewer(title=f"ctbundle: {Path(folder).name}", show=show)
-    for data, kwargs, kind in results_layers(folder, volume=volume, color_by=color_by):
+    if layers is None:
+        layers = results_layers(folder, volume=volume, color_by=color_by)
+    for data, kwargs, kind in layers:
         getattr(viewer, f"add_{kind}")(data, **kwargs)
     return viewer
 

@@ -758,7 +758,8 @@ CORE_DEPTH, APART = 0.8, 1.5
 
 def score_labels(labels, truth, diameter_mm: float = 2.5) -> dict:
     """Agreement of a label volume with the phantom truth's sections (see :func:`truth_section_labels`;
-    slices that show a clamp left out), after matching the tracked filament ids to the truth's (the assignment of most shared voxels):
+    slices that show a clamp left out), after matching the tracked filament ids to the truth's (the
+    assignment of most shared voxels in the cores):
     ``apart`` inside the cores of sections that touch no other (the promise), ``contact`` inside the
     cores near another section, ``all`` inside every whole section, ``unexplained`` the fraction of the
     cores labelled :data:`ctbundle.labels.UNEXPLAINED`, ``background`` the fraction labelled 0."""
@@ -768,30 +769,25 @@ def score_labels(labels, truth, diameter_mm: float = 2.5) -> dict:
     slices = [(int(z), rows) for z, rows in sections.groupby("z") if 0 <= int(z) < labels.shape[0]]
     n = int(sections.filament.max()) + 2
     radius, spacing = 0.5 * diameter_mm, truth.voxel_size_mm[1:]
-    overlap = np.zeros((UNEXPLAINED + 1, n), np.int64)
-    for z, rows in slices:  # which tracked id is which true filament
-        want, q1, _ = truth_section_labels(rows, radius, spacing, labels.shape[1:])
+    # one pass: how many voxels of each true label (column) carry each tracked label (row), per region
+    regions = {name: np.zeros((UNEXPLAINED + 1, n), np.int64) for name in ("apart", "contact", "all")}
+    for z, rows in slices:
+        want, q1, q2 = truth_section_labels(rows, radius, spacing, labels.shape[1:])
         got = np.asarray(labels[z]).astype(np.int64)
         core = (want > 0) & (q1 <= CORE_DEPTH**2)
-        np.add.at(overlap, (got[core], want[core]), 1)
+        for name, mask in (("apart", core & (q2 > APART**2)), ("contact", core & (q2 <= APART**2)),
+                           ("all", want > 0)):
+            np.add.at(regions[name], (got[mask], want[mask]), 1)
+    overlap = regions["apart"] + regions["contact"]  # the cores: which tracked id is which true filament
     used = np.flatnonzero(overlap[1:UNEXPLAINED].sum(axis=1)) + 1
     mapping = np.full(UNEXPLAINED + 1, -1, np.int64)  # tracked label -> true label (-1: none)
     if len(used):
         rows_, cols = linear_sum_assignment(-overlap[used][:, 1:])
         mapping[used[rows_]] = cols + 1
-    counts = {name: [0, 0] for name in ("apart", "contact", "all", "unexplained", "background")}
-    for z, rows in slices:
-        want, q1, q2 = truth_section_labels(rows, radius, spacing, labels.shape[1:])
-        got = np.asarray(labels[z]).astype(np.int64)
-        core = (want > 0) & (q1 <= CORE_DEPTH**2)
-        same = mapping[got] == want
-        for name, mask in (("apart", core & (q2 > APART**2)), ("contact", core & (q2 <= APART**2)),
-                           ("all", want > 0)):
-            counts[name][0] += int(np.count_nonzero(same & mask))
-            counts[name][1] += int(np.count_nonzero(mask))
-        for name, value in (("unexplained", UNEXPLAINED), ("background", 0)):
-            counts[name][0] += int(np.count_nonzero((got == value) & core))
-            counts[name][1] += int(np.count_nonzero(core))
+    matched = np.flatnonzero(mapping > 0)
+    counts = {name: [int(m[matched, mapping[matched]].sum()), int(m.sum())] for name, m in regions.items()}
+    counts["unexplained"] = [int(overlap[UNEXPLAINED].sum()), int(overlap.sum())]
+    counts["background"] = [int(overlap[0].sum()), int(overlap.sum())]
     out = {name: (hit / total if total else float("nan")) for name, (hit, total) in counts.items()}
     out["voxels_apart"], out["voxels_contact"] = counts["apart"][1], counts["contact"][1]
     return out
