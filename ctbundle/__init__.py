@@ -21,10 +21,11 @@ __version__ = "0.1.0"
 # the stages load on first use (``import ctbundle`` stays quick for the command line)
 _LAZY = {
     "track_volume": "track", "TrackingResult": "track",
-    "measure_bundle": "measure", "BundleMeasurement": "measure",
+    "measure_bundle": "measure", "BundleMeasurement": "measure", "BundleRegion": "measure",
     "analyze_volume": "analyze", "AnalysisResult": "analyze", "IncompleteTracking": "analyze",
     "write_results": "analyze", "write_tracking": "analyze",
     "ModelParams": "model", "model_table": "model",
+    "compare_with_model": "model_comparison", "ModelComparison": "model_comparison",
     "run_series": "series", "read_manifest": "series", "draw_series": "series",
     "read_radiogram": "radiogram", "measure_radiogram": "radiogram",
     "write_labels": "labels", "iter_labels": "labels",

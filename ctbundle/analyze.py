@@ -1,11 +1,10 @@
 """The whole job: segment, track and measure a volume, and write the results.
 
->>> from ctbundle import read_volume
->>> from ctbundle.analyze import analyze_volume, write_results
->>> vol = read_volume("sample_volumes/n16_theta720.tif")
->>> result = analyze_volume(vol.data, vol.voxel_size_mm, n_filaments=16)   # doctest: +SKIP
+>>> import ctbundle as cb
+>>> vol = cb.read_volume("sample_volumes/n16_theta720.tif")                 # doctest: +SKIP
+>>> result = cb.analyze_volume(vol.data, vol.voxel_size_mm, n_filaments=16)  # doctest: +SKIP
 >>> result.bundle.R_g_mm, result.bundle.twist_rate_rad_per_mm                # doctest: +SKIP
->>> write_results(result, "results/n16")                                     # doctest: +SKIP
+>>> cb.write_results(result, "results/n16")                                  # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -16,19 +15,19 @@ import math
 import os
 import shutil
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import _json
-from . import model
 from .columns import FILAMENT_COLUMNS
 from .measure import BundleMeasurement, measure_bundle
 from .model import ModelParams
+from .model_comparison import MODEL_SKIPPED, THETA_C_FROM_MODEL, ModelComparison, compare_with_model
 from .track import TrackingResult, track_volume
 
-__all__ = ["AnalysisResult", "IncompleteTracking", "analyze_volume", "compare_with_model", "write_results",
+__all__ = ["AnalysisResult", "IncompleteTracking", "analyze_volume", "write_results",
            "write_tracking", "check_output", "FILAMENT_COLUMNS"]
 
 
@@ -47,10 +46,6 @@ class IncompleteTracking(ValueError):
         super().__init__(f"tracking is incomplete ({what}; flag tracks_incomplete): no bundle is measured from "
                          f"such tracks; give --allow-incomplete to measure it anyway")
 
-# the per-filament table, filaments.csv
-
-MODEL_SKIPPED = "give --theta (the applied twist) to compare with the model, and --clamp-radius for alpha_f and torque"
-
 
 @dataclass(frozen=True)
 class AnalysisResult:
@@ -58,7 +53,7 @@ class AnalysisResult:
 
     tracking: TrackingResult
     bundle: BundleMeasurement
-    model: dict | None = None    # :func:`compare_with_model`, when the twist angle was given
+    model: ModelComparison | None = None    # :func:`compare_with_model`, when the twist angle was given
 
     @property
     def warnings(self) -> tuple[str, ...]:
@@ -70,7 +65,7 @@ class AnalysisResult:
 
     def summary(self) -> dict:
         out = self.bundle.summary()
-        out["model"] = self.model if self.model is not None else {"skipped": MODEL_SKIPPED}
+        out["model"] = self.model.summary() if self.model is not None else {"skipped": MODEL_SKIPPED}
         out["warnings"], out["flags"] = list(self.warnings), list(self.flags)
         sl = self.tracking.slices
         out["tracking"] = {"start_slice": int(self.tracking.start_slice),
@@ -95,18 +90,51 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
                    threshold: float | None = None, denoise: str = "gaussian", sigma_px: float = 1.0,
                    workers: int | None = None, progress: bool = False,
                    allow_incomplete: bool = False) -> AnalysisResult:
-    """Segment, track (:func:`ctbundle.track.track_volume`), measure (:func:`ctbundle.measure.measure_bundle`)
-    and, with ``theta_deg``, compare with the model (:func:`compare_with_model`).
+    """Segment, track (:func:`ctbundle.track_volume`), measure (:func:`ctbundle.measure_bundle`)
+    and, with ``theta_deg``, compare with the model (:func:`ctbundle.compare_with_model`).
 
-    The model's apparatus is ``setup`` (:data:`ctbundle.model.SETUPS`; the paper's X-ray apparatus
-    by default) with ``clamp_radius_mm`` and ``model_options`` (keyword arguments of
-    :class:`ctbundle.model.ModelParams`) over it, ``n`` the tracked filaments and ``d`` the
-    measured diameter. Without ``theta_c_deg`` the contact angle is the model's (exact contact
-    of the straight filaments).
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+        Read one slice at a time (a memory-mapped or lazy volume stays on disk).
+    voxel_size_mm : (dz, dy, dx)
+    n_filaments, diameter_mm, threshold, denoise, sigma_px, workers, progress
+        As for :func:`ctbundle.track_volume`; without ``diameter_mm`` the measurement uses the
+        diameter the tracking learned.
+    theta_deg : float, optional
+        The applied twist: with it the structure is compared with the model.
+    theta_c_deg : float, optional
+        The contact angle; default the model's (exact contact of the straight filaments).
+    clamp_radius_mm : float, optional
+        R_0: for the clamp distance L (the fan-outs extended to it), alpha_f's Eq. (9) and the torque.
+    setup : str
+        The model's apparatus (:data:`ctbundle.model.SETUPS`; the paper's X-ray apparatus by
+        default), with ``clamp_radius_mm`` and ``model_options`` (keyword arguments of
+        :class:`ctbundle.ModelParams`) over it, ``n`` the tracked filaments and ``d`` the measured
+        diameter.
+    allow_incomplete : bool
+        Measure tracks that end inside the image too (else :class:`IncompleteTracking`).
 
-    Raises :class:`IncompleteTracking` when tracking lost filaments inside the image (flag
-    ``tracks_incomplete``), unless ``allow_incomplete``: the bundle's length, radii and twist from
-    tracks that stop early would read as measurements.
+    Returns
+    -------
+    AnalysisResult
+        ``tracking``, ``bundle`` and ``model`` (None without ``theta_deg``); ``warnings`` and
+        ``flags`` of both stages.
+
+    Raises
+    ------
+    IncompleteTracking
+        When tracking lost filaments inside the image (flag ``tracks_incomplete``), unless
+        ``allow_incomplete``: the bundle's length, radii and twist from tracks that stop early would
+        read as measurements. It holds the tracking, to be written and looked at.
+
+    Examples
+    --------
+    >>> import ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> result = cb.analyze_volume(vol, truth.voxel_size_mm, n_filaments=2, diameter_mm=2.5, theta_deg=720)
+    >>> abs(result.bundle.R_g_mm / truth.R_g_mm - 1) < 0.05, result.model.regime_measured
+    (True, 'bundle')
     """
     tracking = track_volume(volume, voxel_size_mm, n_filaments=n_filaments, diameter_mm=diameter_mm,
                             threshold=threshold, denoise=denoise, sigma_px=sigma_px, workers=workers,
@@ -119,7 +147,7 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
     d_mm = diameter_mm if diameter_mm is not None else tracking.plan.diameter_px * (
         float(voxel_size_mm[1]) * float(voxel_size_mm[2])) ** 0.5
     params = theta_c_source = None
-    if theta_deg is not None:
+    if theta_deg is not None:  # the apparatus, with the tracked count and the measured diameter
         options = dict(model_options or {})
         if clamp_radius_mm is not None:
             options["R_0_mm"] = float(clamp_radius_mm)
@@ -127,81 +155,13 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
         params = ModelParams.setup(setup, max(int(tracking.tracks.filament.nunique()), 2), **options)
         theta_c_source = "given"
         if theta_c_deg is None:
-            theta_c_deg, theta_c_source = math.degrees(params.theta_c()), "model (exact contact of straight filaments)"
+            theta_c_deg, theta_c_source = math.degrees(params.theta_c()), THETA_C_FROM_MODEL
     bundle = measure_bundle(tracking.tracks, voxel_size_mm, d_mm, cross_sections=tracking.cross_sections,
                             theta_deg=theta_deg, theta_c_deg=theta_c_deg, clamp_radius_mm=clamp_radius_mm)
     comparison = None
     if params is not None:
-        comparison = compare_with_model(bundle, params, theta_deg, theta_c_deg)
-        comparison["theta_c_source"] = theta_c_source
+        comparison = compare_with_model(bundle, params, theta_deg, theta_c_deg, theta_c_source=theta_c_source)
     return AnalysisResult(tracking=tracking, bundle=bundle, model=comparison)
-
-
-def compare_with_model(bundle: BundleMeasurement, params: ModelParams, theta_deg: float,
-                       theta_c_deg: float | None = None) -> dict:
-    """The measured structure against the model: theta_c, Omega_B, alpha_f and the torque.
-
-    * ``theta_c``: Eq. (1) and the exact straight-filament contact, with the measured diameter.
-    * ``twist_rate``: measured Omega_B (Eq. (2) fit) against ``(theta - theta_c) / L_B`` with the
-      measured L_B (``theta_c_deg``, else the exact model value).
-    * ``alpha_f``: the measured mean fan-out inclination against Eq. (9) at each filament's entry
-      radius with the measured clamp distance L and L_B (after contact), or against
-      ``arctan(2 R_0 sin(theta/2) / L)`` (before contact; L measured, else Eq. (5)).
-    * ``torque_Nmm``: Eq. (12) and its tight-bundle form Eq. (13) from the measured entry radii,
-      L and L_B, with the tension ``F_1 + F_mu / n`` per filament (the paper adds the sliders'
-      friction); before contact Eq. (4). L needs the clamp radius (the fan-outs are extended to it).
-
-    Quantities that cannot be formed say why in ``notes``. Angles in degrees, torques in N mm.
-    """
-    theta = math.radians(theta_deg)
-    eq1, exact = math.degrees(params.theta_c(exact=False)), math.degrees(params.theta_c())
-    theta_c_deg = exact if theta_c_deg is None else float(theta_c_deg)
-    notes = []
-    out = {"parameters": asdict(params), "theta_deg": float(theta_deg),
-           "theta_c_eq1_deg": eq1, "theta_c_exact_deg": exact, "theta_c_used_deg": theta_c_deg,
-           "regime_predicted": "bundle" if theta_deg > theta_c_deg else "hyperboloid",
-           "regime_measured": "hyperboloid" if bundle.bundle is None else "bundle"}
-    if out["regime_predicted"] != out["regime_measured"]:
-        notes.append(f"the model predicts the {out['regime_predicted']} regime at theta = {theta_deg:g} deg "
-                     f"(theta_c = {theta_c_deg:.1f} deg) but the scan shows the {out['regime_measured']}")
-    L = bundle.length_mm
-    fil = bundle.filaments
-    twist = alpha = torque = None
-    if bundle.bundle is not None:
-        L_B = bundle.bundle["length_mm"]
-        predicted = math.radians(theta_deg - theta_c_deg) / L_B
-        measured = bundle.twist_rate_rad_per_mm
-        twist = {"measured_rad_per_mm": measured, "predicted_rad_per_mm": predicted,
-                 "ratio": None if measured is None or predicted == 0 else measured / predicted}
-        r_entry = fil.r_entry_mm.to_numpy(float)
-        if L is None and bundle.alpha_f_deg is None:
-            notes.append("alpha_f and torque after contact need the clamp distance L, from the fan-outs extended "
-                         "to the clamps, and no fan-out is in view")
-        elif L is None:
-            notes.append("alpha_f and torque after contact need the clamp distance L: give --clamp-radius so that "
-                         "the fan-outs can be extended to the clamps")
-        elif L <= L_B:
-            notes.append(f"the measured clamp distance L = {L:.1f} mm is not longer than L_B = {L_B:.1f} mm")
-        elif not np.isfinite(r_entry).all():
-            notes.append("some filaments have no entry radius (not tracked at a bundle end): no torque")
-        else:
-            tension = params.F_1_N + params.F_mu_N / params.n
-            alpha = float(np.degrees(model.fanout_inclination_bundle(r_entry, params.R_0_mm, L, L_B)).mean())
-            torque = {"eq12": model.torque_bundle(r_entry, tension, params.R_0_mm, L, L_B),
-                      "eq13_tight": model.torque_bundle_tight(r_entry, tension, params.R_0_mm, L, L_B),
-                      "tension_per_filament_N": tension, "clamp_distance_mm": L, "sum_r_entry_mm": float(r_entry.sum())}
-    else:
-        L_used = L if L is not None else model.hyperboloid_length(params.L_0_mm, params.R_0_mm, theta)
-        alpha = math.degrees(math.atan(2 * params.R_0_mm * math.sin(theta / 2) / L_used))
-        torque = {"eq4": float(model.torque_hyperboloid(theta, params.load_N, params.R_0_mm, params.L_0_mm)),
-                  "clamp_distance_mm": float(L_used)}
-        if L is None:
-            notes.append(f"before contact L is the hyperboloid's, Eq. (5), with L_0 = {params.L_0_mm:.1f} mm")
-    out["twist_rate"] = twist
-    out["alpha_f_deg"] = {"measured": bundle.alpha_f_deg, "predicted": alpha}
-    out["torque_Nmm"] = torque
-    out["notes"] = notes
-    return out
 
 
 # every output folder ctbundle writes holds this file: ``--force`` replaces only such a folder (or an empty
@@ -334,10 +294,40 @@ def tracking_summary(result: TrackingResult) -> dict:
 
 def write_tracking(result: TrackingResult, out, *, force: bool = False, run: dict | None = None,
                    input_warnings=(), input_flags=(), extra: dict | None = None, voxel_size_mm=None) -> Path:
-    """``tracking.json`` (:func:`tracking_summary`, with ``run`` and what reading the volume found),
-    ``cross_sections.csv``, ``tracks.csv``, ``quality.csv``, ``slices.csv`` and ``worst_slice.npz`` in
-    ``out`` (written whole or not at all); ``extra`` maps more file names to their writers (the labels);
-    ``voxel_size_mm`` (dz, dy, dx) goes into ``tracking.json`` when given."""
+    """The tracking files in ``out``, written whole or not at all (as ``ctbundle track`` writes them).
+
+    Parameters
+    ----------
+    result : TrackingResult
+    out : str or Path
+        The output folder: absent, empty, or (with ``force``) a folder ctbundle wrote.
+    force : bool
+        Replace such a folder.
+    run : dict, optional
+        The volume and the options of the run, for ``tracking.json``'s ``"run"``.
+    input_warnings, input_flags : sequence of str
+        What reading the volume found (:attr:`ctbundle.Volume.warnings`), first among the warnings.
+    extra : dict, optional
+        More file names and their writers (the labels).
+    voxel_size_mm : (dz, dy, dx), optional
+        Recorded in ``tracking.json``.
+
+    Returns
+    -------
+    Path
+        The folder, holding ``tracking.json`` (:func:`tracking_summary`), ``cross_sections.csv``,
+        ``tracks.csv``, ``quality.csv``, ``slices.csv`` and ``worst_slice.npz`` (see
+        :data:`ctbundle.TABLES` for the columns).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> out = cb.write_tracking(cb.track_volume(vol, truth.voxel_size_mm, n_filaments=2),
+    ...                         pathlib.Path(tempfile.mkdtemp()) / "tracks")
+    >>> sorted(p.name for p in out.iterdir())[:3]
+    ['.ctbundle', 'cross_sections.csv', 'quality.csv']
+    """
     summary = tracking_summary(result)
     if voxel_size_mm is not None:
         summary = {"voxel_size_mm": [float(v) for v in voxel_size_mm], **summary}
@@ -358,15 +348,42 @@ def write_tracking(result: TrackingResult, out, *, force: bool = False, run: dic
 
 def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict | None = None,
                   input_warnings=(), input_flags=(), finish=None, extra: dict | None = None) -> Path:
-    """The analysis files in ``out``: ``summary.json``, ``filaments.csv``, ``tracks.csv`` (with ``s_mm, r_mm,
-    phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``slices.csv``, ``worst_slice.npz``,
-    ``profiles.csv``, ``contacts.csv``;
-    written to a temporary folder and moved into place only when complete. ``run`` (for example the
-    volume's path and the options) goes into ``summary.json`` under ``"run"``; ``input_warnings`` and
-    ``input_flags`` (what reading the volume and checking the options found: :attr:`ctbundle.io.Volume.warnings`)
-    join the summary's own, first. ``finish(folder)`` draws into the temporary folder before it is
-    moved into place (figures, renderings, report: see :func:`_write_folder`); ``extra`` maps more
-    file names to their writers (the labels)."""
+    """The analysis files in ``out``, written to a temporary folder and moved into place only when complete.
+
+    Parameters
+    ----------
+    result : AnalysisResult
+    out : str or Path
+        The output folder: absent, empty, or (with ``force``) a folder ctbundle wrote.
+    force : bool
+        Replace such a folder.
+    run : dict, optional
+        The volume's path and the options, for ``summary.json``'s ``"run"``.
+    input_warnings, input_flags : sequence of str
+        What reading the volume and checking the options found (:attr:`ctbundle.Volume.warnings`);
+        they join the summary's own, first.
+    finish : callable, optional
+        ``finish(folder)`` draws into the temporary folder before it is moved into place (figures,
+        renderings, report: see :func:`_write_folder`).
+    extra : dict, optional
+        More file names and their writers (the labels).
+
+    Returns
+    -------
+    Path
+        The folder, holding ``summary.json``, ``filaments.csv``, ``tracks.csv`` (with ``s_mm, r_mm,
+        phi_deg, region``), ``cross_sections.csv``, ``quality.csv``, ``slices.csv``,
+        ``worst_slice.npz``, ``profiles.csv`` and ``contacts.csv`` (see :data:`ctbundle.TABLES`).
+
+    Examples
+    --------
+    >>> import json, tempfile, pathlib, ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> result = cb.analyze_volume(vol, truth.voxel_size_mm, n_filaments=2, diameter_mm=2.5)
+    >>> out = cb.write_results(result, pathlib.Path(tempfile.mkdtemp()) / "res")
+    >>> json.loads((out / "summary.json").read_text())["n_filaments"]
+    2
+    """
     b = result.bundle
     summary = result.summary()
     summary["warnings"] = list(input_warnings) + summary["warnings"]

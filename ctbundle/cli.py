@@ -165,33 +165,14 @@ def _cmd_phantom(args) -> int:
     return 0
 
 
+def _print_lines(lines) -> None:
+    from ._describe import as_text
+
+    print(as_text(lines))
+
+
 def _tracking_summary(result, vol, elapsed) -> None:
-    q = result.quality
-    if result.mode == "packing":
-        print(f"tracked      {len(q)} fibres of a dense packing in {vol.shape[0]} slices of {vol.path} "
-              f"({elapsed:.1f} s; detected along the fibres and linked)")
-        print(f"packing      threshold {result.plan.threshold:.4g} (along the fibres); "
-              f"diameter {result.plan.diameter_px:.2f} px")
-    else:
-        print(f"tracked      {len(q)} filaments in {vol.shape[0]} slices of {vol.path} ({elapsed:.1f} s)")
-        print(f"start slice  {result.start_slice}; threshold {result.plan.threshold:.4g}; "
-              f"diameter {result.plan.diameter_px:.2f} px")
-    for z0, z1 in result.excluded:
-        print(f"left out     slices {z0}-{z1} (clamp)")
-    if len(q):
-        missing = max(0, (result.n_filaments - len(q))) * int(q.n_expected.max())
-        things = "fibres" if result.mode == "packing" else "filaments"
-        print(f"detected     {100 * q.n_detected.sum() / max(q.n_expected.sum() + missing, 1):.1f}% of the slices "
-              f"where the {result.n_filaments} {things} must be (worst {things[:-1]} {100 * q.coverage.min():.1f}%), "
-              f"longest gap {q.longest_gap.max()} slices, largest jump {q.largest_jump_px.max():.2f} px")
-        sl = result.slices
-        if len(sl):
-            print(f"model fit    residual {sl.residual.median():.2f} noise deviations (median over slices, "
-                  f"worst {sl.residual.max():.2f}); {int(sl.poor_fit.sum())} slices not explained by the tracks")
-        ends = q[(q.end_low == "lost") | (q.end_high == "lost")]
-        if len(ends):
-            print(f"lost         {len(ends)} track(s) end inside the image: "
-                  + ", ".join(f"{int(r.filament)} ({int(r.z_first)}-{int(r.z_last)})" for r in ends.itertuples()))
+    _print_lines(result.describe(source=str(vol.path), n_slices=vol.shape[0], elapsed_s=elapsed))
 
 
 @contextlib.contextmanager
@@ -243,10 +224,6 @@ def _cmd_track(args) -> int:
     return 0
 
 
-def _fmt(value, spec=".3f", unit=""):
-    return "n/a" if value is None or value != value else f"{value:{spec}}{unit}"
-
-
 def _cmd_analyze(args) -> int:
     from .analyze import check_output, output_lock
 
@@ -281,27 +258,7 @@ def _analyze(args, out: Path) -> int:
     elapsed = time.perf_counter() - start
     run = _run_record(args, vol)
     _tracking_summary(result.tracking, vol, elapsed)
-    b = result.bundle
-    print(f"twist axis   tilt {b.tilt_deg:.2f} deg, through (z, y, x) = "
-          f"({', '.join(f'{v:.1f}' for v in b.axis_point_vox)}) vox")
-    if b.bundle is None:
-        print("bundle       none: the filaments do not touch (hyperboloid regime)")
-    else:
-        print(f"bundle       slices {b.bundle['z_start']}-{b.bundle['z_end']}, L_B = {b.bundle['length_mm']:.2f} mm")
-    print(f"central      slice {b.central_z}: R_g = {b.R_g_mm:.3f} mm, R_min = {b.R_min_mm:.3f} mm, "
-          f"R_max = {b.R_max_mm:.3f} mm")
-    if b.twist_rate_rad_per_mm is not None:
-        line = f"Eq. (2)      Omega_B = {b.twist_rate_rad_per_mm:.4f} +- {b.twist_rate_se_rad_per_mm:.4f} rad/mm"
-        if b.predicted_twist_rate_rad_per_mm is not None:
-            line += f" (predicted (theta - theta_c)/L_B = {b.predicted_twist_rate_rad_per_mm:.4f})"
-        print(line)
-    print(f"fan-outs     alpha_f = {_fmt(b.alpha_f_deg, '.2f', ' deg')} (spread {_fmt(b.alpha_f_spread_deg, '.2f')})"
-          + (f", L = {b.length_mm:.2f} mm" if b.length_mm is not None else ""))
-    fil = b.filaments
-    if "rms_deviation" in fil and fil.rms_deviation.notna().any():
-        print(f"migration    mean Ybar {fil.mean_position.mean():.3f}, mean D {fil.rms_deviation.mean():.3f}, "
-              f"mean I {fil.intensity_per_mm.mean():.4f} /mm")
-    print(f"contacts     {b.contacts_mean_per_section:.1f} touching pairs per cross-section (bundle mean)")
+    _print_lines(result.bundle.describe())
     _print_comparison(result.model)
     inputs = _input_notes(args, vol)
     flags = list(dict.fromkeys(inputs["input_flags"] + list(result.flags)))
@@ -372,8 +329,6 @@ def _radiogram(args, out: Path) -> int:
               f"R_B = {m.bundle_radius_mm:.3f} mm (R_B/d = {m.bundle_radius_mm / m.diameter_mm:.2f})")
     else:
         print("regime       unclear: neither a hyperboloid nor a bundle between two fan-outs")
-    for message in m.warnings:
-        print(f"ctbundle: warning: {message}", file=sys.stderr)
     if m.flags:
         print(f"flags        {', '.join(m.flags)}")
     print(f"wrote        {out}/radiogram.json, silhouette.csv, radiogram.png")
@@ -488,30 +443,13 @@ def _cmd_view(args) -> int:
     return 0
 
 
-def _print_comparison(cmp_) -> None:
-    from .analyze import MODEL_SKIPPED
+def _print_comparison(comparison) -> None:
+    from .model_comparison import MODEL_SKIPPED
 
-    if cmp_ is None:
+    if comparison is None:
         print(f"model        skipped: {MODEL_SKIPPED}")
         return
-    print(f"model        theta = {cmp_['theta_deg']:g} deg; theta_c = {cmp_['theta_c_eq1_deg']:.1f} deg (Eq. 1), "
-          f"{cmp_['theta_c_exact_deg']:.1f} deg (exact); used {cmp_['theta_c_used_deg']:.1f} deg "
-          f"({cmp_['theta_c_source']})")
-    tw = cmp_["twist_rate"]
-    if tw is not None:
-        print(f"             Omega_B measured {_fmt(tw['measured_rad_per_mm'], '.4f')} rad/mm, predicted "
-              f"{tw['predicted_rad_per_mm']:.4f} (ratio {_fmt(tw['ratio'], '.3f')})")
-    al = cmp_["alpha_f_deg"]
-    print(f"             alpha_f measured {_fmt(al['measured'], '.2f', ' deg')}, predicted "
-          f"{_fmt(al['predicted'], '.2f', ' deg')}")
-    tq = cmp_["torque_Nmm"]
-    if tq is not None and "eq12" in tq:
-        print(f"             torque from the measured radii {tq['eq12']:.2f} N mm (Eq. 12), "
-              f"{tq['eq13_tight']:.2f} N mm (Eq. 13, tight bundle)")
-    elif tq is not None:
-        print(f"             torque before contact {tq['eq4']:.2f} N mm (Eq. 4)")
-    for note in cmp_["notes"]:
-        print(f"             note: {note}")
+    _print_lines(comparison.describe())
 
 
 def _cmd_validate(args) -> int:

@@ -29,13 +29,13 @@ import re
 import struct
 import tempfile
 import threading
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ._findings import Findings, issue
 from ._validation import PLAUSIBLE_VOXEL_MM, POSSIBLE_VOXEL_MM
 
 __all__ = [
@@ -252,14 +252,14 @@ def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
     """
     text = str(path)
     override = parse_voxel_size(voxel_size) if voxel_size is not None else None
-    found_warnings: list[str] = []
+    found = Findings()
 
     if any(ch in text for ch in "*?[") and not Path(text).exists():
         files = sorted(glob.glob(text), key=_natural_key)
         files = [f for f in files if f.lower().endswith(TIFF_SUFFIXES)]
         if not files:
             raise ValueError(f"{text}: the pattern matches no TIFF files")
-        data, meta_vs, source, access = _read_tiff_files([Path(f) for f in files], text, found_warnings)
+        data, meta_vs, source, access = _read_tiff_files([Path(f) for f in files], text, found)
         fmt = "tiff-stack"
     else:
         p = Path(text)
@@ -273,10 +273,10 @@ def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
                            key=lambda f: _natural_key(f.name))
             if not files:
                 raise ValueError(f"{p}: the folder holds no .tif/.tiff slice files")
-            data, meta_vs, source, access = _read_tiff_files(files, str(p), found_warnings)
+            data, meta_vs, source, access = _read_tiff_files(files, str(p), found)
             fmt = "tiff-stack"
         elif p.suffix.lower() in TIFF_SUFFIXES:
-            data, meta_vs, source, access = _read_tiff(p, found_warnings)
+            data, meta_vs, source, access = _read_tiff(p, found)
             fmt = "tiff"
         elif p.suffix.lower() == ".npy":
             data, meta_vs, source, access = _read_npy(p)
@@ -305,24 +305,13 @@ def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
         raise ValueError(f"{text}: the file carries no voxel size; {VOXEL_SIZE_HINT}")
     low, high = PLAUSIBLE_VOXEL_MM
     if any(not low <= v <= high for v in voxel_size_mm):
-        found_warnings.append(f"{text}: a voxel size of {voxel_size_mm} mm ({source}) is implausible for a CT scan "
-                              f"of filaments ({low:g} to {high:g} mm): check the metadata or --voxel-size")
-    for message in found_warnings:
-        warnings.warn(message, stacklevel=2)
+        found.add(f"{text}: a voxel size of {voxel_size_mm} mm ({source}) is implausible for a CT scan "
+                  f"of filaments ({low:g} to {high:g} mm): check the metadata or voxel_size (--voxel-size)",
+                  "implausible_voxel_size")
+    issue(found.messages)
     return Volume(data=data, voxel_size_mm=voxel_size_mm, path=Path(text), format=fmt,
-                  access=access, voxel_size_source=source, warnings=tuple(found_warnings),
-                  flags=_reading_flags(found_warnings))
-
-
-# what a reading warning means for the results: the flag it puts on them
-_READING_FLAGS = {"gap in the slice numbering": "slice_numbering_gap",
-                  "carry the same number": "slice_numbering_duplicate",
-                  "no z spacing": "z_spacing_assumed",
-                  "is implausible for a CT scan": "implausible_voxel_size"}
-
-
-def _reading_flags(messages) -> tuple[str, ...]:
-    return tuple(dict.fromkeys(flag for m in messages for key, flag in _READING_FLAGS.items() if key in m))
+                  access=access, voxel_size_source=source, warnings=tuple(found.messages),
+                  flags=tuple(found.flags))
 
 
 def write_volume(path, volume, voxel_size, *, compression: str | None = None,
@@ -473,10 +462,10 @@ class _Collect(logging.Handler):
 
 
 @contextlib.contextmanager
-def _tiff_errors(path: Path, found_warnings: list[str] | None = None):
+def _tiff_errors(path: Path, found: Findings | None = None):
     """Turn tifffile's and struct's complaints about a broken file into one line naming it; what tifffile
     logs on the way (an invalid page offset, odd metadata) is kept off the terminal and, if the file is
-    read after all, joins ``found_warnings`` (named by the file)."""
+    read after all, joins ``found`` (named by the file)."""
     import tifffile
 
     log = logging.getLogger("tifffile")
@@ -485,8 +474,9 @@ def _tiff_errors(path: Path, found_warnings: list[str] | None = None):
     log.propagate = False
     try:
         yield
-        if found_warnings is not None:
-            found_warnings.extend(f"{path}: tifffile: {m}" for m in dict.fromkeys(collect.messages))
+        if found is not None:
+            for m in dict.fromkeys(collect.messages):
+                found.add(f"{path}: tifffile: {m}")
     except tifffile.TiffFileError as exc:
         raise ValueError(f"{path}: is not a readable TIFF file ({exc})") from None
     except (OSError, EOFError, struct.error, IndexError, KeyError) as exc:
@@ -535,7 +525,7 @@ def _check_tiff_complete(tif, series, path: Path) -> None:
                          f"(the file ends at {size} bytes); copy or export it again")
 
 
-def _tiff_voxel_size(tif, path: Path, found_warnings: list[str]):
+def _tiff_voxel_size(tif, path: Path, found: Findings):
     """Voxel size (dz, dy, dx) in mm from OME, ImageJ or resolution tags, or None."""
     if tif.is_ome and tif.ome_metadata:
         vs = _ome_voxel_size(tif.ome_metadata)
@@ -551,13 +541,13 @@ def _tiff_voxel_size(tif, path: Path, found_warnings: list[str]):
         dx, dy = unit_mm / xres, unit_mm / yres
         if "spacing" in ij:
             return (float(ij["spacing"]) * unit_mm, dy, dx), "ImageJ metadata"
-        found_warnings.append(f"{path}: ImageJ metadata give no z spacing; assuming dz = dx = {dx:g} mm")
+        found.add(f"{path}: ImageJ metadata give no z spacing; assuming dz = dx = {dx:g} mm", "z_spacing_assumed")
         return (dx, dy, dx), "ImageJ metadata (dz assumed equal to dx)"
     unit_mm = {2: 25.4, 3: 10.0}.get(int(page.resolutionunit))
     if unit_mm is None or xres <= 0 or yres <= 0:
         return None, ""
     dx, dy = unit_mm / xres, unit_mm / yres
-    found_warnings.append(f"{path}: TIFF resolution tags give no z spacing; assuming dz = dx = {dx:g} mm")
+    found.add(f"{path}: TIFF resolution tags give no z spacing; assuming dz = dx = {dx:g} mm", "z_spacing_assumed")
     return (dx, dy, dx), "TIFF resolution tags (dz assumed equal to dx)"
 
 
@@ -583,13 +573,13 @@ def _ome_voxel_size(xml: str):
     return tuple(sizes)
 
 
-def _read_tiff(path: Path, found_warnings: list[str]):
+def _read_tiff(path: Path, found: Findings):
     import tifffile
 
-    with _tiff_errors(path, found_warnings), _open_tiff(path) as tif:
+    with _tiff_errors(path, found), _open_tiff(path) as tif:
         series, shape = _tiff_series(tif, path)
         _check_tiff_complete(tif, series, path)
-        voxel_size, source = _tiff_voxel_size(tif, path, found_warnings)
+        voxel_size, source = _tiff_voxel_size(tif, path, found)
         if len(shape) != 3:
             return np.empty(shape, series.dtype), voxel_size, source, "in memory"
         if series.dataoffset is not None:
@@ -642,7 +632,7 @@ def _read_one_tiff_slice(path: Path) -> np.ndarray:
         raise ValueError(f"{path}: could not be decoded ({exc})") from None
 
 
-def _read_tiff_files(files: list[Path], name: str, found_warnings: list[str]):
+def _read_tiff_files(files: list[Path], name: str, found: Findings):
     shapes = {}
     first_dtype = None
     voxel_size, source = None, ""
@@ -651,7 +641,7 @@ def _read_tiff_files(files: list[Path], name: str, found_warnings: list[str]):
             series, shape = _tiff_series(tif, f)
             if k == 0:
                 first_dtype = series.dtype
-                voxel_size, source = _tiff_voxel_size(tif, f, found_warnings)
+                voxel_size, source = _tiff_voxel_size(tif, f, found)
                 if len(shape) != 2:
                     raise ValueError(f"{f}: a slice file must hold one 2D image, found shape {shape}")
             _check_tiff_complete(tif, series, f)
@@ -660,7 +650,7 @@ def _read_tiff_files(files: list[Path], name: str, found_warnings: list[str]):
             (s0, f0), (s1, f1) = list(shapes.items())[:2]
             raise ValueError(f"{f1}: slice of shape {s1} differs from {f0.name} of shape {s0}; "
                              f"all slices must have the same shape")
-    _warn_numbering_gaps(files, name, found_warnings)
+    _warn_numbering_gaps(files, name, found)
     if voxel_size is not None:
         source = f"{source} of {files[0].name}"
     stack = SliceStack(_FileSliceReader(files), len(files), next(iter(shapes)), first_dtype,
@@ -676,26 +666,26 @@ class _FileSliceReader:
         return _read_one_tiff_slice(self.files[k])
 
 
-def _warn_numbering_gaps(files: list[Path], name: str, found_warnings: list[str]) -> None:
+def _warn_numbering_gaps(files: list[Path], name: str, found: Findings) -> None:
     numbers = []
     for f in files:
-        found = re.findall(r"\d+", f.stem)
-        if not found:
+        digits = re.findall(r"\d+", f.stem)
+        if not digits:
             return
-        numbers.append(int(found[-1]))
+        numbers.append(int(digits[-1]))
     numbers = np.array(numbers)
     if len(numbers) < 2:
         return
     steps = np.diff(numbers)
     if np.any(steps == 0):
-        found_warnings.append(f"{name}: two slice files carry the same number; check the slice order")
+        found.add(f"{name}: two slice files carry the same number; check the slice order", "slice_numbering_duplicate")
         return
     bad = np.flatnonzero(steps != 1)
     if bad.size:
         gaps = ", ".join(f"{numbers[i]}->{numbers[i + 1]}" for i in bad[:5])
         missing = int(np.sum(steps[bad] - 1))
-        found_warnings.append(f"{name}: gap in the slice numbering ({gaps}; {missing} slice(s) missing); "
-                              f"z spacing across the gap is wrong")
+        found.add(f"{name}: gap in the slice numbering ({gaps}; {missing} slice(s) missing); "
+                  f"z spacing across the gap is wrong", "slice_numbering_gap")
 
 
 def _read_npy(path: Path):

@@ -54,7 +54,6 @@ packings and a measured volume").
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -66,9 +65,12 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import _kernels
+from ._findings import issue
+from .columns import CROSS_SECTION_COLUMNS, SLICE_COLUMNS
 from .segment import SegmentationPlan, _denoise, _robust_sigma
-from .track import (CROSS_SECTION_COLUMNS, SLICE_COLUMNS, TrackingResult, _close_gaps, _linear_fit, _poor_fit,
-                    _ranges, _track_ends)
+from .track.quality import _close_gaps, _poor_fit, _ranges, _track_ends
+from .track.result import TrackingResult
+from .track.sections import _linear_fit
 
 __all__ = ["track_packing", "plan_packing", "detect_centres", "link_centres", "fibre_direction"]
 
@@ -781,8 +783,7 @@ def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, th
         flags.append("tracks_incomplete")
         found.append(f"{len(lost)} of {len(quality)} tracks end inside the image, away from its sides and ends "
                      f"(the fibre was lost there, or a track was broken in two)")
-    for message in found:
-        warnings.warn(message, stacklevel=2)
+    issue(found)
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=len(quality),
                           start_slice=0, excluded=(), plan=plan, warnings=tuple(found), flags=tuple(flags),
                           slices=slices, worst_slice=worst, mode="packing")

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -43,6 +42,7 @@ from scipy import ndimage
 
 from . import _json
 from . import phantom_geometry as geometry
+from ._findings import issue
 from ._separation import closest_surfaces
 from .io import parse_voxel_size
 
@@ -503,8 +503,7 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
                         found_warnings, clamp_slices)
     gap = closest_surfaces(list(zip(lines.points, lines.region)), np.full(g.n, d), fov)
     truth = replace(truth, fanout_gap_mm=gap if np.isfinite(gap) else float("nan"))
-    for message in found_warnings:
-        warnings.warn(message, stacklevel=2)
+    issue(found_warnings)
     return volume, truth
 
 

@@ -46,6 +46,7 @@ import pandas as pd
 from scipy import ndimage, optimize
 
 from . import _json
+from ._findings import Findings, issue
 from .columns import SILHOUETTE_COLUMNS
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
@@ -146,7 +147,7 @@ def read_radiogram(path, *, pixel_size=None) -> Radiogram:
         with _open_tiff(path) as tif, _tiff_errors(path):
             series, shape = _tiff_series(tif, path)
             data = series.asarray().reshape(shape)
-            size, source = _tiff_voxel_size(tif, path, [])
+            size, source = _tiff_voxel_size(tif, path, Findings())  # a 2D image has no z spacing to miss
             size = None if size is None else (size[1], size[2])  # (dy, dx) of one page: rows, columns
             source = source.replace(" (dz assumed equal to dx)", "")
     if data.ndim != 2:
@@ -441,6 +442,7 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
         result.update(updates)
         flags += more_flags
         found += more_found
+    issue(found)
     return RadiogramMeasurement(flags=flags, warnings=found, **result)
 
 

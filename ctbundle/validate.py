@@ -464,13 +464,13 @@ BUNDLE_TARGETS = dict(R_err_rel=0.02, phi_err_deg=1.0, omega_err_rel=0.02, alpha
 
 def truth_migration(truth) -> pd.DataFrame:
     """The migration statistics of the phantom's own centres over its true bundle region."""
-    from .measure import _migration
+    from .measure.migration import migration_statistics
 
     c = truth.centres
     if truth.bundled:  # the bundle region as measured: every filament between the two ends, not each own helix
         lo, hi = truth.filaments.exit_low_mm.max(), truth.filaments.exit_high_mm.min()
         c = c.assign(region=np.where(c.s_mm.between(lo, hi), "bundle", "fan"))
-    return _migration(c, truth.params.diameter_mm, truth.voxel_size_mm[0])
+    return migration_statistics(c, truth.params.diameter_mm, truth.voxel_size_mm[0])
 
 
 def score_bundle(measurement, truth) -> dict:
@@ -503,11 +503,11 @@ def score_bundle(measurement, truth) -> dict:
                 errs.append(abs(a - tf[f"alpha_{side}_deg"][v]))
     out["alpha_err_deg"] = float(max(errs)) if errs else np.nan
     out["tilt_err_deg"] = abs(m.tilt_deg - t.tilt_deg)
-    if t.bundled and m.bundle is not None:
+    if t.bundled and m.region is not None:
         # the length over which every filament is in the helix: the phantom's L_B, unless even the
         # outermost filaments leave late (a tight pair: the staggered exits keep fan-outs apart)
         true_length = float(tf.exit_high_mm.min() - tf.exit_low_mm.max())
-        out["L_B_err_rel"] = abs(m.bundle["length_mm"] - true_length) / true_length
+        out["L_B_err_rel"] = abs(m.region.length_mm - true_length) / true_length
         out["omega_err_rel"] = (abs(m.twist_rate_rad_per_mm - t.twist_rate_rad_per_mm) / t.twist_rate_rad_per_mm
                             if m.twist_rate_rad_per_mm is not None else np.nan)
         true_mig = truth_migration(t).set_index("filament")
@@ -517,7 +517,7 @@ def score_bundle(measurement, truth) -> dict:
                                      for k, v in to_true.items()))
     else:
         out["L_B_err_rel"] = out["omega_err_rel"] = out["migration_err"] = np.nan
-    out["bundle_found"] = m.bundle is not None
+    out["bundle_found"] = m.region is not None
     out["bundled"] = bool(t.bundled)
     return out
 
@@ -539,7 +539,7 @@ def bundle_cases() -> list[dict]:
 
 def truth_torque_Nmm(truth, model_params) -> float:
     """Eq. (12) from a phantom's true entry radii, clamp distance and bundle length (the reference for the
-    torque that :func:`ctbundle.analyze.compare_with_model` forms from measured ones)."""
+    torque that :func:`ctbundle.compare_with_model` forms from measured ones)."""
     from . import model
 
     r_entry = 0.5 * (truth.filaments.r_low_mm + truth.filaments.r_high_mm)
@@ -554,22 +554,23 @@ def score_model_comparison(measurement, truth) -> dict:
     ``torque_err_rel`` (Eq. (12) from the measured entry radii, L and L_B against it on the truth),
     ``alpha_f_deg`` and ``alpha_f_eq9_deg`` (the measured mean fan-out inclination and Eq. (9)'s at the
     measured entry radii). NaN where the comparison cannot be formed (no bundle, no fan-out in view)."""
-    from .analyze import compare_with_model
     from .model import ModelParams
+    from .model_comparison import compare_with_model
 
     p = truth.params
     nan = dict(omega_model_ratio=np.nan, torque_err_rel=np.nan, alpha_f_deg=np.nan, alpha_f_eq9_deg=np.nan)
-    if measurement.bundle is None or truth.bundle_length_mm is None:
+    if measurement.region is None or truth.bundle_length_mm is None:
         return nan
     mp = ModelParams.xray(p.n_filaments, R_0_mm=p.clamp_radius_mm, L_0_mm=p.filament_length_mm, d_mm=p.diameter_mm)
-    cmp_ = compare_with_model(measurement, mp, p.theta_deg, truth.theta_c_deg)
-    twist, torque, alpha = cmp_["twist_rate"], cmp_["torque_Nmm"], cmp_["alpha_f_deg"]
+    comparison = compare_with_model(measurement, mp, p.theta_deg, truth.theta_c_deg)
+    twist, torque = comparison.twist_rate, comparison.torque
     out = dict(nan)
-    if twist and twist["ratio"] is not None:
-        out["omega_model_ratio"] = float(twist["ratio"])
-    if torque and "eq12" in torque:
-        out["torque_err_rel"] = float(torque["eq12"] / truth_torque_Nmm(truth, mp) - 1.0)
-    for key, value in (("alpha_f_deg", alpha["measured"]), ("alpha_f_eq9_deg", alpha["predicted"])):
+    if twist and twist.ratio is not None:
+        out["omega_model_ratio"] = float(twist.ratio)
+    if torque and torque.eq12 is not None:
+        out["torque_err_rel"] = float(torque.eq12 / truth_torque_Nmm(truth, mp) - 1.0)
+    for key, value in (("alpha_f_deg", comparison.alpha_f_measured_deg),
+                       ("alpha_f_eq9_deg", comparison.alpha_f_predicted_deg)):
         out[key] = np.nan if value is None else float(value)
     return out
 

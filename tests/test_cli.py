@@ -120,6 +120,10 @@ def test_the_public_surface_is_one_import():
     for name in cb.__all__:
         assert getattr(cb, name) is not None, name
     assert {"track_volume", "measure_bundle", "analyze_volume", "run_series", "make_phantom"} <= set(cb.__all__)
-    assert cb.track_volume.__module__ == "ctbundle.track" and "track_volume" in dir(cb)
+    import ctbundle.measure
+    import ctbundle.track
+
+    assert cb.track_volume is ctbundle.track.track_volume and "track_volume" in dir(cb)
+    assert cb.measure_bundle is ctbundle.measure.measure_bundle
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         cb.nope

@@ -2,7 +2,6 @@
 the phantom truth of both generators, streamed slice by slice, read back with their voxel size."""
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,13 +13,13 @@ from ctbundle.phantom import PhantomTruth
 from ctbundle.track import track_volume
 from ctbundle.validate import score_labels
 
+from common import quiet
+
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
 
 
 def _labelled(volume, voxel_size_mm, n):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the samples' own notes (count inferred, tilt) are not the point here
-        result = track_volume(volume, voxel_size_mm, n_filaments=n, diameter_mm=2.5)
+    result = quiet(track_volume, volume, voxel_size_mm, n_filaments=n, diameter_mm=2.5)  # its findings pinned
     return result, np.stack(list(iter_labels(volume, result.tracks, result.plan, voxel_size_mm)))
 
 

@@ -14,14 +14,14 @@ from ctbundle.measure import measure_bundle
 from ctbundle.phantom import PhantomParams, make_phantom
 from ctbundle.validate import BUNDLE_TARGETS, score_bundle, score_model_comparison, truth_torque_Nmm
 
+from common import quiet
+
 
 def _phantom(**kw):
     base = dict(voxel_size_mm=0.21, clamp_thickness_mm=2.0, cnr=8.0, tilt_azimuth_deg=35.0, length_mm=80.0)
     base.update(kw)
     params = PhantomParams(**base)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return params, *make_phantom(params, rng=3)
+    return params, *quiet(make_phantom, params, rng=3)
 
 
 def _assert_targets(score, slack=1.0, skip=()):
@@ -45,10 +45,10 @@ def test_measurements_of_the_true_centres_meet_the_targets(tilted8):
                        clamp_radius_mm=params.clamp_radius_mm)
     score = score_bundle(m, truth)
     _assert_targets(score, slack=0.5)
-    assert m.bundle is not None and m.flags == ()
+    assert m.region is not None and m.flags == ()
     assert abs(m.length_mm - truth.length_mm) < 0.02 * truth.length_mm  # L from where the fan-outs reach R_0
     assert m.predicted_twist_rate_rad_per_mm == pytest.approx(np.radians(720 - truth.theta_c_deg)
-                                                             / m.bundle["length_mm"])
+                                                             / m.region.length_mm)
     # the model comparison of the validation table, on exact centres
     cmp_ = score_model_comparison(m, truth)
     assert abs(cmp_["omega_model_ratio"] - 1) <= BUNDLE_TARGETS["omega_err_rel"] + BUNDLE_TARGETS["L_B_err_rel"]
@@ -58,9 +58,7 @@ def test_measurements_of_the_true_centres_meet_the_targets(tilted8):
 
 def test_tracked_bundle_meets_the_targets(tilted8):
     params, volume, truth = tilted8
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        result = analyze_volume(volume, truth.voxel_size_mm, n_filaments=8, diameter_mm=params.diameter_mm)
+    result = quiet(analyze_volume, volume, truth.voxel_size_mm, n_filaments=8, diameter_mm=params.diameter_mm)
     score = score_bundle(result.bundle, truth)
     _assert_targets(score, skip=("R_err_rel",))
     # R_min misses ctbundle's 2% target here (2026-12-16): the innermost filament, 0.91 mm from the axis,
@@ -87,7 +85,7 @@ def test_hyperboloid_has_no_bundle_and_its_fan_out_angle():
     assert not truth.bundled
     m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
                        params.diameter_mm, theta_deg=100.0, clamp_radius_mm=params.clamp_radius_mm)
-    assert m.bundle is None and "no_bundle" in m.flags and m.twist_rate_rad_per_mm is None
+    assert m.region is None and "no_bundle" in m.flags and m.twist_rate_rad_per_mm is None
     # L from where the straight filaments reach R_0; tan(alpha_f) = 2 R_0 sin(theta/2) / L
     assert abs(m.length_mm - truth.length_mm) < 0.01 * truth.length_mm
     predicted = np.degrees(np.arctan(2 * params.clamp_radius_mm * np.sin(np.radians(50.0)) / truth.length_mm))
@@ -146,7 +144,7 @@ def test_a_bundle_cut_by_the_field_of_view_is_flagged_and_too_little_is_refused(
 @pytest.mark.parametrize("tracked", [False, True])
 def test_model_comparison_against_the_truth(tilted8, tracked):
     """theta_c, Omega_B, alpha_f and the torque of the comparison, from true centres and from tracking."""
-    from ctbundle.analyze import compare_with_model
+    from ctbundle.model_comparison import compare_with_model
     from ctbundle.model import ModelParams
 
     params, volume, truth = tilted8
@@ -154,33 +152,32 @@ def test_model_comparison_against_the_truth(tilted8, tracked):
     mp = ModelParams.xray(8, R_0_mm=params.clamp_radius_mm, L_0_mm=params.filament_length_mm,
                           d_mm=params.diameter_mm)
     if tracked:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            result = analyze_volume(volume, truth.voxel_size_mm, n_filaments=8, diameter_mm=params.diameter_mm,
-                                    theta_deg=720.0, clamp_radius_mm=params.clamp_radius_mm,
-                                    model_options={"L_0_mm": params.filament_length_mm})
+        result = quiet(analyze_volume, volume, truth.voxel_size_mm, n_filaments=8, diameter_mm=params.diameter_mm,
+                       theta_deg=720.0, clamp_radius_mm=params.clamp_radius_mm,
+                       model_options={"L_0_mm": params.filament_length_mm})
         cmp_ = result.model
-        assert cmp_["theta_c_source"].startswith("model")
+        assert cmp_.theta_c_source.startswith("model")
         assert result.summary()["model"]["theta_deg"] == 720.0
     else:
         m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
                            params.diameter_mm, theta_deg=720.0, clamp_radius_mm=params.clamp_radius_mm)
         cmp_ = compare_with_model(m, mp, 720.0)
     # the phantom's theta_c is the exact contact of its straight filaments
-    assert cmp_["theta_c_used_deg"] == pytest.approx(truth.theta_c_deg, abs=1e-6)
-    assert cmp_["theta_c_eq1_deg"] == pytest.approx(truth.theta_c_deg, abs=1.0)
-    assert cmp_["regime_predicted"] == cmp_["regime_measured"] == "bundle" and cmp_["notes"] == []
+    assert cmp_.theta_c_used_deg == pytest.approx(truth.theta_c_deg, abs=1e-6)
+    assert cmp_.theta_c_eq1_deg == pytest.approx(truth.theta_c_deg, abs=1.0)
+    assert cmp_.regime_predicted == cmp_.regime_measured == "bundle" and cmp_.notes == ()
     # measured Omega_B against (theta - theta_c) / L_B with the measured L_B: within the two targets
-    tw = cmp_["twist_rate"]
-    assert abs(tw["ratio"] - 1) <= BUNDLE_TARGETS["omega_err_rel"] + BUNDLE_TARGETS["L_B_err_rel"]
+    tw = cmp_.twist_rate
+    assert abs(tw.ratio - 1) <= BUNDLE_TARGETS["omega_err_rel"] + BUNDLE_TARGETS["L_B_err_rel"]
     # the bundle torque from the measured radii and lengths against the same formula on the truth
-    assert cmp_["torque_Nmm"]["eq12"] == pytest.approx(truth_torque_Nmm(truth, mp), rel=0.10)
-    assert cmp_["torque_Nmm"]["eq13_tight"] > cmp_["torque_Nmm"]["eq12"]
-    assert cmp_["alpha_f_deg"]["predicted"] > 0
+    assert cmp_.torque.eq12 == pytest.approx(truth_torque_Nmm(truth, mp), rel=0.10)
+    assert cmp_.torque.eq13_tight > cmp_.torque.eq12
+    assert cmp_.alpha_f_predicted_deg > 0
 
 
 def test_model_comparison_is_skipped_without_theta_and_says_how(tilted8):
-    from ctbundle.analyze import MODEL_SKIPPED, AnalysisResult
+    from ctbundle.analyze import AnalysisResult
+    from ctbundle.model_comparison import MODEL_SKIPPED
 
     params, _, truth = tilted8
     m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
@@ -199,24 +196,24 @@ def test_a_filament_absent_from_part_of_the_volume_is_measured_without_warnings(
         m = measure_bundle(late, truth.voxel_size_mm, params.diameter_mm)
     early = m.contacts[m.contacts.z < late.z.min() + 50]
     assert not ((early.filament_a == 0) | (early.filament_b == 0)).any()
-    assert m.bundle is not None
+    assert m.region is not None
 
 
 def test_model_comparison_says_why_the_torque_is_missing(tilted8):
-    from ctbundle.analyze import compare_with_model
+    from ctbundle.model_comparison import compare_with_model
     from ctbundle.model import ModelParams
 
     params, _, truth = tilted8
     mp = ModelParams.xray(8, L_0_mm=params.filament_length_mm, d_mm=params.diameter_mm)
     centres = truth.centres_outside_clamps()[["filament", "z", "y", "x"]]
     without_r0 = compare_with_model(measure_bundle(centres, truth.voxel_size_mm, params.diameter_mm), mp, 720.0)
-    assert without_r0["torque_Nmm"] is None and "give --clamp-radius" in without_r0["notes"][0]
+    assert without_r0.torque is None and "give --clamp-radius" in without_r0.notes[0]
     # only the bundle in view: no fan-out to extend, whatever the clamp radius
     b = truth.bundle_z_vox
     inside = centres[(centres.z > b[0] + 10) & (centres.z < b[1] - 10)]
     cut = compare_with_model(measure_bundle(inside, truth.voxel_size_mm, params.diameter_mm,
                                             clamp_radius_mm=params.clamp_radius_mm), mp, 720.0)
-    assert cut["torque_Nmm"] is None and "no fan-out is in view" in cut["notes"][0]
+    assert cut.torque is None and "no fan-out is in view" in cut.notes[0]
 
 
 def test_just_past_contact_is_not_called_before_contact():
@@ -225,7 +222,7 @@ def test_just_past_contact_is_not_called_before_contact():
     assert truth.bundled and truth.bundle_length_mm < 2 * params.diameter_mm
     m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
                        params.diameter_mm)
-    assert m.bundle is None and "no_bundle" in m.flags and "bundle_too_short" in m.flags
+    assert m.region is None and "no_bundle" in m.flags and "bundle_too_short" in m.flags
     assert any("just past contact" in w for w in m.warnings)
 
 

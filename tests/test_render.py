@@ -1,7 +1,6 @@
 """Renderings, meshes, centrelines, figures and the report, in the real headless renderer."""
 
 import json
-import warnings
 from html.parser import HTMLParser
 
 import numpy as np
@@ -15,15 +14,15 @@ from ctbundle.cli import main
 from ctbundle.phantom import make_phantom
 from ctbundle.report import render_results
 
+from common import quiet
+
 
 @pytest.fixture(scope="module")
 def analysed(tmp_path_factory):
     """A small 4-filament phantom, analysed and written like ctbundle analyze does."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        volume, truth = make_phantom(n_filaments=4, theta_deg=540.0, voxel_size_mm=0.3, fov_mm=(-20.0, 20.0),
-                                     length_mm=70.0, cnr=8.0, rng=5)
-        result = analyze_volume(volume, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
+    volume, truth = quiet(make_phantom, n_filaments=4, theta_deg=540.0, voxel_size_mm=0.3, fov_mm=(-20.0, 20.0),
+                          length_mm=70.0, cnr=8.0, rng=5)
+    result = quiet(analyze_volume, volume, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
     out = tmp_path_factory.mktemp("analysis") / "res"
     write_results(result, out, run={"volume": "phantom", "options": {"filaments": 4}})
     return out, volume, truth, result

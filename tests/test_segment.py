@@ -10,7 +10,7 @@ from scipy import ndimage
 
 from ctbundle.phantom import _render_sections
 from ctbundle.segment import HALO_PX, SegmentationPlan, _fill_holes, segment_slice
-from ctbundle.track import _fit_union, _metric, _metrics_of, _partition, _slopes_of
+from ctbundle.track.sections import _fit_union, _metric, _metrics_of, _partition, _slopes_of
 
 
 @settings(max_examples=60, deadline=None)

@@ -1,8 +1,6 @@
 """Tight bundles, the second phantom generator, and what tracking says when it is unsure."""
 
 import math
-import warnings
-
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -16,11 +14,7 @@ from ctbundle._separation import helix_distance
 from ctbundle.tube_phantom import make_tube_phantom, tight_packing
 from ctbundle.validate import RANDOM_RANGES, random_cases, score_tracks
 
-
-def _quiet(fn, *args, **kwargs):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return fn(*args, **kwargs)
+from common import quiet
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +22,7 @@ def tight16():
     """n = 16, 1080 deg, every filament touching its neighbours in 3D (d = 12 voxels, CNR 8)."""
     vol, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, bundle_length_mm=48.0, length_mm=80.0, cnr=8.0,
                                    rng=1)
-    return vol, truth, _quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=16, diameter_mm=2.5)
+    return vol, truth, quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=16, diameter_mm=2.5)
 
 
 def test_tight_packing_touches_in_3d_without_overlap():
@@ -120,7 +114,7 @@ def test_a_bundle_only_view_starts_inside_the_bundle():
     model fit (round sections moved to where the others leave filament, then shaped), every centre
     within a pixel of the truth, and the tracks hold from there both ways."""
     vol, truth = make_tube_phantom(n_filaments=16, twist_deg=1300.0, cnr=8.0, z_range_mm=(-10, 10), rng=5)
-    result = _quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=16, diameter_mm=2.5)
+    result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=16, diameter_mm=2.5)
     assert "start_not_clean" in result.flags
     start = result.cross_sections[result.cross_sections.z == result.start_slice]
     true = truth.centres[truth.centres.z == result.start_slice]
@@ -152,7 +146,7 @@ def test_tube_truth_reports_how_close_filaments_come():
 def test_a_filament_left_out_is_unexplained_and_flagged(tight16):
     """Tracking 15 of 16 filaments leaves one section of filament uncovered in every slice."""
     vol, truth, _ = tight16
-    result = _quiet(track_volume, vol[:120], truth.voxel_size_mm, n_filaments=15, diameter_mm=2.5)
+    result = quiet(track_volume, vol[:120], truth.voxel_size_mm, n_filaments=15, diameter_mm=2.5)
     assert "model_residual" in result.flags
     assert result.slices.unexplained.median() > 0.75
 
@@ -171,7 +165,7 @@ def _vanishing_filament():
 
 def test_a_track_that_stops_inside_the_image_is_lost_not_complete():
     vol, truth = _vanishing_filament()
-    result = _quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
+    result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
     assert "tracks_incomplete" in result.flags and "filaments_lost" in result.flags
     q = result.quality.set_index("filament")
     lost = q[(q.end_low == "lost") | (q.end_high == "lost")]
@@ -180,7 +174,7 @@ def test_a_track_that_stops_inside_the_image_is_lost_not_complete():
 
 def test_fanouts_leaving_the_image_end_at_the_field_of_view():
     vol, truth = make_phantom(n_filaments=4, theta_deg=720, voxel_size_mm=0.25, cnr=8.0, crop_fraction=0.7, rng=0)
-    result = _quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
+    result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
     q = result.quality
     ends = set(q.end_low) | set(q.end_high)
     assert "left_field_of_view" in ends and "lost" not in ends
@@ -192,7 +186,7 @@ def test_sections_cut_by_the_image_edge_are_fitted_not_averaged():
     a diameter of the edge, 4 filaments cropped to 0.7 of the field); the fit of the model to the
     visible pixels is not (0.28 px measured 2026-12-16; 0.09 px away from the edge)."""
     vol, truth = make_phantom(n_filaments=4, theta_deg=720, voxel_size_mm=0.25, cnr=8.0, crop_fraction=0.7, rng=0)
-    result = _quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
+    result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
     d, (ny, nx) = 10.0, vol.shape[1:]
     found = result.tracks[~result.tracks.interpolated].merge(truth.centres_outside_clamps(), on="z",
                                                            suffixes=("", "_true"))
@@ -234,18 +228,15 @@ def test_analyze_refuses_incomplete_tracks(tmp_path, capsys):
     path = tmp_path / "cut.tif"
     write_volume(path, vol, truth.voxel_size_mm)
     out = tmp_path / "res"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        assert main(["analyze", str(path), "--filaments", "4", "--diameter", "2.5", "--out", str(out),
-                     "--no-render"]) == 1
-    assert "tracks_incomplete" in capsys.readouterr().err
+    assert main(["analyze", str(path), "--filaments", "4", "--diameter", "2.5", "--out", str(out),
+                 "--no-render"]) == 1
+    err = capsys.readouterr().err
+    assert "tracks_incomplete" in err and "ctbundle: warning: tracks end inside the image" in err
     assert sorted(p.name for p in out.iterdir()) == [".ctbundle", "cross_sections.csv", "quality.csv", "slices.csv",
                                                      "tracking.json", "tracks.csv", "worst_slice.npz"]
     out2 = tmp_path / "res2"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        assert main(["analyze", str(path), "--filaments", "4", "--diameter", "2.5", "--out", str(out2),
-                     "--no-render", "--allow-incomplete"]) == 0
+    assert main(["analyze", str(path), "--filaments", "4", "--diameter", "2.5", "--out", str(out2),
+                 "--no-render", "--allow-incomplete"]) == 0
     assert (out2 / "summary.json").exists()
 
 

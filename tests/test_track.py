@@ -1,7 +1,5 @@
 """Segmentation and tracking against phantom truth, on small phantoms (d = 10 voxels)."""
 
-import warnings
-
 import numpy as np
 import pandas as pd
 import pytest
@@ -13,17 +11,9 @@ from ctbundle.segment import ellipse_from_moments, plan_segmentation, segment_sl
 from ctbundle.track import CROSS_SECTION_COLUMNS, track_volume
 from ctbundle.validate import score_tracks
 
-D_PX = 10.0
-SMALL = dict(voxel_size_mm=0.25)
+from common import D_PX, SMALL, quiet, track_phantom
 
-
-def _track(n, theta, *, rng=0, **kw):
-    """Phantom, tracking result and score; the tracker's warnings (clamps left out) are expected here."""
-    vol, truth = make_phantom(rng=rng, **{"n_filaments": n, "theta_deg": theta, **SMALL, **kw})
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        result = track_volume(vol, truth.voxel_size_mm, n_filaments=n, diameter_mm=2.5, workers=2)
-    return vol, truth, result, score_tracks(result.tracks, truth.centres_outside_clamps(), D_PX)
+_track = track_phantom  # phantom, tracking result and score; the tracker's findings (clamps left out) are pinned
 
 
 @pytest.fixture(scope="module")
@@ -199,18 +189,16 @@ def test_score_counts_switches_and_misses():
 
 def test_long_parallel_merged_sections_make_identities_uncertain():
     """The flag's geometry: long sections side by side and nearly parallel are recorded, others not."""
-    from types import SimpleNamespace
+    from ctbundle.track.repair import _ambiguous_runs, _parallel_pairs
 
-    from ctbundle.track import _ambiguous_runs, _Tracker
-
-    tracker = SimpleNamespace(d_px=12.0, ambiguous=[])
+    recorded = []
     slope = np.array([2.0, 0.5])                          # a section 2.1 times as long as wide
     turned = np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]]) @ slope   # 29 degrees off
     for z, other, gap in ((10, slope, 8.0), (11, turned, 8.0), (12, slope, 30.0), (13, slope[::-1] * [1, -1], 8.0),
                           (14, slope / 4, 8.0)):
-        _Tracker._note_ambiguous(tracker, z, [3, 5], np.array([[0.0, 0.0], [gap, 0.0]]), np.array([slope, other]))
+        recorded += _parallel_pairs(z, [3, 5], np.array([[0.0, 0.0], [gap, 0.0]]), np.array([slope, other]), 12.0)
     # parallel and 29 degrees apart, side by side: recorded; far apart, crossing at right angles, or short: not
-    assert [r[0] for r in tracker.ambiguous] == [10, 11]
+    assert recorded == [(10, 3, 5), (11, 3, 5)]
     records = [(z, 3, 5) for z in range(100, 106)] + [(z, 5, 3) for z in (107, 108)] + [(z, 1, 2) for z in (5, 6, 7)]
     # one gap of a slice is bridged; a run shorter than five slices is not reported
     assert _ambiguous_runs(records) == [(3, 5, 100, 108)]
@@ -219,7 +207,7 @@ def test_long_parallel_merged_sections_make_identities_uncertain():
 def test_tracks_closer_than_the_fit_allows_make_identities_uncertain():
     """Two detected centres within 0.7 d of each other in two or more slices are reported as a run;
     one such slice, pairs 0.8 d apart, and interpolated rows are not."""
-    from ctbundle.track import _crowded_runs
+    from ctbundle.track.repair import _crowded_runs
 
     d = 12.0
     rows = []
@@ -235,7 +223,8 @@ def test_tracks_closer_than_the_fit_allows_make_identities_uncertain():
 
 def test_an_exchange_inside_an_ambiguous_run_is_undone_by_the_fan_outs_beyond():
     """Two fan-outs whose tracks exchanged identities in a run get them back where they passed closest."""
-    from ctbundle.track import CROSS_SECTION_COLUMNS, _repair_swaps
+    from ctbundle.track import CROSS_SECTION_COLUMNS
+    from ctbundle.track.repair import _repair_swaps
 
     z = np.arange(0, 60)
     true_a = np.column_stack([100 + 0.8 * z, 100 + 0.3 * z])
@@ -271,7 +260,7 @@ def test_start_counts_of_merged_blobs_follow_the_model_fit():
 
     from ctbundle.phantom import _render_sections
     from ctbundle.segment import SegmentationPlan
-    from ctbundle.track import _blob_counts, _split_start
+    from ctbundle.track.start import _blob_counts, _split_start
 
     d = 12.0
     s, c = math.sin(math.radians(60)), math.cos(math.radians(60))
@@ -317,7 +306,7 @@ def _curved_tube_section(slope, curvature, a, h=0.015):
                                               ((0.6, 0.6), (-0.04, 0.05)), ((0.0, 0.3), (0.0, 0.08))])
 def test_section_offset_is_the_curved_tube_centroid(slope, curvature):
     # the first-order centroid shift of a curved tube's section (what a centroid or a straight fit misses)
-    from ctbundle.track import _section_offset
+    from ctbundle.track.sections import _section_offset
 
     a = 1.25
     exact = _curved_tube_section(slope, curvature, a)
@@ -344,9 +333,7 @@ def test_bent_filament_tracked_on_its_centreline():
                                         distance_upper_bound=a + spacing)
     occupancy = np.clip(0.5 - (np.minimum(dist, a + spacing).reshape(zz.shape) - a) / spacing, 0, 1)
     volume = (40 + 160 * occupancy + np.random.default_rng(0).normal(0, 20, zz.shape)).astype(np.float32)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        result = track_volume(volume, (spacing,) * 3, n_filaments=1, diameter_mm=2 * a, workers=1)
+    result = quiet(track_volume, volume, (spacing,) * 3, n_filaments=1, diameter_mm=2 * a, workers=1)
     assert not result.flags and not result.excluded
     tracks = result.tracks.set_index("z")
     zs = np.arange(8, n - 8)  # away from the track's ends (no parabola is fitted there)

@@ -1,0 +1,319 @@
+"""measure_bundle: the structure of the bundle from tracked paths, stage by stage.
+
+Each quantity is computed in the module named after it (see :mod:`ctbundle.measure`); this
+module checks the tracks, calls the stages in order and packages their results.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pandas as pd
+
+from .. import model
+from .._describe import fmt
+from .._findings import issue
+from .axis import axis_and_region, radial_offsets
+from .contacts import contacts_per_slice, touching_pairs
+from .fanout import alpha_statistics, clamp_length, entry_radius, fanout_alphas, predicted_alpha_deg
+from .inclination import EQ2_RELATIVE_SE, ellipse_estimates, inclination_deg, path_tangents, twist_rate
+from .migration import migration_statistics
+from .radial import at_central_section, central_radii, central_section, radial_profiles
+from .region import BundleRegion, region_labels
+
+__all__ = ["BundleMeasurement", "measure_bundle"]
+
+
+@dataclass(frozen=True)
+class BundleMeasurement:
+    """The bundle's structure measured from tracked paths (see the module docstring for the methods).
+
+    axis_point_vox : (z, y, x) point of the twist axis at the central cross-section.
+    axis_direction : unit direction (dz, dy, dx) in physical space, dz > 0.
+    tilt_deg : angle of the axis to the scanner z axis.
+    region : the :class:`~ctbundle.measure.region.BundleRegion` (ends, L_B), or None (no bundle).
+    central_z : slice of the central cross-section.
+    R_g_mm, R_min_mm, R_max_mm : at the central cross-section.
+    twist_rate_rad_per_mm, twist_rate_se_rad_per_mm : Omega_B of Eq. (2) and its standard error.
+    predicted_twist_rate_rad_per_mm : (theta - theta_c) / L_B when theta and theta_c are given.
+    alpha_f_deg, alpha_f_spread_deg : mean and standard deviation of the fan-out inclinations.
+    length_mm : clamp-to-clamp distance L from the fan-outs (with the clamp radius), else None.
+    contacts_mean_per_section : mean number of touching pairs per cross-section in the bundle.
+    tracks : the input tracks with ``s_mm, r_mm, phi_deg, region`` added.
+    filaments : one row per filament (see ``FILAMENT_COLUMNS`` in the README).
+    profiles : one row per slice: ``z, s_mm, n, R_g_mm, R_min_mm, R_max_mm, contacts, region``.
+    contacts : one row per touching pair and slice: ``z, filament_a, filament_b, distance_mm``.
+    """
+
+    n_filaments: int
+    voxel_size_mm: tuple[float, float, float]
+    diameter_mm: float
+    axis_point_vox: tuple[float, float, float]
+    axis_direction: tuple[float, float, float]
+    tilt_deg: float
+    region: BundleRegion | None
+    central_z: int
+    R_g_mm: float
+    R_min_mm: float
+    R_max_mm: float
+    twist_rate_rad_per_mm: float | None
+    twist_rate_se_rad_per_mm: float | None
+    predicted_twist_rate_rad_per_mm: float | None
+    alpha_f_deg: float | None
+    alpha_f_spread_deg: float | None
+    length_mm: float | None
+    contacts_mean_per_section: float
+    tracks: pd.DataFrame = field(repr=False)
+    filaments: pd.DataFrame = field(repr=False)
+    profiles: pd.DataFrame = field(repr=False)
+    contacts: pd.DataFrame = field(repr=False)
+    warnings: tuple[str, ...] = ()
+    flags: tuple[str, ...] = ()
+
+    def summary(self) -> dict:
+        """The JSON summary: the keys of ``summary.json``."""
+        def num(v):
+            return None if v is None or not np.isfinite(v) else float(v)
+
+        fil = []
+        for r in self.filaments.itertuples():
+            fil.append({"filament": int(r.filament), "r_mm": num(r.r_mm), "phi_deg": num(r.phi_deg),
+                        "phi_ellipse_deg": num(r.phi_ellipse_deg), "alpha_deg": num(r.alpha_deg),
+                        "alpha_low_deg": num(r.alpha_low_deg), "alpha_high_deg": num(r.alpha_high_deg),
+                        "migration": {"mean_position": num(r.mean_position), "rms_deviation": num(r.rms_deviation),
+                                      "intensity_per_mm": num(r.intensity_per_mm),
+                                      "frequency_per_mm": num(r.frequency_per_mm)}})
+        return {
+            "n_filaments": int(self.n_filaments),
+            "voxel_size_mm": [float(v) for v in self.voxel_size_mm],
+            "diameter_mm": float(self.diameter_mm),
+            "axis": {"point_vox": [float(v) for v in self.axis_point_vox],
+                     "direction": [float(v) for v in self.axis_direction], "tilt_deg": float(self.tilt_deg)},
+            "bundle": None if self.region is None else self.region.summary(),
+            "central": {"z": int(self.central_z), "R_g_mm": num(self.R_g_mm), "R_min_mm": num(self.R_min_mm),
+                        "R_max_mm": num(self.R_max_mm)},
+            "twist_rate_rad_per_mm": num(self.twist_rate_rad_per_mm),
+            "twist_rate_se_rad_per_mm": num(self.twist_rate_se_rad_per_mm),
+            "predicted_twist_rate_rad_per_mm": num(self.predicted_twist_rate_rad_per_mm),
+            "alpha_f_deg": num(self.alpha_f_deg), "alpha_f_spread_deg": num(self.alpha_f_spread_deg),
+            "length_mm": num(self.length_mm),
+            "filaments": fil,
+            "contacts": {"mean_per_section": num(self.contacts_mean_per_section)},
+            "warnings": list(self.warnings), "flags": list(self.flags),
+        }
+
+    def describe(self) -> list[tuple[str, str]]:
+        """The measurement as (label, text) lines: axis, bundle region, central radii, Eq. (2), fan-outs,
+        migration and contacts; the command line prints them."""
+        lines = [("twist axis", f"tilt {self.tilt_deg:.2f} deg, through (z, y, x) = "
+                                f"({', '.join(f'{v:.1f}' for v in self.axis_point_vox)}) vox")]
+        if self.region is None:
+            lines.append(("bundle", "none: the filaments do not touch (hyperboloid regime)"))
+        else:
+            lines.append(("bundle", f"slices {self.region.z_start}-{self.region.z_end}, "
+                                    f"L_B = {self.region.length_mm:.2f} mm"))
+        lines.append(("central", f"slice {self.central_z}: R_g = {self.R_g_mm:.3f} mm, R_min = {self.R_min_mm:.3f} mm, "
+                                 f"R_max = {self.R_max_mm:.3f} mm"))
+        if self.twist_rate_rad_per_mm is not None:
+            line = f"Omega_B = {self.twist_rate_rad_per_mm:.4f} +- {self.twist_rate_se_rad_per_mm:.4f} rad/mm"
+            if self.predicted_twist_rate_rad_per_mm is not None:
+                line += f" (predicted (theta - theta_c)/L_B = {self.predicted_twist_rate_rad_per_mm:.4f})"
+            lines.append(("Eq. (2)", line))
+        lines.append(("fan-outs", f"alpha_f = {fmt(self.alpha_f_deg, '.2f', ' deg')} "
+                                  f"(spread {fmt(self.alpha_f_spread_deg, '.2f')})"
+                                  + (f", L = {self.length_mm:.2f} mm" if self.length_mm is not None else "")))
+        fil = self.filaments
+        if "rms_deviation" in fil and fil.rms_deviation.notna().any():
+            lines.append(("migration", f"mean Ybar {fil.mean_position.mean():.3f}, "
+                                       f"mean D {fil.rms_deviation.mean():.3f}, "
+                                       f"mean I {fil.intensity_per_mm.mean():.4f} /mm"))
+        lines.append(("contacts", f"{self.contacts_mean_per_section:.1f} touching pairs per cross-section "
+                                  f"(bundle mean)"))
+        return lines
+
+
+def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, cross_sections=None,
+                   theta_deg: float | None = None, theta_c_deg: float | None = None,
+                   clamp_radius_mm: float | None = None, contact_tolerance: float = 0.05) -> BundleMeasurement:
+    """Measure twist axis, bundle region, radii, inclinations, Eq. (2), fan-outs, migration and contacts.
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        ``filament, z, y, x`` (voxels), one row per filament and slice (gaps closed), and optionally
+        ``tilt_deg``; the ``tracks`` of :func:`ctbundle.track_volume`.
+    voxel_size_mm : (dz, dy, dx)
+    diameter_mm : float
+        Filament diameter d.
+    cross_sections : DataFrame, optional
+        The cross-section table (for the ellipse's tilt direction, ``phi_ellipse_deg``).
+    theta_deg, theta_c_deg : float, optional
+        Applied twist and contact angle, for the Eq. (2) prediction (both needed) and, before
+        contact, the fan-out prediction (theta).
+    clamp_radius_mm : float, optional
+        R_0, for L and the Eq. (9) comparison.
+    contact_tolerance : float
+        Axes within (1 + tolerance) d touch.
+
+    Returns
+    -------
+    BundleMeasurement
+        What could not be measured is None or NaN there, with a warning (also issued, a
+        :class:`~ctbundle._findings.CtbundleWarning`) and a flag saying why.
+
+    Examples
+    --------
+    Two filaments wound about each other at 0.1 rad/mm, 1 mm from the axis, in 0.1 mm voxels; the
+    helix fills the whole volume, so its region is cut by the field of view, and the result says so:
+
+    >>> import numpy as np, pandas as pd
+    >>> z = np.arange(200)
+    >>> paths = [pd.DataFrame({"filament": k, "z": z, "y": 50 + 10 * np.cos(0.01 * z + np.pi * k),
+    ...                        "x": 50 + 10 * np.sin(0.01 * z + np.pi * k)}) for k in (0, 1)]
+    >>> m = measure_bundle(pd.concat(paths), (0.1, 0.1, 0.1), diameter_mm=2.0)
+    >>> round(m.R_g_mm, 3), round(m.twist_rate_rad_per_mm, 3), m.flags
+    (1.0, 0.1, ('bundle_cut_by_field_of_view',))
+    """
+    tr, spacing, d = _checked(tracks, voxel_size_mm, diameter_mm)
+    dz, dy, dx = spacing
+    ids = np.sort(tr.filament.unique())
+    pos = np.column_stack([tr.z * dz, tr.y * dy, tr.x * dx]).astype(float)
+    z_all = np.unique(tr.z.to_numpy().astype(int))
+
+    # -- tangents and contacts: they do not depend on the axis
+    tangents = path_tangents(tr, spacing, d)
+    contacts = touching_pairs(tr, spacing, d, contact_tolerance)
+    per_slice_contacts = contacts_per_slice(contacts, z_all)
+
+    # -- axis and bundle region, refined together; then every position from the central cross-section
+    point, direction, region = axis_and_region(tr, pos, d, per_slice_contacts)
+    tr["s_mm"], tr["r_mm"], _ = radial_offsets(pos, point, direction)
+    s_mid, point, central_z = central_section(tr.s_mm, point, direction, region, dz, (z_all.min(), z_all.max()))
+    tr["s_mm"] = tr.s_mm - s_mid
+    if region is not None:
+        region = replace(region, s_start_mm=region.s_start_mm - s_mid, s_end_mm=region.s_end_mm - s_mid)
+    tilt_deg = math.degrees(math.acos(min(1.0, abs(direction[0]))))
+    tr["phi_deg"] = inclination_deg(tangents, direction)
+    tr["region"] = region_labels(tr, region)
+
+    # -- per slice, then per filament: central r and phi, ellipse estimate, fan-outs, Eq. (2), migration
+    profiles = radial_profiles(tr, per_slice_contacts)
+    prof_in = profiles[profiles.region == "bundle"] if region is not None else profiles.iloc[0:0]
+    contacts_mean = float(prof_in.contacts.mean()) if len(prof_in) else 0.0
+    at_c = at_central_section(tr, d)
+    fil = _filament_table(tr, ids, region, at_c, ellipse_estimates(tr, tangents, direction, central_z, cross_sections),
+                          direction, point, spacing, d, profiles, clamp_radius_mm)
+    alpha_f, alpha_spread = alpha_statistics(fil)
+    fil["alpha_deg"] = fil[["alpha_low_deg", "alpha_high_deg"]].mean(axis=1, skipna=True)
+    omega = omega_se = omega_pred = None
+    if region is not None:
+        omega, omega_se = twist_rate(fil.r_core_mm, fil.tan_phi_core)
+        if omega is not None:
+            fil["eq2_residual_deg"] = np.degrees(np.arctan(fil.tan_phi_core) - np.arctan(omega * fil.r_core_mm))
+        if theta_deg is not None and theta_c_deg is not None:
+            omega_pred = math.radians(theta_deg - theta_c_deg) / region.length_mm
+            fil["phi_predicted_deg"] = np.degrees(model.bundle_inclination(
+                math.radians(theta_deg), math.radians(theta_c_deg), region.length_mm, fil.r_core_mm))
+    fil = fil.merge(migration_statistics(tr, d, dz), on="filament", how="left")
+
+    # -- clamp-to-clamp length and Eq. (9) / hyperboloid prediction
+    length_mm = clamp_length(fil) if clamp_radius_mm is not None else None
+    if length_mm is not None:
+        predicted = predicted_alpha_deg(fil, region, length_mm, clamp_radius_mm, theta_deg)
+        if predicted is not None:
+            fil["alpha_predicted_deg"] = predicted
+    for col in ("r_core_mm", "r_entry_mm", "tan_phi_core", "s_clamp_low_mm", "s_clamp_high_mm"):
+        if col not in fil:
+            fil[col] = np.nan
+
+    found, flags = _findings(omega, omega_se, region, per_slice_contacts, d, len(at_c), len(ids), central_z)
+    issue(found)
+    radii = central_radii(at_c)
+    return BundleMeasurement(
+        n_filaments=len(ids), voxel_size_mm=spacing, diameter_mm=d,
+        axis_point_vox=(float(point[0] / dz), float(point[1] / dy), float(point[2] / dx)),
+        axis_direction=tuple(float(v) for v in direction), tilt_deg=tilt_deg, region=region, central_z=central_z,
+        R_g_mm=radii.R_g_mm, R_min_mm=radii.R_min_mm, R_max_mm=radii.R_max_mm,
+        twist_rate_rad_per_mm=omega, twist_rate_se_rad_per_mm=omega_se,
+        predicted_twist_rate_rad_per_mm=omega_pred, alpha_f_deg=alpha_f, alpha_f_spread_deg=alpha_spread,
+        length_mm=length_mm, contacts_mean_per_section=contacts_mean, tracks=tr, filaments=fil,
+        profiles=profiles, contacts=contacts, warnings=tuple(found), flags=tuple(flags))
+
+
+def _checked(tracks, voxel_size_mm, diameter_mm):
+    """The tracks sorted by filament and z (a copy), the voxel size and the diameter, checked."""
+    from .._validation import RULES, check_number
+    from ..io import parse_voxel_size
+
+    if tracks is None or not len(tracks):
+        raise ValueError("no tracks to measure")
+    missing = [c for c in ("filament", "z", "y", "x") if c not in getattr(tracks, "columns", ())]
+    if missing:
+        raise ValueError(f"tracks: no {', '.join(missing)} column(s); give the tracks of ctbundle.track_volume "
+                         f"(tracks.csv)")
+    spacing = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")
+    d = check_number("diameter_mm", diameter_mm, RULES["diameter"], warn=False)
+    tr = tracks.sort_values(["filament", "z"]).reset_index(drop=True).copy()
+    n = tr.filament.nunique()
+    if n < 2:
+        raise ValueError(f"the tracks hold {n} filament(s): a bundle needs at least two")
+    complete_slices = int((tr.groupby("z").size() == n).sum())
+    if complete_slices < 5:
+        raise ValueError(f"only {complete_slices} slices show all {n} filaments: too few to measure a bundle")
+    return tr, spacing, d
+
+
+def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles, clamp_radius_mm):
+    """One row per filament: r and phi at the central cross-section, the ellipse's phi, in a bundle the
+    mean r and tan(phi) over its central half (for Eq. (2)) and the entry radius, and the fan-outs."""
+    rows = []
+    core = None
+    if region is not None:
+        half = 0.25 * (region.s_end_mm - region.s_start_mm)
+        core = tr[(tr.region == "bundle") & (tr.s_mm.abs() <= half)]
+    for fid in ids:
+        ft = tr[tr.filament == fid]
+        row = {"filament": int(fid), "r_mm": float(at_c.r_mm.get(fid, np.nan)),
+               "phi_deg": float(at_c.phi_deg.get(fid, np.nan)), "phi_ellipse_deg": ellipse.get(fid, np.nan)}
+        if core is not None:
+            fc = core[core.filament == fid]
+            row["r_core_mm"] = float(fc.r_mm.mean()) if len(fc) else np.nan
+            row["tan_phi_core"] = float(np.tan(np.radians(fc.phi_deg)).mean()) if len(fc) else np.nan
+            row["r_entry_mm"] = entry_radius(ft, region, d)
+        row.update(fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _findings(omega, omega_se, region, per_slice_contacts, d, n_central, n, central_z):
+    """The warnings and flags of a measurement: what it could not measure, or measured poorly."""
+    found: list[str] = []
+    flags: list[str] = []
+    if omega is not None and omega_se > EQ2_RELATIVE_SE * abs(omega):
+        flags.append("poor_eq2_fit")
+        found.append(f"Eq. (2) fits poorly: Omega_B = {omega:.4f} +- {omega_se:.4f} rad/mm")
+    if region is None:
+        flags.append("no_bundle")
+        touching = int((per_slice_contacts > 0).sum())
+        if touching:
+            # past contact, but the filaments touch over too short a stretch for a bundle region: say so, not
+            # "before contact" (series phantoms just past contact, 2026-12-16: true L_B 0.9-6.6 mm)
+            flags.append("bundle_too_short")
+            found.append(f"filaments touch in {touching} slices, but no region where they are wrapped together "
+                         f"is longer than 2 d = {2 * d:.1f} mm along the axis (just past contact): no bundle "
+                         f"region is measured, and L_B is below that")
+        else:
+            found.append("no two filaments touch in the central third of the tracked slices: no bundle region "
+                         "(the hyperboloid regime, before contact)")
+    elif region.cut_by_field_of_view:
+        flags.append("bundle_cut_by_field_of_view")
+        found.append(f"the bundle region reaches the end of the tracked slices ({region.z_start}-"
+                     f"{region.z_end}): L_B = {region.length_mm:.2f} mm is only a lower bound, and the "
+                     f"central cross-section is the middle of what is seen")
+    if n_central < n:
+        flags.append("central_section_incomplete")
+        found.append(f"only {n_central} of {n} filaments are tracked at the central cross-section "
+                     f"(slice {central_z})")
+    return found, flags

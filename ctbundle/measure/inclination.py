@@ -1,0 +1,103 @@
+"""Inclinations: phi_i of each filament against the twist axis, and Omega_B of Eq. (2).
+
+phi is the angle between the axis and the tangent of the path, from a local cubic
+(Savitzky-Golay) fit of y(z) and x(z) over a window of twice the diameter; the cross-section
+ellipse gives an independent estimate (``phi_ellipse_deg``: of the two tangents an ellipse allows,
+the one nearer the path's). Eq. (2), tan(phi_i) = Omega_B r_i: Omega_B by least squares through the
+origin on each filament's mean tan(phi) and r over the central half of the bundle region, with its
+standard error (:func:`twist_rate`); with theta and theta_c given, the predicted (theta - theta_c)/L_B.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+from scipy.signal import savgol_filter
+
+# Omega_B's standard error beyond this fraction of Omega_B flags ``poor_eq2_fit``
+EQ2_RELATIVE_SE = 0.1
+
+
+def path_tangents(tr: pd.DataFrame, spacing, d: float) -> np.ndarray:
+    """Unit tangents (rows of ``tr``, 3) in physical (z, y, x): each filament's path fitted over a
+    window of twice the diameter (at least 5 slices)."""
+    window = max(5, int(round(2 * d / spacing[0])))
+    tangents = np.zeros((len(tr), 3))
+    for rows in tr.groupby("filament").indices.values():
+        tangents[rows] = _tangents(tr.iloc[rows], spacing, window)
+    return tangents
+
+
+def inclination_deg(tangents: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """phi: the angle (deg) of each tangent to the axis ``direction``."""
+    return np.degrees(np.arccos(np.clip(np.abs(tangents @ direction), 0.0, 1.0)))
+
+
+def twist_rate(r_core_mm, tan_phi_core):
+    """Omega_B of Eq. (2), tan(phi_i) = Omega_B r_i, by least squares through the origin.
+
+    Returns ``(omega, omega_se)`` in rad/mm over the filaments with both values, or ``(None, None)``
+    with fewer than two.
+
+    >>> omega, se = twist_rate([1.0, 2.0, 3.0], [0.1, 0.2, 0.3])
+    >>> round(omega, 6), round(se, 6)
+    (0.1, 0.0)
+    """
+    r_core_mm, tan_phi_core = np.asarray(r_core_mm, float), np.asarray(tan_phi_core, float)
+    ok = np.isfinite(r_core_mm) & np.isfinite(tan_phi_core)
+    rr, tt = r_core_mm[ok], tan_phi_core[ok]
+    if len(rr) < 2 or (rr**2).sum() <= 0:
+        return None, None
+    omega = float((rr * tt).sum() / (rr**2).sum())
+    resid = tt - omega * rr
+    omega_se = float(math.sqrt((resid**2).sum() / max(len(rr) - 1, 1) / (rr**2).sum()))
+    return omega, omega_se
+
+
+def _tangents(track: pd.DataFrame, spacing, window_slices: int) -> np.ndarray:
+    """Unit tangents (n, 3) in physical (z, y, x) of one filament's path (rows sorted by z, every slice)."""
+    dz, dy, dx = spacing
+    n = len(track)
+    if n < 3:
+        return np.tile([1.0, 0.0, 0.0], (max(n, 0), 1))
+    win = min(window_slices | 1, n if n % 2 else n - 1)
+    order = min(3, win - 1)  # a cubic: a quadratic's slope is 5% low over a window turning 40 deg
+    vy = savgol_filter(track.y.to_numpy() * dy, win, order, deriv=1, delta=dz, mode="interp")
+    vx = savgol_filter(track.x.to_numpy() * dx, win, order, deriv=1, delta=dz, mode="interp")
+    t = np.column_stack([np.ones(n), vy, vx])
+    return t / np.linalg.norm(t, axis=1)[:, None]
+
+
+def _ellipse_angle(row_tilt_deg, row_direction_deg, tangent, axis):
+    """Angle to the axis of the tangent an ellipse implies (two candidates: the one nearer ``tangent``)."""
+    if not np.isfinite(row_tilt_deg):
+        return np.nan
+    tilt = math.radians(row_tilt_deg)
+    a = math.radians(row_direction_deg)  # major-axis direction, from +x towards +y
+    best, best_dot = np.nan, -1.0
+    for sign in (1.0, -1.0):
+        t = np.array([math.cos(tilt), sign * math.sin(tilt) * math.sin(a), sign * math.sin(tilt) * math.cos(a)])
+        dot = abs(float(t @ tangent))
+        if dot > best_dot:
+            best_dot, best = dot, math.degrees(math.acos(min(1.0, abs(float(t @ axis)))))
+    return best
+
+
+def ellipse_estimates(tr, tangents, direction, central_z, cross_sections) -> dict:
+    """phi from the cross-section ellipse at the central slice (median over +-2 slices), per filament."""
+    if cross_sections is None or "tilt_direction_deg" not in cross_sections:
+        return {}
+    cs = cross_sections[(cross_sections.filament >= 0) & (cross_sections.z.between(central_z - 2, central_z + 2))]
+    out = {}
+    tan_of = {(int(f), int(z)): tangents[i] for i, (f, z) in enumerate(zip(tr.filament, tr.z))}
+    for fid, rows in cs.groupby("filament"):
+        vals = [_ellipse_angle(r.tilt_deg, r.tilt_direction_deg, tan_of.get((int(fid), int(r.z)), direction),
+                               direction) for r in rows.itertuples()]
+        vals = [v for v in vals if np.isfinite(v)]
+        if vals:
+            out[int(fid)] = float(np.median(vals))
+    return out
+
+

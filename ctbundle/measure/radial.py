@@ -1,0 +1,65 @@
+"""Radial statistics: R_g, R_min and R_max at the central cross-section and in every slice.
+
+The central cross-section is perpendicular to the twist axis at the middle of the bundle region
+(or of the tracked slices without a bundle); each r_i is the mean over the filament's centres
+within d/2 of it along the axis (a z slice of a tilted bundle is not a cross-section, and a single
+centre's 0.03 mm of noise is 3% of a central filament's radius). R_g = sqrt(mean r_i^2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from ..columns import PROFILE_COLUMNS
+
+
+@dataclass(frozen=True)
+class CentralRadii:
+    """The filaments' radii at the central cross-section (mm)."""
+
+    R_g_mm: float
+    R_min_mm: float
+    R_max_mm: float
+
+
+def at_central_section(tr: pd.DataFrame, d: float) -> pd.DataFrame:
+    """Each filament's mean ``r_mm`` and ``phi_deg`` over its centres within d/2 of the central
+    cross-section (``tr.s_mm`` measured from it); indexed by filament."""
+    return tr[tr.s_mm.abs() <= d / 2].groupby("filament")[["r_mm", "phi_deg"]].mean()
+
+
+def central_radii(at_c: pd.DataFrame) -> CentralRadii:
+    """R_g, R_min, R_max of the radii :func:`at_central_section` gives (NaN where no filament is there)."""
+    rc = at_c.r_mm.to_numpy()
+    if not len(rc):
+        return CentralRadii(np.nan, np.nan, np.nan)
+    return CentralRadii(R_g_mm=float(np.sqrt(np.mean(rc**2))), R_min_mm=float(rc.min()), R_max_mm=float(rc.max()))
+
+
+def radial_profiles(tr, per_slice_contacts) -> pd.DataFrame:
+    """One row per slice: the mean s, the number of filaments, R_g, R_min, R_max, the touching pairs
+    and the region most of its rows lie in (``PROFILE_COLUMNS``)."""
+    g = tr.groupby("z")
+    prof = g.agg(s_mm=("s_mm", "mean"), n=("r_mm", "size"), R_min_mm=("r_mm", "min"), R_max_mm=("r_mm", "max"),
+                 region=("region", lambda v: v.mode().iloc[0]))
+    prof["R_g_mm"] = np.sqrt(g.r_mm.apply(lambda v: np.mean(v**2)))
+    prof["contacts"] = per_slice_contacts.reindex(prof.index, fill_value=0).astype(int)
+    return prof.reset_index()[PROFILE_COLUMNS]
+
+
+
+
+def central_section(s_mm, point, direction, region, dz: float, z_range):
+    """The central cross-section: the middle of the bundle region (or of the tracked positions
+    without one). Returns its axial position ``s_mid`` (mm, from ``point``), the axis point there
+    (mm) and its slice (clipped to ``z_range``)."""
+    if region is not None:
+        s_mid = 0.5 * (region.s_start_mm + region.s_end_mm)
+    else:
+        s_mid = 0.5 * (s_mm.min() + s_mm.max())
+    axis_mid = point + s_mid * direction
+    central_z = int(np.clip(round(axis_mid[0] / dz), z_range[0], z_range[1]))
+    return s_mid, axis_mid, central_z

@@ -1,0 +1,355 @@
+"""track_volume: check the inputs, start, run the slice loop both ways, repair, package.
+
+The stages live in the modules named after them (see :mod:`ctbundle.track`); this module calls
+them in order. Every finding goes into the result's ``warnings`` (with a ``flags`` entry where it
+qualifies a number) and is also issued as a Python warning, once, at the end of the run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+
+from .._findings import issue
+from ..columns import CROSS_SECTION_COLUMNS, SLICE_COLUMNS
+from ..segment import NothingBrighter, iter_segmented, plan_segmentation
+from .quality import _close_gaps, _poor_fit, _ranges, _track_ends
+from .repair import _ambiguous_runs, _crowded_runs, _repair_swaps
+from .result import TrackingResult
+from .sections import _MIN_SEPARATION, _cell_row, _cell_rows, _centreline_correction, _metrics_of, _partition
+from .start import _blob_counts, _choose_start, _split_start
+from .tracker import _HISTORY, _Filament, _Tracker
+
+# a track's direction needs slices before and after: fewer than this is refused
+MIN_SLICES = 3
+
+
+def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
+                 threshold: float | None = None, denoise: Literal["gaussian", "median", "none"] = "gaussian",
+                 sigma_px: float = 1.0, workers: int | None = None, progress: bool = False,
+                 mode: Literal["auto", "bundle", "packing"] = "auto") -> TrackingResult:
+    """Segment every slice and track every filament through z.
+
+    ``mode="bundle"`` follows n filaments from clamp to clamp (this module); ``mode="packing"``
+    detects and links the fibres of a dense packing (:func:`ctbundle.packing.track_packing`).
+    ``"auto"`` (without ``n_filaments``) takes a packing where nothing in the volume is surely
+    brighter than its median (a crop inside a low-contrast packing: the median lies inside the
+    fibres), and says so in the warnings. A sparse field of many isolated fibres stays with the
+    bundle tracker: the packing's threshold assumes that most local maxima lie on fibres.
+
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+        A memory-mapped or lazy volume is read one slice at a time.
+    voxel_size_mm : (dz, dy, dx)
+    n_filaments : int, optional
+        Number of filaments N; inferred from the cleanest slice when not given
+        (and said so in the warnings).
+    diameter_mm : float, optional
+        Filament diameter; learned from isolated sections when not given.
+    threshold : float, optional
+        Intensity level; default from :func:`ctbundle.segment.plan_segmentation`.
+    denoise, sigma_px : see :func:`ctbundle.segment.plan_segmentation`.
+    workers : int, optional
+        Threads for the per-slice segmentation (default: all cores). The result
+        does not depend on it.
+    progress : bool
+        Show a progress bar per pass (tqdm).
+    mode : {"auto", "bundle", "packing"}
+
+    Returns
+    -------
+    TrackingResult
+        Its ``warnings`` say what had to be guessed or could not be tracked, its ``flags`` which
+        numbers that qualifies; each warning is also issued (a :class:`~ctbundle._findings.CtbundleWarning`).
+
+    Examples
+    --------
+    Two filaments twisted by 720 deg, in 0.5 mm voxels (195 slices of 23 x 97 pixels):
+
+    >>> import ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> result = cb.track_volume(vol, truth.voxel_size_mm, n_filaments=2)
+    >>> result.n_filaments, bool(result.quality.coverage.min() > 0.99), result.flags
+    (2, True, ())
+    """
+    spacing, n_filaments, diameter_mm = _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold,
+                                                 sigma_px, mode)
+    packing = dict(diameter_mm=diameter_mm, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
+                   progress=progress)
+    if mode == "packing":
+        return _as_packing(volume, spacing, packing, None)
+    try:
+        plan = plan_segmentation(volume, spacing, threshold=threshold, denoise=denoise, sigma_px=sigma_px,
+                                 diameter_mm=diameter_mm, n_filaments=n_filaments)
+    except NothingBrighter as error:
+        if mode != "auto" or n_filaments is not None:
+            raise
+        try:
+            return _as_packing(volume, spacing, packing, "tracked as a dense packing of fibres: no sampled slice "
+                                                          "holds anything brighter than its median (the median lies "
+                                                          "inside the fibres)")
+        except ValueError as packing_error:
+            raise ValueError(f"{str(error).split(';')[0]}, and as a dense packing: {packing_error}") from None
+    found: list[str] = list(plan.notes)
+    flags: list[str] = []
+    tracker, start_z, done, n_filaments = _start(volume, plan, spacing, n_filaments, workers, found, flags)
+    excluded = _follow(tracker, volume, plan, start_z, done, workers, progress)
+    result = _package(tracker, plan, spacing, volume.shape, n_filaments, start_z, excluded, found, flags)
+    issue(result.warnings)
+    return result
+
+
+def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_px, mode):
+    """The voxel size, the count and the diameter, checked (the command line has checked and warned
+    already; these checks refuse the same values from Python)."""
+    from .._validation import RULES, check_number
+    from ..io import parse_voxel_size
+
+    if len(getattr(volume, "shape", ())) != 3:
+        raise ValueError(f"volume: shape {getattr(volume, 'shape', '?')}; give a 3D (z, y, x) volume")
+    nz = volume.shape[0]
+    if nz < MIN_SLICES:
+        raise ValueError(f"the volume has {nz} slice(s): too few to follow filaments through z (at least "
+                         f"{MIN_SLICES})")
+    spacing = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")
+    if n_filaments is not None:
+        n_filaments = int(check_number("n_filaments (--filaments)", n_filaments, RULES["filaments"], warn=False))
+    if diameter_mm is not None:
+        diameter_mm = check_number("diameter_mm (--diameter)", diameter_mm, RULES["diameter"], warn=False)
+        width = min(volume.shape[1] * spacing[1], volume.shape[2] * spacing[2])
+        if diameter_mm > width:
+            raise ValueError(f"diameter_mm (--diameter) {diameter_mm:g} mm is wider than the image "
+                             f"({width:.3g} mm across): give the filaments' diameter in mm")
+        if diameter_mm < 2 * min(spacing[1:]):
+            raise ValueError(f"diameter_mm (--diameter) {diameter_mm:g} mm is less than two pixels of "
+                             f"{min(spacing[1:]):g} mm: a section must span a few pixels to be found")
+    check_number("sigma_px (--sigma)", sigma_px, RULES["sigma"], warn=False)
+    if threshold is not None:
+        check_number("threshold (--threshold)", threshold, RULES["threshold"], warn=False)
+    if mode not in ("auto", "bundle", "packing"):
+        raise ValueError(f"mode must be 'auto', 'bundle' or 'packing', got {mode!r}")
+    if mode == "packing" and n_filaments is not None:
+        raise ValueError(f"n_filaments={n_filaments} applies to bundles: a packing's fibres are counted, not "
+                         f"given (leave --filaments out, or track with --mode bundle)")
+    return spacing, n_filaments, diameter_mm
+
+
+def _start(volume, plan, spacing, n_filaments, workers, found, flags):
+    """The tracker with the start slice's filaments (stage 1): the cleanest slice among the outer fifths of
+    the volume, its merged blobs split; and the filament count checked against the slices near the ends.
+    Returns the tracker, the start slice, the slices segmented so far and the count."""
+    nz, ny, nx = volume.shape
+    d_px = plan.diameter_px
+    spacing_yx = spacing[1:]
+    reach = max(1, min(nz // 5, 80))
+    candidate_z = sorted(set(range(0, reach)) | set(range(nz - reach, nz)))
+    candidates = list(iter_segmented(volume, plan, candidate_z, workers=workers))
+    done = {b.z: b for b in candidates}  # segmented once: the tracking passes reuse them
+    chosen = _choose_start(candidates, n_filaments, d_px, spacing_yx, nz)
+    if chosen is None:
+        raise ValueError("no slice without clamps holds any filament; check the threshold and the volume")
+    start = chosen.blobs
+    tracker = _Tracker(plan, spacing, (ny, nx), n_filaments or 0)
+    merged = chosen.counts > 1
+    if merged.any() or not chosen.singles.all():
+        flags.append("start_not_clean")
+        found.append(f"no slice near the ends shows every filament isolated; tracking starts from slice "
+                     f"{start.z}, splitting {int(merged.sum())} merged blob(s) into as many sections as their "
+                     f"areas hold, placed by the model of the sections alone, so the identities of those "
+                     f"filaments at the start are less certain")
+    use = np.ones(start.n_blobs, bool)
+    if n_filaments and chosen.counts.sum() > n_filaments:  # more sections than filaments: keep the typical ones
+        excess = int(chosen.counts.sum() - n_filaments)
+        odd = np.argsort(-np.abs(start.areas - np.median(start.areas)))
+        use[[b for b in odd if chosen.counts[b] == 1][:excess]] = False
+        flags.append("more_objects_at_start")
+        found.append(f"slice {start.z} holds {int(chosen.counts.sum())} sections for {n_filaments} filaments; "
+                     f"the {excess} least typical are left untracked")
+    counts, splits = _split_start(start, chosen.counts, spacing_yx, d_px, tracker.edge_px,
+                                  fixed_total=bool(n_filaments) and chosen.counts.sum() == n_filaments)
+    moved = np.flatnonzero(counts != chosen.counts)
+    if len(moved):
+        found.append(f"the areas of slice {start.z}'s merged blobs miscounted their sections; the model fit "
+                     f"counts " + ", ".join(f"{counts[b]} (not {chosen.counts[b]}) in the blob at y, x = "
+                                            f"{start.blob(b)[0].mean(axis=0).round().astype(int).tolist()}"
+                                            for b in moved))
+    for b in range(start.n_blobs):
+        coords, weights = start.blob(b)
+        if not use[b]:
+            tracker.rows.append(_cell_row(start.z, coords, weights, spacing_yx, b, 0, len(coords), -1))
+            tracker.unexplained_slices += 1
+            continue
+        if counts[b] == 1:
+            f = tracker.new_filament(coords, weights, start.z)
+            tracker.rows.append(_cell_row(start.z, coords, weights, spacing_yx, b, 1, len(coords), f.id))
+            continue
+        centres, slopes = splits[b]
+        metrics = _metrics_of(slopes, tracker.d_mm / 2)
+        _, member = _partition(coords, weights, centres, metrics, spacing_yx, iterations=0)
+        ids = list(range(len(tracker.filaments), len(tracker.filaments) + len(centres)))
+        for row, (y, x), shape, fid in zip(_cell_rows(start.z, coords, weights, member, spacing_yx, b, len(coords),
+                                                      ids), centres, metrics, ids):
+            row["y"], row["x"] = float(y), float(x)  # the centre of the fitted section, not of the cell
+            f = _Filament(id=fid)
+            f.add(start.z, row["y"], row["x"], shape)
+            tracker.filaments.append(f)
+            tracker.rows.append(row)
+    tracker._residual(start, [], np.zeros((0, 2, 2)), np.zeros((0, 2)))
+    tracker._record_centre(start.z)
+    # a blob larger than all filaments together is a clamp reaching into the slice
+    tracker.foreign_area = 2.5 * max(n_filaments or 0, len(tracker.filaments), 1) * max(chosen.unit_area,
+                                                                                      plan.single_area_px)
+    n_found = len(tracker.filaments)
+    totals = [int(_blob_counts(b, d_px, spacing_yx, None)[0].sum()) for b in candidates if not b.clamp and b.n_blobs]
+    values, times = np.unique(totals, return_counts=True)
+    usual = int(values[np.argmax(times)]) if len(values) else n_found
+    if n_filaments is not None and totals and usual != n_filaments and np.mean(np.asarray(totals) == usual) >= 0.5:
+        flags.append("filament_count_disagrees")
+        found.append(f"--filaments {n_filaments} given, but most of the {len(totals)} slices near the ends "
+                     f"({100 * np.mean(np.asarray(totals) == usual):.0f}%) show {usual} sections: check the count")
+    if n_filaments is None:
+        n_filaments = n_found
+        tracker.n_target = n_found
+        found.append(f"inferred {n_found} filaments from the isolated sections of slice {start.z}")
+        # the other slices near the ends, counted the same way, must agree: a count read from one
+        # unclean slice (merged blobs split by area) is a guess
+        agree = float(np.mean(np.asarray(totals) == n_found)) if totals else 1.0
+        if usual != n_found or agree < 0.5 or "start_not_clean" in flags:
+            flags.append("filament_count_uncertain")
+            found.append(f"the filament count {n_found} was inferred from slice {start.z}, but the {len(totals)} "
+                         f"slices near the ends count {usual} most often ({100 * agree:.0f}% of them {n_found}); "
+                         f"give --filaments")
+    elif n_found < n_filaments:
+        flags.append("fewer_filaments_at_start")
+        found.append(f"only {n_found} of {n_filaments} filaments are isolated in the start slice {start.z}; "
+                     f"the others are picked up where they appear")
+
+    return tracker, start.z, done, n_filaments
+
+
+def _follow(tracker, volume, plan, start_z, done, workers, progress):
+    """The slice loop (stages 2-5) from the start slice to each end of the volume; a pass ends at a clamp
+    (a blob larger than all filaments together) or where no filament is left. Returns the slice ranges
+    left out (clamps), (first, last) inclusive."""
+    nz = volume.shape[0]
+    excluded = []
+    forward = range(start_z + 1, nz)
+    backward = range(start_z - 1, -1, -1)
+    for direction, order in ((1, forward), (-1, backward)):
+        if direction == -1:  # restart every filament from its first centres, now looking the other way
+            for f in tracker.filaments:
+                keep = np.argsort(f.zs)[:_HISTORY]
+                f.zs, f.ys, f.xs = ([lst[i] for i in keep][::-1] for lst in (f.zs, f.ys, f.xs))
+                f.active = bool(f.zs) and f.zs[-1] <= start_z + 2  # only those seen at the start go down
+                if f.active:
+                    f.last, f.missing = (f.zs[-1], f.ys[-1], f.xs[-1]), 0
+            near = sorted(z for z in tracker.centre_of if z >= start_z)[:_HISTORY]
+            tracker.centres = [(z, tracker.centre_of[z]) for z in near[::-1]]
+        iterator = iter_segmented(volume, plan, order, workers=workers, done=done)
+        if progress:
+            from tqdm import tqdm
+
+            iterator = tqdm(iterator, total=len(order), desc="tracking " + ("up" if direction > 0 else "down"),
+                            unit="slice")
+        for blobs in iterator:
+            if blobs.clamp or blobs.largest_area_px > tracker.foreign_area:
+                end = nz - 1 if direction > 0 else 0
+                excluded.append((min(blobs.z, end), max(blobs.z, end)))
+                break
+            tracker.step(blobs)
+            if not any(f.active for f in tracker.filaments):
+                break
+        if hasattr(iterator, "close"):
+            iterator.close()
+    return excluded
+
+
+def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, found, flags) -> TrackingResult:
+    """The tables of the run, repaired (stage 6), moved onto the centreline (stage 7), gaps closed and
+    judged (stage 8), with what was found on the way."""
+    nz, ny, nx = shape
+    d_px = plan.diameter_px
+    cross = pd.DataFrame(tracker.rows, columns=CROSS_SECTION_COLUMNS[:-1] + ["_ky", "_kx"])
+    cross = cross.sort_values(["z", "filament"], kind="stable").reset_index(drop=True)
+    runs = _ambiguous_runs(tracker.ambiguous)
+    repaired = _repair_swaps(cross, runs, start_z, d_px)
+    # the crowding check judges the centres as measured (the fit keeps those apart), before the model
+    # of the centreline moves them
+    measured = cross.loc[cross.filament >= 0, ["z", "filament", "y", "x"]].drop_duplicates(["filament", "z"])
+    measured["interpolated"] = False
+    cross = _centreline_correction(cross, spacing, tracker.d_mm)
+    tracks, quality = _close_gaps(cross[cross.filament >= 0])
+    tracks["residual"] = np.array([tracker.filament_residual.get((int(f), int(z)), np.nan)
+                                   for f, z in zip(tracks.filament, tracks.z)], float)
+    by_filament = tracks.groupby("filament").residual
+    quality["residual_median"] = quality.filament.map(by_filament.median()).to_numpy(float)
+    quality["residual_max"] = quality.filament.map(by_filament.max()).to_numpy(float)
+    slices = pd.DataFrame(tracker.slice_quality, columns=SLICE_COLUMNS[:-1]).sort_values("z", ignore_index=True)
+    for z0, z1 in excluded:
+        found.append(f"slices {z0}-{z1} show a clamp and were left out of tracking")
+    if tracker.unexplained_slices:
+        found.append(f"{tracker.unexplained_slices} slices hold blobs that no filament explains "
+                     f"(more objects than {n_filaments} filaments, or specks); they are kept with filament = -1")
+        flags.append("unexplained_blobs")
+    for a, b, z0, z1 in repaired:
+        found.append(f"filaments {a} and {b} had exchanged identities in slices {z0}-{z1}, where their sections "
+                     f"lay merged side by side; their straight fan-outs beyond tell them apart, and their rows "
+                     f"beyond were exchanged back")
+    if runs:
+        found.append("pairs of long, nearly parallel oblique sections merged side by side, where the identities "
+                     "rest on the motion's prediction: " + ", ".join(f"filaments {a} and {b} in slices {z0}-{z1}"
+                                                                     for a, b, z0, z1 in runs))
+    crowded = _crowded_runs(measured, d_px)
+    if crowded:
+        found.append(f"pairs of tracked centres closer than {_MIN_SEPARATION} diameters (two filaments' sections "
+                     "overlapping by more than the fit allows: one track may follow the other's filament): "
+                     + ", ".join(f"filaments {a} and {b} in slices {z0}-{z1}" for a, b, z0, z1 in crowded))
+    if runs or crowded:
+        flags.append("identities_uncertain")
+    clamped = np.zeros(nz, bool)
+    for z0, z1 in excluded:
+        clamped[z0:z1 + 1] = True
+    open_slices = np.flatnonzero(~clamped)  # where a filament must be tracked (a pass may stop short of it)
+    quality = _track_ends(quality, tracks, (int(open_slices[0]), int(open_slices[-1])), excluded, (ny, nx), d_px)
+    poor = quality[quality.coverage < 0.95]
+    if len(poor):
+        flags.append("filaments_lost")
+        found.append("filaments detected in less than 95% of the slices where they must be (tracked slices, "
+                     "in the field of view): " + ", ".join(f"{int(r.filament)} ({100 * r.coverage:.0f}%)"
+                                                           for r in poor.itertuples()))
+    slices["poor_fit"] = _poor_fit(slices)
+    bad = slices[slices.poor_fit]
+    if len(bad):
+        flags.append("model_residual")
+        found.append(f"the tracked sections do not explain {len(bad)} slices ({_ranges(bad.z.to_numpy())}; "
+                     f"residual up to {bad.residual.max():.1f} noise deviations, up to "
+                     f"{bad.unexplained.max():.1f} sections' worth of filament uncovered, up to "
+                     f"{int(bad.unsupported.max())} sections off the filaments): filaments may be lost, "
+                     f"doubled or misplaced there, or their sections' shapes poorly modelled; see slices.csv")
+    if len(quality) < n_filaments:
+        flags.append("filaments_missing")
+        found.append(f"{n_filaments - len(quality)} of {n_filaments} filaments were never found")
+    lost = quality[(quality.end_low == "lost") | (quality.end_high == "lost")]
+    if len(lost) or len(quality) < n_filaments:
+        flags.append("tracks_incomplete")
+        found.append("tracks end inside the image, away from a clamp and the volume's ends (the filament was "
+                     "lost there): " + (", ".join(
+                         f"{int(r.filament)} (slices {int(r.z_first)}-{int(r.z_last)})" for r in lost.itertuples())
+                         or "none, but filaments are missing"))
+    return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
+                          start_slice=start_z, excluded=tuple(excluded), plan=plan, warnings=tuple(found),
+                          flags=tuple(flags), slices=slices, worst_slice=tracker.worst_slice)
+
+
+def _as_packing(volume, spacing, options, reason) -> TrackingResult:
+    """:func:`ctbundle.packing.track_packing` with ``reason`` first among its warnings."""
+    from ..packing import track_packing
+
+    if reason is not None:
+        issue([reason], stacklevel=4)
+    result = track_packing(volume, spacing, **options)
+    return result if reason is None else replace(result, warnings=(reason,) + result.warnings)

@@ -1,0 +1,66 @@
+"""What the tests share: a call that pins ctbundle's findings, the small phantoms they track, and
+assert helpers (after trackpy's ``CommonTrackingTests`` and ``assert_traj_equal``)."""
+
+from __future__ import annotations
+
+import warnings
+
+from ctbundle import make_phantom
+from ctbundle._findings import CtbundleWarning
+from ctbundle.track import track_volume
+from ctbundle.validate import score_tracks
+
+D_PX = 10.0                        # the small phantoms' diameter: 2.5 mm in 0.25 mm voxels
+SMALL = dict(voxel_size_mm=0.25)
+
+# warnings that third-party libraries raise about themselves (not ctbundle's business here)
+_THEIRS = (DeprecationWarning, PendingDeprecationWarning, FutureWarning, ImportWarning, ResourceWarning)
+
+
+def findings(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` and the findings it issued (the texts of its CtbundleWarnings).
+
+    Every finding must also be in the result's ``warnings`` where the result has them (a finding said
+    and not stored would be lost from the output files), and any other warning (a numpy
+    RuntimeWarning, a UserWarning that is not a finding) fails the test.
+    """
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = fn(*args, **kwargs)
+    ours = [str(w.message) for w in caught if issubclass(w.category, CtbundleWarning)]
+    other = [f"{w.category.__name__}: {w.message}" for w in caught
+             if not issubclass(w.category, (CtbundleWarning, *_THEIRS))]
+    assert not other, f"{getattr(fn, '__name__', fn)} warned beyond its findings: {other}"
+    stored = _stored_warnings(result)
+    if stored is not None:
+        assert set(ours) <= set(stored), f"findings issued but not stored: {sorted(set(ours) - set(stored))}"
+    return result, ours
+
+
+def quiet(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, its findings checked by :func:`findings` and not shown."""
+    return findings(fn, *args, **kwargs)[0]
+
+
+def _stored_warnings(result):
+    for part in result if isinstance(result, tuple) else (result,):
+        if hasattr(part, "warnings") and not callable(part.warnings):
+            return list(part.warnings)
+    return None
+
+
+def track_phantom(n, theta, *, rng=0, **kw):
+    """A small phantom (d = 10 voxels), its tracking (2 workers) and the score against its truth."""
+    vol, truth = quiet(make_phantom, rng=rng, **{"n_filaments": n, "theta_deg": theta, **SMALL, **kw})
+    result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=n, diameter_mm=2.5, workers=2)
+    return vol, truth, result, score_tracks(result.tracks, truth.centres_outside_clamps(), D_PX)
+
+
+def assert_tracks_follow_truth(score, *, n=None, recall=0.99, rms_px=0.5, switches=0):
+    """Every true filament followed: recall at least ``recall``, RMS error at most ``rms_px``, no more
+    identity switches than ``switches``, and (with ``n``) all n tracks complete."""
+    assert score["recall"] >= recall, f"recall {score['recall']:.4f} < {recall}"
+    assert score["rms_px"] <= rms_px, f"RMS {score['rms_px']:.3f} px > {rms_px}"
+    assert score["switches"] <= switches, f"{score['switches']} identity switches"
+    if n is not None:
+        assert score["complete"] == n, f"{score['complete']} of {n} tracks complete"
