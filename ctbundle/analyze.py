@@ -44,7 +44,7 @@ class IncompleteTracking(ValueError):
         what = (f"{len(lost)} of {tracking.n_filaments} tracks end inside the image, away from a clamp"
                 if len(lost) else f"only {len(q)} of {tracking.n_filaments} filaments were found")
         super().__init__(f"tracking is incomplete ({what}; flag tracks_incomplete): no bundle is measured from "
-                         f"such tracks; give --allow-incomplete to measure it anyway")
+                         f"such tracks; give allow_incomplete=True (--allow-incomplete) to measure it anyway")
 
 
 @dataclass(frozen=True)
@@ -174,15 +174,15 @@ def check_output(out, force: bool = False) -> Path:
     ctbundle wrote (it holds :data:`MARKER`); else a ValueError naming it and what to do."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"{out}: is a file, not an output folder; give another --out")
+        raise ValueError(f"{out}: is a file, not an output folder; give another output folder (--out)")
     if out.exists() and any(out.iterdir()):
         if not force:
-            raise ValueError(f"{out}: exists and is not empty; use --force to overwrite")
+            raise ValueError(f"{out}: exists and is not empty; use force=True (--force) to overwrite")
         if not (out / MARKER).is_file():
             others = sorted(p.name for p in out.iterdir())
             raise ValueError(f"{out}: holds files ctbundle did not write ({', '.join(others[:3])}"
-                             f"{', ...' if len(others) > 3 else ''}); --force replaces only ctbundle's own output "
-                             f"folders: give another --out")
+                             f"{', ...' if len(others) > 3 else ''}); force (--force) replaces only ctbundle's "
+                             f"own output folders: give another output folder (--out)")
     return out
 
 
@@ -226,7 +226,7 @@ def output_lock(out):
                 pid = 0
             if pid and pid != os.getpid() and _pid_alive(pid):
                 raise ValueError(f"{out}: another ctbundle run (process {pid}) is writing it; wait for it to "
-                                 f"finish or choose another --out") from None
+                                 f"finish or choose another output folder (--out)") from None
             lock.unlink(missing_ok=True)  # left by a run that died
     else:
         raise ValueError(f"{out}: could not take the lock {lock}; remove it if no ctbundle run is writing {out}")

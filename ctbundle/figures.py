@@ -263,7 +263,7 @@ def plot_axis_view(tracks, summary, path, highlight=None) -> Path:
     proj = np.column_stack([pos @ u, pos @ v])
     known = set(tracks.filament.unique().tolist())
     if highlight is not None and not set(highlight) <= known:
-        raise ValueError(f"--highlight {','.join(map(str, highlight))}: filaments are numbered "
+        raise ValueError(f"highlight (--highlight) {','.join(map(str, highlight))}: filaments are numbered "
                          f"{min(known)}-{max(known)}")
     if highlight is None:
         central = _central_radius(tracks)

@@ -334,6 +334,11 @@ def write_volume(path, volume, voxel_size, *, compression: str | None = None,
     overwrite : bool
         If False, refuse to replace an existing file.
 
+    Returns
+    -------
+    Path
+        The file written.
+
     Notes
     -----
     ImageJ stores uint8, uint16 and float32. Other integer types are written as
@@ -341,6 +346,15 @@ def write_volume(path, volume, voxel_size, *, compression: str | None = None,
     anything else is refused rather than silently rounded. The file is written
     to a temporary name and renamed when complete, so an interrupted write never
     leaves a file that looks whole.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, numpy as np, ctbundle as cb
+    >>> path = cb.write_volume(pathlib.Path(tempfile.mkdtemp()) / "v.tif", np.zeros((4, 8, 8), np.uint16),
+    ...                        (0.2, 0.1, 0.1))
+    >>> vol = cb.read_volume(path)
+    >>> vol.shape, vol.voxel_size_mm
+    ((4, 8, 8), (0.2, 0.1, 0.1))
     """
     import tifffile
 

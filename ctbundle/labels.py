@@ -83,7 +83,34 @@ def slice_labels(coords: np.ndarray, sections: pd.DataFrame, radius_mm: float, s
 
 
 def iter_labels(volume, tracks: pd.DataFrame, plan: SegmentationPlan, voxel_size_mm, *, progress: bool = False):
-    """The label image of every slice of ``volume``, in order (see the module docstring)."""
+    """The label image of every slice of ``volume``, in order (see the module docstring).
+
+    Parameters
+    ----------
+    volume : array-like (z, y, x)
+        Read one slice at a time.
+    tracks : DataFrame
+        ``filament, z, y, x`` (voxels): the tracks of :func:`ctbundle.track_volume`.
+    plan : SegmentationPlan
+        The segmentation the tracks were made with (``TrackingResult.plan``).
+    voxel_size_mm : (dz, dy, dx)
+    progress : bool
+
+    Yields
+    ------
+    ndarray (y, x) of uint16
+        0 background, the filament id + 1 for each tracked section, 65535 for filament no section
+        claims.
+
+    Examples
+    --------
+    >>> import numpy as np, ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> result = cb.track_volume(vol, truth.voxel_size_mm, n_filaments=2)
+    >>> first = next(cb.iter_labels(vol, result.tracks, result.plan, truth.voxel_size_mm))
+    >>> first.shape == vol.shape[1:], sorted(np.unique(first).tolist())
+    (True, [0, 1, 2])
+    """
     from tqdm.auto import tqdm
 
     nz, ny, nx = volume.shape
@@ -99,7 +126,30 @@ def iter_labels(volume, tracks: pd.DataFrame, plan: SegmentationPlan, voxel_size
 def write_labels(path, volume, tracks: pd.DataFrame, plan: SegmentationPlan, voxel_size_mm, *,
                  progress: bool = False) -> Path:
     """Label ``volume`` slice by slice into ``path``: an OME-Zarr if it ends in ``.zarr``, else an ImageJ
-    TIFF stack. Returns the path."""
+    TIFF stack.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.zarr`` (OME-Zarr 0.4, chunks of 16 slices) or ``.tif``.
+    volume, tracks, plan, voxel_size_mm, progress
+        As for :func:`iter_labels` (which gives the labels).
+
+    Returns
+    -------
+    Path
+        ``path``, holding uint16 labels (z, y, x) with the voxel size.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> result = cb.track_volume(vol, truth.voxel_size_mm, n_filaments=2)
+    >>> path = cb.write_labels(pathlib.Path(tempfile.mkdtemp()) / "labels.tif", vol, result.tracks, result.plan,
+    ...                        truth.voxel_size_mm)
+    >>> cb.read_volume(path).shape == vol.shape
+    True
+    """
     path = Path(path)
     dz, dy, dx = (float(v) for v in voxel_size_mm)
     if len(tracks) and int(tracks.filament.max()) + 1 >= UNEXPLAINED:

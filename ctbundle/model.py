@@ -795,14 +795,24 @@ def energy_torque(p: ModelParams, theta, L):
 
 
 def model_table(p: ModelParams, theta) -> pd.DataFrame:
-    """The model along theta (radians, array): equilibrium length, contraction, torques and energies.
+    """The model along theta: equilibrium length, contraction, torques and energies.
 
-    Columns: ``theta_deg``, ``regime`` (hyperboloid / bundle, at the energy model's
-    contact angle), ``L_mm``, ``L_over_L0``, ``epsilon_L`` (``1 - L/L_0`` with L_0 the
-    model's own length at theta = 0 under the same load, Eq. (32)), ``lambda``,
-    ``M_Nmm`` (dE_el/dtheta at the equilibrium L), ``M_eq4_Nmm`` (Eq. (4) with the
-    hyperboloid L, before contact), the energies ``E_s_mJ, E_t_mJ, E_b_mJ, E_c_mJ,
-    E_el_mJ`` and the geometry ``W_mm, bundle_curvilinear_mm, kappa_per_mm``.
+    Parameters
+    ----------
+    p : ModelParams
+        The apparatus and the filaments.
+    theta : float or array of float
+        Applied twist in radians (>= 0).
+
+    Returns
+    -------
+    DataFrame
+        One row per theta: ``theta_deg``, ``regime`` (hyperboloid / bundle, at the energy model's
+        contact angle), ``L_mm``, ``L_over_L0``, ``epsilon_L`` (``1 - L/L_0`` with L_0 the model's
+        own length at theta = 0 under the same load, Eq. (32)), ``lambda``, ``M_Nmm``
+        (dE_el/dtheta at the equilibrium L), ``M_eq4_Nmm`` (Eq. (4) with the hyperboloid L, before
+        contact), the energies ``E_s_mJ, E_t_mJ, E_b_mJ, E_c_mJ, E_el_mJ`` and the geometry
+        ``W_mm, bundle_curvilinear_mm, kappa_per_mm``.
 
     Examples
     --------

@@ -132,6 +132,16 @@ def compare_with_model(bundle, params: ModelParams, theta_deg: float, theta_c_de
     -------
     ModelComparison
         What cannot be formed is None, with the reason in ``notes``.
+
+    Examples
+    --------
+    >>> import ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> m = cb.measure_bundle(truth.centres_outside_clamps(), truth.voxel_size_mm, 2.5, clamp_radius_mm=20.0)
+    >>> params = cb.ModelParams.xray(2, R_0_mm=20.0, d_mm=2.5, L_0_mm=truth.params.filament_length_mm)
+    >>> comparison = cb.compare_with_model(m, params, 720.0, truth.theta_c_deg)
+    >>> round(comparison.twist_rate.ratio, 2), comparison.torque.eq12 > 0
+    (1.0, True)
     """
     theta = math.radians(theta_deg)
     eq1, exact = math.degrees(params.theta_c(exact=False)), math.degrees(params.theta_c())

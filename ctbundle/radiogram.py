@@ -127,9 +127,28 @@ def is_radiogram(path) -> bool:
 def read_radiogram(path, *, pixel_size=None) -> Radiogram:
     """Open a radiogram: a 2D TIFF (pixel size from its ImageJ, OME or resolution tags) or ``.npy``.
 
-    ``pixel_size`` (mm; one number or ``(dz, dx)``) overrides the file's; it is required for ``.npy``
-    and for TIFFs without a calibration. Rows must run along the twist axis. A ValueError names the
-    file and the problem.
+    Parameters
+    ----------
+    path : str or Path
+        The image; its rows must run along the twist axis.
+    pixel_size : float or (dz, dx), optional
+        In mm; overrides the file's, and is required for ``.npy`` and for TIFFs without a calibration.
+
+    Returns
+    -------
+    Radiogram
+        ``data`` (z, x), ``pixel_size_mm``, ``pixel_size_source``, ``path``. A ValueError names the
+        file and the problem.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, ctbundle as cb
+    >>> from ctbundle.radiogram import phantom_radiogram, write_radiogram
+    >>> image, pixel, truth = phantom_radiogram(cb.PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.5),
+    ...                                         rng=1)
+    >>> rad = cb.read_radiogram(write_radiogram(pathlib.Path(tempfile.mkdtemp()) / "side.tif", image, pixel))
+    >>> rad.data.shape == image.shape, rad.pixel_size_mm
+    (True, (0.5, 0.5))
     """
     from .io import _open_tiff, _tiff_errors, _tiff_series, _tiff_voxel_size
 
@@ -157,7 +176,7 @@ def read_radiogram(path, *, pixel_size=None) -> Radiogram:
     if pixel_size is not None:
         size, source = _pixel_size(pixel_size, "--pixel-size"), "given"
     if size is None:
-        raise ValueError(f"{path}: no pixel size in the file; give --pixel-size MM")
+        raise ValueError(f"{path}: no pixel size in the file; give pixel_size (--pixel-size MM)")
     size = _pixel_size(size, f"{path}: pixel size")
     image = np.asarray(data, dtype=np.float32)
     if not np.all(np.isfinite(image)):
@@ -344,11 +363,36 @@ def _first_peaks(signal: np.ndarray, coarse: float) -> np.ndarray:
 
 def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, n_filaments: int,
                       diameter_mm: float, clamp_radius_mm: float | None = None) -> RadiogramMeasurement:
-    """The silhouette of a radiogram and what it shows: the hyperboloid before contact, L_B and R_B after
-    (see the module docstring; units mm). ``radiogram``: a :class:`Radiogram` or a 2D array with
-    ``pixel_size_mm``. ``diameter_mm``: the filaments' diameter (it sets where a filament's axis lies
-    inside its edge; a side view of merged filaments cannot tell it). ``clamp_radius_mm``: R_0, for
-    theta and L from the hyperboloid."""
+    """The silhouette of a radiogram and what it shows: the hyperboloid before contact, L_B and R_B after.
+
+    Parameters
+    ----------
+    radiogram : Radiogram or 2D array (z, x)
+        With a plain array, give ``pixel_size_mm``.
+    pixel_size_mm : float or (dz, dx), optional
+    n_filaments : int
+    diameter_mm : float
+        The filaments' diameter (it sets where a filament's axis lies inside its edge; a side view
+        of merged filaments cannot tell it).
+    clamp_radius_mm : float, optional
+        R_0, for theta and L from the hyperboloid.
+
+    Returns
+    -------
+    RadiogramMeasurement
+        The regime, the silhouette, the waist or L_B and R_B (mm; see the module docstring), with
+        the warnings (also issued) and flags.
+
+    Examples
+    --------
+    >>> import ctbundle as cb
+    >>> from ctbundle.radiogram import phantom_radiogram
+    >>> image, pixel, truth = phantom_radiogram(cb.PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.5),
+    ...                                         rng=1)
+    >>> m = cb.measure_radiogram(image, pixel, n_filaments=4, diameter_mm=2.5)
+    >>> m.regime, abs(m.bundle_length_mm / truth["bundle_length_mm"] - 1) < 0.1, m.flags
+    ('bundle', True, ['bundle_ends_uncertain'])
+    """
     if isinstance(radiogram, Radiogram):
         image, pixel = radiogram.data, radiogram.pixel_size_mm
     else:

@@ -48,7 +48,28 @@ class SavedResults:
 
 
 def load_results(folder) -> SavedResults:
-    """Read an analysis folder written by ``ctbundle analyze`` (a ValueError naming what is missing)."""
+    """Read an analysis folder written by ``ctbundle analyze`` (a ValueError naming what is missing).
+
+    Parameters
+    ----------
+    folder : str or Path
+
+    Returns
+    -------
+    SavedResults
+        ``summary`` (summary.json), ``tracks``, ``filaments``, ``profiles`` and, where present, the
+        other tables.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> out = cb.write_results(cb.analyze_volume(vol, truth.voxel_size_mm, n_filaments=2, diameter_mm=2.5),
+    ...                        pathlib.Path(tempfile.mkdtemp()) / "res")
+    >>> saved = cb.load_results(out)
+    >>> saved.summary["n_filaments"], len(saved.filaments)
+    (2, 2)
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise ValueError(f"{folder}: not a folder of ctbundle analyze results")
@@ -80,13 +101,44 @@ def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 9
                    parameters: dict | None = None, name: str | None = None) -> dict:
     """Figures, renderings, geometry files and ``report.html`` for an analysis folder.
 
-    ``volume`` (the scanned array, memory-mapped is fine) adds the segmented surface, at the
-    threshold of ``summary.json``, to the tube rendering and the meshes. ``turntable`` is
-    ``"gif"`` or ``"mp4"`` (MP4 needs imageio-ffmpeg). ``highlight``: filament ids drawn in colour in
-    the view along the axis. ``parameters`` are shown in the report
-    (the command line's options). ``name``: the results' name in the report's title (default the
-    folder's; ``ctbundle analyze`` draws into its temporary folder and gives the final one's).
-    Returns {"figures": {...}, "renders": {...}, "files": [...], "seconds": {...}}.
+    Parameters
+    ----------
+    folder : str or Path
+        Written by :func:`ctbundle.write_results` (``ctbundle analyze``).
+    render_3d : bool
+        Draw the 3D renderings and meshes (pyvista, trimesh); else the figures and report only.
+    volume : array-like (z, y, x), optional
+        The scanned array (memory-mapped is fine): adds the segmented surface, at the threshold of
+        ``summary.json``, to the tube rendering and the meshes.
+    size : (width, height)
+        Of the renderings, in pixels.
+    turntable : {None, "gif", "mp4"}
+        A turntable animation (MP4 needs imageio-ffmpeg).
+    mesh_format : {"stl", "ply", "obj", "glb"}
+    color_by : str
+        What colours the tubes (``phi``, ``r``, ``filament``, ...).
+    highlight : sequence of int, optional
+        Filament ids drawn in colour in the view along the axis.
+    parameters : dict, optional
+        Shown in the report (the command line's options).
+    name : str, optional
+        The results' name in the report's title (default the folder's; ``ctbundle analyze`` draws
+        into its temporary folder and gives the final one's).
+
+    Returns
+    -------
+    dict
+        ``{"figures": {...}, "renders": {...}, "files": [...], "seconds": {...}}``.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> out = cb.write_results(cb.analyze_volume(vol, truth.voxel_size_mm, n_filaments=2, diameter_mm=2.5),
+    ...                        pathlib.Path(tempfile.mkdtemp()) / "res")
+    >>> done = cb.render_results(out, render_3d=False)
+    >>> (out / "report.html").is_file(), len(done["figures"]) >= 5
+    (True, True)
     """
     res = load_results(folder)
     folder = res.folder

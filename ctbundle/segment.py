@@ -465,7 +465,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     else:
         diameter_px = _packed_diameter([s for s, c in zip(smooth, clamp) if not c], level)
         if diameter_px is None:
-            raise ValueError("no isolated filament section found to learn the diameter from; give --diameter MM")
+            raise ValueError("no isolated filament section found to learn the diameter from; give diameter_mm (--diameter MM)")
         notes.append(f"no isolated section to learn the diameter from: {diameter_px:.1f} px "
                      f"({diameter_px * math.sqrt(dy * dx):.3g} mm) from the ridges of the packing's distance map; "
                      f"give --diameter to be sure")

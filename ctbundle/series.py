@@ -98,12 +98,35 @@ def _truthy(text: str, where: str) -> bool:
 
 
 def read_manifest(path) -> pd.DataFrame:
-    """The manifest's rows, checked: ``label, path`` (absolute), ``argv`` (the analyze arguments after
-    the volume), ``line`` (in the file, the header being line 1), ``n``, ``theta_deg``.
+    """The manifest's rows, checked (see the module docstring for its columns).
 
-    Raises :class:`ManifestError` (a ValueError) naming the file and line of the first bad row: a
-    missing column or value, a theta or n that is not a number, an unknown option column, a volume
-    that does not exist or cannot be opened, two rows with one label.
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    DataFrame
+        ``label, path`` (absolute), ``argv`` (the analyze arguments after the volume), ``line`` (in
+        the file, the header being line 1), ``n``, ``theta_deg``, ``command``.
+
+    Raises
+    ------
+    ManifestError
+        (a ValueError) naming the file and line of the first bad row: a missing column or value, a
+        theta or n that is not a number, an unknown option column, a volume that does not exist or
+        cannot be opened, two rows with one label.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, ctbundle as cb
+    >>> tmp = pathlib.Path(tempfile.mkdtemp())
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> _ = cb.write_volume(tmp / "n2.tif", vol, truth.voxel_size_mm)
+    >>> _ = (tmp / "scans.csv").write_text("path,filaments,theta_deg,diameter\\nn2.tif,2,720,2.5\\n")
+    >>> row = cb.read_manifest(tmp / "scans.csv").iloc[0]
+    >>> str(row.label), int(row.n), float(row.theta_deg), row.argv[:2]
+    ('n2', 2, 720.0, ['--filaments', '2'])
     """
     from .io import read_volume
 
@@ -282,12 +305,44 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
                progress: bool = False) -> pd.DataFrame:
     """Analyse every scan of ``manifest`` into ``out/scans/<label>/`` and return the series table.
 
-    ``client``: a ``dask.distributed.Client`` to submit to (its workers must be able to read the
-    volumes' paths); by default a local cluster of ``workers`` processes (default: one per core) is
-    started and closed (in a script, call this under ``if __name__ == "__main__":``, as Dask starts
-    worker processes that import the main module). ``force`` analyses every scan again. Writes
-    ``out/series.csv`` (see :data:`SERIES_COLUMNS`) and ``out/contact.csv``, and returns the table;
-    figures and ``series.html`` come from :func:`draw_series`.
+    Parameters
+    ----------
+    manifest : str or Path
+        The CSV of scans (see the module docstring), checked first by :func:`read_manifest`.
+    out : str or Path
+        The series folder: ``scans/<label>/``, ``series.csv`` (see :data:`SERIES_COLUMNS`) and
+        ``contact.csv``; figures and ``series.html`` come from :func:`draw_series`.
+    client : dask.distributed.Client, optional
+        To submit to (its workers must be able to read the volumes' paths); by default a local
+        cluster of ``workers`` processes (default: one per core) is started and closed. In a script,
+        call this under ``if __name__ == "__main__":``: Dask starts worker processes that import the
+        main module.
+    force : bool
+        Analyse every scan again (else a scan whose results and input are unchanged is kept).
+    progress : bool
+
+    Returns
+    -------
+    DataFrame
+        The series table, one row per scan (a failed scan with its status and error).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, ctbundle as cb
+    >>> tmp = pathlib.Path(tempfile.mkdtemp())
+    >>> for theta in (360, 720):
+    ...     vol, truth = cb.make_phantom(n_filaments=2, theta_deg=theta, voxel_size_mm=0.5, rng=1)
+    ...     _ = cb.write_volume(tmp / f"n2_{theta}.tif", vol, truth.voxel_size_mm)
+    >>> _ = (tmp / "scans.csv").write_text("path,filaments,theta_deg,diameter,no_render\\n"
+    ...                                    "n2_360.tif,2,360,2.5,true\\nn2_720.tif,2,720,2.5,true\\n")
+    >>> table = cb.run_series(tmp / "scans.csv", tmp / "series", workers=2)
+    >>> print(table[["label", "status", "n", "theta_deg"]].to_string(index=False))
+     label status  n  theta_deg
+    n2_360   done  2      360.0
+    n2_720   done  2      720.0
+    >>> figures = cb.draw_series(tmp / "series")
+    >>> (tmp / "series" / "series.html").is_file()
+    True
     """
     scans = read_manifest(manifest)
     out = Path(out)
@@ -582,7 +637,18 @@ def series_table(scans: pd.DataFrame, out, status: dict | None = None) -> pd.Dat
 
 def draw_series(out) -> list[Path]:
     """The sweep figures of a series folder (from ``series.csv`` and the per-scan ``filaments.csv``) and
-    ``series.html``; returns the files written."""
+    ``series.html``.
+
+    Parameters
+    ----------
+    out : str or Path
+        A folder :func:`run_series` wrote.
+
+    Returns
+    -------
+    list of Path
+        The files written. See the example of :func:`run_series`.
+    """
     from .series_figures import draw_all
 
     return draw_all(Path(out))

@@ -267,8 +267,26 @@ def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds):
 def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kwargs):
     """A CT volume of n tubes in a tight twisted bundle, and its truth (see the module docstring).
 
-    Returns ``(volume, truth)``: ``volume`` uint16 (z, y, x); background level 10000, filaments
-    30000 before cupping and drift.
+    Parameters
+    ----------
+    params : TubePhantomParams, optional
+        All parameters; or give them as keyword arguments, which override fields of ``params``.
+    rng : int or numpy.random.Generator, optional
+        Seed: the same seed gives the same bytes.
+
+    Returns
+    -------
+    volume : ndarray (z, y, x) of uint16
+        Background level 10000, filaments 30000 before cupping and drift.
+    truth : TubeTruth
+        The centres (``filament, z, y, x`` in voxels) and the bundle's geometry.
+
+    Examples
+    --------
+    >>> import ctbundle as cb
+    >>> vol, truth = cb.make_tube_phantom(n_filaments=4, twist_deg=400.0, voxel_size_mm=0.4, cnr=None, rng=2)
+    >>> vol.dtype.name, int(truth.centres.groupby("z").size().max())
+    ('uint16', 4)
     """
     p = replace(params or TubePhantomParams(), **kwargs).resolved()
     rng = np.random.default_rng(rng)

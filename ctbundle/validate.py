@@ -47,7 +47,37 @@ TARGETS = {8.0: dict(recall=0.995, rms_px=0.3, switches=0, complete=True),
 
 
 def score_tracks(tracks: pd.DataFrame, truth_centres: pd.DataFrame, diameter_px: float) -> dict:
-    """Score tracks against true centres (both with ``filament, z, y, x`` in voxels)."""
+    """Score tracks against true centres (both with ``filament, z, y, x`` in voxels).
+
+    In each slice the tracked centres are matched to the true ones (one global assignment, within
+    half a diameter); a track's identity is the true filament it follows most.
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        ``filament, z, y, x`` and optionally ``interpolated``.
+    truth_centres : DataFrame
+        ``filament, z, y, x``.
+    diameter_px : float
+
+    Returns
+    -------
+    dict
+        One row of a validation table: ``recall`` (true centres matched), ``recall_detected`` (by
+        measured, not interpolated, rows), ``rms_px`` (of the measured rows' distances), ``purity``,
+        ``switches`` (identity changes along the tracks), ``complete`` (true filaments followed by
+        one track over 95% of their slices without a switch), ``n_true_filaments``.
+
+    Examples
+    --------
+    >>> import pandas as pd, ctbundle as cb
+    >>> truth = pd.DataFrame({"filament": [0, 0, 1, 1], "z": [0, 1, 0, 1],
+    ...                       "y": [5.0, 5, 20, 20], "x": [5.0, 6, 20, 21]})
+    >>> swapped = truth.assign(filament=[0, 1, 1, 0])
+    >>> score = cb.score_tracks(swapped, truth, diameter_px=10.0)
+    >>> score["recall"], score["switches"], score["complete"]
+    (1.0, 2, 0)
+    """
     radius = diameter_px / 2.0
     n_true = len(truth_centres)
     matched_rows = []
@@ -339,10 +369,36 @@ def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress
                    indices=None, processes: int = 1, **phantom_overrides) -> pd.DataFrame:
     """Generate, track and score every case; one row per case with its scores and times.
 
-    Case k is generated with ``rng = seed + k``, or ``seed + indices[k]`` when ``indices`` (the
-    cases' positions in a larger grid) are given, so that a case of the whole grid can be rerun
-    alone with the same phantom. ``processes`` > 1 runs the cases in that many processes (the same
-    table).
+    Parameters
+    ----------
+    cases : sequence of ValidationCase
+        From :func:`validation_grid` (or a part of it).
+    seed : int
+        Case k is generated with ``rng = seed + k``, or ``seed + indices[k]`` when ``indices`` (the
+        cases' positions in a larger grid) are given, so that a case of the whole grid can be rerun
+        alone with the same phantom.
+    workers : int, optional
+        Threads of each tracking.
+    progress : bool
+    indices : sequence of int, optional
+    processes : int
+        > 1 runs the cases in that many processes (the same table).
+    **phantom_overrides
+        Fields of :class:`ctbundle.PhantomParams` set in every case.
+
+    Returns
+    -------
+    DataFrame
+        One row per case: its parameters, :func:`score_tracks`' scores, the flags and the times.
+
+    Examples
+    --------
+    >>> import ctbundle as cb
+    >>> from ctbundle.validate import ValidationCase
+    >>> case = ValidationCase(n_filaments=2, theta_deg=720.0, cnr=8.0, tilt_deg=0.0, migration=False, rings=False)
+    >>> table = cb.run_validation([case], voxel_size_mm=0.5)
+    >>> float(table.recall.iloc[0]) > 0.95, int(table.switches.iloc[0])
+    (True, 0)
     """
     numbers = range(len(cases)) if indices is None else [int(i) for i in indices]
     items = [(k, case, seed + k, workers, phantom_overrides) for k, case in zip(numbers, cases)]

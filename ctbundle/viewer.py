@@ -130,8 +130,33 @@ def labels_layer(path) -> tuple:
 
 
 def results_layers(folder, volume=None, color_by: str | None = None) -> list[tuple]:
-    """Every layer of a results folder (see the module docstring). ``volume``: the scanned volume's
-    path, if not the one the results name (or a file beside them)."""
+    """Every layer of a results folder, as napari layer-data tuples (see the module docstring).
+
+    Parameters
+    ----------
+    folder : str or Path
+        Written by ``ctbundle track`` or ``analyze``.
+    volume : str or Path, optional
+        The scanned volume's path, if not the one the results name (or a file beside them).
+    color_by : str, optional
+        The tracks' colour: a column of ``tracks.csv`` (default ``phi_deg`` after analyze, else the
+        filament).
+
+    Returns
+    -------
+    list of (data, kwargs, layer_type)
+        ``viewer._add_layer_from_data(*layer)`` or ``napari.Viewer().add_<type>(data, **kwargs)``;
+        napari itself is not needed to build them.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, ctbundle as cb
+    >>> vol, truth = cb.make_phantom(n_filaments=2, theta_deg=720, voxel_size_mm=0.5, rng=1)
+    >>> result = cb.track_volume(vol, truth.voxel_size_mm, n_filaments=2)
+    >>> out = cb.write_tracking(result, pathlib.Path(tempfile.mkdtemp()) / "tracks", voxel_size_mm=truth.voxel_size_mm)
+    >>> [kind for _, _, kind in cb.results_layers(out)]
+    ['points', 'tracks']
+    """
     from .io import read_volume
 
     folder = Path(folder)
@@ -139,6 +164,9 @@ def results_layers(folder, volume=None, color_by: str | None = None) -> list[tup
         raise ValueError(f"{folder}: not a ctbundle results folder (no tracks.csv with summary.json or "
                          f"tracking.json); run ctbundle track or analyze with --out {folder}")
     summary = _summary(folder)
+    if "voxel_size_mm" not in summary:
+        raise ValueError(f"{folder}: its summary records no voxel size; write the tracks with "
+                         f"write_tracking(..., voxel_size_mm=...) (the command line does)")
     voxel_size = tuple(summary["voxel_size_mm"])  # what the run used (the file's, or the one it was given)
     layers, vol = [], None
     path = volume or summary.get("run", {}).get("volume")

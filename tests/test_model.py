@@ -219,12 +219,3 @@ def test_model_command_bad_input(argv, message, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
-
-
-def test_the_model_docstrings_examples_run():
-    import doctest
-
-    import ctbundle.model
-
-    result = doctest.testmod(ctbundle.model)
-    assert result.attempted >= 20 and result.failed == 0

@@ -40,7 +40,7 @@ def test_a_radiogram_round_trips_with_its_pixel_size(tmp_path):
     with pytest.raises(ValueError, match="stack.tif: has shape .*one 2D image"):
         read_radiogram(tmp_path / "stack.tif")
     np.save(tmp_path / "side.npy", image)
-    with pytest.raises(ValueError, match=r"side.npy: no pixel size in the file; give --pixel-size"):
+    with pytest.raises(ValueError, match=r"side.npy: no pixel size in the file; give pixel_size \(--pixel-size"):
         read_radiogram(tmp_path / "side.npy")
     with pytest.raises(ValueError, match="--pixel-size '-1'"):
         read_radiogram(tmp_path / "side.npy", pixel_size="-1")
