@@ -17,6 +17,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -86,8 +87,9 @@ class AnalysisResult:
 
 def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
                    theta_deg: float | None = None, theta_c_deg: float | None = None,
-                   clamp_radius_mm: float | None = None, setup: str = "xray", model_options: dict | None = None,
-                   threshold: float | None = None, denoise: str = "gaussian", sigma_px: float = 1.0,
+                   clamp_radius_mm: float | None = None, setup: Literal["xray", "bench"] = "xray",
+                   model_options: dict | None = None, threshold: float | None = None,
+                   denoise: Literal["gaussian", "median", "none"] = "gaussian", sigma_px: float = 1.0,
                    workers: int | None = None, progress: bool = False,
                    allow_incomplete: bool = False) -> AnalysisResult:
     """Segment, track (:func:`ctbundle.track_volume`), measure (:func:`ctbundle.measure_bundle`)

@@ -31,7 +31,7 @@ import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 
@@ -208,7 +208,7 @@ def _unit_to_mm(unit: str | None) -> float | None:
 # --------------------------------------------------------------------------- public API
 
 def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
-                dtype=None, byteorder: str = "little", offset: int = 0,
+                dtype=None, byteorder: Literal["little", "big"] = "little", offset: int = 0,
                 key: str | None = None) -> Volume:
     """Open a CT volume as a ``(z, y, x)`` array with its voxel size in mm.
 
@@ -314,7 +314,7 @@ def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
                   flags=tuple(found.flags))
 
 
-def write_volume(path, volume, voxel_size, *, compression: str | None = None,
+def write_volume(path, volume, voxel_size, *, compression: Literal["zlib"] | None = None,
                  overwrite: bool = True) -> Path:
     """Write a ``(z, y, x)`` volume as an ImageJ hyperstack TIFF that Fiji opens to scale.
 

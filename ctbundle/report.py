@@ -25,6 +25,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pandas as pd
@@ -96,8 +97,10 @@ def load_results(folder) -> SavedResults:
                         pd.read_csv(folder / "profiles.csv"), slices, worst)
 
 
-def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 900), turntable: str | None = None,
-                   mesh_format: str = "stl", color_by: str = "phi", highlight=None,
+def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 900),
+                   turntable: Literal["gif", "mp4"] | None = None,
+                   mesh_format: Literal["stl", "ply", "obj", "glb"] = "stl",
+                   color_by: Literal["phi", "r", "filament"] = "phi", highlight=None,
                    parameters: dict | None = None, name: str | None = None) -> dict:
     """Figures, renderings, geometry files and ``report.html`` for an analysis folder.
 
@@ -115,8 +118,8 @@ def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 9
     turntable : {None, "gif", "mp4"}
         A turntable animation (MP4 needs imageio-ffmpeg).
     mesh_format : {"stl", "ply", "obj", "glb"}
-    color_by : str
-        What colours the tubes (``phi``, ``r``, ``filament``, ...).
+    color_by : {"phi", "r", "filament"}
+        What colours the tubes.
     highlight : sequence of int, optional
         Filament ids drawn in colour in the view along the axis.
     parameters : dict, optional

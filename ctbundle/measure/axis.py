@@ -18,12 +18,12 @@ from .region import BundleRegion, bundle_region
 AXIS_ROUNDS = 3
 
 
-def _unit(v):
+def _unit(v) -> np.ndarray:
     v = np.asarray(v, float)
     return v / np.linalg.norm(v)
 
 
-def fit_axis(pos_mm: np.ndarray, slices: np.ndarray, keep: np.ndarray):
+def fit_axis(pos_mm: np.ndarray, slices: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Line through the per-slice mean centres of the kept slices: (point (3,), direction (3,))."""
     rows = np.isin(slices, keep)
     frame = pd.DataFrame(pos_mm[rows], columns=["z", "y", "x"]).assign(k=slices[rows])
@@ -37,7 +37,7 @@ def fit_axis(pos_mm: np.ndarray, slices: np.ndarray, keep: np.ndarray):
     return np.array([zc.mean(), y0, x0]), _unit([1.0, by, bx])
 
 
-def fit_axis_s(pos_mm, fids, point, direction, s_range, rounds: int = 2):
+def fit_axis_s(pos_mm, fids, point, direction, s_range, rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Line through the mean centres at common axial positions ``s`` (not in common slices).
 
     In a slice of a tilted bundle the filaments are cut at different positions along the axis, so
@@ -67,7 +67,7 @@ def fit_axis_s(pos_mm, fids, point, direction, s_range, rounds: int = 2):
     return point, direction
 
 
-def refine_axis(pos_mm, fids, slices, keep, point, direction):
+def refine_axis(pos_mm, fids, slices, keep, point, direction) -> tuple[np.ndarray, np.ndarray]:
     """The twist axis: the line about which every filament turns at one rate (a helix bundle).
 
     Least squares of the tangential (azimuthal) offsets of the centres of the kept slices from the
@@ -121,7 +121,7 @@ def refine_axis(pos_mm, fids, slices, keep, point, direction):
     return c, a
 
 
-def radial_offsets(pos_mm, point, direction):
+def radial_offsets(pos_mm, point, direction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each position's axial position s, radius r and offset from the axis (3D, perpendicular to it); mm."""
     rel = pos_mm - point
     s = rel @ direction
@@ -131,7 +131,8 @@ def radial_offsets(pos_mm, point, direction):
 
 
 
-def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float, per_slice_contacts: pd.Series):
+def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float,
+                    per_slice_contacts: pd.Series) -> tuple[np.ndarray, np.ndarray, BundleRegion | None]:
     """The twist axis and the bundle region, refined together.
 
     ``tr``: the tracks (``filament, z``; rows aligned with ``pos_mm``, the centres in mm). Starts

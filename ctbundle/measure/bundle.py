@@ -242,7 +242,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         profiles=profiles, contacts=contacts, warnings=tuple(found), flags=tuple(flags))
 
 
-def _checked(tracks, voxel_size_mm, diameter_mm):
+def _checked(tracks, voxel_size_mm, diameter_mm) -> tuple[pd.DataFrame, tuple[float, float, float], float]:
     """The tracks sorted by filament and z (a copy), the voxel size and the diameter, checked."""
     from .._validation import RULES, check_number
     from ..io import parse_voxel_size
@@ -265,7 +265,8 @@ def _checked(tracks, voxel_size_mm, diameter_mm):
     return tr, spacing, d
 
 
-def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles, clamp_radius_mm):
+def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles,
+                    clamp_radius_mm) -> pd.DataFrame:
     """One row per filament: r and phi at the central cross-section, the ellipse's phi, in a bundle the
     mean r and tan(phi) over its central half (for Eq. (2)) and the entry radius, and the fan-outs."""
     rows = []
@@ -287,7 +288,7 @@ def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d
     return pd.DataFrame(rows)
 
 
-def _findings(omega, omega_se, region, per_slice_contacts, d, n_central, n, central_z):
+def _findings(omega, omega_se, region, per_slice_contacts, d, n_central, n, central_z) -> tuple[list[str], list[str]]:
     """The warnings and flags of a measurement: what it could not measure, or measured poorly."""
     found: list[str] = []
     flags: list[str] = []

@@ -18,7 +18,7 @@ import pandas as pd
 from .. import model
 
 
-def alpha_statistics(fil: pd.DataFrame):
+def alpha_statistics(fil: pd.DataFrame) -> tuple[float | None, float | None]:
     """alpha_f and its spread (deg): mean and standard deviation over every filament's ends that have an
     inclination (None without one; the spread None with fewer than two)."""
     alphas = fil[["alpha_low_deg", "alpha_high_deg"]].to_numpy().ravel()
@@ -37,7 +37,8 @@ def clamp_length(fil: pd.DataFrame) -> float | None:
     return None
 
 
-def predicted_alpha_deg(fil, region, length_mm: float, clamp_radius_mm: float, theta_deg: float | None):
+def predicted_alpha_deg(fil, region, length_mm: float, clamp_radius_mm: float,
+                        theta_deg: float | None) -> np.ndarray | float | None:
     """Eq. (9) at each filament's entry radius (``r_entry_mm``) in a bundle; before contact the
     hyperboloid's tan(alpha_f) = 2 R_0 sin(theta/2) / L (with theta; else None)."""
     R0 = float(clamp_radius_mm)
@@ -50,7 +51,7 @@ def predicted_alpha_deg(fil, region, length_mm: float, clamp_radius_mm: float, t
     return None
 
 
-def _line_angle(points_mm, axis):
+def _line_angle(points_mm, axis) -> tuple[float, np.ndarray]:
     """Angle (deg) between the principal direction of points and the axis, and that direction."""
     centred = points_mm - points_mm.mean(axis=0)
     direction = np.linalg.svd(centred, full_matrices=False)[2][0]
@@ -65,7 +66,7 @@ def entry_radius(ft, region, d) -> float:
     return float(np.mean(values)) if values else np.nan
 
 
-def _clamp_positions(points, u, point, direction, radius):
+def _clamp_positions(points, u, point, direction, radius) -> tuple[float, float]:
     """Axial positions (low, high) where the line through ``points`` along ``u`` reaches ``radius``."""
     p0 = points.mean(axis=0)
     rel = p0 - point

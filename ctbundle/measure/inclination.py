@@ -35,7 +35,7 @@ def inclination_deg(tangents: np.ndarray, direction: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(np.abs(tangents @ direction), 0.0, 1.0)))
 
 
-def twist_rate(r_core_mm, tan_phi_core):
+def twist_rate(r_core_mm, tan_phi_core) -> tuple[float | None, float | None]:
     """Omega_B of Eq. (2), tan(phi_i) = Omega_B r_i, by least squares through the origin.
 
     Returns ``(omega, omega_se)`` in rad/mm over the filaments with both values, or ``(None, None)``
@@ -70,7 +70,7 @@ def _tangents(track: pd.DataFrame, spacing, window_slices: int) -> np.ndarray:
     return t / np.linalg.norm(t, axis=1)[:, None]
 
 
-def _ellipse_angle(row_tilt_deg, row_direction_deg, tangent, axis):
+def _ellipse_angle(row_tilt_deg, row_direction_deg, tangent, axis) -> float:
     """Angle to the axis of the tangent an ellipse implies (two candidates: the one nearer ``tangent``)."""
     if not np.isfinite(row_tilt_deg):
         return np.nan

@@ -52,7 +52,7 @@ def radial_profiles(tr, per_slice_contacts) -> pd.DataFrame:
 
 
 
-def central_section(s_mm, point, direction, region, dz: float, z_range):
+def central_section(s_mm, point, direction, region, dz: float, z_range) -> tuple[float, np.ndarray, int]:
     """The central cross-section: the middle of the bundle region (or of the tracked positions
     without one). Returns its axial position ``s_mid`` (mm, from ``point``), the axis point there
     (mm) and its slice (clipped to ``z_range``)."""

@@ -52,7 +52,7 @@ def region_labels(tr: pd.DataFrame, region: BundleRegion | None) -> np.ndarray:
     return labels
 
 
-def bundle_region(tr, perp, d, per_slice_contacts):
+def bundle_region(tr, perp, d, per_slice_contacts) -> tuple[BundleRegion | None, np.ndarray | None]:
     """The :class:`BundleRegion` from R_max(s), or None before contact; and the slices to refit the axis on.
 
     ``perp``: each row's offset from the axis (mm, 3D, perpendicular to it), aligned with ``tr``.
@@ -88,7 +88,7 @@ def bundle_region(tr, perp, d, per_slice_contacts):
     return region, (trim if len(trim) >= 3 else keep)
 
 
-def exits(tr, perp, s_lo, s_hi, d):
+def exits(tr, perp, s_lo, s_hi, d) -> tuple[float, float, bool]:
     """Bundle ends: at each end, the earliest exit of a filament from the helix.
 
     A filament's exit is where the straight line fitted to its fan-out (least squares in 3D through

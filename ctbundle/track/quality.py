@@ -86,7 +86,7 @@ def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, 
     return q[[c for c in QUALITY_COLUMNS if c in q]]
 
 
-def _close_gaps(cross: pd.DataFrame):
+def _close_gaps(cross: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
     """One row per filament and slice between its first and last detection; gaps interpolated."""
     tracks, quality = [], []
     for fid, rows in cross.groupby("filament", sort=True):

@@ -90,7 +90,7 @@ def _crowded_runs(tracks: pd.DataFrame, d_px: float) -> list[tuple[int, int, int
     return _pair_runs([(int(z[i]), int(ids[i]), int(ids[j])) for i, j in pairs], _CROWDED_RUN)
 
 
-def _fanout_line_at(seg: pd.DataFrame, z: float, d_px: float):
+def _fanout_line_at(seg: pd.DataFrame, z: float, d_px: float) -> np.ndarray | None:
     """Where the straight line through a track's rows ``seg`` (``z, y, x``) is at slice z, or None.
 
     None unless the rows (after leaving out those 1.5 pixels off a first line) span at least half a

@@ -33,7 +33,7 @@ def _linear_fit(t: np.ndarray, values: np.ndarray) -> np.ndarray:
     return np.vstack([vm - slope * tm, slope])
 
 
-def _metric(velocity, d_mm, spacing):
+def _metric(velocity, d_mm, spacing) -> np.ndarray:
     """Inverse-squared-axes matrix (mm^-2) of the oblique section implied by a velocity (px/slice): semi-minor
     d/2, semi-major (d/2) sqrt(1 + |s|^2) along the in-plane slope s (see :func:`_metrics_of`)."""
     dz, dy, dx = spacing
@@ -43,7 +43,8 @@ def _metric(velocity, d_mm, spacing):
     return _metrics_of(slope, d_mm / 2.0)[0]
 
 
-def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6, iterations=_LLOYD_ITERATIONS):
+def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6,
+               iterations=_LLOYD_ITERATIONS) -> tuple[np.ndarray, np.ndarray]:
     """Lloyd iterations of the elliptical Voronoi partition of one blob's pixels.
 
     Each pixel belongs to the section nearest in that section's own metric (the
@@ -58,7 +59,7 @@ def _partition(coords, weights, seeds, metrics, spacing_yx, q_max=1.6, iteration
     return centres, label[None, :] == np.arange(len(centres))[:, None]
 
 
-def _slopes_of(metrics, a_mm):
+def _slopes_of(metrics, a_mm) -> np.ndarray:
     """In-plane slopes (mm per mm of z, (m, 2)) of the sections with metrics (m, 2, 2) and semi-minor a.
 
     A section of a cylinder of radius a whose axis has slope s has the metric
@@ -72,14 +73,15 @@ def _slopes_of(metrics, a_mm):
     return np.column_stack([-np.sin(angle), np.cos(angle)]) * length[:, None]
 
 
-def _metrics_of(slopes, a_mm):
+def _metrics_of(slopes, a_mm) -> np.ndarray:
     """Inverse of :func:`_slopes_of`: metrics (m, 2, 2) in mm^-2."""
     n = 1.0 + (slopes**2).sum(axis=1)
     return (np.eye(2)[None] - slopes[:, :, None] * slopes[:, None, :] / n[:, None, None]) / a_mm**2
 
 
 def _fit_union(coords, weights, centres, slopes, a_mm, spacing_yx, edge_px, *, curvatures=None, fit_shape=True,
-               slope_weight=1.0, iterations=3, min_separation_px=0.0, separation_weight=4.0):
+               slope_weight=1.0, iterations=3, min_separation_px=0.0,
+               separation_weight=4.0) -> tuple[np.ndarray, np.ndarray]:
     """Centres (and shapes) of the oblique sections whose union best explains a merged blob.
 
     Each filament's section is the cut of a cylinder of radius ``a_mm`` whose axis has the
@@ -110,7 +112,7 @@ def _fit_union(coords, weights, centres, slopes, a_mm, spacing_yx, edge_px, *, c
                               float(separation_weight))
 
 
-def _single_like(coords, d_px, spacing_yx):
+def _single_like(coords, d_px, spacing_yx) -> bool:
     """One convex oblique section: minor axis close to d, area close to its ellipse's."""
     if len(coords) < 0.5 * math.pi * d_px**2 / 4:
         return False
@@ -119,7 +121,7 @@ def _single_like(coords, d_px, spacing_yx):
     return 0.8 * d_px <= e["axis_minor_length"] <= 1.25 * d_px and abs(len(coords) / ellipse_area - 1) < 0.12
 
 
-def _axes_batch(cyy, cyx, cxx):
+def _axes_batch(cyy, cyx, cxx) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``segment._axes`` for many covariances at once: 4 sqrt(eigenvalues) and the orientation."""
     half_trace = 0.5 * (cyy + cxx)
     root = np.sqrt(np.maximum(0.0, (0.5 * (cyy - cxx)) ** 2 + cyx**2))
@@ -127,7 +129,7 @@ def _axes_batch(cyy, cyx, cxx):
     return 4.0 * np.sqrt(l1), 4.0 * np.sqrt(l2), 0.5 * np.arctan2(2.0 * cyx, cyy - cxx)
 
 
-def _cell_rows(z, coords, weights, member, spacing_yx, blob, blob_area, filaments, blob_filaments=None):
+def _cell_rows(z, coords, weights, member, spacing_yx, blob, blob_area, filaments, blob_filaments=None) -> list[dict]:
     """Cross-section rows of the cells ``member`` (m, P booleans) of one blob, filament ids ``filaments``.
 
     The definitions of :func:`ctbundle.segment.ellipse_from_moments` (regionprops' axes from the
@@ -164,7 +166,7 @@ def _cell_rows(z, coords, weights, member, spacing_yx, blob, blob_area, filament
     return out
 
 
-def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, filament):
+def _cell_row(z, coords, weights, spacing_yx, blob, blob_filaments, blob_area, filament) -> dict:
     """The cross-section row of one whole blob: :func:`_cell_rows` for a single cell, in scalars (the
     tracker measures an isolated section this way in most slices; the matrix form costs 5 times more)."""
     pts = coords.astype(np.float64)
@@ -221,7 +223,7 @@ def _centroid(coords, weights) -> tuple[float, float]:
     return float(cy), float(cx)
 
 
-def _measured_metric(coords, spacing_yx):
+def _measured_metric(coords, spacing_yx) -> np.ndarray | None:
     """Metric (mm^-2) of the ellipse with the same second moments as a section: x^T M x <= 1 inside."""
     if len(coords) < 3:
         return None
@@ -232,7 +234,7 @@ def _measured_metric(coords, spacing_yx):
         return None
 
 
-def _section_offset(slopes, curvatures, a_mm):
+def _section_offset(slopes, curvatures, a_mm) -> np.ndarray:
     """Centroid of a curved tube's section less its centreline's crossing (mm, (m, 2)), to first order.
 
     Near its slice a centreline is the parabola ``c + s t + k t^2 / 2`` (slope s, in-plane curvature k

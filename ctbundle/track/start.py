@@ -31,7 +31,7 @@ class _StartSlice:
     unit_area: float          # area of one section in this slice (pixels)
 
 
-def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments):
+def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments) -> tuple[np.ndarray, np.ndarray, float]:
     """How many sections each blob of a slice holds, judged by area against the slice's single sections."""
     singles = np.array([_single_like(blobs.blob(b)[0], d_px, spacing_yx) for b in range(blobs.n_blobs)], bool)
     areas = blobs.areas.astype(float)
@@ -76,7 +76,7 @@ def _choose_start(candidates: list[SliceBlobs], n_filaments, d_px, spacing_yx, n
     return best
 
 
-def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_total: bool):
+def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_total: bool) -> tuple[np.ndarray, dict]:
     """Split the start slice's merged blobs: the counts and, per merged blob, (centres, slopes).
 
     A blob's area miscounts its sections where they overlap or leave it (tube phantoms of 28
@@ -115,7 +115,7 @@ def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_
     return counts, {b: split(b, counts[b])[1:] for b in merged}
 
 
-def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px):
+def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px) -> tuple:
     """The misfit, centres (k, 2) and slopes (k, 2) of the k sections that best explain one merged
     blob, where no motion tells where they are (the start slice).
 

@@ -103,7 +103,8 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     return result
 
 
-def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_px, mode):
+def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_px,
+             mode) -> tuple[tuple[float, float, float], int | None, float | None]:
     """The voxel size, the count and the diameter, checked (the command line has checked and warned
     already; these checks refuse the same values from Python)."""
     from .._validation import RULES, check_number
@@ -138,7 +139,7 @@ def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_p
     return spacing, n_filaments, diameter_mm
 
 
-def _start(volume, plan, spacing, n_filaments, workers, found, flags):
+def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_Tracker, int, dict, int]:
     """The tracker with the start slice's filaments (stage 1): the cleanest slice among the outer fifths of
     the volume, its merged blobs split; and the filament count checked against the slices near the ends.
     Returns the tracker, the start slice, the slices segmented so far and the count."""
@@ -231,7 +232,7 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags):
     return tracker, start.z, done, n_filaments
 
 
-def _follow(tracker, volume, plan, start_z, done, workers, progress):
+def _follow(tracker, volume, plan, start_z, done, workers, progress) -> list[tuple[int, int]]:
     """The slice loop (stages 2-5) from the start slice to each end of the volume; a pass ends at a clamp
     (a blob larger than all filaments together) or where no filament is left. Returns the slice ranges
     left out (clamps), (first, last) inclusive."""
