@@ -388,25 +388,55 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     """
     params = replace(params or PhantomParams(), **kwargs)
     rng = np.random.default_rng(rng)
-    dz, dy, dx = params.voxel_size
-    d = params.diameter_mm
+    spacing = params.voxel_size
     found_warnings: list[str] = []
 
+    # ---- the model's geometry, the field of view, the centrelines in view
     g = geometry.resolve_geometry(
-        params.n_filaments, np.radians(params.theta_deg), d=d, R_0=params.clamp_radius_mm,
+        params.n_filaments, np.radians(params.theta_deg), d=params.diameter_mm, R_0=params.clamp_radius_mm,
         L_0=params.filament_length_mm, L=params.length_mm, L_B=params.bundle_length_mm,
         theta_c=None if params.theta_c_deg is None else np.radians(params.theta_c_deg),
         packing=params.packing, migration_amplitude=params.migration_amplitude_mm,
         migration_wavelength=params.migration_wavelength_mm,
         max_inclination=None if params.max_inclination_deg is None else np.radians(params.max_inclination_deg),
         rng=rng)
-    step = min(dz, dy, dx) / 4.0
-    half = g.L / 2.0
+    fov = _field_of_view(params, g.L)
+    _check_size(params, fov, spacing)
+    lines, sep = _centrelines_in_view(params, g, fov, found_warnings)
+
+    # ---- the scanner's frame, the truth's centres, the rendered and degraded volume
+    frame = _scanner_frame(params, lines, fov)
+    centres = _truth_centres(params, g.n, lines, frame)
+    volume, clamp_slices = _render(params, frame, g.L / 2.0, progress)
+    ny, nx = frame.shape[1:]
+    inside = (centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)
+    centres = centres[inside].reset_index(drop=True)
+    volume = _degrade(volume, params, rng, found_warnings)
+
+    truth = _make_truth(params, g, lines, centres, frame.shape, spacing, frame.origin, frame.axis_dir, sep,
+                        found_warnings, clamp_slices)
+    gap = closest_surfaces(list(zip(lines.points, lines.region)), np.full(g.n, params.diameter_mm), fov)
+    truth = replace(truth, fanout_gap_mm=gap if np.isfinite(gap) else float("nan"))
+    issue(found_warnings)
+    return volume, truth
+
+
+def _field_of_view(params: PhantomParams, length_mm: float) -> tuple[float, float]:
+    """The range along the twist axis the volume covers (mm from the bundle's centre): ``fov_mm``, or
+    clamp to clamp with the clamps' thickness (at most ``max_view_mm`` either way)."""
+    half = length_mm / 2.0
     fov = params.fov_mm if params.fov_mm is not None else (-half - params.clamp_thickness_mm,
                                                            half + params.clamp_thickness_mm)
     if params.fov_mm is None and params.max_view_mm is not None:
         fov = (max(fov[0], -params.max_view_mm), min(fov[1], params.max_view_mm))
-    _check_size(params, fov, (dz, dy, dx))
+    return fov
+
+
+def _centrelines_in_view(params: PhantomParams, g, fov, found_warnings: list):
+    """The filaments' centrelines sampled at a quarter voxel over the field of view (and a margin), the
+    fan-outs bent apart where they would overlap; and the closest approach of the axes in the bundle."""
+    d = params.diameter_mm
+    step = min(params.voxel_size) / 4.0
     # fan-outs bent apart where they would overlap in the image (a tilt moves its ends by R_0 sin(tilt))
     margin = d + params.clamp_radius_mm * np.sin(np.radians(params.tilt_deg))
     lines = geometry.separate_fanouts(geometry.sample_centrelines(g, step), g, (fov[0] - margin, fov[1] + margin))
@@ -414,8 +444,27 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     if g.bundled and sep < 0.7 * d:
         found_warnings.append(f"filament axes come within {sep:.2f} mm (d = {d} mm) in the bundle: "
                               f"sections overlap strongly; reduce the migration amplitude")
+    return lines, sep
 
-    # ---- scanner frame: slice k lies at world z = k dz
+
+@dataclass(frozen=True)
+class _Frame:
+    """The scanner's frame: slice k lies at world z = k dz; ``world``, ``world_t`` each filament's
+    centreline samples and tangents there (mm, (z, y, x)); ``origin`` the bundle centre."""
+
+    R: np.ndarray
+    axis_dir: np.ndarray
+    shape: tuple[int, int, int]
+    origin: np.ndarray
+    world: list
+    world_t: list
+
+
+def _scanner_frame(params: PhantomParams, lines, fov) -> _Frame:
+    """The tilted and offset centrelines in the scanner's frame, and the image size (``shape_yx``, or just
+    large enough for the filaments in view, shrunk by ``crop_fraction``)."""
+    dz, dy, dx = params.voxel_size
+    d = params.diameter_mm
     R = _tilt_rotation(np.radians(params.tilt_deg), np.radians(params.tilt_azimuth_deg))
     axis_dir = R @ np.array([1.0, 0.0, 0.0])
     nz = int(round((fov[1] - fov[0]) * axis_dir[0] / dz)) + 1
@@ -441,11 +490,18 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     centre_yx = np.array([(ny - 1) / 2 * dy + params.offset_mm[0], (nx - 1) / 2 * dx + params.offset_mm[1]])
     origin = np.array([z_origin, *centre_yx])
     world = [w + origin for w in world]
+    return _Frame(R=R, axis_dir=axis_dir, shape=(nz, ny, nx), origin=origin, world=world, world_t=world_t)
 
-    # ---- truth centres: where each centreline crosses each slice plane
+
+def _truth_centres(params: PhantomParams, n: int, lines, frame: _Frame) -> pd.DataFrame:
+    """Where each centreline crosses each slice plane: ``filament, z, y, x`` (voxels), ``s_mm, r_mm``,
+    the inclination to the twist axis and the tilt to the scanner's z, the tangent, the region."""
+    dz, dy, dx = params.voxel_size
+    world, world_t = frame.world, frame.world_t
+    nz = frame.shape[0]
     slice_z = np.arange(nz) * dz
     rows = []
-    for i in range(g.n):
+    for i in range(n):
         w, t = world[i], world_t[i]
         if np.any(np.diff(w[:, 0]) <= 0):
             raise ValueError(f"filament {i} turns back along z (tilt {params.tilt_deg} deg plus inclination "
@@ -469,24 +525,32 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
             "tz": tan[:, 0], "ty": tan[:, 1], "tx": tan[:, 2],
             "region": [REGION_NAMES[int(v)] for v in region],
         }))
-    centres = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(
+    return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(
         columns=["filament", "z", "y", "x", "s_mm", "r_mm", "inclination_deg", "tilt_deg", "tz", "ty", "tx",
                  "region"])
 
-    # ---- render
-    volume = np.zeros((nz, ny, nx), np.float32)
+
+def _render(params: PhantomParams, frame: _Frame, half_length_mm: float, progress: bool):
+    """The noise-free volume: every filament a tube with partial-volume edges, continued into its clamps,
+    and the clamps (with ``clamp_thickness_mm``); and the slices that show them."""
+    d = params.diameter_mm
+    volume = np.zeros(frame.shape, np.float32)
     clamp_level = 1.5
     # the filaments go on into their clamps: drawn ending at the clamp plane, an oblique section there was cut
     # short on one side for (d/2) tan(tilt) along z (1-3 px off in the slices beside the clamps at 63 deg)
-    _render_sections(volume, [_continued(w, t, 3.0 * d) for w, t in zip(world, world_t)], d, (dz, dy, dx),
-                     progress=progress)
+    _render_sections(volume, [_continued(w, t, 3.0 * d) for w, t in zip(frame.world, frame.world_t)], d,
+                     params.voxel_size, progress=progress)
     clamp_slices = ()
     if params.clamp_thickness_mm > 0:
-        clamp_slices = _render_clamps(volume, R, origin, half, params.clamp_thickness_mm,
-                                      params.clamp_radius_mm + d, (dz, dy, dx), clamp_level)
-    inside = (centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)
-    centres = centres[inside].reset_index(drop=True)
+        clamp_slices = _render_clamps(volume, frame.R, frame.origin, half_length_mm, params.clamp_thickness_mm,
+                                      params.clamp_radius_mm + d, params.voxel_size, clamp_level)
+    return volume, clamp_slices
 
+
+def _degrade(volume: np.ndarray, params: PhantomParams, rng, found_warnings: list) -> np.ndarray:
+    """The scanner's blur, noise and rings (or a simulated acquisition and filtered back-projection),
+    then the volume in ``params.dtype``."""
+    dz, dy, dx = params.voxel_size
     if params.psf_sigma_mm:
         sigma = [params.psf_sigma_mm / s for s in (dz, dy, dx)]
         ndimage.gaussian_filter(volume, sigma, output=volume, mode="nearest")
@@ -498,13 +562,7 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     if clipped > 1e-4:
         found_warnings.append(f"{100 * clipped:.2f}% of voxels clipped to the {params.dtype} range; "
                               f"use dtype='float32' or a higher cnr")
-
-    truth = _make_truth(params, g, lines, centres, (nz, ny, nx), (dz, dy, dx), origin, axis_dir, sep,
-                        found_warnings, clamp_slices)
-    gap = closest_surfaces(list(zip(lines.points, lines.region)), np.full(g.n, d), fov)
-    truth = replace(truth, fanout_gap_mm=gap if np.isfinite(gap) else float("nan"))
-    issue(found_warnings)
-    return volume, truth
+    return volume
 
 
 def _continued(points: np.ndarray, tangents: np.ndarray, length: float) -> np.ndarray:
