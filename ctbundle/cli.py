@@ -312,23 +312,7 @@ def _radiogram(args, out: Path) -> int:
     dz, dx = rad.pixel_size_mm
     print(f"radiogram    {rad.path}: {rad.data.shape[0]} x {rad.data.shape[1]} px of {dz:g} x {dx:g} mm "
           f"({rad.pixel_size_source}); filaments {'brighter' if m.polarity > 0 else 'darker'} than the background")
-    print(f"silhouette   edges in {int(m.silhouette.left_px.notna().sum())} (left) and "
-          f"{int(m.silhouette.right_px.notna().sum())} (right) of {len(m.silhouette)} rows; axis tilt "
-          f"{m.tilt_deg:.2f} deg in the image")
-    if m.regime == "hyperboloid" and not np.isfinite(m.waist_mm):
-        print(f"hyperboloid  straight filaments (fit RMS {m.hyperboloid_rms_px:.2f} px); the waist is not measurable "
-              f"from one view of {m.n_filaments}")
-    elif m.regime == "hyperboloid":
-        line = (f"hyperboloid  waist {m.waist_mm:.3f} +- {m.waist_se_mm:.3f} mm (statistical), generators at "
-                f"{m.alpha_deg:.2f} deg to the axis (fit RMS {m.hyperboloid_rms_px:.2f} px)")
-        if np.isfinite(m.theta_deg):
-            line += f"; with R_0 = {args.clamp_radius:g} mm: theta = {m.theta_deg:.1f} deg, L = {m.length_mm:.2f} mm"
-        print(line)
-    elif m.regime == "bundle":
-        print(f"bundle       rows {m.bundle_rows[0]}-{m.bundle_rows[1]}, L_B = {m.bundle_length_mm:.2f} mm, "
-              f"R_B = {m.bundle_radius_mm:.3f} mm (R_B/d = {m.bundle_radius_mm / m.diameter_mm:.2f})")
-    else:
-        print("regime       unclear: neither a hyperboloid nor a bundle between two fan-outs")
+    _print_lines(m.describe(clamp_radius_mm=args.clamp_radius))
     if m.flags:
         print(f"flags        {', '.join(m.flags)}")
     print(f"wrote        {out}/radiogram.json, silhouette.csv, radiogram.png")

@@ -303,6 +303,31 @@ class RadiogramMeasurement:
         out.update(pixel_size_mm=list(self.pixel_size_mm), bundle_rows=list(self.bundle_rows))
         return _json.plain(out)
 
+    def describe(self, clamp_radius_mm: float | None = None) -> list[tuple[str, str]]:
+        """The measurement as (label, text) lines: the silhouette, then the hyperboloid or the bundle
+        (``clamp_radius_mm``: the R_0 that theta and L were computed with); the command line prints them."""
+        sil = self.silhouette
+        lines = [("silhouette", f"edges in {int(sil.left_px.notna().sum())} (left) and "
+                                f"{int(sil.right_px.notna().sum())} (right) of {len(sil)} rows; axis tilt "
+                                f"{self.tilt_deg:.2f} deg in the image")]
+        if self.regime == "hyperboloid" and not np.isfinite(self.waist_mm):
+            lines.append(("hyperboloid", f"straight filaments (fit RMS {self.hyperboloid_rms_px:.2f} px); the waist "
+                                         f"is not measurable from one view of {self.n_filaments}"))
+        elif self.regime == "hyperboloid":
+            line = (f"waist {self.waist_mm:.3f} +- {self.waist_se_mm:.3f} mm (statistical), generators at "
+                    f"{self.alpha_deg:.2f} deg to the axis (fit RMS {self.hyperboloid_rms_px:.2f} px)")
+            if np.isfinite(self.theta_deg) and clamp_radius_mm is not None:
+                line += (f"; with R_0 = {clamp_radius_mm:g} mm: theta = {self.theta_deg:.1f} deg, "
+                         f"L = {self.length_mm:.2f} mm")
+            lines.append(("hyperboloid", line))
+        elif self.regime == "bundle":
+            lines.append(("bundle", f"rows {self.bundle_rows[0]}-{self.bundle_rows[1]}, L_B = "
+                                    f"{self.bundle_length_mm:.2f} mm, R_B = {self.bundle_radius_mm:.3f} mm "
+                                    f"(R_B/d = {self.bundle_radius_mm / self.diameter_mm:.2f})"))
+        else:
+            lines.append(("regime", "unclear: neither a hyperboloid nor a bundle between two fan-outs"))
+        return lines
+
 
 def _background(image: np.ndarray) -> tuple[float, float, int]:
     """Background level, noise and polarity, from the outer columns (5 % each side, 3 or more)."""
