@@ -11,8 +11,9 @@ and the results carry a flag. The command line checks every option it parsed wit
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
+
+from ._findings import issue
 
 __all__ = ["check_number", "check_options", "check_output_file", "implausible", "Rule", "RULES",
            "PLAUSIBLE_VOXEL_MM", "POSSIBLE_VOXEL_MM", "FIGURE_SUFFIXES"]
@@ -99,8 +100,18 @@ def check_number(name: str, value, rule: Rule | None = None, *, warn: bool = Tru
     if below or above:
         raise ValueError(f"{name} {value}: out of range; give {rule.what}")
     if warn and implausible(number, rule):
-        warnings.warn(f"{name} {value} is implausibly large for {rule.what}", stacklevel=3)
+        issue([f"{name} {value} is implausibly large for {rule.what}"], stacklevel=4)
     return number
+
+
+def check_table(name: str, table, columns, hint: str) -> None:
+    """A ValueError naming ``name`` and the ``columns`` it lacks (``hint``: where such a table comes
+    from), unless ``table`` is a non-empty DataFrame that has them all."""
+    if table is None or not hasattr(table, "columns"):
+        raise ValueError(f"{name}: not a table; give {hint}")
+    missing = [c for c in columns if c not in table.columns]
+    if missing:
+        raise ValueError(f"{name}: no {', '.join(missing)} column(s); give {hint}")
 
 
 def implausible(number: float, rule: Rule) -> bool:

@@ -111,6 +111,17 @@ def iter_labels(volume, tracks: pd.DataFrame, plan: SegmentationPlan, voxel_size
     >>> first.shape == vol.shape[1:], sorted(np.unique(first).tolist())
     (True, [0, 1, 2])
     """
+    from ._validation import check_table
+    from .io import parse_voxel_size
+
+    if len(getattr(volume, "shape", ())) != 3:
+        raise ValueError(f"volume: shape {getattr(volume, 'shape', '?')}; give a 3D (z, y, x) volume")
+    check_table("tracks", tracks, ("filament", "z", "y", "x"), "the tracks of ctbundle.track_volume (tracks.csv)")
+    voxel_size_mm = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")
+    return _label_slices(volume, tracks, plan, voxel_size_mm, progress)  # checked now, labelled as iterated
+
+
+def _label_slices(volume, tracks, plan, voxel_size_mm, progress):
     from tqdm.auto import tqdm
 
     nz, ny, nx = volume.shape
@@ -151,10 +162,10 @@ def write_labels(path, volume, tracks: pd.DataFrame, plan: SegmentationPlan, vox
     True
     """
     path = Path(path)
+    slices = iter_labels(volume, tracks, plan, voxel_size_mm, progress=progress)  # checks its inputs first
     dz, dy, dx = (float(v) for v in voxel_size_mm)
     if len(tracks) and int(tracks.filament.max()) + 1 >= UNEXPLAINED:
         raise ValueError(f"{tracks.filament.nunique()} filaments do not fit uint16 labels")
-    slices = iter_labels(volume, tracks, plan, voxel_size_mm, progress=progress)
     nz, ny, nx = volume.shape
     if path.suffix == ".zarr":
         _write_ome_zarr(path, slices, (nz, ny, nx), (dz, dy, dx))

@@ -78,7 +78,11 @@ def score_tracks(tracks: pd.DataFrame, truth_centres: pd.DataFrame, diameter_px:
     >>> score["recall"], score["switches"], score["complete"]
     (1.0, 2, 0)
     """
-    radius = diameter_px / 2.0
+    from ._validation import check_number, check_table
+
+    check_table("tracks", tracks, ("filament", "z", "y", "x"), "tracks with filament, z, y, x in voxels")
+    check_table("truth_centres", truth_centres, ("filament", "z", "y", "x"), "the phantom truth's centres")
+    radius = check_number("diameter_px", diameter_px, low=0, open_low=True, what="a diameter in pixels > 0") / 2.0
     n_true = len(truth_centres)
     matched_rows = []
     by_z = {z: g for z, g in tracks.groupby("z")}

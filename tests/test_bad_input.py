@@ -8,6 +8,7 @@ is strict JSON. Each case runs in a child process under a time limit (a hang fai
 
 import json
 import os
+import re
 import signal
 import stat
 import struct
@@ -155,6 +156,32 @@ def test_a_filament_count_that_disagrees_with_the_volume_is_flagged():
     with pytest.warns(UserWarning, match="give --filaments"):
         guessed = track_volume(vol16.data, vol16.voxel_size_mm)  # the tight n = 16 sample: a guess, said so
     assert "filament_count_uncertain" in guessed.flags
+
+
+_XYZ = ["filament", "z", "y", "x"]
+
+
+@pytest.mark.parametrize("call, words", [
+    (lambda cb, pd, np: cb.track_volume(np.zeros((4, 4)), (1, 1, 1)), "give a 3D (z, y, x) volume"),
+    (lambda cb, pd, np: cb.measure_bundle(pd.DataFrame({"q": [1]}), (1, 1, 1), 2.5), "tracks: no filament, z, y, x"),
+    (lambda cb, pd, np: cb.measure_bundle(pd.DataFrame({c: [1.0] for c in _XYZ}), (1, 1), 2.5), "voxel_size_mm"),
+    (lambda cb, pd, np: cb.iter_labels(np.zeros((4, 4, 4)), pd.DataFrame({"z": [1]}), None, (1, 1, 1)),
+     "tracks: no filament, y, x"),
+    (lambda cb, pd, np: cb.score_tracks(pd.DataFrame(columns=_XYZ), pd.DataFrame({"z": [1]}), 10),
+     "truth_centres: no filament, y, x"),
+    (lambda cb, pd, np: cb.score_tracks(pd.DataFrame(columns=_XYZ), pd.DataFrame(columns=_XYZ), -1),
+     "diameter_px -1: out of range"),
+], ids=["track 2D", "measure columns", "measure voxel size", "labels columns", "score truth", "score diameter"])
+def test_the_python_api_checks_its_inputs_first(call, words):
+    """The public functions refuse bad tables and arrays with a ValueError naming the argument (not an
+    unpacking or KeyError from inside), before any work; iter_labels when called, not when iterated."""
+    import numpy as np
+    import pandas as pd
+
+    import ctbundle as cb
+
+    with pytest.raises(ValueError, match=re.escape(words)):
+        call(cb, pd, np)
 
 
 def test_summary_json_is_strict_json(tmp_path):

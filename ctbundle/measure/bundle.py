@@ -244,15 +244,12 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
 
 def _checked(tracks, voxel_size_mm, diameter_mm) -> tuple[pd.DataFrame, tuple[float, float, float], float]:
     """The tracks sorted by filament and z (a copy), the voxel size and the diameter, checked."""
-    from .._validation import RULES, check_number
+    from .._validation import RULES, check_number, check_table
     from ..io import parse_voxel_size
 
     if tracks is None or not len(tracks):
         raise ValueError("no tracks to measure")
-    missing = [c for c in ("filament", "z", "y", "x") if c not in getattr(tracks, "columns", ())]
-    if missing:
-        raise ValueError(f"tracks: no {', '.join(missing)} column(s); give the tracks of ctbundle.track_volume "
-                         f"(tracks.csv)")
+    check_table("tracks", tracks, ("filament", "z", "y", "x"), "the tracks of ctbundle.track_volume (tracks.csv)")
     spacing = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")
     d = check_number("diameter_mm", diameter_mm, RULES["diameter"], warn=False)
     tr = tracks.sort_values(["filament", "z"]).reset_index(drop=True).copy()
