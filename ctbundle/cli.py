@@ -101,25 +101,7 @@ def _open(args):
 
 
 def _cmd_info(args) -> int:
-    from .io import volume_percentiles
-
-    vol = _open(args)
-    dz, dy, dx = vol.voxel_size_mm
-    ez, ey, ex = vol.extent_mm
-    nbytes = int(np.prod(vol.shape)) * vol.dtype.itemsize
-    pct = volume_percentiles(vol.data)
-    rows = [
-        ("volume", str(vol.path)),
-        ("format", vol.format),
-        ("access", f"{vol.access} (memory-mapped: {'yes' if vol.memmapped else 'no'})"),
-        ("shape", f"z={vol.shape[0]} y={vol.shape[1]} x={vol.shape[2]} ({nbytes / 2**20:.1f} MiB)"),
-        ("dtype", str(vol.dtype)),
-        ("voxel size", f"dz={dz:.6g} dy={dy:.6g} dx={dx:.6g} mm (from {vol.voxel_size_source})"),
-        ("extent", f"z={ez:.4g} y={ey:.4g} x={ex:.4g} mm"),
-        ("intensity", "  ".join(f"p{q:g}={v:.6g}" for q, v in pct.items()) + " (subsampled)"),
-    ]
-    for label, value in rows:
-        print(f"{label:<12} {value}")
+    _print_lines(_open(args).describe())
     return 0
 
 
@@ -153,15 +135,7 @@ def _cmd_phantom(args) -> int:
     print(f"phantom      {out} (z={nz} y={ny} x={nx}, {truth.voxel_size_mm[0]:.4g} mm voxels, "
           f"{elapsed:.1f} s)")
     print(f"truth        {json_path.name}, {csv_path.name}")
-    print(f"geometry     n={params.n_filaments} theta={params.theta_deg:g} deg theta_c={truth.theta_c_deg:.1f} deg "
-          f"L={truth.length_mm:.2f} mm")
-    if truth.bundled:
-        print(f"bundle       {truth.packing}: L_B={truth.bundle_length_mm:.2f} mm "
-              f"Omega_B={truth.twist_rate_rad_per_mm:.4f} rad/mm R_g={truth.R_g_mm:.3f} mm "
-              f"R_min={truth.R_min_mm:.3f} mm R_max={truth.R_max_mm:.3f} mm")
-    else:
-        print(f"hyperboloid  before contact: closest approach {truth.R_g_mm:.3f} mm, "
-              f"alpha_f={truth.filaments.phi_deg.iloc[0]:.2f} deg")
+    _print_lines(truth.describe())
     return 0
 
 

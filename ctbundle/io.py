@@ -117,6 +117,24 @@ class Volume:
         """Physical size ``(z, y, x)`` in mm: number of voxels times voxel size."""
         return tuple(n * s for n, s in zip(self.shape, self.voxel_size_mm))  # type: ignore[return-value]
 
+    def describe(self) -> list[tuple[str, str]]:
+        """The volume as (label, text) lines: file, format, access, shape, voxel size, extent and the
+        intensity percentiles of a subsample (``ctbundle info`` prints them)."""
+        dz, dy, dx = self.voxel_size_mm
+        ez, ey, ex = self.extent_mm
+        nbytes = int(np.prod(self.shape)) * self.dtype.itemsize
+        pct = volume_percentiles(self.data)
+        return [
+            ("volume", str(self.path)),
+            ("format", self.format),
+            ("access", f"{self.access} (memory-mapped: {'yes' if self.memmapped else 'no'})"),
+            ("shape", f"z={self.shape[0]} y={self.shape[1]} x={self.shape[2]} ({nbytes / 2**20:.1f} MiB)"),
+            ("dtype", str(self.dtype)),
+            ("voxel size", f"dz={dz:.6g} dy={dy:.6g} dx={dx:.6g} mm (from {self.voxel_size_source})"),
+            ("extent", f"z={ez:.4g} y={ey:.4g} x={ex:.4g} mm"),
+            ("intensity", "  ".join(f"p{q:g}={v:.6g}" for q, v in pct.items()) + " (subsampled)"),
+        ]
+
 
 class SliceStack:
     """A read-only ``(z, y, x)`` array whose slices are decoded only when indexed.

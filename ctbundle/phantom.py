@@ -255,6 +255,20 @@ class PhantomTruth:
     warnings: tuple[str, ...] = ()
     fanout_gap_mm: float = float("nan")
 
+    def describe(self) -> list[tuple[str, str]]:
+        """The truth as (label, text) lines: the geometry, then the bundle or the hyperboloid
+        (``ctbundle phantom`` prints them)."""
+        lines = [("geometry", f"n={self.params.n_filaments} theta={self.params.theta_deg:g} deg "
+                              f"theta_c={self.theta_c_deg:.1f} deg L={self.length_mm:.2f} mm")]
+        if self.bundled:
+            lines.append(("bundle", f"{self.packing}: L_B={self.bundle_length_mm:.2f} mm "
+                                    f"Omega_B={self.twist_rate_rad_per_mm:.4f} rad/mm R_g={self.R_g_mm:.3f} mm "
+                                    f"R_min={self.R_min_mm:.3f} mm R_max={self.R_max_mm:.3f} mm"))
+        else:
+            lines.append(("hyperboloid", f"before contact: closest approach {self.R_g_mm:.3f} mm, "
+                                         f"alpha_f={self.filaments.phi_deg.iloc[0]:.2f} deg"))
+        return lines
+
     def centres_outside_clamps(self) -> pd.DataFrame:
         """True centres in the slices that show no clamp: what tracking is scored against."""
         keep = np.ones(len(self.centres), bool)
