@@ -27,7 +27,13 @@ SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsu
 # filaments.csv: one row per filament (analyze)
 FILAMENT_COLUMNS = ["filament", "r_mm", "phi_deg", "phi_ellipse_deg", "alpha_deg", "alpha_low_deg", "alpha_high_deg",
                     "mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm", "r_core_mm",
-                    "r_entry_mm", "eq2_residual_deg", "phi_predicted_deg", "alpha_predicted_deg"]
+                    "r_entry_mm", "eq2_residual_deg", "phi_predicted_deg", "alpha_predicted_deg",
+                    # each fan-out (low and high end): the straight line's inclination, the mean curvature, the
+                    # region used along the axis, why it has no alpha, whether it was left out as an outlier
+                    "alpha_low_line_deg", "alpha_high_line_deg", "fanout_low_curvature_per_mm",
+                    "fanout_high_curvature_per_mm", "fanout_low_s_start_mm", "fanout_low_s_end_mm",
+                    "fanout_high_s_start_mm", "fanout_high_s_end_mm", "alpha_low_reason", "alpha_high_reason",
+                    "alpha_low_outlier", "alpha_high_outlier"]
 MIGRATION_COLUMNS = ["filament", "mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm"]
 # profiles.csv: one row per slice (analyze)
 PROFILE_COLUMNS = ["z", "s_mm", "n", "R_g_mm", "R_min_mm", "R_max_mm", "contacts", "region"]

@@ -76,6 +76,9 @@ class PhantomParams:
     migration_amplitude_mm, migration_wavelength_mm : slow radial migration in
         the bundle, ``r_i(s) = r_i + A sin(2 pi s / lambda + phase_i)`` (the
         amplitude is capped at 0.8 r_i so that no filament crosses the axis).
+    fanout_bend_mm : each fan-out pushed aside, as by its neighbours, by up to this much at its middle
+        (:func:`ctbundle.phantom_geometry.bend_fanouts`): curved fan-outs, whose mean local inclination
+        differs from a straight line's.
 
     Scanner frame
     -------------
@@ -122,6 +125,7 @@ class PhantomParams:
     packing: str = "auto"
     migration_amplitude_mm: float = 0.0
     migration_wavelength_mm: float = 20.0
+    fanout_bend_mm: float = 0.0
     tilt_deg: float = 0.0
     tilt_azimuth_deg: float = 0.0
     offset_mm: tuple[float, float] = (0.0, 0.0)
@@ -154,6 +158,7 @@ class PhantomParams:
         check("max_inclination_deg", self.max_inclination_deg is None or 0 < self.max_inclination_deg < 85,
               "None or between 0 and 85 degrees")
         check("migration_amplitude_mm", self.migration_amplitude_mm >= 0, ">= 0")
+        check("fanout_bend_mm", np.isfinite(self.fanout_bend_mm) and 0 <= self.fanout_bend_mm <= 10, "0 to 10 mm")
         check("tilt_deg", 0 <= abs(self.tilt_deg) < 45, "between -45 and 45 degrees")
         check("clamp_thickness_mm", self.clamp_thickness_mm >= 0, ">= 0")
         check("cnr", self.cnr is None or self.cnr > 0, "positive or None")
@@ -416,7 +421,7 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
         rng=rng)
     fov = _field_of_view(params, g.L)
     _check_size(params, fov, spacing)
-    lines, sep = _centrelines_in_view(params, g, fov, found_warnings)
+    lines, sep = _centrelines_in_view(params, g, fov, found_warnings, rng)
 
     # ---- the scanner's frame, the truth's centres, the rendered and degraded volume
     frame = _scanner_frame(params, lines, fov)
@@ -446,14 +451,16 @@ def _field_of_view(params: PhantomParams, length_mm: float) -> tuple[float, floa
     return fov
 
 
-def _centrelines_in_view(params: PhantomParams, g, fov, found_warnings: list):
+def _centrelines_in_view(params: PhantomParams, g, fov, found_warnings: list, rng):
     """The filaments' centrelines sampled at a quarter voxel over the field of view (and a margin), the
-    fan-outs bent apart where they would overlap; and the closest approach of the axes in the bundle."""
+    fan-outs pushed aside by ``fanout_bend_mm`` and bent apart where they would overlap; and the closest
+    approach of the axes in the bundle."""
     d = params.diameter_mm
     step = min(params.voxel_size) / 4.0
     # fan-outs bent apart where they would overlap in the image (a tilt moves its ends by R_0 sin(tilt))
     margin = d + params.clamp_radius_mm * np.sin(np.radians(params.tilt_deg))
-    lines = geometry.separate_fanouts(geometry.sample_centrelines(g, step), g, (fov[0] - margin, fov[1] + margin))
+    lines = geometry.bend_fanouts(geometry.sample_centrelines(g, step), g, params.fanout_bend_mm, rng)
+    lines = geometry.separate_fanouts(lines, g, (fov[0] - margin, fov[1] + margin))
     sep = geometry.min_separation(lines, region=1) if g.bundled else float("nan")
     if g.bundled and sep < 0.7 * d:
         found_warnings.append(f"filament axes come within {sep:.2f} mm (d = {d} mm) in the bundle: "

@@ -484,6 +484,36 @@ def separate_fanouts(lines: Centrelines, g: BundleGeometry, s_range) -> Centreli
     return replace(lines, points=points, tangents=tangents, radius=[np.hypot(p[:, 1], p[:, 2]) for p in points])
 
 
+def bend_fanouts(lines: Centrelines, g: BundleGeometry, amplitude_mm: float, rng) -> Centrelines:
+    """The fan-outs pushed aside, as by their neighbours: each bent sideways (along the azimuth at its
+    middle) by ``amplitude_mm * sin(pi u)``, ``u`` running from 0 where it leaves the bundle (past the
+    rounded junction) to 1 at the clamp, to a side drawn from ``rng`` per fan-out; exits and clamp points
+    stay where they were. A bend of 1 mm over a 40 mm fan-out curves it by up to 0.006 /mm, and its mean
+    local inclination differs from that of the line through its visible part by up to about 1 deg.
+    Tangents follow the bent paths. Nothing changes (and ``rng`` is not drawn from) for a zero
+    amplitude or before contact."""
+    if not amplitude_mm or not g.bundled:
+        return lines
+    points, tangents = [], []
+    for i, (pts, tan, reg) in enumerate(zip(lines.points, lines.tangents, lines.region)):
+        pts, disp = pts.copy(), np.zeros((len(pts), 2))
+        lo, hi = g.exits(i)
+        for code, start, end in ((0, lo - 3.0 * g.junction_mm, -g.L / 2.0), (2, hi + 3.0 * g.junction_mm, g.L / 2.0)):
+            sel = (reg == code) & ((pts[:, 0] - start) * (end - start) >= 0)
+            if not sel.any() or start == end:
+                continue
+            u = np.clip((pts[sel, 0] - start) / (end - start), 0.0, 1.0)
+            mid = pts[sel][np.argmin(np.abs(u - 0.5)), 1:]
+            side = np.array([-mid[1], mid[0]]) / max(float(np.hypot(*mid)), 1e-12)
+            disp[sel] = (rng.choice([-1.0, 1.0]) * amplitude_mm * np.sin(np.pi * u))[:, None] * side
+        pts[:, 1:] += disp
+        t = tan / tan[:, :1]
+        t[:, 1:] += np.gradient(disp, pts[:, 0], axis=0)
+        points.append(pts)
+        tangents.append(t / np.linalg.norm(t, axis=1, keepdims=True))
+    return replace(lines, points=points, tangents=tangents, radius=[np.hypot(p[:, 1], p[:, 2]) for p in points])
+
+
 def _round_junctions(pts, tan, junctions, width):
     """Bend the path smoothly where a straight fan-out meets the helix, as a stiff filament does.
 

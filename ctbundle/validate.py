@@ -537,8 +537,10 @@ def score_bundle(measurement, truth) -> dict:
     """Errors of a :class:`ctbundle.measure.BundleMeasurement` against a phantom's truth.
 
     Radii and inclinations are compared with the true centres in the measured central slice
-    (filaments matched there by position); alpha with each true fan-out's exact inclination;
-    Ybar and D with the same statistics of the true centres over the true bundle region.
+    (filaments matched there by position); each fan-out's alpha with the true filament's mean
+    inclination over the same slices (:func:`truth_fanout_alphas`; ``alpha_err_deg`` the largest
+    error, ``alpha_f_err_deg`` that of the mean over the fan-outs alpha_f averages); Ybar and D with
+    the same statistics of the true centres over the true bundle region.
     """
     m, t = measurement, truth
     out = {}
@@ -555,13 +557,10 @@ def score_bundle(measurement, truth) -> dict:
     fil = m.filaments.set_index("filament")
     out["phi_err_deg"] = float(max(abs(fil.phi_deg[k] - true_phi[v]) for k, v in to_true.items()))
     tf = t.filaments.set_index("filament")
-    errs = []
-    for k, v in to_true.items():
-        for side in ("low", "high"):
-            a = fil[f"alpha_{side}_deg"].get(k, np.nan)
-            if np.isfinite(a):
-                errs.append(abs(a - tf[f"alpha_{side}_deg"][v]))
-    out["alpha_err_deg"] = float(max(errs)) if errs else np.nan
+    alphas = truth_fanout_alphas(m, t, to_true)
+    used = alphas[~alphas.outlier]
+    out["alpha_err_deg"] = float((alphas.alpha_deg - alphas.true_deg).abs().max()) if len(alphas) else np.nan
+    out["alpha_f_err_deg"] = float(abs(used.alpha_deg.mean() - used.true_deg.mean())) if len(used) else np.nan
     out["tilt_err_deg"] = abs(m.tilt_deg - t.tilt_deg)
     if t.bundled and m.region is not None:
         # the length over which every filament is in the helix: the phantom's L_B, unless even the
@@ -580,6 +579,32 @@ def score_bundle(measurement, truth) -> dict:
     out["bundle_found"] = m.region is not None
     out["bundled"] = bool(t.bundled)
     return out
+
+
+def truth_fanout_alphas(measurement, truth, to_true: dict) -> pd.DataFrame:
+    """Each measured fan-out's alpha beside the true filament's mean inclination over the same slices.
+
+    ``to_true`` maps measured filament ids to true ones. One row per fan-out with an alpha:
+    ``filament, end, alpha_deg, true_deg, outlier``; the slices are those of the measured fan-out
+    region (its rows of ``tracks`` within ``fanout_<end>_s_start_mm`` .. ``_s_end_mm``), where the
+    true centres lie (the truth's ``inclination_deg`` is the local tangent's angle to the true axis).
+    """
+    tr, fil = measurement.tracks, measurement.filaments.set_index("filament")
+    true = truth.centres.set_index(["filament", "z"]).inclination_deg
+    rows = []
+    for k, v in to_true.items():
+        ft = tr[tr.filament == k]
+        for end in ("low", "high"):
+            a = fil[f"alpha_{end}_deg"].get(k, np.nan)
+            if not np.isfinite(a):
+                continue
+            lo, hi = fil[f"fanout_{end}_s_start_mm"][k], fil[f"fanout_{end}_s_end_mm"][k]
+            zs = ft.z[(ft.s_mm >= lo) & (ft.s_mm <= hi)].to_numpy(int)
+            values = [true[(v, z)] for z in zs if (v, z) in true.index]
+            rows.append(dict(filament=int(k), end=end, alpha_deg=float(a),
+                             true_deg=float(np.mean(values)) if values else np.nan,
+                             outlier=bool(fil[f"alpha_{end}_outlier"][k])))
+    return pd.DataFrame(rows, columns=["filament", "end", "alpha_deg", "true_deg", "outlier"])
 
 
 def bundle_cases() -> list[dict]:

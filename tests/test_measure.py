@@ -6,13 +6,15 @@ import warnings
 import numpy as np
 import pandas as pd
 import pytest
+from scipy.optimize import linear_sum_assignment
 
+from ctbundle._findings import CtbundleWarning
 from ctbundle.analyze import FILAMENT_COLUMNS, analyze_volume
 from ctbundle.cli import main
 from ctbundle.io import write_volume
 from ctbundle.measure import measure_bundle
 from ctbundle.phantom import PhantomParams, make_phantom
-from ctbundle.validate import BUNDLE_TARGETS, score_bundle, score_model_comparison, truth_torque_Nmm
+from ctbundle.validate import BUNDLE_TARGETS, score_bundle, score_model_comparison, truth_fanout_alphas, truth_torque_Nmm
 
 from common import quiet
 
@@ -237,3 +239,69 @@ def test_measure_bundle_names_a_bad_argument(call, words):
 
     with pytest.raises(ValueError, match=words):
         call(measure_bundle)
+
+
+# -- the fan-outs: alpha as the paper measures it, the reasons for missing ones, outliers
+
+
+def _truth_alpha_errors(m, truth):
+    """Each measured fan-out's alpha less the true mean inclination over the same slices (deg)."""
+    tc = truth.centres[truth.centres.z == m.central_z]
+    mc = m.tracks[m.tracks.z == m.central_z]
+    dist = np.hypot(mc.y.to_numpy()[:, None] - tc.y.to_numpy()[None], mc.x.to_numpy()[:, None] - tc.x.to_numpy()[None])
+    rows, cols = linear_sum_assignment(dist)
+    table = truth_fanout_alphas(m, truth, dict(zip(mc.filament.to_numpy()[rows], tc.filament.to_numpy()[cols])))
+    return table.alpha_deg - table.true_deg
+
+
+def test_curved_fan_outs_give_the_mean_local_inclination():
+    """Fan-outs pushed aside by 2 mm: alpha (the mean local inclination) within 1 deg of the truth's mean
+    over the same slices, while the straight line's inclination and the curvature show the bend."""
+    params, volume, truth = _phantom(n_filaments=8, theta_deg=720.0, fanout_bend_mm=2.0, voxel_size_mm=0.25,
+                                     clamp_thickness_mm=0.0)
+    m = quiet(analyze_volume, volume, truth.voxel_size_mm, n_filaments=8, diameter_mm=2.5).bundle
+    errors = _truth_alpha_errors(m, truth)
+    assert len(errors) >= 12 and errors.abs().max() < 1.0          # measured 2026-12-17: 0.1 deg
+    fil = m.filaments
+    assert np.nanmax(np.abs(fil.alpha_low_line_deg - fil.alpha_low_deg)) > 0.5   # the line differs on a bend
+    assert np.nanmax(fil.fanout_low_curvature_per_mm) > 0.01
+    assert (fil.fanout_low_s_end_mm < m.region.s_start_mm).all() or fil.fanout_low_s_end_mm.isna().any()
+    assert m.alpha_f_count == errors.size and "fanout_outlier" not in m.flags
+
+
+def test_a_fan_out_that_misses_the_clamp_ring_is_flagged_and_left_out(tilted8):
+    """One fan-out bent towards the axis (as a track that followed the bundle would be): flagged by name,
+    and alpha_f and its spread stay what the other fan-outs give."""
+    params, _, truth = tilted8
+    centres = truth.centres_outside_clamps()[["filament", "z", "y", "x", "region"]].copy()
+    clean = measure_bundle(centres, truth.voxel_size_mm, params.diameter_mm)
+    low = (centres.filament == 3) & (centres.region == "fanout_low")
+    exit_row = centres[low].z.idxmax()                       # where its low fan-out leaves the bundle
+    for c in ("y", "x"):                                      # 40% of its outward slope: about 19 deg
+        centres.loc[low, c] = centres.loc[exit_row, c] + (centres.loc[low, c] - centres.loc[exit_row, c]) / 2.5
+    with pytest.warns(CtbundleWarning, match=r"filament 3, low end: its fan-out .* left out of alpha_f"):
+        m = measure_bundle(centres, truth.voxel_size_mm, params.diameter_mm)
+    assert "fanout_outlier" in m.flags and [(o["filament"], o["end"]) for o in m.fanout_outliers] == [(3, "low")]
+    assert m.filaments.set_index("filament").alpha_low_outlier[3]
+    assert m.alpha_f_count == clean.alpha_f_count - 1
+    others = np.r_[clean.filaments.alpha_high_deg, clean.filaments.alpha_low_deg[clean.filaments.filament != 3]]
+    assert m.alpha_f_deg == pytest.approx(np.nanmean(others), abs=1e-9)
+    assert m.alpha_f_spread_deg == pytest.approx(np.nanstd(others), abs=1e-9)
+    assert m.summary()["fanout_outliers"][0]["filament"] == 3
+
+
+def test_a_missing_alpha_says_why():
+    """Fan-outs beyond the scan's ends are out of view; fan-outs that leave the image at its side first
+    are cut by its edge; alpha_f says how many fan-outs it averages."""
+    params, volume, truth = _phantom(n_filaments=8, theta_deg=720.0, voxel_size_mm=0.3, clamp_thickness_mm=0.0,
+                                     fov_mm=(-30.0, 22.0), crop_fraction=0.4, length_mm=80.0)
+    result = quiet(analyze_volume, volume, truth.voxel_size_mm, n_filaments=8, diameter_mm=2.5,
+                   allow_incomplete=True)
+    m = result.bundle
+    reasons = pd.concat([m.filaments.alpha_low_reason, m.filaments.alpha_high_reason])
+    assert set(reasons) - {""} <= {"fanout_out_of_view", "cut_by_image_edge", "fanout_too_short"}
+    assert (m.filaments.alpha_low_reason == "cut_by_image_edge").any()
+    assert m.alpha_f_count + sum(m.alpha_f_missing.values()) == 2 * 8 - len(m.fanout_outliers)
+    assert np.isfinite(m.filaments.alpha_low_deg).sum() == (m.filaments.alpha_low_reason == "").sum()
+    described = " ".join(text for _, text in m.describe())
+    assert f"over {m.alpha_f_count} of 16 fan-outs" in described and "none measured:" in described

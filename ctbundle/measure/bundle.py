@@ -17,7 +17,8 @@ from .._describe import fmt
 from .._findings import issue
 from .axis import axis_and_region, radial_offsets
 from .contacts import contacts_per_slice, touching_pairs
-from .fanout import alpha_statistics, clamp_length, entry_radius, fanout_alphas, predicted_alpha_deg
+from .fanout import (OUTLIER_MARGIN_MM, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
+                     fanout_outliers, missing_alphas, predicted_alpha_deg)
 from .inclination import EQ2_RELATIVE_SE, ellipse_estimates, inclination_deg, path_tangents, twist_rate
 from .migration import migration_statistics
 from .radial import at_central_section, central_radii, central_section, radial_profiles
@@ -38,7 +39,10 @@ class BundleMeasurement:
     R_g_mm, R_min_mm, R_max_mm : at the central cross-section.
     twist_rate_rad_per_mm, twist_rate_se_rad_per_mm : Omega_B of Eq. (2) and its standard error.
     predicted_twist_rate_rad_per_mm : (theta - theta_c) / L_B when theta and theta_c are given.
-    alpha_f_deg, alpha_f_spread_deg : mean and standard deviation of the fan-out inclinations.
+    alpha_f_deg, alpha_f_spread_deg : mean and standard deviation of the fan-outs' inclinations (each the
+        mean local inclination over its region in view), outliers left out; ``alpha_f_count`` how many
+        fan-outs that is, ``alpha_f_missing`` how many had none, by reason, ``fanout_outliers`` the ones
+        left out (filament, end, alpha, the neighbours' median, Eq. (9)'s where known).
     length_mm : clamp-to-clamp distance L from the fan-outs (with the clamp radius), else None.
     contacts_mean_per_section : mean number of touching pairs per cross-section in the bundle.
     tracks : the input tracks with ``s_mm, r_mm, phi_deg, region`` added.
@@ -71,6 +75,9 @@ class BundleMeasurement:
     contacts: pd.DataFrame = field(repr=False)
     warnings: tuple[str, ...] = ()
     flags: tuple[str, ...] = ()
+    alpha_f_count: int = 0
+    alpha_f_missing: dict = field(default_factory=dict)
+    fanout_outliers: tuple[dict, ...] = ()
 
     def summary(self) -> dict:
         """The JSON summary: the keys of ``summary.json``."""
@@ -82,6 +89,7 @@ class BundleMeasurement:
             fil.append({"filament": int(r.filament), "r_mm": num(r.r_mm), "phi_deg": num(r.phi_deg),
                         "phi_ellipse_deg": num(r.phi_ellipse_deg), "alpha_deg": num(r.alpha_deg),
                         "alpha_low_deg": num(r.alpha_low_deg), "alpha_high_deg": num(r.alpha_high_deg),
+                        "alpha_low_reason": r.alpha_low_reason or None, "alpha_high_reason": r.alpha_high_reason or None,
                         "migration": {"mean_position": num(r.mean_position), "rms_deviation": num(r.rms_deviation),
                                       "intensity_per_mm": num(r.intensity_per_mm),
                                       "frequency_per_mm": num(r.frequency_per_mm)}})
@@ -98,6 +106,8 @@ class BundleMeasurement:
             "twist_rate_se_rad_per_mm": num(self.twist_rate_se_rad_per_mm),
             "predicted_twist_rate_rad_per_mm": num(self.predicted_twist_rate_rad_per_mm),
             "alpha_f_deg": num(self.alpha_f_deg), "alpha_f_spread_deg": num(self.alpha_f_spread_deg),
+            "alpha_f_count": int(self.alpha_f_count), "fanouts": 2 * int(self.n_filaments),
+            "alpha_f_missing": dict(self.alpha_f_missing), "fanout_outliers": [dict(o) for o in self.fanout_outliers],
             "length_mm": num(self.length_mm),
             "filaments": fil,
             "contacts": {"mean_per_section": num(self.contacts_mean_per_section)},
@@ -122,8 +132,16 @@ class BundleMeasurement:
                 line += f" (predicted (theta - theta_c)/L_B = {self.predicted_twist_rate_rad_per_mm:.4f})"
             lines.append(("Eq. (2)", line))
         lines.append(("fan-outs", f"alpha_f = {fmt(self.alpha_f_deg, '.2f', ' deg')} "
-                                  f"(spread {fmt(self.alpha_f_spread_deg, '.2f')})"
+                                  f"(spread {fmt(self.alpha_f_spread_deg, '.2f', ' deg')}) over "
+                                  f"{self.alpha_f_count} of {2 * self.n_filaments} fan-outs"
                                   + (f", L = {self.length_mm:.2f} mm" if self.length_mm is not None else "")))
+        missing = ", ".join(f"{k} {v}" for k, v in self.alpha_f_missing.items())
+        if missing or self.fanout_outliers:
+            lines.append(("", "; ".join(part for part in (
+                f"none measured: {missing}" if missing else "",
+                "left out as outliers: " + ", ".join(f"filament {o['filament']} {o['end']}"
+                                                      for o in self.fanout_outliers)
+                if self.fanout_outliers else "") if part)))
         fil = self.filaments
         if "rms_deviation" in fil and fil.rms_deviation.notna().any():
             lines.append(("migration", f"mean Ybar {fil.mean_position.mean():.3f}, "
@@ -136,7 +154,8 @@ class BundleMeasurement:
 
 def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, cross_sections=None,
                    theta_deg: float | None = None, theta_c_deg: float | None = None,
-                   clamp_radius_mm: float | None = None, contact_tolerance: float = 0.05) -> BundleMeasurement:
+                   clamp_radius_mm: float | None = None, contact_tolerance: float = 0.05,
+                   quality: pd.DataFrame | None = None) -> BundleMeasurement:
     """Measure twist axis, bundle region, radii, inclinations, Eq. (2), fan-outs, migration and contacts.
 
     Parameters
@@ -156,6 +175,9 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         R_0, for L and the Eq. (9) comparison.
     contact_tolerance : float
         Axes within (1 + tolerance) d touch.
+    quality : DataFrame, optional
+        The tracking's ``quality`` table (``filament, end_low, end_high``): why each track ends, for the
+        reason a fan-out has no inclination (``cut_by_image_edge``, ``fanout_out_of_view``).
 
     Returns
     -------
@@ -203,10 +225,9 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     prof_in = profiles[profiles.region == "bundle"] if region is not None else profiles.iloc[0:0]
     contacts_mean = float(prof_in.contacts.mean()) if len(prof_in) else 0.0
     at_c = at_central_section(tr, d)
-    fil = _filament_table(tr, ids, region, at_c, ellipse_estimates(tr, tangents, direction, central_z, cross_sections),
-                          direction, point, spacing, d, profiles, clamp_radius_mm)
-    alpha_f, alpha_spread = alpha_statistics(fil)
-    fil["alpha_deg"] = fil[["alpha_low_deg", "alpha_high_deg"]].mean(axis=1, skipna=True)
+    fil, lines = _filament_table(tr, ids, region, at_c,
+                                 ellipse_estimates(tr, tangents, direction, central_z, cross_sections), direction, point,
+                                 spacing, d, profiles, clamp_radius_mm, tangents, _track_ends(quality))
     omega = omega_se = omega_pred = None
     if region is not None:
         omega, omega_se = twist_rate(fil.r_core_mm, fil.tan_phi_core)
@@ -218,17 +239,30 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
                 math.radians(theta_deg), math.radians(theta_c_deg), region.length_mm, fil.r_core_mm))
     fil = fil.merge(migration_statistics(tr, d, dz), on="filament", how="left")
 
-    # -- clamp-to-clamp length and Eq. (9) / hyperboloid prediction
-    length_mm = clamp_length(fil) if clamp_radius_mm is not None else None
+    # -- fan-outs: those whose lines miss the clamp ring the others reach are outliers, left out of alpha_f, its
+    # spread and L; then L and Eq. (9) / the hyperboloid's prediction
+    for col in ("r_core_mm", "r_entry_mm", "tan_phi_core", "s_clamp_low_mm", "s_clamp_high_mm"):
+        if col not in fil:
+            fil[col] = np.nan
+    outliers = fanout_outliers(fil, lines, point, direction, clamp_radius_mm)
+    length_mm = clamp_length(fil, outliers) if clamp_radius_mm is not None else None
     if length_mm is not None:
         predicted = predicted_alpha_deg(fil, region, length_mm, clamp_radius_mm, theta_deg)
         if predicted is not None:
             fil["alpha_predicted_deg"] = predicted
-    for col in ("r_core_mm", "r_entry_mm", "tan_phi_core", "s_clamp_low_mm", "s_clamp_high_mm"):
-        if col not in fil:
-            fil[col] = np.nan
+    for end in ("low", "high"):
+        fil[f"alpha_{end}_outlier"] = [(int(f), end) in {(o[0], o[1]) for o in outliers} for f in fil.filament]
+    kept = fil[["alpha_low_deg", "alpha_high_deg"]].where(~fil[["alpha_low_outlier", "alpha_high_outlier"]].to_numpy())
+    fil["alpha_deg"] = kept.mean(axis=1, skipna=True)
+    alpha_f, alpha_spread, alpha_count = alpha_statistics(fil, [(o[0], o[1]) for o in outliers])
 
     found, flags = _findings(omega, omega_se, region, per_slice_contacts, d, len(at_c), len(ids), central_z)
+    for fid, end, alpha, near, r_k, ring in outliers:
+        if "fanout_outlier" not in flags:
+            flags.append("fanout_outlier")
+        found.append(f"filament {fid}, {end} end: its fan-out ({alpha:.2f} deg; the others' median {near:.2f} deg) "
+                     f"passes {r_k:.1f} mm from the axis at the clamp plane, where the others reach the ring at "
+                     f"{ring:.1f} mm (more than {OUTLIER_MARGIN_MM:g} mm off): left out of alpha_f, its spread and L")
     issue(found)
     radii = central_radii(at_c)
     return BundleMeasurement(
@@ -239,7 +273,10 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         twist_rate_rad_per_mm=omega, twist_rate_se_rad_per_mm=omega_se,
         predicted_twist_rate_rad_per_mm=omega_pred, alpha_f_deg=alpha_f, alpha_f_spread_deg=alpha_spread,
         length_mm=length_mm, contacts_mean_per_section=contacts_mean, tracks=tr, filaments=fil,
-        profiles=profiles, contacts=contacts, warnings=tuple(found), flags=tuple(flags))
+        profiles=profiles, contacts=contacts, warnings=tuple(found), flags=tuple(flags), alpha_f_count=alpha_count,
+        alpha_f_missing=missing_alphas(fil),
+        fanout_outliers=tuple({"filament": f, "end": e, "alpha_deg": a, "others_median_deg": m,
+                               "radius_at_clamp_mm": r_k, "clamp_ring_mm": ring} for f, e, a, m, r_k, ring in outliers))
 
 
 def _checked(tracks, voxel_size_mm, diameter_mm) -> tuple[pd.DataFrame, tuple[float, float, float], float]:
@@ -262,11 +299,11 @@ def _checked(tracks, voxel_size_mm, diameter_mm) -> tuple[pd.DataFrame, tuple[fl
     return tr, spacing, d
 
 
-def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles,
-                    clamp_radius_mm) -> pd.DataFrame:
+def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles, clamp_radius_mm,
+                    tangents, track_ends) -> tuple[pd.DataFrame, dict]:
     """One row per filament: r and phi at the central cross-section, the ellipse's phi, in a bundle the
     mean r and tan(phi) over its central half (for Eq. (2)) and the entry radius, and the fan-outs."""
-    rows = []
+    rows, lines = [], {}
     core = None
     if region is not None:
         half = 0.25 * (region.s_end_mm - region.s_start_mm)
@@ -280,9 +317,19 @@ def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d
             row["r_core_mm"] = float(fc.r_mm.mean()) if len(fc) else np.nan
             row["tan_phi_core"] = float(np.tan(np.radians(fc.phi_deg)).mean()) if len(fc) else np.nan
             row["r_entry_mm"] = entry_radius(ft, region, d)
-        row.update(fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm))
+        fanouts, fitted = fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm,
+                                        tangents[ft.index.to_numpy()], track_ends.get(int(fid)))
+        row.update(fanouts)
+        lines.update({(int(fid), end): line for end, line in fitted.items()})
         rows.append(row)
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows), lines
+
+
+def _track_ends(quality) -> dict:
+    """{filament: {"low": why its track ends at low z, "high": ...}} from a tracking's quality table."""
+    if quality is None or not {"filament", "end_low", "end_high"} <= set(quality.columns):
+        return {}
+    return {int(r.filament): {"low": r.end_low, "high": r.end_high} for r in quality.itertuples()}
 
 
 def _findings(omega, omega_se, region, per_slice_contacts, d, n_central, n, central_z) -> tuple[list[str], list[str]]:

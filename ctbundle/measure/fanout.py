@@ -1,11 +1,28 @@
 """The fan-outs: each filament's inclination alpha_i beyond the bundle, the clamps and L, Eq. (9).
 
-A straight line is fitted to each filament's centres in each fan-out (beyond the bundle end and
-at least a diameter outside the bundle radius); alpha is its angle to the axis, alpha_f the mean
-over filaments and ends. With the clamp radius R_0, the clamp planes are where the fan-out lines
-reach r = R_0 (their mean over filaments), L their distance, and Eq. (9)
-tan(alpha_i) = 2 sqrt(R_0^2 - r_i^2) / (L - L_B) is compared. Before contact the whole path is the
-straight line, compared with tan(alpha_f) = 2 R_0 sin(theta/2) / L.
+The fan-out region of a filament's end is where its centres lie beyond the bundle end and at least a
+diameter outside the bundle radius, in view. There, as the paper defines it:
+
+* ``alpha_<end>_deg``: the mean local inclination, the mean over the region of the angle between
+  the path's tangent (``phi_deg`` of the tracks) and the twist axis;
+* beside it ``alpha_<end>_line_deg``, the inclination of a straight line fitted to the region's
+  centres, and ``fanout_<end>_curvature_per_mm``, the mean curvature (the turn of the tangent
+  between the region's first and last fifth over the arc between them): where a fan-out curves
+  (pushed aside by its neighbours) the two inclinations differ, by about 1 deg at 0.005 /mm;
+* ``fanout_<end>_s_start_mm`` / ``_s_end_mm``: the region used, along the axis;
+* ``alpha_<end>_reason`` where no inclination is measured: ``fanout_out_of_view`` (the scan ends
+  before the fan-out separates from the bundle), ``cut_by_image_edge`` (the filament leaves the
+  image at its side first), ``fanout_too_short`` (fewer than ``MIN_FANOUT_ROWS`` centres).
+
+A fan-out whose straight line misses the clamp ring that the other fan-outs of its end reach (by
+more than ``OUTLIER_MARGIN_MM``, at the plane where they come closest to one radius: R_0 when given)
+is an outlier (:func:`fanout_outliers`): flagged, named in the warnings, and left out of alpha_f,
+its spread and L. alpha_f is the mean over the other measured fan-outs, with their number.
+
+With the clamp radius R_0, the clamp planes are where the fan-outs' straight lines reach r = R_0
+(their mean over filaments), L their distance, and Eq. (9) tan(alpha_i) = 2 sqrt(R_0^2 - r_i^2) /
+(L - L_B) is compared. Before contact the whole path is the fan-out (a straight generator of the
+hyperboloid), compared with tan(alpha_f) = 2 R_0 sin(theta/2) / L.
 """
 
 from __future__ import annotations
@@ -17,21 +34,102 @@ import pandas as pd
 
 from .. import model
 
+# a fan-out needs this many centres in its region to have an inclination
+MIN_FANOUT_ROWS = 5
+# a fan-out whose straight line passes further than this from the clamp ring the others reach is an outlier
+OUTLIER_MARGIN_MM = 3.0
+ENDS = ("low", "high")
 
-def alpha_statistics(fil: pd.DataFrame) -> tuple[float | None, float | None]:
-    """alpha_f and its spread (deg): mean and standard deviation over every filament's ends that have an
-    inclination (None without one; the spread None with fewer than two)."""
-    alphas = fil[["alpha_low_deg", "alpha_high_deg"]].to_numpy().ravel()
-    alphas = alphas[np.isfinite(alphas)]
+
+def alpha_statistics(fil: pd.DataFrame, outliers=()) -> tuple[float | None, float | None, int]:
+    """alpha_f and its spread (deg): mean and standard deviation over the fan-outs that have an
+    inclination, but for the ``outliers`` ((filament, end) pairs); and how many fan-outs that is
+    (alpha_f None without one, the spread None with fewer than two)."""
+    skip = set(outliers)
+    alphas = np.array([a for fid, lo, hi in zip(fil.filament, fil.alpha_low_deg, fil.alpha_high_deg)
+                       for end, a in (("low", lo), ("high", hi)) if np.isfinite(a) and (int(fid), end) not in skip])
     alpha_f = float(alphas.mean()) if len(alphas) else None
     spread = float(alphas.std()) if len(alphas) > 1 else None
-    return alpha_f, spread
+    return alpha_f, spread, int(len(alphas))
 
 
-def clamp_length(fil: pd.DataFrame) -> float | None:
+def fanout_outliers(fil: pd.DataFrame, lines: dict, point, direction, clamp_radius_mm=None,
+                    margin_mm: float = OUTLIER_MARGIN_MM) -> list[tuple]:
+    """The fan-outs whose straight lines miss the clamp ring the others reach.
+
+    Every fan-out of one end runs to the same clamp: a ring of radius R_0 in one plane. At that plane
+    (where the fan-outs' lines lie closest to one radius: ``clamp_radius_mm`` when given, else their
+    median) a fan-out whose line passes more than ``margin_mm`` from the ring disagrees with its
+    neighbours and with the geometry Eq. (9) rests on. (Comparing inclinations directly would flag
+    true ones: an inner filament leaves the bundle later and rises more steeply, 60 deg against its
+    neighbours' 40-44 deg on an n = 8 phantom.) Needs three measured fan-outs at an end.
+
+    ``lines``: ``{(filament, end): (point, direction)}`` in mm; ``point``, ``direction``: the twist
+    axis. Returns ``(filament, end, alpha_deg, neighbours' median alpha, radius of its line at the
+    clamp plane, the ring's radius)`` for each outlier.
+
+    >>> axis, centre = np.array([1.0, 0.0, 0.0]), np.zeros(3)
+    >>> ring = [np.array([-60.0, 20 * np.cos(a), 20 * np.sin(a)]) for a in np.linspace(0, 6, 6)]
+    >>> starts = [np.array([-20.0, 4 * np.cos(a), 4 * np.sin(a)]) for a in np.linspace(0, 6, 6)]
+    >>> lines = {(k, "low"): (b, (a - b) / np.linalg.norm(a - b)) for k, (a, b) in enumerate(zip(ring, starts))}
+    >>> lines[2, "low"] = (starts[2], np.array([-1.0, 0.1, 0.0]) / np.hypot(1, 0.1))  # 5.7 deg: misses the ring
+    >>> fil = pd.DataFrame({"filament": range(6), "alpha_low_deg": 24.0, "alpha_high_deg": np.nan})
+    >>> [(f, end) for f, end, *_ in fanout_outliers(fil, lines, centre, axis)]
+    [(2, 'low')]
+    """
+    out = []
+    for end in ENDS:
+        keys = [k for k in lines if k[1] == end]
+        if len(keys) < 3:
+            continue
+        p0 = np.array([lines[k][0] for k in keys])
+        u = np.array([lines[k][1] for k in keys])
+        s0 = (p0 - point) @ direction
+        far = s0.min() if end == "low" else s0.max()
+        grid = far + (-1.0 if end == "low" else 1.0) * np.arange(0.0, 300.0, 0.5)
+        radii = np.array([_radius_at(p, v, point, direction, grid) for p, v in zip(p0, u)])   # (fan-outs, grid)
+        ring = np.nanmedian(radii, axis=0) if clamp_radius_mm is None else np.full(len(grid), float(clamp_radius_mm))
+        with np.errstate(invalid="ignore"):
+            miss = np.nanmedian(np.abs(radii - ring), axis=0)
+        if not np.isfinite(miss).any():
+            continue
+        at = int(np.nanargmin(miss))
+        alpha = fil.set_index("filament")[f"alpha_{end}_deg"]
+        for (fid, _), r_k in zip(keys, radii[:, at]):
+            if np.isfinite(r_k) and abs(r_k - ring[at]) <= margin_mm:
+                continue
+            others = [alpha[f] for f, e in keys if f != fid and np.isfinite(alpha[f])]
+            out.append((int(fid), end, float(alpha[fid]), float(np.median(others)) if others else np.nan,
+                        float(r_k), float(ring[at])))
+    return out
+
+
+def _radius_at(p0, u, point, direction, s) -> np.ndarray:
+    """The distance from the axis of the line through ``p0`` along ``u`` where it reaches the axial
+    positions ``s`` (NaN for a line across the axis' direction)."""
+    along = float(u @ direction)
+    if abs(along) < 1e-9:
+        return np.full(np.shape(s), np.nan)
+    t = (np.asarray(s, float) - float((p0 - point) @ direction)) / along
+    q = (p0 - point)[None, :] + t[:, None] * u[None, :]
+    return np.linalg.norm(q - (q @ direction)[:, None] * direction[None, :], axis=1)
+
+
+def missing_alphas(fil: pd.DataFrame) -> dict:
+    """How many fan-outs have no inclination, by reason (``alpha_<end>_reason``)."""
+    reasons = pd.concat([fil[f"alpha_{end}_reason"] for end in ENDS])
+    counts = reasons[reasons != ""].value_counts()
+    return {str(k): int(v) for k, v in counts.items()}
+
+
+def clamp_length(fil: pd.DataFrame, outliers=()) -> float | None:
     """L: the distance between the clamp planes, each the mean over filaments of where its fan-out's
-    line reaches R_0 (``s_clamp_low_mm``, ``s_clamp_high_mm``); None unless both ends have one."""
-    ends = fil[["s_clamp_low_mm", "s_clamp_high_mm"]].mean(skipna=True)
+    line reaches R_0 (``s_clamp_low_mm``, ``s_clamp_high_mm``), but for the ``outliers``; None unless
+    both ends have one."""
+    clamps = fil[["s_clamp_low_mm", "s_clamp_high_mm"]].copy()
+    for fid, end, *_ in outliers:
+        clamps.loc[fil.filament == fid, f"s_clamp_{end}_mm"] = np.nan
+    ends = clamps.mean(skipna=True)
     if np.isfinite(ends).all():
         return float(ends.iloc[1] - ends.iloc[0])
     return None
@@ -81,31 +179,71 @@ def _clamp_positions(points, u, point, direction, radius) -> tuple[float, float]
     return min(s_roots), max(s_roots)
 
 
-def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm) -> dict:
-    """Each fan-out's inclination, and where its straight line reaches the clamp radius (with R_0)."""
+def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm, tangents,
+                  track_ends=None) -> tuple[dict, dict]:
+    """Each fan-out's inclinations, curvature and region, or the reason it has none; and where its straight
+    line reaches the clamp radius (with R_0). ``ft``: one filament's tracks (``s_mm, r_mm, phi_deg``),
+    ``tangents`` their unit tangents; ``track_ends``: why its track ends at its low and high z
+    (``quality.csv``'s ``end_low``, ``end_high``), where known. Returns the row of the filaments table
+    and the fitted lines, ``{end: (point, direction)}`` (mm), of the fan-outs measured."""
     dz, dy, dx = spacing
     pos = np.column_stack([ft.z * dz, ft.y * dy, ft.x * dx]).astype(float)
-    out = {"alpha_low_deg": np.nan, "alpha_high_deg": np.nan, "s_clamp_low_mm": np.nan, "s_clamp_high_mm": np.nan}
-    if region is None:  # the hyperboloid: the whole path is one straight line
-        if len(pos) >= 3:
-            a, u = _line_angle(pos, direction)
-            out["alpha_low_deg"] = out["alpha_high_deg"] = a
-            if clamp_radius_mm is not None:
-                out["s_clamp_low_mm"], out["s_clamp_high_mm"] = _clamp_positions(pos, u, point, direction,
-                                                                                 clamp_radius_mm)
-        return out
+    out, lines = {}, {}
+    for end in ENDS:
+        out.update({f"alpha_{end}_deg": np.nan, f"alpha_{end}_line_deg": np.nan,
+                    f"fanout_{end}_curvature_per_mm": np.nan, f"fanout_{end}_s_start_mm": np.nan,
+                    f"fanout_{end}_s_end_mm": np.nan, f"alpha_{end}_reason": "", f"s_clamp_{end}_mm": np.nan})
+    s, r, phi = ft.s_mm.to_numpy(), ft.r_mm.to_numpy(), ft.phi_deg.to_numpy()
+    if region is None:  # the hyperboloid: the whole path is one straight generator, both its "fan-outs"
+        if len(pos) < 3:
+            out["alpha_low_reason"] = out["alpha_high_reason"] = "fanout_too_short"
+            return out, lines
+        fields, u = _inclinations(pos, phi, tangents, s, direction)
+        for end in ENDS:
+            out.update({k.format(end=end): v for k, v in fields.items()})
+            lines[end] = (pos.mean(axis=0), u)
+        if clamp_radius_mm is not None:
+            out["s_clamp_low_mm"], out["s_clamp_high_mm"] = _clamp_positions(pos, u, point, direction,
+                                                                             clamp_radius_mm)
+        return out, lines
     inside = profiles[profiles.region == "bundle"]
     r_core = float(inside.R_max_mm.median()) if len(inside) else 0.0
-    s, r = ft.s_mm.to_numpy(), ft.r_mm.to_numpy()
-    for side, sel in (("low", s < region.s_start_mm), ("high", s > region.s_end_mm)):
-        sel = sel & (r >= r_core + d)
-        if sel.sum() < 5:
+    for end, beyond in (("low", s < region.s_start_mm), ("high", s > region.s_end_mm)):
+        sel = beyond & (r >= r_core + d)
+        if sel.sum() < MIN_FANOUT_ROWS:
+            out[f"alpha_{end}_reason"] = _missing_reason(beyond.sum(), (track_ends or {}).get(end))
             continue
-        a, u = _line_angle(pos[sel], direction)
-        out[f"alpha_{side}_deg"] = a
+        fields, u = _inclinations(pos[sel], phi[sel], tangents[sel], s[sel], direction)
+        out.update({k.format(end=end): v for k, v in fields.items()})
+        lines[end] = (pos[sel].mean(axis=0), u)
         if clamp_radius_mm is not None:
             low, high = _clamp_positions(pos[sel], u, point, direction, clamp_radius_mm)
-            out[f"s_clamp_{side}_mm"] = low if side == "low" else high
-    return out
+            out[f"s_clamp_{end}_mm"] = low if end == "low" else high
+    return out, lines
 
 
+def _inclinations(pos, phi, tangents, s, direction) -> tuple[dict, np.ndarray]:
+    """The mean local inclination, the straight line's, the mean curvature and the s range of one fan-out
+    region (rows in order of z); and the line's direction."""
+    line, u = _line_angle(pos, direction)
+    fifth = max(1, len(pos) // 5)
+    t0, t1 = (_unit(tangents[:fifth].mean(axis=0)), _unit(tangents[-fifth:].mean(axis=0)))
+    turn = math.acos(min(1.0, max(-1.0, float(t0 @ t1))))
+    arc = float(np.linalg.norm(pos[-fifth:].mean(axis=0) - pos[:fifth].mean(axis=0)))
+    return {"alpha_{end}_deg": float(np.mean(phi)), "alpha_{end}_line_deg": line,
+            "fanout_{end}_curvature_per_mm": turn / arc if arc > 0 else np.nan,
+            "fanout_{end}_s_start_mm": float(s.min()), "fanout_{end}_s_end_mm": float(s.max())}, u
+
+
+def _missing_reason(rows_beyond: int, track_end: str | None) -> str:
+    """Why a fan-out has no inclination: the image's side cut it, the scan ends before it separates, or
+    too few centres of it were tracked."""
+    if track_end == "left_field_of_view":
+        return "cut_by_image_edge"
+    if track_end == "volume" or (track_end is None and rows_beyond == 0):
+        return "fanout_out_of_view"
+    return "fanout_too_short"
+
+
+def _unit(v) -> np.ndarray:
+    return v / np.linalg.norm(v)
