@@ -104,14 +104,16 @@ CHECK = """(() => {
     broken: images.filter(i => !(i.complete && i.naturalWidth > 0)).map(i => i.src.slice(0, 80)),
     videos: videos.length,
     silent: videos.filter(v => v.readyState < 1 || v.error).map(v => (v.currentSrc || '').slice(0, 80)),
-    height: document.documentElement.scrollHeight, title: document.title});
+    height: document.documentElement.scrollHeight, title: document.title,
+    page_width: document.documentElement.scrollWidth, viewport_width: window.innerWidth});
 })()"""
 
 
 def open_page(path, browser: str, profile: Path, width: int = 1200) -> dict:
     """Load ``path`` and return ``images``, ``broken`` (sources of images that did not load), ``videos``,
-    ``silent`` (videos without data), ``errors`` (console errors and exceptions), ``height``, ``title``
-    and ``screenshot`` (PNG bytes of the whole page)."""
+    ``silent`` (videos without data), ``errors`` (console errors and exceptions), ``height``, ``title``,
+    ``page_width`` and ``viewport_width`` (a page wider than its window overflows to the right) and
+    ``screenshot`` (PNG bytes of the whole page)."""
     if not Path(path).is_file():
         raise FileNotFoundError(path)  # the browser would show its own error page instead
     Path(profile).mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 
 from . import figures
+from .flags import explain
 
 __all__ = ["SavedResults", "load_results", "render_results", "write_report"]
 
@@ -208,40 +209,144 @@ def _fmt(value, spec=".4g"):
     return html.escape(str(value))
 
 
+def _q(value, unit: str = "", spec: str = ".3g") -> str:
+    """A quantity with its unit, or ``n/a`` alone where it was not measured (never "n/a mm")."""
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "n/a"
+    return f"{value:{spec}}" + (f" {unit}" if unit else "")
+
+
+# the options a physicist sets, in the order of the work, with their units; the command line's other options
+# (reading details, output, progress, rendering) do not change a measured number and are not shown
+_MODEL_OPTIONS = (("filament_length", "relaxed filament length L_f", "mm"),
+                  ("relaxed_diameter", "relaxed diameter d_0", "mm"), ("shear_modulus", "shear modulus mu", "MPa"),
+                  ("poisson", "Poisson ratio nu", ""), ("load", "load per filament F_1", "N"),
+                  ("friction", "slider friction F_mu", "N"), ("bundle_radius", "bundle radius R_B (model)", "mm"),
+                  ("contacts", "contacts n_c (model)", ""))
+
+
+def _parameter_rows(parameters: dict, s: dict) -> list[tuple[str, str]]:
+    """What was set for this result: the volume, its voxel size, the filaments, the twist and the clamps,
+    the model's apparatus and the segmentation, each saying whether it was given or found."""
+    p = dict(parameters or {})
+    volume = p.get("volume") or (s.get("run") or {}).get("volume")
+    given = "given" if p.get("voxel_size") else "from the file"
+    rows = [("volume", html.escape(str(volume))) if volume else None,
+            ("voxel size (dz, dy, dx)", ", ".join(f"{v:.4g}" for v in s["voxel_size_mm"]) + f" mm ({given})"),
+            ("filaments n", f"{s['n_filaments']} ({'given' if p.get('filaments') else 'inferred from the volume'})"),
+            ("diameter d", f"{s['diameter_mm']:.3f} mm ("
+                           + ("given" if p.get("diameter") else "learned from isolated sections") + ")")]
+    m = s.get("model") or {}
+    rows.append(("applied twist theta", _q(p.get("theta"), "deg", "g") if p.get("theta") is not None
+                 else "not given: no comparison with the model"))
+    if p.get("theta_c") is not None:
+        rows.append(("contact angle theta_c", f"{p['theta_c']:g} deg (given)"))
+    elif m.get("theta_c_used_deg") is not None:
+        rows.append(("contact angle theta_c", f"{m['theta_c_used_deg']:.1f} deg ({html.escape(m['theta_c_source'])})"))
+    rows.append(("clamp radius R_0", _q(p.get("clamp_radius"), "mm", "g") if p.get("clamp_radius") is not None
+                 else "not given: no clamp distance L, Eq. (9) or torque"))
+    if p.get("theta") is not None:
+        model = [f"{label} {p[key]:g}{' ' + unit if unit else ''}" for key, label, unit in _MODEL_OPTIONS
+                 if p.get(key) is not None]
+        rows.append(("model apparatus", html.escape(str(p.get("setup", "xray"))) + (": " + ", ".join(model)
+                                                                                    if model else "")))
+    threshold = (s.get("tracking") or {}).get("threshold")
+    rows.append(("threshold", f"{p['threshold']:g} (given)" if p.get("threshold") is not None
+                 else f"{_q(threshold, '', '.4g')} (automatic)"))
+    rows.append(("denoising", f"{html.escape(str(p.get('denoise', 'gaussian')))}, sigma {p.get('sigma', 1.0):g} px"))
+    if p.get("allow_incomplete"):
+        rows.append(("incomplete tracks", "measured anyway (allow_incomplete)"))
+    return [r for r in rows if r is not None]
+
+
+def _alpha_text(s: dict) -> str:
+    """alpha_f with its spread, over how many fan-outs, why the others have none, the outliers left out."""
+    text = (f"{_q(s.get('alpha_f_deg'), 'deg', '.2f')} (spread {_q(s.get('alpha_f_spread_deg'), 'deg', '.2f')})"
+            f" over {s.get('alpha_f_count', 0)} of {s.get('fanouts', 2 * s['n_filaments'])} fan-outs")
+    missing = s.get("alpha_f_missing") or {}
+    if missing:
+        text += "; none measured: " + ", ".join(f"{v} {html.escape(k.replace('_', ' '))}" for k, v in missing.items())
+    outliers = s.get("fanout_outliers") or []
+    if outliers:
+        text += "; left out as outliers: " + ", ".join(f"filament {o['filament']} {o['end']} end "
+                                                        f"({o['alpha_deg']:.1f} deg)" for o in outliers)
+    return text
+
+
 def _summary_rows(s: dict) -> list[tuple[str, str]]:
     b = s.get("bundle")
-    rows = [("filaments", _fmt(s["n_filaments"])),
-            ("voxel size (dz, dy, dx)", ", ".join(f"{v:.4g}" for v in s["voxel_size_mm"]) + " mm"),
-            ("diameter d", f"{s['diameter_mm']:.3f} mm"),
-            ("twist axis tilt", f"{s['axis']['tilt_deg']:.2f} deg"),
+    c = s["central"]
+    rows = [("twist axis tilt", f"{s['axis']['tilt_deg']:.2f} deg"),
             ("bundle", "none (hyperboloid regime)" if not b else
              f"slices {b['z_start']}-{b['z_end']}, L_B = {b['length_mm']:.2f} mm"),
-            ("central cross-section", f"slice {s['central']['z']}: R_g = {_fmt(s['central']['R_g_mm'])} mm, "
-                                      f"R_min = {_fmt(s['central']['R_min_mm'])} mm, "
-                                      f"R_max = {_fmt(s['central']['R_max_mm'])} mm"),
-            ("Omega_B (Eq. 2)", f"{_fmt(s.get('twist_rate_rad_per_mm'))} +- {_fmt(s.get('twist_rate_se_rad_per_mm'))}"
-                                " rad/mm"),
-            ("alpha_f", f"{_fmt(s.get('alpha_f_deg'))} deg (spread {_fmt(s.get('alpha_f_spread_deg'))})"),
-            ("clamp distance L", f"{_fmt(s.get('length_mm'))} mm"),
-            ("contacts per section", _fmt(s.get("contacts", {}).get("mean_per_section")))]
+            ("central cross-section", f"slice {c['z']}: R_g = {_q(c['R_g_mm'], 'mm')}, "
+                                      f"R_min = {_q(c['R_min_mm'], 'mm')}, R_max = {_q(c['R_max_mm'], 'mm')}"),
+            ("Omega_B (Eq. 2)", "n/a" if s.get("twist_rate_rad_per_mm") is None else
+             f"{s['twist_rate_rad_per_mm']:.4f} +- {s['twist_rate_se_rad_per_mm']:.4f} rad/mm"),
+            ("alpha_f", _alpha_text(s)),
+            ("clamp distance L", _q(s.get("length_mm"), "mm", ".2f")),
+            ("contacts per cross-section", _q(s.get("contacts", {}).get("mean_per_section"), "", ".1f"))]
     m = s.get("model") or {}
     if "skipped" in m:
         rows.append(("model comparison", html.escape(m["skipped"])))
     elif m:
-        rows.append(("theta, theta_c", f"{m['theta_deg']:g} deg; {m['theta_c_eq1_deg']:.1f} (Eq. 1), "
-                                       f"{m['theta_c_exact_deg']:.1f} (exact), used {m['theta_c_used_deg']:.1f} deg"))
+        rows.append(("theta, theta_c", f"{m['theta_deg']:g} deg; {m['theta_c_eq1_deg']:.1f} deg (Eq. 1), "
+                                       f"{m['theta_c_exact_deg']:.1f} deg (exact), used {m['theta_c_used_deg']:.1f} deg"))
         if m.get("twist_rate"):
             tw = m["twist_rate"]
-            rows.append(("Omega_B measured / predicted", f"{_fmt(tw['measured_rad_per_mm'])} / "
-                                                         f"{_fmt(tw['predicted_rad_per_mm'])} rad/mm"))
-        rows.append(("alpha_f measured / predicted", f"{_fmt(m['alpha_f_deg']['measured'])} / "
-                                                     f"{_fmt(m['alpha_f_deg']['predicted'])} deg"))
+            rows.append(("Omega_B measured / predicted", f"{_q(tw['measured_rad_per_mm'], '', '.4f')} / "
+                                                         f"{_q(tw['predicted_rad_per_mm'], '', '.4f')} rad/mm"))
+        rows.append(("alpha_f measured / predicted", f"{_q(m['alpha_f_deg']['measured'], 'deg', '.2f')} / "
+                                                     f"{_q(m['alpha_f_deg']['predicted'], 'deg', '.2f')}"))
         tq = m.get("torque_Nmm")
-        if tq:
-            rows.append(("torque", ", ".join(f"{k} = {_fmt(v)}" for k, v in tq.items())))
+        if tq and "eq12" in tq:
+            rows.append(("torque", f"{tq['eq12']:.2f} N mm (Eq. 12), {tq['eq13_tight']:.2f} N mm (Eq. 13, tight "
+                                   f"bundle), tension {tq['tension_per_filament_N']:.3f} N per filament, "
+                                   f"L = {tq['clamp_distance_mm']:.1f} mm"))
+        elif tq:
+            rows.append(("torque", f"{tq['eq4']:.2f} N mm before contact (Eq. 4), L = {tq['clamp_distance_mm']:.1f} mm"))
         for note in m.get("notes", []):
             rows.append(("model note", html.escape(note)))
     return rows
+
+
+# the filaments table up front: the columns a reader compares with the paper, rounded to what they can be trusted
+# to (radii to 0.01 mm: the tracked centres' 0.03 mm; angles to 0.1 deg: the 1 deg targets; migration to 0.01)
+_FILAMENT_SHOWN = (("filament", "filament", "{:.0f}"), ("r_mm", "r (mm)", "{:.2f}"), ("phi_deg", "phi (deg)", "{:.1f}"),
+                   ("alpha_low", "alpha low end (deg)", None), ("alpha_high", "alpha high end (deg)", None),
+                   ("alpha_predicted_deg", "Eq. (9) (deg)", "{:.1f}"), ("mean_position", "Ybar", "{:.2f}"),
+                   ("rms_deviation", "D", "{:.3f}"))
+
+
+def _alpha_cell(row, end: str) -> str:
+    value, reason = row.get(f"alpha_{end}_deg"), row.get(f"alpha_{end}_reason")
+    if value is None or not np.isfinite(value):
+        return f"<span class=\"why\">{html.escape(str(reason or 'n/a').replace('_', ' '))}</span>"
+    cell = f"{value:.1f}"
+    if bool(row.get(f"alpha_{end}_outlier")):
+        cell += " <span class=\"flag\">(outlier, left out)</span>"
+    return cell
+
+
+def _filament_table(filaments) -> str:
+    """The short table (fits the page) and, folded, every column of filaments.csv (scrolling in its box)."""
+    shown = [(key, label, spec) for key, label, spec in _FILAMENT_SHOWN   # empty columns left out
+             if key in ("alpha_low", "alpha_high") or (key in filaments and filaments[key].notna().any())]
+    head = "".join(f"<th>{label}</th>" for _, label, _ in shown)
+    body = []
+    for row in filaments.to_dict("records"):
+        cells = []
+        for key, _, spec in shown:
+            if key in ("alpha_low", "alpha_high"):
+                cells.append(_alpha_cell(row, key.split("_")[1]))
+            elif key in row:
+                v = row[key]
+                cells.append("" if v is None or (isinstance(v, float) and not np.isfinite(v)) else spec.format(v))
+        body.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
+    full = filaments.to_html(index=False, float_format=lambda v: f"{v:.3f}", na_rep="", border=0)
+    return (f"<table class=\"filaments\"><tr>{head}</tr>{''.join(body)}</table>"
+            "<details><summary>every column of filaments.csv</summary>"
+            f"<div class=\"scroll\">{full}</div></details>")
 
 
 def write_report(res: SavedResults, figs: dict, renders: dict, path, *, parameters: dict | None = None,
@@ -253,12 +358,12 @@ def write_report(res: SavedResults, figs: dict, renders: dict, path, *, paramete
              f"<title>ctbundle report: {html.escape(name)}</title>",
              "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;color:#222}"
              "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}"
-             "img{max-width:100%;margin:0.5em 0}figure{margin:1em 0}.flag{color:#a00}</style></head><body>",
+             "img{max-width:100%;margin:0.5em 0}figure{margin:1em 0}.flag{color:#a00}.why{color:#777}"
+             ".scroll{overflow-x:auto;max-width:100%}details{margin:0.5em 0}</style></head><body>",
              f"<h1>ctbundle report: {html.escape(name)}</h1>"]
-    if parameters:
-        parts.append("<h2>Parameters</h2><table>")
-        parts += [f"<tr><th>{html.escape(str(k))}</th><td>{_fmt(v)}</td></tr>" for k, v in parameters.items()]
-        parts.append("</table>")
+    parts.append("<h2>Parameters</h2><table>")
+    parts += [f"<tr><th>{k}</th><td>{v}</td></tr>" for k, v in _parameter_rows(parameters, s)]
+    parts.append("</table>")
     parts.append("<h2>Summary</h2><table>")
     parts += [f"<tr><th>{html.escape(k)}</th><td>{v}</td></tr>" for k, v in _summary_rows(s)]
     parts.append("</table>")
@@ -266,12 +371,12 @@ def write_report(res: SavedResults, figs: dict, renders: dict, path, *, paramete
     flags, warnings = s.get("flags", []), s.get("warnings", [])
     if not flags and not warnings and not notes:
         parts.append("<p>none</p>")
-    parts.append("<ul>" + "".join(f"<li class=\"flag\">flag: {html.escape(f)}</li>" for f in flags)
+    parts.append("<ul>" + "".join(f"<li class=\"flag\"><b>{html.escape(f)}</b>: {html.escape(explain(f))}</li>"
+                                  for f in flags)
                  + "".join(f"<li>{html.escape(w)}</li>" for w in warnings)
                  + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>")
     parts.append("<h2>Filaments</h2>")
-    parts.append(res.filaments.to_html(index=False, float_format=lambda v: f"{v:.3f}", na_rep="",
-                                       border=0))
+    parts.append(_filament_table(res.filaments))
     for title, items in (("Figures", figs), ("Renderings", renders)):
         if items:
             parts.append(f"<h2>{title}</h2>")

@@ -1,7 +1,10 @@
 """The HTML pages ctbundle writes, opened in a real browser (headless Chromium, see tests/chromium.py):
 every image and video loads, nothing is logged as an error, and the page's screenshot is not blank."""
 
+import html
 import io
+import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +12,7 @@ import pytest
 
 from ctbundle._browser import find_browser, open_page
 from ctbundle.cli import main
+from ctbundle.flags import explain
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
 BROWSER = find_browser()
@@ -27,6 +31,7 @@ def assert_reads_well(page: Path, tmp_path: Path, min_images: int = 1) -> dict:
     seen = open_page(page, BROWSER, tmp_path / "profile")
     assert seen["images"] >= min_images and seen["broken"] == [], seen["broken"]
     assert seen["silent"] == [] and seen["errors"] == [], (seen["silent"], seen["errors"])
+    assert seen["page_width"] <= seen["viewport_width"], "the page overflows to the right"
     _not_blank(seen["screenshot"])
     return seen
 
@@ -37,4 +42,12 @@ def test_the_report_reads_well_in_a_browser(tmp_path):
                  str(out), "--size", "600", "450", "--turntable", "gif"]) == 0
     seen = assert_reads_well(out / "report.html", tmp_path, min_images=10)
     assert seen["title"] == "ctbundle report: res"
+    page = (out / "report.html").read_text()
+    # the physicist's settings, not the command line's internals; units, and every flag explained
+    for internal in ("byteorder", "mesh_format", "progress", "<th>size</th>", "<th>force</th>"):
+        assert internal not in page, internal
+    assert "clamp radius R_0" in page and "applied twist theta" in page and "n/a mm" not in page
+    assert re.search(r"over \d of 8 fan-outs", page)
+    for flag in json.loads((out / "summary.json").read_text())["flags"]:
+        assert html.escape(explain(flag)) in page, flag
     (out / "report.png").write_bytes(seen["screenshot"])
