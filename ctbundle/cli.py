@@ -117,6 +117,7 @@ def _cmd_phantom(args) -> int:
         clamp_radius_mm=args.clamp_radius, filament_length_mm=args.filament_length, length_mm=args.length,
         bundle_length_mm=args.bundle_length, theta_c_deg=args.theta_c, packing=args.packing,
         migration_amplitude_mm=args.migration_amplitude, migration_wavelength_mm=args.migration_wavelength,
+        fanout_bend_mm=args.fanout_bend,
         tilt_deg=args.tilt, tilt_azimuth_deg=args.tilt_azimuth, offset_mm=tuple(args.offset_mm),
         voxel_size_mm=args.voxel_size, fov_mm=None if args.fov is None else tuple(args.fov),
         clamp_thickness_mm=args.clamp_thickness, crop_fraction=args.crop_fraction, psf_sigma_mm=args.psf_sigma or None,
@@ -659,6 +660,8 @@ def _phantom_parser(sub) -> None:
     g.add_argument("--packing", choices=("auto", "ring", "disordered"), default="auto",
                    help="bundle cross-section: ring for n <= 4 by default, else disordered")
     g.add_argument("--migration-amplitude", type=float, default=0.0, metavar="MM", help="radial migration (0)")
+    g.add_argument("--fanout-bend", type=float, default=0.0, metavar="MM",
+                   help="push each fan-out aside by up to MM at its middle: curved fan-outs (0)")
     g.add_argument("--migration-wavelength", type=float, default=20.0, metavar="MM",
                    help="wavelength of the migration along the axis (20)")
     s = p.add_argument_group("scanner frame")

@@ -604,7 +604,8 @@ def truth_fanout_alphas(measurement, truth, to_true: dict) -> pd.DataFrame:
             rows.append(dict(filament=int(k), end=end, alpha_deg=float(a),
                              true_deg=float(np.mean(values)) if values else np.nan,
                              outlier=bool(fil[f"alpha_{end}_outlier"][k])))
-    return pd.DataFrame(rows, columns=["filament", "end", "alpha_deg", "true_deg", "outlier"])
+    return pd.DataFrame(rows, columns=["filament", "end", "alpha_deg", "true_deg", "outlier"]).astype(
+        {"alpha_deg": float, "true_deg": float, "outlier": bool})
 
 
 def bundle_cases() -> list[dict]:
