@@ -227,7 +227,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     at_c = at_central_section(tr, d)
     fil, lines = _filament_table(tr, ids, region, at_c,
                                  ellipse_estimates(tr, tangents, direction, central_z, cross_sections), direction, point,
-                                 spacing, d, profiles, clamp_radius_mm, tangents, _track_ends(quality))
+                                 spacing, d, profiles, clamp_radius_mm, _track_ends(quality))
     omega = omega_se = omega_pred = None
     if region is not None:
         omega, omega_se = twist_rate(fil.r_core_mm, fil.tan_phi_core)
@@ -300,7 +300,7 @@ def _checked(tracks, voxel_size_mm, diameter_mm) -> tuple[pd.DataFrame, tuple[fl
 
 
 def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles, clamp_radius_mm,
-                    tangents, track_ends) -> tuple[pd.DataFrame, dict]:
+                    track_ends) -> tuple[pd.DataFrame, dict]:
     """One row per filament: r and phi at the central cross-section, the ellipse's phi, in a bundle the
     mean r and tan(phi) over its central half (for Eq. (2)) and the entry radius, and the fan-outs."""
     rows, lines = [], {}
@@ -318,7 +318,7 @@ def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d
             row["tan_phi_core"] = float(np.tan(np.radians(fc.phi_deg)).mean()) if len(fc) else np.nan
             row["r_entry_mm"] = entry_radius(ft, region, d)
         fanouts, fitted = fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm,
-                                        tangents[ft.index.to_numpy()], track_ends.get(int(fid)))
+                                        track_ends.get(int(fid)))
         row.update(fanouts)
         lines.update({(int(fid), end): line for end, line in fitted.items()})
         rows.append(row)

@@ -33,11 +33,16 @@ import numpy as np
 import pandas as pd
 
 from .. import model
+from .inclination import _tangents
 
 # a fan-out needs this many centres in its region to have an inclination
 MIN_FANOUT_ROWS = 5
-# a fan-out whose straight line passes further than this from the clamp ring the others reach is an outlier
+# a fan-out whose straight line passes further than this from the clamp ring the others reach, plus a tenth of
+# the distance it is extrapolated over (a short or curved fan-out's line is less sure far away), is an outlier;
+# the test needs this many measured fan-outs at an end (a median of three is fragile)
 OUTLIER_MARGIN_MM = 3.0
+OUTLIER_SLACK = 0.1
+OUTLIER_MIN_FANOUTS = 4
 ENDS = ("low", "high")
 
 
@@ -59,10 +64,11 @@ def fanout_outliers(fil: pd.DataFrame, lines: dict, point, direction, clamp_radi
 
     Every fan-out of one end runs to the same clamp: a ring of radius R_0 in one plane. At that plane
     (where the fan-outs' lines lie closest to one radius: ``clamp_radius_mm`` when given, else their
-    median) a fan-out whose line passes more than ``margin_mm`` from the ring disagrees with its
-    neighbours and with the geometry Eq. (9) rests on. (Comparing inclinations directly would flag
-    true ones: an inner filament leaves the bundle later and rises more steeply, 60 deg against its
-    neighbours' 40-44 deg on an n = 8 phantom.) Needs three measured fan-outs at an end.
+    median) a fan-out whose line passes more than ``margin_mm`` plus ``OUTLIER_SLACK`` times the
+    distance from its region to that plane from the ring disagrees with its neighbours and with the
+    geometry Eq. (9) rests on. (Comparing inclinations directly would flag true ones: an inner
+    filament leaves the bundle later and rises more steeply, 60 deg against its neighbours' 40-44 deg
+    on an n = 8 phantom.) Needs ``OUTLIER_MIN_FANOUTS`` measured fan-outs at an end.
 
     ``lines``: ``{(filament, end): (point, direction)}`` in mm; ``point``, ``direction``: the twist
     axis. Returns ``(filament, end, alpha_deg, neighbours' median alpha, radius of its line at the
@@ -70,7 +76,7 @@ def fanout_outliers(fil: pd.DataFrame, lines: dict, point, direction, clamp_radi
 
     >>> axis, centre = np.array([1.0, 0.0, 0.0]), np.zeros(3)
     >>> ring = [np.array([-60.0, 20 * np.cos(a), 20 * np.sin(a)]) for a in np.linspace(0, 6, 6)]
-    >>> starts = [np.array([-20.0, 4 * np.cos(a), 4 * np.sin(a)]) for a in np.linspace(0, 6, 6)]
+    >>> starts = [np.array([-30.0, 8 * np.cos(a), 8 * np.sin(a)]) for a in np.linspace(0, 6, 6)]
     >>> lines = {(k, "low"): (b, (a - b) / np.linalg.norm(a - b)) for k, (a, b) in enumerate(zip(ring, starts))}
     >>> lines[2, "low"] = (starts[2], np.array([-1.0, 0.1, 0.0]) / np.hypot(1, 0.1))  # 5.7 deg: misses the ring
     >>> fil = pd.DataFrame({"filament": range(6), "alpha_low_deg": 24.0, "alpha_high_deg": np.nan})
@@ -80,7 +86,7 @@ def fanout_outliers(fil: pd.DataFrame, lines: dict, point, direction, clamp_radi
     out = []
     for end in ENDS:
         keys = [k for k in lines if k[1] == end]
-        if len(keys) < 3:
+        if len(keys) < OUTLIER_MIN_FANOUTS:
             continue
         p0 = np.array([lines[k][0] for k in keys])
         u = np.array([lines[k][1] for k in keys])
@@ -95,8 +101,8 @@ def fanout_outliers(fil: pd.DataFrame, lines: dict, point, direction, clamp_radi
             continue
         at = int(np.nanargmin(miss))
         alpha = fil.set_index("filament")[f"alpha_{end}_deg"]
-        for (fid, _), r_k in zip(keys, radii[:, at]):
-            if np.isfinite(r_k) and abs(r_k - ring[at]) <= margin_mm:
+        for (fid, _), r_k, s_k in zip(keys, radii[:, at], s0):
+            if np.isfinite(r_k) and abs(r_k - ring[at]) <= margin_mm + OUTLIER_SLACK * abs(grid[at] - s_k):
                 continue
             others = [alpha[f] for f, e in keys if f != fid and np.isfinite(alpha[f])]
             out.append((int(fid), end, float(alpha[fid]), float(np.median(others)) if others else np.nan,
@@ -179,26 +185,30 @@ def _clamp_positions(points, u, point, direction, radius) -> tuple[float, float]
     return min(s_roots), max(s_roots)
 
 
-def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm, tangents,
+def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm,
                   track_ends=None) -> tuple[dict, dict]:
     """Each fan-out's inclinations, curvature and region, or the reason it has none; and where its straight
-    line reaches the clamp radius (with R_0). ``ft``: one filament's tracks (``s_mm, r_mm, phi_deg``),
-    ``tangents`` their unit tangents; ``track_ends``: why its track ends at its low and high z
-    (``quality.csv``'s ``end_low``, ``end_high``), where known. Returns the row of the filaments table
-    and the fitted lines, ``{end: (point, direction)}`` (mm), of the fan-outs measured."""
+    line reaches the clamp radius (with R_0). ``ft``: one filament's tracks (``z, y, x, s_mm, r_mm``);
+    ``track_ends``: why its track ends at its low and high z (``quality.csv``'s ``end_low``,
+    ``end_high``), where known. The local tangents are fitted to the region's own centres (as
+    :func:`ctbundle.measure.inclination.path_tangents` does, over at most 2 d): a window reaching back
+    into the bundle's junction biased them by up to 1 deg towards the helix on dense bundles (n = 30,
+    2026-12-17). Returns the row of the filaments table and the fitted lines, ``{end: (point,
+    direction)}`` (mm), of the fan-outs measured."""
     dz, dy, dx = spacing
     pos = np.column_stack([ft.z * dz, ft.y * dy, ft.x * dx]).astype(float)
+    window = max(5, int(round(2 * d / dz)))
     out, lines = {}, {}
     for end in ENDS:
         out.update({f"alpha_{end}_deg": np.nan, f"alpha_{end}_line_deg": np.nan,
                     f"fanout_{end}_curvature_per_mm": np.nan, f"fanout_{end}_s_start_mm": np.nan,
                     f"fanout_{end}_s_end_mm": np.nan, f"alpha_{end}_reason": "", f"s_clamp_{end}_mm": np.nan})
-    s, r, phi = ft.s_mm.to_numpy(), ft.r_mm.to_numpy(), ft.phi_deg.to_numpy()
+    s, r = ft.s_mm.to_numpy(), ft.r_mm.to_numpy()
     if region is None:  # the hyperboloid: the whole path is one straight generator, both its "fan-outs"
         if len(pos) < 3:
             out["alpha_low_reason"] = out["alpha_high_reason"] = "fanout_too_short"
             return out, lines
-        fields, u = _inclinations(pos, phi, tangents, s, direction)
+        fields, u = _inclinations(pos, _tangents(ft, spacing, window), s, direction)
         for end in ENDS:
             out.update({k.format(end=end): v for k, v in fields.items()})
             lines[end] = (pos.mean(axis=0), u)
@@ -213,7 +223,7 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
         if sel.sum() < MIN_FANOUT_ROWS:
             out[f"alpha_{end}_reason"] = _missing_reason(beyond.sum(), (track_ends or {}).get(end))
             continue
-        fields, u = _inclinations(pos[sel], phi[sel], tangents[sel], s[sel], direction)
+        fields, u = _inclinations(pos[sel], _tangents(ft[sel], spacing, window), s[sel], direction)
         out.update({k.format(end=end): v for k, v in fields.items()})
         lines[end] = (pos[sel].mean(axis=0), u)
         if clamp_radius_mm is not None:
@@ -222,9 +232,10 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
     return out, lines
 
 
-def _inclinations(pos, phi, tangents, s, direction) -> tuple[dict, np.ndarray]:
+def _inclinations(pos, tangents, s, direction) -> tuple[dict, np.ndarray]:
     """The mean local inclination, the straight line's, the mean curvature and the s range of one fan-out
-    region (rows in order of z); and the line's direction."""
+    region (rows in order of z, their unit tangents); and the line's direction."""
+    phi = np.degrees(np.arccos(np.clip(np.abs(tangents @ direction), 0.0, 1.0)))
     line, u = _line_angle(pos, direction)
     fifth = max(1, len(pos) // 5)
     t0, t1 = (_unit(tangents[:fifth].mean(axis=0)), _unit(tangents[-fifth:].mean(axis=0)))
