@@ -698,6 +698,7 @@ def run_bundle_validation(cases=None, *, seed: int = 0, workers: int | None = No
                      "tilt_deg": params.tilt_deg, "offset_mm": "%g,%g" % tuple(params.offset_mm),
                      "migration": params.migration_amplitude_mm > 0, **score_bundle(m, truth),
                      **score_model_comparison(m, truth), "contacts": m.contacts_mean_per_section,
+                     "fanout_outliers": len(m.fanout_outliers), "flags": ",".join(m.flags),
                      "track_s": t1 - t0, "measure_s": t2 - t1})
     return pd.DataFrame(rows)
 
