@@ -261,8 +261,9 @@ def _parameter_rows(parameters: dict, s: dict) -> list[tuple[str, str]]:
 
 def _alpha_text(s: dict) -> str:
     """alpha_f with its spread, over how many fan-outs, why the others have none, the outliers left out."""
-    text = (f"{_q(s.get('alpha_f_deg'), 'deg', '.2f')} (spread {_q(s.get('alpha_f_spread_deg'), 'deg', '.2f')})"
-            f" over {s.get('alpha_f_count', 0)} of {s.get('fanouts', 2 * s['n_filaments'])} fan-outs")
+    text = f"{_q(s.get('alpha_f_deg'), 'deg', '.2f')} (spread {_q(s.get('alpha_f_spread_deg'), 'deg', '.2f')})"
+    if "alpha_f_count" in s:  # (results written before 2026-12-17 do not count them)
+        text += f" over {s['alpha_f_count']} of {s.get('fanouts', 2 * s['n_filaments'])} fan-outs"
     missing = s.get("alpha_f_missing") or {}
     if missing:
         text += "; none measured: " + ", ".join(f"{v} {html.escape(k.replace('_', ' '))}" for k, v in missing.items())
