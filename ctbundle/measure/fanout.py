@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 import pandas as pd
+from scipy.signal import savgol_filter
 
 from .. import model
 
@@ -189,12 +190,11 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
     """Each fan-out's inclinations, curvature and region, or the reason it has none; and where its straight
     line reaches the clamp radius (with R_0). ``ft``: one filament's tracks (``z, y, x, s_mm, r_mm``);
     ``track_ends``: why its track ends at its low and high z (``quality.csv``'s ``end_low``,
-    ``end_high``), where known. The local tangents are those of a parabola fitted to the region's own
-    centres (y and x quadratic in z, :func:`_region_tangents`): the path's smoothed tangents
-    (``phi_deg``) over a window of 2 d reach back into the bundle's junction and biased alpha by up to
-    1 deg towards the helix on dense bundles (n = 30), and the local windows' scatter at the region's
-    ends by up to 1.2 deg on short fan-outs (n = 16, 6 mm in view; 2026-12-17). Returns the row of the
-    filaments table and the fitted lines, ``{end: (point, direction)}`` (mm), of the fan-outs measured."""
+    ``end_high``), where known. The local tangents are fitted to the region's own centres
+    (:func:`_region_tangents`): the path's smoothed tangents (``phi_deg``) reach back into the bundle's
+    junction and biased alpha by up to 1 deg towards the helix on dense bundles (n = 30, 2026-12-17).
+    Returns the row of the filaments table and the fitted lines, ``{end: (point, direction)}`` (mm),
+    of the fan-outs measured."""
     dz, dy, dx = spacing
     pos = np.column_stack([ft.z * dz, ft.y * dy, ft.x * dx]).astype(float)
     out, lines = {}, {}
@@ -207,7 +207,7 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
         if len(pos) < 3:
             out["alpha_low_reason"] = out["alpha_high_reason"] = "fanout_too_short"
             return out, lines
-        fields, u = _inclinations(pos, _region_tangents(pos), s, direction)
+        fields, u = _inclinations(pos, _region_tangents(pos, d), s, direction)
         for end in ENDS:
             out.update({k.format(end=end): v for k, v in fields.items()})
             lines[end] = (pos.mean(axis=0), u)
@@ -222,7 +222,7 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
         if sel.sum() < MIN_FANOUT_ROWS:
             out[f"alpha_{end}_reason"] = _missing_reason(beyond.sum(), (track_ends or {}).get(end))
             continue
-        fields, u = _inclinations(pos[sel], _region_tangents(pos[sel]), s[sel], direction)
+        fields, u = _inclinations(pos[sel], _region_tangents(pos[sel], d), s[sel], direction)
         out.update({k.format(end=end): v for k, v in fields.items()})
         lines[end] = (pos[sel].mean(axis=0), u)
         if clamp_radius_mm is not None:
@@ -245,13 +245,24 @@ def _inclinations(pos, tangents, s, direction) -> tuple[dict, np.ndarray]:
             "fanout_{end}_s_start_mm": float(s.min()), "fanout_{end}_s_end_mm": float(s.max())}, u
 
 
-def _region_tangents(pos: np.ndarray) -> np.ndarray:
-    """Unit tangents at the centres ``pos`` (mm, (z, y, x), in order of z) of a parabola fitted to them:
-    y and x quadratic in z (a line with fewer than six centres)."""
+def _region_tangents(pos: np.ndarray, d: float) -> np.ndarray:
+    """Unit tangents at the centres ``pos`` (mm, (z, y, x), in order of z, one per slice) of a fan-out
+    region: where it spans at least 4 d along z, local cubic fits over 2 d (Savitzky-Golay, as the
+    path's tangents), which follow a curvature that changes along it; a shorter region, whose local
+    windows would reach its ends' scatter, by one parabola (y and x quadratic in z; a line with fewer
+    than six centres). Measured on phantoms (2026-12-17): the local fits took the tube generator's
+    curved fan-outs to 0.16 deg where a parabola left 1.6, and a parabola took 6-9 mm fan-outs of an
+    n = 16 bundle to 0.67 deg where local fits left 1.2."""
+    n = len(pos)
+    dz = float(np.median(np.diff(pos[:, 0]))) if n > 1 else 1.0
+    window = max(5, int(round(2 * d / dz))) | 1
     z = pos[:, 0] - pos[:, 0].mean()
-    degree = 2 if len(pos) >= 6 else 1
-    slopes = [np.polyval(np.polyder(np.polyfit(z, pos[:, k], degree)), z) for k in (1, 2)]
-    t = np.column_stack([np.ones(len(z)), *slopes])
+    if n * dz >= 4 * d and n >= window:
+        slopes = [savgol_filter(pos[:, k], window, 3, deriv=1, delta=dz, mode="interp") for k in (1, 2)]
+    else:
+        degree = 2 if n >= 6 else 1
+        slopes = [np.polyval(np.polyder(np.polyfit(z, pos[:, k], degree)), z) for k in (1, 2)]
+    t = np.column_stack([np.ones(n), *slopes])
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
