@@ -292,7 +292,8 @@ def _summary_rows(s: dict) -> list[tuple[str, str]]:
         rows.append(("model comparison", html.escape(m["skipped"])))
     elif m:
         rows.append(("theta, theta_c", f"{m['theta_deg']:g} deg; {m['theta_c_eq1_deg']:.1f} deg (Eq. 1), "
-                                       f"{m['theta_c_exact_deg']:.1f} deg (exact), used {m['theta_c_used_deg']:.1f} deg"))
+                                       f"{m['theta_c_exact_deg']:.1f} deg (exact), "
+                                       f"used {m['theta_c_used_deg']:.1f} deg"))
         if m.get("twist_rate"):
             tw = m["twist_rate"]
             rows.append(("Omega_B measured / predicted", f"{_q(tw['measured_rad_per_mm'], '', '.4f')} / "
@@ -305,7 +306,8 @@ def _summary_rows(s: dict) -> list[tuple[str, str]]:
                                    f"bundle), tension {tq['tension_per_filament_N']:.3f} N per filament, "
                                    f"L = {tq['clamp_distance_mm']:.1f} mm"))
         elif tq:
-            rows.append(("torque", f"{tq['eq4']:.2f} N mm before contact (Eq. 4), L = {tq['clamp_distance_mm']:.1f} mm"))
+            rows.append(("torque", f"{tq['eq4']:.2f} N mm before contact (Eq. 4), "
+                                   f"L = {tq['clamp_distance_mm']:.1f} mm"))
         for note in m.get("notes", []):
             rows.append(("model note", html.escape(note)))
     return rows

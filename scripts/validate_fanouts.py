@@ -130,7 +130,8 @@ def main(argv=None) -> None:
           f"met in {int((errs <= 1.0).sum())} of {len(errs)} cases; median fan-out error "
           f"{good.alpha_err_median.median():.3f} deg; the straight line's worst {good.line_err_max.max():.3f} deg")
     print(f"alpha_f error: worst {good.alpha_f_err.max():.3f} deg, median {good.alpha_f_err.median():.3f} deg")
-    print(f"outliers flagged {int(good.outliers.sum())} (of them within 3 deg of the truth: {int(good.false_flags.sum())}); "
+    print(f"outliers flagged {int(good.outliers.sum())} (of them within 3 deg of the truth: "
+          f"{int(good.false_flags.sum())}); "
           f"unflagged errors above 3 deg: {int(good.silent.sum())}")
     if args.out:
         table.to_csv(args.out, index=False)

@@ -14,7 +14,8 @@ from ctbundle.cli import main
 from ctbundle.io import write_volume
 from ctbundle.measure import measure_bundle
 from ctbundle.phantom import PhantomParams, make_phantom
-from ctbundle.validate import BUNDLE_TARGETS, score_bundle, score_model_comparison, truth_fanout_alphas, truth_torque_Nmm
+from ctbundle.validate import (BUNDLE_TARGETS, score_bundle, score_model_comparison, truth_fanout_alphas,
+                               truth_torque_Nmm)
 
 from common import quiet
 

@@ -17,7 +17,7 @@ from .._describe import fmt
 from .._findings import issue
 from .axis import axis_and_region, radial_offsets
 from .contacts import contacts_per_slice, touching_pairs
-from .fanout import (OUTLIER_MARGIN_MM, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
+from .fanout import (OUTLIER_MARGIN_MM, OUTLIER_SLACK, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
                      fanout_outliers, missing_alphas, predicted_alpha_deg)
 from .inclination import EQ2_RELATIVE_SE, ellipse_estimates, inclination_deg, path_tangents, twist_rate
 from .migration import migration_statistics
@@ -42,7 +42,8 @@ class BundleMeasurement:
     alpha_f_deg, alpha_f_spread_deg : mean and standard deviation of the fan-outs' inclinations (each the
         mean local inclination over its region in view), outliers left out; ``alpha_f_count`` how many
         fan-outs that is, ``alpha_f_missing`` how many had none, by reason, ``fanout_outliers`` the ones
-        left out (filament, end, alpha, the neighbours' median, Eq. (9)'s where known).
+        left out (filament, end, alpha, the others' median, the radius at which its line crosses the
+        clamp plane and the ring's radius there).
     length_mm : clamp-to-clamp distance L from the fan-outs (with the clamp radius), else None.
     contacts_mean_per_section : mean number of touching pairs per cross-section in the bundle.
     tracks : the input tracks with ``s_mm, r_mm, phi_deg, region`` added.
@@ -89,7 +90,8 @@ class BundleMeasurement:
             fil.append({"filament": int(r.filament), "r_mm": num(r.r_mm), "phi_deg": num(r.phi_deg),
                         "phi_ellipse_deg": num(r.phi_ellipse_deg), "alpha_deg": num(r.alpha_deg),
                         "alpha_low_deg": num(r.alpha_low_deg), "alpha_high_deg": num(r.alpha_high_deg),
-                        "alpha_low_reason": r.alpha_low_reason or None, "alpha_high_reason": r.alpha_high_reason or None,
+                        "alpha_low_reason": r.alpha_low_reason or None,
+                        "alpha_high_reason": r.alpha_high_reason or None,
                         "migration": {"mean_position": num(r.mean_position), "rms_deviation": num(r.rms_deviation),
                                       "intensity_per_mm": num(r.intensity_per_mm),
                                       "frequency_per_mm": num(r.frequency_per_mm)}})
@@ -107,7 +109,8 @@ class BundleMeasurement:
             "predicted_twist_rate_rad_per_mm": num(self.predicted_twist_rate_rad_per_mm),
             "alpha_f_deg": num(self.alpha_f_deg), "alpha_f_spread_deg": num(self.alpha_f_spread_deg),
             "alpha_f_count": int(self.alpha_f_count), "fanouts": 2 * int(self.n_filaments),
-            "alpha_f_missing": dict(self.alpha_f_missing), "fanout_outliers": [dict(o) for o in self.fanout_outliers],
+            "alpha_f_missing": dict(self.alpha_f_missing),
+            "fanout_outliers": [dict(o) for o in self.fanout_outliers],
             "length_mm": num(self.length_mm),
             "filaments": fil,
             "contacts": {"mean_per_section": num(self.contacts_mean_per_section)},
@@ -225,9 +228,9 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     prof_in = profiles[profiles.region == "bundle"] if region is not None else profiles.iloc[0:0]
     contacts_mean = float(prof_in.contacts.mean()) if len(prof_in) else 0.0
     at_c = at_central_section(tr, d)
-    fil, lines = _filament_table(tr, ids, region, at_c,
-                                 ellipse_estimates(tr, tangents, direction, central_z, cross_sections), direction, point,
-                                 spacing, d, profiles, clamp_radius_mm, _track_ends(quality))
+    ellipse = ellipse_estimates(tr, tangents, direction, central_z, cross_sections)
+    fil, lines = _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles,
+                                 clamp_radius_mm, _track_ends(quality))
     omega = omega_se = omega_pred = None
     if region is not None:
         omega, omega_se = twist_rate(fil.r_core_mm, fil.tan_phi_core)
@@ -262,7 +265,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
             flags.append("fanout_outlier")
         found.append(f"filament {fid}, {end} end: its fan-out ({alpha:.2f} deg; the others' median {near:.2f} deg) "
                      f"passes {r_k:.1f} mm from the axis at the clamp plane, where the others reach the ring at "
-                     f"{ring:.1f} mm (more than {OUTLIER_MARGIN_MM:g} mm off): left out of alpha_f, its spread and L")
+                     f"{ring:.1f} mm (more than the {OUTLIER_MARGIN_MM:g} mm, plus {OUTLIER_SLACK:g} of the "
+                     f"distance to that plane, allowed): left out of alpha_f, its spread and L")
     issue(found)
     radii = central_radii(at_c)
     return BundleMeasurement(
