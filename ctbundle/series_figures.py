@@ -282,7 +282,8 @@ def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
                    "theta_c the exact contact of straight filaments with them and the measured diameter (its "
                    "error bar from the fits' scatter only), theta_c_ring where the ring closes in the slice, "
                    "2 R sin(pi/n) = d; the scans that bracket contact; the ring gives way between ring_last_deg "
-                   f"and disordered_first_deg.</p><table><tr>{head_c}</tr>{rows_c}</table>")
+                   f"and disordered_first_deg.</p><div style=\"overflow-x:auto\"><table><tr>{head_c}</tr>{rows_c}"
+                   "</table></div>")
     return f"""<!doctype html>
 <html><head><meta charset="utf-8"><title>ctbundle series</title>
 <style>body{{font-family:sans-serif;margin:1.5em;max-width:1200px}} table{{border-collapse:collapse;font-size:12px}}
