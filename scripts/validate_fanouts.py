@@ -94,6 +94,11 @@ def score(name, volume, voxel, n, truth, kwargs=None):
                 seconds=time.perf_counter() - start, error="")
 
 
+def _show(row: dict) -> None:
+    print(", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
+                    if v not in (None, "")), flush=True)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, default=24, help="random cases after the samples (24)")
@@ -105,7 +110,7 @@ def main(argv=None) -> None:
         path = ROOT / "sample_volumes" / f"{name}.tif"
         vol = read_volume(path)
         rows.append(score(name, vol.data, vol.voxel_size_mm, n, PhantomTruth.load(path)))
-        print(rows[-1], flush=True)
+        _show(rows[-1])
     rng = np.random.default_rng(args.seed)
     for k in range(args.cases):
         case = draw_case(rng)
@@ -119,7 +124,7 @@ def main(argv=None) -> None:
         rows.append(score(f"{case.generator}-{k}", volume, truth.voxel_size_mm, case.n_filaments, truth, kwargs))
         rows[-1].update({key: kwargs.get(key) for key in ("theta_deg", "twist_deg", "fanout_bend_mm", "crop_fraction",
                                                            "max_view_mm", "cnr")})
-        print(rows[-1], flush=True)
+        _show(rows[-1])
     table = pd.DataFrame(rows)
     with pd.option_context("display.width", 250, "display.max_columns", 30):
         print(table.round(3).to_string(index=False))
