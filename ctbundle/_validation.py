@@ -105,6 +105,13 @@ def check_number(name: str, value, rule: Rule | None = None, *, warn: bool = Tru
     return number
 
 
+def check_volume_3d(volume) -> None:
+    """A ValueError unless ``volume`` has a 3D (z, y, x) shape (the arrays given to the Python API; files
+    are checked more closely when read, :func:`ctbundle.io.read_volume`)."""
+    if len(getattr(volume, "shape", ())) != 3:
+        raise ValueError(f"volume: shape {getattr(volume, 'shape', '?')}; give a 3D (z, y, x) volume")
+
+
 def check_table(name: str, table, columns, hint: str) -> None:
     """A ValueError naming ``name`` and the ``columns`` it lacks (``hint``: where such a table comes
     from), unless ``table`` is a non-empty DataFrame that has them all."""

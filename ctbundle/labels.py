@@ -111,11 +111,10 @@ def iter_labels(volume, tracks: pd.DataFrame, plan: SegmentationPlan, voxel_size
     >>> first.shape == vol.shape[1:], sorted(np.unique(first).tolist())
     (True, [0, 1, 2])
     """
-    from ._validation import check_table
+    from ._validation import check_table, check_volume_3d
     from .io import parse_voxel_size
 
-    if len(getattr(volume, "shape", ())) != 3:
-        raise ValueError(f"volume: shape {getattr(volume, 'shape', '?')}; give a 3D (z, y, x) volume")
+    check_volume_3d(volume)
     check_table("tracks", tracks, ("filament", "z", "y", "x"), "the tracks of ctbundle.track_volume (tracks.csv)")
     voxel_size_mm = parse_voxel_size(voxel_size_mm, name="voxel_size_mm")
     return _label_slices(volume, tracks, plan, voxel_size_mm, progress)  # checked now, labelled as iterated

@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 
 from . import figures
+from ._describe import fmt
 from .flags import explain
 
 __all__ = ["SavedResults", "load_results", "render_results", "write_report"]
@@ -211,9 +212,7 @@ def _fmt(value, spec=".4g"):
 
 def _q(value, unit: str = "", spec: str = ".3g") -> str:
     """A quantity with its unit, or ``n/a`` alone where it was not measured (never "n/a mm")."""
-    if value is None or (isinstance(value, float) and not np.isfinite(value)):
-        return "n/a"
-    return f"{value:{spec}}" + (f" {unit}" if unit else "")
+    return fmt(value, spec, f" {unit}" if unit else "")
 
 
 # the options a physicist sets, in the order of the work, with their units; the command line's other options

@@ -253,11 +253,12 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         predicted = predicted_alpha_deg(fil, region, length_mm, clamp_radius_mm, theta_deg)
         if predicted is not None:
             fil["alpha_predicted_deg"] = predicted
+    left_out = {(o[0], o[1]) for o in outliers}  # (filament, end)
     for end in ("low", "high"):
-        fil[f"alpha_{end}_outlier"] = [(int(f), end) in {(o[0], o[1]) for o in outliers} for f in fil.filament]
+        fil[f"alpha_{end}_outlier"] = [(int(f), end) in left_out for f in fil.filament]
     kept = fil[["alpha_low_deg", "alpha_high_deg"]].where(~fil[["alpha_low_outlier", "alpha_high_outlier"]].to_numpy())
     fil["alpha_deg"] = kept.mean(axis=1, skipna=True)
-    alpha_f, alpha_spread, alpha_count = alpha_statistics(fil, [(o[0], o[1]) for o in outliers])
+    alpha_f, alpha_spread, alpha_count = alpha_statistics(fil, left_out)
 
     found, flags = _findings(omega, omega_se, region, per_slice_contacts, d, len(at_c), len(ids), central_z)
     for fid, end, alpha, near, r_k, ring in outliers:

@@ -31,9 +31,9 @@ import math
 
 import numpy as np
 import pandas as pd
-from scipy.signal import savgol_filter
 
 from .. import model
+from .inclination import local_tangents
 
 # a fan-out needs this many centres in its region to have an inclination
 MIN_FANOUT_ROWS = 5
@@ -256,12 +256,11 @@ def _region_tangents(pos: np.ndarray, d: float) -> np.ndarray:
     n = len(pos)
     dz = float(np.median(np.diff(pos[:, 0]))) if n > 1 else 1.0
     window = max(5, int(round(2 * d / dz))) | 1
-    z = pos[:, 0] - pos[:, 0].mean()
     if n * dz >= 4 * d and n >= window:
-        slopes = [savgol_filter(pos[:, k], window, 3, deriv=1, delta=dz, mode="interp") for k in (1, 2)]
-    else:
-        degree = 2 if n >= 6 else 1
-        slopes = [np.polyval(np.polyder(np.polyfit(z, pos[:, k], degree)), z) for k in (1, 2)]
+        return local_tangents(pos[:, 1], pos[:, 2], dz, window)
+    z = pos[:, 0] - pos[:, 0].mean()
+    degree = 2 if n >= 6 else 1
+    slopes = [np.polyval(np.polyder(np.polyfit(z, pos[:, k], degree)), z) for k in (1, 2)]
     t = np.column_stack([np.ones(n), *slopes])
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 

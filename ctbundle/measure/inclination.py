@@ -59,13 +59,19 @@ def twist_rate(r_core_mm, tan_phi_core) -> tuple[float | None, float | None]:
 def _tangents(track: pd.DataFrame, spacing, window_slices: int) -> np.ndarray:
     """Unit tangents (n, 3) in physical (z, y, x) of one filament's path (rows sorted by z, every slice)."""
     dz, dy, dx = spacing
-    n = len(track)
-    if n < 3:
-        return np.tile([1.0, 0.0, 0.0], (max(n, 0), 1))
+    if len(track) < 3:
+        return np.tile([1.0, 0.0, 0.0], (max(len(track), 0), 1))
+    return local_tangents(track.y.to_numpy() * dy, track.x.to_numpy() * dx, dz, window_slices)
+
+
+def local_tangents(y_mm: np.ndarray, x_mm: np.ndarray, dz: float, window_slices: int) -> np.ndarray:
+    """Unit tangents (n, 3) of a path sampled once per slice (``y_mm, x_mm`` at slices ``dz`` apart, n >= 3)
+    from local cubic fits (Savitzky-Golay) over ``window_slices`` (at most the path)."""
+    n = len(y_mm)
     win = min(window_slices | 1, n if n % 2 else n - 1)
     order = min(3, win - 1)  # a cubic: a quadratic's slope is 5% low over a window turning 40 deg
-    vy = savgol_filter(track.y.to_numpy() * dy, win, order, deriv=1, delta=dz, mode="interp")
-    vx = savgol_filter(track.x.to_numpy() * dx, win, order, deriv=1, delta=dz, mode="interp")
+    vy = savgol_filter(y_mm, win, order, deriv=1, delta=dz, mode="interp")
+    vx = savgol_filter(x_mm, win, order, deriv=1, delta=dz, mode="interp")
     t = np.column_stack([np.ones(n), vy, vx])
     return t / np.linalg.norm(t, axis=1)[:, None]
 

@@ -107,11 +107,10 @@ def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_p
              mode) -> tuple[tuple[float, float, float], int | None, float | None]:
     """The voxel size, the count and the diameter, checked (the command line has checked and warned
     already; these checks refuse the same values from Python)."""
-    from .._validation import RULES, check_number
+    from .._validation import RULES, check_number, check_volume_3d
     from ..io import parse_voxel_size
 
-    if len(getattr(volume, "shape", ())) != 3:
-        raise ValueError(f"volume: shape {getattr(volume, 'shape', '?')}; give a 3D (z, y, x) volume")
+    check_volume_3d(volume)
     nz = volume.shape[0]
     if nz < MIN_SLICES:
         raise ValueError(f"the volume has {nz} slice(s): too few to follow filaments through z (at least "
