@@ -422,7 +422,7 @@ def _cmd_validate(args) -> int:
         check_output_file("--out", args.out, (".csv",))
     if args.packing is not None:
         return _validate_packings(args)
-    if args.random is not None or args.tight:
+    if args.random is not None or args.tight or args.roi:
         return _validate_phantom_cases(args)
     indices = None
     if args.cases:
@@ -450,16 +450,16 @@ def _cmd_validate(args) -> int:
 
 
 def _validate_phantom_cases(args) -> int:
-    """``validate --random K`` / ``--tight``: cases from both generators, judged by their CNR band."""
-    from .validate import BAND_TARGETS, random_cases, run_phantom_cases, tight_cases
+    """``validate --random K`` / ``--tight`` / ``--roi``: cases from both generators, judged by their CNR band."""
+    from .validate import BAND_TARGETS, random_cases, roi_cases, run_phantom_cases, tight_cases
 
     if args.random is not None and args.random < 1:
         raise ValueError(f"--random {args.random}: give the number of cases to draw (1 or more)")
-    cases = tight_cases() if args.tight else random_cases(args.random, seed=args.seed)
+    cases = tight_cases() if args.tight else roi_cases() if args.roi else random_cases(args.random, seed=args.seed)
     table = run_phantom_cases(cases, seed=args.seed, workers=args.workers, progress=args.progress,
                               processes=args.processes)
     cols = ["case", "generator", "n_filaments", "theta_deg", "twist_deg", "cnr", "tilt_deg", "migration_amplitude_mm",
-            "crop_fraction", "recall", "rms_px", "switches", "complete", "meets", "flags"]
+            "crop_fraction", "compression", "recall", "rms_px", "switches", "complete", "meets", "flags"]
     bands = _band_lines(table, BAND_TARGETS, 6, {"high": ">= 6", "low": "3-6"}, "all tracks complete")
     return _print_cases(table, cols, bands, args.out)
 
@@ -810,6 +810,8 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--random", type=int, metavar="K", help="K cases drawn at random from wide ranges of every "
                      "parameter, from both phantom generators (see ctbundle.validate.RANDOM_RANGES)")
     val.add_argument("--tight", action="store_true", help="the tight-bundle set (n = 8, 16, 24 at 720-1800 deg)")
+    val.add_argument("--roi", action="store_true", help="scans of the bundle's middle: n = 4-32 at 720-1800 deg, "
+                     "the image just wider than the bundle, soft contacts 0 or 5%% of d")
     val.add_argument("--packing", type=int, metavar="K", help="K dense fibre packings drawn at random (see "
                      "ctbundle.validate.PACKING_RANGES), tracked as a packing")
     val.add_argument("--out", metavar="CSV", help="write the table")

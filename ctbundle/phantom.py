@@ -79,6 +79,9 @@ class PhantomParams:
     fanout_bend_mm : each fan-out pushed aside, as by its neighbours, by up to this much at its middle
         (:func:`ctbundle.phantom_geometry.bend_fanouts`): curved fan-outs, whose mean local inclination
         differs from a straight line's.
+    compression : soft contacts, as a fraction of d (0 to 0.15): the bundle packed as if the filaments
+        were that much thinner and rendered at d, so that neighbours press up to ``compression * d``
+        into each other and the seam between them vanishes (the silicone flattens).
 
     Scanner frame
     -------------
@@ -94,6 +97,9 @@ class PhantomParams:
         axis on either side of the bundle centre (a long bundle seen as a scan
         of limited height sees it).
     shape_yx : image size; default just large enough for the filaments in view.
+    roi_margin_mm : a scan of the bundle's middle (a region of interest): the image is the square of
+        half-width R_max + d/2 + this margin about the axis (the fan-outs leave it within a few slices),
+        and the default ``fov_mm`` the middle 80% of L_B. None: not a region of interest.
     crop_fraction : with the default image size, shrink both half-widths by this factor (the
         fan-outs leave the image: a tight crop).
     clamp_thickness_mm : thickness of the clamp discs shown beyond each clamp
@@ -126,6 +132,7 @@ class PhantomParams:
     migration_amplitude_mm: float = 0.0
     migration_wavelength_mm: float = 20.0
     fanout_bend_mm: float = 0.0
+    compression: float = 0.0
     tilt_deg: float = 0.0
     tilt_azimuth_deg: float = 0.0
     offset_mm: tuple[float, float] = (0.0, 0.0)
@@ -133,6 +140,7 @@ class PhantomParams:
     fov_mm: tuple[float, float] | None = None
     max_view_mm: float | None = None
     shape_yx: tuple[int, int] | None = None
+    roi_margin_mm: float | None = None
     crop_fraction: float | None = None
     clamp_thickness_mm: float = 0.0
     psf_sigma_mm: float | None = 0.1
@@ -158,6 +166,9 @@ class PhantomParams:
         check("max_inclination_deg", self.max_inclination_deg is None or 0 < self.max_inclination_deg < 85,
               "None or between 0 and 85 degrees")
         check("migration_amplitude_mm", self.migration_amplitude_mm >= 0, ">= 0")
+        check("compression", np.isfinite(self.compression) and 0 <= self.compression <= 0.15, "0 to 0.15 (of d)")
+        check("roi_margin_mm", self.roi_margin_mm is None or (np.isfinite(self.roi_margin_mm)
+                                                              and 0 <= self.roi_margin_mm <= 100), "None or 0 to 100 mm")
         check("fanout_bend_mm", np.isfinite(self.fanout_bend_mm) and 0 <= self.fanout_bend_mm <= 10, "0 to 10 mm")
         check("tilt_deg", 0 <= abs(self.tilt_deg) < 45, "between -45 and 45 degrees")
         check("clamp_thickness_mm", self.clamp_thickness_mm >= 0, ">= 0")
@@ -418,8 +429,8 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
         packing=params.packing, migration_amplitude=params.migration_amplitude_mm,
         migration_wavelength=params.migration_wavelength_mm,
         max_inclination=None if params.max_inclination_deg is None else np.radians(params.max_inclination_deg),
-        rng=rng)
-    fov = _field_of_view(params, g.L)
+        compression=params.compression, rng=rng)
+    fov = _field_of_view(params, g)
     _check_size(params, fov, spacing)
     lines, sep = _centrelines_in_view(params, g, fov, found_warnings, rng)
 
@@ -440,10 +451,16 @@ def make_phantom(params: PhantomParams | None = None, *, rng=None, progress: boo
     return volume, truth
 
 
-def _field_of_view(params: PhantomParams, length_mm: float) -> tuple[float, float]:
-    """The range along the twist axis the volume covers (mm from the bundle's centre): ``fov_mm``, or
-    clamp to clamp with the clamps' thickness (at most ``max_view_mm`` either way)."""
-    half = length_mm / 2.0
+def _field_of_view(params: PhantomParams, g) -> tuple[float, float]:
+    """The range along the twist axis the volume covers (mm from the bundle's centre): ``fov_mm``, the
+    bundle's middle 80% for a region of interest, or clamp to clamp with the clamps' thickness (at most
+    ``max_view_mm`` either way)."""
+    if params.fov_mm is None and params.roi_margin_mm is not None:
+        if not g.bundled:
+            raise ValueError(f"roi_margin_mm (--roi) needs a bundle: theta = {params.theta_deg:g} deg is before "
+                             f"contact (theta_c = {np.degrees(g.theta_c):.1f} deg)")
+        return (-0.4 * g.L_B, 0.4 * g.L_B)
+    half = g.L / 2.0
     fov = params.fov_mm if params.fov_mm is not None else (-half - params.clamp_thickness_mm,
                                                            half + params.clamp_thickness_mm)
     if params.fov_mm is None and params.max_view_mm is not None:
@@ -494,6 +511,13 @@ def _scanner_frame(params: PhantomParams, lines, fov) -> _Frame:
     z_origin = -fov[0] * axis_dir[0]  # world z of the bundle centre
     if params.shape_yx is not None:
         ny, nx = (int(v) for v in params.shape_yx)
+    elif params.roi_margin_mm is not None:  # the bundle's outer radius, half a diameter and the margin
+        outer = max(float(np.hypot(p[:, 1], p[:, 2])[r == 1].max()) for p, r in zip(lines.points, lines.region)
+                    if (r == 1).any())
+        # and the axis' excursion across the image over the view where it is tilted
+        half = outer + d / 2 + params.roi_margin_mm + max(abs(fov[0]), abs(fov[1])) * np.sin(np.radians(params.tilt_deg))
+        ny = 2 * int(np.ceil((half + abs(params.offset_mm[0])) / dy)) + 1
+        nx = 2 * int(np.ceil((half + abs(params.offset_mm[1])) / dx)) + 1
     else:
         z_lo, z_hi = -z_origin, (nz - 1) * dz - z_origin
         in_view = [w[(w[:, 0] >= z_lo - d) & (w[:, 0] <= z_hi + d)] for w in world]

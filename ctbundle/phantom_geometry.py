@@ -198,7 +198,8 @@ class BundleGeometry:
 def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, L: float | None = None,
                      L_B: float | None = None, theta_c: float | None = None, packing: str = "auto",
                      migration_amplitude: float = 0.0, migration_wavelength: float = 20.0,
-                     max_inclination: float | None = None, rng: np.random.Generator) -> BundleGeometry:
+                     max_inclination: float | None = None, compression: float = 0.0,
+                     rng: np.random.Generator) -> BundleGeometry:
     """Fill in the geometry that the given parameters leave open.
 
     Defaults follow the paper: ``theta_c`` is the exact contact angle of the
@@ -218,11 +219,15 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
 
     ``packing="auto"`` is an ordered ring for n <= 4 and a disordered packing above, or where a ring
     twisted that hard would collide with itself one turn along the axis.
+
+    ``compression`` (a fraction of d) packs the bundle as if the filaments were that much thinner: soft
+    contacts, neighbours pressed up to ``compression * d`` into each other (the silicone flattens).
     """
     if theta_c is None:
         theta_c = contact_angle(n, d, R_0, L_0)
     if packing == "auto":
         args = dict(d=d, R_0=R_0, L_0=L_0, L=L, L_B=L_B, theta_c=theta_c, migration_amplitude=migration_amplitude,
+                    compression=compression,
                     migration_wavelength=migration_wavelength, max_inclination=max_inclination, rng=rng)
         if n <= 4:
             try:
@@ -253,10 +258,10 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
     omega = 0.0
     for _ in range(6):  # the packing depends weakly on the twist rate through the oblique sections
         if packing == "ring":
-            r0 = np.full(n, ring_radius(n, d, omega))
+            r0 = np.full(n, ring_radius(n, d * (1.0 - compression), omega))
             psi0 = 2.0 * np.pi * np.arange(n) / n
         else:  # the first packing from the random start, then short re-relaxations from the last one
-            pos = compact_packing(n, d, omega, start if pos is None else pos,
+            pos = compact_packing(n, d * (1.0 - compression), omega, start if pos is None else pos,
                                   n_iter=400 if pos is None else 60)
             r0 = np.hypot(pos[:, 0], pos[:, 1])
             psi0 = np.arctan2(pos[:, 0], pos[:, 1])

@@ -79,6 +79,13 @@ class TubePhantomParams:
     psf_sigma_mm, cnr, cupping, drift : blur; contrast-to-noise ratio; fractional dip of the filament
         signal at the bundle's middle; relative change of the contrast from the first slice to the last
         (the background drifts by a tenth of the contrast times the same fraction).
+    compression : soft contacts, as a fraction of d (0 to 0.15): the bundle is packed (and its fan-outs
+        kept apart) as if each tube were thinner by this much and rendered at its diameter, so that
+        neighbours press up to ``compression * d`` into each other; their occupancies add and clip at
+        one, so the seam between pressed neighbours vanishes, as it does where silicone flattens.
+    roi_margin_mm : a scan of the bundle's middle (a region of interest): the image's half-width is the
+        bundle's outer radius (the largest r_i plus the migration and d/2) plus this margin, plus the
+        tilted axis' excursion, and the default ``z_range_mm`` the middle 80% of L_B.
     """
 
     n_filaments: int = 16
@@ -102,6 +109,8 @@ class TubePhantomParams:
     cnr: float | None = 8.0
     cupping: float = 0.0
     drift: float = 0.0
+    compression: float = 0.0
+    roi_margin_mm: float | None = None
 
     def __post_init__(self):
         if not (isinstance(self.n_filaments, (int, np.integer)) and self.n_filaments >= 2):
@@ -117,6 +126,10 @@ class TubePhantomParams:
         if self.length_mm is not None and self.bundle_length_mm is not None and \
                 not self.bundle_length_mm < self.length_mm:
             raise ValueError(f"bundle_length_mm ({self.bundle_length_mm}) must be below length_mm ({self.length_mm})")
+        if self.roi_margin_mm is not None and not 0 <= self.roi_margin_mm <= 100:
+            raise ValueError(f"roi_margin_mm must be None or 0 to 100 mm, got {self.roi_margin_mm!r}")
+        if not 0 <= self.compression <= 0.15:
+            raise ValueError(f"compression must lie in [0, 0.15] (a fraction of d), got {self.compression!r}")
         if not 0 <= self.cupping < 1 or not 0 <= self.diameter_spread < 0.2:
             raise ValueError(f"cupping must lie in [0, 1) and diameter_spread in [0, 0.2), got {self.cupping!r} "
                              f"and {self.diameter_spread!r}")
@@ -293,19 +306,27 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     n, h = p.n_filaments, p.voxel_size_mm
     diam = p.diameter_mm * (1 + p.diameter_spread * np.clip(rng.standard_normal(n), -2.5, 2.5))
     omega = math.radians(p.twist_deg) / p.bundle_length_mm
-    pos, gap = tight_packing(diam, omega, rng)
+    # soft contacts: packed as if each tube were thinner by the compression, rendered at its diameter,
+    # so that neighbours press up to compression * d into each other and the seam between them vanishes
+    contact = diam * (1 - p.compression)
+    pos, gap = tight_packing(contact, omega, rng)
+    if p.compression:  # the surfaces' closest approach at the tubes' own diameters (negative: pressed)
+        gap = float(helix_gaps(pos, 0.5 * (diam[:, None] + diam[None, :]), omega, 2.5 * diam.max())[0].min())
     radii = np.hypot(pos[:, 0], pos[:, 1])
     amp = np.minimum(p.migration_amplitude_mm, 0.8 * radii)
     phase = rng.uniform(0, 2 * np.pi, n)
-    view = min(p.length_mm / 2 - 1, 60.0)
+    view = min(p.length_mm / 2 - 1, 60.0) if p.roi_margin_mm is None else 0.4 * p.bundle_length_mm
     z_lo, z_hi = p.z_range_mm if p.z_range_mm is not None else (-view, view)
     hb = np.full((n, 2), p.bundle_length_mm / 2)
-    lines = relax_fanouts(_centrelines(p, pos, omega, amp, phase, ds=0.03), diam, (z_lo, z_hi), p.length_mm / 2, hb)
+    lines = relax_fanouts(_centrelines(p, pos, omega, amp, phase, ds=0.03), contact, (z_lo, z_hi), p.length_mm / 2, hb)
 
     R = _tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
     nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
     if p.fov_radius_mm is not None:
         half = p.fov_radius_mm
+    elif p.roi_margin_mm is not None:
+        half = float((radii + amp + diam / 2).max()) + p.roi_margin_mm + \
+            max(abs(z_lo), abs(z_hi)) * math.sin(math.radians(p.tilt_deg))
     else:
         reach = max(np.abs(c[(c[:, 0] >= z_lo) & (c[:, 0] <= z_hi), 1:]).max() for c, _ in lines)
         half = reach + (z_hi - z_lo) / 2 * math.sin(math.radians(p.tilt_deg)) + diam.max() + 3 * h

@@ -255,6 +255,27 @@ def tight_cases() -> list[PhantomCase]:
     return out
 
 
+def roi_cases() -> list[PhantomCase]:
+    """Scans of the bundle's middle (regions of interest): n = 4, 8, 16, 24, 32, twisted by two of 720,
+    1080, 1440 and 1800 deg each (in turn), CNR 8 and 4, soft contacts pressed by 0 or 5% of d; the image
+    the bundle's outer radius plus half a diameter (1.25 mm) wide about the axis and the middle 80% of
+    L_B long (the fan-outs leave it within a few slices); tilted 3 deg and migrating 0.25 mm; from both
+    generators in turn. d = 2.5 mm at 0.21 mm voxels (12 voxels)."""
+    out = []
+    thetas = (720.0, 1080.0, 1440.0, 1800.0)
+    combos = itertools.product((4, 8, 16, 24, 32), (8.0, 4.0), (0.0, 0.05))
+    for j, (n, cnr, compression) in enumerate(combos):
+        for k in range(2):
+            theta = thetas[(2 * j + k) % len(thetas)]
+            generator = ("paper", "tube")[(j + k) % 2]
+            kw = dict(n_filaments=n, cnr=cnr, compression=compression, roi_margin_mm=1.25, voxel_size_mm=0.21,
+                      tilt_deg=3.0, tilt_azimuth_deg=35.0, migration_amplitude_mm=0.25)
+            kw.update(theta_deg=theta, max_inclination_deg=50.0) if generator == "paper" else \
+                kw.update(twist_deg=theta - 140.0)
+            out.append(PhantomCase(generator, tuple(sorted(kw.items()))))
+    return out
+
+
 def grid_verdicts(table: pd.DataFrame) -> list[str]:
     """One line per contrast-to-noise level of a :func:`run_validation` table: how many of its cases meet
     :data:`TARGETS` (recall, RMS, no identity switch, all tracks complete at the higher CNR)."""

@@ -16,6 +16,7 @@ from scipy import ndimage
 
 from .. import _kernels
 from ..segment import SliceBlobs
+from .twist import helix_slopes
 from .sections import _MIN_SEPARATION, _fit_union, _measured_metric, _partition, _single_like, _slopes_of
 
 _START_RESTARTS = 3      # k-means starts of the start slice's split (a farthest-point one, then k-means++)
@@ -76,7 +77,8 @@ def _choose_start(candidates: list[SliceBlobs], n_filaments, d_px, spacing_yx, n
     return best
 
 
-def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_total: bool) -> tuple[np.ndarray, dict]:
+def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_total: bool,
+                 rotation=None) -> tuple[np.ndarray, dict]:
     """Split the start slice's merged blobs: the counts and, per merged blob, (centres, slopes).
 
     A blob's area miscounts its sections where they overlap or leave it (tube phantoms of 28
@@ -94,7 +96,7 @@ def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_
     def split(b, k):
         if (b, k) not in cache:
             coords, weights = start.blob(b)
-            cache[b, k] = _split_blob(coords, weights, start.halo(b), k, spacing_yx, d_px, edge_px)
+            cache[b, k] = _split_blob(coords, weights, start.halo(b), k, spacing_yx, d_px, edge_px, rotation)
         return cache[b, k]
 
     counts = np.array(counts, int)
@@ -115,7 +117,7 @@ def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_
     return counts, {b: split(b, counts[b])[1:] for b in merged}
 
 
-def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px) -> tuple:
+def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px, rotation=None) -> tuple:
     """The misfit, centres (k, 2) and slopes (k, 2) of the k sections that best explain one merged
     blob, where no motion tells where they are (the start slice).
 
@@ -132,6 +134,11 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px) -> tuple:
     at CNR 8 and 4, views inside the bundle): all centres within a pixel of the truth, where one
     k-means start with no moves left several a diameter or more off. The misfit is the summed squared
     difference of model and occupancies over the blob and its halo.
+
+    With the bundle's ``rotation`` (:class:`ctbundle.track.twist.CommonRotation`) every section has the
+    shape its helix implies wherever it is placed (:func:`~ctbundle.track.twist.helix_slopes`), in the
+    moves and the final fit alike: a fused slice of a tight bundle, where the sections' ends hide in
+    their neighbours, gives no cell moments to read the shapes from.
     """
     hc, hw = halo
     a_mm = d_px * math.sqrt(spacing_yx[0] * spacing_yx[1]) / 2
@@ -141,13 +148,17 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px) -> tuple:
     flat = np.zeros((k, 2))
     round_metrics = np.repeat(np.eye(2)[None], k, axis=0)  # the partition's metric for round sections
 
+    def shapes(c):  # the slopes a section has before its own are fitted: round, or the helix's
+        return helix_slopes(c, rotation, spacing_yx) if rotation is not None else flat[:len(c)]
+
     def misfit(c):
-        model = _kernels.union_occupancy(pts, data, c, flat[:len(c)], flat[:len(c)], a_mm, scale, edge_px)[0]
+        model = _kernels.union_occupancy(pts, data, c, shapes(c), flat[:len(c)], a_mm, scale, edge_px)[0]
         return model, float(((model - data) ** 2).sum())
 
     def round_fit(c):
-        c = _fit_union(pts, data, c, flat[:len(c)], a_mm, spacing_yx, edge_px, fit_shape=False, iterations=20,
-                       min_separation_px=_MIN_SEPARATION * d_px)[0]
+        for _ in range(3 if rotation is not None else 1):  # the helix's shapes follow the moving centres
+            c = _fit_union(pts, data, c, shapes(c), a_mm, spacing_yx, edge_px, fit_shape=False,
+                           iterations=20 if rotation is None else 8, min_separation_px=_MIN_SEPARATION * d_px)[0]
         return c, misfit(c)[1]
 
     origin = pts.min(axis=0).astype(int)
@@ -178,9 +189,12 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px) -> tuple:
                     break
             else:
                 break
-        _, member = _partition(coords, weights, centres, round_metrics, spacing_yx, q_max=np.inf, iterations=0)
-        metrics = [_measured_metric(coords[m], spacing_yx) for m in member]
-        slopes = _slopes_of(np.array([m if m is not None else np.eye(2) / a_mm**2 for m in metrics]), a_mm)
+        if rotation is not None:
+            slopes = shapes(centres)
+        else:
+            _, member = _partition(coords, weights, centres, round_metrics, spacing_yx, q_max=np.inf, iterations=0)
+            metrics = [_measured_metric(coords[m], spacing_yx) for m in member]
+            slopes = _slopes_of(np.array([m if m is not None else np.eye(2) / a_mm**2 for m in metrics]), a_mm)
         centres, slopes = _fit_union(pts, data, centres, slopes, a_mm, spacing_yx, edge_px, iterations=20,
                                      min_separation_px=_MIN_SEPARATION * d_px)
         model = _kernels.union_occupancy(pts, data, centres, slopes, flat, a_mm, scale, edge_px)[0]

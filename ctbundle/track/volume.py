@@ -22,9 +22,14 @@ from .result import TrackingResult
 from .sections import _MIN_SEPARATION, _cell_row, _cell_rows, _centreline_correction, _metrics_of, _partition
 from .start import _blob_counts, _choose_start, _split_start
 from .tracker import _HISTORY, _Filament, _Tracker
+from .twist import common_rotation
 
 # a track's direction needs slices before and after: fewer than this is refused
 MIN_SLICES = 3
+# the start's sections take the shapes of the common rotation only where the slices near it turn as one
+# pattern: the correlation of slices rotated onto each other (0.96-0.98 inside a tight bundle of 16
+# at CNR 8, 2026-12-21)
+_ROTATION_AGREEMENT = 0.9
 
 
 def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
@@ -169,8 +174,10 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
         flags.append("more_objects_at_start")
         found.append(f"slice {start.z} holds {int(chosen.counts.sum())} sections for {n_filaments} filaments; "
                      f"the {excess} least typical are left untracked")
+    rotation = _start_rotation(start, chosen.counts, done, (ny, nx), spacing, d_px, found)
     counts, splits = _split_start(start, chosen.counts, spacing_yx, d_px, tracker.edge_px,
-                                  fixed_total=bool(n_filaments) and chosen.counts.sum() == n_filaments)
+                                  fixed_total=bool(n_filaments) and chosen.counts.sum() == n_filaments,
+                                  rotation=rotation)
     moved = np.flatnonzero(counts != chosen.counts)
     if len(moved):
         found.append(f"the areas of slice {start.z}'s merged blobs miscounted their sections; the model fit "
@@ -229,6 +236,24 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
                      f"the others are picked up where they appear")
 
     return tracker, start.z, done, n_filaments
+
+
+def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found):
+    """The bundle's common rotation about the start slice (:mod:`ctbundle.track.twist`) where the start
+    must split a blob of three sections or more and the slices within half a diameter of it turn as one
+    pattern (agreement at least ``_ROTATION_AGREEMENT``); else None (round sections, the cells' moments)."""
+    if not (np.asarray(counts) >= 3).any():
+        return None
+    reach = max(3, int(round(0.5 * d_px * min(spacing[1:]) / spacing[0])))
+    near = [done[z] for z in range(start.z - reach, start.z + reach + 1) if z in done]
+    rotation = common_rotation(near, shape_yx, spacing, lag_slices=max(1, reach // 4))
+    if rotation is None or rotation.agreement < _ROTATION_AGREEMENT:
+        return None
+    found.append(f"the start slice's sections are shaped by the bundle's common rotation read from slices "
+                 f"{near[0].z}-{near[-1].z}: {rotation.omega_rad_per_mm:+.4f} rad/mm about y, x = "
+                 f"{rotation.axis_yx_px[0]:.1f}, {rotation.axis_yx_px[1]:.1f} (agreement "
+                 f"{rotation.agreement:.3f})")
+    return rotation
 
 
 def _follow(tracker, volume, plan, start_z, done, workers, progress) -> list[tuple[int, int]]:
