@@ -32,12 +32,27 @@ class _StartSlice:
     unit_area: float          # area of one section in this slice (pixels)
 
 
-def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments) -> tuple[np.ndarray, np.ndarray, float]:
-    """How many sections each blob of a slice holds, judged by area against the slice's single sections."""
+def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments, rotation=None, *,
+                 unrounded: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """How many sections each blob of a slice holds, judged by area against the slice's single sections.
+
+    With the bundle's ``rotation`` a merged blob's pixels count by the oblique section they belong to:
+    a pixel at r from the slice's centroid is 1 / sqrt(1 + (Omega r)^2) of a section's worth more than
+    a round section's pixel (an outer filament at 50 deg has a section 1.56 times a round one's area:
+    counted by round sections, a fused bundle of 16 read as 22-24). ``unrounded`` returns each blob's
+    sections' worth unrounded in place of the counts.
+    """
     singles = np.array([_single_like(blobs.blob(b)[0], d_px, spacing_yx) for b in range(blobs.n_blobs)], bool)
     areas = blobs.areas.astype(float)
     unit = float(np.median(areas[singles])) if singles.any() else math.pi * d_px**2 / 4
+    if rotation is not None and blobs.n_blobs:
+        centre = np.average(blobs.coords, axis=0, weights=np.clip(blobs.weights, 1e-6, None))
+        r_mm = np.hypot((blobs.coords[:, 0] - centre[0]) * spacing_yx[0], (blobs.coords[:, 1] - centre[1]) * spacing_yx[1])
+        per_pixel = 1.0 / np.sqrt(1.0 + (rotation.omega_rad_per_mm * r_mm) ** 2)
+        areas = np.where(singles, areas, np.add.reduceat(per_pixel, blobs.starts[:-1]))
     raw = areas / unit
+    if unrounded:
+        return raw, singles, unit
     singles &= raw < 1.5  # two sections touching end to end look like one long ellipse, of twice the area
     counts = np.maximum(np.where(singles, 1, np.round(raw)), 1).astype(int)
     if n_filaments:  # largest remainders: make the counts add up to N when the areas allow it

@@ -211,10 +211,19 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
     tracker.foreign_area = 2.5 * max(n_filaments or 0, len(tracker.filaments), 1) * max(chosen.unit_area,
                                                                                       plan.single_area_px)
     n_found = len(tracker.filaments)
-    totals = [int(_blob_counts(b, d_px, spacing_yx, None)[0].sum()) for b in candidates if not b.clamp and b.n_blobs]
+    totals = [int(_blob_counts(b, d_px, spacing_yx, None, rotation)[0].sum()) for b in candidates
+              if not b.clamp and b.n_blobs]
     values, times = np.unique(totals, return_counts=True)
     usual = int(values[np.argmax(times)]) if len(values) else n_found
-    if n_filaments is not None and totals and usual != n_filaments and np.mean(np.asarray(totals) == usual) >= 0.5:
+    disagrees = bool(totals) and usual != n_filaments and np.mean(np.asarray(totals) == usual) >= 0.5
+    if rotation is not None and totals:
+        # a fused bundle's area counts its sections within about 10% (blur fills the interstices, soft
+        # contacts overlap): only a count the areas contradict by more than that disagrees
+        worth = np.median([_blob_counts(b, d_px, spacing_yx, None, rotation, unrounded=True)[0].sum() for b in candidates
+                           if not b.clamp and b.n_blobs])
+        disagrees = n_filaments is not None and abs(worth - n_filaments) > max(0.5, 0.1 * n_filaments)
+        usual = int(round(worth))
+    if n_filaments is not None and disagrees:
         flags.append("filament_count_disagrees")
         found.append(f"--filaments {n_filaments} given, but most of the {len(totals)} slices near the ends "
                      f"({100 * np.mean(np.asarray(totals) == usual):.0f}%) show {usual} sections: check the count")
