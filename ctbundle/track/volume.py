@@ -211,18 +211,14 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
     tracker.foreign_area = 2.5 * max(n_filaments or 0, len(tracker.filaments), 1) * max(chosen.unit_area,
                                                                                       plan.single_area_px)
     n_found = len(tracker.filaments)
-    totals = [int(_blob_counts(b, d_px, spacing_yx, None, rotation)[0].sum()) for b in candidates
-              if not b.clamp and b.n_blobs]
+    if n_filaments is not None:
+        _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers)
+    counted = [_slice_count(b, d_px, spacing_yx, rotation) for b in candidates if not b.clamp and b.n_blobs]
+    totals = [count for count, _ in counted if count is not None]
+    worth = [w for _, w in counted if w is not None]
     values, times = np.unique(totals, return_counts=True)
     usual = int(values[np.argmax(times)]) if len(values) else n_found
     disagrees = bool(totals) and usual != n_filaments and np.mean(np.asarray(totals) == usual) >= 0.5
-    if rotation is not None and totals:
-        # a fused bundle's area counts its sections within about 10% (blur fills the interstices, soft
-        # contacts overlap): only a count the areas contradict by more than that disagrees
-        worth = np.median([_blob_counts(b, d_px, spacing_yx, None, rotation, unrounded=True)[0].sum() for b in candidates
-                           if not b.clamp and b.n_blobs])
-        disagrees = n_filaments is not None and abs(worth - n_filaments) > max(0.5, 0.1 * n_filaments)
-        usual = int(round(worth))
     if n_filaments is not None and disagrees:
         flags.append("filament_count_disagrees")
         found.append(f"--filaments {n_filaments} given, but most of the {len(totals)} slices near the ends "
@@ -245,6 +241,35 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
                      f"the others are picked up where they appear")
 
     return tracker, start.z, done, n_filaments
+
+
+def _slice_count(blobs, d_px, spacing_yx, rotation) -> tuple[int | None, float | None]:
+    """The sections a slice holds by its blobs' areas (:func:`~ctbundle.track.start._blob_counts`), and for a
+    fused slice of a bundle whose rotation is known (a blob of three sections or more) None and its oblique
+    sections' worth instead: that tells the count only within 10-15% (blur fills the interstices, soft
+    contacts overlap, fan-outs near the bundle's ends are not shaped like helices), too coarse to check
+    a count by, but enough to refuse one that the foreground cannot hold."""
+    counts = _blob_counts(blobs, d_px, spacing_yx, None)[0]
+    if rotation is None or counts.max() < 3:
+        return int(counts.sum()), None
+    return None, float(_blob_counts(blobs, d_px, spacing_yx, None, rotation, unrounded=True)[0].sum())
+
+
+def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, samples: int = 9) -> None:
+    """Refuse a count that the foreground cannot hold: in none of ``samples`` slices spread over the volume
+    do the blobs' areas make 60% of what ``n_filaments`` sections need (oblique sections counted by the
+    common rotation where it is known)."""
+    zs = np.unique(np.linspace(0, volume.shape[0] - 1, samples).round().astype(int))
+    most = 0.0
+    for blobs in iter_segmented(volume, plan, zs, workers=workers):
+        if blobs.clamp or not blobs.n_blobs:
+            continue
+        most = max(most, float(_blob_counts(blobs, plan.diameter_px, spacing_yx, None, rotation,
+                                            unrounded=True)[0].sum()))
+    if most < 0.6 * n_filaments:
+        raise ValueError(f"n_filaments (--filaments) {n_filaments}: no slice's foreground holds more than about "
+                         f"{max(1, int(round(most)))} sections of d = {plan.diameter_px:.1f} px (fewer than 60% of "
+                         f"{n_filaments}); give the count the volume shows, or check --diameter")
 
 
 def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found):
