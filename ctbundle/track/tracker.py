@@ -21,10 +21,12 @@ from scipy.optimize import linear_sum_assignment
 from .. import _kernels
 from ..segment import SegmentationPlan, SliceBlobs
 from .repair import _parallel_pairs
+from .twist import helix_slopes
 from .sections import (_MIN_SEPARATION, _cell_row, _cell_rows, _centroid, _fit_union, _inside_fraction, _linear_fit,
                        _measured_metric, _metrics_of, _partition, _single_like, _slopes_of)
 
 _HISTORY = 10         # detected centres used for the prediction fit
+_OWN_HISTORY = _HISTORY  # with a common rotation, a filament's own fit predicts it from this many centres on
 _KINK_RESIDUAL_PX = 0.5  # RMS misfit of the history beyond which the motion changed (a kink)
 
 
@@ -75,6 +77,9 @@ class _Tracker:
         self.filament_residual: dict[tuple[int, int], float] = {}
         self.worst_slice: dict | None = None                # see TrackingResult.worst_slice
         self.foreign_area = np.inf
+        # the bundle's common rotation where the start was read from it (track.twist): it predicts the
+        # filaments' first steps and their sections' shapes until each has a history of its own
+        self.rotation = None
 
     # -- one slice -------------------------------------------------------------------------------
     def step(self, blobs: SliceBlobs):
@@ -173,7 +178,9 @@ class _Tracker:
         preds, metrics, curvatures, velocities = [], [], [], []
         round_section = np.eye(2) / (self.d_mm / 2) ** 2
         for f, fit in zip(active, fits):
-            if fit is None:  # no history: turn with the others about the centre
+            if self.rotation is not None and len(f.zs) < _OWN_HISTORY:
+                p, v = self._turned(f, z)
+            elif fit is None:  # no history: turn with the others about the centre
                 zl, yl, xl = f.last
                 rel = np.array([yl, xl]) - centre
                 step_angle = common_rate * (z - zl)
@@ -241,10 +248,26 @@ class _Tracker:
                 self._miss(f, z, preds[k])
                 continue
             # the measured shape only matters until the motion gives the section's shape
-            shape = _measured_metric(coords[member[j]], self.spacing_yx) if len(f.zs) < 3 else None
+            # (a fused start's cells do not show it: there the common rotation gives it)
+            shape = _measured_metric(coords[member[j]], self.spacing_yx) if len(f.zs) < 3 and \
+                self.rotation is None else None
             f.add(z, row["y"], row["x"], shape)
             self.rows.append(row)
             self.slice_slopes[f.id] = slopes[j]
+
+    def _turned(self, f: _Filament, z):
+        """Filament ``f``'s last centre turned to slice z about the common rotation's axis, and its velocity
+        there (pixels per slice): the prediction of a helix."""
+        dz, dy, dx = self.spacing
+        zl, yl, xl = f.last
+        axis = np.asarray(self.rotation.axis_yx_px, float)
+        rel = np.array([(yl - axis[0]) * dy, (xl - axis[1]) * dx])
+        angle = self.rotation.omega_rad_per_mm * (z - zl) * dz
+        c, s_ = math.cos(angle), math.sin(angle)
+        rel = np.array([c * rel[0] + s_ * rel[1], -s_ * rel[0] + c * rel[1]])
+        p = axis + rel / np.array([dy, dx])
+        slope = helix_slopes(p[None], self.rotation, self.spacing_yx)[0]  # mm per mm of z
+        return p, slope * np.array([dz / dy, dz / dx])
 
     def _cut_by_edge(self, coords) -> bool:
         """The blob reaches the edge of the segmented region (the image's, or the region of interest's):

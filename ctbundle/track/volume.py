@@ -178,6 +178,7 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
     counts, splits = _split_start(start, chosen.counts, spacing_yx, d_px, tracker.edge_px,
                                   fixed_total=bool(n_filaments) and chosen.counts.sum() == n_filaments,
                                   rotation=rotation)
+    tracker.rotation = rotation
     moved = np.flatnonzero(counts != chosen.counts)
     if len(moved):
         found.append(f"the areas of slice {start.z}'s merged blobs miscounted their sections; the model fit "
