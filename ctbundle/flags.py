@@ -22,6 +22,10 @@ FLAGS = {
                                 "appear",
     "filament_count_uncertain": "the filament count was inferred and the slices near the ends disagree: give it",
     "filament_count_disagrees": "the count given differs from what most slices near the ends show",
+    "diameter_disagrees": "the diameter given differs by more than 20% from what the fused sections' area makes "
+                          "for the count given",
+    "diameter_uncertain": "no isolated section gave the diameter and the fused sections' model could not confirm "
+                          "it: give --diameter",
     "unexplained_blobs": "some slices hold blobs no filament explains (extra objects or specks), kept as "
                          "filament -1",
     "identities_uncertain": "two filaments' sections slid along each other or came closer than the fit allows: "

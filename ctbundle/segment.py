@@ -65,6 +65,9 @@ class SegmentationPlan:
     noise : standard deviation of the denoised background, in occupancy units (the scale of the
         model residual).
     notes : what the planning had to guess, for the run's warnings.
+    diameter_source : ``"given"``, ``"isolated"`` (the median minor axis of clean single sections),
+        ``"ridges"`` (a packing's distance map: a rough guess) or ``"fused fit"`` (the model fit of a fused
+        bundle's sections, :mod:`ctbundle.track.diameter`).
     """
 
     threshold: float
@@ -80,6 +83,7 @@ class SegmentationPlan:
     rings: np.ndarray | None = field(default=None, repr=False, compare=False)
     noise: float = float("nan")
     notes: tuple[str, ...] = ()
+    diameter_source: str = "given"
 
     @property
     def single_area_px(self) -> float:
@@ -458,6 +462,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
             boxes.append((sl[0].start, sl[0].stop, sl[1].start, sl[1].stop))
         if diameter_mm is None:
             minors.extend(_single_blob_minor_axes(labels))
+    source = "given" if diameter_mm is not None else "isolated" if minors else "ridges"
     if diameter_mm is not None:
         diameter_px = diameter_mm / math.sqrt(dy * dx)
     elif minors:
@@ -480,7 +485,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
                             sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
                             min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
                             clamp_slices_sampled=tuple(int(k) for k in picks[clamp]), rings=rings,
-                            noise=float(noise), notes=tuple(notes))
+                            noise=float(noise), notes=tuple(notes), diameter_source=source)
 
 
 def _ring_profile(smooth, clamp, level, background):

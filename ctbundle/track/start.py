@@ -132,7 +132,7 @@ def _split_start(start: SliceBlobs, counts, spacing_yx, d_px, edge_px, *, fixed_
     return counts, {b: split(b, counts[b])[1:] for b in merged}
 
 
-def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px, rotation=None) -> tuple:
+def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px, rotation=None, seeds=None) -> tuple:
     """The misfit, centres (k, 2) and slopes (k, 2) of the k sections that best explain one merged
     blob, where no motion tells where they are (the start slice).
 
@@ -153,7 +153,8 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px, rotation=No
     With the bundle's ``rotation`` (:class:`ctbundle.track.twist.CommonRotation`) every section has the
     shape its helix implies wherever it is placed (:func:`~ctbundle.track.twist.helix_slopes`), in the
     moves and the final fit alike: a fused slice of a tight bundle, where the sections' ends hide in
-    their neighbours, gives no cell moments to read the shapes from.
+    their neighbours, gives no cell moments to read the shapes from. With ``seeds`` (k, 2) the split
+    starts from those centres alone and makes no moves (a refit, as of another diameter).
     """
     hc, hw = halo
     a_mm = d_px * math.sqrt(spacing_yx[0] * spacing_yx[1]) / 2
@@ -194,7 +195,7 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px, rotation=No
 
     def settle(centres):
         centres, best = round_fit(centres)
-        for _ in range(3 * k if 1 < k <= _START_MOVES_MAX_K else 0):
+        for _ in range(3 * k if 1 < k <= _START_MOVES_MAX_K and seeds is None else 0):
             removal = np.argsort([misfit(np.delete(centres, i, axis=0))[1] for i in range(k)])
             for worst in removal[:_START_MOVES]:
                 others = np.delete(centres, worst, axis=0)
@@ -215,6 +216,8 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px, rotation=No
         model = _kernels.union_occupancy(pts, data, centres, slopes, flat, a_mm, scale, edge_px)[0]
         return float(((model - data) ** 2).sum()), centres, slopes
 
+    if seeds is not None:
+        return settle(np.asarray(seeds, np.float64))
     pts0 = coords.astype(np.float64)
     rng = np.random.default_rng(len(coords))  # the same blob gives the same split
     starts = []

@@ -7,6 +7,7 @@ qualifies a number) and is also issued as a Python warning, once, at the end of 
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Literal
 
@@ -30,6 +31,11 @@ MIN_SLICES = 3
 # pattern: the correlation of slices rotated onto each other (0.96-0.98 inside a tight bundle of 16
 # at CNR 8, 2026-12-21)
 _ROTATION_AGREEMENT = 0.9
+# a given diameter that the fused sections' area contradicts by more than this share is flagged (the
+# area's estimate lies 0-6% below the truth on the region-of-interest grid, 2026-12-21)
+_DIAMETER_DISAGREES = 0.2
+# the learned diameter is flagged uncertain where its two estimates (model fit, area) differ by more
+_DIAMETER_SPREAD = 0.1
 
 
 def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
@@ -101,6 +107,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
             raise ValueError(f"{str(error).split(';')[0]}, and as a dense packing: {packing_error}") from None
     found: list[str] = list(plan.notes)
     flags: list[str] = []
+    plan = _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags)
     tracker, start_z, done, n_filaments = _start(volume, plan, spacing, n_filaments, workers, found, flags)
     excluded = _follow(tracker, volume, plan, start_z, done, workers, progress)
     result = _package(tracker, plan, spacing, volume.shape, n_filaments, start_z, excluded, found, flags)
@@ -141,6 +148,44 @@ def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_p
         raise ValueError(f"n_filaments={n_filaments} applies to bundles: a packing's fibres are counted, not "
                          f"given (leave --filaments out, or track with --mode bundle)")
     return spacing, n_filaments, diameter_mm
+
+
+def _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags):
+    """The plan with the diameter of a fused bundle learned from its sections' model fit
+    (:mod:`ctbundle.track.diameter`) where no isolated section gave it and the count is known; a given
+    diameter compared with the fused sections' area (a warning and ``diameter_disagrees`` beyond 20%);
+    ``diameter_uncertain`` where only the packing's ridges gave it."""
+    from .diameter import area_diameter, fused_diameter
+
+    scale = math.sqrt(spacing[1] * spacing[2])
+    if plan.diameter_source == "given" and n_filaments is not None:
+        d_area, _ = area_diameter(volume, plan, spacing, n_filaments, workers=workers)
+        if d_area is not None and abs(plan.diameter_px / d_area - 1.0) > _DIAMETER_DISAGREES:
+            flags.append("diameter_disagrees")
+            found.append(f"--diameter {plan.diameter_px * scale:.3g} mm given, but the fused sections' area for "
+                         f"{n_filaments} filaments makes d = {d_area * scale:.3g} mm "
+                         f"({100 * (plan.diameter_px / d_area - 1):+.0f}%): check --diameter and --filaments")
+        return plan
+    if plan.diameter_source != "ridges":
+        return plan
+    fused = fused_diameter(volume, plan, spacing, n_filaments, workers=workers) if n_filaments else None
+    ridges = [note for note in found if note.startswith("no isolated section to learn the diameter")]
+    if fused is None:
+        flags.append("diameter_uncertain")
+        return plan
+    for note in ridges:
+        found.remove(note)
+    d = fused.fit_px
+    found.append(f"no isolated section to learn the diameter from: d = {d:.1f} px ({d * scale:.3g} mm) from the "
+                 f"model fit of the {n_filaments} fused sections of slice {fused.slice} (their area gives "
+                 f"{fused.area_px * scale:.3g} mm)")
+    if abs(fused.area_px / d - 1.0) > _DIAMETER_SPREAD:
+        flags.append("diameter_uncertain")
+        found.append(f"the fused sections' model fit (d = {d * scale:.3g} mm) and their area "
+                     f"({fused.area_px * scale:.3g} mm) disagree by more than {100 * _DIAMETER_SPREAD:.0f}%: "
+                     f"give --diameter")
+    return replace(plan, diameter_px=float(d), min_area_px=0.1 * math.pi * d**2 / 4.0, diameter_source="fused fit",
+                   notes=tuple(n for n in plan.notes if n not in ridges))
 
 
 def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_Tracker, int, dict, int]:

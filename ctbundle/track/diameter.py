@@ -1,0 +1,120 @@
+"""The filament diameter of a fused bundle, learned from its sections (no slice shows one apart).
+
+Where every slice shows the bundle as one bright region (a scan of its middle, soft contacts), no
+isolated section gives the diameter, and the distance map's ridges of a packing come out up to 30%
+large. With the count n given and the bundle's common rotation read from the image
+(:mod:`ctbundle.track.twist`), two estimates follow from the sections themselves:
+
+1. **Area.** A pixel at r from the axis belongs to an oblique section of area
+   ``(pi d^2 / 4) sqrt(1 + (Omega r)^2)``, so a slice's occupancy weighted by
+   ``1 / sqrt(1 + (Omega r)^2)`` is n round sections' worth: ``d = sqrt(4 W / (pi n))``
+   (the median over slices spread through the volume).
+2. **Model fit.** Around that estimate, the diameter whose n helical sections best explain a
+   slice's pixels: the start's split (:func:`ctbundle.track.start._split_blob`, shapes from the
+   rotation) at the middle of the range, refitted at diameters 0.88-1.12 times the area's, the least
+   misfit refined by a parabola. The
+   minor axis of an oblique section is d, and the fit sees it in the blob's outline and interstices.
+
+:func:`fused_diameter` returns both; the tracker uses the fit's, and says how far the area's lies
+from it. :func:`check_given_diameter` compares a given ``--diameter`` with the area's estimate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..segment import iter_segmented
+from .twist import common_rotation
+
+_BLOCKS = 5            # blocks of slices spread over the volume, each giving the rotation and an area
+_BLOCK_SLICES = 13     # slices in each block
+_FACTORS = np.linspace(0.88, 1.12, 7)  # diameters tried by the model fit, times the area's estimate
+_AGREEMENT = 0.9       # the slices must turn as one pattern (see track.volume._ROTATION_AGREEMENT)
+_FUSED_SHARE = 0.9     # a fused slice: its largest blob holds this share of its foreground or more
+
+
+@dataclass(frozen=True)
+class FusedDiameter:
+    """Diameters (pixels) of a fused bundle: from the weighted area and from the model fit."""
+
+    area_px: float
+    fit_px: float
+    slice: int            # the slice the fit was made in
+    omega_rad_per_mm: float
+
+
+def _blocks(volume, plan, spacing, workers):
+    """(rotation, centre slice) of each block of ``_BLOCK_SLICES`` slices spread over the middle 80% of
+    the volume whose slices turn as one pattern and whose centre slice is fused (one blob holds 90% of its
+    foreground or more: the bundle, not its fan-outs)."""
+    nz = volume.shape[0]
+    half = _BLOCK_SLICES // 2
+    if nz < _BLOCK_SLICES:
+        return []
+    centres = np.unique(np.linspace(max(half, 0.1 * nz), min(nz - 1 - half, 0.9 * nz), _BLOCKS).round().astype(int))
+    out = []
+    for z in centres:
+        block = list(iter_segmented(volume, plan, range(z - half, z + half + 1), workers=workers))
+        rotation = common_rotation(block, volume.shape[1:], spacing)
+        middle = next(b for b in block if b.z == z)
+        fused = middle.n_blobs and not middle.clamp and middle.areas.max() >= _FUSED_SHARE * middle.areas.sum()
+        if fused and rotation is not None and rotation.agreement >= _AGREEMENT:
+            out.append((rotation, middle))
+    return out
+
+
+def _weighted_area(blobs, rotation, spacing_yx) -> float:
+    """The slice's occupancy in round sections' pixels: each pixel by 1 / sqrt(1 + (Omega r)^2), r from
+    the slice's centroid."""
+    w = np.clip(blobs.weights.astype(float), 0.0, 1.0)
+    centre = np.average(blobs.coords, axis=0, weights=np.maximum(w, 1e-6))
+    r_mm = np.hypot((blobs.coords[:, 0] - centre[0]) * spacing_yx[0], (blobs.coords[:, 1] - centre[1]) * spacing_yx[1])
+    return float((w / np.sqrt(1.0 + (rotation.omega_rad_per_mm * r_mm) ** 2)).sum())
+
+
+def area_diameter(volume, plan, spacing, n_filaments, *, workers=None):
+    """The area's estimate (pixels) and the blocks it came from, or (None, []) where no block of slices
+    turns as one pattern."""
+    blocks = _blocks(volume, plan, spacing, workers)
+    if not blocks:
+        return None, []
+    areas = [_weighted_area(b, rotation, spacing[1:]) for rotation, b in blocks]
+    return math.sqrt(4.0 * float(np.median(areas)) / (math.pi * n_filaments)), blocks
+
+
+def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, edge_px=1.0) -> FusedDiameter | None:
+    """The diameter of a fused bundle of ``n_filaments`` (see the module docstring), or None where the
+    slices do not turn as one pattern (no bundle) or no slice holds the bundle in one blob of three
+    sections or more."""
+    from .start import _blob_counts, _split_blob
+
+    d_area, blocks = area_diameter(volume, plan, spacing, n_filaments, workers=workers)
+    if d_area is None:
+        return None
+    spacing_yx = spacing[1:]
+    # the fit in the block nearest the middle whose largest blob holds the most sections
+    rotation, blobs = blocks[len(blocks) // 2]
+    counts = _blob_counts(blobs, d_area, spacing_yx, n_filaments, rotation)[0]
+    b = int(np.argmax(counts))
+    if counts[b] < 3:
+        return None
+    coords, weights = blobs.blob(b)
+    halo = blobs.halo(b)
+    k = int(counts[b])
+    # one full split at the middle of the range; the other diameters refit its centres
+    centres = _split_blob(coords, weights, halo, k, spacing_yx, float(np.median(_FACTORS)) * d_area, edge_px,
+                          rotation)[1]
+    misfits = np.array([_split_blob(coords, weights, halo, k, spacing_yx, f * d_area, edge_px, rotation,
+                                    seeds=centres)[0] for f in _FACTORS])
+    k = int(np.argmin(misfits))
+    factor = float(_FACTORS[k])
+    if 0 < k < len(_FACTORS) - 1:  # the parabola through the least misfit and its neighbours
+        left, mid, right = misfits[k - 1:k + 2]
+        curve = left - 2 * mid + right
+        if curve > 0:
+            factor += 0.5 * (left - right) / curve * float(_FACTORS[1] - _FACTORS[0])
+    return FusedDiameter(area_px=d_area, fit_px=factor * d_area, slice=int(blobs.z),
+                         omega_rad_per_mm=rotation.omega_rad_per_mm)
