@@ -260,11 +260,12 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
     if n_filaments is not None:
         _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers)
     counted = [_slice_count(b, d_px, spacing_yx, rotation) for b in candidates if not b.clamp and b.n_blobs]
-    totals = [count for count, _ in counted if count is not None]
-    worth = [w for _, w in counted if w is not None]
+    totals = [count for count in counted if count is not None]
     values, times = np.unique(totals, return_counts=True)
     usual = int(values[np.argmax(times)]) if len(values) else n_found
-    disagrees = bool(totals) and usual != n_filaments and np.mean(np.asarray(totals) == usual) >= 0.5
+    # too few slices counted (the others fused) tell no count: the model residual judges it there
+    countable = len(totals) >= max(10, 0.25 * len(counted))
+    disagrees = countable and usual != n_filaments and np.mean(np.asarray(totals) == usual) >= 0.5
     if n_filaments is not None and disagrees:
         flags.append("filament_count_disagrees")
         found.append(f"--filaments {n_filaments} given, but most of the {len(totals)} slices near the ends "
@@ -289,16 +290,13 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
     return tracker, start.z, done, n_filaments
 
 
-def _slice_count(blobs, d_px, spacing_yx, rotation) -> tuple[int | None, float | None]:
-    """The sections a slice holds by its blobs' areas (:func:`~ctbundle.track.start._blob_counts`), and for a
-    fused slice of a bundle whose rotation is known (a blob of three sections or more) None and its oblique
-    sections' worth instead: that tells the count only within 10-15% (blur fills the interstices, soft
-    contacts overlap, fan-outs near the bundle's ends are not shaped like helices), too coarse to check
-    a count by, but enough to refuse one that the foreground cannot hold."""
+def _slice_count(blobs, d_px, spacing_yx, rotation) -> int | None:
+    """The sections a slice holds by its blobs' areas (:func:`~ctbundle.track.start._blob_counts`), or None
+    for a fused slice (a blob of three sections or more) of a bundle whose rotation is known: its area
+    tells the count only within 10-15% (blur fills the interstices, soft contacts overlap), too coarse
+    to check a count by (:func:`_check_count_fits` refuses one it cannot hold)."""
     counts = _blob_counts(blobs, d_px, spacing_yx, None)[0]
-    if rotation is None or counts.max() < 3:
-        return int(counts.sum()), None
-    return None, float(_blob_counts(blobs, d_px, spacing_yx, None, rotation, unrounded=True)[0].sum())
+    return None if rotation is not None and counts.max() >= 3 else int(counts.sum())
 
 
 def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, samples: int = 9) -> None:
