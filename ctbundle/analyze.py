@@ -289,7 +289,8 @@ def _worst_slice_writer(result: TrackingResult) -> dict:
 def tracking_summary(result: TrackingResult) -> dict:
     """What ``tracking.json`` holds: the count, where tracking started, what it left out, the plan's
     threshold and diameter, and the tracking's warnings and flags."""
-    return {"n_filaments": int(result.n_filaments), "mode": result.mode, "start_slice": int(result.start_slice),
+    return {"n_filaments": int(result.n_filaments), "mode": result.mode, "scan_kind": result.scan_kind,
+            "start_slice": int(result.start_slice),
             "excluded_slices": [list(map(int, r)) for r in result.excluded],
             "threshold": float(result.plan.threshold), "diameter_px": float(result.plan.diameter_px),
             "warnings": list(result.warnings), "flags": list(result.flags)}

@@ -35,10 +35,11 @@ THETA_C_FROM_MODEL = "model (exact contact of straight filaments)"
 
 @dataclass(frozen=True)
 class TwistRateComparison:
-    """Omega_B measured (Eq. (2) fit; None where the fit failed) and predicted, (theta - theta_c) / L_B."""
+    """Omega_B measured (Eq. (2) fit; None where the fit failed) and predicted, (theta - theta_c) / L_B (None
+    where the field of view cuts the bundle: L_B is then a lower bound)."""
 
     measured_rad_per_mm: float | None
-    predicted_rad_per_mm: float
+    predicted_rad_per_mm: float | None
     ratio: float | None
 
 
@@ -98,7 +99,7 @@ class ModelComparison:
         tw = self.twist_rate
         if tw is not None:
             lines.append(f"Omega_B measured {_fmt(tw.measured_rad_per_mm, '.4f')} rad/mm, predicted "
-                         f"{tw.predicted_rad_per_mm:.4f} (ratio {_fmt(tw.ratio, '.3f')})")
+                         f"{_fmt(tw.predicted_rad_per_mm, '.4f')} (ratio {_fmt(tw.ratio, '.3f')})")
         lines.append(f"alpha_f measured {_fmt(self.alpha_f_measured_deg, '.2f', ' deg')}, predicted "
                      f"{_fmt(self.alpha_f_predicted_deg, '.2f', ' deg')}")
         tq = self.torque
@@ -159,10 +160,15 @@ def compare_with_model(bundle, params: ModelParams, theta_deg: float, theta_c_de
     twist = alpha = torque = None
     if bundle.region is not None:
         L_B = bundle.region.length_mm
-        predicted = math.radians(theta_deg - theta_c_deg) / L_B
         measured = bundle.twist_rate_rad_per_mm
+        if bundle.region.cut_by_field_of_view:
+            predicted = None
+            notes.append(f"(theta - theta_c) / L_B needs the whole bundle, and the field of view cuts it (L_B >= "
+                         f"{L_B:.1f} mm): Omega_B is measured, not predicted")
+        else:
+            predicted = math.radians(theta_deg - theta_c_deg) / L_B
         twist = TwistRateComparison(measured_rad_per_mm=measured, predicted_rad_per_mm=predicted,
-                                    ratio=None if measured is None or predicted == 0 else measured / predicted)
+                                    ratio=None if measured is None or not predicted else measured / predicted)
         r_entry = fil.r_entry_mm.to_numpy(float)
         if L is None and bundle.alpha_f_deg is None:
             notes.append("alpha_f and torque after contact need the clamp distance L, from the fan-outs extended "

@@ -786,7 +786,7 @@ def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, th
     issue(found)
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=len(quality),
                           start_slice=0, excluded=(), plan=plan, warnings=tuple(found), flags=tuple(flags),
-                          slices=slices, worst_slice=worst, mode="packing")
+                          slices=slices, worst_slice=worst, mode="packing", scan_kind="dense packing")
 
 
 def _cross_sections(linked: pd.DataFrame, tracks: pd.DataFrame, plan, spacing, volume) -> pd.DataFrame:

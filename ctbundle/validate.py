@@ -324,7 +324,8 @@ def _phantom_case_row(item) -> dict:
     """Generate, track and score one :class:`PhantomCase`: ``item`` is (case number, case, rng, workers)."""
     from .track import track_volume
 
-    k, case, rng, workers = item
+    k, case, rng, workers, *rest = item
+    diameter_mm = rest[0] if rest else 2.5
     row = {"case": k, **case.describe()}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -335,8 +336,8 @@ def _phantom_case_row(item) -> dict:
             return {**row, "flags": f"phantom refused: {exc}"}
         t1 = time.perf_counter()
         try:
-            result = track_volume(volume, truth.voxel_size_mm, n_filaments=case.n_filaments, diameter_mm=2.5,
-                                  workers=workers)
+            result = track_volume(volume, truth.voxel_size_mm, n_filaments=case.n_filaments,
+                                  diameter_mm=diameter_mm, workers=workers)
             flags = result.flags
         except ValueError as exc:
             result, flags = None, (f"error: {exc}",)
@@ -348,19 +349,23 @@ def _phantom_case_row(item) -> dict:
     meets = _tracks_meet(score, BAND_TARGETS["high" if case.cnr >= 6 else "low"]) and \
         score["complete"] >= score["n_true_filaments"]
     flagged = result is None or any(f in FAILURE_FLAGS for f in flags)
+    learned = result.plan.diameter_px / d_px - 1.0 if result is not None else np.nan
     return {**row, "shape": "x".join(map(str, volume.shape)), **score, "meets": meets, "flagged": flagged,
+            "diameter_given": diameter_mm is not None, "diameter_err_rel": learned,
             "flags": ",".join(flags), "phantom_s": t1 - t0, "track_s": t2 - t1,
             "phantom_gap_mm": getattr(truth, "fanout_gap_mm", np.nan)}
 
 
 def run_phantom_cases(cases, *, seed: int = 0, workers: int | None = None, progress: bool = False,
-                      processes: int = 1) -> pd.DataFrame:
+                      processes: int = 1, diameter_mm: float | None = 2.5) -> pd.DataFrame:
     """Generate (case k with ``rng = seed + k``), track and score :class:`PhantomCase` s; one row per case
     with its parameters, scores, flags, the CNR band's verdict (``meets``) and whether a miss was
     flagged (``flagged``: one of :data:`FAILURE_FLAGS` raised). ``phantom_gap_mm`` (either generator) is
     the truth's closest approach of two filaments' surfaces in the image (negative where they overlap).
-    ``processes`` > 1 runs the cases in that many processes (the same table; ``workers`` is per case)."""
-    items = [(k, case, seed + k, workers) for k, case in enumerate(cases)]
+    ``processes`` > 1 runs the cases in that many processes (the same table; ``workers`` is per case).
+    ``diameter_mm=None`` tracks without the diameter (learned from the volume); ``diameter_err_rel`` is the
+    diameter tracking used against the truth's (0 where it was given)."""
+    items = [(k, case, seed + k, workers, diameter_mm) for k, case in enumerate(cases)]
     return _each_case(_phantom_case_row, items, processes, progress)
 
 

@@ -125,8 +125,10 @@ class BundleMeasurement:
         if self.region is None:
             lines.append(("bundle", "none: the filaments do not touch (hyperboloid regime)"))
         else:
+            cut = self.region.cut_by_field_of_view
             lines.append(("bundle", f"slices {self.region.z_start}-{self.region.z_end}, "
-                                    f"L_B = {self.region.length_mm:.2f} mm"))
+                                    f"L_B {'>=' if cut else '='} {self.region.length_mm:.2f} mm"
+                                    + (" (the bundle is cut by the field of view)" if cut else "")))
         lines.append(("central", f"slice {self.central_z}: R_g = {self.R_g_mm:.3f} mm, R_min = {self.R_min_mm:.3f} mm, "
                                  f"R_max = {self.R_max_mm:.3f} mm"))
         if self.twist_rate_rad_per_mm is not None:
@@ -236,7 +238,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         omega, omega_se = twist_rate(fil.r_core_mm, fil.tan_phi_core)
         if omega is not None:
             fil["eq2_residual_deg"] = np.degrees(np.arctan(fil.tan_phi_core) - np.arctan(omega * fil.r_core_mm))
-        if theta_deg is not None and theta_c_deg is not None:
+        if theta_deg is not None and theta_c_deg is not None and not region.cut_by_field_of_view:
+            # (theta - theta_c) / L_B needs the whole L_B: a bundle cut by the field of view gives a lower bound
             omega_pred = math.radians(theta_deg - theta_c_deg) / region.length_mm
             fil["phi_predicted_deg"] = np.degrees(model.bundle_inclination(
                 math.radians(theta_deg), math.radians(theta_c_deg), region.length_mm, fil.r_core_mm))
@@ -360,8 +363,9 @@ def _findings(omega, omega_se, region, per_slice_contacts, d, n_central, n, cent
     elif region.cut_by_field_of_view:
         flags.append("bundle_cut_by_field_of_view")
         found.append(f"the bundle region reaches the end of the tracked slices ({region.z_start}-"
-                     f"{region.z_end}): L_B = {region.length_mm:.2f} mm is only a lower bound, and the "
-                     f"central cross-section is the middle of what is seen")
+                     f"{region.z_end}): L_B = {region.length_mm:.2f} mm is only a lower bound, the central "
+                     f"cross-section is the middle of what is seen, and the model's (theta - theta_c) / L_B is not "
+                     f"predicted (the measured Omega_B needs no L_B)")
     if n_central < n:
         flags.append("central_section_incomplete")
         found.append(f"only {n_central} of {n} filaments are tracked at the central cross-section "

@@ -37,8 +37,9 @@ class BundleRegion:
 
     def summary(self) -> dict:
         """The ``"bundle"`` entry of ``summary.json`` (the cut is reported as the flag
-        ``bundle_cut_by_field_of_view``)."""
+        ``bundle_cut_by_field_of_view``, and ``length_is_lower_bound`` says it beside the number)."""
         return {"z_start": int(self.z_start), "z_end": int(self.z_end), "length_mm": float(self.length_mm),
+                "length_is_lower_bound": bool(self.cut_by_field_of_view),
                 "s_start_mm": float(self.s_start_mm), "s_end_mm": float(self.s_end_mm)}
 
 

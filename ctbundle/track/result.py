@@ -45,7 +45,11 @@ class TrackingResult:
     worst_slice : the slice with the largest residual, as compared: ``z``, ``yx`` (pixels, (P, 2)),
         ``data`` and ``model`` (occupancies at those pixels) and ``noise`` (occupancy units); None
         when nothing was compared.
-    mode : ``"bundle"`` (n filaments followed from clamp to clamp) or ``"packing"`` (the fibres of a
+scan_kind : what the volume shows, recognised from the data: ``"whole sample"`` (the filaments'
+        ends in view: fan-outs, clamps), ``"cropped"`` (tracks leave through the image's sides),
+        ``"region of interest"`` (no slice near the ends shows the filaments apart and the bundle
+        turns as one pattern: a scan of its middle), or ``"dense packing"`` (the packing tracker's).
+        mode : ``"bundle"`` (n filaments followed from clamp to clamp) or ``"packing"`` (the fibres of a
         dense packing detected and linked, :mod:`ctbundle.packing`).
     """
 
@@ -61,6 +65,7 @@ class TrackingResult:
     slices: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=SLICE_COLUMNS))
     worst_slice: dict | None = None
     mode: str = "bundle"
+    scan_kind: str = "whole sample"
 
     def describe(self, source: str = "the volume", n_slices: int | None = None,
                  elapsed_s: float | None = None) -> list[tuple[str, str]]:
@@ -77,6 +82,7 @@ class TrackingResult:
                                  f"diameter {self.plan.diameter_px:.2f} px")]
         else:
             lines = [("tracked", f"{len(q)} filaments{size} of {source}" + (f" ({took})" if took else "")),
+                     ("scan", self.scan_kind),
                      ("start slice", f"{self.start_slice}; threshold {self.plan.threshold:.4g}; "
                                      f"diameter {self.plan.diameter_px:.2f} px")]
         lines += [("left out", f"slices {z0}-{z1} (clamp)") for z0, z1 in self.excluded]

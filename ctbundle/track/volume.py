@@ -445,7 +445,20 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, foun
                          or "none, but filaments are missing"))
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
                           start_slice=start_z, excluded=tuple(excluded), plan=plan, warnings=tuple(found),
-                          flags=tuple(flags), slices=slices, worst_slice=tracker.worst_slice)
+                          flags=tuple(flags), slices=slices, worst_slice=tracker.worst_slice,
+                          scan_kind=_scan_kind(tracker, quality, excluded))
+
+
+def _scan_kind(tracker, quality, excluded) -> str:
+    """What the volume shows (:attr:`TrackingResult.scan_kind`): a region of interest where the start had to be
+    read from the bundle's common rotation (no slice near the ends shows the filaments apart), no clamp is in
+    view and nine in ten track ends are the volume's (the bundle fills it from end to end); cropped where
+    tracks leave through the image's sides; else the whole sample."""
+    ends = np.concatenate([quality.end_low.to_numpy(str), quality.end_high.to_numpy(str)]) if len(quality) else \
+        np.zeros(0, str)
+    if tracker.rotation is not None and not excluded and len(ends) and np.mean(ends == "volume") >= 0.9:
+        return "region of interest"
+    return "cropped" if "left_field_of_view" in ends else "whole sample"
 
 
 def _as_packing(volume, spacing, options, reason) -> TrackingResult:
