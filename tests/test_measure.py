@@ -216,7 +216,10 @@ def test_model_comparison_says_why_the_torque_is_missing(tilted8):
     inside = centres[(centres.z > b[0] + 10) & (centres.z < b[1] - 10)]
     cut = compare_with_model(measure_bundle(inside, truth.voxel_size_mm, params.diameter_mm,
                                             clamp_radius_mm=params.clamp_radius_mm), mp, 720.0)
-    assert cut.torque is None and "no fan-out is in view" in cut.notes[0]
+    assert cut.torque is None and any("no fan-out is in view" in note for note in cut.notes)
+    # and L_B is a lower bound there: (theta - theta_c) / L_B is not predicted, and the notes say why
+    assert cut.twist_rate.predicted_rad_per_mm is None and cut.twist_rate.measured_rad_per_mm is not None
+    assert any("field of view cuts it" in note for note in cut.notes)
 
 
 def test_just_past_contact_is_not_called_before_contact():
