@@ -168,7 +168,8 @@ FAILURE_FLAGS = ("tracks_incomplete", "filaments_lost", "filaments_missing", "mo
 # the ranges random cases are drawn from (uniform unless said): see draw_case
 RANDOM_RANGES = dict(generator=("paper", "tube"), n_filaments=(2, 32), theta_deg=(90.0, 1800.0), cnr=(3.0, 12.0),
                      tilt_deg=(0.0, 5.0), migration_mm=(0.0, 0.3), crop=(0.6, 1.0), cupping=(0.0, 0.2),
-                     drift=(0.0, 0.3), rings=(0.0, 0.1), max_inclination_deg=(35.0, 60.0))
+                     drift=(0.0, 0.3), rings=(0.0, 0.1), max_inclination_deg=(35.0, 60.0),
+                     compression=(0.0, 0.08), roi_margin_mm=(0.6, 2.5))
 
 
 @dataclass(frozen=True)
@@ -203,7 +204,10 @@ class PhantomCase:
 def draw_case(rng: np.random.Generator) -> PhantomCase:
     """A case drawn from :data:`RANDOM_RANGES`: either generator; n, theta, contrast-to-noise, tilt,
     migration uniform; in-plane crop (a field of view of 0.6-1.0 of what holds every filament) in
-    3 of 10 draws; cupping and drift (tube generator) and rings (paper generator) uniform.
+    3 of 10 draws, or a scan of the bundle's middle (a region of interest: the image the bundle's outer
+    radius plus half a diameter plus 0.6-2.5 mm, the middle 80% of L_B) in 2 of 10 draws past 360 deg;
+    soft contacts pressed by 0-8% of d; cupping and drift (tube generator) and rings (paper generator)
+    uniform.
     d = 2.5 mm at 0.21 mm voxels (12 voxels). In both generators the outermost filament's inclination
     in the bundle is drawn from 35-60 deg and sets the bundle's length (the paper's bundles grow with
     the twist; a fixed length would make them steeper than any measured); the paper generator twists
@@ -230,8 +234,12 @@ def draw_case(rng: np.random.Generator) -> PhantomCase:
         kw = dict(base, twist_deg=round(max(90.0, theta - 140.0), 1), cupping=round(u("cupping"), 3),
                   drift=round(u("drift"), 3), diameter_spread=round(float(rng.uniform(0, 0.05)), 3),
                   max_inclination_deg=round(u("max_inclination_deg"), 1))
+    kw["compression"] = round(u("compression"), 3)
     if crop is not None:
         kw["crop_fraction"] = round(crop, 3)
+    elif theta >= 360.0 and rng.random() < 2 / 7:  # 2 of the 7 draws in 10 that are not cropped
+        kw["roi_margin_mm"] = round(u("roi_margin_mm"), 2)
+        kw.pop("max_view_mm", None)
     return PhantomCase(generator, tuple(sorted(kw.items())))
 
 

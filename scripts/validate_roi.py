@@ -8,8 +8,8 @@ soft contacts of 0 or 5% of d, both generators, the image 1.25 mm wider than the
 paper generator, n = 8 and 16 at CNR 8 and 4, 12 mm of the bundle's middle). Each is tracked with
 ``--diameter 2.5`` and without it (the diameter learned from the fused sections, ctbundle.track.diameter);
 per case: recall, RMS, switches, complete tracks, the CNR band's verdict, the learned diameter's error,
-and how far the tracks without the diameter lie from those with it (the largest distance between the
-two runs' centres of one true filament in one slice). Prints the totals against ctbundle's targets:
+and how far the tracks without the diameter lie from those with it (the RMS, 99th percentile and
+largest distance between the two runs' centres of one true filament in one slice). Prints the totals against ctbundle's targets:
 at CNR >= 6 recall >= 0.995, RMS <= 0.4 px at d = 12 px (<= 0.01 d at d = 40 px), at CNR 3-6
 recall >= 0.98, RMS <= 0.6 px; 0 switches and every track complete; the learned diameter within 3%.
 """
@@ -102,10 +102,13 @@ def run_case(item) -> dict:
             row["diameter_err_rel"] = result.plan.diameter_px / d_px - 1.0
         runs[label] = _matched(result.tracks[~result.tracks.interpolated], true)
     if len(runs) == 2:
-        shared = set(runs["given"]) & set(runs["learned"])
-        row["tracks_apart_px"] = max((np.hypot(runs["given"][key][0] - runs["learned"][key][0],
-                                               runs["given"][key][1] - runs["learned"][key][1]) for key in shared),
-                                     default=np.nan)
+        shared = sorted(set(runs["given"]) & set(runs["learned"]))
+        apart = np.array([np.hypot(runs["given"][key][0] - runs["learned"][key][0],
+                                   runs["given"][key][1] - runs["learned"][key][1]) for key in shared])
+        if len(apart):
+            row["apart_rms_px"] = float(np.sqrt(np.mean(apart**2)))
+            row["apart_p99_px"] = float(np.percentile(apart, 99))
+            row["apart_max_px"] = float(apart.max())
         row["tracks_shared"] = len(shared) / max(len(runs["given"]), 1)
     return row
 
@@ -127,7 +130,7 @@ def main(argv=None) -> None:
         table = pd.DataFrame(list(pool.map(run_case, items)))
     cols = ["case", "generator", "n_filaments", "cnr", "compression", "d_px", "given_recall", "given_rms_px",
             "given_switches", "given_complete", "learned_rms_px", "learned_switches", "learned_complete",
-            "diameter_err_rel", "tracks_apart_px", "tracks_shared", "given_s", "learned_s", "learned_flags"]
+            "diameter_err_rel", "apart_rms_px", "apart_p99_px", "apart_max_px", "tracks_shared", "given_s", "learned_s", "learned_flags"]
     with pd.option_context("display.width", 260, "display.max_rows", 200, "display.max_colwidth", 40):
         print(table[[c for c in cols if c in table]].round(4).to_string(index=False))
     for label in ("given", "learned"):
@@ -137,8 +140,10 @@ def main(argv=None) -> None:
     err = table.diameter_err_rel.abs()
     print(f"learned diameter: worst {100 * err.max():.2f}% (target 3%), median {100 * err.median():.2f}%, "
           f"within 3% in {int((err <= 0.03).sum())} of {len(err)}")
-    print(f"tracks without the diameter against with it: centres at most {table.tracks_apart_px.max():.3f} px apart, "
-          f"shared slices {100 * table.tracks_shared.min():.1f}% at least")
+    print(f"tracks without the diameter against with it: RMS of the centres' distance at most "
+          f"{table.apart_rms_px.max():.3f} px (median {table.apart_rms_px.median():.3f}), 99th percentile at most "
+          f"{table.apart_p99_px.max():.3f} px, largest {table.apart_max_px.max():.3f} px; shared slices "
+          f"{100 * table.tracks_shared.min():.1f}% at least")
     print(f"time {time.perf_counter() - t0:.0f} s ({args.processes} processes)")
     if args.out:
         table.to_csv(args.out, index=False, float_format="%.5f")

@@ -243,9 +243,12 @@ def test_analyze_refuses_incomplete_tracks(tmp_path, capsys):
 def test_random_cases_are_reproducible_and_within_their_ranges():
     a, b = random_cases(40, seed=7), random_cases(40, seed=7)
     assert a == b and random_cases(40, seed=8) != a
+    assert any("roi_margin_mm" in dict(c.kwargs) for c in a)  # scans of the bundle's middle among them
     assert {c.generator for c in a} == {"paper", "tube"}
     for case in a:
         kw = dict(case.kwargs)
         assert RANDOM_RANGES["n_filaments"][0] <= kw["n_filaments"] <= RANDOM_RANGES["n_filaments"][1]
         assert RANDOM_RANGES["cnr"][0] <= kw["cnr"] <= RANDOM_RANGES["cnr"][1]
         assert 0 <= kw["tilt_deg"] <= 5 and 0 <= kw["migration_amplitude_mm"] <= 0.3
+        assert 0 <= kw["compression"] <= 0.08
+        assert "crop_fraction" not in kw or "roi_margin_mm" not in kw

@@ -85,13 +85,15 @@ def area_diameter(volume, plan, spacing, n_filaments, *, workers=None):
     return math.sqrt(4.0 * float(np.median(areas)) / (math.pi * n_filaments)), blocks
 
 
-def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, edge_px=1.0) -> FusedDiameter | None:
+def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, edge_px=1.0,
+                   area=None) -> FusedDiameter | None:
     """The diameter of a fused bundle of ``n_filaments`` (see the module docstring), or None where the
     slices do not turn as one pattern (no bundle) or no slice holds the bundle in one blob of three
-    sections or more."""
+    sections or more. ``area``: the result of :func:`area_diameter` where it was computed already."""
     from .start import _blob_counts, _split_blob
 
-    d_area, blocks = area_diameter(volume, plan, spacing, n_filaments, workers=workers)
+    d_area, blocks = area if area is not None else area_diameter(volume, plan, spacing, n_filaments,
+                                                                 workers=workers)
     if d_area is None:
         return None
     spacing_yx = spacing[1:]

@@ -151,41 +151,47 @@ def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_p
 
 
 def _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags):
-    """The plan with the diameter of a fused bundle learned from its sections' model fit
-    (:mod:`ctbundle.track.diameter`) where no isolated section gave it and the count is known; a given
-    diameter compared with the fused sections' area (a warning and ``diameter_disagrees`` beyond 20%);
-    ``diameter_uncertain`` where only the packing's ridges gave it."""
+    """The plan with its diameter checked against the fused sections of the bundle (:mod:`ctbundle.track.diameter`)
+    where the count is known: a given diameter that their area contradicts by more than 20% is a warning and
+    ``diameter_disagrees``; a learned one that it contradicts (a small fused bundle taken for one isolated
+    section), or one from the packing's ridges, is replaced by the fused sections' model fit. Without the
+    count, or where no fused bundle turns in view, a diameter from the ridges is ``diameter_uncertain``."""
     from .diameter import area_diameter, fused_diameter
 
     scale = math.sqrt(spacing[1] * spacing[2])
-    if plan.diameter_source == "given" and n_filaments is not None:
-        d_area, _ = area_diameter(volume, plan, spacing, n_filaments, workers=workers)
-        if d_area is not None and abs(plan.diameter_px / d_area - 1.0) > _DIAMETER_DISAGREES:
+    area = area_diameter(volume, plan, spacing, n_filaments, workers=workers) if n_filaments else (None, [])
+    d_area = area[0]
+    off = None if d_area is None else plan.diameter_px / d_area - 1.0
+    if plan.diameter_source == "given":
+        if off is not None and abs(off) > _DIAMETER_DISAGREES:
             flags.append("diameter_disagrees")
             found.append(f"--diameter {plan.diameter_px * scale:.3g} mm given, but the fused sections' area for "
-                         f"{n_filaments} filaments makes d = {d_area * scale:.3g} mm "
-                         f"({100 * (plan.diameter_px / d_area - 1):+.0f}%): check --diameter and --filaments")
+                         f"{n_filaments} filaments makes d = {d_area * scale:.3g} mm ({100 * off:+.0f}%): check "
+                         f"--diameter and --filaments")
         return plan
-    if plan.diameter_source != "ridges":
+    if plan.diameter_source == "isolated" and (off is None or abs(off) <= _DIAMETER_DISAGREES):
         return plan
-    fused = fused_diameter(volume, plan, spacing, n_filaments, workers=workers) if n_filaments else None
-    ridges = [note for note in found if note.startswith("no isolated section to learn the diameter")]
+    fused = fused_diameter(volume, plan, spacing, n_filaments, workers=workers, area=area) if d_area else None
     if fused is None:
-        flags.append("diameter_uncertain")
+        if plan.diameter_source == "ridges":
+            flags.append("diameter_uncertain")
         return plan
-    for note in ridges:
+    replaced = [note for note in found if note.startswith("no isolated section to learn the diameter")]
+    for note in replaced:
         found.remove(note)
     d = fused.fit_px
-    found.append(f"no isolated section to learn the diameter from: d = {d:.1f} px ({d * scale:.3g} mm) from the "
-                 f"model fit of the {n_filaments} fused sections of slice {fused.slice} (their area gives "
-                 f"{fused.area_px * scale:.3g} mm)")
+    why = ("no isolated section to learn the diameter from" if plan.diameter_source == "ridges" else
+           f"the sections taken for isolated ones ({plan.diameter_px * scale:.3g} mm across) are fused bundles: "
+           f"the slices' area holds {n_filaments} sections of {d_area * scale:.3g} mm")
+    found.append(f"{why}: d = {d:.1f} px ({d * scale:.3g} mm) from the model fit of the {n_filaments} fused "
+                 f"sections of slice {fused.slice} (their area gives {fused.area_px * scale:.3g} mm)")
     if abs(fused.area_px / d - 1.0) > _DIAMETER_SPREAD:
         flags.append("diameter_uncertain")
         found.append(f"the fused sections' model fit (d = {d * scale:.3g} mm) and their area "
                      f"({fused.area_px * scale:.3g} mm) disagree by more than {100 * _DIAMETER_SPREAD:.0f}%: "
                      f"give --diameter")
     return replace(plan, diameter_px=float(d), min_area_px=0.1 * math.pi * d**2 / 4.0, diameter_source="fused fit",
-                   notes=tuple(n for n in plan.notes if n not in ridges))
+                   notes=tuple(n for n in plan.notes if n not in replaced))
 
 
 def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_Tracker, int, dict, int]:
