@@ -51,6 +51,8 @@ RULES = {
     "migration_wavelength": POSITIVE_MM,
     "migration_amplitude": Rule(low=0.0, high=1e5, what="an amplitude in mm, 0 to 1e5"),
     "fanout_bend": Rule(low=0.0, high=10.0, what="a bend in mm, 0 to 10"),
+    "compression": Rule(low=0.0, high=0.15, what="a fraction of d, 0 to 0.15"),
+    "roi": Rule(low=0.0, high=100.0, what="a margin in mm, 0 to 100"),
     "clamp_thickness": Rule(low=0.0, high=1e5, what="a thickness in mm, 0 to 1e5"),
     # a blur wider than a phantom is pointless, and scipy's kernel for a sigma of 3e7 mm took 12 GB
     "psf_sigma": Rule(low=0.0, high=10.0, plausible_high=1.0, what="a blur in mm, 0 to 10"),

@@ -117,7 +117,7 @@ def _cmd_phantom(args) -> int:
         clamp_radius_mm=args.clamp_radius, filament_length_mm=args.filament_length, length_mm=args.length,
         bundle_length_mm=args.bundle_length, theta_c_deg=args.theta_c, packing=args.packing,
         migration_amplitude_mm=args.migration_amplitude, migration_wavelength_mm=args.migration_wavelength,
-        fanout_bend_mm=args.fanout_bend,
+        fanout_bend_mm=args.fanout_bend, compression=args.compression, roi_margin_mm=args.roi,
         tilt_deg=args.tilt, tilt_azimuth_deg=args.tilt_azimuth, offset_mm=tuple(args.offset_mm),
         voxel_size_mm=args.voxel_size, fov_mm=None if args.fov is None else tuple(args.fov),
         clamp_thickness_mm=args.clamp_thickness, crop_fraction=args.crop_fraction, psf_sigma_mm=args.psf_sigma or None,
@@ -662,6 +662,8 @@ def _phantom_parser(sub) -> None:
     g.add_argument("--migration-amplitude", type=float, default=0.0, metavar="MM", help="radial migration (0)")
     g.add_argument("--fanout-bend", type=float, default=0.0, metavar="MM",
                    help="push each fan-out aside by up to MM at its middle: curved fan-outs (0)")
+    g.add_argument("--compression", type=float, default=0.0, metavar="FRAC",
+                   help="soft contacts: neighbours pressed up to FRAC of d into each other, the seam hidden (0)")
     g.add_argument("--migration-wavelength", type=float, default=20.0, metavar="MM",
                    help="wavelength of the migration along the axis (20)")
     s = p.add_argument_group("scanner frame")
@@ -672,6 +674,9 @@ def _phantom_parser(sub) -> None:
     s.add_argument("--voxel-size", default="0.23", metavar="MM", help="voxel size: one number or dz,dy,dx (0.23)")
     s.add_argument("--fov", type=float, nargs=2, metavar=("LOW", "HIGH"),
                    help="range along the axis in view, mm from the bundle centre (default: clamp to clamp)")
+    s.add_argument("--roi", type=float, metavar="MM",
+                   help="a scan of the bundle's middle: the image the bundle's outer radius plus d/2 plus MM about "
+                        "the axis, the middle 80%% of L_B along it (default: not a region of interest)")
     s.add_argument("--clamp-thickness", type=float, default=0.0, metavar="MM",
                    help="show clamp discs this thick beyond each clamp plane (0: none)")
     s.add_argument("--crop-fraction", type=float, metavar="F",

@@ -9,8 +9,8 @@ large. With the count n given and the bundle's common rotation read from the ima
    ``(pi d^2 / 4) sqrt(1 + (Omega r)^2)``, so a slice's occupancy weighted by
    ``1 / sqrt(1 + (Omega r)^2)`` is n round sections' worth: ``d = sqrt(4 W / (pi n))``
    (the median over slices spread through the volume).
-2. **Model fit.** Around that estimate, the diameter whose n helical sections best explain a
-   slice's pixels: the start's split (:func:`ctbundle.track.start._split_blob`, shapes from the
+2. **Model fit.** Around that estimate, the diameter whose n helical sections best explain the
+   pixels of a slice (the median over three slices near the volume's middle): the start's split (:func:`ctbundle.track.start._split_blob`, shapes from the
    rotation) at the middle of the range, refitted at diameters 0.88-1.12 times the area's, the least
    misfit refined by a parabola. The
    minor axis of an oblique section is d, and the fit sees it in the blob's outline and interstices.
@@ -32,6 +32,7 @@ from .twist import common_rotation
 _BLOCKS = 5            # blocks of slices spread over the volume, each giving the rotation and an area
 _BLOCK_SLICES = 13     # slices in each block
 _FACTORS = np.linspace(0.88, 1.12, 7)  # diameters tried by the model fit, times the area's estimate
+_FIT_SLICES = 3        # blocks whose middle slice is fitted (the median of their diameters is taken)
 _AGREEMENT = 0.9       # the slices must turn as one pattern (see track.volume._ROTATION_AGREEMENT)
 _FUSED_SHARE = 0.9     # a fused slice: its largest blob holds this share of its foreground or more
 
@@ -42,7 +43,7 @@ class FusedDiameter:
 
     area_px: float
     fit_px: float
-    slice: int            # the slice the fit was made in
+    slices: tuple[int, ...]   # the slices the fit was made in (the median of their fits is taken)
     omega_rad_per_mm: float
 
 
@@ -85,38 +86,53 @@ def area_diameter(volume, plan, spacing, n_filaments, *, workers=None):
     return math.sqrt(4.0 * float(np.median(areas)) / (math.pi * n_filaments)), blocks
 
 
-def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, edge_px=1.0,
-                   area=None) -> FusedDiameter | None:
+def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, area=None) -> FusedDiameter | None:
     """The diameter of a fused bundle of ``n_filaments`` (see the module docstring), or None where the
     slices do not turn as one pattern (no bundle) or no slice holds the bundle in one blob of three
     sections or more. ``area``: the result of :func:`area_diameter` where it was computed already."""
-    from .start import _blob_counts, _split_blob
-
     d_area, blocks = area if area is not None else area_diameter(volume, plan, spacing, n_filaments,
                                                                  workers=workers)
     if d_area is None:
         return None
     spacing_yx = spacing[1:]
-    # the fit in the block nearest the middle whose largest blob holds the most sections
-    rotation, blobs = blocks[len(blocks) // 2]
+    edge_px = max(0.5, plan.sigma_px if plan.denoise == "gaussian" else 0.5)  # as the tracker's (track.tracker)
+    fits = [fit for fit in (_fit_factor(blobs, rotation, d_area, n_filaments, spacing_yx, edge_px)
+                            for rotation, blobs in _middle(blocks, _FIT_SLICES)) if fit is not None]
+    if not fits:
+        return None
+    factor = float(np.median([f for f, _ in fits]))
+    return FusedDiameter(area_px=d_area, fit_px=factor * d_area, slices=tuple(z for _, z in fits),
+                         omega_rad_per_mm=blocks[len(blocks) // 2][0].omega_rad_per_mm)
+
+
+def _middle(blocks, k):
+    """The ``k`` blocks nearest the middle of the list, in order."""
+    start = max(0, (len(blocks) - k + 1) // 2)
+    return blocks[start:start + k]
+
+
+def _fit_factor(blobs, rotation, d_area, n_filaments, spacing_yx, edge_px):
+    """(the diameter over the area's estimate whose sections best explain the slice's largest blob, the slice),
+    or None where that blob holds fewer than three sections."""
+    from .start import _blob_counts, _split_blob
+
     counts = _blob_counts(blobs, d_area, spacing_yx, n_filaments, rotation)[0]
     b = int(np.argmax(counts))
-    if counts[b] < 3:
+    k = int(counts[b])
+    if k < 3:
         return None
     coords, weights = blobs.blob(b)
     halo = blobs.halo(b)
-    k = int(counts[b])
     # one full split at the middle of the range; the other diameters refit its centres
     centres = _split_blob(coords, weights, halo, k, spacing_yx, float(np.median(_FACTORS)) * d_area, edge_px,
                           rotation)[1]
     misfits = np.array([_split_blob(coords, weights, halo, k, spacing_yx, f * d_area, edge_px, rotation,
                                     seeds=centres)[0] for f in _FACTORS])
-    k = int(np.argmin(misfits))
-    factor = float(_FACTORS[k])
-    if 0 < k < len(_FACTORS) - 1:  # the parabola through the least misfit and its neighbours
-        left, mid, right = misfits[k - 1:k + 2]
+    j = int(np.argmin(misfits))
+    factor = float(_FACTORS[j])
+    if 0 < j < len(_FACTORS) - 1:  # the parabola through the least misfit and its neighbours
+        left, mid, right = misfits[j - 1:j + 2]
         curve = left - 2 * mid + right
         if curve > 0:
             factor += 0.5 * (left - right) / curve * float(_FACTORS[1] - _FACTORS[0])
-    return FusedDiameter(area_px=d_area, fit_px=factor * d_area, slice=int(blobs.z),
-                         omega_rad_per_mm=rotation.omega_rad_per_mm)
+    return factor, int(blobs.z)
