@@ -13,7 +13,7 @@ from ctbundle.track.twist import common_rotation, helix_slopes
 from ctbundle.tube_phantom import make_tube_phantom
 from ctbundle.validate import roi_cases, score_tracks
 
-from common import assert_tracks_follow_truth, quiet
+from common import assert_tracks_follow_truth, findings as quiet_findings, quiet
 
 ROI = dict(compression=0.05, roi_margin_mm=1.25, voxel_size_mm=0.25, migration_amplitude_mm=0.25, tilt_deg=3.0,
            tilt_azimuth_deg=35.0, cnr=8.0)
@@ -98,3 +98,80 @@ def test_roi_cases_cover_the_grid():
     assert {c.n_filaments for c in cases} == {4, 8, 16, 24, 32}
     assert {c.generator for c in cases} == {"paper", "tube"}
     assert {dict(c.kwargs)["compression"] for c in cases} == {0.0, 0.05}
+
+
+@pytest.fixture(scope="module")
+def tube_roi_tracked(tube_roi):
+    vol, truth = tube_roi
+    return quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=12, diameter_mm=2.5, workers=2)
+
+
+def test_scan_kind_is_recognised(tube_roi_tracked):
+    assert tube_roi_tracked.scan_kind == "region of interest"
+    assert ("scan", "region of interest") in tube_roi_tracked.describe()
+    # a whole sample with its fan-outs and clamps in view is not one
+    vol, truth = quiet(make_phantom, n_filaments=4, theta_deg=720, voxel_size_mm=0.5, clamp_thickness_mm=2.0, rng=1)
+    assert quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5).scan_kind == "whole sample"
+
+
+def test_diameter_is_learned_from_the_fused_sections(tube_roi, tube_roi_tracked):
+    vol, truth = tube_roi
+    result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=12, workers=2)
+    assert result.plan.diameter_source == "fused fit"
+    assert result.plan.diameter_px == pytest.approx(10.0, rel=0.03)
+    assert any("model fit of the 12 fused sections" in w for w in result.warnings)
+    assert "diameter_uncertain" not in result.flags
+    score = score_tracks(result.tracks, truth.centres_outside_clamps(), 10.0)
+    assert_tracks_follow_truth(score, n=12, recall=0.995, rms_px=0.4)
+    # the same tracks as with the diameter given: centres of each filament in each slice within 0.3 px RMS
+    given = tube_roi_tracked.tracks.set_index(["filament", "z"])[["y", "x"]]
+    learned = result.tracks.set_index(["filament", "z"])[["y", "x"]]
+    both = given.join(learned.add_suffix("_l"), how="inner")
+    assert len(both) >= 0.99 * len(given)
+    apart = np.hypot(both.y - both.y_l, both.x - both.x_l)
+    assert np.sqrt(np.mean(apart**2)) < 0.3
+
+
+def test_a_diameter_the_sections_contradict_is_flagged(tube_roi):
+    vol, truth = tube_roi
+    # 28% below the truth (the fused sections' area for 12 filaments makes it 2.4-2.5 mm)
+    result, said = quiet_findings(track_volume, vol, truth.voxel_size_mm, n_filaments=12, diameter_mm=1.8, workers=2)
+    assert "diameter_disagrees" in result.flags
+    assert any("--diameter 1.8 mm given" in w for w in said)
+
+
+def test_a_count_the_foreground_cannot_hold_is_refused(tube_roi, tmp_path, capsys):
+    vol, truth = tube_roi
+    with pytest.raises(ValueError, match=r"n_filaments \(--filaments\) 30: no slice's foreground holds more than "
+                                         r"about 1[1-3] sections"):
+        track_volume(vol, truth.voxel_size_mm, n_filaments=30, diameter_mm=2.5, workers=2)
+    from ctbundle.cli import main
+    from ctbundle.io import write_volume
+
+    path = write_volume(tmp_path / "roi.tif", vol, truth.voxel_size_mm)
+    code = main(["track", str(path), "--out", str(tmp_path / "out"), "--filaments", "30", "--diameter", "2.5",
+                 "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--filaments" in err[0] and not (tmp_path / "out").exists()
+    # without the diameter the area cannot tell a wrong count from a wrong diameter: the tracks then fail
+    # the model of the slices, and say so
+    result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=30, workers=2)
+    assert {"model_residual", "tracks_incomplete"} <= set(result.flags)
+
+
+def test_analysis_of_a_scan_of_the_middle_says_what_is_not_in_view(tube_roi, tube_roi_tracked):
+    from ctbundle.measure import measure_bundle
+    from ctbundle.model import ModelParams
+    from ctbundle.model_comparison import compare_with_model
+
+    r = tube_roi_tracked
+    m = quiet(measure_bundle, r.tracks, (0.25,) * 3, 2.5, cross_sections=r.cross_sections, quality=r.quality,
+              theta_deg=1240.0, theta_c_deg=140.0)
+    assert m.region.cut_by_field_of_view and m.summary()["bundle"]["length_is_lower_bound"] is True
+    assert "bundle_cut_by_field_of_view" in m.flags and m.predicted_twist_rate_rad_per_mm is None
+    # what is in view is measured: Omega_B of Eq. (2) against the truth's
+    assert abs(m.twist_rate_rad_per_mm) == pytest.approx(tube_roi[1].twist_rate_rad_per_mm, rel=0.02)
+    assert m.alpha_f_count == 0 and set(m.alpha_f_missing) == {"fanout_out_of_view"}
+    comparison = compare_with_model(m, ModelParams.xray(12), 1240.0)
+    assert comparison.twist_rate.predicted_rad_per_mm is None
+    assert any("field of view cuts it" in note for note in comparison.notes)
