@@ -18,6 +18,14 @@ phantom's truth, and the peak memory of (b) beyond the volume itself. It also ti
 generator's n = 16 turned by 940 deg inside the bundle (1080 deg applied), every filament touching
 its neighbours in 3D, 524 x 351 x 351 voxels at 0.21 mm, CNR 8, a 2 deg tilt and 0.25 mm migration
 (no clamps: c is not timed there).
+
+``--roi`` times a scan of a tight bundle's middle (target: b/a <= 3): the tube generator's n = 16
+turned by 940 deg, soft contacts pressed 5% of d into each other, the image 1.25 mm wider than the
+bundle and the middle 80% of L_B long (no slice shows a filament apart), d = 12 px at 0.21 mm, CNR 8,
+tilt 2 deg, migration 0.25 mm. ``--roi-fine`` the same kind of scan at a physicist's resolution (target:
+at most 60 s on 2 cores and 2 GB of peak memory for about 150 Mvoxel): the paper generator's n = 24 at
+1260 deg, d = 40 px at 0.0625 mm; its peak resident memory is read from the process (ru_maxrss) after the
+tracking alone, in a fresh process.
 """
 
 from __future__ import annotations
@@ -54,9 +62,18 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=int, default=None, help="threads for the segmentation (all cores)")
     parser.add_argument("--repeat", type=int, default=3, help="timed runs of each; the best counts (3)")
     parser.add_argument("--tight", action="store_true", help="a tight 1080 deg bundle of the same size instead")
+    parser.add_argument("--roi", action="store_true", help="a scan of a tight bundle's middle, d = 12 px")
+    parser.add_argument("--roi-fine", action="store_true", help="a scan of a bundle's middle at d = 40 px")
+    parser.add_argument("--track-file", nargs=2, metavar=("VOLUME", "TRUTH_CSV"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.track_file:
+        return track_file(*args.track_file, args.workers)
     if args.tight:
         return tight(args)
+    if args.roi:
+        return roi(args)
+    if args.roi_fine:
+        return roi_fine(args)
     params = benchmark_params()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the migration presses some filaments together: known, and intended
@@ -128,6 +145,67 @@ def tight(args) -> None:
     score = score_tracks(result.tracks, truth.centres, 2.5 / truth.voxel_size_mm[1])
     print(f"accuracy   recall {score['recall']:.4f}, RMS {score['rms_px']:.3f} px, purity {score['purity']:.4f}, "
           f"switches {score['switches']}, complete {score['complete']}/16; flags {', '.join(result.flags) or 'none'}")
+
+
+def roi(args) -> None:
+    volume, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, cnr=8.0, tilt_deg=2.0, tilt_azimuth_deg=30.0,
+                                      migration_amplitude_mm=0.25, compression=0.05, roi_margin_mm=1.25, rng=0)
+    print(f"phantom    scan of a tight bundle's middle {volume.shape} voxels, n=16, 940 deg inside the bundle, "
+          f"soft contacts 5% of d, tilt 2 deg, migration 0.25 mm")
+    t_track, t_base, result = timed(volume, truth.voxel_size_mm, 16, args.repeat, args.workers)
+    print_times(t_base, t_track, args.repeat, target=3)
+    score = score_tracks(result.tracks, truth.centres, 2.5 / truth.voxel_size_mm[1])
+    print(f"accuracy   recall {score['recall']:.4f}, RMS {score['rms_px']:.3f} px, purity {score['purity']:.4f}, "
+          f"switches {score['switches']}, complete {score['complete']}/16; scan {result.scan_kind}; "
+          f"flags {', '.join(result.flags) or 'none'}")
+
+
+def roi_fine(args) -> None:
+    from ctbundle.io import write_volume
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        volume, truth = make_phantom(n_filaments=24, theta_deg=1260.0, max_inclination_deg=50.0, cnr=8.0,
+                                     compression=0.05, roi_margin_mm=1.25, voxel_size_mm=0.0625, tilt_deg=2.0,
+                                     tilt_azimuth_deg=30.0, migration_amplitude_mm=0.25, rng=0)
+    print(f"phantom    scan of a bundle's middle at d = 40 px: {volume.shape} voxels "
+          f"({volume.size / 1e6:.0f} Mvoxel), n=24, 1260 deg, soft contacts 5% of d")
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = write_volume(f"{folder}/roi_fine.tif", volume, truth.voxel_size_mm)  # uncompressed: memory-mapped
+        truth.centres.to_csv(f"{folder}/truth.csv", index=False)
+        del volume
+        # tracked in a fresh process, so that its peak resident memory is the tracking's (the volume mapped)
+        workers = [] if args.workers is None else ["--workers", str(args.workers)]
+        subprocess.run([sys.executable, __file__, "--track-file", str(path), f"{folder}/truth.csv", *workers],
+                       check=True)
+
+
+def track_file(path, truth_csv, workers) -> None:
+    """Track a memory-mapped volume of n = 24 at d = 40 px and print the time, the peak resident memory and the
+    accuracy (``--roi-fine``'s child process)."""
+    import resource
+
+    import pandas as pd
+
+    from ctbundle.io import read_volume
+
+    volume = read_volume(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        start = time.perf_counter()
+        result = track_volume(volume.data, volume.voxel_size_mm, n_filaments=24, diameter_mm=2.5, workers=workers)
+        elapsed = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # kB -> GiB
+    score = score_tracks(result.tracks, pd.read_csv(truth_csv), 2.5 / volume.voxel_size_mm[1])
+    print(f"(b)        tracking {elapsed:.1f} s (target <= 60 s), peak resident memory {peak:.2f} GiB "
+          f"(target <= 2 GB)")
+    print(f"accuracy   recall {score['recall']:.4f}, RMS {score['rms_px']:.3f} px (target <= 0.4 px = 0.01 d), "
+          f"switches {score['switches']}, complete {score['complete']}/24; scan {result.scan_kind}; "
+          f"flags {', '.join(result.flags) or 'none'}")
 
 
 if __name__ == "__main__":
