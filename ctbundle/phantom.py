@@ -167,8 +167,8 @@ class PhantomParams:
               "None or between 0 and 85 degrees")
         check("migration_amplitude_mm", self.migration_amplitude_mm >= 0, ">= 0")
         check("compression", np.isfinite(self.compression) and 0 <= self.compression <= 0.15, "0 to 0.15 (of d)")
-        check("roi_margin_mm", self.roi_margin_mm is None or (np.isfinite(self.roi_margin_mm)
-                                                              and 0 <= self.roi_margin_mm <= 100), "None or 0 to 100 mm")
+        roi_ok = self.roi_margin_mm is None or (np.isfinite(self.roi_margin_mm) and 0 <= self.roi_margin_mm <= 100)
+        check("roi_margin_mm", roi_ok, "None or 0 to 100 mm")
         check("fanout_bend_mm", np.isfinite(self.fanout_bend_mm) and 0 <= self.fanout_bend_mm <= 10, "0 to 10 mm")
         check("tilt_deg", 0 <= abs(self.tilt_deg) < 45, "between -45 and 45 degrees")
         check("clamp_thickness_mm", self.clamp_thickness_mm >= 0, ">= 0")
@@ -515,7 +515,8 @@ def _scanner_frame(params: PhantomParams, lines, fov) -> _Frame:
         outer = max(float(np.hypot(p[:, 1], p[:, 2])[r == 1].max()) for p, r in zip(lines.points, lines.region)
                     if (r == 1).any())
         # and the axis' excursion across the image over the view where it is tilted
-        half = outer + d / 2 + params.roi_margin_mm + max(abs(fov[0]), abs(fov[1])) * np.sin(np.radians(params.tilt_deg))
+        excursion = max(abs(fov[0]), abs(fov[1])) * np.sin(np.radians(params.tilt_deg))
+        half = outer + d / 2 + params.roi_margin_mm + excursion
         ny = 2 * int(np.ceil((half + abs(params.offset_mm[0])) / dy)) + 1
         nx = 2 * int(np.ceil((half + abs(params.offset_mm[1])) / dx)) + 1
     else:

@@ -9,7 +9,8 @@ paper generator, n = 8 and 16 at CNR 8 and 4, 12 mm of the bundle's middle). Eac
 ``--diameter 2.5`` and without it (the diameter learned from the fused sections, ctbundle.track.diameter);
 per case: recall, RMS, switches, complete tracks, the CNR band's verdict, the learned diameter's error,
 and how far the tracks without the diameter lie from those with it (the RMS, 99th percentile and
-largest distance between the two runs' centres of one true filament in one slice). Prints the totals against ctbundle's targets:
+largest distance between the two runs' centres of one true filament in one slice). Prints the totals
+against ctbundle's targets:
 at CNR >= 6 recall >= 0.995, RMS <= 0.4 px at d = 12 px (<= 0.01 d at d = 40 px), at CNR 3-6
 recall >= 0.98, RMS <= 0.6 px; 0 switches and every track complete; the learned diameter within 3%.
 """
@@ -130,7 +131,8 @@ def main(argv=None) -> None:
         table = pd.DataFrame(list(pool.map(run_case, items)))
     cols = ["case", "generator", "n_filaments", "cnr", "compression", "d_px", "given_recall", "given_rms_px",
             "given_switches", "given_complete", "learned_rms_px", "learned_switches", "learned_complete",
-            "diameter_err_rel", "apart_rms_px", "apart_p99_px", "apart_max_px", "tracks_shared", "given_s", "learned_s", "learned_flags"]
+            "diameter_err_rel", "apart_rms_px", "apart_p99_px", "apart_max_px", "tracks_shared", "given_s",
+            "learned_s", "learned_flags"]
     with pd.option_context("display.width", 260, "display.max_rows", 200, "display.max_colwidth", 40):
         print(table[[c for c in cols if c in table]].round(4).to_string(index=False))
     for label in ("given", "learned"):

@@ -10,13 +10,14 @@ large. With the count n given and the bundle's common rotation read from the ima
    ``1 / sqrt(1 + (Omega r)^2)`` is n round sections' worth: ``d = sqrt(4 W / (pi n))``
    (the median over slices spread through the volume).
 2. **Model fit.** Around that estimate, the diameter whose n helical sections best explain the
-   pixels of a slice (the median over three slices near the volume's middle): the start's split (:func:`ctbundle.track.start._split_blob`, shapes from the
-   rotation) at the middle of the range, refitted at diameters 0.88-1.12 times the area's, the least
-   misfit refined by a parabola. The
+   pixels of a slice (the median over three slices near the volume's middle): the start's split
+   (:func:`ctbundle.track.start._split_blob`, shapes from the rotation) at the middle of the range,
+   refitted at diameters 0.88-1.12 times the area's, the least misfit refined by a parabola. The
    minor axis of an oblique section is d, and the fit sees it in the blob's outline and interstices.
 
-:func:`fused_diameter` returns both; the tracker uses the fit's, and says how far the area's lies
-from it. :func:`check_given_diameter` compares a given ``--diameter`` with the area's estimate.
+:func:`area_diameter` gives the first, :func:`fused_diameter` both. ``track_volume`` checks a given
+``--diameter`` against the area's, and replaces a guessed one with the fit's
+(:func:`ctbundle.track.volume._diameter_checked`).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..segment import iter_segmented
-from .twist import common_rotation
+from .twist import common_rotation, section_worth
 
 _BLOCKS = 5            # blocks of slices spread over the volume, each giving the rotation and an area
 _BLOCK_SLICES = 13     # slices in each block
@@ -55,7 +56,8 @@ def _blocks(volume, plan, spacing, workers):
     half = _BLOCK_SLICES // 2
     if nz < _BLOCK_SLICES:
         return []
-    centres = np.unique(np.linspace(max(half, 0.1 * nz), min(nz - 1 - half, 0.9 * nz), _BLOCKS).round().astype(int))
+    centres = np.linspace(max(half, 0.1 * nz), min(nz - 1 - half, 0.9 * nz), _BLOCKS)
+    centres = np.unique(centres.round().astype(int))
     out = []
     for z in centres:
         block = list(iter_segmented(volume, plan, range(z - half, z + half + 1), workers=workers))
@@ -70,10 +72,7 @@ def _blocks(volume, plan, spacing, workers):
 def _weighted_area(blobs, rotation, spacing_yx) -> float:
     """The slice's occupancy in round sections' pixels: each pixel by 1 / sqrt(1 + (Omega r)^2), r from
     the slice's centroid."""
-    w = np.clip(blobs.weights.astype(float), 0.0, 1.0)
-    centre = np.average(blobs.coords, axis=0, weights=np.maximum(w, 1e-6))
-    r_mm = np.hypot((blobs.coords[:, 0] - centre[0]) * spacing_yx[0], (blobs.coords[:, 1] - centre[1]) * spacing_yx[1])
-    return float((w / np.sqrt(1.0 + (rotation.omega_rad_per_mm * r_mm) ** 2)).sum())
+    return float((np.clip(blobs.weights.astype(float), 0.0, 1.0) * section_worth(blobs, rotation, spacing_yx)).sum())
 
 
 def area_diameter(volume, plan, spacing, n_filaments, *, workers=None):

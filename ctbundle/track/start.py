@@ -16,8 +16,8 @@ from scipy import ndimage
 
 from .. import _kernels
 from ..segment import SliceBlobs
-from .twist import helix_slopes
 from .sections import _MIN_SEPARATION, _fit_union, _measured_metric, _partition, _single_like, _slopes_of
+from .twist import helix_slopes, section_worth
 
 _START_RESTARTS = 3      # k-means starts of the start slice's split (a farthest-point one, then k-means++)
 _START_MOVES = 3         # sections tried for each move of the start slice's split (cheapest removals first)
@@ -46,10 +46,8 @@ def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments, rotation=None
     areas = blobs.areas.astype(float)
     unit = float(np.median(areas[singles])) if singles.any() else math.pi * d_px**2 / 4
     if rotation is not None and blobs.n_blobs:
-        centre = np.average(blobs.coords, axis=0, weights=np.clip(blobs.weights, 1e-6, None))
-        r_mm = np.hypot((blobs.coords[:, 0] - centre[0]) * spacing_yx[0], (blobs.coords[:, 1] - centre[1]) * spacing_yx[1])
-        per_pixel = 1.0 / np.sqrt(1.0 + (rotation.omega_rad_per_mm * r_mm) ** 2)
-        areas = np.where(singles, areas, np.add.reduceat(per_pixel, blobs.starts[:-1]))
+        worth = np.add.reduceat(section_worth(blobs, rotation, spacing_yx), blobs.starts[:-1])
+        areas = np.where(singles, areas, worth)
     raw = areas / unit
     if unrounded:
         return raw, singles, unit

@@ -56,6 +56,16 @@ def helix_slopes(centres_px, rotation: CommonRotation, spacing_yx) -> np.ndarray
     return np.column_stack([w * dx_mm, -w * dy_mm])
 
 
+def section_worth(blobs: SliceBlobs, rotation: CommonRotation, spacing_yx) -> np.ndarray:
+    """Each foreground pixel's share of a round section's pixel: 1 / sqrt(1 + (Omega r)^2), r (mm) from the
+    slice's occupancy centroid (the axis, where the slice holds the whole bundle), since a helix's section
+    at r is sqrt(1 + (Omega r)^2) times a round one's area."""
+    w = np.clip(blobs.weights.astype(float), 1e-6, None)
+    centre = np.average(blobs.coords, axis=0, weights=w)
+    dy_mm, dx_mm = (blobs.coords[:, 0] - centre[0]) * spacing_yx[0], (blobs.coords[:, 1] - centre[1]) * spacing_yx[1]
+    return 1.0 / np.sqrt(1.0 + (rotation.omega_rad_per_mm * np.hypot(dy_mm, dx_mm)) ** 2)
+
+
 def _polar(image, centre, radii, angles) -> np.ndarray:
     yy = centre[0] + radii[:, None] * np.sin(angles)[None]
     xx = centre[1] + radii[:, None] * np.cos(angles)[None]
@@ -121,5 +131,5 @@ def common_rotation(slices: list[SliceBlobs], shape_yx, spacing, *, lag_slices: 
         return None
     omega = float((weights * lags * turns).sum() / (weights * lags**2).sum())  # a line through the origin
     residual = float(np.sqrt((weights * (turns - omega * lags) ** 2).sum() / weights.sum()))
-    return CommonRotation(axis_yx_px=centre, omega_rad_per_mm=omega, agreement=float(np.average(scores, weights=weights)),
-                          residual_rad=residual)
+    agreement = float(np.average(scores, weights=weights))
+    return CommonRotation(axis_yx_px=centre, omega_rad_per_mm=omega, agreement=agreement, residual_rad=residual)

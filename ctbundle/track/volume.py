@@ -184,7 +184,8 @@ def _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags)
            f"the sections taken for isolated ones ({plan.diameter_px * scale:.3g} mm across) are fused bundles: "
            f"the slices' area holds {n_filaments} sections of {d_area * scale:.3g} mm")
     found.append(f"{why}: d = {d:.1f} px ({d * scale:.3g} mm) from the model fit of the {n_filaments} fused "
-                 f"sections of slices {', '.join(map(str, fused.slices))} (their area gives {fused.area_px * scale:.3g} mm)")
+                 f"sections of slices {', '.join(map(str, fused.slices))} (their area gives "
+                 f"{fused.area_px * scale:.3g} mm)")
     if abs(fused.area_px / d - 1.0) > _DIAMETER_SPREAD:
         flags.append("diameter_uncertain")
         found.append(f"the fused sections' model fit (d = {d * scale:.3g} mm) and their area "
