@@ -455,7 +455,8 @@ def _validate_phantom_cases(args) -> int:
 
     if args.random is not None and args.random < 1:
         raise ValueError(f"--random {args.random}: give the number of cases to draw (1 or more)")
-    cases = tight_cases() if args.tight else roi_cases() if args.roi else random_cases(args.random, seed=args.seed)
+    cases = tight_cases() if args.tight else roi_cases() if args.roi else \
+        random_cases(args.random, seed=args.seed, soft_contacts=not args.no_soft_contacts)
     table = run_phantom_cases(cases, seed=args.seed, workers=args.workers, progress=args.progress,
                               processes=args.processes)
     cols = ["case", "generator", "n_filaments", "theta_deg", "twist_deg", "cnr", "tilt_deg", "migration_amplitude_mm",
@@ -814,6 +815,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "the 'case' column), with the same phantoms")
     val.add_argument("--random", type=int, metavar="K", help="K cases drawn at random from wide ranges of every "
                      "parameter, from both phantom generators (see ctbundle.validate.RANDOM_RANGES)")
+    val.add_argument("--no-soft-contacts", action="store_true", help="with --random: draw neither soft contacts "
+                     "nor scans of the bundle's middle (the random set before 2026-12-21)")
     val.add_argument("--tight", action="store_true", help="the tight-bundle set (n = 8, 16, 24 at 720-1800 deg)")
     val.add_argument("--roi", action="store_true", help="scans of the bundle's middle: n = 4-32 at 720-1800 deg, "
                      "the image just wider than the bundle, soft contacts 0 or 5%% of d")

@@ -201,7 +201,7 @@ class PhantomCase:
         return {"generator": self.generator, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in self.kwargs}}
 
 
-def draw_case(rng: np.random.Generator) -> PhantomCase:
+def draw_case(rng: np.random.Generator, *, soft_contacts: bool = True) -> PhantomCase:
     """A case drawn from :data:`RANDOM_RANGES`: either generator; n, theta, contrast-to-noise, tilt,
     migration uniform; in-plane crop (a field of view of 0.6-1.0 of what holds every filament) in
     3 of 10 draws, or a scan of the bundle's middle (a region of interest: the image the bundle's outer
@@ -213,7 +213,8 @@ def draw_case(rng: np.random.Generator) -> PhantomCase:
     the twist; a fixed length would make them steeper than any measured); the paper generator twists
     by theta (theta_c follows), the tube generator turns each filament by theta - 140 deg inside the
     bundle (at least 90); both show at most 120 mm along the axis. Filtered back-projection is left out
-    (minutes per case)."""
+    (minutes per case). ``soft_contacts=False`` draws neither contacts nor regions of interest: the draws
+    of ctbundle's random set until 2026-12-21, the same cases for the same seed."""
     R = RANDOM_RANGES
 
     def u(key):
@@ -234,19 +235,20 @@ def draw_case(rng: np.random.Generator) -> PhantomCase:
         kw = dict(base, twist_deg=round(max(90.0, theta - 140.0), 1), cupping=round(u("cupping"), 3),
                   drift=round(u("drift"), 3), diameter_spread=round(float(rng.uniform(0, 0.05)), 3),
                   max_inclination_deg=round(u("max_inclination_deg"), 1))
-    kw["compression"] = round(u("compression"), 3)
+    if soft_contacts:
+        kw["compression"] = round(u("compression"), 3)
     if crop is not None:
         kw["crop_fraction"] = round(crop, 3)
-    elif theta >= 360.0 and rng.random() < 2 / 7:  # 2 of the 7 draws in 10 that are not cropped
+    elif soft_contacts and theta >= 360.0 and rng.random() < 2 / 7:  # 2 of the 7 draws in 10 not cropped
         kw["roi_margin_mm"] = round(u("roi_margin_mm"), 2)
         kw.pop("max_view_mm", None)
     return PhantomCase(generator, tuple(sorted(kw.items())))
 
 
-def random_cases(k: int, seed: int = 0) -> list[PhantomCase]:
+def random_cases(k: int, seed: int = 0, *, soft_contacts: bool = True) -> list[PhantomCase]:
     """``k`` cases drawn by :func:`draw_case` from one seeded generator (the same seed gives the same cases)."""
     rng = np.random.default_rng(seed)
-    return [draw_case(rng) for _ in range(k)]
+    return [draw_case(rng, soft_contacts=soft_contacts) for _ in range(k)]
 
 
 def tight_cases() -> list[PhantomCase]:

@@ -244,6 +244,10 @@ def test_random_cases_are_reproducible_and_within_their_ranges():
     a, b = random_cases(40, seed=7), random_cases(40, seed=7)
     assert a == b and random_cases(40, seed=8) != a
     assert any("roi_margin_mm" in dict(c.kwargs) for c in a)  # scans of the bundle's middle among them
+    # without soft contacts: the set drawn until 2026-12-21, the same draws but for the contacts and views
+    rigid = random_cases(40, seed=7, soft_contacts=False)
+    assert not any({"compression", "roi_margin_mm"} & set(dict(c.kwargs)) for c in rigid)
+    assert [c.n_filaments for c in rigid[:1]] == [a[0].n_filaments]
     assert {c.generator for c in a} == {"paper", "tube"}
     for case in a:
         kw = dict(case.kwargs)
