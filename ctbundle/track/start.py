@@ -37,9 +37,9 @@ def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments, rotation=None
     """How many sections each blob of a slice holds, judged by area against the slice's single sections.
 
     With the bundle's ``rotation`` a merged blob's pixels count by the oblique section they belong to:
-    a pixel at r from the slice's centroid is 1 / sqrt(1 + (Omega r)^2) of a section's worth more than
-    a round section's pixel (an outer filament at 50 deg has a section 1.56 times a round one's area:
-    counted by round sections, a fused bundle of 16 read as 22-24). ``unrounded`` returns each blob's
+    a pixel at r from the slice's centroid is worth 1 / sqrt(1 + (Omega r)^2) of a round section's pixel
+    (an outer filament at 50 deg has a section 1.56 times a round one's area: counted by round sections,
+    a fused bundle of 16 read as 22-24). ``unrounded`` returns each blob's
     sections' worth unrounded in place of the counts.
     """
     singles = np.array([_single_like(blobs.blob(b)[0], d_px, spacing_yx) for b in range(blobs.n_blobs)], bool)

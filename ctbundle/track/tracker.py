@@ -21,9 +21,9 @@ from scipy.optimize import linear_sum_assignment
 from .. import _kernels
 from ..segment import SegmentationPlan, SliceBlobs
 from .repair import _parallel_pairs
-from .twist import helix_slopes
 from .sections import (_MIN_SEPARATION, _cell_row, _cell_rows, _centroid, _fit_union, _inside_fraction, _linear_fit,
                        _measured_metric, _metrics_of, _partition, _single_like, _slopes_of)
+from .twist import helix_slopes
 
 _HISTORY = 10         # detected centres used for the prediction fit
 _OWN_HISTORY = _HISTORY  # with a common rotation, a filament's own fit predicts it from this many centres on
