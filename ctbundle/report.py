@@ -278,7 +278,9 @@ def _summary_rows(s: dict) -> list[tuple[str, str]]:
     c = s["central"]
     rows = [("twist axis tilt", f"{s['axis']['tilt_deg']:.2f} deg"),
             ("bundle", "none (hyperboloid regime)" if not b else
-             f"slices {b['z_start']}-{b['z_end']}, L_B = {b['length_mm']:.2f} mm"),
+             f"slices {b['z_start']}-{b['z_end']}, L_B {'>=' if b.get('length_is_lower_bound') else '='} "
+             f"{b['length_mm']:.2f} mm" + (" (the field of view cuts the bundle)" if b.get('length_is_lower_bound')
+                                           else "")),
             ("central cross-section", f"slice {c['z']}: R_g = {_q(c['R_g_mm'], 'mm')}, "
                                       f"R_min = {_q(c['R_min_mm'], 'mm')}, R_max = {_q(c['R_max_mm'], 'mm')}"),
             ("Omega_B (Eq. 2)", "n/a" if s.get("twist_rate_rad_per_mm") is None else
