@@ -85,22 +85,27 @@ def area_diameter(volume, plan, spacing, n_filaments, *, workers=None):
     return math.sqrt(4.0 * float(np.median(areas)) / (math.pi * n_filaments)), blocks
 
 
-def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, area=None) -> FusedDiameter | None:
+def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, area=None, base_px=None,
+                   factors=None) -> FusedDiameter | None:
     """The diameter of a fused bundle of ``n_filaments`` (see the module docstring), or None where the
     slices do not turn as one pattern (no bundle) or no slice holds the bundle in one blob of three
-    sections or more. ``area``: the result of :func:`area_diameter` where it was computed already."""
+    sections or more. ``area``: the result of :func:`area_diameter` where it was computed already;
+    ``base_px`` and ``factors``: the diameters the model fit tries (default the area's estimate times
+    0.88-1.12)."""
     d_area, blocks = area if area is not None else area_diameter(volume, plan, spacing, n_filaments,
                                                                  workers=workers)
     if d_area is None:
         return None
     spacing_yx = spacing[1:]
     edge_px = max(0.5, plan.sigma_px if plan.denoise == "gaussian" else 0.5)  # as the tracker's (track.tracker)
-    fits = [fit for fit in (_fit_factor(blobs, rotation, d_area, n_filaments, spacing_yx, edge_px)
+    base = d_area if base_px is None else float(base_px)
+    factors = _FACTORS if factors is None else np.asarray(factors, float)
+    fits = [fit for fit in (_fit_factor(blobs, rotation, base, n_filaments, spacing_yx, edge_px, factors)
                             for rotation, blobs in _middle(blocks, _FIT_SLICES)) if fit is not None]
     if not fits:
         return None
     factor = float(np.median([f for f, _ in fits]))
-    return FusedDiameter(area_px=d_area, fit_px=factor * d_area, slices=tuple(z for _, z in fits),
+    return FusedDiameter(area_px=d_area, fit_px=factor * base, slices=tuple(z for _, z in fits),
                          omega_rad_per_mm=blocks[len(blocks) // 2][0].omega_rad_per_mm)
 
 
@@ -110,12 +115,12 @@ def _middle(blocks, k):
     return blocks[start:start + k]
 
 
-def _fit_factor(blobs, rotation, d_area, n_filaments, spacing_yx, edge_px):
-    """(the diameter over the area's estimate whose sections best explain the slice's largest blob, the slice),
-    or None where that blob holds fewer than three sections."""
+def _fit_factor(blobs, rotation, d_base, n_filaments, spacing_yx, edge_px, factors):
+    """(the diameter over ``d_base`` whose sections best explain the slice's largest blob, of ``factors``
+    refined by a parabola; the slice), or None where that blob holds fewer than three sections."""
     from .start import _blob_counts, _split_blob
 
-    counts = _blob_counts(blobs, d_area, spacing_yx, n_filaments, rotation)[0]
+    counts = _blob_counts(blobs, d_base, spacing_yx, n_filaments, rotation)[0]
     b = int(np.argmax(counts))
     k = int(counts[b])
     if k < 3:
@@ -123,15 +128,15 @@ def _fit_factor(blobs, rotation, d_area, n_filaments, spacing_yx, edge_px):
     coords, weights = blobs.blob(b)
     halo = blobs.halo(b)
     # one full split at the middle of the range; the other diameters refit its centres
-    centres = _split_blob(coords, weights, halo, k, spacing_yx, float(np.median(_FACTORS)) * d_area, edge_px,
+    centres = _split_blob(coords, weights, halo, k, spacing_yx, float(np.median(factors)) * d_base, edge_px,
                           rotation)[1]
-    misfits = np.array([_split_blob(coords, weights, halo, k, spacing_yx, f * d_area, edge_px, rotation,
-                                    seeds=centres)[0] for f in _FACTORS])
+    misfits = np.array([_split_blob(coords, weights, halo, k, spacing_yx, f * d_base, edge_px, rotation,
+                                    seeds=centres)[0] for f in factors])
     j = int(np.argmin(misfits))
-    factor = float(_FACTORS[j])
-    if 0 < j < len(_FACTORS) - 1:  # the parabola through the least misfit and its neighbours
+    factor = float(factors[j])
+    if 0 < j < len(factors) - 1:  # the parabola through the least misfit and its neighbours
         left, mid, right = misfits[j - 1:j + 2]
         curve = left - 2 * mid + right
         if curve > 0:
-            factor += 0.5 * (left - right) / curve * float(_FACTORS[1] - _FACTORS[0])
+            factor += 0.5 * (left - right) / curve * float(factors[1] - factors[0])
     return factor, int(blobs.z)

@@ -36,6 +36,8 @@ _ROTATION_AGREEMENT = 0.9
 _DIAMETER_DISAGREES = 0.2
 # the learned diameter is flagged uncertain where its two estimates (model fit, area) differ by more
 _DIAMETER_SPREAD = 0.1
+# the diameters (times the given one) the model fit tries before a given diameter is called contradicted
+_CHECK_FACTORS = np.linspace(0.75, 1.3, 12)
 
 
 def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diameter_mm: float | None = None,
@@ -163,11 +165,16 @@ def _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags)
     d_area = area[0]
     off = None if d_area is None else plan.diameter_px / d_area - 1.0
     if plan.diameter_source == "given":
-        if off is not None and abs(off) > _DIAMETER_DISAGREES:
+        # the area alone misleads where the blob's holes are filled (a ring of 4 encloses one): the model fit of
+        # the sections, at 0.75-1.3 times the given diameter, must contradict it too
+        fit = fused_diameter(volume, plan, spacing, n_filaments, workers=workers, area=area, base_px=plan.diameter_px,
+                             factors=_CHECK_FACTORS) if off is not None and abs(off) > _DIAMETER_DISAGREES else None
+        if fit is not None and abs(plan.diameter_px / fit.fit_px - 1.0) > _DIAMETER_DISAGREES:
+            off = plan.diameter_px / fit.fit_px - 1.0
             flags.append("diameter_disagrees")
-            found.append(f"--diameter {plan.diameter_px * scale:.3g} mm given, but the fused sections' area for "
-                         f"{n_filaments} filaments makes d = {d_area * scale:.3g} mm ({100 * off:+.0f}%): check "
-                         f"--diameter and --filaments")
+            found.append(f"--diameter {plan.diameter_px * scale:.3g} mm given, but the fused sections of "
+                         f"{n_filaments} filaments are d = {fit.fit_px * scale:.3g} mm across by their model fit and "
+                         f"{d_area * scale:.3g} mm by their area ({100 * off:+.0f}%): check --diameter and --filaments")
         return plan
     if plan.diameter_source == "isolated" and (off is None or abs(off) <= _DIAMETER_DISAGREES):
         return plan
