@@ -135,23 +135,20 @@ def print_times(t_base, t_track, repeat, *, target) -> None:
 
 
 def tight(args) -> None:
-    volume, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, cnr=8.0, tilt_deg=2.0, tilt_azimuth_deg=30.0,
-                                      migration_amplitude_mm=0.25, z_range_mm=(-55.0, 55.0), fov_radius_mm=36.75,
-                                      rng=0)
-    print(f"phantom    tight bundle {volume.shape} voxels, n=16, 940 deg inside the bundle, tilt 2 deg, "
-          f"migration 0.25 mm")
-    t_track, t_base, result = timed(volume, truth.voxel_size_mm, 16, args.repeat, args.workers)
-    print_times(t_base, t_track, args.repeat, target=3)
-    score = score_tracks(result.tracks, truth.centres, 2.5 / truth.voxel_size_mm[1])
-    print(f"accuracy   recall {score['recall']:.4f}, RMS {score['rms_px']:.3f} px, purity {score['purity']:.4f}, "
-          f"switches {score['switches']}, complete {score['complete']}/16; flags {', '.join(result.flags) or 'none'}")
+    _tube_bench(args, "tight bundle", "tilt 2 deg, migration 0.25 mm", z_range_mm=(-55.0, 55.0), fov_radius_mm=36.75)
 
 
 def roi(args) -> None:
+    _tube_bench(args, "scan of a tight bundle's middle", "soft contacts 5% of d, tilt 2 deg, migration 0.25 mm",
+                compression=0.05, roi_margin_mm=1.25)
+
+
+def _tube_bench(args, what, how, **view) -> None:
+    """The tube generator's n = 16 turned by 940 deg inside the bundle, in the view ``view``: (a), (b), b/a
+    (target 3) and the accuracy."""
     volume, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, cnr=8.0, tilt_deg=2.0, tilt_azimuth_deg=30.0,
-                                      migration_amplitude_mm=0.25, compression=0.05, roi_margin_mm=1.25, rng=0)
-    print(f"phantom    scan of a tight bundle's middle {volume.shape} voxels, n=16, 940 deg inside the bundle, "
-          f"soft contacts 5% of d, tilt 2 deg, migration 0.25 mm")
+                                      migration_amplitude_mm=0.25, rng=0, **view)
+    print(f"phantom    {what} {volume.shape} voxels, n=16, 940 deg inside the bundle, {how}")
     t_track, t_base, result = timed(volume, truth.voxel_size_mm, 16, args.repeat, args.workers)
     print_times(t_base, t_track, args.repeat, target=3)
     score = score_tracks(result.tracks, truth.centres, 2.5 / truth.voxel_size_mm[1])
