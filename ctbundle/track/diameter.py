@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..segment import iter_segmented
+from .start import _blob_counts, _split_blob
 from .twist import common_rotation, section_worth
 
 _BLOCKS = 5            # blocks of slices spread over the volume, each giving the rotation and an area
@@ -118,8 +119,6 @@ def _middle(blocks, k):
 def _fit_factor(blobs, rotation, d_base, n_filaments, spacing_yx, edge_px, factors):
     """(the diameter over ``d_base`` whose sections best explain the slice's largest blob, of ``factors``
     refined by a parabola; the slice), or None where that blob holds fewer than three sections."""
-    from .start import _blob_counts, _split_blob
-
     counts = _blob_counts(blobs, d_base, spacing_yx, n_filaments, rotation)[0]
     b = int(np.argmax(counts))
     k = int(counts[b])

@@ -22,6 +22,7 @@ from .repair import _ambiguous_runs, _crowded_runs, _repair_swaps
 from .result import TrackingResult
 from .sections import _MIN_SEPARATION, _cell_row, _cell_rows, _centreline_correction, _metrics_of, _partition
 from .start import _blob_counts, _choose_start, _split_start
+from .diameter import area_diameter, fused_diameter
 from .tracker import _HISTORY, _Filament, _Tracker
 from .twist import common_rotation
 
@@ -158,8 +159,6 @@ def _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags)
     ``diameter_disagrees``; a learned one that it contradicts (a small fused bundle taken for one isolated
     section), or one from the packing's ridges, is replaced by the fused sections' model fit. Without the
     count, or where no fused bundle turns in view, a diameter from the ridges is ``diameter_uncertain``."""
-    from .diameter import area_diameter, fused_diameter
-
     scale = math.sqrt(spacing[1] * spacing[2])
     area = area_diameter(volume, plan, spacing, n_filaments, workers=workers) if n_filaments else (None, [])
     d_area = area[0]
