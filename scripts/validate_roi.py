@@ -1,6 +1,6 @@
 """Scans of the bundle's middle (regions of interest): tracking with and without the diameter.
 
-    python scripts/validate_roi.py [--processes 2] [--out docs/validation_roi.csv] [--quick]
+    python scripts/validate_roi.py [--processes 2] [--out docs/validation_roi.csv] [--quick | --fine]
 
 The 40 cases of ``ctbundle.validate.roi_cases`` (n = 4, 8, 16, 24, 32 at 720-1800 deg, CNR 8 and 4,
 soft contacts of 0 or 5% of d, both generators, the image 1.25 mm wider than the bundle, the middle
@@ -118,12 +118,15 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--processes", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="every fourth case of the d = 12 px grid, no d = 40 px")
+    parser.add_argument("--fine", action="store_true", help="the d = 40 px cases alone")
     parser.add_argument("--out", help="write the table as CSV")
     args = parser.parse_args(argv)
     cases = roi_cases()
     items = list(enumerate(cases))
     if args.quick:
         items = items[::4]
+    elif args.fine:
+        items = [(len(cases) + j, c) for j, c in enumerate(fine_cases())]
     else:
         items += [(len(cases) + j, c) for j, c in enumerate(fine_cases())]
     t0 = time.perf_counter()

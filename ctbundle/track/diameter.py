@@ -23,11 +23,12 @@ large. With the count n given and the bundle's common rotation read from the ima
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..segment import iter_segmented
+from .binning import bin_factor
 from .start import _blob_counts, _split_blob
 from .twist import common_rotation, section_worth
 
@@ -110,6 +111,22 @@ def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, area=Non
                          omega_rad_per_mm=blocks[len(blocks) // 2][0].omega_rad_per_mm)
 
 
+def _binned_blob(coords, weights, halo, factor):
+    """A blob's pixels and its halo averaged over ``factor x factor`` bins (pixels absent from both count as
+    empty): (coords, weights, (halo coords, halo weights)) in bins; a bin holding a pixel of the blob is the
+    blob's."""
+    hc, hw = halo
+    pts = np.vstack([coords, hc]).astype(np.int64) // factor
+    w = np.concatenate([weights, hw]).astype(np.float64)
+    inside = np.concatenate([np.ones(len(coords), bool), np.zeros(len(hc), bool)])
+    bins, index = np.unique(pts, axis=0, return_inverse=True)
+    index = index.ravel()
+    mean = (np.bincount(index, w, len(bins)) / factor**2).astype(np.float32)
+    blob = np.bincount(index, inside, len(bins)) > 0
+    bins = bins.astype(np.int32)
+    return bins[blob], mean[blob], (bins[~blob], mean[~blob])
+
+
 def _middle(blocks, k):
     """The ``k`` blocks nearest the middle of the list, in order."""
     start = max(0, (len(blocks) - k + 1) // 2)
@@ -126,6 +143,14 @@ def _fit_factor(blobs, rotation, d_base, n_filaments, spacing_yx, edge_px, facto
         return None
     coords, weights = blobs.blob(b)
     halo = blobs.halo(b)
+    scale = bin_factor(float(np.median(factors)) * d_base)
+    if scale > 1:  # wide sections: fitted on bins, as the tracker does (track.binning)
+        coords, weights, halo = _binned_blob(coords, weights, halo, scale)
+        spacing_yx = (spacing_yx[0] * scale, spacing_yx[1] * scale)
+        d_base = d_base / scale
+        edge_px = max(0.5, math.hypot(edge_px / scale, 0.3))  # the blur, and the bin's own (a box: 0.29 bin)
+        axis = np.asarray(rotation.axis_yx_px, float)
+        rotation = replace(rotation, axis_yx_px=tuple((axis - 0.5 * (scale - 1)) / scale))
     # one full split at the middle of the range; the other diameters refit its centres
     centres = _split_blob(coords, weights, halo, k, spacing_yx, float(np.median(factors)) * d_base, edge_px,
                           rotation)[1]

@@ -22,6 +22,7 @@ from .repair import _ambiguous_runs, _crowded_runs, _repair_swaps
 from .result import TrackingResult
 from .sections import _MIN_SEPARATION, _cell_row, _cell_rows, _centreline_correction, _metrics_of, _partition
 from .start import _blob_counts, _choose_start, _split_start
+from .binning import BinnedSlices, bin_factor, binned_spacing, unbinned
 from .diameter import area_diameter, fused_diameter
 from .tracker import _HISTORY, _Filament, _Tracker
 from .twist import common_rotation
@@ -111,11 +112,35 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     found: list[str] = list(plan.notes)
     flags: list[str] = []
     plan = _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags)
-    tracker, start_z, done, n_filaments = _start(volume, plan, spacing, n_filaments, workers, found, flags)
-    excluded = _follow(tracker, volume, plan, start_z, done, workers, progress)
-    result = _package(tracker, plan, spacing, volume.shape, n_filaments, start_z, excluded, found, flags)
+    factor = bin_factor(plan.diameter_px)
+    if factor > 1:  # wide sections: tracked on binned slices (track.binning), given back in voxels
+        seen, seen_plan, seen_spacing = _binned(volume, plan, spacing, factor, threshold, n_filaments, found)
+    else:
+        seen, seen_plan, seen_spacing = volume, plan, spacing
+    tracker, start_z, done, n_filaments = _start(seen, seen_plan, seen_spacing, n_filaments, workers, found, flags,
+                                                 factor)
+    excluded = _follow(tracker, seen, seen_plan, start_z, done, workers, progress)
+    result = _package(tracker, seen_plan, seen_spacing, seen.shape, n_filaments, start_z, excluded, found, flags)
+    if factor > 1:
+        result = unbinned(result, factor, plan)
     issue(result.warnings)
     return result
+
+
+def _binned(volume, plan, spacing, factor, threshold, n_filaments, found):
+    """The binned view of ``volume`` that sections of ``plan.diameter_px`` are tracked on, its plan (the
+    diameter known, the threshold the one given or the bins' own) and voxel size. The denoising's sigma is
+    taken in bins: on the d = 40 px region-of-interest cases half a bin (the voxels' physical sigma) left
+    more noise in the centres, RMS 0.23-0.31 px against 0.18-0.27 px with one bin, in 4 of 5 (2026-12-21)."""
+    seen, seen_spacing = BinnedSlices(volume, factor), binned_spacing(spacing, factor)
+    d_mm = plan.diameter_px * math.sqrt(spacing[1] * spacing[2])
+    seen_plan = plan_segmentation(seen, seen_spacing, threshold=threshold, denoise=plan.denoise,
+                                  sigma_px=plan.sigma_px, diameter_mm=d_mm, n_filaments=n_filaments)
+    seen_plan = replace(seen_plan, notes=(), diameter_source=plan.diameter_source)
+    found.append(f"sections {plan.diameter_px:.0f} px across are tracked on {factor} x {factor} bins of every slice "
+                 f"(d = {plan.diameter_px / factor:.1f} px there: as precise, {factor**2} times fewer pixels); "
+                 f"positions and sizes are given in the volume's voxels")
+    return seen, seen_plan, seen_spacing
 
 
 def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_px,
@@ -201,10 +226,12 @@ def _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags)
                    notes=tuple(n for n in plan.notes if n not in replaced))
 
 
-def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_Tracker, int, dict, int]:
+def _start(volume, plan, spacing, n_filaments, workers, found, flags,
+           factor: int = 1) -> tuple[_Tracker, int, dict, int]:
     """The tracker with the start slice's filaments (stage 1): the cleanest slice among the outer fifths of
     the volume, its merged blobs split; and the filament count checked against the slices near the ends.
-    Returns the tracker, the start slice, the slices segmented so far and the count."""
+    Returns the tracker, the start slice, the slices segmented so far and the count. ``factor``: the volume
+    is :class:`~ctbundle.track.binning.BinnedSlices` of that bin (the messages give the voxels')."""
     nz, ny, nx = volume.shape
     d_px = plan.diameter_px
     spacing_yx = spacing[1:]
@@ -232,7 +259,7 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
         flags.append("more_objects_at_start")
         found.append(f"slice {start.z} holds {int(chosen.counts.sum())} sections for {n_filaments} filaments; "
                      f"the {excess} least typical are left untracked")
-    rotation = _start_rotation(start, chosen.counts, done, (ny, nx), spacing, d_px, found)
+    rotation = _start_rotation(start, chosen.counts, done, (ny, nx), spacing, d_px, found, factor)
     counts, splits = _split_start(start, chosen.counts, spacing_yx, d_px, tracker.edge_px,
                                   fixed_total=bool(n_filaments) and chosen.counts.sum() == n_filaments,
                                   rotation=rotation)
@@ -241,7 +268,7 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
     if len(moved):
         found.append(f"the areas of slice {start.z}'s merged blobs miscounted their sections; the model fit "
                      f"counts " + ", ".join(f"{counts[b]} (not {chosen.counts[b]}) in the blob at y, x = "
-                                            f"{start.blob(b)[0].mean(axis=0).round().astype(int).tolist()}"
+                                            f"{(start.blob(b)[0].mean(axis=0) * factor).round().astype(int).tolist()}"
                                             for b in moved))
     for b in range(start.n_blobs):
         coords, weights = start.blob(b)
@@ -271,7 +298,7 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags) -> tuple[_
                                                                                       plan.single_area_px)
     n_found = len(tracker.filaments)
     if n_filaments is not None:
-        _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers)
+        _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, factor=factor)
     counted = [_slice_count(b, d_px, spacing_yx, rotation) for b in candidates if not b.clamp and b.n_blobs]
     totals = [count for count in counted if count is not None]
     values, times = np.unique(totals, return_counts=True)
@@ -312,7 +339,8 @@ def _slice_count(blobs, d_px, spacing_yx, rotation) -> int | None:
     return None if rotation is not None and counts.max() >= 3 else int(counts.sum())
 
 
-def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, samples: int = 9) -> None:
+def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, samples: int = 9,
+                      factor: int = 1) -> None:
     """Refuse a count that the foreground cannot hold: in none of ``samples`` slices spread over the volume
     do the blobs' areas make 60% of what ``n_filaments`` sections need (oblique sections counted by the
     common rotation where it is known)."""
@@ -325,11 +353,11 @@ def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, 
                                             unrounded=True)[0].sum()))
     if most < 0.6 * n_filaments:
         raise ValueError(f"n_filaments (--filaments) {n_filaments}: no slice's foreground holds more than about "
-                         f"{max(1, int(round(most)))} sections of d = {plan.diameter_px:.1f} px (fewer than 60% of "
+                         f"{max(1, int(round(most)))} sections of d = {plan.diameter_px * factor:.1f} px (fewer than 60% of "
                          f"{n_filaments}); give the count the volume shows, or check --diameter")
 
 
-def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found):
+def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found, factor=1):
     """The bundle's common rotation about the start slice (:mod:`ctbundle.track.twist`) where the start
     must split a blob of three sections or more and the slices within half a diameter of it turn as one
     pattern (agreement at least ``_ROTATION_AGREEMENT``); else None (round sections, the cells' moments)."""
@@ -342,7 +370,7 @@ def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found):
         return None
     found.append(f"the start slice's sections are shaped by the bundle's common rotation read from slices "
                  f"{near[0].z}-{near[-1].z}: {rotation.omega_rad_per_mm:+.4f} rad/mm about y, x = "
-                 f"{rotation.axis_yx_px[0]:.1f}, {rotation.axis_yx_px[1]:.1f} (agreement "
+                 f"{rotation.axis_yx_px[0] * factor:.1f}, {rotation.axis_yx_px[1] * factor:.1f} (agreement "
                  f"{rotation.agreement:.3f})")
     return rotation
 
