@@ -92,6 +92,27 @@ def test_region_of_interest_tracks_every_filament(which, request):
     assert any("common rotation" in w for w in result.warnings)
 
 
+@pytest.mark.parametrize("diameter_mm", [2.5, None])
+def test_a_fused_double_helix_is_two_filaments(diameter_mm):
+    # n = 2 in a view 0.9 mm wider than the pair: every slice one blob that passes for one oblique section
+    # (minor axis 1.22 d); its pattern correlates as well turned by pi, which must not be read as its rate
+    vol, truth = quiet(make_tube_phantom, n_filaments=2, twist_deg=800.0, cnr=10.0, compression=0.03,
+                       roi_margin_mm=0.9, voxel_size_mm=0.21, tilt_deg=0.7, migration_amplitude_mm=0.18, rng=2066)
+    d_px = 2.5 / 0.21
+    result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=2, diameter_mm=diameter_mm)
+    assert_tracks_follow_truth(score_tracks(result.tracks, truth.centres, d_px), n=2, recall=0.995, rms_px=0.3)
+    assert result.scan_kind == "region of interest"
+    assert "filament_count_disagrees" not in result.flags
+    # two sections say less than many: learned 3.0-4.6% large on five such pairs (2026-12-21), three of them
+    # flagged diameter_uncertain; within 2.6% for n = 4-32 (the region-of-interest grid)
+    assert result.plan.diameter_px == pytest.approx(d_px, rel=0.05 if diameter_mm is None else 1e-9)
+    plan = plan_segmentation(vol, truth.voxel_size_mm, diameter_mm=2.5, n_filaments=2)
+    z0 = vol.shape[0] // 2
+    rotation = common_rotation(list(iter_segmented(vol, plan, range(z0 - 6, z0 + 7))), vol.shape[1:],
+                               truth.voxel_size_mm)
+    assert abs(rotation.omega_rad_per_mm) == pytest.approx(abs(truth.twist_rate_rad_per_mm), rel=0.05)
+
+
 def test_roi_cases_cover_the_grid():
     cases = roi_cases()
     assert len(cases) == 40

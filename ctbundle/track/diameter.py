@@ -35,7 +35,8 @@ from .twist import common_rotation, section_worth
 _BLOCKS = 5            # blocks of slices spread over the volume, each giving the rotation and an area
 _BLOCK_SLICES = 13     # slices in each block
 _FACTORS = np.linspace(0.88, 1.12, 7)  # diameters tried by the model fit, times the area's estimate
-_FIT_SLICES = 3        # blocks whose middle slice is fitted (the median of their diameters is taken)
+_FIT_SLICES = 3        # blocks whose middle slice is fitted (the median of their diameters is taken); every
+                       # block's for a bundle of four or fewer, whose few sections say less and cost little
 _AGREEMENT = 0.9       # the slices must turn as one pattern (see track.volume._ROTATION_AGREEMENT)
 _FUSED_SHARE = 0.9     # a fused slice: its largest blob holds this share of its foreground or more
 
@@ -103,7 +104,8 @@ def fused_diameter(volume, plan, spacing, n_filaments, *, workers=None, area=Non
     base = d_area if base_px is None else float(base_px)
     factors = _FACTORS if factors is None else np.asarray(factors, float)
     fits = [fit for fit in (_fit_factor(blobs, rotation, base, n_filaments, spacing_yx, edge_px, factors)
-                            for rotation, blobs in _middle(blocks, _FIT_SLICES)) if fit is not None]
+                            for rotation, blobs in _middle(blocks, _FIT_SLICES if n_filaments > 4 else _BLOCKS))
+            if fit is not None]
     if not fits:
         return None
     factor = float(np.median([f for f, _ in fits]))
@@ -135,11 +137,12 @@ def _middle(blocks, k):
 
 def _fit_factor(blobs, rotation, d_base, n_filaments, spacing_yx, edge_px, factors):
     """(the diameter over ``d_base`` whose sections best explain the slice's largest blob, of ``factors``
-    refined by a parabola; the slice), or None where that blob holds fewer than three sections."""
+    refined by a parabola; the slice), or None where that blob holds fewer than three sections (two of
+    a bundle of two)."""
     counts = _blob_counts(blobs, d_base, spacing_yx, n_filaments, rotation)[0]
     b = int(np.argmax(counts))
     k = int(counts[b])
-    if k < 3:
+    if k < min(3, n_filaments):  # three sections or more; both of a fused double helix
         return None
     coords, weights = blobs.blob(b)
     halo = blobs.halo(b)

@@ -15,7 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from .. import _kernels
-from ..segment import SliceBlobs
+from ..segment import SliceBlobs, ellipse_from_moments
 from .sections import _MIN_SEPARATION, _fit_union, _measured_metric, _partition, _single_like, _slopes_of
 from .twist import helix_slopes, section_worth
 
@@ -54,6 +54,18 @@ def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments, rotation=None
     singles &= raw < 1.5  # two sections touching end to end look like one long ellipse, of twice the area
     counts = np.maximum(np.where(singles, 1, np.round(raw)), 1).astype(int)
     if n_filaments:  # largest remainders: make the counts add up to N when the areas allow it
+        if counts.sum() < n_filaments and singles.all():
+            # every blob passes for one section, but there are fewer blobs than filaments: the widest
+            # (minor axis over 1.1 d) is two sections side by side (a fused double helix, 2026-12-21: two
+            # oblique sections pressed together read as one of minor axis 1.22 d) and counts by round area
+            wide = _minor_over_d(blobs, d_px, spacing_yx)
+            b = int(np.argmax(wide))
+            others = np.delete(areas, b)
+            unit_b = float(np.median(others)) if len(others) else math.pi * d_px**2 / 4
+            if wide[b] > 1.1 and areas[b] / unit_b >= 1.5:  # and of one and a half sections' area or more
+                singles[b] = False
+                raw = areas / unit_b
+                counts = np.maximum(np.where(singles, 1, np.round(raw)), 1).astype(int)
         while counts.sum() < n_filaments and (~singles).any():
             spare = np.where(~singles, raw - counts, -np.inf)
             counts[int(np.argmax(spare))] += 1
@@ -61,6 +73,12 @@ def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments, rotation=None
             excess = np.where(counts > 1, counts - raw, -np.inf)
             counts[int(np.argmax(excess))] -= 1
     return counts, singles, unit
+
+
+def _minor_over_d(blobs: SliceBlobs, d_px, spacing_yx) -> np.ndarray:
+    """Each blob's minor axis (regionprops' definition) over the diameter."""
+    return np.array([ellipse_from_moments(blobs.blob(b)[0], spacing_yx)["axis_minor_length"] / d_px
+                     for b in range(blobs.n_blobs)])
 
 
 def _choose_start(candidates: list[SliceBlobs], n_filaments, d_px, spacing_yx, nz) -> _StartSlice | None:

@@ -80,11 +80,15 @@ def _rotation_between(a: np.ndarray, b: np.ndarray, radii, angles) -> tuple[floa
     spectrum = (np.conj(np.fft.rfft(a0, axis=1)) * np.fft.rfft(b0, axis=1) * radii[:, None]).sum(axis=0)
     corr = np.fft.irfft(spectrum, n=len(angles))
     norm = math.sqrt(float((radii[:, None] * a0**2).sum() * (radii[:, None] * b0**2).sum())) or 1.0
-    k = int(np.argmax(corr))
+    # a bundle turns by less than a quarter turn over a few slices: the peaks further out are a symmetric
+    # pattern's aliases (a double helix correlates as well at theta + pi, and read so its rate came out
+    # 10 times too slow, 2026-12-21)
+    step = 2 * math.pi / len(angles)
+    offsets = (np.arange(len(angles)) * step + math.pi) % (2 * math.pi) - math.pi
+    k = int(np.argmax(np.where(np.abs(offsets) < 0.5 * math.pi, corr, -np.inf)))
     left, mid, right = corr[k - 1], corr[k], corr[(k + 1) % len(corr)]
     curve = left - 2 * mid + right
     frac = 0.5 * (left - right) / curve if curve < 0 else 0.0
-    step = 2 * math.pi / len(angles)
     angle = (k + frac) * step
     return (angle + math.pi) % (2 * math.pi) - math.pi, float(mid / norm)
 

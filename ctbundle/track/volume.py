@@ -25,7 +25,7 @@ from .start import _blob_counts, _choose_start, _split_start
 from .binning import BinnedSlices, bin_factor, binned_spacing, unbinned
 from .diameter import area_diameter, fused_diameter
 from .tracker import _HISTORY, _Filament, _Tracker
-from .twist import common_rotation
+from .twist import common_rotation, section_worth
 
 # a track's direction needs slices before and after: fewer than this is refused
 MIN_SLICES = 3
@@ -332,11 +332,13 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags,
 
 def _slice_count(blobs, d_px, spacing_yx, rotation) -> int | None:
     """The sections a slice holds by its blobs' areas (:func:`~ctbundle.track.start._blob_counts`), or None
-    for a fused slice (a blob of three sections or more) of a bundle whose rotation is known: its area
+    for a fused slice (a blob of three sections or more, or one blob alone) of a bundle whose rotation is
+    known: its area
     tells the count only within 10-15% (blur fills the interstices, soft contacts overlap), too coarse
     to check a count by (:func:`_check_count_fits` refuses one it cannot hold)."""
     counts = _blob_counts(blobs, d_px, spacing_yx, None)[0]
-    return None if rotation is not None and counts.max() >= 3 else int(counts.sum())
+    fused = counts.max() >= 3 or blobs.n_blobs == 1  # one blob where the bundle turns: a fused pair passes for one
+    return None if rotation is not None and fused else int(counts.sum())
 
 
 def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, samples: int = 9,
@@ -349,8 +351,9 @@ def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, 
     for blobs in iter_segmented(volume, plan, zs, workers=workers):
         if blobs.clamp or not blobs.n_blobs:
             continue
-        most = max(most, float(_blob_counts(blobs, plan.diameter_px, spacing_yx, None, rotation,
-                                            unrounded=True)[0].sum()))
+        # sections' worth of d by area (not by the slice's own single-looking blobs: a fused pair passes for one)
+        area = blobs.areas.sum() if rotation is None else section_worth(blobs, rotation, spacing_yx).sum()
+        most = max(most, float(area) / plan.single_area_px)
     if most < 0.6 * n_filaments:
         raise ValueError(f"n_filaments (--filaments) {n_filaments}: no slice's foreground holds more than about "
                          f"{max(1, int(round(most)))} sections of d = {plan.diameter_px * factor:.1f} px (fewer than 60% of "
@@ -359,9 +362,11 @@ def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, 
 
 def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found, factor=1):
     """The bundle's common rotation about the start slice (:mod:`ctbundle.track.twist`) where the start
-    must split a blob of three sections or more and the slices within half a diameter of it turn as one
+    must split a blob of three sections or more (or its only blob holds two: a fused double helix) and the
+    slices within half a diameter of it turn as one
     pattern (agreement at least ``_ROTATION_AGREEMENT``); else None (round sections, the cells' moments)."""
-    if not (np.asarray(counts) >= 3).any():
+    counts = np.asarray(counts)
+    if not ((counts >= 3).any() or (len(counts) == 1 and counts[0] == 2)):  # a fused pair: a double helix
         return None
     reach = max(3, int(round(0.5 * d_px * min(spacing[1:]) / spacing[0])))
     near = [done[z] for z in range(start.z - reach, start.z + reach + 1) if z in done]
