@@ -32,15 +32,14 @@ class _StartSlice:
     unit_area: float          # area of one section in this slice (pixels)
 
 
-def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments, rotation=None, *,
-                 unrounded: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments,
+                 rotation=None) -> tuple[np.ndarray, np.ndarray, float]:
     """How many sections each blob of a slice holds, judged by area against the slice's single sections.
 
     With the bundle's ``rotation`` a merged blob's pixels count by the oblique section they belong to:
     a pixel at r from the slice's centroid is worth 1 / sqrt(1 + (Omega r)^2) of a round section's pixel
     (an outer filament at 50 deg has a section 1.56 times a round one's area: counted by round sections,
-    a fused bundle of 16 read as 22-24). ``unrounded`` returns each blob's
-    sections' worth unrounded in place of the counts.
+    a fused bundle of 16 read as 22-24).
     """
     singles = np.array([_single_like(blobs.blob(b)[0], d_px, spacing_yx) for b in range(blobs.n_blobs)], bool)
     areas = blobs.areas.astype(float)
@@ -49,8 +48,6 @@ def _blob_counts(blobs: SliceBlobs, d_px, spacing_yx, n_filaments, rotation=None
         worth = np.add.reduceat(section_worth(blobs, rotation, spacing_yx), blobs.starts[:-1])
         areas = np.where(singles, areas, worth)
     raw = areas / unit
-    if unrounded:
-        return raw, singles, unit
     singles &= raw < 1.5  # two sections touching end to end look like one long ellipse, of twice the area
     counts = np.maximum(np.where(singles, 1, np.round(raw)), 1).astype(int)
     if n_filaments:  # largest remainders: make the counts add up to N when the areas allow it

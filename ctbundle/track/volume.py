@@ -21,8 +21,8 @@ from .quality import _close_gaps, _poor_fit, _ranges, _track_ends
 from .repair import _ambiguous_runs, _crowded_runs, _repair_swaps
 from .result import TrackingResult
 from .sections import _MIN_SEPARATION, _cell_row, _cell_rows, _centreline_correction, _metrics_of, _partition
-from .start import _blob_counts, _choose_start, _split_start
 from .binning import BinnedSlices, bin_factor, binned_spacing, unbinned
+from .start import _blob_counts, _choose_start, _split_start
 from .diameter import area_diameter, fused_diameter
 from .tracker import _HISTORY, _Filament, _Tracker
 from .twist import common_rotation, section_worth
@@ -333,9 +333,8 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags,
 def _slice_count(blobs, d_px, spacing_yx, rotation) -> int | None:
     """The sections a slice holds by its blobs' areas (:func:`~ctbundle.track.start._blob_counts`), or None
     for a fused slice (a blob of three sections or more, or one blob alone) of a bundle whose rotation is
-    known: its area
-    tells the count only within 10-15% (blur fills the interstices, soft contacts overlap), too coarse
-    to check a count by (:func:`_check_count_fits` refuses one it cannot hold)."""
+    known: its area tells the count only within 10-15% (blur fills the interstices, soft contacts overlap),
+    too coarse to check a count by (:func:`_check_count_fits` refuses one it cannot hold)."""
     counts = _blob_counts(blobs, d_px, spacing_yx, None)[0]
     fused = counts.max() >= 3 or blobs.n_blobs == 1  # one blob where the bundle turns: a fused pair passes for one
     return None if rotation is not None and fused else int(counts.sum())
@@ -356,15 +355,15 @@ def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, 
         most = max(most, float(area) / plan.single_area_px)
     if most < 0.6 * n_filaments:
         raise ValueError(f"n_filaments (--filaments) {n_filaments}: no slice's foreground holds more than about "
-                         f"{max(1, int(round(most)))} sections of d = {plan.diameter_px * factor:.1f} px (fewer than 60% of "
-                         f"{n_filaments}); give the count the volume shows, or check --diameter")
+                         f"{max(1, int(round(most)))} sections of d = {plan.diameter_px * factor:.1f} px (fewer than "
+                         f"60% of {n_filaments}); give the count the volume shows, or check --diameter")
 
 
 def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found, factor=1):
     """The bundle's common rotation about the start slice (:mod:`ctbundle.track.twist`) where the start
     must split a blob of three sections or more (or its only blob holds two: a fused double helix) and the
-    slices within half a diameter of it turn as one
-    pattern (agreement at least ``_ROTATION_AGREEMENT``); else None (round sections, the cells' moments)."""
+    slices within half a diameter of it turn as one pattern (agreement at least ``_ROTATION_AGREEMENT``);
+    else None (round sections, the cells' moments)."""
     counts = np.asarray(counts)
     if not ((counts >= 3).any() or (len(counts) == 1 and counts[0] == 2)):  # a fused pair: a double helix
         return None
