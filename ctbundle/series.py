@@ -356,18 +356,21 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
             json.loads(saved.read_text()) == prints[row["label"]]
         if force or not done:
             todo.append(row)
+    def record(label, result):  # as each scan ends: a series killed later resumes with the scans left
+        target = out / "inputs" / f"{label}.json"
+        if result["rc"] == 0:
+            part = target.with_name(target.name + ".part")
+            part.write_text(_json.dumps(prints[label], indent=1) + "\n")
+            os.replace(part, target)
+        elif target.exists():
+            target.unlink()
+
     status = {}
     if todo:
         # the largest scans first (bytes times filaments, roughly their cost), so that no long scan is left
         # to run alone at the end
         todo.sort(key=lambda row: -sum(f[1] for f in prints[row["label"]]["files"]) * row["n"])
-        status = _run(todo, out, client, workers, progress)
-    for label, result in status.items():
-        target = out / "inputs" / f"{label}.json"
-        if result["rc"] == 0:
-            target.write_text(_json.dumps(prints[label], indent=1) + "\n")
-        elif target.exists():
-            target.unlink()
+        status = _run(todo, out, client, workers, progress, record)
     _remove_stale(out, scans.label)
     previous = _previous_status(out)
     previous.update(status)
@@ -379,14 +382,15 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
 
 
 def _remove_stale(out: Path, labels) -> None:
-    """Temporary folders that analyze left in ``out/scans/`` when its worker was killed mid-write (analyze
-    writes ``<label>.XXXXXXXX/`` and moves it into place only when complete; a retried scan writes anew)."""
-    import shutil
+    """Temporary folders that analyze left in ``out/scans/`` when its worker was killed mid-write: only
+    ``<label>.partial-<pid>.XXXXXXXX/`` of a process that is gone (analyze writes there and moves the folder
+    into place when complete), matched by the label's exact name. A pattern made of the label would also
+    match another scan's folder (``n04.*`` matched ``n04.v2``, and ``[ab]`` or ``*`` in a label match others)
+    or a scan another series is writing."""
+    from .analyze import _remove_stale_partials
 
     for label in labels:
-        for stale in (out / "scans").glob(f"{label}.*"):
-            if stale.is_dir() and stale.name != label:
-                shutil.rmtree(stale, ignore_errors=True)
+        _remove_stale_partials(out / "scans" / label)
 
 
 def _previous_status(out: Path) -> dict:
@@ -394,8 +398,9 @@ def _previous_status(out: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def _run(todo: list, out: Path, client, workers, progress) -> dict:
-    """Submit the scans ``todo`` to Dask, in their order; returns label -> :func:`_run_scan`'s dict."""
+def _run(todo: list, out: Path, client, workers, progress, record) -> dict:
+    """Submit the scans ``todo`` to Dask, in their order; returns label -> :func:`_run_scan`'s dict, each
+    also given to ``record(label, result)`` as its scan ends."""
     import logging
 
     from dask.distributed import Client, LocalCluster, as_completed
@@ -438,6 +443,7 @@ def _run(todo: list, out: Path, client, workers, progress) -> dict:
                 result = {"rc": 3, "seconds": float("nan"),
                           "error": f"ctbundle: error: the worker failed: {future.exception()}"}
             results[label] = result
+            record(label, result)
         return results
     finally:
         if own:

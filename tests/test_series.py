@@ -169,6 +169,49 @@ def test_a_worker_killed_during_a_scan_does_not_lose_the_series(scans, tmp_path)
     assert sorted(p.name for p in (tmp_path / "out" / "scans").iterdir()) == sorted(table.label)
 
 
+def test_an_interrupted_series_resumes_with_the_scans_left(scans, tmp_path, monkeypatch):
+    import ctbundle.series as series_module
+
+    folder, _ = scans
+    lines = (folder / "manifest.csv").read_text().splitlines()
+    manifest = folder / "three.csv"  # beside the scans: its paths are relative to it
+    manifest.write_text("\n".join(lines[:4]) + "\n")  # the header and three scans
+    real = series_module._run
+
+    def killed_after_the_first(todo, out, client, workers, progress, record):
+        def record_then_die(label, result):
+            record(label, result)
+            raise KeyboardInterrupt  # the series dies as its first scan ends
+        return real(todo, out, client, workers, progress, record_then_die)
+
+    monkeypatch.setattr(series_module, "_run", killed_after_the_first)
+    with pytest.raises(KeyboardInterrupt):
+        run_series(manifest, tmp_path / "out", workers=1)
+    monkeypatch.setattr(series_module, "_run", real)
+    table = run_series(manifest, tmp_path / "out", workers=1)
+    assert (table.status == "done").all() and len(table) == 3
+    assert table.seconds.notna().sum() == 2  # the finished scan is kept, only the two left are analysed
+
+
+def test_stale_folders_are_removed_by_exact_name_only(tmp_path):
+    import os
+
+    from ctbundle.series import _remove_stale
+
+    labels = ["a", "a.v2", "a.*", "[a]", "a b", "n04", "n04.v2"]
+    scans = tmp_path / "scans"
+    for label in labels:
+        (scans / label).mkdir(parents=True)
+        (scans / label / "summary.json").write_text("{}")
+    dead = scans / "a.partial-999999999.x1y2z3"      # left by a run whose process is gone
+    alive = scans / f"n04.partial-{os.getpid()}.q7"  # being written by a live run (another series)
+    for folder in (dead, alive):
+        folder.mkdir()
+    _remove_stale(tmp_path, labels)
+    assert sorted(p.name for p in scans.iterdir()) == sorted(labels + [alive.name])
+    assert all((scans / label / "summary.json").is_file() for label in labels)
+
+
 @pytest.mark.parametrize("text, message", [
     ("path,filaments\nx.tif,4\n", "line 1: missing column(s) theta_deg"),
     ("path,filaments,theta_deg\nmissing.tif,4,720\n", "line 2"),
