@@ -344,8 +344,15 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
     >>> (tmp / "series" / "series.html").is_file()
     True
     """
+    from .analyze import output_lock
+
     scans = read_manifest(manifest)
     out = Path(out)
+    with output_lock(out):  # a second series into ``out`` is refused while this one lives (one would delete
+        return _run_series(scans, out, client, workers, force, progress)  # the other's scans as stale)
+
+
+def _run_series(scans, out, client, workers, force, progress) -> pd.DataFrame:
     for sub in ("scans", "inputs", "logs"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     todo, prints = [], {}

@@ -16,6 +16,7 @@ import base64
 import html
 import math
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 import pandas as pd
@@ -259,7 +260,8 @@ def _html(table: pd.DataFrame, fig_dir: Path, out: Path) -> str:
                 page = next((name for name in ("report.html", "radiogram.png")
                              if (out / "scans" / str(value) / name).is_file()), None)
                 if page:
-                    text = f'<a href="scans/{html.escape(str(value))}/{page}">{text}</a>'
+                    # a label is a folder name, not a URL: '#' or '?' in it would cut the link
+                    text = f'<a href="scans/{html.escape(quote(str(value)))}/{page}">{text}</a>'
             cells.append(f"<td>{text}</td>")
         cls = "" if row.status == "done" else ' class="bad"'
         body.append(f"<tr{cls}>{''.join(cells)}</tr>")

@@ -193,6 +193,29 @@ def test_an_interrupted_series_resumes_with_the_scans_left(scans, tmp_path, monk
     assert table.seconds.notna().sum() == 2  # the finished scan is kept, only the two left are analysed
 
 
+def test_a_label_links_to_its_scan_whatever_it_holds(tmp_path):
+    from ctbundle.series_figures import _html
+
+    label = "n4 #2?v=<b>"
+    (tmp_path / "scans" / label).mkdir(parents=True)
+    (tmp_path / "scans" / label / "report.html").write_text("<html></html>")
+    from ctbundle.columns import SERIES_COLUMNS
+
+    table = pd.DataFrame([{**dict.fromkeys(SERIES_COLUMNS, np.nan), "label": label, "status": "done"}])
+    page = _html(table, tmp_path / "figures", tmp_path)
+    assert 'href="scans/n4%20%232%3Fv%3D%3Cb%3E/report.html"' in page
+    assert "<b>" not in page.split("<table", 1)[1]  # the label shown escaped, never as markup
+
+
+def test_a_second_series_into_one_folder_is_refused(scans, tmp_path):
+    folder, _ = scans
+    out = tmp_path / "out"
+    (tmp_path / "out.lock").write_text("1")  # held by a live process (pid 1), as by a series running
+    with pytest.raises(ValueError, match="another ctbundle run .process 1. is writing it"):
+        run_series(folder / "manifest.csv", out, workers=1)
+    assert not out.exists()
+
+
 def test_stale_folders_are_removed_by_exact_name_only(tmp_path):
     import os
 
