@@ -353,6 +353,7 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
 
 
 def _run_series(scans, out, client, workers, force, progress) -> pd.DataFrame:
+    """:func:`run_series` once its lock is held: the scans not yet done analysed, the tables written."""
     for sub in ("scans", "inputs", "logs"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     todo, prints = [], {}
@@ -363,6 +364,7 @@ def _run_series(scans, out, client, workers, force, progress) -> pd.DataFrame:
             json.loads(saved.read_text()) == prints[row["label"]]
         if force or not done:
             todo.append(row)
+
     def record(label, result):  # as each scan ends: a series killed later resumes with the scans left
         target = out / "inputs" / f"{label}.json"
         if result["rc"] == 0:
