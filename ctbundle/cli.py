@@ -857,8 +857,11 @@ def main(argv=None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except (ValueError, TypeError, OSError) as exc:
+    except (ValueError, TypeError) as exc:
         print(f"ctbundle: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"ctbundle: error: {_os_error(exc, getattr(args, 'out', None))}", file=sys.stderr)
         return 2
     except ArithmeticError as exc:  # an overflow or a division by zero that no range check foresaw
         print(f"ctbundle: error: the arithmetic failed ({exc}); check the magnitudes of the options given",
@@ -873,6 +876,19 @@ def main(argv=None) -> int:
         return 130
     finally:
         warnings.showwarning = previous
+
+
+def _os_error(exc: OSError, out) -> str:
+    """An OS error as one line that names where it struck: the path the system names, else the output being
+    written (a full disk names no file: "[Errno 28] No space left on device" said nothing of where)."""
+    import errno
+
+    if exc.filename or not out:
+        return str(exc)
+    reason = exc.strerror or str(exc)
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"{reason.lower()} while writing {out}: free space there or choose another --out"
+    return f"{reason} (while writing {out})"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -127,3 +127,18 @@ def test_the_public_surface_is_one_import():
     assert cb.measure_bundle is ctbundle.measure.measure_bundle
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         cb.nope
+
+
+def test_a_full_disk_names_the_output_and_leaves_nothing_half_written(tmp_path, capsys, monkeypatch):
+    import errno
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez_compressed", full)  # the disk fills as worst_slice.npz is written
+    out = tmp_path / "res"
+    code, _, err = _run(capsys, "track", SAMPLES / "n04_theta720.tif", "--filaments", 4, "--out", out)
+    assert code == 2
+    assert err.strip().splitlines()[-1] == (f"ctbundle: error: no space left on device while writing {out}: free "
+                                            f"space there or choose another --out")
+    assert not out.exists() and not list(tmp_path.glob("res.partial-*"))
