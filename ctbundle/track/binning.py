@@ -62,16 +62,26 @@ def binned_spacing(spacing, factor: int) -> tuple[float, float, float]:
     return (spacing[0], spacing[1] * factor, spacing[2] * factor)
 
 
+def to_voxels(position, factor: int):
+    """A position (pixels) on bins of ``factor`` in the volume's voxels: the bin's centre, ``b y + (b - 1) / 2``."""
+    return position * factor + 0.5 * (factor - 1)
+
+
+def to_bins(position, factor: int):
+    """The inverse of :func:`to_voxels`."""
+    return (position - 0.5 * (factor - 1)) / factor
+
+
 def unbinned(result: TrackingResult, factor: int, plan) -> TrackingResult:
     """``result`` of tracking :class:`BinnedSlices` ``factor`` in the volume's own voxels: positions at the
-    bins' centres (``b y + (b - 1) / 2``), lengths times b, areas times b^2; ``plan`` is the volume's own
+    bins' centres (:func:`to_voxels`), lengths times b, areas times b^2; ``plan`` is the volume's own
     segmentation plan (the one its labels are made with)."""
     b = float(factor)
 
     def scaled(table, positions=(), lengths=(), areas=()):
         table = table.copy()
         for name in positions:
-            table[name] = table[name] * b + 0.5 * (b - 1.0)
+            table[name] = to_voxels(table[name], b)
         for name in lengths:
             table[name] = table[name] * b
         for name in areas:

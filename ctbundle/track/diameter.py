@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..segment import iter_segmented
-from .binning import bin_factor
+from .binning import bin_factor, to_bins
 from .start import _blob_counts, _split_blob
 from .twist import common_rotation, section_worth
 
@@ -152,8 +152,7 @@ def _fit_factor(blobs, rotation, d_base, n_filaments, spacing_yx, edge_px, facto
         spacing_yx = (spacing_yx[0] * scale, spacing_yx[1] * scale)
         d_base = d_base / scale
         edge_px = max(0.5, math.hypot(edge_px / scale, 0.3))  # the blur, and the bin's own (a box: 0.29 bin)
-        axis = np.asarray(rotation.axis_yx_px, float)
-        rotation = replace(rotation, axis_yx_px=tuple((axis - 0.5 * (scale - 1)) / scale))
+        rotation = replace(rotation, axis_yx_px=tuple(to_bins(np.asarray(rotation.axis_yx_px, float), scale)))
     # one full split at the middle of the range; the other diameters refit its centres
     centres = _split_blob(coords, weights, halo, k, spacing_yx, float(np.median(factors)) * d_base, edge_px,
                           rotation)[1]
