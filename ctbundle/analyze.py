@@ -71,6 +71,7 @@ class AnalysisResult:
         sl = self.tracking.slices
         out["tracking"] = {"start_slice": int(self.tracking.start_slice),
                            "excluded_slices": [list(map(int, r)) for r in self.tracking.excluded],
+                           "blank_slices": [list(map(int, r)) for r in self.tracking.blank],
                            "threshold": float(self.tracking.plan.threshold),
                            "diameter_px": float(self.tracking.plan.diameter_px),
                            "residual_median": float(sl.residual.median()) if len(sl) else None,
@@ -287,11 +288,12 @@ def _worst_slice_writer(result: TrackingResult) -> dict:
 
 
 def tracking_summary(result: TrackingResult) -> dict:
-    """What ``tracking.json`` holds: the count, where tracking started, what it left out, the plan's
-    threshold and diameter, and the tracking's warnings and flags."""
+    """What ``tracking.json`` holds: the count, where tracking started, what it left out (clamps) and passed over
+    (blank slices), the plan's threshold and diameter, and the tracking's warnings and flags."""
     return {"n_filaments": int(result.n_filaments), "mode": result.mode, "scan_kind": result.scan_kind,
             "start_slice": int(result.start_slice),
             "excluded_slices": [list(map(int, r)) for r in result.excluded],
+            "blank_slices": [list(map(int, r)) for r in result.blank],
             "threshold": float(result.plan.threshold), "diameter_px": float(result.plan.diameter_px),
             "warnings": list(result.warnings), "flags": list(result.flags)}
 

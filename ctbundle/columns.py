@@ -6,7 +6,7 @@ the modules that fill a table take its columns from here, and :data:`TABLES` map
 """
 
 __all__ = ["CROSS_SECTION_COLUMNS", "TRACK_COLUMNS", "TRACK_SECTION_COLUMNS", "ANALYZE_TRACK_COLUMNS",
-           "QUALITY_COLUMNS", "SLICE_COLUMNS", "FILAMENT_COLUMNS", "PROFILE_COLUMNS", "CONTACT_COLUMNS",
+           "QUALITY_COLUMNS", "SLICE_COLUMNS", "SLICE_MEASURED", "FILAMENT_COLUMNS", "PROFILE_COLUMNS", "CONTACT_COLUMNS",
            "MIGRATION_COLUMNS", "SILHOUETTE_COLUMNS", "SERIES_COLUMNS", "TABLES"]
 
 # cross_sections.csv: one row per measured section (track, analyze)
@@ -23,7 +23,9 @@ QUALITY_COLUMNS = ["filament", "z_first", "z_last", "n_slices", "n_detected", "f
                    "largest_jump_px", "end_low", "end_high", "n_expected", "coverage", "residual_median",
                    "residual_max"]
 # slices.csv: one row per tracked slice, how well the tracked sections explain it
-SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsupported", "poor_fit"]
+SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsupported", "blank", "poor_fit"]
+# the columns the slice loop measures (blank and poor_fit are judged after it)
+SLICE_MEASURED = SLICE_COLUMNS[:6]
 # filaments.csv: one row per filament (analyze)
 FILAMENT_COLUMNS = ["filament", "r_mm", "phi_deg", "phi_ellipse_deg", "alpha_deg", "alpha_low_deg", "alpha_high_deg",
                     "mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm", "r_core_mm",

@@ -34,6 +34,8 @@ FLAGS = {
     "filaments_missing": "some filaments were never found",
     "tracks_incomplete": "a track ends inside the image, away from a clamp and the volume's ends",
     "model_residual": "the tracked sections do not explain some runs of slices (see slices.csv)",
+    "blank_slices": "some slices inside the tracks show nothing (a dropout: constant, or no section): passed "
+                    "over, no track row there, measurements from the measured slices (see blank_slices)",
     # the bundle
     "no_bundle": "no bundle region: the filaments do not touch (the hyperboloid regime)",
     "bundle_too_short": "the filaments touch, but over less than two diameters: no bundle region, L_B is below "

@@ -66,7 +66,7 @@ from scipy.spatial import cKDTree
 
 from . import _kernels
 from ._findings import issue
-from .columns import CROSS_SECTION_COLUMNS, SLICE_COLUMNS
+from .columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
 from .segment import SegmentationPlan, _denoise, _robust_sigma
 from .track.quality import _close_gaps, _poor_fit, _ranges, _track_ends
 from .track.result import TrackingResult
@@ -699,7 +699,7 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
                 if count[j]:
                     per_filament[(int(fid), z)] = float(np.sqrt(total[j] / count[j]) / noise)
     background, foreground = np.median(np.array(levels), axis=0)
-    return pd.DataFrame(rows, columns=SLICE_COLUMNS[:-1]), per_filament, worst, (background, foreground), edge
+    return pd.DataFrame(rows, columns=SLICE_MEASURED), per_filament, worst, (background, foreground), edge
 
 
 def _missing_sections(residual: np.ndarray, shape, disc) -> int:
@@ -772,6 +772,7 @@ def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, th
         found.append(f"{len(poor)} of {len(quality)} fibres detected in less than 95% of their slices more than a "
                      f"diameter inside the image: " + ", ".join(f"{int(f)} ({100 * m:.0f}%)"
                                                                 for f, m in poor["mean"].items()))
+    slices["blank"] = False
     slices["poor_fit"] = _poor_fit(slices)
     bad = slices[slices.poor_fit]
     if len(bad):

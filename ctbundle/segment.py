@@ -101,6 +101,8 @@ class SliceBlobs:
     labels : (P,) int32 blob label, 0 .. n_blobs - 1.
     starts : (n_blobs + 1,) index of each blob's first pixel in ``coords``.
     clamp : the slice shows a clamp (a blob larger than ``plan.clamp_area_px``).
+    blank : the slice is constant over the region of interest (a detector dropout, or the padding a
+        reconstruction writes beyond the measured slices): nothing was measured there, and it holds no blob.
     halo_coords, halo_weights, halo_starts : the background pixels within
         ``HALO_PX`` (chessboard distance) of exactly one blob, sorted by that blob, with
         their unclipped occupancy: a section's blurred edge reaches below the threshold,
@@ -118,6 +120,7 @@ class SliceBlobs:
     halo_coords: np.ndarray | None = None
     halo_weights: np.ndarray | None = None
     halo_starts: np.ndarray | None = None
+    blank: bool = False
 
     @property
     def n_blobs(self) -> int:
@@ -154,6 +157,24 @@ def _denoise(image: np.ndarray, method: str, sigma_px: float) -> np.ndarray:
     if method in ("gaussian", "median", "none"):
         return image
     raise ValueError(f"denoise must be 'gaussian', 'median' or 'none', got {method!r}")
+
+
+# a slice whose values vary by less than this share of the filament contrast (or of the sample's spread) is
+# constant: no reconstructed slice is that flat (its noise alone is a few percent of the contrast)
+_BLANK_SPREAD = 1e-3
+
+
+def _is_blank(image: np.ndarray, scale: float) -> bool:
+    """Whether ``image`` is constant: its values span no more than ``_BLANK_SPREAD`` of ``scale``."""
+    return bool(np.ptp(image) <= _BLANK_SPREAD * abs(scale)) if image.size else True
+
+
+def _blank_slice(z: int) -> "SliceBlobs":
+    """The segmentation of a constant slice: no blob, and ``blank``."""
+    return SliceBlobs(z=int(z), coords=np.zeros((0, 2), np.int32), weights=np.zeros(0, np.float32),
+                      levels=np.zeros(0, np.float32), labels=np.zeros(0, np.int32), starts=np.zeros(1, np.int64),
+                      clamp=False, largest_area_px=0, halo_coords=np.zeros((0, 2), np.int32),
+                      halo_weights=np.zeros(0, np.float32), halo_starts=np.zeros(1, np.int64), blank=True)
 
 
 def _fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -205,6 +226,8 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
         # the plan checked only its sample of slices; a NaN here would reach scipy's filters raw
         raise ValueError(f"slice {z} holds {int(np.count_nonzero(~np.isfinite(crop)))} NaN or infinite voxels; "
                          f"replace them (for example with the background level) before tracking")
+    if _is_blank(crop, plan.foreground - plan.background):
+        return _blank_slice(z)
     smooth = _denoise(crop, plan.denoise, plan.sigma_px)
     if plan.rings is not None:
         smooth -= plan.rings[y0:y1, x0:x1]
@@ -404,12 +427,17 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     _, dy, dx = voxel_size_mm
     picks = np.unique(np.linspace(0, nz - 1, min(nz, n_samples)).round().astype(int))
     smooth = [_denoise(volume[int(k)], denoise, sigma_px) for k in picks]
+    spreads = np.array([np.ptp(sm) for sm in smooth])
+    if not np.isfinite(spreads).all():
+        raise ValueError("the volume holds NaN or infinite values; replace them before segmenting")
+    if spreads.max() == 0:
+        raise ValueError(f"the volume is constant (every sampled voxel is {float(smooth[0].flat[0]):g}); "
+                         f"nothing to segment")
+    # constant slices (a dropout, a reconstruction's padded ends) hold no level to learn: left out
+    measured = spreads > _BLANK_SPREAD * spreads.max()
+    picks, smooth = picks[measured], [sm for sm, m in zip(smooth, measured) if m]
     step = max(1, int(math.sqrt(ny * nx / 200_000)))
     sample = np.concatenate([s[::step, ::step].ravel() for s in smooth])
-    if not np.isfinite(sample).all():
-        raise ValueError("the volume holds NaN or infinite values; replace them before segmenting")
-    if np.ptp(sample) == 0:
-        raise ValueError(f"the volume is constant (every sampled voxel is {sample[0]:g}); nothing to segment")
     sure, bimodal = _sure_level(sample, smooth, step) if threshold is None else (float(threshold), None)
     largest = []
     for sm in smooth:

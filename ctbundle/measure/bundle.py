@@ -19,9 +19,9 @@ from .axis import axis_and_region, radial_offsets
 from .contacts import contacts_per_slice, touching_pairs
 from .fanout import (OUTLIER_MARGIN_MM, OUTLIER_SLACK, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
                      fanout_outliers, missing_alphas, predicted_alpha_deg)
-from .inclination import EQ2_RELATIVE_SE, ellipse_estimates, inclination_deg, path_tangents, twist_rate
+from .inclination import EQ2_RELATIVE_SE, ellipse_estimates, inclination_deg, path_tangents, tangent_window, twist_rate
 from .migration import migration_statistics
-from .radial import at_central_section, central_radii, central_section, radial_profiles
+from .radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
 from .region import BundleRegion, region_labels
 
 __all__ = ["BundleMeasurement", "measure_bundle"]
@@ -218,6 +218,15 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     point, direction, region = axis_and_region(tr, pos, d, per_slice_contacts)
     tr["s_mm"], tr["r_mm"], _ = radial_offsets(pos, point, direction)
     s_mid, point, central_z = central_section(tr.s_mm, point, direction, region, dz, (z_all.min(), z_all.max()))
+    moved = measured_centre(tr.s_mm, tr.z, tr.filament, s_mid, central_z, d, tangent_window(d, dz) // 2) - s_mid
+    if moved:  # the middle lies in slices left out (blank): the nearest slice that shows every filament
+        old_z = central_z
+        s_mid, point = s_mid + moved, point + moved * direction
+        central_z = int(np.clip(round(point[0] / dz), z_all.min(), z_all.max()))
+        moved_note = (f"the bundle's middle (slice {old_z}) lies in slices left out of tracking (blank): the central "
+                      f"cross-section is taken at slice {central_z}, the nearest where every filament is measured, with "
+                      f"the slices its inclination is fitted over "
+                      f"({moved:+.2f} mm along the axis)")
     tr["s_mm"] = tr.s_mm - s_mid
     if region is not None:
         region = replace(region, s_start_mm=region.s_start_mm - s_mid, s_end_mm=region.s_end_mm - s_mid)
@@ -264,6 +273,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     alpha_f, alpha_spread, alpha_count = alpha_statistics(fil, left_out)
 
     found, flags = _findings(omega, omega_se, region, per_slice_contacts, d, len(at_c), len(ids), central_z)
+    if moved:
+        found.insert(0, moved_note)
     for fid, end, alpha, near, r_k, ring in outliers:
         if "fanout_outlier" not in flags:
             flags.append("fanout_outlier")

@@ -23,11 +23,34 @@ EQ2_RELATIVE_SE = 0.1
 def path_tangents(tr: pd.DataFrame, spacing, d: float) -> np.ndarray:
     """Unit tangents (rows of ``tr``, 3) in physical (z, y, x): each filament's path fitted over a
     window of twice the diameter (at least 5 slices)."""
-    window = max(5, int(round(2 * d / spacing[0])))
+    window = tangent_window(d, spacing[0])
     tangents = np.zeros((len(tr), 3))
+    z = tr.z.to_numpy()
     for rows in tr.groupby("filament").indices.values():
-        tangents[rows] = _tangents(tr.iloc[rows], spacing, window)
+        runs = contiguous_runs(z[rows])
+        for run in runs:  # no fit across slices left out (blank): nothing was measured there
+            # a run of one or two rows between blank slices has no tangent of its own
+            short = len(runs) > 1 and len(run) < 3
+            tangents[rows[run]] = np.nan if short else _tangents(tr.iloc[rows[run]], spacing, window)
     return tangents
+
+
+def tangent_window(d: float, dz: float) -> int:
+    """The slices the tangents are fitted over: twice the diameter, at least 5."""
+    return max(5, int(round(2 * d / dz)))
+
+
+def contiguous_runs(z) -> list[np.ndarray]:
+    """Index arrays of the runs of consecutive slices in ``z`` (sorted): a filament's rows split where slices
+    are missing (blank slices hold no row), so that no derivative bridges them.
+
+    >>> [r.tolist() for r in contiguous_runs([3, 4, 5, 9, 10])]
+    [[0, 1, 2], [3, 4]]
+    """
+    z = np.asarray(z)
+    if not len(z):
+        return []
+    return np.split(np.arange(len(z)), np.flatnonzero(np.diff(z) != 1) + 1)
 
 
 def inclination_deg(tangents: np.ndarray, direction: np.ndarray) -> np.ndarray:

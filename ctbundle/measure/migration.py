@@ -14,6 +14,7 @@ import pandas as pd
 from scipy.signal import savgol_filter
 
 from ..columns import MIGRATION_COLUMNS
+from .inclination import contiguous_runs
 
 
 def migration_statistics(tr, d, dz) -> pd.DataFrame:
@@ -31,18 +32,28 @@ def migration_statistics(tr, d, dz) -> pd.DataFrame:
         s = g.s_mm.to_numpy()
         ybar = float(Y.mean())
         D = float(np.sqrt(np.mean((Y - ybar) ** 2)))
-        if len(Y) >= 5:
-            win = max(5, int(round(d / dz)) | 1)
-            win = min(win, len(Y) if len(Y) % 2 else len(Y) - 1)
-            ds = np.gradient(s)
-            ds[ds == 0] = np.nan
-            dY = savgol_filter(Y, win, 2, deriv=1) / np.nanmedian(ds)
-            intensity = float(np.sqrt(np.nanmean(dY**2)))
-        else:
-            intensity = np.nan
+        intensity = _intensity(Y, s, g.z.to_numpy(), d, dz)
         freq = intensity / (2 * math.sqrt(3) * D) if D > 0 else np.nan
         rows.append({"filament": int(fid), "mean_position": ybar, "rms_deviation": D,
                      "intensity_per_mm": intensity, "frequency_per_mm": freq})
     return pd.DataFrame(rows, columns=cols)
 
 
+def _intensity(Y, s, z, d, dz) -> float:
+    """RMS(dY/ds) per mm of one filament's rows (sorted by s), from Y smoothed over d by a Savitzky-Golay
+    derivative within each run of consecutive slices (none across slices left out: nothing measured there);
+    NaN without a run of 5 rows."""
+    order = np.argsort(z, kind="stable")
+    squares = []
+    for run in contiguous_runs(z[order]):
+        rows = order[run]
+        if len(rows) < 5:
+            continue
+        win = max(5, int(round(d / dz)) | 1)
+        win = min(win, len(rows) if len(rows) % 2 else len(rows) - 1)
+        ds = np.gradient(s[rows])
+        ds[ds == 0] = np.nan
+        dY = savgol_filter(Y[rows], win, 2, deriv=1) / np.nanmedian(ds)
+        squares.append(dY[np.isfinite(dY)] ** 2)
+    squares = np.concatenate(squares) if squares else np.zeros(0)
+    return float(np.sqrt(np.mean(squares))) if len(squares) else np.nan

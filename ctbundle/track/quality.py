@@ -26,10 +26,12 @@ def _poor_fit(slices: pd.DataFrame) -> np.ndarray:
     a section of filament uncovered (a lost filament leaves a whole one), or put a section off the
     filaments, or leave an RMS residual above ``RESIDUAL_LEVEL`` noise deviations. Single slices
     are spared: where a fan-out meets the bundle the tracker's section model is poorest for a few
-    slices (residual 3-5 on phantoms tracked without error)."""
+    slices (residual 3-5 on phantoms tracked without error). A blank slice inside the tracks (``blank``:
+    nothing measured where filaments are) is always unexplained, alone or not."""
     z = slices.z.to_numpy()
     bad = ((slices.unexplained >= 0.75) | (slices.unsupported >= 1) | (slices.residual > RESIDUAL_LEVEL)).to_numpy()
-    keep = np.zeros(len(z), bool)
+    blank = slices.blank.to_numpy(bool) if "blank" in slices else np.zeros(len(z), bool)
+    keep = blank.copy()
     start = 0
     for i in range(1, len(z) + 1):  # runs of consecutive bad slices
         if i == len(z) or not bad[i] or not bad[i - 1] or z[i] != z[i - 1] + 1:
@@ -49,7 +51,8 @@ def _ranges(zs) -> str:
     return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
 
 
-def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px) -> pd.DataFrame:
+def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px,
+                blank=()) -> pd.DataFrame:
     """Why each track ends at each end, and its detections over every slice where it must exist.
 
     An end is ``"clamp"`` within half a diameter of slices left out for a clamp (a tilted clamp
@@ -58,7 +61,8 @@ def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, 
     edge (the filament leaves the image), and ``"lost"`` anywhere else: a filament seen in one
     slice exists in the next unless it left the image or met a clamp. ``n_expected`` counts the
     slices from the track's ends that are not "lost" out to the tracked range, so a track that
-    ends early cannot read as complete: ``coverage = n_detected / n_expected``.
+    ends early cannot read as complete: ``coverage = n_detected / n_expected``. The ``blank`` slices
+    (nothing measured there) are not expected.
     """
     lo, hi = tracked
     ny, nx = shape_yx
@@ -81,17 +85,22 @@ def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, 
     q["end_high"] = [reason(int(last.z[f]), last.y[f], last.x[f], hi) for f in q.filament]
     start = np.where(q.end_low == "lost", lo, q.z_first)
     stop = np.where(q.end_high == "lost", hi, q.z_last)
-    q["n_expected"] = (stop - start + 1).astype(int)
+    blank = np.asarray(sorted(blank), int)
+    passed = np.searchsorted(blank, stop, side="right") - np.searchsorted(blank, start, side="left")
+    q["n_expected"] = (stop - start + 1 - passed).astype(int)
     q["coverage"] = q.n_detected / q.n_expected.clip(lower=1)
     return q[[c for c in QUALITY_COLUMNS if c in q]]
 
 
-def _close_gaps(cross: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """One row per filament and slice between its first and last detection; gaps interpolated."""
+def _close_gaps(cross: pd.DataFrame, blank=()) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """One row per filament and slice between its first and last detection; gaps interpolated, but no row in
+    the ``blank`` slices (nothing was measured there: a position would be invented)."""
     tracks, quality = [], []
+    blank = np.asarray(sorted(blank), int)
     for fid, rows in cross.groupby("filament", sort=True):
         rows = rows.drop_duplicates("z").sort_values("z")
         z_all = np.arange(int(rows.z.iloc[0]), int(rows.z.iloc[-1]) + 1)
+        z_all = z_all[~np.isin(z_all, blank)]
         detected = np.isin(z_all, rows.z.to_numpy())
         y = np.interp(z_all, rows.z, rows.y)
         x = np.interp(z_all, rows.z, rows.x)
@@ -99,7 +108,7 @@ def _close_gaps(cross: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
         t = t.merge(rows[["z", "area", "major", "minor", "tilt_deg"]], on="z", how="left")
         tracks.append(t)
         gaps = np.diff(np.flatnonzero(detected)) - 1
-        steps = np.hypot(np.diff(y), np.diff(x))
+        steps = np.hypot(np.diff(y), np.diff(x))[np.diff(z_all) == 1]  # neighbouring slices, not across a blank
         quality.append({"filament": int(fid), "z_first": int(z_all[0]), "z_last": int(z_all[-1]),
                         "n_slices": len(z_all), "n_detected": int(detected.sum()),
                         "fraction_detected": float(detected.mean()),

@@ -33,7 +33,10 @@ class TrackingResult:
         ``lost``), ``n_expected`` (slices where it must exist: out to the tracked
         range where an end is ``lost``) and ``coverage = n_detected / n_expected``.
     start_slice : where tracking started; ``excluded`` : ranges of slices left
-        out (clamps), as (first, last) inclusive.
+        out (clamps), as (first, last) inclusive; ``blank`` : ranges of slices that
+        hold nothing (constant, or no section where filaments are tracked on both
+        sides: a dropout, a reconstruction's padded ends), passed over; the tracks
+        hold no row there.
     slices : one row per tracked slice: ``z, n_sections`` (filaments modelled there),
         ``n_pixels`` (blob and halo pixels compared), ``residual`` (RMS of the data less the
         model of the tracked sections, in units of the noise: about 1 where the sections explain
@@ -60,6 +63,7 @@ scan_kind : what the volume shows, recognised from the data: ``"whole sample"`` 
     start_slice: int
     excluded: tuple[tuple[int, int], ...]
     plan: SegmentationPlan
+    blank: tuple[tuple[int, int], ...] = ()
     warnings: tuple[str, ...] = ()
     flags: tuple[str, ...] = ()
     slices: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=SLICE_COLUMNS))
@@ -86,6 +90,8 @@ scan_kind : what the volume shows, recognised from the data: ``"whole sample"`` 
                      ("start slice", f"{self.start_slice}; threshold {self.plan.threshold:.4g}; "
                                      f"diameter {self.plan.diameter_px:.2f} px")]
         lines += [("left out", f"slices {z0}-{z1} (clamp)") for z0, z1 in self.excluded]
+        lines += [("left out", f"slices {z0}-{z1} (blank: nothing measured)" if z1 > z0 else
+                   f"slice {z0} (blank: nothing measured)") for z0, z1 in self.blank]
         if len(q):
             missing = max(0, (self.n_filaments - len(q))) * int(q.n_expected.max())
             things = "fibres" if self.mode == "packing" else "filaments"

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from .._findings import issue
-from ..columns import CROSS_SECTION_COLUMNS, SLICE_COLUMNS
+from ..columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
 from ..segment import NothingBrighter, iter_segmented, plan_segmentation
 from .quality import _close_gaps, _poor_fit, _ranges, _track_ends
 from .repair import _ambiguous_runs, _crowded_runs, _repair_swaps
@@ -119,8 +119,9 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
         seen, seen_plan, seen_spacing = volume, plan, spacing
     tracker, start_z, done, n_filaments = _start(seen, seen_plan, seen_spacing, n_filaments, workers, found, flags,
                                                  factor)
-    excluded = _follow(tracker, seen, seen_plan, start_z, done, workers, progress)
-    result = _package(tracker, seen_plan, seen_spacing, seen.shape, n_filaments, start_z, excluded, found, flags)
+    excluded, blank = _follow(tracker, seen, seen_plan, start_z, done, workers, progress)
+    result = _package(tracker, seen_plan, seen_spacing, seen.shape, n_filaments, start_z, excluded, blank, found,
+                      flags)
     if factor > 1:
         result = unbinned(result, factor, plan)
     issue(result.warnings)
@@ -379,12 +380,12 @@ def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found, factor=
     return rotation
 
 
-def _follow(tracker, volume, plan, start_z, done, workers, progress) -> list[tuple[int, int]]:
+def _follow(tracker, volume, plan, start_z, done, workers, progress) -> tuple[list[tuple[int, int]], list[int]]:
     """The slice loop (stages 2-5) from the start slice to each end of the volume; a pass ends at a clamp
     (a blob larger than all filaments together) or where no filament is left. Returns the slice ranges
-    left out (clamps), (first, last) inclusive."""
+    left out (clamps), (first, last) inclusive, and the blank slices passed over (:func:`_holds_nothing`)."""
     nz = volume.shape[0]
-    excluded = []
+    excluded, blank = [], []
     forward = range(start_z + 1, nz)
     backward = range(start_z - 1, -1, -1)
     for direction, order in ((1, forward), (-1, backward)):
@@ -403,22 +404,43 @@ def _follow(tracker, volume, plan, start_z, done, workers, progress) -> list[tup
 
             iterator = tqdm(iterator, total=len(order), desc="tracking " + ("up" if direction > 0 else "down"),
                             unit="slice")
+        passed = []  # slices passed over that hold nothing, until a slice shows filaments again
         for blobs in iterator:
             if blobs.clamp or blobs.largest_area_px > tracker.foreign_area:
                 end = nz - 1 if direction > 0 else 0
                 excluded.append((min(blobs.z, end), max(blobs.z, end)))
                 break
+            if blobs.blank:  # constant: nothing was measured here
+                blank.append(blobs.z)
+                continue
+            if _holds_nothing(blobs, tracker):
+                passed.append(blobs.z)
+                continue
+            blank.extend(passed)  # filaments again beyond them: those slices dropped out
+            passed = []
             tracker.step(blobs)
             if not any(f.active for f in tracker.filaments):
                 break
         if hasattr(iterator, "close"):
             iterator.close()
-    return excluded
+    return excluded, sorted(blank)
 
 
-def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, found, flags) -> TrackingResult:
+def _holds_nothing(blobs, tracker) -> bool:
+    """Whether a slice that is not constant still holds nothing where filaments are being tracked: no blob of
+    half a section's area while some filament was measured in the slice before. Between slices that show the
+    filaments, such a slice is a dropout (a detector row lost, a slab reconstructed from nothing): the filaments
+    cannot have vanished, so it is passed over like a constant one rather than counted as missing them."""
+    if not any(f.active and f.missing == 0 for f in tracker.filaments):
+        return False
+    return not (blobs.n_blobs and blobs.areas.max() >= 0.5 * tracker.plan.single_area_px)
+
+
+def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, blank, found,
+             flags) -> TrackingResult:
     """The tables of the run, repaired (stage 6), moved onto the centreline (stage 7), gaps closed and
-    judged (stage 8), with what was found on the way."""
+    judged (stage 8), with what was found on the way. The ``blank`` slices hold no track row: nothing was
+    measured there."""
     nz, ny, nx = shape
     d_px = plan.diameter_px
     cross = pd.DataFrame(tracker.rows, columns=CROSS_SECTION_COLUMNS[:-1] + ["_ky", "_kx"])
@@ -430,13 +452,14 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, foun
     measured = cross.loc[cross.filament >= 0, ["z", "filament", "y", "x"]].drop_duplicates(["filament", "z"])
     measured["interpolated"] = False
     cross = _centreline_correction(cross, spacing, tracker.d_mm)
-    tracks, quality = _close_gaps(cross[cross.filament >= 0])
+    tracks, quality = _close_gaps(cross[cross.filament >= 0], blank)
     tracks["residual"] = np.array([tracker.filament_residual.get((int(f), int(z)), np.nan)
                                    for f, z in zip(tracks.filament, tracks.z)], float)
     by_filament = tracks.groupby("filament").residual
     quality["residual_median"] = quality.filament.map(by_filament.median()).to_numpy(float)
     quality["residual_max"] = quality.filament.map(by_filament.max()).to_numpy(float)
-    slices = pd.DataFrame(tracker.slice_quality, columns=SLICE_COLUMNS[:-1]).sort_values("z", ignore_index=True)
+    slices = pd.DataFrame(tracker.slice_quality, columns=SLICE_MEASURED).sort_values("z", ignore_index=True)
+    slices = _with_blank(slices, blank, quality, found, flags)
     for z0, z1 in excluded:
         found.append(f"slices {z0}-{z1} show a clamp and were left out of tracking")
     if tracker.unexplained_slices:
@@ -461,8 +484,10 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, foun
     clamped = np.zeros(nz, bool)
     for z0, z1 in excluded:
         clamped[z0:z1 + 1] = True
+    clamped[blank] = True
     open_slices = np.flatnonzero(~clamped)  # where a filament must be tracked (a pass may stop short of it)
-    quality = _track_ends(quality, tracks, (int(open_slices[0]), int(open_slices[-1])), excluded, (ny, nx), d_px)
+    quality = _track_ends(quality, tracks, (int(open_slices[0]), int(open_slices[-1])), excluded, (ny, nx), d_px,
+                          blank)
     poor = quality[quality.coverage < 0.95]
     if len(poor):
         flags.append("filaments_lost")
@@ -470,7 +495,7 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, foun
                      "in the field of view): " + ", ".join(f"{int(r.filament)} ({100 * r.coverage:.0f}%)"
                                                            for r in poor.itertuples()))
     slices["poor_fit"] = _poor_fit(slices)
-    bad = slices[slices.poor_fit]
+    bad = slices[slices.poor_fit & ~slices.blank]  # blank slices have their own finding (_with_blank)
     if len(bad):
         flags.append("model_residual")
         found.append(f"the tracked sections do not explain {len(bad)} slices ({_ranges(bad.z.to_numpy())}; "
@@ -489,9 +514,47 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, foun
                          f"{int(r.filament)} (slices {int(r.z_first)}-{int(r.z_last)})" for r in lost.itertuples())
                          or "none, but filaments are missing"))
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
-                          start_slice=start_z, excluded=tuple(excluded), plan=plan, warnings=tuple(found),
+                          start_slice=start_z, excluded=tuple(excluded), blank=_runs(blank), plan=plan,
+                          warnings=tuple(found),
                           flags=tuple(flags), slices=slices, worst_slice=tracker.worst_slice,
                           scan_kind=_scan_kind(tracker, quality, excluded))
+
+
+def _runs(zs) -> tuple[tuple[int, int], ...]:
+    """Slice numbers as ranges (first, last), inclusive."""
+    zs = np.unique(np.asarray(zs, int))
+    if not len(zs):
+        return ()
+    breaks = np.flatnonzero(np.diff(zs) > 1)
+    return tuple((int(a), int(b)) for a, b in zip(np.r_[zs[0], zs[breaks + 1]], np.r_[zs[breaks], zs[-1]]))
+
+
+def _with_blank(slices, blank, quality, found, flags) -> pd.DataFrame:
+    """The slice table with a row for every blank slice inside the tracks' span (nothing measured where
+    filaments are: every section there unexplained, ``blank``), and the finding: flag ``blank_slices``, the
+    ranges in the warnings; blank slices beyond the tracks (a reconstruction's padded ends) are only said."""
+    slices = slices.assign(blank=False)
+    if not len(blank) or not len(quality):
+        return slices
+    blank = np.asarray(blank, int)
+    first, last = quality.z_first.to_numpy(), quality.z_last.to_numpy()
+    spanning = ((first[None, :] < blank[:, None]) & (last[None, :] > blank[:, None])).sum(axis=1)
+    inside = blank[spanning > 0]
+    outside = blank[spanning == 0]
+    if len(outside):
+        found.append(f"slices {_ranges(outside)} are constant or empty beyond the tracks (a reconstruction's "
+                     f"padded ends, or slices without filaments): left out of tracking, and of the planning "
+                     f"where constant")
+    if len(inside):
+        flags.append("blank_slices")
+        found.append(f"slices {_ranges(inside)} show nothing where the filaments are tracked on both sides (a "
+                     f"dropout: constant, or no section in them): left out of tracking, the tracks hold no row "
+                     f"there, and every measurement is taken from the measured slices; those slices count as "
+                     f"unexplained")
+        rows = pd.DataFrame({"z": inside, "n_sections": spanning[spanning > 0], "n_pixels": 0, "residual": np.nan,
+                             "unexplained": spanning[spanning > 0].astype(float), "unsupported": 0, "blank": True})
+        slices = pd.concat([slices, rows], ignore_index=True).sort_values("z", ignore_index=True)
+    return slices.astype({"blank": bool})
 
 
 def _scan_kind(tracker, quality, excluded) -> str:
