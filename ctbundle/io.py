@@ -557,6 +557,41 @@ def _check_tiff_complete(tif, series, path: Path) -> None:
                          f"(the file ends at {size} bytes); copy or export it again")
 
 
+# the largest ratio of decoded to stored bytes each TIFF codec can reach (deflate's limit is 1032:1, LZW's
+# 12-bit codes about 2700:1, PackBits 64:1): a page declaring more than that is not in the file
+_CODEC_RATIO = {5: 3000.0, 8: 1100.0, 32946: 1100.0, 50013: 1100.0, 32773: 70.0}
+
+
+def memory_limit_bytes() -> int:
+    """The memory a process may use here: the physical memory, or the address-space limit (``ulimit -v``) if
+    lower."""
+    import resource
+
+    limit = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    return int(min(limit, soft)) if soft not in (resource.RLIM_INFINITY, -1) and soft > 0 else int(limit)
+
+
+def _check_tiff_declared(tif, series, shape, path: Path) -> None:
+    """Refuse, from the header alone, a TIFF whose declared image the file cannot hold (more bytes than its
+    codec can decode from what is stored) or whose one slice would not fit in memory: nothing is allocated."""
+    page = tif.pages[0]
+    itemsize = np.dtype(series.dtype).itemsize
+    slice_bytes = int(np.prod(shape[-2:], dtype=np.int64)) * itemsize
+    declared = " x ".join(map(str, shape))
+    stored = sum(int(c) for c in (getattr(page, "databytecounts", None) or ()))
+    ratio = _CODEC_RATIO.get(int(getattr(page, "compression", 1) or 1))
+    if ratio is not None and stored and slice_bytes > ratio * stored:
+        raise ValueError(f"{path}: declares {declared} pixels of {series.dtype} ({slice_bytes / 1e9:.3g} GB per "
+                         f"slice), more than its {stored} stored bytes can decode to: the header is corrupt or "
+                         f"forged; export the volume again")
+    if slice_bytes > memory_limit_bytes() // 2:
+        raise ValueError(f"{path}: declares slices of {shape[-2]} x {shape[-1]} pixels of "
+                         f"{series.dtype} ({slice_bytes / 1e9:.3g} GB each), more than half the memory this "
+                         f"process may use ({memory_limit_bytes() / 1e9:.3g} GB); ctbundle reads one slice at a "
+                         f"time: crop or bin the volume, or use a larger machine")
+
+
 def _tiff_voxel_size(tif, path: Path, found: Findings):
     """Voxel size (dz, dy, dx) in mm from OME, ImageJ or resolution tags, or None."""
     if tif.is_ome and tif.ome_metadata:
@@ -611,6 +646,7 @@ def _read_tiff(path: Path, found: Findings):
     with _tiff_errors(path, found), _open_tiff(path) as tif:
         series, shape = _tiff_series(tif, path)
         _check_tiff_complete(tif, series, path)
+        _check_tiff_declared(tif, series, shape, path)
         voxel_size, source = _tiff_voxel_size(tif, path, found)
         if len(shape) != 3:
             return np.empty(shape, series.dtype), voxel_size, source, "in memory"
@@ -677,6 +713,8 @@ def _read_tiff_files(files: list[Path], name: str, found: Findings):
                 if len(shape) != 2:
                     raise ValueError(f"{f}: a slice file must hold one 2D image, found shape {shape}")
             _check_tiff_complete(tif, series, f)
+            if k == 0:
+                _check_tiff_declared(tif, series, shape, f)
         shapes.setdefault(shape, f)
         if len(shapes) > 1:
             (s0, f0), (s1, f1) = list(shapes.items())[:2]

@@ -168,6 +168,29 @@ def test_truncated_tiff(tmp_path, stack, compression):
         read_volume(cut)
 
 
+def _bomb(path, compression):
+    """A BigTIFF of 4 tiny pages whose headers declare 100000 x 100000 pixels each."""
+    tifffile.imwrite(path, np.zeros((4, 64, 64), np.uint8), bigtiff=True, compression=compression, metadata=None,
+                     photometric="minisblack")
+    with tifffile.TiffFile(path, mode="r+b") as tif:
+        for page in tif.pages:
+            for tag in ("ImageWidth", "ImageLength", "RowsPerStrip"):
+                page.tags[tag].overwrite(100000)
+    return path
+
+
+def test_a_tiff_declaring_more_than_it_holds_is_refused_from_its_header(tmp_path, monkeypatch):
+    """Nothing is allocated: deflate cannot decode 26 bytes into 10 GB; a codec without such a bound (zstd) is
+    refused where one slice would not fit in the memory the process may use (``ulimit -v`` counts)."""
+    with pytest.raises(ValueError, match=r"bomb.tif: declares 4 x 100000 x 100000 pixels of uint8 .* stored bytes"):
+        read_volume(_bomb(tmp_path / "bomb.tif", "zlib"), voxel_size=0.1)
+    import ctbundle.io
+
+    monkeypatch.setattr(ctbundle.io, "memory_limit_bytes", lambda: 12_000_000_000)
+    with pytest.raises(ValueError, match=r"zbomb.tif: declares slices of 100000 x 100000 pixels of uint8 \(10 GB each\)"):
+        read_volume(_bomb(tmp_path / "zbomb.tif", "zstd"), voxel_size=0.1)
+
+
 def test_2d_and_rgb_are_refused(tmp_path):
     tifffile.imwrite(tmp_path / "flat.tif", np.zeros((10, 12), np.uint8), resolution=(1, 1), resolutionunit="CENTIMETER")
     with pytest.raises(ValueError, match="2D image"):
