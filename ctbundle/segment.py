@@ -385,6 +385,35 @@ def _sure_level(sample, smooth, step):
     return max(sure, median + 0.5 * (bright - median)), None
 
 
+def _refuse_inverted(sample, smooth) -> None:
+    """Refuse a volume whose filaments are darker than their surroundings: at least 1% of the sample lies 5
+    robust sigma below its median and almost none (0.1%) as far above, and those dark pixels form compact
+    blobs inside the image (median solidity 0.85 or more, most not touching its edge), as sections do. The
+    dark interstices of a dense packing's crop are concave and run to the edge: they pass (see
+    :func:`_sure_level`). Measured on the shipped samples inverted (2026-12-21): 7-10% dark, solidity
+    0.93-0.95, no blob at the edge; as shipped: nothing dark."""
+    from skimage.measure import regionprops
+
+    median = float(np.median(sample))
+    sigma = max(_robust_sigma(sample), 1e-12 * max(1.0, abs(median)))
+    dark = float(np.mean(sample < median - 5.0 * sigma))
+    if dark < 0.01 or np.mean(sample > median + 5.0 * sigma) > 0.001:
+        return
+    solidity, at_edge = [], []
+    for sm in smooth:
+        labels, _ = ndimage.label(sm < median - 5.0 * sigma)
+        for p in regionprops(labels):
+            if p.area >= 12:
+                y0, x0, y1, x1 = p.bbox
+                solidity.append(p.solidity)
+                at_edge.append(y0 == 0 or x0 == 0 or y1 == sm.shape[0] or x1 == sm.shape[1])
+    if solidity and np.median(solidity) >= 0.85 and np.mean(at_edge) < 0.5:
+        raise ValueError(f"the filaments look darker than their surroundings (inverted contrast: {100 * dark:.1f}% "
+                         f"of the sampled voxels lie far below the median level, in {len(solidity)} compact blobs, "
+                         f"and none far above it); ctbundle finds filaments brighter than the background: invert "
+                         f"the volume (Fiji: Edit > Invert; numpy: volume.max() - volume)")
+
+
 def _robust_sigma(values) -> float:
     """1.4826 times the median absolute deviation: the standard deviation of Gaussian noise."""
     return 1.4826 * float(np.median(np.abs(values - np.median(values)))) if len(values) else 0.0
@@ -438,6 +467,8 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     picks, smooth = picks[measured], [sm for sm, m in zip(smooth, measured) if m]
     step = max(1, int(math.sqrt(ny * nx / 200_000)))
     sample = np.concatenate([s[::step, ::step].ravel() for s in smooth])
+    if threshold is None:
+        _refuse_inverted(sample, smooth)
     sure, bimodal = _sure_level(sample, smooth, step) if threshold is None else (float(threshold), None)
     largest = []
     for sm in smooth:

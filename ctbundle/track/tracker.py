@@ -80,6 +80,9 @@ class _Tracker:
         # the bundle's common rotation where the start was read from it (track.twist): it predicts the
         # filaments' first steps and their sections' shapes until each has a history of its own
         self.rotation = None
+        # slices passed over as blank so far (sorted): a history across them is a helix seen on both sides of a
+        # gap, which the turning about the centre predicts (see _polar_share)
+        self.blank_z = np.zeros(0, np.int64)
 
     # -- one slice -------------------------------------------------------------------------------
     def step(self, blobs: SliceBlobs):
@@ -328,7 +331,7 @@ class _Tracker:
         (r0, p0), (r1, p1) = (v.T for v in lines(np.stack([r, psi], axis=2)))
         rr, pp = r0[:, None] + r1[:, None] * t, p0[:, None] + p1[:, None] * t
         polar_sse = ((cs + np.stack([rr * np.sin(pp), rr * np.cos(pp)], axis=2) - pts) ** 2).sum(axis=(1, 2))
-        use_polar = (polar_sse < line_sse) & (r.min(axis=1) > 0.5 * self.d_px)
+        use_polar = (polar_sse < line_sse) & (r.min(axis=1) > self._polar_share(zs[:, 0], z) * self.d_px)
         for j, k in enumerate(full):
             sse = polar_sse[j] if use_polar[j] else line_sse[j]
             if sse / W > _KINK_RESIDUAL_PX**2:
@@ -341,6 +344,18 @@ class _Tracker:
             else:
                 fits[k] = (a[j], b[j], float(np.hypot(*(a[j] - centre))), 0.0)
         return fits
+
+    def _polar_share(self, first_z, z) -> np.ndarray:
+        """The radius (share of d) beyond which a history is fitted as turning about the centre, per history
+        starting at ``first_z``: half a diameter (nearer the axis the azimuth is ill-defined), a quarter where
+        blank slices lie between the history and z: across such a gap a straight line misses the helix by
+        most of a diameter where a tight pair turns (n = 2 at 720 deg, 15 blank slices, 2026-12-21)."""
+        first_z = np.asarray(first_z)
+        if not len(self.blank_z):
+            return np.full(len(first_z), 0.5)
+        lo, hi = np.minimum(first_z, z), np.maximum(first_z, z)
+        across = np.searchsorted(self.blank_z, hi) > np.searchsorted(self.blank_z, lo, side="right")
+        return np.where(across, 0.25, 0.5)
 
     def _polar_fit(self, f: _Filament, z, centre, window: int = _HISTORY):
         """Predicted centre, velocity (px/slice), radius and turning rate at z, or None without history.
@@ -365,7 +380,7 @@ class _Tracker:
         line = (coef[0], coef[1], float(np.hypot(*(coef[0] - centre))), 0.0)
         line_sse = float(np.sum((coef[0] + t[:, None] * coef[1] - pts) ** 2))
         best, best_sse = line, line_sse
-        if len(zs) >= 3 and r.min() > 0.5 * self.d_px:
+        if len(zs) >= 3 and r.min() > float(self._polar_share(zs[:1], z)[0]) * self.d_px:
             psi = np.unwrap(np.arctan2(rel[:, 0], rel[:, 1]))
             (r0, r1), (p0, p1) = _linear_fit(t, np.column_stack([r, psi])).T
             rr, pp = r0 + r1 * t, p0 + p1 * t

@@ -412,12 +412,15 @@ def _follow(tracker, volume, plan, start_z, done, workers, progress) -> tuple[li
                 break
             if blobs.blank:  # constant: nothing was measured here
                 blank.append(blobs.z)
+                tracker.blank_z = np.unique(np.r_[tracker.blank_z, blobs.z])
                 continue
             if _holds_nothing(blobs, tracker):
                 passed.append(blobs.z)
                 continue
-            blank.extend(passed)  # filaments again beyond them: those slices dropped out
-            passed = []
+            if passed:  # filaments again beyond them: those slices dropped out
+                blank.extend(passed)
+                tracker.blank_z = np.unique(np.r_[tracker.blank_z, passed])
+                passed = []
             tracker.step(blobs)
             if not any(f.active for f in tracker.filaments):
                 break
