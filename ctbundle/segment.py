@@ -414,6 +414,44 @@ def _refuse_inverted(sample, smooth) -> None:
                          f"the volume (Fiji: Edit > Invert; numpy: volume.max() - volume)")
 
 
+def _lying_along(labels, n) -> tuple[str, int, float] | None:
+    """The image axis (``"x"`` or ``"y"``) along which the slice's largest blob runs the whole image (90% of
+    it or more) and is at least 4 times longer than wide (a filament lying in the slice, not crossing it),
+    with its length (pixels) and elongation; None where it does not."""
+    if not n:
+        return None
+    from skimage.measure import regionprops
+
+    areas = np.bincount(labels.ravel())
+    areas[0] = 0
+    biggest = labels == int(np.argmax(areas))
+    (p,) = regionprops(biggest.astype(np.uint8))
+    y0, x0, y1, x1 = p.bbox
+    elongation = p.axis_major_length / max(p.axis_minor_length, 1.0)
+    if elongation < 4.0:
+        return None
+    for axis, extent, size in (("x", x1 - x0, labels.shape[1]), ("y", y1 - y0, labels.shape[0])):
+        if extent >= 0.9 * size:
+            return axis, int(extent), float(elongation)
+    return None
+
+
+def _refuse_lying(lying) -> None:
+    """Refuse a volume whose filaments run along x or y: in two sampled slices or more the largest blob lies
+    along the whole image (:func:`_lying_along`). A z slice of a bundle that runs along z crosses every
+    filament: its sections are at most a few diameters long; a clamp is a disc."""
+    seen = [v for v in lying if v is not None]
+    if len(seen) < 2:
+        return
+    axis = max({"x", "y"}, key=lambda a: sum(v[0] == a for v in seen))
+    along = [v for v in seen if v[0] == axis]
+    order = "(2, 1, 0)" if axis == "x" else "(1, 0, 2)"
+    raise ValueError(f"the filaments run along {axis}, not z: in {len(along)} sampled slices a blob lies along the "
+                     f"whole image ({max(v[1] for v in along)} px along {axis}, {max(v[2] for v in along):.0f} times "
+                     f"longer than wide); ctbundle follows filaments through the z slices: reslice the volume so "
+                     f"that the twist axis is z (Fiji: Image > Stacks > Reslice; numpy: volume.transpose{order})")
+
+
 def _robust_sigma(values) -> float:
     """1.4826 times the median absolute deviation: the standard deviation of Gaussian noise."""
     return 1.4826 * float(np.median(np.abs(values - np.median(values)))) if len(values) else 0.0
@@ -470,11 +508,13 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     if threshold is None:
         _refuse_inverted(sample, smooth)
     sure, bimodal = _sure_level(sample, smooth, step) if threshold is None else (float(threshold), None)
-    largest = []
+    largest, lying = [], []
     for sm in smooth:
         labels, n = _foreground(sm, sure, 1)
         largest.append(np.bincount(labels.ravel())[1:].max() if n else 0)
+        lying.append(_lying_along(labels, n))
     largest = np.array(largest)
+    _refuse_lying(lying)
     if not (largest > 0).any():
         raise NothingBrighter("no sampled slice holds anything brighter than the background noise; "
                               "check the volume, or give a threshold")
