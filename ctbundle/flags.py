@@ -13,6 +13,8 @@ FLAGS = {
     "slice_numbering_duplicate": "two slice files carry the same number: check the slice order",
     "z_spacing_assumed": "the file gives no z spacing: dz was taken equal to dx",
     "implausible_voxel_size": "the voxel size is outside what a CT scan of filaments uses: check the metadata",
+    "voxel_size_doubtful": "the voxel size comes from a default resolution (72, 96, 150, 300 or 600 pixels per "
+                           "inch): every length scales with the true one; give --voxel-size",
     "implausible_input": "an option's value is implausibly large for what it measures",
     # tracking
     "start_not_clean": "no slice near the ends shows every filament apart: the start splits merged sections, "

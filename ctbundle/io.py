@@ -592,6 +592,20 @@ def _check_tiff_declared(tif, series, shape, path: Path) -> None:
                          f"time: crop or bin the volume, or use a larger machine")
 
 
+# resolutions in pixels per inch that image programs write by default (screen and print), not a scan's pixel size
+_PLACEHOLDER_DPI = (72.0, 96.0, 150.0, 300.0, 600.0)
+
+
+def _placeholder_resolution(path, xres, yres, unit_mm, found: Findings) -> None:
+    """Flag ``voxel_size_doubtful`` where the resolution is one that programs write by default, in inches."""
+    if unit_mm == 25.4 and round(xres, 6) == round(yres, 6) and round(xres, 6) in _PLACEHOLDER_DPI:
+        dx = unit_mm / xres
+        found.add(f"{path}: its resolution says {xres:g} pixels per inch, what programs write when they know no "
+                  f"pixel size: the voxel size {dx:g} mm, and with it every length, area and rate ctbundle reports "
+                  f"(all scale by the true size over {dx:g} mm), is doubtful; give --voxel-size",
+                  "voxel_size_doubtful")
+
+
 def _tiff_voxel_size(tif, path: Path, found: Findings):
     """Voxel size (dz, dy, dx) in mm from OME, ImageJ or resolution tags, or None."""
     if tif.is_ome and tif.ome_metadata:
@@ -606,6 +620,7 @@ def _tiff_voxel_size(tif, path: Path, found: Findings):
         if unit_mm is None or xres <= 0 or yres <= 0:
             return None, ""
         dx, dy = unit_mm / xres, unit_mm / yres
+        _placeholder_resolution(path, xres, yres, unit_mm, found)
         if "spacing" in ij:
             return (float(ij["spacing"]) * unit_mm, dy, dx), "ImageJ metadata"
         found.add(f"{path}: ImageJ metadata give no z spacing; assuming dz = dx = {dx:g} mm", "z_spacing_assumed")
@@ -614,6 +629,7 @@ def _tiff_voxel_size(tif, path: Path, found: Findings):
     if unit_mm is None or xres <= 0 or yres <= 0:
         return None, ""
     dx, dy = unit_mm / xres, unit_mm / yres
+    _placeholder_resolution(path, xres, yres, unit_mm, found)
     found.add(f"{path}: TIFF resolution tags give no z spacing; assuming dz = dx = {dx:g} mm", "z_spacing_assumed")
     return (dx, dy, dx), "TIFF resolution tags (dz assumed equal to dx)"
 

@@ -168,6 +168,26 @@ def test_truncated_tiff(tmp_path, stack, compression):
         read_volume(cut)
 
 
+@pytest.mark.parametrize("imagej", [False, True])
+def test_placeholder_resolution_is_flagged_doubtful(tmp_path, stack, imagej):
+    """72 pixels per inch is what programs write without a pixel size: 0.353 mm, plausible for a scan, so only
+    the resolution's value tells it; every length would scale with it."""
+    path = tmp_path / "dpi.tif"
+    if imagej:
+        tifffile.imwrite(path, stack, imagej=True, resolution=(72, 72), metadata={"unit": "inch", "spacing": 1 / 72,
+                                                                                  "axes": "ZYX"})
+    else:
+        tifffile.imwrite(path, stack, resolution=(72, 72), resolutionunit="INCH", metadata=None,
+                         photometric="minisblack")
+    with pytest.warns(UserWarning, match="72 pixels per inch.*doubtful; give --voxel-size"):
+        volume = read_volume(path)
+    assert "voxel_size_doubtful" in volume.flags
+    assert volume.voxel_size_mm[1] == pytest.approx(25.4 / 72)
+    tifffile.imwrite(tmp_path / "real.tif", stack, resolution=(1 / 0.023, 1 / 0.023), resolutionunit="CENTIMETER",
+                     metadata=None, photometric="minisblack")
+    assert "voxel_size_doubtful" not in read_volume(tmp_path / "real.tif").flags
+
+
 def _bomb(path, compression):
     """A BigTIFF of 4 tiny pages whose headers declare 100000 x 100000 pixels each."""
     tifffile.imwrite(path, np.zeros((4, 64, 64), np.uint8), bigtiff=True, compression=compression, metadata=None,
