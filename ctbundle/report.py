@@ -285,6 +285,9 @@ def _summary_rows(s: dict) -> list[tuple[str, str]]:
                                       f"R_min = {_q(c['R_min_mm'], 'mm')}, R_max = {_q(c['R_max_mm'], 'mm')}"),
             ("Omega_B (Eq. 2)", "n/a" if s.get("twist_rate_rad_per_mm") is None else
              f"{s['twist_rate_rad_per_mm']:.4f} +- {s['twist_rate_se_rad_per_mm']:.4f} rad/mm"),
+            ("twist handedness", {"right": "right-handed", "left": "left-handed"}.get(
+                s.get("twist_handedness"), "undecided (the filaments disagree)") + " (frame x = column, y = row, "
+                "z = slice)"),
             ("alpha_f", _alpha_text(s)),
             ("clamp distance L", _q(s.get("length_mm"), "mm", ".2f")),
             ("contacts per cross-section", _q(s.get("contacts", {}).get("mean_per_section"), "", ".1f"))]

@@ -85,3 +85,16 @@ def test_measure_bundle_fits_no_derivative_across_a_gap():
     true_phi = np.degrees(np.arctan(rate * r_px))
     assert np.abs(m.tracks.phi_deg - true_phi).max() < 0.05
     assert m.central_z not in range(90, 110)
+
+
+def test_handedness_is_reported_and_flips_with_the_slice_order(sample):
+    """The sample's filaments turn counter-clockwise in (x, y) as z grows (their truth's azimuth rises):
+    right-handed; the same volume with its slices in reverse order is its mirror image: left-handed."""
+    volume, truth = sample
+    c = truth.centres[truth.centres.filament == 0].sort_values("z")
+    psi = np.unwrap(np.arctan2(c.y - truth.axis_point_vox[1], c.x - truth.axis_point_vox[2]))
+    assert psi[-1] > psi[0]
+    right = quiet(cb.analyze_volume, volume, truth.voxel_size_mm, n_filaments=4)
+    left = quiet(cb.analyze_volume, volume[::-1].copy(), truth.voxel_size_mm, n_filaments=4)
+    assert right.summary()["twist_handedness"] == "right" and left.summary()["twist_handedness"] == "left"
+    assert any("right-handed twist" in text for _, text in right.bundle.describe())

@@ -19,7 +19,8 @@ from .axis import axis_and_region, radial_offsets
 from .contacts import contacts_per_slice, touching_pairs
 from .fanout import (OUTLIER_MARGIN_MM, OUTLIER_SLACK, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
                      fanout_outliers, missing_alphas, predicted_alpha_deg)
-from .inclination import EQ2_RELATIVE_SE, ellipse_estimates, inclination_deg, path_tangents, tangent_window, twist_rate
+from .inclination import (EQ2_RELATIVE_SE, ellipse_estimates, handedness, inclination_deg, path_tangents,
+                          tangent_window, twist_rate)
 from .migration import migration_statistics
 from .radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
 from .region import BundleRegion, region_labels
@@ -38,6 +39,9 @@ class BundleMeasurement:
     central_z : slice of the central cross-section.
     R_g_mm, R_min_mm, R_max_mm : at the central cross-section.
     twist_rate_rad_per_mm, twist_rate_se_rad_per_mm : Omega_B of Eq. (2) and its standard error.
+    handedness : the twist's hand, ``"right"`` or ``"left"`` (:func:`~ctbundle.measure.inclination.handedness`:
+        in the volume's frame x = column, y = row, z = slice; a volume stored mirrored, or with its slices in
+        reverse order, shows the other hand), None where the filaments disagree.
     predicted_twist_rate_rad_per_mm : (theta - theta_c) / L_B when theta and theta_c are given.
     alpha_f_deg, alpha_f_spread_deg : mean and standard deviation of the fan-outs' inclinations (each the
         mean local inclination over its region in view), outliers left out; ``alpha_f_count`` how many
@@ -79,6 +83,7 @@ class BundleMeasurement:
     alpha_f_count: int = 0
     alpha_f_missing: dict = field(default_factory=dict)
     fanout_outliers: tuple[dict, ...] = ()
+    handedness: str | None = None
 
     def summary(self) -> dict:
         """The JSON summary: the keys of ``summary.json``."""
@@ -106,6 +111,7 @@ class BundleMeasurement:
                         "R_max_mm": num(self.R_max_mm)},
             "twist_rate_rad_per_mm": num(self.twist_rate_rad_per_mm),
             "twist_rate_se_rad_per_mm": num(self.twist_rate_se_rad_per_mm),
+            "twist_handedness": self.handedness,
             "predicted_twist_rate_rad_per_mm": num(self.predicted_twist_rate_rad_per_mm),
             "alpha_f_deg": num(self.alpha_f_deg), "alpha_f_spread_deg": num(self.alpha_f_spread_deg),
             "alpha_f_count": int(self.alpha_f_count), "fanouts": 2 * int(self.n_filaments),
@@ -121,7 +127,9 @@ class BundleMeasurement:
         """The measurement as (label, text) lines: axis, bundle region, central radii, Eq. (2), fan-outs,
         migration and contacts; the command line prints them."""
         lines = [("twist axis", f"tilt {self.tilt_deg:.2f} deg, through (z, y, x) = "
-                                f"({', '.join(f'{v:.1f}' for v in self.axis_point_vox)}) vox")]
+                                f"({', '.join(f'{v:.1f}' for v in self.axis_point_vox)}) vox; "
+                                + (f"{self.handedness}-handed twist" if self.handedness else
+                                   "handedness undecided (the filaments disagree)"))]
         if self.region is None:
             lines.append(("bundle", "none: the filaments do not touch (hyperboloid regime)"))
         else:
@@ -272,6 +280,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     fil["alpha_deg"] = kept.mean(axis=1, skipna=True)
     alpha_f, alpha_spread, alpha_count = alpha_statistics(fil, left_out)
 
+    hand = handedness(tr, pos, point, direction, d)
     found, flags = _findings(omega, omega_se, region, per_slice_contacts, d, len(at_c), len(ids), central_z)
     if moved:
         found.insert(0, moved_note)
@@ -293,7 +302,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         predicted_twist_rate_rad_per_mm=omega_pred, alpha_f_deg=alpha_f, alpha_f_spread_deg=alpha_spread,
         length_mm=length_mm, contacts_mean_per_section=contacts_mean, tracks=tr, filaments=fil,
         profiles=profiles, contacts=contacts, warnings=tuple(found), flags=tuple(flags), alpha_f_count=alpha_count,
-        alpha_f_missing=missing_alphas(fil),
+        alpha_f_missing=missing_alphas(fil), handedness=hand,
         fanout_outliers=tuple({"filament": f, "end": e, "alpha_deg": a, "others_median_deg": m,
                                "radius_at_clamp_mm": r_k, "clamp_ring_mm": ring} for f, e, a, m, r_k, ring in outliers))
 

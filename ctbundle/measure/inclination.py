@@ -35,6 +35,41 @@ def path_tangents(tr: pd.DataFrame, spacing, d: float) -> np.ndarray:
     return tangents
 
 
+def handedness(tr: pd.DataFrame, pos_mm: np.ndarray, point, direction, d: float) -> str | None:
+    """The twist's hand: ``"right"`` where the filaments turn about the axis counter-clockwise in (x, y) as they
+    advance along it (a right-handed helix in the volume's frame x = column, y = row, z = slice), ``"left"``
+    the other way; None where fewer than two thirds of the filaments agree or none turns (all on the axis).
+
+    Per filament the turn is the sum of its azimuth's steps between neighbouring slices (none across a gap),
+    over its rows in the bundle region (all its rows without one) farther than d/4 from the axis, where the
+    azimuth is defined. ``pos_mm``: the rows' (z, y, x) in mm, aligned with ``tr``; ``point`` and
+    ``direction`` the axis in (z, y, x)."""
+    axis = np.asarray(direction, float)[::-1]               # (x, y, z)
+    rel = (pos_mm - np.asarray(point, float))[:, ::-1]
+    e1 = np.array([1.0, 0.0, 0.0]) - axis[0] * axis
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)                                 # e1 x e2 = axis: a right-handed frame about it
+    u, v = rel @ e1, rel @ e2
+    use = (np.hypot(u, v) > d / 4) & ((tr.region == "bundle").to_numpy() if "region" in tr and
+                                      (tr.region == "bundle").any() else True)
+    psi = np.arctan2(v, u)
+    turns = []
+    z, fil = tr.z.to_numpy(), tr.filament.to_numpy()
+    for f in np.unique(fil):
+        rows = np.flatnonzero((fil == f) & use)
+        rows = rows[np.argsort(z[rows], kind="stable")]
+        step = np.diff(z[rows]) == 1
+        if not step.any():
+            continue
+        turn = float(np.angle(np.exp(1j * np.diff(psi[rows])))[step].sum())
+        if abs(turn) > 0.1:  # a tenth of a radian or more: a filament that turns
+            turns.append(turn)
+    if not turns:
+        return None
+    right = float(np.mean(np.asarray(turns) > 0))
+    return "right" if right >= 2 / 3 else "left" if right <= 1 / 3 else None
+
+
 def tangent_window(d: float, dz: float) -> int:
     """The slices the tangents are fitted over: twice the diameter, at least 5."""
     return max(5, int(round(2 * d / dz)))
