@@ -43,6 +43,8 @@ FLAGS = {
     "bundle_too_short": "the filaments touch, but over less than two diameters: no bundle region, L_B is below "
                         "that",
     "bundle_cut_by_field_of_view": "the bundle reaches the end of the tracked slices: L_B is a lower bound",
+    "migration_incomplete": "more than 2% of the bundle region's slices are blank: Ybar, D, I and F are those of "
+                            "the measured part",
     "central_section_incomplete": "not every filament is tracked at the central cross-section",
     "poor_eq2_fit": "Omega_B of Eq. (2) has a standard error above 10% of its value",
     "fanout_outlier": "a fan-out's line misses the clamp ring the others reach: left out of alpha_f, its "

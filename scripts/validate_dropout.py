@@ -9,8 +9,9 @@ the background's noise alone (no section in it). Each is tracked with ``--filame
 measured (``measure_bundle``) and scored against the truth (``ctbundle.validate.score_bundle``). Prints per
 case the errors of R_g, R_max, phi, Ybar/D and L_B, whether the slab was recognised (``blank_slices``), and
 the totals against ctbundle's tolerances (R_g and R_max 2%, phi 1 deg, migration 0.02, L_B 5%): a dropout
-case counts as met where every one of them is met (``blank_slices`` is raised on every dropout; a number
-off its tolerance is a failure whatever the flags).
+case counts as met where each number is within its tolerance or carries the flag that qualifies it
+(``migration_incomplete`` for Ybar and D; ``blank_slices``, raised on every dropout, qualifies none: R_g,
+R_max, phi and L_B must be within).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ WIDTHS = (1, 3, 6, 10, 15, 20)
 KINDS = ("background", "zeros", "noise")
 TOLERANCES = {"R_g_err_rel": 0.02, "R_max_err_rel": 0.02, "phi_err_deg": 1.0, "migration_err": 0.02,
               "L_B_err_rel": 0.05}
+QUALIFIED_BY = {"migration_err": "migration_incomplete"}  # the flag that says a number is not to be trusted
 
 
 def _damaged(volume, kind, z0, width, rng):
@@ -100,18 +102,24 @@ def main(argv=None) -> int:
         table = pd.DataFrame([row for rows in pool.map(_one, items) for row in rows])
     pd.set_option("display.width", 200)
     print(table.drop(columns=["flags"]).to_string(index=False, float_format=lambda v: f"{v:.4f}"))
-    met = np.ones(len(table), bool)
+    within = table.R_g_err_rel.notna().to_numpy()
+    met = within.copy()
     for key, tol in TOLERANCES.items():
-        met &= ~(table[key] > tol)
-    met &= table.R_g_err_rel.notna()
-    table["met"] = met
+        inside = ~(table[key] > tol).to_numpy()
+        flagged = table.flags.fillna("").str.contains(QUALIFIED_BY.get(key, "^$")).to_numpy() & (key in QUALIFIED_BY)
+        within &= inside
+        met &= inside | flagged
+    table["within"], table["met"] = within, met
     drops = table[table.kind != "none"]
-    recognised = (drops.recognised != "").mean()
-    print(f"\nundamaged: {int(table[table.kind == 'none'].met.sum())}/{int((table.kind == 'none').sum())} within "
-          f"every tolerance; dropouts: {int(drops.met.sum())}/{len(drops)} within every tolerance, slab recognised "
-          f"in {100 * recognised:.0f}%")
+    recognised = (drops.recognised.fillna("") != "").mean()
+    print(f"\nundamaged: {int(table[table.kind == 'none'].within.sum())}/{int((table.kind == 'none').sum())} within "
+          f"every tolerance; dropouts: {int(drops.met.sum())}/{len(drops)} within or flagged "
+          f"({int(drops.within.sum())} within every tolerance), slab recognised in {100 * recognised:.0f}%")
     for key, tol in TOLERANCES.items():
-        print(f"  {key:14s} worst {drops[key].max():.4f} (tolerance {tol:g}), median {drops[key].median():.4f}")
+        flag = QUALIFIED_BY.get(key)
+        unflagged = drops if flag is None else drops[~drops.flags.fillna("").str.contains(flag)]
+        print(f"  {key:14s} worst {drops[key].max():.4f} (tolerance {tol:g}), median {drops[key].median():.4f}"
+              + (f"; worst without {flag}: {unflagged[key].max():.4f}" if flag else ""))
     for kind in KINDS:
         part = drops[drops.kind == kind]
         print(f"  {kind:10s} {int(part.met.sum())}/{len(part)}")

@@ -226,7 +226,10 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     point, direction, region = axis_and_region(tr, pos, d, per_slice_contacts)
     tr["s_mm"], tr["r_mm"], _ = radial_offsets(pos, point, direction)
     s_mid, point, central_z = central_section(tr.s_mm, point, direction, region, dz, (z_all.min(), z_all.max()))
-    moved = measured_centre(tr.s_mm, tr.z, tr.filament, s_mid, central_z, d, tangent_window(d, dz) // 2) - s_mid
+    # every row within d/2 of the central section fitted on measured slices only: margin of half the tangents'
+    # window beyond d/2
+    margin = tangent_window(d, dz) // 2 + int(math.ceil(0.5 * d / dz))
+    moved = measured_centre(tr.s_mm, tr.z, tr.filament, s_mid, central_z, d, margin) - s_mid
     if moved:  # the middle lies in slices left out (blank): the nearest slice that shows every filament
         old_z = central_z
         s_mid, point = s_mid + moved, point + moved * direction
@@ -284,6 +287,12 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     found, flags = _findings(omega, omega_se, region, per_slice_contacts, d, len(at_c), len(ids), central_z)
     if moved:
         found.insert(0, moved_note)
+    gap = _unmeasured_share(z_all, region)
+    if gap > MIGRATION_GAP and fil.rms_deviation.notna().any():
+        flags.append("migration_incomplete")
+        found.append(f"{100 * gap:.0f}% of the bundle region's slices are not measured (blank): the migration "
+                     f"statistics (Ybar, D, I, F) are those of the measured part, and a filament's path through "
+                     f"the gap is unknown")
     for fid, end, alpha, near, r_k, ring in outliers:
         if "fanout_outlier" not in flags:
             flags.append("fanout_outlier")
@@ -305,6 +314,20 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         alpha_f_missing=missing_alphas(fil), handedness=hand,
         fanout_outliers=tuple({"filament": f, "end": e, "alpha_deg": a, "others_median_deg": m,
                                "radius_at_clamp_mm": r_k, "clamp_ring_mm": ring} for f, e, a, m, r_k, ring in outliers))
+
+
+# the share of the bundle region's slices that may be unmeasured before the migration statistics are flagged: a
+# gap of 1-2% moved Ybar and D by up to 0.006, of 7-12% by 0.02-0.05, against the truth over the whole region
+# (scripts/validate_dropout.py, 2026-12-21; the tolerance is 0.02)
+MIGRATION_GAP = 0.02
+
+
+def _unmeasured_share(z_all, region) -> float:
+    """The share of the slices of the bundle region without any track row (blank slices passed over)."""
+    if region is None:
+        return 0.0
+    span = np.arange(region.z_start, region.z_end + 1)
+    return float(np.mean(~np.isin(span, z_all))) if len(span) else 0.0
 
 
 def _checked(tracks, voxel_size_mm, diameter_mm) -> tuple[pd.DataFrame, tuple[float, float, float], float]:
