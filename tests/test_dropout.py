@@ -98,3 +98,20 @@ def test_handedness_is_reported_and_flips_with_the_slice_order(sample):
     left = quiet(cb.analyze_volume, volume[::-1].copy(), truth.voxel_size_mm, n_filaments=4)
     assert right.summary()["twist_handedness"] == "right" and left.summary()["twist_handedness"] == "left"
     assert any("right-handed twist" in text for _, text in right.bundle.describe())
+
+
+def test_coarse_slices_call_a_short_fan_out_short_not_out_of_view():
+    """Every second slice of the n = 16 sample (dz 0.46 mm, dxy 0.23 mm): a fan-out that separated from the
+    bundle in view but left fewer centres than a fit needs is ``fanout_too_short``; ``fanout_out_of_view``
+    only where no centre of it lies a diameter outside the bundle radius."""
+    path = SAMPLE.parent / "n16_theta720.tif"
+    volume = np.asarray(cb.read_volume(path).data[::2])
+    result = quiet(cb.analyze_volume, volume, (0.46, 0.23, 0.23), n_filaments=16)
+    m = result.bundle
+    assert m.alpha_f_missing.get("fanout_too_short", 0) >= 1
+    r_core = float(m.profiles[m.profiles.region == "bundle"].R_max_mm.median())
+    for row in m.filaments.itertuples():
+        for end, beyond in (("low", m.tracks.s_mm < m.region.s_start_mm), ("high", m.tracks.s_mm > m.region.s_end_mm)):
+            if getattr(row, f"alpha_{end}_reason") == "fanout_out_of_view":
+                apart = beyond & (m.tracks.filament == row.filament) & (m.tracks.r_mm >= r_core + m.diameter_mm)
+                assert not apart.any(), (row.filament, end)

@@ -220,7 +220,7 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
     for end, beyond in (("low", s < region.s_start_mm), ("high", s > region.s_end_mm)):
         sel = beyond & (r >= r_core + d)
         if sel.sum() < MIN_FANOUT_ROWS:
-            out[f"alpha_{end}_reason"] = _missing_reason(beyond.sum(), (track_ends or {}).get(end))
+            out[f"alpha_{end}_reason"] = _missing_reason(int(sel.sum()), (track_ends or {}).get(end))
             continue
         fields, u = _inclinations(pos[sel], _region_tangents(pos[sel], d), s[sel], direction)
         out.update({k.format(end=end): v for k, v in fields.items()})
@@ -265,12 +265,14 @@ def _region_tangents(pos: np.ndarray, d: float) -> np.ndarray:
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
-def _missing_reason(rows_beyond: int, track_end: str | None) -> str:
-    """Why a fan-out has no inclination: the image's side cut it, the scan ends before it separates, or
-    too few centres of it were tracked."""
+def _missing_reason(rows_apart: int, track_end: str | None) -> str:
+    """Why a fan-out has no inclination: the image's side cut it, the scan ends before it separates from the
+    bundle (no centre of it a diameter outside the bundle radius: ``rows_apart`` 0), or too few centres of it
+    were tracked where it had separated (a short fan-out, or coarse slices: dz = 0.46 mm leaves 4 centres
+    over 2 mm)."""
     if track_end == "left_field_of_view":
         return "cut_by_image_edge"
-    if track_end == "volume" or (track_end is None and rows_beyond == 0):
+    if rows_apart == 0 and track_end in ("volume", None):
         return "fanout_out_of_view"
     return "fanout_too_short"
 
