@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     met = within.copy()
     for key, tol in TOLERANCES.items():
         inside = ~(table[key] > tol).to_numpy()
-        flagged = table.flags.fillna("").str.contains(QUALIFIED_BY.get(key, "^$")).to_numpy() & (key in QUALIFIED_BY)
+        flagged = table["flags"].fillna("").str.contains(QUALIFIED_BY.get(key, "^$")).to_numpy() & (key in QUALIFIED_BY)
         within &= inside
         met &= inside | flagged
     table["within"], table["met"] = within, met
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
           f"({int(drops.within.sum())} within every tolerance), slab recognised in {100 * recognised:.0f}%")
     for key, tol in TOLERANCES.items():
         flag = QUALIFIED_BY.get(key)
-        unflagged = drops if flag is None else drops[~drops.flags.fillna("").str.contains(flag)]
+        unflagged = drops if flag is None else drops[~drops["flags"].fillna("").str.contains(flag)]
         print(f"  {key:14s} worst {drops[key].max():.4f} (tolerance {tol:g}), median {drops[key].median():.4f}"
               + (f"; worst without {flag}: {unflagged[key].max():.4f}" if flag else ""))
     for kind in KINDS:

@@ -169,28 +169,39 @@ def test_a_worker_killed_during_a_scan_does_not_lose_the_series(scans, tmp_path)
     assert sorted(p.name for p in (tmp_path / "out" / "scans").iterdir()) == sorted(table.label)
 
 
-def test_an_interrupted_series_resumes_with_the_scans_left(scans, tmp_path, monkeypatch):
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_an_interrupted_series_resumes_with_the_scans_left(series, tmp_path, monkeypatch, k):
+    """The series dies as its k-th scan of three ends (each scan's fingerprint is written as it finishes): the
+    rerun analyses exactly the 3 - k left, and its table holds every scan with the numbers of an
+    uninterrupted run."""
     import ctbundle.series as series_module
 
-    folder, _ = scans
+    folder, _, _, full = series
     lines = (folder / "manifest.csv").read_text().splitlines()
     manifest = folder / "three.csv"  # beside the scans: its paths are relative to it
     manifest.write_text("\n".join(lines[:4]) + "\n")  # the header and three scans
     real = series_module._run
 
-    def killed_after_the_first(todo, out, client, workers, progress, record):
+    def killed_after_k(todo, out, client, workers, progress, record):
+        done = []
+
         def record_then_die(label, result):
             record(label, result)
-            raise KeyboardInterrupt  # the series dies as its first scan ends
+            done.append(label)
+            if len(done) == k:
+                raise KeyboardInterrupt  # the series dies as its k-th scan ends
         return real(todo, out, client, workers, progress, record_then_die)
 
-    monkeypatch.setattr(series_module, "_run", killed_after_the_first)
+    monkeypatch.setattr(series_module, "_run", killed_after_k)
     with pytest.raises(KeyboardInterrupt):
         run_series(manifest, tmp_path / "out", workers=1)
     monkeypatch.setattr(series_module, "_run", real)
     table = run_series(manifest, tmp_path / "out", workers=1)
     assert (table.status == "done").all() and len(table) == 3
-    assert table.seconds.notna().sum() == 2  # the finished scan is kept, only the two left are analysed
+    assert table.seconds.notna().sum() == 3 - k  # the finished scans are kept, only those left are analysed
+    expected = full.set_index("label").loc[table.label]
+    for column in ("R_g_mm", "L_B_mm", "omega_rad_per_mm"):
+        assert np.allclose(table[column].to_numpy(float), expected[column].to_numpy(float), equal_nan=True)
 
 
 def test_a_label_links_to_its_scan_whatever_it_holds(tmp_path):
