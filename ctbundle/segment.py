@@ -166,7 +166,9 @@ _BLANK_SPREAD = 1e-3
 
 def _is_blank(image: np.ndarray, scale: float) -> bool:
     """Whether ``image`` is constant: its values span no more than ``_BLANK_SPREAD`` of ``scale``."""
-    return bool(np.ptp(image) <= _BLANK_SPREAD * abs(scale)) if image.size else True
+    if not image.size:
+        return True
+    return bool(float(image.max()) - float(image.min()) <= _BLANK_SPREAD * abs(scale))  # bool images too
 
 
 def _blank_slice(z: int) -> "SliceBlobs":

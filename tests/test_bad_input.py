@@ -3,7 +3,10 @@
 A bad input gets one line naming the option or file (exit status 2, no traceback) before any work, or
 a warning plus a flag in the results; a failed or killed run leaves no result that looks complete;
 concurrent runs into one folder are refused; output folders get the umask's permissions; summary.json
-is strict JSON. Each case runs in a child process under a time limit (a hang fails it).
+is strict JSON. Each case runs ``ctbundle.cli.main`` in the test's process, as the command line would (its
+stdout, stderr and exit status, numpy's default floating-point handling, the case's folder as the working
+directory); the kill, lock and memory-limit cases and a few smoke cases of the matrix run in a child process
+under a time and memory limit (a hang or a runaway allocation fails them).
 """
 
 import json
@@ -40,11 +43,40 @@ def _limit_memory():
     resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
 
 
-def run(*argv, timeout=120, cwd=None):
+def run_child(*argv, timeout=120, cwd=None):
     """``ctbundle argv`` in a child process under :data:`MEMORY_LIMIT`: (exit status, stdout, stderr)."""
     done = subprocess.run([sys.executable, "-m", "ctbundle", *map(str, argv)], capture_output=True, text=True,
                           timeout=timeout, env=ENV, cwd=cwd, preexec_fn=_limit_memory)
     return done.returncode, done.stdout, done.stderr
+
+
+def run(*argv, timeout=120, cwd=None):
+    """``ctbundle argv`` through ``ctbundle.cli.main`` in this process: (exit status, stdout, stderr), as a
+    child process would give them (``timeout`` applies only to :func:`run_child`)."""
+    import contextlib
+    import io
+    import warnings
+
+    from ctbundle.cli import main
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    here = os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr), \
+                np.errstate(all="warn", under="ignore"), warnings.catch_warnings():
+            warnings.resetwarnings()  # as in a fresh interpreter: each warning once per place, none of these
+            warnings.simplefilter("default")
+            for quiet_by_default in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+                warnings.simplefilter("ignore", quiet_by_default)
+            try:
+                rc = main([str(a) for a in argv])
+            except SystemExit as exit_:  # argparse's own refusals
+                rc = exit_.code if isinstance(exit_.code, int) else 0 if exit_.code is None else 1
+    finally:
+        os.chdir(here)
+    return int(rc or 0), stdout.getvalue(), stderr.getvalue()
 
 
 def imagej_stack(path, spacing, shape=(40, 48, 48)):
@@ -387,6 +419,23 @@ def _write_slices(folder, images, names=None):
         tifffile.imwrite(folder / (names[k] if names else f"slice_{k:04d}.tif"), image)
 
 
+def _n4_with(change):
+    """The n = 4 sample with ``change(volume)`` applied in place."""
+    volume = _n4_array().copy()
+    change(volume)
+    return volume
+
+
+def _bomb(path):
+    """A BigTIFF of 4 deflated 64 x 64 pages whose headers declare 100000 x 100000 pixels each."""
+    tifffile.imwrite(path, np.zeros((4, 64, 64), np.uint8), bigtiff=True, compression="zlib", metadata=None,
+                     photometric="minisblack")
+    with tifffile.TiffFile(path, mode="r+b") as tif:
+        for page in tif.pages:
+            for tag in ("ImageWidth", "ImageLength", "RowsPerStrip"):
+                page.tags[tag].overwrite(100000)
+
+
 def _zarr_group(path, arrays):
     import zarr
 
@@ -452,6 +501,16 @@ INPUTS = {
     "manifest_binary.csv": lambda p: p.write_bytes(bytes(range(256)) * 4),
     "manifest_unknown_column.csv": lambda p: p.write_text(f"path,filaments,theta_deg,diamter\n{N4},4,720,2.5\n"),
     "radiogram_constant.tif": lambda p: tifffile.imwrite(p, np.full((200, 120), 50, np.uint8)),
+    # the round of 2026-12-20: a detector dropout, a reconstruction's padding, the wrong contrast or axis, a
+    # placeholder resolution, a header that declares more than the file holds
+    "dropout9.tif": lambda p: _imagej(p, _n4_with(lambda v: v.__setitem__(slice(96, 105), np.median(v)))),
+    "padded.tif": lambda p: _imagej(p, _n4_with(lambda v: (v.__setitem__(slice(0, 6), 0),
+                                                           v.__setitem__(slice(-6, None), 0)))),
+    "inverted.tif": lambda p: _imagej(p, 255 - _n4_array()),
+    "along_x.tif": lambda p: _imagej(p, np.ascontiguousarray(_n4_array().transpose(2, 1, 0))),
+    "dpi72.tif": lambda p: tifffile.imwrite(p, _n4_array(), resolution=(72, 72), resolutionunit="INCH",
+                                            metadata=None, photometric="minisblack"),
+    "declares_10GB.tif": lambda p: _bomb(p),
     "results_of_track": lambda p: p.mkdir() or (p / "tracks.csv").write_text("z,filament\n"),
     "some_file.txt": lambda p: p.write_text("keep me\n"),
     "user_folder": lambda p: p.mkdir() or (p / "thesis.tex").write_text("years of work\n"),
@@ -665,7 +724,22 @@ MATRIX += [
          ("implausible_input",), ("summary.json",)),
     Case("a boolean volume", ["analyze", "@bool.npy", "--filaments", "4", "--voxel-size", "0.23", "--no-render"],
          "", 0, (), ("summary.json",)),
+    Case("a dropout slab in the bundle", ["analyze", "@dropout9.tif", "--filaments", "4", "--no-render"],
+         "slices 96-104 show nothing", 0, ("blank_slices",), ("summary.json",)),
+    Case("zero-padded ends", ["analyze", "@padded.tif", "--filaments", "4", "--no-render"], "padded ends", 0, (),
+         ("summary.json",)),
+    R("inverted contrast", ["analyze", "@inverted.tif", "--filaments", "4", "--no-render"], "inverted contrast"),
+    R("filaments along x", ["analyze", "@along_x.tif", "--filaments", "4", "--no-render"],
+      "the filaments run along x, not z"),
+    Case("a 72 dpi placeholder resolution", ["analyze", "@dpi72.tif", "--filaments", "4", "--no-render"],
+         "72 pixels per inch", 0, ("voxel_size_doubtful",), ("summary.json",)),
+    R("a header declaring 10 GB per slice", ["track", "@declares_10GB.tif", "--voxel-size", "0.1"],
+      "declares 4 x 100000 x 100000 pixels"),
 ]
+
+# a few cases as the command line really runs them, in a child process under the memory limit
+CHILD = ("diameter zero (hung for 300 s)", "a header declaring 10 GB per slice", "a dropout slab in the bundle",
+         "an all-black volume")
 
 
 OUT_OPTION = {"track", "analyze", "radiogram", "series"}
@@ -693,12 +767,13 @@ def _argv(case, folder):
     return argv
 
 
-@pytest.mark.parametrize("case", MATRIX, ids=[c.name for c in MATRIX])
-def test_the_matrix(tmp_path, case):
+@pytest.mark.parametrize("case, child", [(c, False) for c in MATRIX] + [(c, True) for c in MATRIX if c.name in CHILD],
+                         ids=[c.name for c in MATRIX] + [f"{name} (child process)" for name in CHILD])
+def test_the_matrix(tmp_path, case, child):
     argv = _argv(case, tmp_path)
     before = _tree(tmp_path)
     start = time.perf_counter()
-    rc, stdout, stderr = run(*argv, cwd=tmp_path, timeout=120)
+    rc, stdout, stderr = (run_child if child else run)(*argv, cwd=tmp_path, timeout=120)
     lines = stderr.strip().splitlines()
     assert "Traceback" not in stderr, stderr
     assert rc == case.rc, (rc, stdout[-2000:], stderr[-2000:])
