@@ -94,15 +94,21 @@ def main(argv=None) -> int:
     parser.add_argument("--processes", type=int, default=2)
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--out", type=Path, default=None, help="write the table as CSV")
+    parser.add_argument("--scores", type=Path, default=None, help="score a table written before (no run)")
     args = parser.parse_args(argv)
     cases = [c for c in bundle_cases() if c["theta_deg"] > 180]
     items = [(k, case, args.seed) for k, case in enumerate(cases)]
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.processes) as pool:
-        table = pd.DataFrame([row for rows in pool.map(_one, items) for row in rows])
+    if args.scores is not None:
+        table = pd.read_csv(args.scores, keep_default_na=False, na_values=[""])
+    else:
+        with ProcessPoolExecutor(args.processes) as pool:
+            table = pd.DataFrame([row for rows in pool.map(_one, items) for row in rows])
+    if args.out is not None:
+        table.to_csv(args.out, index=False, float_format="%.5g")
     pd.set_option("display.width", 200)
     print(table.drop(columns=["flags"]).to_string(index=False, float_format=lambda v: f"{v:.4f}"))
-    within = table.R_g_err_rel.notna().to_numpy()
+    within = table.R_g_err_rel.notna().to_numpy().copy()
     met = within.copy()
     for key, tol in TOLERANCES.items():
         inside = ~(table[key] > tol).to_numpy()
@@ -124,8 +130,6 @@ def main(argv=None) -> int:
         part = drops[drops.kind == kind]
         print(f"  {kind:10s} {int(part.met.sum())}/{len(part)}")
     print(f"{time.perf_counter() - t0:.0f} s in {args.processes} processes")
-    if args.out is not None:
-        table.to_csv(args.out, index=False, float_format="%.5g")
     return 0 if drops.met.all() else 1
 
 
