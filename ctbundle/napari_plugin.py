@@ -136,21 +136,29 @@ class TrackWidget(_qt_widget_base()):
 
         @thread_worker
         def work():
-            import contextlib
-            import io
+            from .options import parse
+            from .pipeline import error_line, run
 
-            from .cli import main
+            failed: list[str] = []
 
-            err = io.StringIO()
-            with contextlib.redirect_stderr(err):
-                rc = main(argv + ["--force"] if Path(out).exists() else argv)
-            return rc, err.getvalue()
+            def say(text: str, error: bool = False) -> None:
+                if error:
+                    failed.append(text)
+
+            command, rest = argv[0], argv[1:] + (["--force"] if Path(out).exists() else [])
+            try:
+                args = parse(command, rest)
+                args.progress = False
+                rc = run(args, say)
+            except (ValueError, TypeError, OSError, ArithmeticError, MemoryError) as exc:
+                rc, line = error_line(exc, out)
+                failed.append(line)
+            return rc, failed
 
         def done(result):
-            rc, err = result
+            rc, lines = result
             self.progress.setRange(0, 1)
             self.run_button.setEnabled(True)
-            lines = [line for line in err.splitlines() if line.strip()]
             if rc in (0, 1) and is_results_folder(out):
                 for data, kwargs, kind in results_layers(out):
                     if kind != "image":  # the volume is open already

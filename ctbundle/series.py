@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import io
 import json
 import math
 import os
@@ -46,6 +45,7 @@ import pandas as pd
 
 from . import _json
 from .columns import SERIES_COLUMNS
+from .options import parse
 
 __all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "contact_from_series",
            "SERIES_COLUMNS"]
@@ -61,27 +61,12 @@ RESERVED = {"out", "force", "workers", "progress", "volume", "func", "command", 
 
 
 
-def _command_parser(command: str = "analyze"):
-    """The argument parser of ``ctbundle <command>`` (the series runs exactly that command)."""
-    import argparse
+def _option_columns(command: str = "analyze") -> dict:
+    """The options of ``ctbundle <command>`` a manifest column may set: dest -> (option string, takes a value,
+    nargs), from the options' own definitions (:func:`ctbundle.options.option_columns`)."""
+    from .options import option_columns
 
-    from .cli import build_parser
-
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    return sub.choices[command]
-
-
-def _option_columns(parser):
-    """The analyze options a manifest column may set: dest -> (option string, takes a value, nargs)."""
-    import argparse
-
-    out = {}
-    for action in parser._actions:
-        if not action.option_strings or action.dest in RESERVED or action.dest == "help":
-            continue
-        flag = isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction))
-        out[action.dest] = (action.option_strings[-1], not flag, action.nargs)
-    return out
+    return {dest: spec for dest, spec in option_columns(command).items() if dest not in RESERVED}
 
 
 class ManifestError(ValueError):
@@ -147,8 +132,7 @@ def read_manifest(path) -> pd.DataFrame:
     if missing:
         raise ManifestError(f"{path}: line 1: missing column(s) {', '.join(missing)} (needed: "
                             f"{', '.join(REQUIRED)})")
-    parser = _command_parser()
-    options = _option_columns(parser)
+    options = _option_columns()
     known = set(REQUIRED) | set(OPTIONAL)
     columns = {}
     for h in header:
@@ -193,14 +177,14 @@ def read_manifest(path) -> pd.DataFrame:
             from ._validation import check_options
 
             if command == "analyze":
-                args = _parse(parser, [str(volume), *argv, "--out", "unused"])
+                args = parse("analyze", [str(volume), *argv, "--out", "unused"])
                 check_options(args)  # the numbers of the row, as the command line checks its own
                 read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
                             byteorder=args.byteorder, offset=args.offset, key=args.key)  # it opens
             else:
                 from .radiogram import read_radiogram
 
-                args = _parse(_command_parser("radiogram"), [str(volume), *argv, "--out", "unused"])
+                args = parse("radiogram", [str(volume), *argv, "--out", "unused"])
                 check_options(args)
                 read_radiogram(volume, pixel_size=args.pixel_size)
         except (ValueError, TypeError, OSError) as exc:
@@ -247,22 +231,6 @@ def _column_options(row: dict, **flags) -> list:
     return [part for column, flag in flags.items() if row.get(column) for part in (flag, row[column])]
 
 
-def _parse(parser, argv):
-    """``parser.parse_args`` that raises ValueError instead of exiting."""
-    def error(message):
-        raise ValueError(message)
-
-    previous = parser.error
-    parser.error = error
-    try:
-        with contextlib.redirect_stderr(io.StringIO()):
-            return parser.parse_args(argv)
-    except SystemExit:  # --help or --version in a manifest
-        raise ValueError("the options ask for help, not an analysis") from None
-    finally:
-        parser.error = previous
-
-
 def _fingerprint(row) -> dict:
     """What decides a scan's results, as saved in ``inputs/<label>.json``: the volume's files ([name, size,
     modification time]) and the options."""
@@ -281,22 +249,34 @@ def _write_csv(table: pd.DataFrame, path: Path) -> None:
 
 
 def _run_scan(command: str, path: str, argv: list, out: str, log: str, threads: int) -> dict:
-    """Run ``ctbundle <command>`` (analyze or radiogram) on one scan, in a worker: its exit status, time
-    and last error line."""
-    from .cli import main
+    """Run ``command`` (analyze or radiogram) on one scan through :func:`ctbundle.pipeline.run`, in a worker:
+    its exit status, time and last error line. What the run says goes into the scan's log ``log`` (its
+    warnings are in its results); nothing touches the process's streams, so scans in threads of one worker
+    keep their logs apart."""
+    from .options import parse
+    from .pipeline import error_line, run
 
     start = time.perf_counter()
-    stream = io.StringIO()
+    lines: list[str] = []
     extra = ["--workers", str(threads)] if command == "analyze" else []
-    with contextlib.redirect_stdout(stream), contextlib.redirect_stderr(stream):
-        try:
-            rc = main([command, path, *argv, "--out", out, "--force", *extra])
-        except Exception as exc:  # an unexpected failure is one scan's error, not the series'
-            print(f"ctbundle: error: {type(exc).__name__}: {exc}")
-            rc = 3
-    text = stream.getvalue()
+
+    def say(text: str, error: bool = False) -> None:
+        lines.append(text)
+
+    try:
+        args = parse(command, [path, *argv, "--out", out, "--force", *extra])
+        if hasattr(args, "progress"):
+            args.progress = False  # a worker's progress is the series' bar, not a bar per scan
+        rc = run(args, say)
+    except (ValueError, TypeError, OSError, ArithmeticError, MemoryError) as exc:
+        rc, line = error_line(exc, out)
+        lines.append(line)
+    except Exception as exc:  # an unexpected failure is one scan's error, not the series'
+        rc = 3
+        lines.append(f"ctbundle: error: {type(exc).__name__}: {exc}")
+    text = "\n".join(lines) + "\n"
     Path(log).write_text(text)
-    errors = [line for line in text.splitlines() if line.startswith("ctbundle: error") or
+    errors = [line for line in lines if line.startswith("ctbundle: error") or
               line.startswith("ctbundle: tracking is incomplete")]
     return {"rc": int(rc), "seconds": time.perf_counter() - start, "error": errors[-1] if errors else ""}
 

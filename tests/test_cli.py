@@ -101,12 +101,12 @@ def test_validate_names_bad_case_numbers(capsys):
 
 
 def test_progress_bars_are_on_by_default_on_a_terminal_only(monkeypatch):
-    from ctbundle.cli import _resolve_progress, build_parser
+    from ctbundle.options import build_parser, resolve_progress
 
     def parsed(*extra, tty):
         monkeypatch.setattr(sys.stderr, "isatty", lambda: tty)
         args = build_parser().parse_args(["track", "v.tif", "--out", "o", *extra])
-        _resolve_progress(args)
+        resolve_progress(args)
         return args.progress
 
     assert parsed(tty=True) is True and parsed(tty=False) is False
