@@ -142,3 +142,24 @@ def test_a_full_disk_names_the_output_and_leaves_nothing_half_written(tmp_path, 
     assert err.strip().splitlines()[-1] == (f"ctbundle: error: no space left on device while writing {out}: free "
                                             f"space there or choose another --out")
     assert not out.exists() and not list(tmp_path.glob("res.partial-*"))
+
+
+def test_no_library_module_imports_the_command_line():
+    """The command line calls the library, never the reverse: series and the napari widget run scans through
+    ctbundle.pipeline with options from ctbundle.options."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "ctbundle"
+    offenders = []
+    for path in root.rglob("*.py"):
+        if path.name in ("cli.py", "__main__.py"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] + [a.name for a in node.names]
+                if (node.module or "").endswith("cli") or (node.level and node.module is None and "cli" in names):
+                    offenders.append(f"{path.relative_to(root)}:{node.lineno}")
+            elif isinstance(node, ast.Import) and any(a.name.endswith(".cli") for a in node.names):
+                offenders.append(f"{path.relative_to(root)}:{node.lineno}")
+    assert not offenders, offenders
