@@ -496,9 +496,9 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     _, dy, dx = voxel_size_mm
     picks = np.unique(np.linspace(0, nz - 1, min(nz, n_samples)).round().astype(int))
     smooth = [_denoise(volume[int(k)], denoise, sigma_px) for k in picks]
-    spreads = np.array([np.ptp(sm) for sm in smooth])
-    if not np.isfinite(spreads).all():
+    if not all(np.isfinite(sm).all() for sm in smooth):
         raise ValueError("the volume holds NaN or infinite values; replace them before segmenting")
+    spreads = np.array([np.ptp(sm) for sm in smooth])
     if spreads.max() == 0:
         raise ValueError(f"the volume is constant (every sampled voxel is {float(smooth[0].flat[0]):g}); "
                          f"nothing to segment")
