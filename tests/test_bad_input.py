@@ -135,6 +135,7 @@ def test_a_file_voxel_size_that_is_not_a_length_is_refused_naming_the_file(tmp_p
     assert len(stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_a_gap_in_the_slice_numbering_reaches_summary_json(tmp_path):
     """Slices 90-94 missing from a folder: the warning and a flag are in the results, not only on screen."""
     import ctbundle
@@ -249,6 +250,7 @@ def _wait_for(condition, timeout=120.0):
     return False
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("phase", ["tracking", "tables", "report"])
 def test_a_run_killed_at_any_point_leaves_no_result_and_the_next_run_cleans_up(tmp_path, phase):
     out = tmp_path / "res"
@@ -270,6 +272,7 @@ def test_a_run_killed_at_any_point_leaves_no_result_and_the_next_run_cleans_up(t
     assert not partial() and not (tmp_path / "res.lock").exists()  # the dead run's leftovers are gone
 
 
+@pytest.mark.slow
 def test_a_second_run_into_the_same_folder_is_refused_while_the_first_runs(tmp_path):
     out = tmp_path / "res"
     first = _start_analyze(out, "--no-render")
@@ -338,6 +341,7 @@ MODEL_OPTIONS = ["--theta", "--theta-c", "--clamp-radius", "--filament-length", 
                  "--shear-modulus", "--poisson", "--load", "--friction", "--bundle-radius", "--contacts"]
 
 
+@pytest.mark.slow
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(option=st.sampled_from(MODEL_OPTIONS), value=VALUES)
 def test_any_value_of_an_analyze_model_option_keeps_the_promise(tmp_path_factory, option, value):
@@ -798,6 +802,7 @@ def test_the_matrix(tmp_path, case, child):
         assert set(case.flags) <= set(flags), flags
 
 
+@pytest.mark.slow
 def test_the_tables_do_not_depend_on_the_worker_count(tmp_path):
     """The tight n = 16 sample analysed with 1 and 8 threads: every table byte-identical."""
     tables = {}

@@ -36,6 +36,7 @@ def assert_reads_well(page: Path, tmp_path: Path, min_images: int = 1) -> dict:
     return seen
 
 
+@pytest.mark.slow
 def test_the_report_reads_well_in_a_browser(tmp_path):
     out = tmp_path / "res"
     assert main(["analyze", str(SAMPLES / "n04_theta720.tif"), "--filaments", "4", "--theta", "720", "--out",

@@ -69,6 +69,7 @@ def test_touching_fibres_at_low_contrast_are_tracked_and_explained(touching):
     assert {"end_low", "end_high", "coverage", "residual_median"} <= set(result.quality.columns)
 
 
+@pytest.mark.slow
 def test_random_packings_meet_their_targets():
     # four draws from validate.PACKING_RANGES (d 4-12 voxels, CNR 2-6, tilt 0-12 deg, clearance,
     # density, waviness, point-spread function); the 50-case run is in docs/validation_packing.csv

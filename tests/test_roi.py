@@ -161,6 +161,7 @@ def test_a_diameter_the_sections_contradict_is_flagged(tube_roi):
     assert any("--diameter 1.8 mm given" in w for w in said)
 
 
+@pytest.mark.slow
 def test_a_count_the_foreground_cannot_hold_is_refused(tube_roi, tmp_path, capsys):
     vol, truth = tube_roi
     with pytest.raises(ValueError, match=r"n_filaments \(--filaments\) 30: no slice's foreground holds more than "

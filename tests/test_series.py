@@ -13,6 +13,8 @@ from ctbundle.phantom import PhantomTruth
 from ctbundle.series import ManifestError, packing_state, read_manifest, run_series
 from ctbundle.validate import make_phantom_series
 
+pytestmark = pytest.mark.slow  # a Dask cluster per series: about 3 minutes for the file
+
 SCANS = [(4, 60), (4, 120), (4, 720), (8, 720)]  # two hyperboloids, an ordered ring, a disordered bundle
 
 

@@ -62,6 +62,7 @@ def test_tube_phantom_truth_and_degradations():
     assert cropped.shape[1] < vol.shape[1] and len(ctruth.centres) < len(truth.centres)
 
 
+@pytest.mark.slow
 def test_helical_sections_are_fitted_as_curved_tubes(tight16):
     """The section of a helical filament is curved along its circle; fitted as a straight ellipse the
     centres of a tight 16-filament bundle (940 deg over 48 mm) come out 0.56 px off, as a tube about a
@@ -109,6 +110,7 @@ def test_tight_bundle_is_tracked_and_explained(tight16):
     assert rms == pytest.approx(sl.residual.max(), rel=1e-4) and len(worst["yx"]) == len(worst["data"])
 
 
+@pytest.mark.slow
 def test_a_bundle_only_view_starts_inside_the_bundle():
     """No slice shows an isolated section: the start slice's one blob is split into 16 sections by the
     model fit (round sections moved to where the others leave filament, then shaped), every centre
@@ -126,6 +128,7 @@ def test_a_bundle_only_view_starts_inside_the_bundle():
     assert "tracks_incomplete" not in result.flags
 
 
+@pytest.mark.slow
 def test_tube_truth_reports_how_close_filaments_come():
     """The truth's fanout_gap_mm is the closest approach of two surfaces anywhere: never above the
     packing's in the helix, nor above what the true centres show (in-plane distances bound 3D ones)."""
