@@ -67,23 +67,29 @@ def central_section(s_mm, point, direction, region, dz: float, z_range) -> tuple
 
 def measured_centre(s_mm, z, filament, s_mid: float, central_z: int, d: float, margin: int = 0) -> float:
     """The central cross-section's position ``s_mid``, moved where slices left out of tracking (blank: no
-    row there) leave its slice ``central_z`` or a filament within d/2 of it without a centre: to the nearest
-    slice that shows every filament (its mean s) and every one within ``margin`` slices of it (the window of
-    the tangents' fit, :func:`~ctbundle.measure.inclination.path_tangents`, which is poorer at a run's end),
-    so that the central radii and inclinations come from measured centres, never from positions bridged
-    across the gap. ``s_mid`` itself where every filament is there."""
+    row there) lie within ``margin`` slices of its slice ``central_z`` (the window of the tangents' fit,
+    :func:`~ctbundle.measure.inclination.path_tangents`, poorer at a run's end, and d/2), or leave a filament
+    without a centre within d/2 of it: to the nearest slice that shows every filament (its mean s) with no
+    blank slice within ``margin``, so that the central radii and inclinations come from measured centres,
+    never from positions or tangents bridged across a gap. ``s_mid`` itself where nothing is blank there."""
     s_mm, z, filament = np.asarray(s_mm, float), np.asarray(z), np.asarray(filament)
     n = len(np.unique(filament))
     near = np.abs(s_mm - s_mid) <= d / 2
     table = pd.DataFrame({"z": z, "s": s_mm})
     per = table.groupby("z").s.agg(["mean", "size"])
     full = per[per["size"] == n]
-    if len(np.unique(filament[near])) == n and central_z in full.index:
+    present = per.index.to_numpy()  # slices with rows: every slice of the tracks but the blank ones
+    lo, hi = int(present.min()), int(present.max())
+
+    def clear(k):  # no blank slice within the margin (inside the tracks)
+        window = np.arange(max(lo, k - margin), min(hi, k + margin) + 1)
+        return bool(np.isin(window, present).all())
+
+    if len(np.unique(filament[near])) == n and central_z in full.index and clear(central_z):
         return s_mid
     if not len(full):
         return s_mid
-    zs = full.index.to_numpy()
-    inside = np.array([np.isin(np.arange(k - margin, k + margin + 1), zs).all() for k in zs])
+    inside = np.array([clear(int(k)) for k in full.index])
     if inside.any():
         full = full[inside]
     return float(full["mean"].to_numpy()[np.argmin(np.abs(full["mean"].to_numpy() - s_mid))])
