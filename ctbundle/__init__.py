@@ -12,14 +12,14 @@ Conventions, written once:
 - Randomness only through an ``rng`` argument (int seed or numpy Generator).
 """
 
-from .io import Volume, read_volume, write_volume
-from .phantom import PhantomParams, PhantomTruth, make_phantom
-
 __version__ = "0.1.0"
 
 # the public surface, in the order of the work: read -> track -> measure -> compare -> write -> view;
-# the stages load on first use (``import ctbundle`` stays quick for the command line)
+# every name loads its module on first use, so that ``import ctbundle`` loads neither numpy's heavier
+# companions (pandas, scipy) nor the stages (__init__.pyi lists the names for IDEs and type checkers)
 _LAZY = {
+    "Volume": "io", "read_volume": "io", "write_volume": "io",
+    "PhantomParams": "phantom", "PhantomTruth": "phantom", "make_phantom": "phantom",
     "track_volume": "track", "TrackingResult": "track",
     "measure_bundle": "measure", "BundleMeasurement": "measure", "BundleRegion": "measure",
     "analyze_volume": "analyze", "AnalysisResult": "analyze", "IncompleteTracking": "analyze",
@@ -36,7 +36,7 @@ _LAZY = {
     "score_tracks": "validate", "run_validation": "validate",
 }
 
-__all__ = ["Volume", "read_volume", "write_volume", "PhantomParams", "PhantomTruth", "make_phantom", *_LAZY]
+__all__ = list(_LAZY)
 
 
 def __getattr__(name):

@@ -163,3 +163,12 @@ def test_no_library_module_imports_the_command_line():
             elif isinstance(node, ast.Import) and any(a.name.endswith(".cli") for a in node.names):
                 offenders.append(f"{path.relative_to(root)}:{node.lineno}")
     assert not offenders, offenders
+
+
+def test_import_ctbundle_loads_neither_pandas_nor_scipy():
+    """The public names load their modules on first use (``ctbundle/__init__.py``), and still resolve."""
+    import subprocess
+
+    code = ("import sys, ctbundle as cb; heavy = sorted(m for m in ('pandas', 'scipy') if m in sys.modules); "
+            "assert not heavy, heavy; assert cb.analyze_volume and cb.run_series and cb.make_phantom")
+    subprocess.run([sys.executable, "-c", code], check=True)
