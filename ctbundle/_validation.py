@@ -11,7 +11,10 @@ and the results carry a flag. The command line checks every option it parsed wit
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
+
+import numpy as np
 
 from ._findings import issue
 
@@ -144,8 +147,6 @@ def check_options(args) -> list[str]:
                 notes.append(f"{name} {v} is implausibly large for {rule.what}")
     voxel_size = getattr(args, "voxel_size", None)
     if isinstance(voxel_size, str):
-        from .io import parse_voxel_size
-
         parse_voxel_size(voxel_size, name="--voxel-size")
     if getattr(args, "out", None) == "":
         raise ValueError("--out '': give the name of the output")
@@ -174,3 +175,30 @@ def check_output_file(option: str, path, suffixes=None):
     if suffixes is not None and path.suffix.lower() not in suffixes:
         raise ValueError(f"{option} {path}: give a name ending in {', '.join(suffixes)}")
     return path
+
+
+def parse_voxel_size(voxel_size, *, name: str = "voxel_size") -> tuple[float, float, float]:
+    """Normalise a voxel size to ``(dz, dy, dx)`` in mm.
+
+    Accepts a number (isotropic), three numbers ``(dz, dy, dx)``, or a string
+    ``"0.2"`` / ``"0.3,0.2,0.2"`` as typed on the command line.
+    """
+    given = voxel_size.strip() if isinstance(voxel_size, str) else voxel_size
+    if isinstance(voxel_size, str):
+        parts = [p for p in re.split(r"[,\s]+", given) if p]
+        try:
+            voxel_size = [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"{name} {given!r}: not a number or three numbers dz,dy,dx in mm") from None
+    values = np.atleast_1d(np.asarray(voxel_size, dtype=float))
+    if values.size == 1:
+        values = np.repeat(values, 3)
+    if values.shape != (3,):
+        raise ValueError(f"{name} {given!r}: give one number or three numbers (dz, dy, dx) in mm")
+    if not np.all(np.isfinite(values)) or np.any(values <= 0):
+        raise ValueError(f"{name} {given!r}: must be positive and finite (mm)")
+    low, high = POSSIBLE_VOXEL_MM
+    if np.any(values < low) or np.any(values > high):
+        raise ValueError(f"{name} {given!r}: no CT scan has voxels outside {low:g} to {high:g} mm; give the "
+                         f"voxel size in mm")
+    return tuple(float(v) for v in values)  # type: ignore[return-value]

@@ -36,7 +36,7 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 
 from ._findings import Findings, issue
-from ._validation import PLAUSIBLE_VOXEL_MM, POSSIBLE_VOXEL_MM
+from ._validation import PLAUSIBLE_VOXEL_MM, POSSIBLE_VOXEL_MM, parse_voxel_size
 
 __all__ = [
     "Volume",
@@ -188,33 +188,6 @@ class SliceStack:
 
 
 # --------------------------------------------------------------------------- voxel size
-
-def parse_voxel_size(voxel_size, *, name: str = "voxel_size") -> tuple[float, float, float]:
-    """Normalise a voxel size to ``(dz, dy, dx)`` in mm.
-
-    Accepts a number (isotropic), three numbers ``(dz, dy, dx)``, or a string
-    ``"0.2"`` / ``"0.3,0.2,0.2"`` as typed on the command line.
-    """
-    given = voxel_size.strip() if isinstance(voxel_size, str) else voxel_size
-    if isinstance(voxel_size, str):
-        parts = [p for p in re.split(r"[,\s]+", given) if p]
-        try:
-            voxel_size = [float(p) for p in parts]
-        except ValueError:
-            raise ValueError(f"{name} {given!r}: not a number or three numbers dz,dy,dx in mm") from None
-    values = np.atleast_1d(np.asarray(voxel_size, dtype=float))
-    if values.size == 1:
-        values = np.repeat(values, 3)
-    if values.shape != (3,):
-        raise ValueError(f"{name} {given!r}: give one number or three numbers (dz, dy, dx) in mm")
-    if not np.all(np.isfinite(values)) or np.any(values <= 0):
-        raise ValueError(f"{name} {given!r}: must be positive and finite (mm)")
-    low, high = POSSIBLE_VOXEL_MM
-    if np.any(values < low) or np.any(values > high):
-        raise ValueError(f"{name} {given!r}: no CT scan has voxels outside {low:g} to {high:g} mm; give the "
-                         f"voxel size in mm")
-    return tuple(float(v) for v in values)  # type: ignore[return-value]
-
 
 def _unit_to_mm(unit: str | None) -> float | None:
     if unit is None:

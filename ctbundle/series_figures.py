@@ -168,9 +168,9 @@ def draw_all(out: Path) -> list[Path]:
     before = done[done.regime == "hyperboloid"]
     side_before = sides[sides.regime == "hyperboloid"]
     if len(before) or len(side_before):
-        from .series import contact_from_series
-
-        fits = contact_from_series(table).set_index("n") if len(before) else pd.DataFrame()
+        # the fits run_series wrote beside the table (series.contact_from_series)
+        contact = out / "contact.csv"
+        fits = pd.read_csv(contact).set_index("n") if len(before) and contact.is_file() else pd.DataFrame()
         fig, ax = plt.subplots(figsize=(6, 4))
         for n in sorted(set(before.n) | set(side_before.n)):
             c, g, side = colours[n], before[before.n == n], side_before[side_before.n == n]

@@ -172,3 +172,47 @@ def test_import_ctbundle_loads_neither_pandas_nor_scipy():
     code = ("import sys, ctbundle as cb; heavy = sorted(m for m in ('pandas', 'scipy') if m in sys.modules); "
             "assert not heavy, heavy; assert cb.analyze_volume and cb.run_series and cb.make_phantom")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def _import_graph():
+    """ctbundle's modules and the ctbundle modules each imports, at any depth of its code."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    files = {".".join(p.relative_to(root).with_suffix("").parts).removesuffix(".__init__"): p
+             for p in (root / "ctbundle").rglob("*.py")}
+    graph = {}
+    for name, path in files.items():
+        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = package.split(".")[: len(package.split(".")) - max(node.level - 1, 0)] if node.level else []
+                module = ".".join(base + ([node.module] if node.module else [])) if node.level else node.module or ""
+                targets |= {t for t in [module] + [f"{module}.{a.name}" for a in node.names] if t in files}
+            elif isinstance(node, ast.Import):
+                targets |= {a.name for a in node.names if a.name in files}
+        graph[name] = targets - {name}
+    return graph
+
+
+def test_the_package_has_no_import_circle():
+    """No module imports, even inside a function, a module that imports it back (scipy's test_import_cycles
+    in spirit): the data flow runs one way, as the README's layout draws it."""
+    graph = _import_graph()
+    state, circles = {}, []
+
+    def visit(node, path):
+        state[node] = "open"
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == "open":
+                circles.append(path[path.index(nxt):] + [nxt])
+            elif nxt not in state:
+                visit(nxt, path + [nxt])
+        state[node] = "done"
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [node])
+    assert not circles, circles
