@@ -204,7 +204,7 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _remove_stale_partials(out: Path) -> None:
+def remove_stale_partials(out: Path) -> None:
     """Folders ``<out>.partial-<pid>.*`` left by runs that died (their process is gone)."""
     for stale in out.parent.glob(f"{glob.escape(out.name)}{PARTIAL}*"):
         pid = stale.name[len(out.name) + len(PARTIAL):].split(".")[0]
@@ -250,7 +250,7 @@ def _umask() -> int:
     return mask
 
 
-def _write_folder(out, writers: dict, force: bool, finish=None) -> Path:
+def write_folder(out, writers: dict, force: bool, finish=None) -> Path:
     """Write files into a temporary folder beside ``out`` (``<out>.partial-<pid>.XXXXXXXX``), then call
     ``finish(folder)`` (figures and report drawn from the files), and move it into place only when all is
     written: an output is complete or absent. Stale partial folders of dead runs are removed first; the
@@ -259,7 +259,7 @@ def _write_folder(out, writers: dict, force: bool, finish=None) -> Path:
 
     out = check_output(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_partials(out)
+    remove_stale_partials(out)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}{PARTIAL}{os.getpid()}.", dir=out.parent))
     try:
         os.chmod(tmp, 0o777 & ~_umask())
@@ -341,7 +341,7 @@ def write_tracking(result: TrackingResult, out, *, force: bool = False, run: dic
     summary["flags"] = list(dict.fromkeys(list(input_flags) + summary["flags"]))
     if run is not None:
         summary["run"] = run
-    return _write_folder(out, {
+    return write_folder(out, {
         "tracking.json": lambda p: p.write_text(_json.dumps(summary, indent=2) + "\n"),
         "cross_sections.csv": lambda p: result.cross_sections.to_csv(p, index=False, float_format="%.4f"),
         "tracks.csv": lambda p: result.tracks.to_csv(p, index=False, float_format="%.4f"),
@@ -370,7 +370,7 @@ def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict
         they join the summary's own, first.
     finish : callable, optional
         ``finish(folder)`` draws into the temporary folder before it is moved into place (figures,
-        renderings, report: see :func:`_write_folder`).
+        renderings, report: see :func:`write_folder`).
     extra : dict, optional
         More file names and their writers (the labels).
 
@@ -396,7 +396,7 @@ def write_results(result: AnalysisResult, out, *, force: bool = False, run: dict
     summary["flags"] = list(dict.fromkeys(list(input_flags) + summary["flags"]))
     if run is not None:
         summary["run"] = run
-    return _write_folder(out, {
+    return write_folder(out, {
         "cross_sections.csv": lambda p: result.tracking.cross_sections.to_csv(p, index=False, float_format="%.4f"),
         "tracks.csv": lambda p: b.tracks.to_csv(p, index=False, float_format="%.4f"),
         "quality.csv": lambda p: result.tracking.quality.to_csv(p, index=False, float_format="%.4f"),

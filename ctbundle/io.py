@@ -450,10 +450,10 @@ def _check_3d(data, name: str):
     return data
 
 
-def _open_tiff(path: Path):
+def open_tiff(path: Path):
     import tifffile
 
-    with _tiff_errors(path):
+    with tiff_errors(path):
         return tifffile.TiffFile(path)
 
 
@@ -467,7 +467,7 @@ class _Collect(logging.Handler):
 
 
 @contextlib.contextmanager
-def _tiff_errors(path: Path, found: Findings | None = None):
+def tiff_errors(path: Path, found: Findings | None = None):
     """Turn tifffile's and struct's complaints about a broken file into one line naming it; what tifffile
     logs on the way (an invalid page offset, odd metadata) is kept off the terminal and, if the file is
     read after all, joins ``found`` (named by the file)."""
@@ -491,7 +491,7 @@ def _tiff_errors(path: Path, found: Findings | None = None):
         log.propagate = propagate
 
 
-def _tiff_series(tif, path: Path):
+def tiff_series(tif, path: Path):
     """The first image series of a TIFF as (series, stack shape, is_rgb)."""
     if not tif.series:
         raise ValueError(f"{path}: the TIFF contains no image data")
@@ -579,7 +579,7 @@ def _placeholder_resolution(path, xres, yres, unit_mm, found: Findings) -> None:
                   "voxel_size_doubtful")
 
 
-def _tiff_voxel_size(tif, path: Path, found: Findings):
+def tiff_voxel_size(tif, path: Path, found: Findings):
     """Voxel size (dz, dy, dx) in mm from OME, ImageJ or resolution tags, or None."""
     if tif.is_ome and tif.ome_metadata:
         vs = _ome_voxel_size(tif.ome_metadata)
@@ -632,11 +632,11 @@ def _ome_voxel_size(xml: str):
 def _read_tiff(path: Path, found: Findings):
     import tifffile
 
-    with _tiff_errors(path, found), _open_tiff(path) as tif:
-        series, shape = _tiff_series(tif, path)
+    with tiff_errors(path, found), open_tiff(path) as tif:
+        series, shape = tiff_series(tif, path)
         _check_tiff_complete(tif, series, path)
         _check_tiff_declared(tif, series, shape, path)
-        voxel_size, source = _tiff_voxel_size(tif, path, found)
+        voxel_size, source = tiff_voxel_size(tif, path, found)
         if len(shape) != 3:
             return np.empty(shape, series.dtype), voxel_size, source, "in memory"
         if series.dataoffset is not None:
@@ -694,11 +694,11 @@ def _read_tiff_files(files: list[Path], name: str, found: Findings):
     first_dtype = None
     voxel_size, source = None, ""
     for k, f in enumerate(files):
-        with _open_tiff(f) as tif, _tiff_errors(f):
-            series, shape = _tiff_series(tif, f)
+        with open_tiff(f) as tif, tiff_errors(f):
+            series, shape = tiff_series(tif, f)
             if k == 0:
                 first_dtype = series.dtype
-                voxel_size, source = _tiff_voxel_size(tif, f, found)
+                voxel_size, source = tiff_voxel_size(tif, f, found)
                 if len(shape) != 2:
                     raise ValueError(f"{f}: a slice file must hold one 2D image, found shape {shape}")
             _check_tiff_complete(tif, series, f)

@@ -632,7 +632,7 @@ def phi_bound_pair(r, d):
         return math.pi / 4.0
 
     def gap(omega):
-        return _helix_gap(r, math.pi, omega) - d
+        return helix_gap(r, math.pi, omega) - d
 
     hi = 1.0 / r
     while gap(hi) > 0:
@@ -640,7 +640,7 @@ def phi_bound_pair(r, d):
     return math.atan(optimize.brentq(gap, 1e-9, hi, xtol=1e-12) * r)
 
 
-def _helix_gap(r: float, delta: float, omega: float) -> float:
+def helix_gap(r: float, delta: float, omega: float) -> float:
     """Shortest distance between two helices of radius r, twist rate omega, phase delta apart (mm)."""
     if omega <= 0:
         return 2.0 * r * np.sin(delta / 2.0)

@@ -67,10 +67,10 @@ from scipy.spatial import cKDTree
 from . import _kernels
 from ._findings import issue
 from .columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
-from .segment import SegmentationPlan, _denoise, _robust_sigma
-from .track.quality import _close_gaps, _poor_fit, _ranges, _track_ends
+from .segment import SegmentationPlan, denoise_slice, robust_sigma
+from .track.quality import close_gaps, poor_fit_runs, slice_ranges, track_ends
 from .track.result import TrackingResult
-from .track.sections import _linear_fit
+from .track.sections import linear_fit
 
 __all__ = ["track_packing", "plan_packing", "detect_centres", "link_centres", "fibre_direction"]
 
@@ -296,7 +296,7 @@ def _central_window(shape, margin: int, size: int = _FIT_WINDOW):
 
 def _levels(model, intensity) -> tuple[float, float]:
     """(background, contrast) of ``intensity = background + contrast * model`` by least squares."""
-    background, contrast = _linear_fit(np.asarray(model, np.float64), np.asarray(intensity, np.float64)[:, None])[:, 0]
+    background, contrast = linear_fit(np.asarray(model, np.float64), np.asarray(intensity, np.float64)[:, None])[:, 0]
     return float(background), float(contrast)
 
 
@@ -321,7 +321,7 @@ def _fitted_diameter(volume, picks, centres, spacing_px, denoise, sigma_px, spac
     h = math.sqrt(spacing_yx[0] * spacing_yx[1])
     slices = []
     for k, pts_k in zip(picks, centres):
-        image = _denoise(volume[int(k)], denoise, sigma_px)
+        image = denoise_slice(volume[int(k)], denoise, sigma_px)
         rows, cols = _central_window(image.shape, band)
         if rows.stop - rows.start < 4 or cols.stop - cols.start < 4 or not len(pts_k):
             continue
@@ -507,7 +507,7 @@ def _line_at(track: dict, z: float, head: bool) -> np.ndarray:
     yx = np.column_stack([track["ys"][part], track["xs"][part]])
     if len(zs) < 3:
         return yx[0] if head else yx[-1]
-    intercept, slope = _linear_fit(zs, yx)
+    intercept, slope = linear_fit(zs, yx)
     return intercept + slope * z
 
 
@@ -606,14 +606,14 @@ def _slice_noise(volume, plan: SegmentationPlan, n_pairs: int = 8, lag: int = 2)
         return plan.noise * (plan.foreground - plan.background)
     picks = np.unique(np.linspace(0, nz - 1 - lag, min(nz - lag, n_pairs)).round().astype(int))
     return _noise_between(volume, picks, lag,
-                          lambda image: _denoise(image[y0:y1, x0:x1], plan.denoise, plan.sigma_px))
+                          lambda image: denoise_slice(image[y0:y1, x0:x1], plan.denoise, plan.sigma_px))
 
 
 def _noise_between(volume, picks, lag, prepare) -> float:
     """The robust deviation of ``prepare(slice k) - prepare(slice k + lag)`` over ``picks``, over sqrt 2:
     the noise of one prepared slice where the structure barely changes over ``lag`` slices."""
     diffs = [(prepare(volume[int(k)]) - prepare(volume[int(k) + lag])).ravel() for k in picks]
-    return _robust_sigma(np.concatenate(diffs)) / math.sqrt(2)
+    return robust_sigma(np.concatenate(diffs)) / math.sqrt(2)
 
 
 def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, noise: float):
@@ -647,7 +647,7 @@ def _residuals(volume, plan: SegmentationPlan, tracks: pd.DataFrame, spacing, no
 
     def slice_data(z):
         """The compared pixels' denoised intensities and the slice's sections (ids, centres, slopes)."""
-        intensity = _denoise(volume[z][y0:y1, x0:x1], plan.denoise, plan.sigma_px).ravel()[inner]
+        intensity = denoise_slice(volume[z][y0:y1, x0:x1], plan.denoise, plan.sigma_px).ravel()[inner]
         t = by_z.get(z)
         if t is None or not len(t):
             return intensity.astype(np.float64), np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2))
@@ -737,7 +737,7 @@ def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, th
     d_px = plan.diameter_px
     centres = detect_centres(volume, plan, slope, progress=progress)
     linked = link_centres(centres, d_px)
-    tracks, quality = _close_gaps(linked.assign(area=np.nan, major=np.nan, minor=np.nan, tilt_deg=np.nan)
+    tracks, quality = close_gaps(linked.assign(area=np.nan, major=np.nan, minor=np.nan, tilt_deg=np.nan)
                                   [linked.filament >= 0])
     # each track's local slope (px per slice) from a centred difference of its smoothed path
     tracks = tracks.sort_values(["filament", "z"], ignore_index=True)
@@ -756,7 +756,7 @@ def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, th
     by_filament = tracks.groupby("filament").residual
     quality["residual_median"] = quality.filament.map(by_filament.median()).to_numpy(float)
     quality["residual_max"] = quality.filament.map(by_filament.max()).to_numpy(float)
-    quality = _track_ends(quality, tracks, (0, nz - 1), [], (ny, nx), d_px)
+    quality = track_ends(quality, tracks, (0, nz - 1), [], (ny, nx), d_px)
     short = int((linked.filament < 0).sum())
     if short:
         flags.append("unexplained_blobs")
@@ -773,11 +773,11 @@ def track_packing(volume, voxel_size_mm, *, diameter_mm: float | None = None, th
                      f"diameter inside the image: " + ", ".join(f"{int(f)} ({100 * m:.0f}%)"
                                                                 for f, m in poor["mean"].items()))
     slices["blank"] = False
-    slices["poor_fit"] = _poor_fit(slices)
+    slices["poor_fit"] = poor_fit_runs(slices)
     bad = slices[slices.poor_fit]
     if len(bad):
         flags.append("model_residual")
-        found.append(f"the tracked sections do not explain {len(bad)} slices ({_ranges(bad.z.to_numpy())}; "
+        found.append(f"the tracked sections do not explain {len(bad)} slices ({slice_ranges(bad.z.to_numpy())}; "
                      f"residual up to {bad.residual.max():.1f} noise deviations); see slices.csv")
     lost = quality[(quality.end_low == "lost") | (quality.end_high == "lost")]
     if len(lost):
@@ -824,7 +824,7 @@ def _section_areas(volume, plan, linked):
     area = np.zeros(len(linked))
     mass = np.zeros(len(linked))
     for z, rows in linked.groupby("z"):
-        smooth = _denoise(volume[int(z)][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
+        smooth = denoise_slice(volume[int(z)][y0:y1, x0:x1], plan.denoise, plan.sigma_px)
         occ = np.clip((smooth - plan.background) / (plan.foreground - plan.background), 0, 1)
         above = smooth > plan.threshold
         cy = np.round(rows.y.to_numpy()).astype(int)[:, None] + oy[None, :] - y0

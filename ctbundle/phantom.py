@@ -356,7 +356,7 @@ def _plain(value):
 
 # --------------------------------------------------------------------------- frame
 
-def _tilt_rotation(tilt: float, azimuth: float) -> np.ndarray:
+def tilt_rotation(tilt: float, azimuth: float) -> np.ndarray:
     """Rotation (in (z, y, x) components) taking the z axis to the tilted twist axis."""
     axis = np.array([np.cos(tilt), np.sin(tilt) * np.sin(azimuth), np.sin(tilt) * np.cos(azimuth)])
     if tilt == 0:
@@ -503,7 +503,7 @@ def _scanner_frame(params: PhantomParams, lines, fov) -> _Frame:
     large enough for the filaments in view, shrunk by ``crop_fraction``)."""
     dz, dy, dx = params.voxel_size
     d = params.diameter_mm
-    R = _tilt_rotation(np.radians(params.tilt_deg), np.radians(params.tilt_azimuth_deg))
+    R = tilt_rotation(np.radians(params.tilt_deg), np.radians(params.tilt_azimuth_deg))
     axis_dir = R @ np.array([1.0, 0.0, 0.0])
     nz = int(round((fov[1] - fov[0]) * axis_dir[0] / dz)) + 1
     world = [p @ R.T for p in lines.points]  # (s, y', x') -> tilted (z, y, x), origin at the bundle centre

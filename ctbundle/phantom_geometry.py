@@ -43,7 +43,7 @@ from scipy import optimize
 from scipy.spatial import cKDTree
 
 from ._separation import closest_surfaces, push_apart_helices, relax_fanouts
-from .model import _helix_gap, contact_angle, hyperboloid_length
+from .model import helix_gap, contact_angle, hyperboloid_length
 
 __all__ = [
     "hyperboloid_length",
@@ -72,11 +72,11 @@ def ring_radius(n: int, d: float, omega: float) -> float:
     """
     delta = 2.0 * np.pi / n
     lo, hi = 1e-6, n * d
-    if _helix_gap(hi, delta, omega) < d:
+    if helix_gap(hi, delta, omega) < d:
         # neighbours one turn apart along the axis collide: the ring would have to be flatter
         raise _RingTooTwisted(f"no ring of {n} filaments of diameter {d} mm can twist at {omega:.3g} rad/mm; "
                               f"use the disordered packing")
-    return float(optimize.brentq(lambda r: _helix_gap(r, delta, omega) - d, lo, hi, xtol=1e-10))
+    return float(optimize.brentq(lambda r: helix_gap(r, delta, omega) - d, lo, hi, xtol=1e-10))
 
 
 def _required_separation(pos: np.ndarray, d: float, omega: float) -> np.ndarray:

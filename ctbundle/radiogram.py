@@ -150,7 +150,7 @@ def read_radiogram(path, *, pixel_size=None) -> Radiogram:
     >>> rad.data.shape == image.shape, rad.pixel_size_mm
     (True, (0.5, 0.5))
     """
-    from .io import _open_tiff, _tiff_errors, _tiff_series, _tiff_voxel_size
+    from .io import open_tiff, tiff_errors, tiff_series, tiff_voxel_size
 
     path = Path(path)
     if not path.is_file():
@@ -163,10 +163,10 @@ def read_radiogram(path, *, pixel_size=None) -> Radiogram:
             raise ValueError(f"{path}: is not a readable .npy file ({exc})") from None
         size = None
     else:
-        with _open_tiff(path) as tif, _tiff_errors(path):
-            series, shape = _tiff_series(tif, path)
+        with open_tiff(path) as tif, tiff_errors(path):
+            series, shape = tiff_series(tif, path)
             data = series.asarray().reshape(shape)
-            size, source = _tiff_voxel_size(tif, path, Findings())  # a 2D image has no z spacing to miss
+            size, source = tiff_voxel_size(tif, path, Findings())  # a 2D image has no z spacing to miss
             size = None if size is None else (size[1], size[2])  # (dy, dx) of one page: rows, columns
             source = source.replace(" (dz assumed equal to dx)", "")
     if data.ndim != 2:
@@ -742,7 +742,7 @@ def write_results(measurement: RadiogramMeasurement, out, *, force: bool = False
     """``radiogram.json`` (:meth:`RadiogramMeasurement.summary` and ``inputs``), ``silhouette.csv`` and,
     with ``image``, ``radiogram.png`` (the image with its edges and the fitted model) into the folder
     ``out``, written beside it and moved into place whole."""
-    from .analyze import _write_folder
+    from .analyze import write_folder
 
     def summary(path):
         path.write_text(_json.dumps({**measurement.summary(), "inputs": inputs or {}}, indent=1) + "\n")
@@ -751,7 +751,7 @@ def write_results(measurement: RadiogramMeasurement, out, *, force: bool = False
                "silhouette.csv": lambda path: measurement.silhouette.to_csv(path, index=False, float_format="%.4f")}
     if image is not None:
         writers["radiogram.png"] = lambda path: _draw(measurement, image, path)
-    return _write_folder(out, writers, force)
+    return write_folder(out, writers, force)
 
 
 def _draw(m: RadiogramMeasurement, image: np.ndarray, path: Path) -> None:

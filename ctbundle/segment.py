@@ -148,7 +148,7 @@ class SliceBlobs:
         return self.halo_coords[s:e], self.halo_weights[s:e]
 
 
-def _denoise(image: np.ndarray, method: str, sigma_px: float) -> np.ndarray:
+def denoise_slice(image: np.ndarray, method: str, sigma_px: float) -> np.ndarray:
     image = np.asarray(image, dtype=np.float32)
     if method == "gaussian" and sigma_px > 0:
         return ndimage.gaussian_filter(image, sigma_px, mode="nearest")
@@ -230,7 +230,7 @@ def segment_slice(image: np.ndarray, z: int, plan: SegmentationPlan) -> SliceBlo
                          f"replace them (for example with the background level) before tracking")
     if _is_blank(crop, plan.foreground - plan.background):
         return _blank_slice(z)
-    smooth = _denoise(crop, plan.denoise, plan.sigma_px)
+    smooth = denoise_slice(crop, plan.denoise, plan.sigma_px)
     if plan.rings is not None:
         smooth -= plan.rings[y0:y1, x0:x1]
     labels, n = _foreground(smooth, plan.threshold, plan.min_area_px)
@@ -370,11 +370,11 @@ def _sure_level(sample, smooth, step):
     otsu = float(threshold_otsu(sample))
     low, high = sample[sample <= otsu], sample[sample > otsu]
     if 0.2 <= len(high) / len(sample) <= 0.95:
-        spread = math.sqrt(0.5 * (_robust_sigma(low) ** 2 + _robust_sigma(high) ** 2))
+        spread = math.sqrt(0.5 * (robust_sigma(low) ** 2 + robust_sigma(high) ** 2))
         if np.median(high) - np.median(low) > 6.0 * max(spread, 1e-12 * max(1.0, abs(otsu))):
             return otsu, otsu
     median = float(np.median(sample))
-    sigma = max(_robust_sigma(sample), 1e-12 * max(1.0, abs(median)))
+    sigma = max(robust_sigma(sample), 1e-12 * max(1.0, abs(median)))
     bright = float(np.median([np.percentile(sm[::step, ::step], 99.9) for sm in smooth]))
     if np.mean(sample < median - 5.0 * sigma) > 0.05 and bright < median + 5.0 * sigma:
         # a crop inside a dense packing: filament is the majority, the background the dark minority;
@@ -397,7 +397,7 @@ def _refuse_inverted(sample, smooth) -> None:
     from skimage.measure import regionprops
 
     median = float(np.median(sample))
-    sigma = max(_robust_sigma(sample), 1e-12 * max(1.0, abs(median)))
+    sigma = max(robust_sigma(sample), 1e-12 * max(1.0, abs(median)))
     dark = float(np.mean(sample < median - 5.0 * sigma))
     if dark < 0.01 or np.mean(sample > median + 5.0 * sigma) > 0.001:
         return
@@ -454,7 +454,7 @@ def _refuse_lying(lying) -> None:
                      f"that the twist axis is z (Fiji: Image > Stacks > Reslice; numpy: volume.transpose{order})")
 
 
-def _robust_sigma(values) -> float:
+def robust_sigma(values) -> float:
     """1.4826 times the median absolute deviation: the standard deviation of Gaussian noise."""
     return 1.4826 * float(np.median(np.abs(values - np.median(values)))) if len(values) else 0.0
 
@@ -495,7 +495,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     nz, ny, nx = volume.shape
     _, dy, dx = voxel_size_mm
     picks = np.unique(np.linspace(0, nz - 1, min(nz, n_samples)).round().astype(int))
-    smooth = [_denoise(volume[int(k)], denoise, sigma_px) for k in picks]
+    smooth = [denoise_slice(volume[int(k)], denoise, sigma_px) for k in picks]
     if not all(np.isfinite(sm).all() for sm in smooth):
         raise ValueError("the volume holds NaN or infinite values; replace them before segmenting")
     spreads = np.array([np.ptp(sm) for sm in smooth])
@@ -548,7 +548,7 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
         raise ValueError(f"the threshold {level:.6g} leaves no background or no filament; give another threshold")
     background, foreground = float(np.median(below)), float(np.median(above))
     # the noise of the denoised image in occupancy units, from the background's robust spread
-    noise = _robust_sigma(below) / max(foreground - background, 1e-12)
+    noise = robust_sigma(below) / max(foreground - background, 1e-12)
     rings = _ring_profile(smooth, clamp, level, background)
     if rings is not None:
         smooth = [sm - rings for sm in smooth]

@@ -376,10 +376,10 @@ def _remove_stale(out: Path, labels) -> None:
     into place when complete), matched by the label's exact name. A pattern made of the label would also
     match another scan's folder (``n04.*`` matched ``n04.v2``, and ``[ab]`` or ``*`` in a label match others)
     or a scan another series is writing."""
-    from .analyze import _remove_stale_partials
+    from .analyze import remove_stale_partials
 
     for label in labels:
-        _remove_stale_partials(out / "scans" / label)
+        remove_stale_partials(out / "scans" / label)
 
 
 def _previous_status(out: Path) -> dict:

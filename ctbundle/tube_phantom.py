@@ -49,7 +49,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ._separation import closest_surfaces, helix_gaps, push_apart_helices, relax_fanouts
-from .phantom import _tilt_rotation  # the scanner frame: the same for both generators
+from .phantom import tilt_rotation  # the scanner frame: the same for both generators
 
 __all__ = ["TubePhantomParams", "TubeTruth", "make_tube_phantom", "tight_packing"]
 
@@ -320,7 +320,7 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     hb = np.full((n, 2), p.bundle_length_mm / 2)
     lines = relax_fanouts(_centrelines(p, pos, omega, amp, phase, ds=0.03), contact, (z_lo, z_hi), p.length_mm / 2, hb)
 
-    R = _tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
+    R = tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
     nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
     if p.fov_radius_mm is not None:
         half = p.fov_radius_mm

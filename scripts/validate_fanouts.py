@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ctbundle import PhantomTruth, analyze_volume, read_volume  # noqa: E402
-from ctbundle.phantom import _tilt_rotation  # noqa: E402
+from ctbundle.phantom import tilt_rotation  # noqa: E402
 from ctbundle.validate import draw_case, truth_fanout_alphas  # noqa: E402
 
 SAMPLES = [("n02_theta720", 2), ("n04_theta720", 4), ("n08_theta720", 8), ("n16_theta120", 16), ("n16_theta720", 16)]
@@ -44,7 +44,7 @@ def _with_inclination(truth, kwargs):
     if "inclination_deg" in truth.centres:
         return truth.centres
     dz, dy, dx = truth.voxel_size_mm
-    axis = _tilt_rotation(np.radians(kwargs.get("tilt_deg", 0.0)), np.radians(kwargs.get("tilt_azimuth_deg", 0.0))) \
+    axis = tilt_rotation(np.radians(kwargs.get("tilt_deg", 0.0)), np.radians(kwargs.get("tilt_azimuth_deg", 0.0))) \
         @ np.array([1.0, 0.0, 0.0])
     parts = []
     for _, g in truth.centres.sort_values(["filament", "z"]).groupby("filament"):

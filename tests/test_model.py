@@ -98,12 +98,12 @@ def test_phi_bound_for_a_pair():
     # the exact bound of two touching helices at r = d/2 is 45 deg: beyond it they overlap off the cross-section
     assert math.degrees(m.phi_bound_pair(d / 2, d)) == pytest.approx(45.0)
     r = d / 2
-    assert m._helix_gap(r, math.pi, 0.99 / r) == pytest.approx(d, abs=1e-9)
-    assert m._helix_gap(r, math.pi, 1.10 / r) < d - 1e-4
+    assert m.helix_gap(r, math.pi, 0.99 / r) == pytest.approx(d, abs=1e-9)
+    assert m.helix_gap(r, math.pi, 1.10 / r) < d - 1e-4
     # farther apart they can twist more, and the bound is where the gap closes
     wide = m.phi_bound_pair(0.6 * d, d)
     assert wide > math.pi / 4
-    assert m._helix_gap(0.6 * d, math.pi, math.tan(wide) / (0.6 * d)) == pytest.approx(d, abs=1e-6)
+    assert m.helix_gap(0.6 * d, math.pi, math.tan(wide) / (0.6 * d)) == pytest.approx(d, abs=1e-6)
 
 
 def test_eq2_and_eq9_agree_with_the_phantoms_truth():

@@ -51,7 +51,7 @@ the positions predicted from the slices already tracked as markers instead:
    (:func:`~ctbundle.track.sections._centreline_correction`).
 8. **Say when unsure** (:mod:`~ctbundle.track.quality`): every slice is compared with the model of its tracked
    sections (:meth:`~ctbundle.track.tracker._Tracker._residual`: ``slices``, flag ``model_residual``),
-   and each track's ends are classified (:func:`~ctbundle.track.quality._track_ends`: ``volume``,
+   and each track's ends are classified (:func:`~ctbundle.track.quality.track_ends`: ``volume``,
    ``clamp``, ``left_field_of_view`` or ``lost``), its detections counted over
    every slice where it must be (flags ``filaments_lost``, ``tracks_incomplete``).
 

@@ -1,8 +1,8 @@
 """Say when unsure: gap closing, each track's ends and coverage, the slices the model does not explain (stage 8).
 
-:func:`_close_gaps` makes one row per filament and slice, interpolating where a filament was
-missed; :func:`_track_ends` says why each track ends (``volume``, ``clamp``,
-``left_field_of_view``, ``lost``) and counts its detections where it must exist; :func:`_poor_fit`
+:func:`close_gaps` makes one row per filament and slice, interpolating where a filament was
+missed; :func:`track_ends` says why each track ends (``volume``, ``clamp``,
+``left_field_of_view``, ``lost``) and counts its detections where it must exist; :func:`poor_fit_runs`
 marks the runs of slices whose tracked sections leave the data unexplained (flag ``model_residual``).
 """
 
@@ -16,12 +16,12 @@ import pandas as pd
 from ..columns import QUALITY_COLUMNS, TRACK_SECTION_COLUMNS
 
 # slices whose tracked sections leave more than this many noise deviations (RMS) unexplained, in runs of
-# POOR_FIT_RUN or more, are flagged ``model_residual`` (see _poor_fit)
+# POOR_FIT_RUN or more, are flagged ``model_residual`` (see poor_fit_runs)
 RESIDUAL_LEVEL = 5.0
 POOR_FIT_RUN = 3
 
 
-def _poor_fit(slices: pd.DataFrame) -> np.ndarray:
+def poor_fit_runs(slices: pd.DataFrame) -> np.ndarray:
     """Slices in runs of at least ``POOR_FIT_RUN`` where the tracked sections leave three quarters of
     a section of filament uncovered (a lost filament leaves a whole one), or put a section off the
     filaments, or leave an RMS residual above ``RESIDUAL_LEVEL`` noise deviations. Single slices
@@ -41,17 +41,21 @@ def _poor_fit(slices: pd.DataFrame) -> np.ndarray:
     return keep
 
 
-def _ranges(zs) -> str:
-    """Slice numbers as runs: ``3-7, 12, 20-21``."""
+def slice_runs(zs) -> tuple[tuple[int, int], ...]:
+    """Slice numbers as runs (first, last), inclusive."""
     zs = np.unique(np.asarray(zs, int))
     if not len(zs):
-        return ""
+        return ()
     breaks = np.flatnonzero(np.diff(zs) > 1)
-    runs = zip(np.r_[zs[0], zs[breaks + 1]], np.r_[zs[breaks], zs[-1]])
-    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
+    return tuple((int(a), int(b)) for a, b in zip(np.r_[zs[0], zs[breaks + 1]], np.r_[zs[breaks], zs[-1]]))
 
 
-def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px,
+def slice_ranges(zs) -> str:
+    """Slice numbers as runs: ``3-7, 12, 20-21``."""
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in slice_runs(zs))
+
+
+def track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, shape_yx, d_px,
                 blank=()) -> pd.DataFrame:
     """Why each track ends at each end, and its detections over every slice where it must exist.
 
@@ -92,7 +96,7 @@ def _track_ends(quality: pd.DataFrame, tracks: pd.DataFrame, tracked, excluded, 
     return q[[c for c in QUALITY_COLUMNS if c in q]]
 
 
-def _close_gaps(cross: pd.DataFrame, blank=()) -> tuple[pd.DataFrame, pd.DataFrame]:
+def close_gaps(cross: pd.DataFrame, blank=()) -> tuple[pd.DataFrame, pd.DataFrame]:
     """One row per filament and slice between its first and last detection; gaps interpolated, but no row in
     the ``blank`` slices (nothing was measured there: a position would be invented)."""
     tracks, quality = [], []

@@ -23,7 +23,7 @@ _LLOYD_ITERATIONS = 5
 _MIN_SEPARATION = 0.7    # diameters: fitted centres in one blob are kept at least this far apart
 
 
-def _linear_fit(t: np.ndarray, values: np.ndarray) -> np.ndarray:
+def linear_fit(t: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Least-squares straight lines ``values ~ a + b t`` for every column: returns rows (a, b)."""
     tm = t.mean()
     dt = t - tm

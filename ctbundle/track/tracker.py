@@ -21,7 +21,7 @@ from scipy.optimize import linear_sum_assignment
 from .. import _kernels
 from ..segment import SegmentationPlan, SliceBlobs
 from .repair import _parallel_pairs
-from .sections import (_MIN_SEPARATION, _cell_row, _cell_rows, _centroid, _fit_union, _inside_fraction, _linear_fit,
+from .sections import (_MIN_SEPARATION, _cell_row, _cell_rows, _centroid, _fit_union, _inside_fraction, linear_fit,
                        _measured_metric, _metrics_of, _partition, _single_like, _slopes_of)
 from .twist import helix_slopes
 
@@ -290,7 +290,7 @@ class _Tracker:
         cs = np.array([k[1] for k in known])
         if len(known) < 3:
             return cs[-1], np.zeros(2)
-        coef = _linear_fit(zs - z, cs)
+        coef = linear_fit(zs - z, cs)
         return coef[0], coef[1]
 
     def _record_centre(self, z):
@@ -376,13 +376,13 @@ class _Tracker:
         r = np.hypot(rel[:, 0], rel[:, 1])
         t = zs - z
         _, centre_velocity = self._centre_at(z)
-        coef = _linear_fit(t, pts)
+        coef = linear_fit(t, pts)
         line = (coef[0], coef[1], float(np.hypot(*(coef[0] - centre))), 0.0)
         line_sse = float(np.sum((coef[0] + t[:, None] * coef[1] - pts) ** 2))
         best, best_sse = line, line_sse
         if len(zs) >= 3 and r.min() > float(self._polar_share(zs[:1], z)[0]) * self.d_px:
             psi = np.unwrap(np.arctan2(rel[:, 0], rel[:, 1]))
-            (r0, r1), (p0, p1) = _linear_fit(t, np.column_stack([r, psi])).T
+            (r0, r1), (p0, p1) = linear_fit(t, np.column_stack([r, psi])).T
             rr, pp = r0 + r1 * t, p0 + p1 * t
             polar_sse = float(np.sum((cs + np.column_stack([rr * np.sin(pp), rr * np.cos(pp)]) - pts) ** 2))
             if polar_sse < line_sse:

@@ -17,7 +17,7 @@ import pandas as pd
 from .._findings import issue
 from ..columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
 from ..segment import NothingBrighter, iter_segmented, plan_segmentation
-from .quality import _close_gaps, _poor_fit, _ranges, _track_ends
+from .quality import close_gaps, poor_fit_runs, slice_ranges, slice_runs, track_ends
 from .repair import _ambiguous_runs, _crowded_runs, _repair_swaps
 from .result import TrackingResult
 from .sections import _MIN_SEPARATION, _cell_row, _cell_rows, _centreline_correction, _metrics_of, _partition
@@ -455,7 +455,7 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, blan
     measured = cross.loc[cross.filament >= 0, ["z", "filament", "y", "x"]].drop_duplicates(["filament", "z"])
     measured["interpolated"] = False
     cross = _centreline_correction(cross, spacing, tracker.d_mm)
-    tracks, quality = _close_gaps(cross[cross.filament >= 0], blank)
+    tracks, quality = close_gaps(cross[cross.filament >= 0], blank)
     tracks["residual"] = np.array([tracker.filament_residual.get((int(f), int(z)), np.nan)
                                    for f, z in zip(tracks.filament, tracks.z)], float)
     by_filament = tracks.groupby("filament").residual
@@ -489,7 +489,7 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, blan
         clamped[z0:z1 + 1] = True
     clamped[blank] = True
     open_slices = np.flatnonzero(~clamped)  # where a filament must be tracked (a pass may stop short of it)
-    quality = _track_ends(quality, tracks, (int(open_slices[0]), int(open_slices[-1])), excluded, (ny, nx), d_px,
+    quality = track_ends(quality, tracks, (int(open_slices[0]), int(open_slices[-1])), excluded, (ny, nx), d_px,
                           blank)
     poor = quality[quality.coverage < 0.95]
     if len(poor):
@@ -497,11 +497,11 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, blan
         found.append("filaments detected in less than 95% of the slices where they must be (tracked slices, "
                      "in the field of view): " + ", ".join(f"{int(r.filament)} ({100 * r.coverage:.0f}%)"
                                                            for r in poor.itertuples()))
-    slices["poor_fit"] = _poor_fit(slices)
+    slices["poor_fit"] = poor_fit_runs(slices)
     bad = slices[slices.poor_fit & ~slices.blank]  # blank slices have their own finding (_with_blank)
     if len(bad):
         flags.append("model_residual")
-        found.append(f"the tracked sections do not explain {len(bad)} slices ({_ranges(bad.z.to_numpy())}; "
+        found.append(f"the tracked sections do not explain {len(bad)} slices ({slice_ranges(bad.z.to_numpy())}; "
                      f"residual up to {bad.residual.max():.1f} noise deviations, up to "
                      f"{bad.unexplained.max():.1f} sections' worth of filament uncovered, up to "
                      f"{int(bad.unsupported.max())} sections off the filaments): filaments may be lost, "
@@ -517,19 +517,10 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, blan
                          f"{int(r.filament)} (slices {int(r.z_first)}-{int(r.z_last)})" for r in lost.itertuples())
                          or "none, but filaments are missing"))
     return TrackingResult(cross_sections=cross, tracks=tracks, quality=quality, n_filaments=n_filaments,
-                          start_slice=start_z, excluded=tuple(excluded), blank=_runs(blank), plan=plan,
+                          start_slice=start_z, excluded=tuple(excluded), blank=slice_runs(blank), plan=plan,
                           warnings=tuple(found),
                           flags=tuple(flags), slices=slices, worst_slice=tracker.worst_slice,
                           scan_kind=_scan_kind(tracker, quality, excluded))
-
-
-def _runs(zs) -> tuple[tuple[int, int], ...]:
-    """Slice numbers as ranges (first, last), inclusive."""
-    zs = np.unique(np.asarray(zs, int))
-    if not len(zs):
-        return ()
-    breaks = np.flatnonzero(np.diff(zs) > 1)
-    return tuple((int(a), int(b)) for a, b in zip(np.r_[zs[0], zs[breaks + 1]], np.r_[zs[breaks], zs[-1]]))
 
 
 def _with_blank(slices, blank, quality, found, flags) -> pd.DataFrame:
@@ -545,12 +536,12 @@ def _with_blank(slices, blank, quality, found, flags) -> pd.DataFrame:
     inside = blank[spanning > 0]
     outside = blank[spanning == 0]
     if len(outside):
-        found.append(f"slices {_ranges(outside)} are constant or empty beyond the tracks (a reconstruction's "
+        found.append(f"slices {slice_ranges(outside)} are constant or empty beyond the tracks (a reconstruction's "
                      f"padded ends, or slices without filaments): left out of tracking, and of the planning "
                      f"where constant")
     if len(inside):
         flags.append("blank_slices")
-        found.append(f"slices {_ranges(inside)} show nothing where the filaments are tracked on both sides (a "
+        found.append(f"slices {slice_ranges(inside)} show nothing where the filaments are tracked on both sides (a "
                      f"dropout: constant, or no section in them): left out of tracking, the tracks hold no row "
                      f"there, and every measurement is taken from the measured slices; those slices count as "
                      f"unexplained")
