@@ -515,6 +515,15 @@ INPUTS = {
     "dpi72.tif": lambda p: tifffile.imwrite(p, _n4_array(), resolution=(72, 72), resolutionunit="INCH",
                                             metadata=None, photometric="minisblack"),
     "declares_10GB.tif": lambda p: _bomb(p),
+    # inputs of that round which ctbundle reads as they are
+    "float_negative.tif": lambda p: _imagej(p, _n4_array().astype(np.float32) * 0.01 - 0.3),
+    "int16.npy": lambda p: np.save(p, _n4_array().astype(np.int16) - 1000),
+    "big_endian.npy": lambda p: np.save(p, _n4_array().astype(">u2")),
+    "z_flipped.tif": lambda p: _imagej(p, _n4_array()[::-1].copy()),
+    "n4 <b>&amp;.tif": lambda p: _imagej(p, _n4_array()),
+    "n4_θ720_ünï.tif": lambda p: _imagej(p, _n4_array()),
+    "slices_and_a_symlink_loop": lambda p: (_write_slices(p, list(_n4_array()[:60])),
+                                            (p / "slice_0060.tif").symlink_to("slice_0060.tif")),
     "results_of_track": lambda p: p.mkdir() or (p / "tracks.csv").write_text("z,filament\n"),
     "some_file.txt": lambda p: p.write_text("keep me\n"),
     "user_folder": lambda p: p.mkdir() or (p / "thesis.tex").write_text("years of work\n"),
@@ -739,6 +748,15 @@ MATRIX += [
          "72 pixels per inch", 0, ("voxel_size_doubtful",), ("summary.json",)),
     R("a header declaring 10 GB per slice", ["track", "@declares_10GB.tif", "--voxel-size", "0.1"],
       "declares 4 x 100000 x 100000 pixels"),
+    *[Case(name, ["analyze", f"@{file}", "--filaments", "4", "--no-render", *extra], "", 0, (), ("summary.json",))
+      for name, file, extra in [
+          ("a float reconstruction with values below zero", "float_negative.tif", []),
+          ("an int16 volume", "int16.npy", ["--voxel-size", "0.23"]),
+          ("a big-endian volume", "big_endian.npy", ["--voxel-size", "0.23"]),
+          ("a volume with its slices in reverse order", "z_flipped.tif", []),
+          ("markup in the file name", "n4 <b>&amp;.tif", []),
+          ("a unicode file name", "n4_θ720_ünï.tif", []),
+          ("a slice folder with a symlink loop", "slices_and_a_symlink_loop", ["--voxel-size", "0.23"])]],
 ]
 
 # a few cases as the command line really runs them, in a child process under the memory limit
@@ -753,8 +771,12 @@ def _tree(folder):
     """Every path under ``folder`` with its bytes' digest (None for a folder)."""
     import hashlib
 
-    return {p.relative_to(folder): None if p.is_dir() else hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*"))}
+    def digest(p):
+        if p.is_symlink() and not p.exists():  # a dangling or looping link: its target's name is its content
+            return "-> " + os.readlink(p)
+        return None if p.is_dir() else hashlib.sha1(p.read_bytes()).hexdigest()
+
+    return {p.relative_to(folder): digest(p) for p in sorted(folder.rglob("*"))}
 
 
 def _argv(case, folder):
@@ -813,3 +835,15 @@ def test_the_tables_do_not_depend_on_the_worker_count(tmp_path):
         assert rc == 0, stderr
         tables[workers] = {p.name: p.read_bytes() for p in sorted(out.glob("*.csv"))}
     assert len(tables[1]) >= 7 and tables[1] == tables[8]
+
+
+def test_markup_in_a_file_name_is_escaped_in_the_report(tmp_path):
+    """A file named ``n4 <b>&amp;.tif`` appears in report.html as text, never as markup or an entity."""
+    import html
+
+    path = tmp_path / "n4 <b>&amp;.tif"
+    INPUTS[path.name](path)
+    rc, _, stderr = run("analyze", path, "--filaments", "4", "--no-render", "--out", tmp_path / "out")
+    assert rc == 0, stderr
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert "<b>&amp;" not in page and html.escape("<b>&amp;") in page
