@@ -15,6 +15,7 @@ from __future__ import annotations
 import base64
 import html
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
 
@@ -45,13 +46,29 @@ def _filaments(out: Path, label: str) -> pd.DataFrame | None:
     return pd.read_csv(path) if path.is_file() else None
 
 
-def draw_all(out: Path) -> list[Path]:
-    """Every figure of :data:`FIGURES` into ``out/figures/`` and ``out/series.html``."""
-    import matplotlib
+@dataclass
+class _Series:
+    """What every sweep figure reads: the folder, the table, its finished CT scans (``done``), radiograms
+    (``sides``) and bundles, one colour per n, the energy model's curves and each bundle's filaments.csv."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    out: Path
+    table: pd.DataFrame
+    done: pd.DataFrame
+    sides: pd.DataFrame
+    bundled: pd.DataFrame
+    colours: dict
+    models: dict
+    fils: dict
+    ns: list
 
+    def panels(self):
+        """One panel per n."""
+        import matplotlib.pyplot as plt
+
+        return plt.subplots(1, max(len(self.ns), 1), figsize=(4 * max(len(self.ns), 1), 3.6), squeeze=False)
+
+
+def _series(out: Path) -> _Series:
     table = pd.read_csv(out / "series.csv")
     if "source" not in table:  # a table written before radiograms joined the series
         table["source"] = "ct"
@@ -59,44 +76,39 @@ def draw_all(out: Path) -> list[Path]:
     finished = table[table.status == "done"].sort_values(["n", "theta_deg"])
     done, sides = finished[finished.source != "radiogram"], finished[finished.source == "radiogram"]
     bundled = done[done.L_B_mm.notna()]  # phi_i and phi_f belong to a bundle (after contact)
-    colours = _colours(table.n)
-    models = _model_curves(out, done)
-    fig_dir = out / "figures"
-    fig_dir.mkdir(exist_ok=True)
-    written = []
+    return _Series(out=out, table=table, done=done, sides=sides, bundled=bundled, colours=_colours(table.n),
+                   models=_model_curves(out, done),
+                   fils={label: _filaments(out, label) for label in bundled.label},  # each read once
+                   ns=sorted(done.n.unique()))
 
-    def save(fig, name):
-        path = fig_dir / name
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        written.append(path)
 
-    # R_g, R_min, R_max against theta
+def _radii_vs_theta(s: _Series):
+    """R_g, R_min, R_max against theta."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6, 4))
-    for n, g in done.groupby("n"):
-        c = colours[n]
+    for n, g in s.done.groupby("n"):
+        c = s.colours[n]
         ax.plot(g.theta_deg, g.R_g_mm, "o-", color=c, label=f"n = {n}: R_g")
         ax.fill_between(g.theta_deg, g.R_min_mm, g.R_max_mm, color=c, alpha=0.2, lw=0)
         ax.plot(g.theta_deg, g.R_max_mm, "^", color=c, ms=4)
         ax.plot(g.theta_deg, g.R_min_mm, "v", color=c, ms=4)
     ax.set(xlabel="theta (deg)", ylabel="radius (mm)", title="R_g (line), R_max (^), R_min (v)")
     ax.legend(fontsize=7)
-    save(fig, "radii_vs_theta.png")
+    return fig
 
-    ns = sorted(done.n.unique())
-    fils = {label: _filaments(out, label) for label in bundled.label}  # each scan's filaments.csv, read once
 
-    def panels():  # one panel per n
-        return plt.subplots(1, max(len(ns), 1), figsize=(4 * max(len(ns), 1), 3.6), squeeze=False)
+def _phi_vs_r(s: _Series):
+    """phi_i against r_i, with Eq. (2)."""
+    import matplotlib
 
-    # phi_i against r_i, with Eq. (2)
-    fig, axes = panels()
+    fig, axes = s.panels()
     cmap = matplotlib.colormaps["plasma"]
-    thetas = done.theta_deg.to_numpy(float)
+    thetas = s.done.theta_deg.to_numpy(float)
     span = (thetas.min(), thetas.max()) if len(thetas) else (0.0, 1.0)
-    for ax, n in zip(axes[0], ns):
-        for scan in bundled[bundled.n == n].itertuples():
-            fil = fils[scan.label]
+    for ax, n in zip(axes[0], s.ns):
+        for scan in s.bundled[s.bundled.n == n].itertuples():
+            fil = s.fils[scan.label]
             if fil is None or not fil.phi_deg.notna().any():
                 continue
             c = cmap(0.85 * (scan.theta_deg - span[0]) / max(span[1] - span[0], 1e-9))
@@ -108,50 +120,60 @@ def draw_all(out: Path) -> list[Path]:
                 ax.plot(r, np.degrees(np.arctan(omega * r)), ":", color=c)
         ax.set(xlabel="r_i (mm)", ylabel="phi_i (deg)", title=f"n = {n}")
         ax.legend(fontsize=7)
-    save(fig, "phi_vs_r.png")
+    return fig
 
-    # measured against Eq. (2)
+
+def _phi_vs_eq2(s: _Series):
+    """Measured phi_i against Eq. (2), every scan."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     top = 1.0
-    for scan in bundled.itertuples():
-        fil = fils[scan.label]
+    for scan in s.bundled.itertuples():
+        fil = s.fils[scan.label]
         if fil is None or "phi_predicted_deg" not in fil or not fil.phi_predicted_deg.notna().any():
             continue
-        ax.plot(fil.phi_predicted_deg, fil.phi_deg, "o", ms=3, color=colours[scan.n])
+        ax.plot(fil.phi_predicted_deg, fil.phi_deg, "o", ms=3, color=s.colours[scan.n])
         top = max(top, float(np.nanmax(fil[["phi_deg", "phi_predicted_deg"]].to_numpy())))
     ax.plot([0, top], [0, top], "k--", lw=1)
-    for n, c in colours.items():
+    for n, c in s.colours.items():
         ax.plot([], [], "o", color=c, label=f"n = {n}")
     ax.set(xlabel="phi_i from Eq. (2) (deg)", ylabel="measured phi_i (deg)")
     ax.legend(fontsize=7)
-    save(fig, "phi_vs_eq2.png")
+    return fig
 
-    # alpha_f and phi_f against theta
-    fig, axes = panels()
-    for ax, n in zip(axes[0], ns):
-        g = done[done.n == n]
+
+def _alpha_phi_vs_theta(s: _Series):
+    """alpha_f and phi_f against theta, their ranges shaded."""
+    fig, axes = s.panels()
+    for ax, n in zip(axes[0], s.ns):
+        g = s.done[s.done.n == n]
         ax.plot(g.theta_deg, g.alpha_f_deg, "s-", color="tab:blue", label="alpha_f")
         ax.fill_between(g.theta_deg, g.alpha_f_deg - g.alpha_f_spread_deg, g.alpha_f_deg + g.alpha_f_spread_deg,
                         color="tab:blue", alpha=0.2, lw=0)
-        b = bundled[bundled.n == n]
+        b = s.bundled[s.bundled.n == n]
         ax.plot(b.theta_deg, b.phi_mean_deg, "o-", color="m", label="phi_f")
         ax.fill_between(b.theta_deg, b.phi_min_deg, b.phi_max_deg, color="m", alpha=0.2, lw=0)
         ax.set(xlabel="theta (deg)", ylabel="inclination (deg)", title=f"n = {n}")
         ax.legend(fontsize=7)
-    save(fig, "alpha_phi_vs_theta.png")
+    return fig
 
-    # L, L_B and R_B / d against theta (Fig. 3), with the energy model
+
+def _lengths_vs_theta(s: _Series):
+    """L, L_B and R_B / d against theta (Fig. 3), with the energy model."""
+    import matplotlib.pyplot as plt
+
     fig, (a0, a1, a2) = plt.subplots(1, 3, figsize=(13, 3.6))
-    for n in sorted(set(done.n) | set(sides.n)):
-        c, g, side = colours[n], done[done.n == n], sides[sides.n == n]
+    for n in sorted(set(s.done.n) | set(s.sides.n)):
+        c, g, side = s.colours[n], s.done[s.done.n == n], s.sides[s.sides.n == n]
         a0.plot(g.theta_deg, g.L_mm, "o-", color=c, label=f"n = {n}")
         a1.plot(g.theta_deg, g.L_B_mm, "o-", color=c, label=f"n = {n}")
         a2.plot(g.theta_deg, g.R_B_mm / g.diameter_mm, "o-", color=c, label=f"n = {n}")
         a0.plot(side.theta_deg, side.L_mm, "o", mfc="none", color=c)
         a1.plot(side.theta_deg, side.L_B_mm.where(side.L_B_mm > 0), "o", mfc="none", color=c)
         a2.plot(side.theta_deg, side.R_B_mm / side.diameter_mm, "o", mfc="none", color=c)
-        if n in models:
-            m = models[n]
+        if n in s.models:
+            m = s.models[n]
             a0.plot(m.theta_deg, m.L_mm, "-", color=c, lw=0.8, alpha=0.6)
             a1.plot(m.theta_deg, m.L_B_mm, "-", color=c, lw=0.8, alpha=0.6)
             a2.plot(m.theta_deg, m.R_B_over_d, "--", color=c, lw=0.8, alpha=0.6)
@@ -162,33 +184,64 @@ def draw_all(out: Path) -> list[Path]:
     a0.plot([], [], "k-", lw=0.8, alpha=0.6, label="energy model")
     a0.plot([], [], "ko", mfc="none", label="radiogram")
     a0.legend(fontsize=7)
-    save(fig, "lengths_vs_theta.png")
+    return fig
 
-    # the hyperboloid's waist before contact (Fig. 2a)
-    before = done[done.regime == "hyperboloid"]
-    side_before = sides[sides.regime == "hyperboloid"]
-    if len(before) or len(side_before):
-        # the fits run_series wrote beside the table (series.contact_from_series)
-        contact = out / "contact.csv"
-        fits = pd.read_csv(contact).set_index("n") if len(before) and contact.is_file() else pd.DataFrame()
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for n in sorted(set(before.n) | set(side_before.n)):
-            c, g, side = colours[n], before[before.n == n], side_before[side_before.n == n]
-            ax.plot(g.theta_deg, g.R_g_mm, "o", color=c, label=f"n = {n}: CT")
-            ax.plot(side.theta_deg, side.waist_mm, "s", mfc="none", color=c, label=f"n = {n}: radiogram")
-            R0 = fits.R0_fit_mm.get(n, np.nan) if len(fits) else np.nan
-            if not np.isfinite(R0):
-                R0 = _clamp_radius(out, side.label)
-            if np.isfinite(R0):
-                theta = np.linspace(0.0, 180.0, 100)
-                ax.plot(theta, R0 * np.cos(np.radians(theta) / 2), "-", color=c, lw=0.8,
-                        label=f"R_0 cos(theta/2), R_0 = {R0:.2f} mm")
-        ax.set(xlabel="theta (deg)", ylabel="waist radius (mm)", title="the hyperboloid before contact")
-        ax.legend(fontsize=7)
-        save(fig, "envelope_vs_theta.png")
 
+def _envelope_vs_theta(s: _Series):
+    """The hyperboloid's waist before contact (Fig. 2a); None without a scan before contact."""
+    import matplotlib.pyplot as plt
+
+    before = s.done[s.done.regime == "hyperboloid"]
+    side_before = s.sides[s.sides.regime == "hyperboloid"]
+    if not (len(before) or len(side_before)):
+        return None
+    # the fits run_series wrote beside the table (series.contact_from_series)
+    contact = s.out / "contact.csv"
+    fits = pd.read_csv(contact).set_index("n") if len(before) and contact.is_file() else pd.DataFrame()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for n in sorted(set(before.n) | set(side_before.n)):
+        c, g, side = s.colours[n], before[before.n == n], side_before[side_before.n == n]
+        ax.plot(g.theta_deg, g.R_g_mm, "o", color=c, label=f"n = {n}: CT")
+        ax.plot(side.theta_deg, side.waist_mm, "s", mfc="none", color=c, label=f"n = {n}: radiogram")
+        R0 = fits.R0_fit_mm.get(n, np.nan) if len(fits) else np.nan
+        if not np.isfinite(R0):
+            R0 = _clamp_radius(s.out, side.label)
+        if np.isfinite(R0):
+            theta = np.linspace(0.0, 180.0, 100)
+            ax.plot(theta, R0 * np.cos(np.radians(theta) / 2), "-", color=c, lw=0.8,
+                    label=f"R_0 cos(theta/2), R_0 = {R0:.2f} mm")
+    ax.set(xlabel="theta (deg)", ylabel="waist radius (mm)", title="the hyperboloid before contact")
+    ax.legend(fontsize=7)
+    return fig
+
+
+# each figure of FIGURES, by file name: the function that draws it from the series (None: nothing to draw)
+DRAW = {"radii_vs_theta.png": _radii_vs_theta, "phi_vs_r.png": _phi_vs_r, "phi_vs_eq2.png": _phi_vs_eq2,
+        "alpha_phi_vs_theta.png": _alpha_phi_vs_theta, "lengths_vs_theta.png": _lengths_vs_theta,
+        "envelope_vs_theta.png": _envelope_vs_theta}
+
+
+def draw_all(out: Path) -> list[Path]:
+    """Every figure of :data:`FIGURES` (drawn by :data:`DRAW`) into ``out/figures/``, and ``out/series.html``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = _series(out)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    written = []
+    for name, draw in DRAW.items():
+        fig = draw(series)
+        if fig is None:
+            continue
+        path = fig_dir / name
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        written.append(path)
     page = out / "series.html"
-    page.write_text(_html(table, fig_dir, out))
+    page.write_text(_html(series.table, fig_dir, out))
     written.append(page)
     return written
 
