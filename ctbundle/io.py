@@ -198,6 +198,82 @@ def _unit_to_mm(unit: str | None) -> float | None:
 
 # --------------------------------------------------------------------------- public API
 
+@dataclass(frozen=True)
+class _RawLayout:
+    """How a raw binary file lays out its samples (the options ``--shape``, ``--dtype``, ...)."""
+
+    shape: Sequence[int] | None
+    dtype: object
+    byteorder: str
+    offset: int
+
+
+def _slice_files(folder: Path) -> list[Path]:
+    """The TIFF slice files of a folder, in natural order (``slice_2`` before ``slice_10``)."""
+    files = sorted((f for f in folder.iterdir() if f.suffix.lower() in TIFF_SUFFIXES and f.is_file()),
+                   key=lambda f: _natural_key(f.name))
+    if not files:
+        raise ValueError(f"{folder}: the folder holds no .tif/.tiff slice files")
+    return files
+
+
+# the readers, in the order a path is tried: (format, whether it applies, read it -> (data, voxel size from the
+# metadata or None, where that came from, how the data are accessed))
+_READERS = (
+    ("zarr", lambda p, layout: _is_zarr(p), lambda p, layout, key, found: _read_zarr(p, key)),
+    ("tiff-stack", lambda p, layout: p.is_dir(),
+     lambda p, layout, key, found: _read_tiff_files(_slice_files(p), str(p), found)),
+    ("tiff", lambda p, layout: p.suffix.lower() in TIFF_SUFFIXES, lambda p, layout, key, found: _read_tiff(p, found)),
+    ("npy", lambda p, layout: p.suffix.lower() == ".npy", lambda p, layout, key, found: _read_npy(p)),
+    ("raw", lambda p, layout: p.suffix.lower() in RAW_SUFFIXES or layout.shape is not None,
+     lambda p, layout, key, found: _read_raw(p, layout.shape, layout.dtype, layout.byteorder, layout.offset)),
+)
+
+
+def _read_any(text: str, layout: _RawLayout, key, found):
+    """``(format, reader's result)`` for the path or glob pattern ``text``: the first of :data:`_READERS` that
+    applies, or a glob's TIFF files as one stack."""
+    if any(ch in text for ch in "*?[") and not Path(text).exists():
+        files = sorted(glob.glob(text), key=_natural_key)
+        files = [f for f in files if f.lower().endswith(TIFF_SUFFIXES)]
+        if not files:
+            raise ValueError(f"{text}: the pattern matches no TIFF files")
+        return "tiff-stack", _read_tiff_files([Path(f) for f in files], text, found)
+    p = Path(text)
+    if not p.exists():
+        raise ValueError(f"{p}: no such file or folder")
+    for fmt, applies, read in _READERS:
+        if applies(p, layout):
+            return fmt, read(p, layout, key, found)
+    raise ValueError(f"{p}: unknown volume format (expected .tif/.tiff, a folder of TIFFs, "
+                     f".npy, .zarr, or raw with shape and dtype)")
+
+
+def _voxel_size(text: str, override, meta_vs, source: str, found) -> tuple[tuple[float, float, float], str]:
+    """The voxel size (the argument's, else the metadata's, checked) and where it came from; an implausible one
+    joins ``found`` with its flag."""
+    if override is not None:
+        voxel_size_mm, source = override, "argument"
+    elif meta_vs is not None:
+        values = np.asarray(meta_vs, dtype=float)
+        if not np.all(np.isfinite(values)) or np.any(values <= 0):
+            raise ValueError(f"{text}: the {source} give a voxel size of {tuple(float(v) for v in values)} mm, "
+                             f"not a positive length; {VOXEL_SIZE_HINT}")
+        if np.any(values < POSSIBLE_VOXEL_MM[0]) or np.any(values > POSSIBLE_VOXEL_MM[1]):
+            raise ValueError(f"{text}: the {source} give a voxel size of {tuple(float(v) for v in values)} mm, "
+                             f"outside what any scanner makes ({POSSIBLE_VOXEL_MM[0]:g} to {POSSIBLE_VOXEL_MM[1]:g} "
+                             f"mm); {VOXEL_SIZE_HINT}")
+        voxel_size_mm = tuple(float(v) for v in values)
+    else:
+        raise ValueError(f"{text}: the file carries no voxel size; {VOXEL_SIZE_HINT}")
+    low, high = PLAUSIBLE_VOXEL_MM
+    if any(not low <= v <= high for v in voxel_size_mm):
+        found.add(f"{text}: a voxel size of {voxel_size_mm} mm ({source}) is implausible for a CT scan "
+                  f"of filaments ({low:g} to {high:g} mm): check the metadata or voxel_size (--voxel-size)",
+                  "implausible_voxel_size")
+    return voxel_size_mm, source
+
+
 def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
                 dtype=None, byteorder: Literal["little", "big"] = "little", offset: int = 0,
                 key: str | None = None) -> Volume:
@@ -244,61 +320,10 @@ def read_volume(path, *, voxel_size=None, shape: Sequence[int] | None = None,
     text = str(path)
     override = parse_voxel_size(voxel_size) if voxel_size is not None else None
     found = Findings()
-
-    if any(ch in text for ch in "*?[") and not Path(text).exists():
-        files = sorted(glob.glob(text), key=_natural_key)
-        files = [f for f in files if f.lower().endswith(TIFF_SUFFIXES)]
-        if not files:
-            raise ValueError(f"{text}: the pattern matches no TIFF files")
-        data, meta_vs, source, access = _read_tiff_files([Path(f) for f in files], text, found)
-        fmt = "tiff-stack"
-    else:
-        p = Path(text)
-        if not p.exists():
-            raise ValueError(f"{p}: no such file or folder")
-        if _is_zarr(p):
-            data, meta_vs, source, access = _read_zarr(p, key)
-            fmt = "zarr"
-        elif p.is_dir():
-            files = sorted((f for f in p.iterdir() if f.suffix.lower() in TIFF_SUFFIXES and f.is_file()),
-                           key=lambda f: _natural_key(f.name))
-            if not files:
-                raise ValueError(f"{p}: the folder holds no .tif/.tiff slice files")
-            data, meta_vs, source, access = _read_tiff_files(files, str(p), found)
-            fmt = "tiff-stack"
-        elif p.suffix.lower() in TIFF_SUFFIXES:
-            data, meta_vs, source, access = _read_tiff(p, found)
-            fmt = "tiff"
-        elif p.suffix.lower() == ".npy":
-            data, meta_vs, source, access = _read_npy(p)
-            fmt = "npy"
-        elif p.suffix.lower() in RAW_SUFFIXES or shape is not None:
-            data, meta_vs, source, access = _read_raw(p, shape, dtype, byteorder, offset)
-            fmt = "raw"
-        else:
-            raise ValueError(f"{p}: unknown volume format (expected .tif/.tiff, a folder of TIFFs, "
-                             f".npy, .zarr, or raw with shape and dtype)")
-
+    layout = _RawLayout(shape, dtype, byteorder, offset)
+    fmt, (data, meta_vs, source, access) = _read_any(text, layout, key, found)
     data = _check_3d(data, text)
-    if override is not None:
-        voxel_size_mm, source = override, "argument"
-    elif meta_vs is not None:
-        values = np.asarray(meta_vs, dtype=float)
-        if not np.all(np.isfinite(values)) or np.any(values <= 0):
-            raise ValueError(f"{text}: the {source} give a voxel size of {tuple(float(v) for v in values)} mm, "
-                             f"not a positive length; {VOXEL_SIZE_HINT}")
-        if np.any(values < POSSIBLE_VOXEL_MM[0]) or np.any(values > POSSIBLE_VOXEL_MM[1]):
-            raise ValueError(f"{text}: the {source} give a voxel size of {tuple(float(v) for v in values)} mm, "
-                             f"outside what any scanner makes ({POSSIBLE_VOXEL_MM[0]:g} to {POSSIBLE_VOXEL_MM[1]:g} "
-                             f"mm); {VOXEL_SIZE_HINT}")
-        voxel_size_mm = tuple(float(v) for v in values)
-    else:
-        raise ValueError(f"{text}: the file carries no voxel size; {VOXEL_SIZE_HINT}")
-    low, high = PLAUSIBLE_VOXEL_MM
-    if any(not low <= v <= high for v in voxel_size_mm):
-        found.add(f"{text}: a voxel size of {voxel_size_mm} mm ({source}) is implausible for a CT scan "
-                  f"of filaments ({low:g} to {high:g} mm): check the metadata or voxel_size (--voxel-size)",
-                  "implausible_voxel_size")
+    voxel_size_mm, source = _voxel_size(text, override, meta_vs, source, found)
     issue(found.messages)
     return Volume(data=data, voxel_size_mm=voxel_size_mm, path=Path(text), format=fmt,
                   access=access, voxel_size_source=source, warnings=tuple(found.messages),
