@@ -113,9 +113,23 @@ def read_manifest(path) -> pd.DataFrame:
     >>> str(row.label), int(row.n), float(row.theta_deg), row.argv[:2]
     ('n2', 2, 720.0, ['--filaments', '2'])
     """
-    from .io import read_volume
-
     path = Path(path)
+    rows, header = _manifest_rows(path)
+    options = _option_columns()
+    columns = _option_headers(header, options, path)
+    out, labels = [], {}
+    for i, raw in enumerate(rows, start=2):
+        scan = _manifest_scan(raw, f"{path}: line {i}", path, columns, options)
+        if scan["label"] in labels:
+            raise ManifestError(f"{path}: line {i}: label {scan['label']!r} is already used on line "
+                                f"{labels[scan['label']]} (give each scan its own label)")
+        labels[scan["label"]] = i
+        out.append({**scan, "line": i})
+    return pd.DataFrame(out, columns=["label", "path", "command", "argv", "line", "n", "theta_deg"])
+
+
+def _manifest_rows(path: Path) -> tuple[list[dict], list[str]]:
+    """The manifest's rows and its header (stripped), the required columns checked."""
     if not path.is_file():
         raise ManifestError(f"{path}: no such manifest file")
     try:
@@ -132,7 +146,11 @@ def read_manifest(path) -> pd.DataFrame:
     if missing:
         raise ManifestError(f"{path}: line 1: missing column(s) {', '.join(missing)} (needed: "
                             f"{', '.join(REQUIRED)})")
-    options = _option_columns()
+    return rows, header
+
+
+def _option_headers(header: list[str], options: dict, path: Path) -> dict:
+    """The header's option columns: column -> option name (an unknown column refused)."""
     known = set(REQUIRED) | set(OPTIONAL)
     columns = {}
     for h in header:
@@ -143,62 +161,61 @@ def read_manifest(path) -> pd.DataFrame:
             raise ManifestError(f"{path}: line 1: column {h!r} is neither a manifest column "
                                 f"({', '.join(sorted(known))}) nor an option of ctbundle analyze")
         columns[h] = key
-    out, labels = [], {}
-    for i, raw in enumerate(rows, start=2):
-        row = {k.strip(): (v.strip() if isinstance(v, str) else "") for k, v in raw.items() if k is not None}
-        where = f"{path}: line {i}"
-        for c in REQUIRED:
-            if not row.get(c):
-                raise ManifestError(f"{where}: no {c}")
-        try:
-            theta = float(row["theta_deg"])
-            n = int(row["filaments"])
-        except ValueError:
-            raise ManifestError(f"{where}: theta_deg {row['theta_deg']!r} and filaments {row['filaments']!r} "
-                                f"must be numbers") from None
-        if not math.isfinite(theta) or theta < 0:
-            raise ManifestError(f"{where}: theta_deg must be a finite angle >= 0, got {row['theta_deg']}")
-        if n < 1:
-            raise ManifestError(f"{where}: filaments must be at least 1, got {n}")
-        volume = Path(row["path"])
-        volume = volume if volume.is_absolute() else (path.parent / volume)
-        kind = (row.get("kind") or "").lower()
-        if kind not in ("", "ct", "radiogram"):
-            raise ManifestError(f"{where}: kind {row['kind']!r}: give ct or radiogram (or leave it empty)")
-        if not kind:
-            from .radiogram import is_radiogram
+    return columns
 
-            kind = "radiogram" if is_radiogram(volume) else "ct"
-        if kind == "radiogram":
-            command, argv = "radiogram", _radiogram_argv(row, n, theta, columns, where)
+
+def _manifest_scan(raw: dict, where: str, path: Path, columns: dict, options: dict) -> dict:
+    """One manifest row checked as its command will run it: ``label, path, command, argv, n, theta_deg``."""
+    from .io import read_volume
+
+    row = {k.strip(): (v.strip() if isinstance(v, str) else "") for k, v in raw.items() if k is not None}
+    for c in REQUIRED:
+        if not row.get(c):
+            raise ManifestError(f"{where}: no {c}")
+    try:
+        theta = float(row["theta_deg"])
+        n = int(row["filaments"])
+    except ValueError:
+        raise ManifestError(f"{where}: theta_deg {row['theta_deg']!r} and filaments {row['filaments']!r} "
+                            f"must be numbers") from None
+    if not math.isfinite(theta) or theta < 0:
+        raise ManifestError(f"{where}: theta_deg must be a finite angle >= 0, got {row['theta_deg']}")
+    if n < 1:
+        raise ManifestError(f"{where}: filaments must be at least 1, got {n}")
+    volume = Path(row["path"])
+    volume = volume if volume.is_absolute() else (path.parent / volume)
+    kind = (row.get("kind") or "").lower()
+    if kind not in ("", "ct", "radiogram"):
+        raise ManifestError(f"{where}: kind {row['kind']!r}: give ct or radiogram (or leave it empty)")
+    if not kind:
+        from .radiogram import is_radiogram
+
+        kind = "radiogram" if is_radiogram(volume) else "ct"
+    if kind == "radiogram":
+        command, argv = "radiogram", _radiogram_argv(row, n, theta, columns, where)
+    else:
+        command, argv = "analyze", _analyze_argv(row, n, theta, columns, options, where)
+    try:
+        from ._validation import check_options
+
+        if command == "analyze":
+            args = parse("analyze", [str(volume), *argv, "--out", "unused"])
+            check_options(args)  # the numbers of the row, as the command line checks its own
+            read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
+                        byteorder=args.byteorder, offset=args.offset, key=args.key)  # it opens
         else:
-            command, argv = "analyze", _analyze_argv(row, n, theta, columns, options, where)
-        try:
-            from ._validation import check_options
+            from .radiogram import read_radiogram
 
-            if command == "analyze":
-                args = parse("analyze", [str(volume), *argv, "--out", "unused"])
-                check_options(args)  # the numbers of the row, as the command line checks its own
-                read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
-                            byteorder=args.byteorder, offset=args.offset, key=args.key)  # it opens
-            else:
-                from .radiogram import read_radiogram
-
-                args = parse("radiogram", [str(volume), *argv, "--out", "unused"])
-                check_options(args)
-                read_radiogram(volume, pixel_size=args.pixel_size)
-        except (ValueError, TypeError, OSError) as exc:
-            raise ManifestError(f"{where}: {exc}") from None
-        label = row.get("label") or volume.stem
-        if any(c in label for c in "/\\") or label in (".", ".."):
-            raise ManifestError(f"{where}: label {label!r} must be usable as a folder name")
-        if label in labels:
-            raise ManifestError(f"{where}: label {label!r} is already used on line {labels[label]} "
-                                f"(give each scan its own label)")
-        labels[label] = i
-        out.append({"label": label, "path": str(volume.resolve()), "command": command, "argv": argv, "line": i,
-                    "n": n, "theta_deg": theta})
-    return pd.DataFrame(out)
+            args = parse("radiogram", [str(volume), *argv, "--out", "unused"])
+            check_options(args)
+            read_radiogram(volume, pixel_size=args.pixel_size)
+    except (ValueError, TypeError, OSError) as exc:
+        raise ManifestError(f"{where}: {exc}") from None
+    label = row.get("label") or volume.stem
+    if any(c in label for c in "/\\") or label in (".", ".."):
+        raise ManifestError(f"{where}: label {label!r} must be usable as a folder name")
+    return {"label": label, "path": str(volume.resolve()), "command": command, "argv": argv, "n": n,
+            "theta_deg": theta}
 
 
 def _analyze_argv(row: dict, n: int, theta: float, columns: dict, options: dict, where: str) -> list:
