@@ -115,3 +115,20 @@ def test_coarse_slices_call_a_short_fan_out_short_not_out_of_view():
             if getattr(row, f"alpha_{end}_reason") == "fanout_out_of_view":
                 apart = beyond & (m.tracks.filament == row.filament) & (m.tracks.r_mm >= r_core + m.diameter_mm)
                 assert not apart.any(), (row.filament, end)
+
+
+def test_noise_padded_ends_are_the_volumes_end_not_lost_tracks(sample):
+    """Eight slices of background noise at each end (padding that is not constant): passed over as blank beyond
+    the tracks, the tracks' ends the volume's (not ``lost``), no flag."""
+    volume, truth = sample
+    padded = volume.copy()
+    level, noise = float(np.median(volume)), float(np.std(volume[:, :4, :4]))
+    rng = np.random.default_rng(1)
+    for ends in (slice(0, 8), slice(-8, None)):
+        padded[ends] = level + rng.normal(0.0, noise, padded[ends].shape)
+    result = quiet(cb.analyze_volume, padded, truth.voxel_size_mm, n_filaments=4, diameter_mm=2.5)
+    nz = volume.shape[0]
+    assert result.tracking.blank == ((0, 7), (nz - 8, nz - 1))
+    assert "blank_slices" not in result.flags and "tracks_incomplete" not in result.flags
+    assert set(result.tracking.quality.end_low) | set(result.tracking.quality.end_high) == {"volume"}
+    _within_tolerances(result, truth)

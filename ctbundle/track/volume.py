@@ -424,6 +424,8 @@ def _follow(tracker, volume, plan, start_z, done, workers, progress) -> tuple[li
             tracker.step(blobs)
             if not any(f.active for f in tracker.filaments):
                 break
+        else:  # the volume's end: slices there that hold nothing are its padding, not where filaments stop
+            blank.extend(passed)
         if hasattr(iterator, "close"):
             iterator.close()
     return excluded, sorted(blank)
