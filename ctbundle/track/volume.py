@@ -404,7 +404,7 @@ def _follow(tracker, volume, plan, start_z, done, workers, progress) -> tuple[li
 
             iterator = tqdm(iterator, total=len(order), desc="tracking " + ("up" if direction > 0 else "down"),
                             unit="slice")
-        passed = []  # slices passed over that hold nothing, until a slice shows filaments again
+        passed, vanished_inside = [], False  # slices passed over that hold nothing, until filaments show again
         for blobs in iterator:
             if blobs.clamp or blobs.largest_area_px > tracker.foreign_area:
                 end = nz - 1 if direction > 0 else 0
@@ -415,6 +415,8 @@ def _follow(tracker, volume, plan, start_z, done, workers, progress) -> tuple[li
                 tracker.blank_z = np.unique(np.r_[tracker.blank_z, blobs.z])
                 continue
             if _holds_nothing(blobs, tracker):
+                if not passed:  # where the filaments vanish: all well inside the image (padding), or leaving it
+                    vanished_inside = _all_inside(tracker)
                 passed.append(blobs.z)
                 continue
             if passed:  # filaments again beyond them: those slices dropped out
@@ -424,11 +426,20 @@ def _follow(tracker, volume, plan, start_z, done, workers, progress) -> tuple[li
             tracker.step(blobs)
             if not any(f.active for f in tracker.filaments):
                 break
-        else:  # the volume's end: slices there that hold nothing are its padding, not where filaments stop
-            blank.extend(passed)
+        else:  # the volume's end: slices there that hold nothing, after filaments well inside the image, are
+            if passed and vanished_inside:  # its padding; filaments that left through the image's sides did not
+                blank.extend(passed)
         if hasattr(iterator, "close"):
             iterator.close()
     return excluded, sorted(blank)
+
+
+def _all_inside(tracker) -> bool:
+    """Whether every filament measured in the last slice lies more than a diameter inside the image."""
+    ny, nx = tracker.shape_yx
+    d = tracker.d_px
+    return all(min(f.last[1], f.last[2], ny - 1 - f.last[1], nx - 1 - f.last[2]) > d
+               for f in tracker.filaments if f.active and f.missing == 0)
 
 
 def _holds_nothing(blobs, tracker) -> bool:
