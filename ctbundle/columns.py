@@ -6,8 +6,8 @@ the modules that fill a table take its columns from here, and :data:`TABLES` map
 """
 
 __all__ = ["CROSS_SECTION_COLUMNS", "TRACK_COLUMNS", "TRACK_SECTION_COLUMNS", "ANALYZE_TRACK_COLUMNS",
-           "QUALITY_COLUMNS", "SLICE_COLUMNS", "SLICE_MEASURED", "FILAMENT_COLUMNS", "PROFILE_COLUMNS", "CONTACT_COLUMNS",
-           "MIGRATION_COLUMNS", "SILHOUETTE_COLUMNS", "SERIES_COLUMNS", "TABLES"]
+           "QUALITY_COLUMNS", "SLICE_COLUMNS", "SLICE_MEASURED", "FILAMENT_COLUMNS", "PROFILE_COLUMNS",
+           "CONTACT_COLUMNS", "MIGRATION_COLUMNS", "SILHOUETTE_COLUMNS", "SERIES_COLUMNS", "TABLES"]
 
 # cross_sections.csv: one row per measured section (track, analyze)
 CROSS_SECTION_COLUMNS = ["z", "y", "x", "area", "intensity_area", "major", "minor", "orientation", "tilt_deg",

@@ -95,7 +95,8 @@ def about(path):
 def _run_record(args, vol) -> dict:
     """The volume and the options of a run, for its JSON summary."""
     skip = ("func", "debug", "volume", "implausible")
-    return {"volume": str(vol.path), "options": {k: v for k, v in vars(args).items() if k not in skip and v is not None}}
+    options = {k: v for k, v in vars(args).items() if k not in skip and v is not None}
+    return {"volume": str(vol.path), "options": options}
 
 
 def _input_notes(args, vol) -> dict:

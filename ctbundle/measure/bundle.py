@@ -230,14 +230,13 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     # window beyond d/2
     margin = tangent_window(d, dz) // 2 + int(math.ceil(0.5 * d / dz))
     moved = measured_centre(tr.s_mm, tr.z, tr.filament, s_mid, central_z, d, margin) - s_mid
-    if moved:  # the middle lies in slices left out (blank): the nearest slice that shows every filament
+    if moved:  # blank slices at the middle or within the margin of it: the nearest slice clear of them
         old_z = central_z
         s_mid, point = s_mid + moved, point + moved * direction
         central_z = int(np.clip(round(point[0] / dz), z_all.min(), z_all.max()))
-        moved_note = (f"the bundle's middle (slice {old_z}) lies in slices left out of tracking (blank): the central "
-                      f"cross-section is taken at slice {central_z}, the nearest where every filament is measured, with "
-                      f"the slices its inclination is fitted over "
-                      f"({moved:+.2f} mm along the axis)")
+        moved_note = (f"the bundle's middle (slice {old_z}) lies in or near slices left out of tracking (blank): "
+                      f"the central cross-section is taken at slice {central_z}, the nearest where every filament "
+                      f"is measured, with the slices its inclination is fitted over ({moved:+.2f} mm along the axis)")
     tr["s_mm"] = tr.s_mm - s_mid
     if region is not None:
         region = replace(region, s_start_mm=region.s_start_mm - s_mid, s_end_mm=region.s_end_mm - s_mid)
