@@ -15,10 +15,3 @@ def _raise_on_floating_point_errors():
     with np.errstate(all="raise", under="ignore"):
         yield
 
-
-def pytest_collection_modifyitems(config, items):
-    """One worker per test file (their module fixtures run once), but the adversarial table's cases spread over
-    every worker (pytest-xdist's ``--dist loadgroup``): that file alone is a third of the suite."""
-    for item in items:
-        if item.path.name != "test_bad_input.py":
-            item.add_marker(pytest.mark.xdist_group(item.path.stem))
