@@ -7,11 +7,12 @@ N mm and energies in N mm = mJ; angles are in radians unless a name says
 derivation (or its dimensions) disagree, the function implements the derivation
 and its docstring says what differs.
 
+>>> import numpy as np
 >>> from ctbundle import model
 >>> p = model.ModelParams.xray(16)
->>> round(model.degrees(model.contact_angle_eq1(p.n, p.d_mm, p.R_0_mm, p.L_0_mm)))
+>>> round(np.degrees(model.contact_angle_eq1(p.n, p.d_mm, p.R_0_mm, p.L_0_mm)))
 139
->>> table = model.model_table(p, model.radians(range(0, 1801, 10)))   # doctest: +SKIP
+>>> table = model.model_table(p, np.radians(range(0, 1801, 10)))   # doctest: +SKIP
 
 Three groups:
 
@@ -37,8 +38,9 @@ __all__ = ["ModelParams", "SETUPS", "torque_at_contact", "prestretch", "prestret
            "contact_angle_eq1", "contact_angle", "hyperboloid_length", "closest_approach", "fanout_inclination",
            "fanout_inclination_bundle", "torque_hyperboloid", "torque_peak", "torque_bundle",
            "torque_bundle_tight", "bundle_inclination", "phi_bound_paper", "phi_bound_pair", "contact_number",
-           "energies", "equilibrium_length", "energy_torque", "model_table", "degrees", "radians"]
+           "energies", "equilibrium_length", "energy_torque", "model_table"]
 
+# numpy's, kept as names of this module for scripts that wrote model.degrees(...); not part of its API
 degrees, radians = np.degrees, np.radians
 
 # the two apparatus of the paper: the optical one (section "Experimental System") and the scaled-down

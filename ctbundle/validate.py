@@ -36,10 +36,12 @@ from scipy.optimize import linear_sum_assignment
 
 from . import _json
 
-__all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "truth_sections", "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS",
-           "PhantomCase", "draw_case", "random_cases", "tight_cases", "run_phantom_cases", "RANDOM_RANGES",
-           "PACKING_TARGETS", "PACKING_RANGES", "draw_packing_case", "score_packing", "run_packing_cases",
-           "fibres_staying_inside"]
+__all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "truth_sections", "truth_section_labels",
+           "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS", "PhantomCase", "draw_case", "random_cases",
+           "tight_cases", "roi_cases", "run_phantom_cases", "RANDOM_RANGES", "PACKING_TARGETS", "PACKING_RANGES",
+           "draw_packing_case", "score_packing", "run_packing_cases", "fibres_staying_inside", "truth_migration",
+           "score_bundle", "truth_fanout_alphas", "bundle_cases", "truth_torque_Nmm", "score_model_comparison",
+           "run_bundle_validation", "make_phantom_series", "straight_filament_radiogram"]
 
 # ctbundle's tracking targets on the grid, with d about 12 voxels
 TARGETS = {8.0: dict(recall=0.995, rms_px=0.3, switches=0, complete=True),
