@@ -372,7 +372,7 @@ def main(argv=None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except (ValueError, TypeError, OSError, ArithmeticError, MemoryError, KeyboardInterrupt) as exc:
+    except (*pipeline.USER_ERRORS, KeyboardInterrupt) as exc:
         rc, line = pipeline.error_line(exc, getattr(args, "out", None))
         print(line, file=sys.stderr)
         return rc

@@ -583,10 +583,11 @@ def _check_tiff_declared(tif, series, shape, path: Path) -> None:
         raise ValueError(f"{path}: declares {declared} pixels of {series.dtype} ({slice_bytes / 1e9:.3g} GB per "
                          f"slice), more than its {stored} stored bytes can decode to: the header is corrupt or "
                          f"forged; export the volume again")
-    if slice_bytes > memory_limit_bytes() // 2:
+    memory = memory_limit_bytes()
+    if slice_bytes > memory // 2:
         raise ValueError(f"{path}: declares slices of {shape[-2]} x {shape[-1]} pixels of "
                          f"{series.dtype} ({slice_bytes / 1e9:.3g} GB each), more than half the memory this "
-                         f"process may use ({memory_limit_bytes() / 1e9:.3g} GB); ctbundle reads one slice at a "
+                         f"process may use ({memory / 1e9:.3g} GB); ctbundle reads one slice at a "
                          f"time: crop or bin the volume, or use a larger machine")
 
 

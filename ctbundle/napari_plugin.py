@@ -136,8 +136,7 @@ class TrackWidget(_qt_widget_base()):
 
         @thread_worker
         def work():
-            from .options import parse
-            from .pipeline import error_line, run
+            from .pipeline import run_argv
 
             failed: list[str] = []
 
@@ -145,14 +144,7 @@ class TrackWidget(_qt_widget_base()):
                 if error:
                     failed.append(text)
 
-            command, rest = argv[0], argv[1:] + (["--force"] if Path(out).exists() else [])
-            try:
-                args = parse(command, rest)
-                args.progress = False
-                rc = run(args, say)
-            except (ValueError, TypeError, OSError, ArithmeticError, MemoryError) as exc:
-                rc, line = error_line(exc, out)
-                failed.append(line)
+            rc = run_argv(argv[0], argv[1:] + (["--force"] if Path(out).exists() else []), say)
             return rc, failed
 
         def done(result):

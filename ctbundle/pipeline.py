@@ -19,8 +19,8 @@ import warnings
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["run", "run_track", "run_analyze", "run_radiogram", "report", "error_line", "check_render_options",
-           "open_volume"]
+__all__ = ["run", "run_argv", "run_track", "run_analyze", "run_radiogram", "report", "error_line", "USER_ERRORS",
+           "check_render_options", "open_volume"]
 
 Say = Callable[..., None]  # say(line) for what a run did; say(line, error=True) for the line that says it failed
 
@@ -41,6 +41,24 @@ def run(args, say: Say = _quiet) -> int:
 
         args.implausible = check_options(args)  # every number, before any work
     return commands[args.command](args, say)
+
+
+def run_argv(command: str, argv, say: Say = _quiet) -> int:
+    """``ctbundle <command> argv`` (the input first) through :func:`run`, without a progress bar, for callers
+    that are not the command line (series workers, the napari widget): a user error (:data:`USER_ERRORS`)
+    becomes its one line, said with ``error=True``, and its exit status, as the command line gives them."""
+    from .options import parse
+
+    argv = [str(a) for a in argv]
+    try:
+        args = parse(command, argv)
+        if hasattr(args, "progress"):
+            args.progress = False  # the caller shows its own progress
+        return run(args, say)
+    except USER_ERRORS as exc:
+        rc, line = error_line(exc, argv[argv.index("--out") + 1] if "--out" in argv[:-1] else None)
+        say(line, error=True)
+        return rc
 
 
 def open_volume(args):
@@ -272,6 +290,10 @@ def _say_comparison(say: Say, comparison) -> None:
         say(f"model        skipped: {MODEL_SKIPPED}")
         return
     _say_lines(say, comparison.describe())
+
+
+# what a run raises for bad input or a failing machine: one line and exit status 2 (error_line), never a traceback
+USER_ERRORS = (ValueError, TypeError, OSError, ArithmeticError, MemoryError)
 
 
 def error_line(exc: BaseException, out=None) -> tuple[int, str]:

@@ -270,8 +270,7 @@ def _run_scan(command: str, path: str, argv: list, out: str, log: str, threads: 
     its exit status, time and last error line. What the run says goes into the scan's log ``log`` (its
     warnings are in its results); nothing touches the process's streams, so scans in threads of one worker
     keep their logs apart."""
-    from .options import parse
-    from .pipeline import error_line, run
+    from .pipeline import run_argv
 
     start = time.perf_counter()
     lines: list[str] = []
@@ -281,13 +280,7 @@ def _run_scan(command: str, path: str, argv: list, out: str, log: str, threads: 
         lines.append(text)
 
     try:
-        args = parse(command, [path, *argv, "--out", out, "--force", *extra])
-        if hasattr(args, "progress"):
-            args.progress = False  # a worker's progress is the series' bar, not a bar per scan
-        rc = run(args, say)
-    except (ValueError, TypeError, OSError, ArithmeticError, MemoryError) as exc:
-        rc, line = error_line(exc, out)
-        lines.append(line)
+        rc = run_argv(command, [path, *argv, "--out", out, "--force", *extra], say)
     except Exception as exc:  # an unexpected failure is one scan's error, not the series'
         rc = 3
         lines.append(f"ctbundle: error: {type(exc).__name__}: {exc}")

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
+import tifffile
+
 from ctbundle import make_phantom
 from ctbundle._findings import CtbundleWarning
 from ctbundle.track import track_volume
@@ -64,3 +67,14 @@ def assert_tracks_follow_truth(score, *, n=None, recall=0.99, rms_px=0.5, switch
     assert score["switches"] <= switches, f"{score['switches']} identity switches"
     if n is not None:
         assert score["complete"] == n, f"{score['complete']} of {n} tracks complete"
+
+
+def tiff_declaring_too_much(path, compression="zlib"):
+    """A BigTIFF of 4 tiny compressed pages whose headers declare 100000 x 100000 pixels each (a TIFF bomb)."""
+    tifffile.imwrite(path, np.zeros((4, 64, 64), np.uint8), bigtiff=True, compression=compression, metadata=None,
+                     photometric="minisblack")
+    with tifffile.TiffFile(path, mode="r+b") as tif:
+        for page in tif.pages:
+            for tag in ("ImageWidth", "ImageLength", "RowsPerStrip"):
+                page.tags[tag].overwrite(100000)
+    return path

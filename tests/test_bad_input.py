@@ -25,6 +25,8 @@ import numpy as np
 import pytest
 import tifffile
 
+from common import tiff_declaring_too_much
+
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
 N4, N16 = SAMPLES / "n04_theta720.tif", SAMPLES / "n16_theta720.tif"
 
@@ -430,16 +432,6 @@ def _n4_with(change):
     return volume
 
 
-def _bomb(path):
-    """A BigTIFF of 4 deflated 64 x 64 pages whose headers declare 100000 x 100000 pixels each."""
-    tifffile.imwrite(path, np.zeros((4, 64, 64), np.uint8), bigtiff=True, compression="zlib", metadata=None,
-                     photometric="minisblack")
-    with tifffile.TiffFile(path, mode="r+b") as tif:
-        for page in tif.pages:
-            for tag in ("ImageWidth", "ImageLength", "RowsPerStrip"):
-                page.tags[tag].overwrite(100000)
-
-
 def _zarr_group(path, arrays):
     import zarr
 
@@ -514,7 +506,7 @@ INPUTS = {
     "along_x.tif": lambda p: _imagej(p, np.ascontiguousarray(_n4_array().transpose(2, 1, 0))),
     "dpi72.tif": lambda p: tifffile.imwrite(p, _n4_array(), resolution=(72, 72), resolutionunit="INCH",
                                             metadata=None, photometric="minisblack"),
-    "declares_10GB.tif": lambda p: _bomb(p),
+    "declares_10GB.tif": tiff_declaring_too_much,
     # inputs of that round which ctbundle reads as they are
     "float_negative.tif": lambda p: _imagej(p, _n4_array().astype(np.float32) * 0.01 - 0.3),
     "int16.npy": lambda p: np.save(p, _n4_array().astype(np.int16) - 1000),

@@ -8,6 +8,8 @@ from hypothesis import strategies as st
 
 from ctbundle.io import SliceStack, parse_voxel_size, read_volume, volume_percentiles, write_volume
 
+from common import tiff_declaring_too_much
+
 
 @pytest.fixture
 def stack():
@@ -188,27 +190,16 @@ def test_placeholder_resolution_is_flagged_doubtful(tmp_path, stack, imagej):
     assert "voxel_size_doubtful" not in read_volume(tmp_path / "real.tif").flags
 
 
-def _bomb(path, compression):
-    """A BigTIFF of 4 tiny pages whose headers declare 100000 x 100000 pixels each."""
-    tifffile.imwrite(path, np.zeros((4, 64, 64), np.uint8), bigtiff=True, compression=compression, metadata=None,
-                     photometric="minisblack")
-    with tifffile.TiffFile(path, mode="r+b") as tif:
-        for page in tif.pages:
-            for tag in ("ImageWidth", "ImageLength", "RowsPerStrip"):
-                page.tags[tag].overwrite(100000)
-    return path
-
-
 def test_a_tiff_declaring_more_than_it_holds_is_refused_from_its_header(tmp_path, monkeypatch):
     """Nothing is allocated: deflate cannot decode 26 bytes into 10 GB; a codec without such a bound (zstd) is
     refused where one slice would not fit in the memory the process may use (``ulimit -v`` counts)."""
     with pytest.raises(ValueError, match=r"bomb.tif: declares 4 x 100000 x 100000 pixels of uint8 .* stored bytes"):
-        read_volume(_bomb(tmp_path / "bomb.tif", "zlib"), voxel_size=0.1)
+        read_volume(tiff_declaring_too_much(tmp_path / "bomb.tif", "zlib"), voxel_size=0.1)
     import ctbundle.io
 
     monkeypatch.setattr(ctbundle.io, "memory_limit_bytes", lambda: 12_000_000_000)
     with pytest.raises(ValueError, match=r"zbomb.tif: declares slices of 100000 x 100000 pixels of uint8 \(10 GB each\)"):
-        read_volume(_bomb(tmp_path / "zbomb.tif", "zstd"), voxel_size=0.1)
+        read_volume(tiff_declaring_too_much(tmp_path / "zbomb.tif", "zstd"), voxel_size=0.1)
 
 
 def test_2d_and_rgb_are_refused(tmp_path):
