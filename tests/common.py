@@ -3,7 +3,11 @@ assert helpers (after trackpy's ``CommonTrackingTests`` and ``assert_traj_equal`
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import tifffile
@@ -78,3 +82,73 @@ def tiff_declaring_too_much(path, compression="zlib"):
             for tag in ("ImageWidth", "ImageLength", "RowsPerStrip"):
                 page.tags[tag].overwrite(100000)
     return path
+
+
+# --- the command line, run as a user runs it ---------------------------------------------------------------
+
+SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
+N4, N16 = SAMPLES / "n04_theta720.tif", SAMPLES / "n16_theta720.tif"
+
+ENV = {**os.environ, "MPLBACKEND": "Agg", "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"}
+
+
+# a child may take this much address space: a value that makes ctbundle allocate without bound (a blur of
+# 3e7 mm once took 12 GB) ends in a MemoryError, not in a machine out of memory
+MEMORY_LIMIT = 8 * 2**30
+
+
+def _limit_memory():
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
+
+
+def run_child(*argv, timeout=120, cwd=None):
+    """``ctbundle argv`` in a child process under :data:`MEMORY_LIMIT`: (exit status, stdout, stderr)."""
+    done = subprocess.run([sys.executable, "-m", "ctbundle", *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, env=ENV, cwd=cwd, preexec_fn=_limit_memory)
+    return done.returncode, done.stdout, done.stderr
+
+
+def run(*argv, timeout=120, cwd=None):
+    """``ctbundle argv`` through ``ctbundle.cli.main`` in this process: (exit status, stdout, stderr), as a
+    child process would give them (``timeout`` applies only to :func:`run_child`)."""
+    import contextlib
+    import io
+    import warnings
+
+    from ctbundle.cli import main
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    here = os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr), \
+                np.errstate(all="warn", under="ignore"), warnings.catch_warnings():
+            warnings.resetwarnings()  # as in a fresh interpreter: each warning once per place, none of these
+            warnings.simplefilter("default")
+            for quiet_by_default in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+                warnings.simplefilter("ignore", quiet_by_default)
+            try:
+                rc = main([str(a) for a in argv])
+            except SystemExit as exit_:  # argparse's own refusals
+                rc = exit_.code if isinstance(exit_.code, int) else 0 if exit_.code is None else 1
+    finally:
+        os.chdir(here)
+    return int(rc or 0), stdout.getvalue(), stderr.getvalue()
+
+
+def imagej_stack(path, spacing, shape=(40, 48, 48)):
+    """A small ImageJ stack with ``spacing`` (mm) as its z spacing and 0.23 mm pixels."""
+    data = np.zeros(shape, np.uint8)
+    data[:, 20:28, 20:28] = 200
+    tifffile.imwrite(path, data, imagej=True, resolution=(1 / 0.23, 1 / 0.23),
+                     metadata={"spacing": spacing, "unit": "mm", "axes": "ZYX"})
+    return path
+
+
+def write_imagej(path, data, spacing=0.23, unit="mm"):
+    """``data`` as an ImageJ z stack of cubic voxels ``spacing`` in ``unit``."""
+    tifffile.imwrite(path, data, imagej=True, resolution=(1 / spacing, 1 / spacing),
+                     metadata={"spacing": spacing, "unit": unit, "axes": "ZYX"})

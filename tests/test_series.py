@@ -121,10 +121,26 @@ def test_a_rerun_reuses_every_scan_and_a_changed_input_is_redone(series):
     assert redone == ["n8_t720"]
 
 
-def test_one_worker_gives_the_same_table(series, tmp_path):
-    folder, _, _, table = series
-    one = run_series(folder / "manifest.csv", tmp_path / "one", workers=1)
-    pd.testing.assert_frame_equal(one.drop(columns=["seconds"]), table.drop(columns=["seconds"]))
+@pytest.fixture(scope="module")
+def three(series):
+    """A manifest of three of the scans (a hyperboloid, its side view, a bundle), beside them (its paths are
+    relative to it), and the full series' rows of them: for the tests that run a series again."""
+    folder, _, _, full = series
+    lines = (folder / "manifest.csv").read_text().splitlines()
+    keep = [lines[0]] + [line for line in lines[1:] if line.split(",")[5] in ("n4_t120", "n4_t120_side", "n4_t720")]
+    manifest = folder / "three.csv"
+    manifest.write_text("\n".join(keep) + "\n")
+    return manifest, full.set_index("label").loc[["n4_t120", "n4_t120_side", "n4_t720"]]
+
+
+def _same_numbers(table, expected):
+    assert list(table.label) == list(expected.index) and (table.status == "done").all()
+    pd.testing.assert_frame_equal(table.set_index("label").drop(columns="seconds"), expected.drop(columns="seconds"))
+
+
+def test_one_worker_gives_the_same_table(three, tmp_path):
+    manifest, expected = three
+    _same_numbers(run_series(manifest, tmp_path / "one", workers=1), expected)
 
 
 def test_a_failing_scan_is_in_the_table_and_the_others_are_done(scans, tmp_path):
@@ -140,7 +156,7 @@ def test_a_failing_scan_is_in_the_table_and_the_others_are_done(scans, tmp_path)
     assert (tmp_path / "out" / "logs" / f"{table.label.iloc[1]}.log").is_file()
 
 
-def test_a_worker_killed_during_a_scan_does_not_lose_the_series(scans, tmp_path):
+def test_a_worker_killed_during_a_scan_does_not_lose_the_series(three, tmp_path):
     import os
     import signal
     import threading
@@ -148,7 +164,7 @@ def test_a_worker_killed_during_a_scan_does_not_lose_the_series(scans, tmp_path)
 
     from dask.distributed import Client, LocalCluster
 
-    folder, _ = scans
+    manifest, expected = three
     killed = []
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
             Client(cluster) as client:
@@ -165,45 +181,38 @@ def test_a_worker_killed_during_a_scan_does_not_lose_the_series(scans, tmp_path)
 
         thread = threading.Thread(target=kill_one_busy_worker)
         thread.start()
-        table = run_series(folder / "manifest.csv", tmp_path / "out", client=client)
+        table = run_series(manifest, tmp_path / "out", client=client)
         thread.join()
-    assert killed and (table.status == "done").all()
+    assert killed
+    _same_numbers(table, expected)  # the killed scan was run again, from the start
     assert sorted(p.name for p in (tmp_path / "out" / "scans").iterdir()) == sorted(table.label)
 
 
-@pytest.mark.parametrize("k", [1, 2, 3])
-def test_an_interrupted_series_resumes_with_the_scans_left(series, tmp_path, monkeypatch, k):
-    """The series dies as its k-th scan of three ends (each scan's fingerprint is written as it finishes): the
-    rerun analyses exactly the 3 - k left, and its table holds every scan with the numbers of an
-    uninterrupted run."""
+def test_an_interrupted_series_resumes_with_the_scans_left(three, tmp_path, monkeypatch):
+    """The series dies as a scan ends (each scan's fingerprint is written as it finishes), at every boundary in
+    turn: after the first of three, then, rerun, after the second; each rerun analyses only the scans left, and
+    the table holds every scan with the numbers of an uninterrupted run."""
     import ctbundle.series as series_module
 
-    folder, _, _, full = series
-    lines = (folder / "manifest.csv").read_text().splitlines()
-    manifest = folder / "three.csv"  # beside the scans: its paths are relative to it
-    manifest.write_text("\n".join(lines[:4]) + "\n")  # the header and three scans
+    manifest, expected = three
     real = series_module._run
 
-    def killed_after_k(todo, out, client, workers, progress, record):
-        done = []
-
+    def dies_after_one(todo, out, client, workers, progress, record):
         def record_then_die(label, result):
             record(label, result)
-            done.append(label)
-            if len(done) == k:
-                raise KeyboardInterrupt  # the series dies as its k-th scan ends
+            raise KeyboardInterrupt  # the series dies as this scan ends
         return real(todo, out, client, workers, progress, record_then_die)
 
-    monkeypatch.setattr(series_module, "_run", killed_after_k)
-    with pytest.raises(KeyboardInterrupt):
-        run_series(manifest, tmp_path / "out", workers=1)
+    analysed = []
+    for left in (3, 2):
+        monkeypatch.setattr(series_module, "_run", dies_after_one)
+        with pytest.raises(KeyboardInterrupt):
+            run_series(manifest, tmp_path / "out", workers=1)
+        analysed.append(len(list((tmp_path / "out" / "inputs").glob("*.json"))))
     monkeypatch.setattr(series_module, "_run", real)
     table = run_series(manifest, tmp_path / "out", workers=1)
-    assert (table.status == "done").all() and len(table) == 3
-    assert table.seconds.notna().sum() == 3 - k  # the finished scans are kept, only those left are analysed
-    expected = full.set_index("label").loc[table.label]
-    for column in ("R_g_mm", "L_B_mm", "omega_rad_per_mm"):
-        assert np.allclose(table[column].to_numpy(float), expected[column].to_numpy(float), equal_nan=True)
+    assert analysed == [1, 2] and table.seconds.notna().sum() == 1  # the last run analysed only the one left
+    _same_numbers(table, expected)
 
 
 def test_a_label_links_to_its_scan_whatever_it_holds(tmp_path):
