@@ -564,11 +564,11 @@ def truth_migration(truth) -> pd.DataFrame:
     """The migration statistics of the phantom's own centres over its true bundle region."""
     from .measure.migration import migration_statistics
 
-    c = truth.centres
+    c, s_range = truth.centres, None
     if truth.bundled:  # the bundle region as measured: every filament between the two ends, not each own helix
-        lo, hi = truth.filaments.exit_low_mm.max(), truth.filaments.exit_high_mm.min()
-        c = c.assign(region=np.where(c.s_mm.between(lo, hi), "bundle", "fan"))
-    return migration_statistics(c, truth.params.diameter_mm, truth.voxel_size_mm[0])
+        s_range = truth.filaments.exit_low_mm.max(), truth.filaments.exit_high_mm.min()
+        c = c.assign(region=np.where(c.s_mm.between(*s_range), "bundle", "fan"))
+    return migration_statistics(c, truth.params.diameter_mm, truth.voxel_size_mm[0], s_range)
 
 
 def score_bundle(measurement, truth) -> dict:

@@ -309,3 +309,31 @@ def test_a_missing_alpha_says_why():
     assert np.isfinite(m.filaments.alpha_low_deg).sum() == (m.filaments.alpha_low_reason == "").sum()
     described = " ".join(text for _, text in m.describe())
     assert f"over {m.alpha_f_count} of 16 fan-outs" in described and "none measured:" in described
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 5.0])
+def test_tangents_of_a_tight_helix_are_not_flattened_by_the_fit(tilt_deg):
+    """A helix turning 0.12 rad per slice (a twisted pair at 1080 deg in 0.21 mm voxels): the cubic's slope
+    over 25 slices is 0.9% low, phi 0.26 deg; with the axis given that gain is undone (about a tilted axis the
+    sampling in z modulates it, +-0.2 deg at 5 deg, as before), and a straight path is left as it is."""
+    from ctbundle.measure.inclination import inclination_deg, path_tangents
+
+    dz, r, omega = 0.21, 1.3, 0.5735                        # tan(phi) = omega r: phi 36.7 deg
+    s = np.arange(4000) * dz / 10
+    t = np.radians(tilt_deg)
+    axis = np.array([np.cos(t), 0.0, np.sin(t)])            # (z, y, x)
+    e1, e2 = np.array([0.0, 1.0, 0.0]), np.cross(axis, [0.0, 1.0, 0.0])
+    helix = s[:, None] * axis + r * (np.cos(omega * s)[:, None] * e1 + np.sin(omega * s)[:, None] * e2)
+    line = s[:, None] * axis + r * e1 + 0.3 * s[:, None] * e2
+    for path, truth in ((helix, np.degrees(np.arctan(omega * r))), (line, np.degrees(np.arctan(0.3)))):
+        z = np.arange(int(path[-1, 0] / dz)) + 0.0            # the path sampled in the volume's slices
+        tr = pd.DataFrame({"filament": 0, "z": z, "y": np.interp(z, path[:, 0] / dz, path[:, 1]) / dz,
+                           "x": np.interp(z, path[:, 0] / dz, path[:, 2]) / dz})
+        plain = inclination_deg(path_tangents(tr, (dz, dz, dz), 2.6), axis)[40:-40] - truth
+        undone = inclination_deg(path_tangents(tr, (dz, dz, dz), 2.6, axis), axis)[40:-40] - truth
+        if path is helix:
+            assert plain.mean() < -0.2 and abs(undone.mean()) < 0.02, (plain.mean(), undone.mean())
+            assert np.abs(undone).max() < (0.01 if tilt_deg == 0 else 0.25)
+        else:
+            np.testing.assert_allclose(undone, plain, atol=1e-6)
+            assert np.abs(undone).max() < 0.01

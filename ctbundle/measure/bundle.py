@@ -217,13 +217,13 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     pos = np.column_stack([tr.z * dz, tr.y * dy, tr.x * dx]).astype(float)
     z_all = np.unique(tr.z.to_numpy().astype(int))
 
-    # -- tangents and contacts: they do not depend on the axis
-    tangents = path_tangents(tr, spacing, d)
+    # -- contacts: they do not depend on the axis
     contacts = touching_pairs(tr, spacing, d, contact_tolerance)
     per_slice_contacts = contacts_per_slice(contacts, z_all)
 
     # -- axis and bundle region, refined together; then every position from the central cross-section
     point, direction, region = axis_and_region(tr, pos, d, per_slice_contacts)
+    tangents = path_tangents(tr, spacing, d, direction)
     tr["s_mm"], tr["r_mm"], _ = radial_offsets(pos, point, direction)
     s_mid, point, central_z = central_section(tr.s_mm, point, direction, region, dz, (z_all.min(), z_all.max()))
     # every row within d/2 of the central section fitted on measured slices only: margin of half the tangents'
@@ -262,7 +262,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
             omega_pred = math.radians(theta_deg - theta_c_deg) / region.length_mm
             fil["phi_predicted_deg"] = np.degrees(model.bundle_inclination(
                 math.radians(theta_deg), math.radians(theta_c_deg), region.length_mm, fil.r_core_mm))
-    fil = fil.merge(migration_statistics(tr, d, dz), on="filament", how="left")
+    fil = fil.merge(migration_statistics(
+        tr, d, dz, None if region is None else (region.s_start_mm, region.s_end_mm)), on="filament", how="left")
 
     # -- fan-outs: those whose lines miss the clamp ring the others reach are outliers, left out of alpha_f, its
     # spread and L; then L and Eq. (9) / the hyperboloid's prediction

@@ -1,7 +1,9 @@
 """Inclinations: phi_i of each filament against the twist axis, and Omega_B of Eq. (2).
 
 phi is the angle between the axis and the tangent of the path, from a local cubic
-(Savitzky-Golay) fit of y(z) and x(z) over a window of twice the diameter; the cross-section
+(Savitzky-Golay) fit of y(z) and x(z) over a window of twice the diameter, with the fit's attenuation of a
+path that turns about the axis undone (:func:`local_tangents`: a cubic's slope is 0.9% low over a window of
+25 slices turning 0.12 rad per slice, a twisted pair at 1080 deg in 0.21 mm voxels); the cross-section
 ellipse gives an independent estimate (``phi_ellipse_deg``: of the two tangents an ellipse allows,
 the one nearer the path's). Eq. (2), tan(phi_i) = Omega_B r_i: Omega_B by least squares through the
 origin on each filament's mean tan(phi) and r over the central half of the bundle region, with its
@@ -14,15 +16,16 @@ import math
 
 import numpy as np
 import pandas as pd
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs, savgol_filter
 
 # Omega_B's standard error beyond this fraction of Omega_B flags ``poor_eq2_fit``
 EQ2_RELATIVE_SE = 0.1
 
 
-def path_tangents(tr: pd.DataFrame, spacing, d: float) -> np.ndarray:
+def path_tangents(tr: pd.DataFrame, spacing, d: float, axis=None) -> np.ndarray:
     """Unit tangents (rows of ``tr``, 3) in physical (z, y, x): each filament's path fitted over a
-    window of twice the diameter (at least 5 slices)."""
+    window of twice the diameter (at least 5 slices); with the twist ``axis`` (z, y, x) given, the fit's
+    attenuation of the turning about it undone (:func:`local_tangents`)."""
     window = tangent_window(d, spacing[0])
     tangents = np.zeros((len(tr), 3))
     z = tr.z.to_numpy()
@@ -31,7 +34,7 @@ def path_tangents(tr: pd.DataFrame, spacing, d: float) -> np.ndarray:
         for run in runs:  # no fit across slices left out (blank): nothing was measured there
             # a run of one or two rows between blank slices has no tangent of its own
             short = len(runs) > 1 and len(run) < 3
-            tangents[rows[run]] = np.nan if short else _tangents(tr.iloc[rows[run]], spacing, window)
+            tangents[rows[run]] = np.nan if short else _tangents(tr.iloc[rows[run]], spacing, window, axis)
     return tangents
 
 
@@ -114,24 +117,57 @@ def twist_rate(r_core_mm, tan_phi_core) -> tuple[float | None, float | None]:
     return omega, omega_se
 
 
-def _tangents(track: pd.DataFrame, spacing, window_slices: int) -> np.ndarray:
+def _tangents(track: pd.DataFrame, spacing, window_slices: int, axis=None) -> np.ndarray:
     """Unit tangents (n, 3) in physical (z, y, x) of one filament's path (rows sorted by z, every slice)."""
     dz, dy, dx = spacing
     if len(track) < 3:
         return np.tile([1.0, 0.0, 0.0], (max(len(track), 0), 1))
-    return local_tangents(track.y.to_numpy() * dy, track.x.to_numpy() * dx, dz, window_slices)
+    return local_tangents(track.y.to_numpy() * dy, track.x.to_numpy() * dx, dz, window_slices, axis)
 
 
-def local_tangents(y_mm: np.ndarray, x_mm: np.ndarray, dz: float, window_slices: int) -> np.ndarray:
+def local_tangents(y_mm: np.ndarray, x_mm: np.ndarray, dz: float, window_slices: int, axis=None) -> np.ndarray:
     """Unit tangents (n, 3) of a path sampled once per slice (``y_mm, x_mm`` at slices ``dz`` apart, n >= 3)
-    from local cubic fits (Savitzky-Golay) over ``window_slices`` (at most the path)."""
+    from local cubic fits (Savitzky-Golay) over ``window_slices`` (at most the path).
+
+    With ``axis`` (a unit vector, z, y, x) given, the slope the path takes beyond the axis's own is divided by
+    the fit's gain at the rate its direction turns (:func:`turning_gain`): a cubic passes a line exactly but
+    flattens a helix, whose slope it gives low by 1 - gain (0.9% over 25 slices turning 0.12 rad per slice;
+    tan(phi) as low, and Omega_B with it). The rate is the slope of the direction's azimuth, fitted over the
+    same window, where the path leans more than 5 deg from the axis (nearer, the azimuth is noise and the
+    slope too small to matter); rows within half a window of the path's ends, where the fit is not centred,
+    keep the fit's slope."""
     n = len(y_mm)
     win = min(window_slices | 1, n if n % 2 else n - 1)
     order = min(3, win - 1)  # a cubic: a quadratic's slope is 5% low over a window turning 40 deg
     vy = savgol_filter(y_mm, win, order, deriv=1, delta=dz, mode="interp")
     vx = savgol_filter(x_mm, win, order, deriv=1, delta=dz, mode="interp")
+    if axis is not None and order == 3 and n > win:
+        a = np.asarray(axis, float)
+        ay, ax = a[1] / a[0], a[2] / a[0]
+        uy, ux = vy - ay, vx - ax
+        rate = np.abs(savgol_filter(np.unwrap(np.arctan2(uy, ux)), win, 2, deriv=1, mode="interp"))  # rad/slice
+        leaning = np.hypot(uy, ux) > math.tan(math.radians(5.0))
+        inner = np.zeros(n, bool)
+        inner[win // 2:n - win // 2] = True
+        gain = np.where(leaning & inner, turning_gain(win, rate), 1.0)
+        vy, vx = ay + uy / gain, ax + ux / gain
     t = np.column_stack([np.ones(n), vy, vx])
     return t / np.linalg.norm(t, axis=1)[:, None]
+
+
+def turning_gain(window: int, rate) -> np.ndarray:
+    """The gain of the cubic Savitzky-Golay slope over ``window`` slices (odd) on a path turning ``rate``
+    rad per slice (a helix about the axis: sin(rate k)): sum_k c_k sin(rate k) / rate, 1 for a line; the rate
+    is capped where the gain falls to 0.95 (1.5 pi / window, beyond which the window spans most of a turn and
+    the fit is not to be corrected but shortened).
+
+    >>> print(np.round(turning_gain(25, [0.0, 0.06, 0.12]), 4))
+    [1.     0.9994 0.9908]
+    """
+    k = np.arange(window) - window // 2
+    c = savgol_coeffs(window, 3, deriv=1, use="dot")
+    w = np.clip(np.atleast_1d(np.asarray(rate, float)), 1e-9, 1.5 * np.pi / window)
+    return (c[None, :] * np.sin(np.outer(w, k))).sum(axis=1) / w
 
 
 def _ellipse_angle(row_tilt_deg, row_direction_deg, tangent, axis) -> float:

@@ -3,6 +3,11 @@
 Over the bundle region: Y_i = (r_i / R_B)^2 with R_B the mean over the region of the per-slice
 largest radius; the mean position Ybar_i, the RMS deviation D_i = RMS(Y_i - Ybar_i), the intensity
 I_i = RMS(dY_i/ds) per mm (from Y smoothed over a diameter) and the frequency F_i = I_i / (2 sqrt(3) D_i).
+
+The means over the region weight each row by the share of its slice (dz along the axis about the row) that
+lies inside the region, so that Ybar and D move smoothly with the region's ends: counted whole or not at all,
+a row at an end, where r rises into the fan-out, moved D by 0.006 as the ends crossed it (a tilted pair whose
+central cross-section had moved a millimetre off a blank slice, 2026-12-21; tolerance 0.02).
 """
 
 from __future__ import annotations
@@ -17,26 +22,45 @@ from ..columns import MIGRATION_COLUMNS
 from .inclination import contiguous_runs
 
 
-def migration_statistics(tr, d, dz) -> pd.DataFrame:
+def migration_statistics(tr, d, dz, s_range=None) -> pd.DataFrame:
     """Migration statistics of each filament over the rows of ``tr`` in the bundle (``region == "bundle"``;
-    none before contact): Ybar, D, I (per mm, from Y smoothed over d) and F."""
+    none before contact): Ybar, D, I (per mm, from Y smoothed over d) and F. With the region's ends
+    ``s_range`` (mm, on ``tr.s_mm``), Ybar, D and R_B weight each row by its slice's share inside it
+    (:func:`region_weights`)."""
     cols = MIGRATION_COLUMNS
     inb = tr[tr.region == "bundle"]
     if not len(inb):
         return pd.DataFrame(columns=cols)
-    R_B = float(inb.groupby("z").r_mm.max().mean())
+    if s_range is None:
+        part = inb.assign(weight=1.0)
+    else:
+        weight = region_weights(tr.s_mm.to_numpy(), *s_range, dz)
+        part = tr.assign(weight=weight)[weight > 0]
+    per = part.groupby("z").agg(rmax=("r_mm", "max"), weight=("weight", "mean"))
+    R_B = float(np.average(per.rmax, weights=per.weight))
     rows = []
-    for fid, g in inb.groupby("filament"):
-        g = g.sort_values("s_mm")
-        Y = (g.r_mm.to_numpy() / R_B) ** 2
-        s = g.s_mm.to_numpy()
-        ybar = float(Y.mean())
-        D = float(np.sqrt(np.mean((Y - ybar) ** 2)))
-        intensity = _intensity(Y, s, g.z.to_numpy(), d, dz)
+    for fid, g in part.groupby("filament"):
+        Y, w = (g.r_mm.to_numpy() / R_B) ** 2, g.weight.to_numpy()
+        ybar = float(np.average(Y, weights=w))
+        D = float(np.sqrt(np.average((Y - ybar) ** 2, weights=w)))
+        b = inb[inb.filament == fid].sort_values("s_mm")
+        intensity = _intensity((b.r_mm.to_numpy() / R_B) ** 2, b.s_mm.to_numpy(), b.z.to_numpy(), d, dz)
         freq = intensity / (2 * math.sqrt(3) * D) if D > 0 else np.nan
         rows.append({"filament": int(fid), "mean_position": ybar, "rms_deviation": D,
                      "intensity_per_mm": intensity, "frequency_per_mm": freq})
     return pd.DataFrame(rows, columns=cols)
+
+
+def region_weights(s_mm, s_start_mm: float, s_end_mm: float, dz: float) -> np.ndarray:
+    """Each row's share of the region: the overlap of [s - dz/2, s + dz/2] (its slice along the axis) with
+    [s_start, s_end], over dz; 1 inside, 0 beyond half a slice outside.
+
+    >>> region_weights([0.0, 9.9, 10.0, 10.05, 10.2], 0.0, 10.0, 0.2)
+    array([0.5 , 1.  , 0.5 , 0.25, 0.  ])
+    """
+    s = np.asarray(s_mm, float)
+    h = dz / 2
+    return np.clip((np.minimum(s + h, s_end_mm) - np.maximum(s - h, s_start_mm)) / dz, 0.0, 1.0)
 
 
 def _intensity(Y, s, z, d, dz) -> float:
