@@ -19,21 +19,22 @@ __version__ = "0.1.0"
 # companions (pandas, scipy) nor the stages (__init__.pyi lists the names for IDEs and type checkers)
 _LAZY = {
     "Volume": "io", "read_volume": "io", "write_volume": "io",
-    "PhantomParams": "phantom", "PhantomTruth": "phantom", "make_phantom": "phantom",
+    "PhantomParams": "phantoms", "PhantomTruth": "phantoms", "make_phantom": "phantoms",
     "track_volume": "track", "TrackingResult": "track",
     "measure_bundle": "measure", "BundleMeasurement": "measure", "BundleRegion": "measure",
-    "analyze_volume": "analyze", "AnalysisResult": "analyze", "IncompleteTracking": "analyze",
+    "analyze_volume": "analyze", "AnalysisResult": "analyze", "IncompleteTrackingError": "analyze",
+    "IncompleteTracking": "analyze",
     "write_results": "analyze", "write_tracking": "analyze",
     "ModelParams": "model", "model_table": "model",
-    "compare_with_model": "model_comparison", "ModelComparison": "model_comparison",
+    "compare_with_model": "model", "ModelComparison": "model",
     "run_series": "series", "read_manifest": "series", "draw_series": "series",
     "read_radiogram": "radiogram", "measure_radiogram": "radiogram",
-    "write_labels": "labels", "iter_labels": "labels",
+    "write_labels": "segment", "iter_labels": "segment",
     "load_results": "report", "render_results": "report",
-    "results_layers": "viewer",
-    "make_tube_phantom": "tube_phantom",
-    "TABLES": "columns",
-    "score_tracks": "validate", "run_validation": "validate",
+    "results_layers": "napari",
+    "make_tube_phantom": "phantoms",
+    "TABLES": "_shared.columns", "FLAGS": "_shared.flags",
+    "score_tracks": "validation", "run_validation": "validation",
 }
 
 __all__ = list(_LAZY)

@@ -21,18 +21,18 @@ from typing import Literal
 
 import numpy as np
 
-from . import _json
-from .columns import FILAMENT_COLUMNS
+from ._shared import strict_json as _json
+from ._shared.columns import FILAMENT_COLUMNS
 from .measure import BundleMeasurement, measure_bundle
 from .model import ModelParams
-from .model_comparison import MODEL_SKIPPED, THETA_C_FROM_MODEL, ModelComparison, compare_with_model
+from .model import MODEL_SKIPPED, THETA_C_FROM_MODEL, ModelComparison, compare_with_model
 from .track import TrackingResult, track_volume
 
-__all__ = ["AnalysisResult", "IncompleteTracking", "analyze_volume", "write_results",
+__all__ = ["AnalysisResult", "IncompleteTrackingError", "analyze_volume", "write_results",
            "write_tracking", "check_output", "FILAMENT_COLUMNS"]
 
 
-class IncompleteTracking(ValueError):
+class IncompleteTrackingError(ValueError):
     """Tracking lost filaments inside the image: a bundle measured from those tracks would be wrong.
 
     ``tracking`` holds the result, so that the tracks can still be written and looked at.
@@ -46,6 +46,9 @@ class IncompleteTracking(ValueError):
                 if len(lost) else f"only {len(q)} of {tracking.n_filaments} filaments were found")
         super().__init__(f"tracking is incomplete ({what}; flag tracks_incomplete): no bundle is measured from "
                          f"such tracks; give allow_incomplete=True (--allow-incomplete) to measure it anyway")
+
+
+IncompleteTracking = IncompleteTrackingError  # its former name, kept so that scripts written for it still run
 
 
 @dataclass(frozen=True)
@@ -116,7 +119,7 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
         :class:`ctbundle.ModelParams`) over it, ``n`` the tracked filaments and ``d`` the measured
         diameter.
     allow_incomplete : bool
-        Measure tracks that end inside the image too (else :class:`IncompleteTracking`).
+        Measure tracks that end inside the image too (else :class:`IncompleteTrackingError`).
 
     Returns
     -------
@@ -126,7 +129,7 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
 
     Raises
     ------
-    IncompleteTracking
+    IncompleteTrackingError
         When tracking lost filaments inside the image (flag ``tracks_incomplete``), unless
         ``allow_incomplete``: the bundle's length, radii and twist from tracks that stop early would
         read as measurements. It holds the tracking, to be written and looked at.
@@ -146,7 +149,7 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
         raise ValueError("the volume is a dense packing of fibres, not a bundle between clamps (see the warnings); "
                          "analyze measures bundles: track its fibres with `ctbundle track`")
     if "tracks_incomplete" in tracking.flags and not allow_incomplete:
-        raise IncompleteTracking(tracking)
+        raise IncompleteTrackingError(tracking)
     d_mm = diameter_mm if diameter_mm is not None else tracking.plan.diameter_px * (
         float(voxel_size_mm[1]) * float(voxel_size_mm[2])) ** 0.5
     params = theta_c_source = None

@@ -342,14 +342,14 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--cases", metavar="I,J,...", help="rerun these cases of the whole grid (numbers as in "
                                                         "the 'case' column), with the same phantoms")
     val.add_argument("--random", type=int, metavar="K", help="K cases drawn at random from wide ranges of every "
-                     "parameter, from both phantom generators (see ctbundle.validate.RANDOM_RANGES)")
+                     "parameter, from both phantom generators (see ctbundle.validation.RANDOM_RANGES)")
     val.add_argument("--no-soft-contacts", action="store_true", help="with --random: draw neither soft contacts "
                      "nor scans of the bundle's middle (the random set before 2026-12-21)")
     val.add_argument("--tight", action="store_true", help="the tight-bundle set (n = 8, 16, 24 at 720-1800 deg)")
     val.add_argument("--roi", action="store_true", help="scans of the bundle's middle: n = 4-32 at 720-1800 deg, "
                      "the image just wider than the bundle, soft contacts 0 or 5%% of d")
     val.add_argument("--packing", type=int, metavar="K", help="K dense fibre packings drawn at random (see "
-                     "ctbundle.validate.PACKING_RANGES), tracked as a packing")
+                     "ctbundle.validation.PACKING_RANGES), tracked as a packing")
     val.add_argument("--out", metavar="CSV", help="write the table")
     val.add_argument("--seed", type=int, default=0)
     val.add_argument("--workers", type=int)

@@ -37,7 +37,7 @@ def run(args, say: Say = _quiet) -> int:
     if args.command not in commands:
         raise ValueError(f"command {args.command!r}: give one of {', '.join(commands)}")
     if not hasattr(args, "implausible"):
-        from ._validation import check_options
+        from ._shared.checks import check_options
 
         args.implausible = check_options(args)  # every number, before any work
     return commands[args.command](args, say)
@@ -70,7 +70,7 @@ def open_volume(args):
 
 
 def _say_lines(say: Say, lines) -> None:
-    from ._describe import as_text
+    from ._shared.describe import as_text
 
     say(as_text(lines))
 
@@ -79,7 +79,7 @@ def _labels_writer(args, vol, tracking) -> dict:
     """``{"labels.zarr": writer}`` (or ``labels.tif``) when ``--labels`` was given, for the output folder."""
     if not args.labels:
         return {}
-    from .labels import write_labels
+    from .segment import write_labels
 
     def write(path):
         write_labels(path, vol.data, tracking.tracks, tracking.plan, vol.voxel_size_mm, progress=args.progress)
@@ -100,12 +100,12 @@ def _tracking_summary(say: Say, result, vol, elapsed) -> None:
 @contextlib.contextmanager
 def about(path):
     """What the tracking or the measurement finds wrong with a volume (or a radiogram), said of its file."""
-    from .analyze import IncompleteTracking
+    from .analyze import IncompleteTrackingError
 
     try:
         yield
     except ValueError as exc:
-        if isinstance(exc, IncompleteTracking) or str(path) in str(exc):
+        if isinstance(exc, IncompleteTrackingError) or str(path) in str(exc):
             raise
         raise ValueError(f"{path}: {exc}") from None
 
@@ -164,7 +164,7 @@ def run_analyze(args, say: Say = _quiet) -> int:
 
 
 def _analyze(args, out: Path, say: Say) -> int:
-    from .analyze import IncompleteTracking, analyze_volume, write_results, write_tracking
+    from .analyze import IncompleteTrackingError, analyze_volume, write_results, write_tracking
     from .options import model_overrides
 
     vol = open_volume(args)
@@ -175,7 +175,7 @@ def _analyze(args, out: Path, say: Say) -> int:
                                     clamp_radius_mm=args.clamp_radius, setup=args.setup,
                                     model_options=model_overrides(args), allow_incomplete=args.allow_incomplete,
                                     **_tracking_kwargs(args))
-    except IncompleteTracking as exc:  # the tracks are still worth looking at: written as `track` writes them
+    except IncompleteTrackingError as exc:  # the tracks are still worth looking at: written as `track` writes them
         write_tracking(exc.tracking, out, force=args.force, run=_run_record(args, vol),
                        voxel_size_mm=vol.voxel_size_mm, **_input_notes(args, vol))
         _tracking_summary(say, exc.tracking, vol, time.perf_counter() - start)
@@ -208,7 +208,7 @@ def _analyze(args, out: Path, say: Say) -> int:
 
 def _add_to_summary(path: Path, messages: list, flag: str) -> None:
     """``messages`` and ``flag`` added to the warnings and flags of ``summary.json`` at ``path``."""
-    from . import _json
+    from ._shared import strict_json as _json
 
     summary = json.loads(path.read_text())
     summary["warnings"] = list(summary.get("warnings") or []) + list(messages)
@@ -226,7 +226,7 @@ def run_radiogram(args, say: Say = _quiet) -> int:
 
 
 def _radiogram(args, out: Path, say: Say) -> int:
-    from .radiogram import measure_radiogram, read_radiogram, write_results
+    from .radiogram import measure_radiogram, read_radiogram, write_radiogram_results
 
     rad = read_radiogram(args.radiogram, pixel_size=args.pixel_size)
     with about(rad.path):  # what the image does not show: said of the file
@@ -235,7 +235,7 @@ def _radiogram(args, out: Path, say: Say) -> int:
     inputs = {"radiogram": rad.path, "pixel_size_mm": list(rad.pixel_size_mm),
               "pixel_size_source": rad.pixel_size_source, "theta_deg": args.theta,
               "clamp_radius_mm": args.clamp_radius}
-    write_results(m, out, force=args.force, inputs=inputs, image=rad.data)
+    write_radiogram_results(m, out, force=args.force, inputs=inputs, image=rad.data)
     dz, dx = rad.pixel_size_mm
     say(f"radiogram    {rad.path}: {rad.data.shape[0]} x {rad.data.shape[1]} px of {dz:g} x {dx:g} mm "
         f"({rad.pixel_size_source}); filaments {'brighter' if m.polarity > 0 else 'darker'} than the background")
@@ -255,7 +255,7 @@ def check_render_options(args) -> None:
         raise ValueError(f"--highlight {','.join(map(str, args.highlight))}: with --filaments {n} the filaments "
                          f"are numbered 0-{n - 1}")
     if args.turntable == "mp4":
-        from .render import require_ffmpeg
+        from .report import require_ffmpeg
 
         require_ffmpeg()
 
@@ -284,7 +284,7 @@ def report(out, args, *, volume, parameters, name: str | None = None, say: Say =
 
 
 def _say_comparison(say: Say, comparison) -> None:
-    from .model_comparison import MODEL_SKIPPED
+    from .model import MODEL_SKIPPED
 
     if comparison is None:
         say(f"model        skipped: {MODEL_SKIPPED}")

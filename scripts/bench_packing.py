@@ -1,4 +1,4 @@
-"""Speed, memory and accuracy of the packing tracker (``ctbundle.packing``) on a large fibre packing.
+"""Speed, memory and accuracy of the packing tracker (``ctbundle.track``) on a large fibre packing.
 
     python scripts/bench_packing.py [--size Z Y X] [--repeat R]
 
@@ -10,7 +10,7 @@ tilted 6 deg, about 1100 fibres per slice), times
   (b) ``track_packing`` with defaults (diameter learned),
 
 and prints b/a, the peak memory of (b) beyond the volume (tracemalloc) and its accuracy against
-the truth (``ctbundle.validate.score_packing``).
+the truth (``ctbundle.validation.score_packing``).
 """
 
 from __future__ import annotations
@@ -22,9 +22,10 @@ import warnings
 
 from scipy import ndimage
 
-from ctbundle.packing import _smoothing, track_packing
-from ctbundle.packing_phantom import make_packing_phantom
-from ctbundle.validate import score_packing
+from ctbundle.track import track_packing
+from ctbundle.track._packing import _smoothing
+from ctbundle.phantoms import make_packing_phantom
+from ctbundle.validation import score_packing
 
 
 def main(argv=None) -> None:

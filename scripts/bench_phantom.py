@@ -16,7 +16,7 @@ import tracemalloc
 import numpy as np
 from scipy import ndimage
 
-from ctbundle.phantom import benchmark_params, make_phantom
+from ctbundle.phantoms import benchmark_params, make_phantom
 
 
 def main(argv=None) -> None:

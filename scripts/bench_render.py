@@ -19,7 +19,7 @@ from pathlib import Path
 from PIL import Image
 
 from ctbundle import read_volume
-from ctbundle import render
+from ctbundle.report import _render as render
 from ctbundle.analyze import analyze_volume, write_results
 from ctbundle.report import render_results
 

@@ -39,10 +39,10 @@ import numpy as np
 from scipy import ndimage
 
 from ctbundle.measure import measure_bundle
-from ctbundle.phantom import benchmark_params, make_phantom
+from ctbundle.phantoms import benchmark_params, make_phantom
 from ctbundle.track import track_volume
-from ctbundle.tube_phantom import make_tube_phantom
-from ctbundle.validate import score_tracks
+from ctbundle.phantoms import make_tube_phantom
+from ctbundle.validation import score_tracks
 
 
 def baseline_pass(volume, threshold: float, sigma_px: float = 1.0) -> int:

@@ -8,7 +8,7 @@ trackpy is the general-purpose tracker of the field: ``locate`` in every slice
 defaults for the filament size, and tuned (feature separation of half a
 diameter, a longer memory and a search range that covers the fastest motion in
 the bundle). ctbundle runs with ``n_filaments`` and ``diameter_mm`` given. Both
-are scored by :func:`ctbundle.validate.score_tracks` against the phantom's
+are scored by :func:`ctbundle.validation.score_tracks` against the phantom's
 truth, in the same process; the time ratio is trackpy / ctbundle.
 """
 
@@ -21,9 +21,9 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from ctbundle.phantom import benchmark_params, make_phantom
+from ctbundle.phantoms import benchmark_params, make_phantom
 from ctbundle.track import track_volume
-from ctbundle.validate import score_tracks
+from ctbundle.validation import score_tracks
 
 
 def run_trackpy(volume, d_px: float, *, tuned: bool):

@@ -12,7 +12,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ctbundle._browser import find_browser, open_page  # noqa: E402
+from ctbundle.report import find_browser, open_page  # noqa: E402
 from ctbundle.cli import main  # noqa: E402
 
 

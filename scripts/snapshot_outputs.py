@@ -4,10 +4,10 @@
     python scripts/snapshot_outputs.py OUT.json --compare  # compare with those written before (exit 1 on a change)
 
 Digests (SHA-1) of: every CSV that ``ctbundle analyze --no-render`` writes for each shipped sample, and its
-summary.json without ``run`` (the run record holds times and versions); a series of three scans (series.csv and
-contact.csv without the ``seconds`` column); the volumes and truth tables of every generator at a fixed seed (the
-paper generator, the tube generator, the packing generator, a radiogram); ``ctbundle --help`` and each command's
-help. About 2 minutes on 2 cores.
+summary.json without ``run`` (the run record holds times and versions); a series of two scans and their side
+views (series.csv and contact.csv without the ``seconds`` and ``path`` columns); the volumes and truth tables of
+every generator at a fixed seed (the paper generator, the tube generator, the packing generator, a radiogram);
+``ctbundle --help`` and each command's help. About a minute on 2 cores.
 """
 
 from __future__ import annotations
@@ -48,11 +48,11 @@ def _cli(argv) -> tuple[int, str]:
     return int(rc or 0), out.getvalue()
 
 
-def _csv_without(path: Path, column: str) -> bytes:
+def _csv_without(path: Path, *columns: str) -> bytes:
     import pandas as pd
 
     table = pd.read_csv(path)
-    return table.drop(columns=[c for c in table.columns if c == column]).to_csv(index=False).encode()
+    return table.drop(columns=[c for c in table.columns if c in columns]).to_csv(index=False).encode()
 
 
 def snapshot(work: Path) -> dict:
@@ -69,7 +69,7 @@ def snapshot(work: Path) -> dict:
         digests[f"{name}/summary.json"] = _sha(json.dumps(summary, sort_keys=True).encode())
 
     from ctbundle.series import run_series
-    from ctbundle.validate import make_phantom_series
+    from ctbundle.validation import make_phantom_series
 
     scans = work / "scans"
     manifest = make_phantom_series(scans, [(4, 120), (4, 720)], radiograms=True)
@@ -77,13 +77,13 @@ def snapshot(work: Path) -> dict:
         warnings.simplefilter("ignore")
         run_series(manifest, work / "series", workers=1)
     for name in ("series.csv", "contact.csv"):
-        digests[f"series/{name}"] = _sha(_csv_without(work / "series" / name, "seconds"))
+        digests[f"series/{name}"] = _sha(_csv_without(work / "series" / name, "seconds", "path"))  # time, temp folder
 
     from ctbundle import make_phantom
-    from ctbundle.packing_phantom import make_packing_phantom
-    from ctbundle.phantom import PhantomParams
+    from ctbundle.phantoms import make_packing_phantom
+    from ctbundle.phantoms import PhantomParams
     from ctbundle.radiogram import phantom_radiogram
-    from ctbundle.tube_phantom import make_tube_phantom
+    from ctbundle.phantoms import make_tube_phantom
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -92,7 +92,7 @@ def snapshot(work: Path) -> dict:
         vol, truth = make_tube_phantom(n_filaments=6, twist_deg=400.0, voxel_size_mm=0.4, rng=2)
         digests["phantom/tube"] = _sha(vol.tobytes() + truth.centres.to_csv().encode())
         vol, truth = make_packing_phantom(rng=3)
-        digests["phantom/packing"] = _sha(np.asarray(vol).tobytes() + truth.centres.to_csv().encode())
+        digests["phantom/packing"] = _sha(np.asarray(vol).tobytes() + truth.to_csv().encode())  # a table
         image, pixel, side = phantom_radiogram(PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.3), rng=0)
         digests["phantom/radiogram"] = _sha(np.asarray(image).tobytes() + repr(pixel).encode())
 

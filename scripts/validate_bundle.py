@@ -2,11 +2,11 @@
 
     python scripts/validate_bundle.py [--from-truth] [--out docs/validation_bundle.csv]
 
-Generates the 13 phantoms of ``ctbundle.validate.bundle_cases`` (n = 2, 4, 8, 16; aligned, tilted
+Generates the 13 phantoms of ``ctbundle.validation.bundle_cases`` (n = 2, 4, 8, 16; aligned, tilted
 5 deg and off-centre, 3 deg at another twist; migration 0.25 mm; one hyperboloid), tracks them
 (or, with ``--from-truth``, measures the exact centres, which isolates the measurement's own error),
 measures the bundle and prints each error against its target, then the comparison with the model
-(``ctbundle.validate.score_model_comparison``: Omega_B against (theta - theta_c)/L_B, the torque of
+(``ctbundle.validation.score_model_comparison``: Omega_B against (theta - theta_c)/L_B, the torque of
 Eq. (12) against the truth's, alpha_f against Eq. (9)).
 """
 
@@ -16,7 +16,7 @@ import argparse
 
 import pandas as pd
 
-from ctbundle.validate import BUNDLE_TARGETS, run_bundle_validation
+from ctbundle.validation import BUNDLE_TARGETS, run_bundle_validation
 
 
 def main(argv=None) -> None:

@@ -2,11 +2,11 @@
 
     python scripts/validate_dropout.py [--processes 2] [--seed 2026] [--out docs/validation_dropout.csv]
 
-Every bundled phantom of ``ctbundle.validate.bundle_cases`` (n = 2-16, aligned and tilted, migration), first
+Every bundled phantom of ``ctbundle.validation.bundle_cases`` (n = 2-16, aligned and tilted, migration), first
 as made and then with one slab of 1, 3, 6, 10, 15 or 20 slices somewhere in its bundle region replaced by
 what a detector dropout leaves: the background level (constant), zeros (constant, below the background) or
 the background's noise alone (no section in it). Each is tracked with ``--filaments`` and ``--diameter``,
-measured (``measure_bundle``) and scored against the truth (``ctbundle.validate.score_bundle``). Prints per
+measured (``measure_bundle``) and scored against the truth (``ctbundle.validation.score_bundle``). Prints per
 case the errors of R_g, R_max, phi, Ybar/D and L_B, whether the slab was recognised (``blank_slices``), and
 the totals against ctbundle's tolerances (R_g and R_max 2%, phi 1 deg, migration 0.02, L_B 5%): a dropout
 case counts as met where each number is within its tolerance or carries the flag that qualifies it
@@ -30,9 +30,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ctbundle.measure import measure_bundle  # noqa: E402
-from ctbundle.phantom import PhantomParams, make_phantom  # noqa: E402
+from ctbundle.phantoms import PhantomParams, make_phantom  # noqa: E402
 from ctbundle.track import track_volume  # noqa: E402
-from ctbundle.validate import bundle_cases, score_bundle  # noqa: E402
+from ctbundle.validation import bundle_cases, score_bundle  # noqa: E402
 
 WIDTHS = (1, 3, 6, 10, 15, 20)
 KINDS = ("background", "zeros", "noise")

@@ -6,7 +6,7 @@ Each fan-out's alpha (the mean local inclination over its region in view, ctbund
 compared with the true filament's mean inclination to the true axis over the same slices: the paper
 generator's own tangents (``inclination_deg``), or, for the tube generator (a phantom built a second
 way), the inclination of its true centreline from finite differences of its centres. Cases: the five
-shipped samples, then cases drawn from wide ranges of both generators (ctbundle.validate.draw_case:
+shipped samples, then cases drawn from wide ranges of both generators (ctbundle.validation.draw_case:
 n 2-32, theta 90-1800 deg, CNR 3-12, tilt 0-5 deg, migration, crops of 0.6-1.0), the paper's with
 fan-outs pushed aside by 0-2.5 mm (curved: fanout_bend_mm) and, in a third of them, a field of view
 that cuts the fan-outs. Prints per case: fan-outs measured, the largest and median error of alpha and
@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ctbundle import PhantomTruth, analyze_volume, read_volume  # noqa: E402
-from ctbundle.phantom import tilt_rotation  # noqa: E402
-from ctbundle.validate import draw_case, truth_fanout_alphas  # noqa: E402
+from ctbundle.phantoms import tilt_rotation  # noqa: E402
+from ctbundle.validation import draw_case, truth_fanout_alphas  # noqa: E402
 
 SAMPLES = [("n02_theta720", 2), ("n04_theta720", 4), ("n08_theta720", 8), ("n16_theta120", 16), ("n16_theta720", 16)]
 

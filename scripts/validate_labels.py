@@ -1,8 +1,8 @@
 """Label volumes against phantom truth: the shipped samples and cases drawn at random from both generators.
 
 For each phantom: track it (the true n and d = 2.5 mm), label it slice by slice
-(:func:`ctbundle.labels.iter_labels`) and score the labels against the truth's sections
-(:func:`ctbundle.validate.score_labels`): agreement inside the cores of sections apart from the others
+(:func:`ctbundle.segment.iter_labels`) and score the labels against the truth's sections
+(:func:`ctbundle.validation.score_labels`): agreement inside the cores of sections apart from the others
 (ctbundle's target: >= 0.97), near another section, over whole sections, and the fractions of the cores
 left unexplained or background. Prints one row per phantom, then the summary, the labelling time
 as a ratio to the tracking time of the same volume, and the peak memory (tracemalloc) of writing the
@@ -25,10 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import ctbundle  # noqa: E402
-from ctbundle.labels import iter_labels  # noqa: E402
-from ctbundle.phantom import PhantomTruth  # noqa: E402
+from ctbundle.segment import iter_labels  # noqa: E402
+from ctbundle.phantoms import PhantomTruth  # noqa: E402
 from ctbundle.track import track_volume  # noqa: E402
-from ctbundle.validate import random_cases, score_labels  # noqa: E402
+from ctbundle.validation import random_cases, score_labels  # noqa: E402
 
 TARGET_APART = 0.97
 
@@ -84,7 +84,7 @@ def _memory():
     import tracemalloc
 
     from ctbundle.io import SliceStack
-    from ctbundle.labels import write_labels
+    from ctbundle.segment import write_labels
 
     vol = ctbundle.read_volume(ROOT / "sample_volumes" / "n04_theta720.tif")
     data = np.asarray(vol.data[:])

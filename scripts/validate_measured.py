@@ -22,7 +22,7 @@ import numpy as np
 
 from ctbundle.io import read_volume
 from ctbundle.track import track_volume
-from ctbundle.validate import fibres_staying_inside
+from ctbundle.validation import fibres_staying_inside
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_volumes" / "measured" / "qim3d_fibres_ply.tif"
 

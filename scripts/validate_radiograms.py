@@ -3,7 +3,7 @@
     python scripts/validate_radiograms.py [--cases K] [--seed S] [--out table.csv]
 
 (1) K side views of straight filaments before contact built the second way
-(``ctbundle.validate.straight_filament_radiogram``: exact line integrals, no voxels): n 2-16, R_0
+(``ctbundle.validation.straight_filament_radiogram``: exact line integrals, no voxels): n 2-16, R_0
 12-30 mm, L 60-150 mm, d 1.5-3.5 mm, pixels of d/12 to d/5, tilts up to 3 deg, any phase, SNR 8-40,
 theta up to where the waist is a diameter outside the ring's contact radius;
 (2) K side views of ctbundle's voxel phantoms (``ctbundle.radiogram.phantom_radiogram``): n 2-16,
@@ -23,9 +23,9 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from ctbundle.phantom import PhantomParams
+from ctbundle.phantoms import PhantomParams
 from ctbundle.radiogram import measure_radiogram, phantom_radiogram
-from ctbundle.validate import straight_filament_radiogram
+from ctbundle.validation import straight_filament_radiogram
 
 WAIST_TARGET, LENGTH_TARGET = 0.02, 0.05
 # flags that say a number is uncertain (a silent miss is a miss without one of them)

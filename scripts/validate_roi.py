@@ -2,7 +2,7 @@
 
     python scripts/validate_roi.py [--processes 2] [--out docs/validation_roi.csv] [--quick | --fine]
 
-The 40 cases of ``ctbundle.validate.roi_cases`` (n = 4, 8, 16, 24, 32 at 720-1800 deg, CNR 8 and 4,
+The 40 cases of ``ctbundle.validation.roi_cases`` (n = 4, 8, 16, 24, 32 at 720-1800 deg, CNR 8 and 4,
 soft contacts of 0 or 5% of d, both generators, the image 1.25 mm wider than the bundle, the middle
 80% of L_B, tilt 3 deg, migration 0.25 mm; d = 12 px), then four at d = 40 px (0.0625 mm voxels, the
 paper generator, n = 8 and 16 at CNR 8 and 4, 12 mm of the bundle's middle). Each is tracked with
@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ctbundle.track import track_volume  # noqa: E402
-from ctbundle.validate import BAND_TARGETS, PhantomCase, roi_cases, score_tracks  # noqa: E402
+from ctbundle.validation import BAND_TARGETS, PhantomCase, roi_cases, score_tracks  # noqa: E402
 
 
 def fine_cases() -> list[PhantomCase]:

@@ -13,9 +13,9 @@ import numpy as np
 import tifffile
 
 from ctbundle import make_phantom
-from ctbundle._findings import CtbundleWarning
+from ctbundle._shared.findings import CtbundleWarning
 from ctbundle.track import track_volume
-from ctbundle.validate import score_tracks
+from ctbundle.validation import score_tracks
 
 D_PX = 10.0                        # the small phantoms' diameter: 2.5 mm in 0.25 mm voxels
 SMALL = dict(voxel_size_mm=0.25)

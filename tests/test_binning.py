@@ -6,8 +6,8 @@ from scipy import ndimage
 
 from ctbundle.track import track_volume
 from ctbundle.track.binning import BinnedSlices, bin_factor, binned_spacing
-from ctbundle.tube_phantom import make_tube_phantom
-from ctbundle.validate import score_tracks
+from ctbundle.phantoms import make_tube_phantom
+from ctbundle.validation import score_tracks
 
 from common import quiet
 

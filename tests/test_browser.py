@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ctbundle._browser import find_browser, open_page
+from ctbundle.report import find_browser, open_page
 from ctbundle.cli import main
-from ctbundle.flags import explain
+from ctbundle._shared.flags import explain
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
 BROWSER = find_browser()

@@ -190,7 +190,10 @@ def _import_graph():
             if isinstance(node, ast.ImportFrom):
                 base = package.split(".")[: len(package.split(".")) - max(node.level - 1, 0)] if node.level else []
                 module = ".".join(base + ([node.module] if node.module else [])) if node.level else node.module or ""
-                targets |= {t for t in [module] + [f"{module}.{a.name}" for a in node.names] if t in files}
+                # ``from package import module`` depends on that module (the package is already being
+                # imported), ``from module import name`` on the module
+                subs = {f"{module}.{a.name}" for a in node.names} & set(files)
+                targets |= subs if subs else {module} & set(files)
             elif isinstance(node, ast.Import):
                 targets |= {a.name for a in node.names if a.name in files}
         graph[name] = targets - {name}

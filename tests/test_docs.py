@@ -6,10 +6,11 @@ import importlib
 import pytest
 
 # the modules of ctbundle's public surface (ctbundle.__all__) and of the stages behind it
-MODULES = ["ctbundle.io", "ctbundle.phantom", "ctbundle.track.volume", "ctbundle.measure.bundle",
-           "ctbundle.measure.inclination", "ctbundle.analyze", "ctbundle.model", "ctbundle.model_comparison",
-           "ctbundle.series", "ctbundle.radiogram", "ctbundle.labels", "ctbundle.report", "ctbundle.viewer",
-           "ctbundle.tube_phantom", "ctbundle.validate"]
+MODULES = ["ctbundle.io._volume", "ctbundle.phantoms._paper", "ctbundle.track.volume", "ctbundle.measure.bundle",
+           "ctbundle.measure.inclination", "ctbundle.measure.migration", "ctbundle.analyze", "ctbundle.model._elastic",
+           "ctbundle.model._comparison", "ctbundle.series._batch", "ctbundle.radiogram._side_view",
+           "ctbundle.segment._labels", "ctbundle.report._html", "ctbundle.napari._layers", "ctbundle.phantoms._tube",
+           "ctbundle.validation._benchmarks"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -14,8 +14,8 @@ import pandas as pd
 import pytest
 
 import ctbundle as cb
-from ctbundle.phantom import PhantomTruth
-from ctbundle.validate import score_bundle
+from ctbundle.phantoms import PhantomTruth
+from ctbundle.validation import score_bundle
 
 from common import quiet
 

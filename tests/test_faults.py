@@ -280,7 +280,7 @@ def test_any_value_of_a_phantom_option_keeps_the_promise(tmp_path_factory, optio
 
 @pytest.fixture(scope="module")
 def radiogram_file(tmp_path_factory):
-    from ctbundle.phantom import PhantomParams
+    from ctbundle.phantoms import PhantomParams
     from ctbundle.radiogram import phantom_radiogram, write_radiogram
 
     image, pixel, _ = phantom_radiogram(PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.3), rng=0)

@@ -1,10 +1,10 @@
-"""Every flag ctbundle raises is explained in ctbundle.flags (the report shows each with its line)."""
+"""Every flag ctbundle raises is explained in ctbundle._shared.flags (the report shows each with its line)."""
 
 import re
 from pathlib import Path
 
 import ctbundle
-from ctbundle.flags import FLAGS, explain
+from ctbundle._shared.flags import FLAGS, explain
 
 SOURCE = Path(ctbundle.__file__).parent
 

@@ -195,9 +195,9 @@ def test_a_tiff_declaring_more_than_it_holds_is_refused_from_its_header(tmp_path
     refused where one slice would not fit in the memory the process may use (``ulimit -v`` counts)."""
     with pytest.raises(ValueError, match=r"bomb.tif: declares 4 x 100000 x 100000 pixels of uint8 .* stored bytes"):
         read_volume(tiff_declaring_too_much(tmp_path / "bomb.tif", "zlib"), voxel_size=0.1)
-    import ctbundle.io
+    import ctbundle.io._volume
 
-    monkeypatch.setattr(ctbundle.io, "memory_limit_bytes", lambda: 12_000_000_000)
+    monkeypatch.setattr(ctbundle.io._volume, "memory_limit_bytes", lambda: 12_000_000_000)
     with pytest.raises(ValueError, match=r"zbomb.tif: declares slices of 100000 x 100000 pixels of uint8 \(10 GB each\)"):
         read_volume(tiff_declaring_too_much(tmp_path / "zbomb.tif", "zstd"), voxel_size=0.1)
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import ctbundle
-from ctbundle.labels import UNEXPLAINED, iter_labels, write_labels
-from ctbundle.phantom import PhantomTruth
+from ctbundle.segment import UNEXPLAINED, iter_labels, write_labels
+from ctbundle.phantoms import PhantomTruth
 from ctbundle.track import track_volume
-from ctbundle.validate import score_labels
+from ctbundle.validation import score_labels
 
 from common import quiet
 
@@ -38,7 +38,7 @@ def test_labels_agree_with_the_truth_of_the_samples(name):
 
 def test_labels_agree_with_a_tube_phantom():
     """The second generator (tubes drawn by distance, drift and cupping): the same target."""
-    from ctbundle.tube_phantom import make_tube_phantom
+    from ctbundle.phantoms import make_tube_phantom
 
     volume, truth = make_tube_phantom(n_filaments=6, twist_deg=300, voxel_size_mm=0.25, cnr=6.0, drift=0.1,
                                       cupping=0.1, rng=5)

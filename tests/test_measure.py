@@ -8,13 +8,13 @@ import pandas as pd
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from ctbundle._findings import CtbundleWarning
+from ctbundle._shared.findings import CtbundleWarning
 from ctbundle.analyze import FILAMENT_COLUMNS, analyze_volume
 from ctbundle.cli import main
 from ctbundle.io import write_volume
 from ctbundle.measure import measure_bundle
-from ctbundle.phantom import PhantomParams, make_phantom
-from ctbundle.validate import (BUNDLE_TARGETS, score_bundle, score_model_comparison, truth_fanout_alphas,
+from ctbundle.phantoms import PhantomParams, make_phantom
+from ctbundle.validation import (BUNDLE_TARGETS, score_bundle, score_model_comparison, truth_fanout_alphas,
                                truth_torque_Nmm)
 
 from common import quiet
@@ -147,7 +147,7 @@ def test_a_bundle_cut_by_the_field_of_view_is_flagged_and_too_little_is_refused(
 @pytest.mark.parametrize("tracked", [False, True])
 def test_model_comparison_against_the_truth(tilted8, tracked):
     """theta_c, Omega_B, alpha_f and the torque of the comparison, from true centres and from tracking."""
-    from ctbundle.model_comparison import compare_with_model
+    from ctbundle.model import compare_with_model
     from ctbundle.model import ModelParams
 
     params, volume, truth = tilted8
@@ -180,7 +180,7 @@ def test_model_comparison_against_the_truth(tilted8, tracked):
 
 def test_model_comparison_is_skipped_without_theta_and_says_how(tilted8):
     from ctbundle.analyze import AnalysisResult
-    from ctbundle.model_comparison import MODEL_SKIPPED
+    from ctbundle.model import MODEL_SKIPPED
 
     params, _, truth = tilted8
     m = measure_bundle(truth.centres_outside_clamps()[["filament", "z", "y", "x"]], truth.voxel_size_mm,
@@ -203,7 +203,7 @@ def test_a_filament_absent_from_part_of_the_volume_is_measured_without_warnings(
 
 
 def test_model_comparison_says_why_the_torque_is_missing(tilted8):
-    from ctbundle.model_comparison import compare_with_model
+    from ctbundle.model import compare_with_model
     from ctbundle.model import ModelParams
 
     params, _, truth = tilted8

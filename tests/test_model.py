@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ctbundle import model as m
+from ctbundle.model import _elastic as m  # the equations, private helpers among them
 from ctbundle.cli import main
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"

@@ -14,7 +14,7 @@ if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
     pytest.skip("no display (install Xvfb and pytest-xvfb, or run under xvfb-run)", allow_module_level=True)
 
 from ctbundle.cli import main  # noqa: E402
-from ctbundle.napari_plugin import TrackWidget, open_viewer  # noqa: E402
+from ctbundle.napari import TrackWidget, open_viewer  # noqa: E402
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
 

@@ -1,4 +1,4 @@
-"""Dense fibre packings (ctbundle.packing): phantoms with truth, random draws, and a measured volume."""
+"""Dense fibre packings (ctbundle.track): phantoms with truth, random draws, and a measured volume."""
 
 from pathlib import Path
 
@@ -7,10 +7,11 @@ import pytest
 import tifffile
 
 from ctbundle.cli import main
-from ctbundle.packing import _occupancy, track_packing
-from ctbundle.packing_phantom import PackingPhantomParams, make_packing_phantom
+from ctbundle.track import track_packing
+from ctbundle.track._packing import _occupancy
+from ctbundle.phantoms import PackingPhantomParams, make_packing_phantom
 from ctbundle.track import track_volume
-from ctbundle.validate import PACKING_TARGETS, fibres_staying_inside, run_packing_cases, score_packing
+from ctbundle.validation import PACKING_TARGETS, fibres_staying_inside, run_packing_cases, score_packing
 
 MEASURED = Path(__file__).resolve().parents[1] / "sample_volumes" / "measured" / "qim3d_fibres_ply.tif"
 FAILURES = ("tracks_incomplete", "filaments_lost", "model_residual")
@@ -99,7 +100,7 @@ def test_a_fibre_missing_from_the_data_is_flagged(touching):
 
 
 def test_the_tiled_model_equals_the_kernel():
-    from ctbundle import _kernels
+    from ctbundle.track import _kernels
 
     rng = np.random.default_rng(1)
     yy, xx = np.mgrid[0:90, 0:70]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ctbundle import phantom_geometry as g
+from ctbundle.phantoms import _geometry as g
 
 D, R0, L0 = 2.5, 20.0, 110.0
 
@@ -101,7 +101,7 @@ def test_filaments_never_pass_through_each_other():
 
 def test_bundle_packing_apart_in_3d():
     # two helices at different radii are closer somewhere along the axis than in the slice
-    from ctbundle._separation import helix_gaps
+    from ctbundle.phantoms import helix_gaps
 
     for n, theta, seed in ((16, 720, 3), (24, 1080, 1)):
         geo = g.resolve_geometry(n, np.radians(theta), d=D, R_0=R0, L_0=L0, max_inclination=np.radians(50),

@@ -8,10 +8,10 @@ import pytest
 import trimesh
 from PIL import Image
 
-from ctbundle import render
+from ctbundle.report import _render as render
 from ctbundle.analyze import analyze_volume, write_results
 from ctbundle.cli import main
-from ctbundle.phantom import make_phantom
+from ctbundle.phantoms import make_phantom
 from ctbundle.report import render_results
 
 from common import quiet
@@ -197,7 +197,7 @@ def test_render_command_redraws_and_refuses_what_is_not_an_analysis(analysed, tm
 
 
 def test_axis_view_draws_a_chosen_set_and_refuses_unknown_filaments(analysed, tmp_path):
-    from ctbundle import figures
+    from ctbundle.report import _figures as figures
     from ctbundle.report import load_results
 
     out, _, _, _ = analysed

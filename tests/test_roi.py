@@ -10,8 +10,8 @@ from ctbundle import make_phantom
 from ctbundle.segment import iter_segmented, plan_segmentation
 from ctbundle.track import track_volume
 from ctbundle.track.twist import common_rotation, helix_slopes
-from ctbundle.tube_phantom import make_tube_phantom
-from ctbundle.validate import roi_cases, score_tracks
+from ctbundle.phantoms import make_tube_phantom
+from ctbundle.validation import roi_cases, score_tracks
 
 from common import assert_tracks_follow_truth, findings as quiet_findings, quiet
 
@@ -184,7 +184,7 @@ def test_a_count_the_foreground_cannot_hold_is_refused(tube_roi, tmp_path, capsy
 def test_analysis_of_a_scan_of_the_middle_says_what_is_not_in_view(tube_roi, tube_roi_tracked):
     from ctbundle.measure import measure_bundle
     from ctbundle.model import ModelParams
-    from ctbundle.model_comparison import compare_with_model
+    from ctbundle.model import compare_with_model
 
     r = tube_roi_tracked
     m = quiet(measure_bundle, r.tracks, (0.25,) * 3, 2.5, cross_sections=r.cross_sections, quality=r.quality,

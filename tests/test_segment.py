@@ -8,8 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from ctbundle.phantom import _render_sections
-from ctbundle.segment import HALO_PX, SegmentationPlan, _fill_holes, segment_slice
+from ctbundle.phantoms._paper import _render_sections
+from ctbundle.segment import HALO_PX, SegmentationPlan, segment_slice
+from ctbundle.segment._slices import _fill_holes
 from ctbundle.track.sections import _fit_union, _metric, _metrics_of, _partition, _slopes_of
 
 
@@ -121,7 +122,7 @@ def test_union_fit_corrects_a_lagging_section_shape():
 def test_ring_artefacts_are_estimated_and_removed():
     """Rings concentric about the image centre, the same in every slice, at 20% of the contrast: the plan
     recovers them from the background (correlation > 0.95) and segmentation subtracts them."""
-    from ctbundle.phantom import _ring_image
+    from ctbundle.phantoms._paper import _ring_image
     from ctbundle.segment import plan_segmentation
 
     rng = np.random.default_rng(5)

@@ -9,9 +9,9 @@ import pytest
 
 from ctbundle.cli import main
 from ctbundle.io import write_volume
-from ctbundle.phantom import PhantomTruth
+from ctbundle.phantoms import PhantomTruth
 from ctbundle.series import ManifestError, packing_state, read_manifest, run_series
-from ctbundle.validate import make_phantom_series
+from ctbundle.validation import make_phantom_series
 
 pytestmark = pytest.mark.slow  # a Dask cluster per series: about 3 minutes for the file
 
@@ -192,7 +192,7 @@ def test_an_interrupted_series_resumes_with_the_scans_left(three, tmp_path, monk
     """The series dies as a scan ends (each scan's fingerprint is written as it finishes), at every boundary in
     turn: after the first of three, then, rerun, after the second; each rerun analyses only the scans left, and
     the table holds every scan with the numbers of an uninterrupted run."""
-    import ctbundle.series as series_module
+    import ctbundle.series._batch as series_module
 
     manifest, expected = three
     real = series_module._run
@@ -216,12 +216,12 @@ def test_an_interrupted_series_resumes_with_the_scans_left(three, tmp_path, monk
 
 
 def test_a_label_links_to_its_scan_whatever_it_holds(tmp_path):
-    from ctbundle.series_figures import _html
+    from ctbundle.series._figures import _html
 
     label = "n4 #2?v=<b>"
     (tmp_path / "scans" / label).mkdir(parents=True)
     (tmp_path / "scans" / label / "report.html").write_text("<html></html>")
-    from ctbundle.columns import SERIES_COLUMNS
+    from ctbundle._shared.columns import SERIES_COLUMNS
 
     table = pd.DataFrame([{**dict.fromkeys(SERIES_COLUMNS, np.nan), "label": label, "status": "done"}])
     page = _html(table, tmp_path / "figures", tmp_path)
@@ -241,7 +241,7 @@ def test_a_second_series_into_one_folder_is_refused(scans, tmp_path):
 def test_stale_folders_are_removed_by_exact_name_only(tmp_path):
     import os
 
-    from ctbundle.series import _remove_stale
+    from ctbundle.series._batch import _remove_stale
 
     labels = ["a", "a.v2", "a.*", "[a]", "a b", "n04", "n04.v2"]
     scans = tmp_path / "scans"
@@ -295,7 +295,7 @@ def test_series_command_line(series, tmp_path, capsys):
 
 
 def test_series_page_reads_well_in_a_browser(series, tmp_path):
-    from ctbundle._browser import find_browser
+    from ctbundle.report import find_browser
 
     if find_browser() is None:
         pytest.skip("no Chromium (Debian: apt-get install chromium)")

@@ -5,14 +5,15 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from ctbundle import _kernels, make_phantom
+from ctbundle import make_phantom
+from ctbundle.track import _kernels
 from ctbundle.cli import main
 from ctbundle.io import write_volume
 from ctbundle.segment import plan_segmentation, segment_slice
 from ctbundle.track import track_volume
-from ctbundle._separation import helix_distance
-from ctbundle.tube_phantom import make_tube_phantom, tight_packing
-from ctbundle.validate import RANDOM_RANGES, random_cases, score_tracks
+from ctbundle.phantoms import helix_distance
+from ctbundle.phantoms import make_tube_phantom, tight_packing
+from ctbundle.validation import RANDOM_RANGES, random_cases, score_tracks
 
 from common import quiet
 

@@ -9,7 +9,7 @@ from ctbundle import make_phantom
 from ctbundle.cli import main
 from ctbundle.segment import ellipse_from_moments, plan_segmentation, segment_slice
 from ctbundle.track import CROSS_SECTION_COLUMNS, track_volume
-from ctbundle.validate import score_tracks
+from ctbundle.validation import score_tracks
 
 from common import D_PX, SMALL, quiet, track_phantom
 
@@ -159,7 +159,7 @@ def test_filaments_leaving_the_field_of_view():
 
 
 def test_validation_harness_scores_a_case():
-    from ctbundle.validate import ValidationCase, run_validation
+    from ctbundle.validation import ValidationCase, run_validation
 
     table = run_validation([ValidationCase(4, 360, 8.0, 0.0, False, False)], voxel_size_mm=0.3,
                            clamp_thickness_mm=0.0, fov_mm=(-30, 0))
@@ -258,7 +258,7 @@ def test_start_counts_of_merged_blobs_follow_the_model_fit():
 
     from scipy import ndimage
 
-    from ctbundle.phantom import _render_sections
+    from ctbundle.phantoms._paper import _render_sections
     from ctbundle.segment import SegmentationPlan
     from ctbundle.track.start import _blob_counts, _split_start
 

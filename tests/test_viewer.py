@@ -13,7 +13,7 @@ import pytest
 
 import ctbundle
 from ctbundle.cli import main
-from ctbundle.viewer import results_layers
+from ctbundle.napari import results_layers
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
 N16 = SAMPLES / "n16_theta720.tif"
@@ -64,7 +64,7 @@ def test_the_layers_of_a_results_folder_match_its_tables(results):
 
 
 def test_flagged_slices_are_one_point_each():
-    from ctbundle.viewer import flagged_slices_layer
+    from ctbundle.napari import flagged_slices_layer
 
     slices = pd.DataFrame({"z": [3, 4, 5, 9], "residual": [1, 7, 8, 1.0], "poor_fit": [False, True, True, False]})
     data, kw, kind = flagged_slices_layer(slices, (12, 40, 50), (0.3, 0.2, 0.2))
@@ -83,7 +83,7 @@ def test_a_track_folder_gives_its_layers_too(tmp_path):
 
 
 def test_the_plugin_readers_claim_only_what_they_can_read(results, tmp_path):
-    from ctbundle.napari_plugin import get_results_reader, get_volume_reader
+    from ctbundle.napari import get_results_reader, get_volume_reader
 
     assert get_results_reader(str(results)) is not None and get_results_reader(str(tmp_path)) is None
     layers = get_results_reader(str(results))(str(results))
@@ -99,7 +99,7 @@ def test_the_manifest_is_valid_and_names_functions_that_exist():
     import importlib
 
     npe2 = pytest.importorskip("npe2")
-    manifest = npe2.PluginManifest.from_file(Path(ctbundle.__file__).parent / "napari.yaml")
+    manifest = npe2.PluginManifest.from_file(Path(ctbundle.__file__).parent / "napari" / "napari.yaml")
     for command in manifest.contributions.commands:
         module, name = command.python_name.split(":")
         assert callable(getattr(importlib.import_module(module), name)), command

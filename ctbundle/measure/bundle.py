@@ -13,8 +13,8 @@ import numpy as np
 import pandas as pd
 
 from .. import model
-from .._describe import fmt
-from .._findings import issue
+from .._shared.describe import fmt
+from .._shared.findings import issue
 from .axis import axis_and_region, radial_offsets
 from .contacts import contacts_per_slice, touching_pairs
 from .fanout import (OUTLIER_MARGIN_MM, OUTLIER_SLACK, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
@@ -196,7 +196,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     -------
     BundleMeasurement
         What could not be measured is None or NaN there, with a warning (also issued, a
-        :class:`~ctbundle._findings.CtbundleWarning`) and a flag saying why.
+        :class:`~ctbundle._shared.findings.CtbundleWarning`) and a flag saying why.
 
     Examples
     --------
@@ -332,7 +332,7 @@ def _unmeasured_share(z_all, region) -> float:
 
 def _checked(tracks, voxel_size_mm, diameter_mm) -> tuple[pd.DataFrame, tuple[float, float, float], float]:
     """The tracks sorted by filament and z (a copy), the voxel size and the diameter, checked."""
-    from .._validation import RULES, check_number, check_table
+    from .._shared.checks import RULES, check_number, check_table
     from ..io import parse_voxel_size
 
     if tracks is None or not len(tracks):

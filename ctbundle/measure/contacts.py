@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from ..columns import CONTACT_COLUMNS
+from .._shared.columns import CONTACT_COLUMNS
 
 
 def touching_pairs(tr, spacing, d, tolerance) -> pd.DataFrame:

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 from scipy.signal import savgol_filter
 
-from ..columns import MIGRATION_COLUMNS
+from .._shared.columns import MIGRATION_COLUMNS
 from .inclination import contiguous_runs
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from ..columns import PROFILE_COLUMNS
+from .._shared.columns import PROFILE_COLUMNS
 
 
 @dataclass(frozen=True)

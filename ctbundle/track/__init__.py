@@ -56,7 +56,7 @@ the positions predicted from the slices already tracked as markers instead:
    every slice where it must be (flags ``filaments_lost``, ``tracks_incomplete``).
 
 A dense packing of many fibres (a composite's ply, a crop inside a packing) is another scene,
-tracked by :mod:`ctbundle.packing` (detection along the fibres, then linking); :func:`track_volume`
+tracked by :mod:`ctbundle.track` (detection along the fibres, then linking); :func:`track_volume`
 hands a volume to it where its ``mode`` says so (see there).
 
 The loop runs from the start slice to both ends; slices that show clamps (a
@@ -69,8 +69,10 @@ the result does not depend on the number of workers. :func:`track_volume`
 """
 
 
-from ..columns import CROSS_SECTION_COLUMNS, TRACK_COLUMNS
+from .._shared.columns import CROSS_SECTION_COLUMNS, TRACK_COLUMNS
+from ._packing import detect_centres, fibre_direction, link_centres, plan_packing, track_packing
 from .result import TrackingResult
 from .volume import MIN_SLICES, track_volume
 
-__all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS", "MIN_SLICES"]
+__all__ = ["TrackingResult", "track_volume", "CROSS_SECTION_COLUMNS", "TRACK_COLUMNS", "MIN_SLICES", "track_packing",
+           "plan_packing", "detect_centres", "link_centres", "fibre_direction"]

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from ..columns import QUALITY_COLUMNS, TRACK_SECTION_COLUMNS
+from .._shared.columns import QUALITY_COLUMNS, TRACK_SECTION_COLUMNS
 
 # slices whose tracked sections leave more than this many noise deviations (RMS) unexplained, in runs of
 # POOR_FIT_RUN or more, are flagged ``model_residual`` (see poor_fit_runs)

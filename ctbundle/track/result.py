@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import pandas as pd
 
-from ..columns import SLICE_COLUMNS
+from .._shared.columns import SLICE_COLUMNS
 from ..segment import SegmentationPlan
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ scan_kind : what the volume shows, recognised from the data: ``"whole sample"`` 
         ``"region of interest"`` (no slice near the ends shows the filaments apart and the bundle
         turns as one pattern: a scan of its middle), or ``"dense packing"`` (the packing tracker's).
         mode : ``"bundle"`` (n filaments followed from clamp to clamp) or ``"packing"`` (the fibres of a
-        dense packing detected and linked, :mod:`ctbundle.packing`).
+        dense packing detected and linked, :mod:`ctbundle.track`).
     """
 
     cross_sections: pd.DataFrame

@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from .. import _kernels
+from . import _kernels
 from ..segment import axes_of, ellipse_from_moments, pixel_covariance
 
 _LLOYD_ITERATIONS = 5
@@ -238,7 +238,7 @@ def _section_offset(slopes, curvatures, a_mm) -> np.ndarray:
     """Centroid of a curved tube's section less its centreline's crossing (mm, (m, 2)), to first order.
 
     Near its slice a centreline is the parabola ``c + s t + k t^2 / 2`` (slope s, in-plane curvature k
-    per mm of z, as in :func:`ctbundle._kernels._tube_point`). The section of the tube of radius a
+    per mm of z, as in :func:`ctbundle.track._kernels._tube_point`). The section of the tube of radius a
     about it is the ellipse of the straight line, pushed out by ``t^2 (q - s t) . k`` where its pixels'
     nearest centreline points lie above or below the slice; integrated round the ellipse, its centroid
     moves by ``a^2 s^2 / (1 + s^2)`` times 3/8 of k along the slope's direction and 1/8 of k across it.

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .. import _kernels
+from . import _kernels
 from ..segment import SliceBlobs, ellipse_from_moments
 from .sections import _MIN_SEPARATION, _fit_union, _measured_metric, _partition, _single_like, _slopes_of
 from .twist import helix_slopes, section_worth

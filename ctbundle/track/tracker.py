@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .. import _kernels
+from . import _kernels
 from ..segment import SegmentationPlan, SliceBlobs
 from .repair import _parallel_pairs
 from .sections import (_MIN_SEPARATION, _cell_row, _cell_rows, _centroid, _fit_union, _inside_fraction, linear_fit,

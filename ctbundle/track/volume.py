@@ -14,8 +14,8 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
-from .._findings import issue
-from ..columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
+from .._shared.findings import issue
+from .._shared.columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
 from ..segment import NothingBrighter, iter_segmented, plan_segmentation
 from .quality import close_gaps, poor_fit_runs, slice_ranges, slice_runs, track_ends
 from .repair import _ambiguous_runs, _crowded_runs, _repair_swaps
@@ -49,7 +49,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     """Segment every slice and track every filament through z.
 
     ``mode="bundle"`` follows n filaments from clamp to clamp (this module); ``mode="packing"``
-    detects and links the fibres of a dense packing (:func:`ctbundle.packing.track_packing`).
+    detects and links the fibres of a dense packing (:func:`ctbundle.track.track_packing`).
     ``"auto"`` (without ``n_filaments``) takes a packing where nothing in the volume is surely
     brighter than its median (a crop inside a low-contrast packing: the median lies inside the
     fibres), and says so in the warnings. A sparse field of many isolated fibres stays with the
@@ -79,7 +79,7 @@ def track_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, diame
     -------
     TrackingResult
         Its ``warnings`` say what had to be guessed or could not be tracked, its ``flags`` which
-        numbers that qualifies; each warning is also issued (a :class:`~ctbundle._findings.CtbundleWarning`).
+        numbers that qualifies; each warning is also issued (a :class:`~ctbundle._shared.findings.CtbundleWarning`).
 
     Examples
     --------
@@ -148,7 +148,7 @@ def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_p
              mode) -> tuple[tuple[float, float, float], int | None, float | None]:
     """The voxel size, the count and the diameter, checked (the command line has checked and warned
     already; these checks refuse the same values from Python)."""
-    from .._validation import RULES, check_number, check_volume_3d
+    from .._shared.checks import RULES, check_number, check_volume_3d
     from ..io import parse_voxel_size
 
     check_volume_3d(volume)
@@ -577,8 +577,8 @@ def _scan_kind(tracker, quality, excluded) -> str:
 
 
 def _as_packing(volume, spacing, options, reason) -> TrackingResult:
-    """:func:`ctbundle.packing.track_packing` with ``reason`` first among its warnings."""
-    from ..packing import track_packing
+    """:func:`ctbundle.track.track_packing` with ``reason`` first among its warnings."""
+    from ._packing import track_packing
 
     if reason is not None:
         issue([reason], stacklevel=4)

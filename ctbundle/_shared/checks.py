@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._findings import issue
+from .findings import issue
 
 __all__ = ["check_number", "check_options", "check_output_file", "implausible", "Rule", "RULES",
            "PLAUSIBLE_VOXEL_MM", "POSSIBLE_VOXEL_MM", "FIGURE_SUFFIXES"]

@@ -2,7 +2,7 @@
 
 Every builder returns ``(data, kwargs, layer_type)`` tuples and imports nothing of napari, so the
 layers are tested without a display (``tests/test_viewer.py``); the napari plugin
-(:mod:`ctbundle.napari_plugin`) and ``ctbundle view`` hand them to a viewer. Axes are (z, y, x) in
+(:mod:`ctbundle.napari`) and ``ctbundle view`` hand them to a viewer. Axes are (z, y, x) in
 voxels, and every layer carries ``scale = voxel_size_mm``, so that the volume, the tracks, the sections
 and the labels overlay in mm.
 
@@ -52,7 +52,7 @@ def _summary(folder: Path) -> dict:
 
 def _lazy(data):
     """A memory map or Zarr array as it is; a :class:`ctbundle.io.SliceStack` as a Dask array of slices."""
-    from .io import SliceStack
+    from ..io import SliceStack
 
     if not isinstance(data, SliceStack):
         return data
@@ -65,7 +65,7 @@ def _lazy(data):
 
 def volume_layer(vol, name: str | None = None) -> tuple:
     """The volume (:class:`ctbundle.io.Volume`) as an Image layer, scaled, loaded lazily."""
-    from .io import volume_percentiles
+    from ..io import volume_percentiles
 
     pct = volume_percentiles(vol.data)
     low, high = float(pct[0.1]), float(pct[99.9])
@@ -122,7 +122,7 @@ def flagged_slices_layer(slices: pd.DataFrame, shape, voxel_size_mm) -> tuple | 
 
 def labels_layer(path) -> tuple:
     """A label volume (``labels.zarr`` or ``labels.tif``) as a Labels layer, scaled, lazily."""
-    from .io import read_volume
+    from ..io import read_volume
 
     vol = read_volume(path)
     return (_lazy(vol.data), {"name": "labels", "scale": tuple(vol.voxel_size_mm), "opacity": 0.5,
@@ -157,7 +157,7 @@ def results_layers(folder, volume=None, color_by: str | None = None) -> list[tup
     >>> [kind for _, _, kind in cb.results_layers(out)]
     ['points', 'tracks']
     """
-    from .io import read_volume
+    from ..io import read_volume
 
     folder = Path(folder)
     if not is_results_folder(folder):

@@ -23,9 +23,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from . import model
-from ._describe import fmt as _fmt
-from .model import ModelParams
+from . import _elastic as model
+from .._shared.describe import fmt as _fmt
+from ._elastic import ModelParams
 
 __all__ = ["ModelComparison", "TwistRateComparison", "TorqueEstimate", "compare_with_model", "MODEL_SKIPPED"]
 

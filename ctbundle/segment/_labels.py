@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from .segment import SegmentationPlan, segment_slice
+from ._slices import SegmentationPlan, segment_slice
 
 __all__ = ["UNEXPLAINED", "REACH", "track_sections", "slice_labels", "iter_labels", "write_labels",
            "LABEL_FORMATS"]
@@ -111,8 +111,8 @@ def iter_labels(volume, tracks: pd.DataFrame, plan: SegmentationPlan, voxel_size
     >>> first.shape == vol.shape[1:], sorted(np.unique(first).tolist())
     (True, [0, 1, 2])
     """
-    from ._validation import check_table, check_volume_3d
-    from .io import parse_voxel_size
+    from .._shared.checks import check_table, check_volume_3d
+    from ..io import parse_voxel_size
 
     check_volume_3d(volume)
     check_table("tracks", tracks, ("filament", "z", "y", "x"), "the tracks of ctbundle.track_volume (tracks.csv)")

@@ -3,13 +3,13 @@ display_name: ctbundle
 contributions:
   commands:
     - id: ctbundle.read_results
-      python_name: ctbundle.napari_plugin:get_results_reader
+      python_name: ctbundle.napari._widget:get_results_reader
       title: Open a ctbundle results folder
     - id: ctbundle.read_volume
-      python_name: ctbundle.napari_plugin:get_volume_reader
+      python_name: ctbundle.napari._widget:get_volume_reader
       title: Open a CT volume to scale (ctbundle)
     - id: ctbundle.track_widget
-      python_name: ctbundle.napari_plugin:TrackWidget
+      python_name: ctbundle.napari._widget:TrackWidget
       title: Track filaments (ctbundle)
   readers:
     - command: ctbundle.read_results

@@ -260,7 +260,7 @@ def _model_curves(out: Path, done: pd.DataFrame) -> dict:
     ``R_B_over_d``; empty where a scan has none."""
     import json
 
-    from .model import ModelParams, model_table
+    from ..model import ModelParams, model_table
 
     curves = {}
     for n, g in done.groupby("n"):

@@ -43,7 +43,7 @@ from scipy import optimize
 from scipy.spatial import cKDTree
 
 from ._separation import closest_surfaces, push_apart_helices, relax_fanouts
-from .model import helix_gap, contact_angle, hyperboloid_length
+from ..model import helix_gap, contact_angle, hyperboloid_length
 
 __all__ = [
     "hyperboloid_length",
@@ -460,7 +460,7 @@ def separate_fanouts(lines: Centrelines, g: BundleGeometry, s_range) -> Centreli
 
     Straight fan-outs from a disordered packing cross each other near the bundle's ends even after
     :func:`_stagger_exits` (surfaces up to 1.3 mm into each other for d = 2.5 mm at n = 17-32):
-    :func:`ctbundle._separation.relax_fanouts` bends them (no kink where they leave the helix; the
+    :func:`ctbundle.phantoms.relax_fanouts` bends them (no kink where they leave the helix; the
     clamp points stay in their uniform slots, as on the apparatus) until no two surfaces inside
     ``s_range`` (the image, mm along the axis) overlap, by the least change over the whole fan-out.
     Where no two surfaces overlap by more than 0.1 d every fan-out is left exactly straight. Tangents

@@ -1,7 +1,7 @@
-"""ctbundle in napari (npe2 manifest ``ctbundle/napari.yaml``; ``pip install "ctbundle[napari]"``).
+"""ctbundle in napari (npe2 manifest ``ctbundle/napari/napari.yaml``; ``pip install "ctbundle[napari]"``).
 
 - A reader for a results folder of ``ctbundle track`` or ``ctbundle analyze``: the layers of
-  :func:`ctbundle.viewer.results_layers` (the volume, labels, sections, tracks, flagged slices).
+  :func:`ctbundle.napari.results_layers` (the volume, labels, sections, tracks, flagged slices).
 - A reader for every volume ctbundle reads (TIFF, a folder of TIFF slices, npy, Zarr) to scale, lazily.
 - A dock widget that runs ``track`` or ``analyze`` on an open volume in a worker thread (the viewer stays
   live, a busy bar runs) and adds the result layers when done.
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .viewer import is_results_folder, results_layers, volume_layer
+from ._layers import is_results_folder, results_layers, volume_layer
 
 __all__ = ["get_results_reader", "get_volume_reader", "TrackWidget", "open_viewer"]
 
@@ -28,7 +28,7 @@ def get_results_reader(path):
 def get_volume_reader(path):
     """napari reader hook: a reader for a volume ctbundle can read with its voxel size, else None (napari
     then offers the file to its other readers)."""
-    from .io import read_volume
+    from ..io import read_volume
 
     if isinstance(path, list):
         path = path[0] if len(path) == 1 else None
@@ -136,7 +136,7 @@ class TrackWidget(_qt_widget_base()):
 
         @thread_worker
         def work():
-            from .pipeline import run_argv
+            from ..pipeline import run_argv
 
             failed: list[str] = []
 

@@ -1,11 +1,11 @@
 """A second phantom generator: tubes rendered from their 3D distance field, packed by 3D contact.
 
-:mod:`ctbundle.phantom` builds the paper's geometry (uniform clamps, staggered
+:mod:`ctbundle.phantoms` builds the paper's geometry (uniform clamps, staggered
 exits, a packing collapsed from the contact ring, the clamps in the image, ring
 artefacts or a simulated acquisition). A tracker validated only there can learn
 that generator's habits. This module makes the same kind of scene another way,
 so that the two can check each other (the 3D separation of helices and fan-outs,
-:mod:`ctbundle._separation`, is shared):
+:mod:`ctbundle.phantoms`, is shared):
 
 * **Packing**: the filaments are helices about one axis with one twist rate
   ``Omega``; two helices at radii ``r_i, r_j`` and azimuths ``psi_i, psi_j``
@@ -49,7 +49,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ._separation import closest_surfaces, helix_gaps, push_apart_helices, relax_fanouts
-from .phantom import tilt_rotation  # the scanner frame: the same for both generators
+from ._paper import tilt_rotation  # the scanner frame: the same for both generators
 
 __all__ = ["TubePhantomParams", "TubeTruth", "make_tube_phantom", "tight_packing"]
 

@@ -45,12 +45,12 @@ import numpy as np
 import pandas as pd
 from scipy import ndimage, optimize
 
-from . import _json
-from ._findings import Findings, issue
-from .columns import SILHOUETTE_COLUMNS
+from .._shared import strict_json as _json
+from .._shared.findings import Findings, issue
+from .._shared.columns import SILHOUETTE_COLUMNS
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
-           "project_volume", "phantom_radiogram", "measure_radiogram", "write_results", "SILHOUETTE_COLUMNS",
+           "project_volume", "phantom_radiogram", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS",
            "HYPERBOLOID_RMS_D"]
 
 # the edge is where the signal first rises to EDGE_FRACTION of the lower filament peaks or to
@@ -150,7 +150,7 @@ def read_radiogram(path, *, pixel_size=None) -> Radiogram:
     >>> rad.data.shape == image.shape, rad.pixel_size_mm
     (True, (0.5, 0.5))
     """
-    from .io import open_tiff, tiff_errors, tiff_series, tiff_voxel_size
+    from ..io import open_tiff, tiff_errors, tiff_series, tiff_voxel_size
 
     path = Path(path)
     if not path.is_file():
@@ -203,7 +203,7 @@ def project_volume(volume, voxel_size_mm, *, axis: int = 1, background: float | 
     view along y shows (z, x); 2: x), times the voxel size along it. Read slice by slice (memory flat
     in nz). ``background`` defaults to the volume's median (most voxels of a scan are background).
     Returns ``(image, (dz, d_across))``."""
-    from .io import volume_percentiles
+    from ..io import volume_percentiles
 
     if axis not in (1, 2):
         raise ValueError(f"axis {axis}: project along y (1) or x (2); rows stay along z")
@@ -219,7 +219,7 @@ def project_volume(volume, voxel_size_mm, *, axis: int = 1, background: float | 
 
 
 def phantom_radiogram(params, *, rng=None, snr: float = 20.0):
-    """A side view of the phantom ``params`` (:class:`ctbundle.phantom.PhantomParams`): the noise-free
+    """A side view of the phantom ``params`` (:class:`ctbundle.phantoms.PhantomParams`): the noise-free
     volume (the same geometry as ``make_phantom(params, rng=rng)``: the packing is drawn before the
     noise) projected along y, in mm of filament crossed (one filament seen alone: its diameter at
     its centre), with Gaussian noise of ``d / snr``. Returns ``(image, pixel_size_mm, truth)``, the
@@ -228,7 +228,7 @@ def phantom_radiogram(params, *, rng=None, snr: float = 20.0):
     bundle centre, NaN before contact), ``length_mm`` (L), ``theta_deg``, ``alpha_f_deg``."""
     from dataclasses import replace
 
-    from .phantom import make_phantom
+    from ..phantoms import make_phantom
 
     clean = replace(params, cnr=None, ring_amplitude=0.0, fbp=False, dtype="float32")
     with warnings.catch_warnings():
@@ -737,12 +737,12 @@ def _best_over_phases(residual, start: list, n: int, bounds, *, max_nfev: int):
     return best
 
 
-def write_results(measurement: RadiogramMeasurement, out, *, force: bool = False, inputs: dict | None = None,
+def write_radiogram_results(measurement: RadiogramMeasurement, out, *, force: bool = False, inputs: dict | None = None,
                   image: np.ndarray | None = None) -> Path:
     """``radiogram.json`` (:meth:`RadiogramMeasurement.summary` and ``inputs``), ``silhouette.csv`` and,
     with ``image``, ``radiogram.png`` (the image with its edges and the fitted model) into the folder
     ``out``, written beside it and moved into place whole."""
-    from .analyze import write_folder
+    from ..analyze import write_folder
 
     def summary(path):
         path.write_text(_json.dumps({**measurement.summary(), "inputs": inputs or {}}, indent=1) + "\n")

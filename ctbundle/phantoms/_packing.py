@@ -1,11 +1,11 @@
 """A third phantom: a dense packing of many nearly parallel fibres, as in a fibre composite.
 
-:mod:`ctbundle.phantom` and :mod:`ctbundle.tube_phantom` draw n filaments between
+:mod:`ctbundle.phantoms` and :mod:`ctbundle.phantoms` draw n filaments between
 two clamps. Measured volumes of touching fibres are often something else: a
 tightly cropped piece of a dense packing with hundreds of fibres a few voxels
 across, nearly parallel to z, entering and leaving through the sides of the
 image, at a contrast of two or three noise deviations. This module draws such a
-volume with its truth, to validate :func:`ctbundle.packing.track_packing`:
+volume with its truth, to validate :func:`ctbundle.track.track_packing`:
 
 * **Placement**: random sequential addition of fibre axes over an area wider
   than the image (so fibres cross its sides), each accepted only if it stays at

@@ -43,9 +43,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import _json
-from .columns import SERIES_COLUMNS
-from .options import parse
+from .._shared import strict_json as _json
+from .._shared.columns import SERIES_COLUMNS
+from ..options import parse
 
 __all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "contact_from_series",
            "SERIES_COLUMNS"]
@@ -64,7 +64,7 @@ RESERVED = {"out", "force", "workers", "progress", "volume", "func", "command", 
 def _option_columns(command: str = "analyze") -> dict:
     """The options of ``ctbundle <command>`` a manifest column may set: dest -> (option string, takes a value,
     nargs), from the options' own definitions (:func:`ctbundle.options.option_columns`)."""
-    from .options import option_columns
+    from ..options import option_columns
 
     return {dest: spec for dest, spec in option_columns(command).items() if dest not in RESERVED}
 
@@ -166,7 +166,7 @@ def _option_headers(header: list[str], options: dict, path: Path) -> dict:
 
 def _manifest_scan(raw: dict, where: str, path: Path, columns: dict, options: dict) -> dict:
     """One manifest row checked as its command will run it: ``label, path, command, argv, n, theta_deg``."""
-    from .io import read_volume
+    from ..io import read_volume
 
     row = {k.strip(): (v.strip() if isinstance(v, str) else "") for k, v in raw.items() if k is not None}
     for c in REQUIRED:
@@ -188,7 +188,7 @@ def _manifest_scan(raw: dict, where: str, path: Path, columns: dict, options: di
     if kind not in ("", "ct", "radiogram"):
         raise ManifestError(f"{where}: kind {row['kind']!r}: give ct or radiogram (or leave it empty)")
     if not kind:
-        from .radiogram import is_radiogram
+        from ..radiogram import is_radiogram
 
         kind = "radiogram" if is_radiogram(volume) else "ct"
     if kind == "radiogram":
@@ -196,7 +196,7 @@ def _manifest_scan(raw: dict, where: str, path: Path, columns: dict, options: di
     else:
         command, argv = "analyze", _analyze_argv(row, n, theta, columns, options, where)
     try:
-        from ._validation import check_options
+        from .._shared.checks import check_options
 
         if command == "analyze":
             args = parse("analyze", [str(volume), *argv, "--out", "unused"])
@@ -204,7 +204,7 @@ def _manifest_scan(raw: dict, where: str, path: Path, columns: dict, options: di
             read_volume(volume, voxel_size=args.voxel_size, shape=args.shape, dtype=args.dtype,
                         byteorder=args.byteorder, offset=args.offset, key=args.key)  # it opens
         else:
-            from .radiogram import read_radiogram
+            from ..radiogram import read_radiogram
 
             args = parse("radiogram", [str(volume), *argv, "--out", "unused"])
             check_options(args)
@@ -270,7 +270,7 @@ def _run_scan(command: str, path: str, argv: list, out: str, log: str, threads: 
     its exit status, time and last error line. What the run says goes into the scan's log ``log`` (its
     warnings are in its results); nothing touches the process's streams, so scans in threads of one worker
     keep their logs apart."""
-    from .pipeline import run_argv
+    from ..pipeline import run_argv
 
     start = time.perf_counter()
     lines: list[str] = []
@@ -334,7 +334,7 @@ def run_series(manifest, out, *, client=None, workers: int | None = None, force:
     >>> (tmp / "series" / "series.html").is_file()
     True
     """
-    from .analyze import output_lock
+    from ..analyze import output_lock
 
     scans = read_manifest(manifest)
     out = Path(out)
@@ -386,7 +386,7 @@ def _remove_stale(out: Path, labels) -> None:
     into place when complete), matched by the label's exact name. A pattern made of the label would also
     match another scan's folder (``n04.*`` matched ``n04.v2``, and ``[ab]`` or ``*`` in a label match others)
     or a scan another series is writing."""
-    from .analyze import remove_stale_partials
+    from ..analyze import remove_stale_partials
 
     for label in labels:
         remove_stale_partials(out / "scans" / label)
@@ -549,7 +549,7 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
     * ``ring_last_deg, disordered_first_deg``: the largest theta whose central section is a ring
       (:func:`packing_state`) and the smallest beyond it that is disordered: the radial instability.
     """
-    from . import model
+    from .. import model
 
     rows = []
     done = table[(table.status == "done") & (table.source != "radiogram")]
@@ -654,6 +654,6 @@ def draw_series(out) -> list[Path]:
     list of Path
         The files written. See the example of :func:`run_series`.
     """
-    from .series_figures import draw_all
+    from ._figures import draw_all
 
     return draw_all(Path(out))

@@ -4,7 +4,7 @@ A phantom is a generator, in the sense of PoreSpy's ``generators``: a function
 that returns an image and, here, the truth it was made from, so that every
 measurement ctbundle makes can be checked against known values.
 
-:func:`make_phantom` builds the paper's geometry (:mod:`ctbundle.phantom_geometry`),
+:func:`make_phantom` builds the paper's geometry (:mod:`ctbundle.phantoms`),
 places it in the scanner frame (optional tilt of the twist axis against z, and
 an offset from the image centre), renders every slice and degrades it like a
 CT scan:
@@ -40,11 +40,11 @@ import numpy as np
 import pandas as pd
 from scipy import ndimage
 
-from . import _json
-from . import phantom_geometry as geometry
-from ._findings import issue
+from .._shared import strict_json as _json
+from . import _geometry as geometry
+from .._shared.findings import issue
 from ._separation import closest_surfaces
-from .io import parse_voxel_size
+from ..io import parse_voxel_size
 
 __all__ = ["PhantomParams", "PhantomTruth", "make_phantom", "benchmark_params", "REGION_NAMES"]
 
@@ -63,12 +63,12 @@ class PhantomParams:
     clamp_radius_mm : clamp radius R_0 (20 mm: the paper's X-ray apparatus).
     filament_length_mm : filament length L_0 between the clamps (110 mm).
     length_mm : end-to-end distance L; default from L_0 (see
-        :func:`ctbundle.phantom_geometry.resolve_geometry`).
+        :func:`ctbundle.phantoms.resolve_geometry`).
     bundle_length_mm : bundle length L_B; default from the paper's equilibrium
         condition (bundle and fan-out inclinations equal).
     max_inclination_deg : instead of L_0, the outermost filament's inclination in
         the bundle, from which L_B and L follow (see
-        :func:`ctbundle.phantom_geometry.resolve_geometry`); ignored when L or L_B is given.
+        :func:`ctbundle.phantoms.resolve_geometry`); ignored when L or L_B is given.
     theta_c_deg : contact angle theta_c; default the exact contact angle of the
         straight filaments.
     packing : ``"auto"`` (ring for n <= 4, else disordered), ``"ring"`` or
@@ -77,7 +77,7 @@ class PhantomParams:
         the bundle, ``r_i(s) = r_i + A sin(2 pi s / lambda + phase_i)`` (the
         amplitude is capped at 0.8 r_i so that no filament crosses the axis).
     fanout_bend_mm : each fan-out pushed aside, as by its neighbours, by up to this much at its middle
-        (:func:`ctbundle.phantom_geometry.bend_fanouts`): curved fan-outs, whose mean local inclination
+        (:func:`ctbundle.phantoms.bend_fanouts`): curved fan-outs, whose mean local inclination
         differs from a straight line's.
     compression : soft contacts, as a fraction of d (0 to 0.15): the bundle packed as if the filaments
         were that much thinner and rendered at d, so that neighbours press up to ``compression * d``

@@ -3,7 +3,7 @@
 :func:`render_results` reads an analysis folder (``summary.json``, ``tracks.csv``,
 ``filaments.csv``, ``profiles.csv``) and writes beside them:
 
-* ``figures/*.png`` -- the paper-style plots of :mod:`ctbundle.figures`;
+* ``figures/*.png`` -- the paper-style plots of :mod:`ctbundle.report`;
 * ``renders/tubes.png`` (tubes coloured by phi, with the segmented surface when the
   volume is at hand), ``renders/slab.png`` (the central section along the axis),
   optionally ``renders/turntable.gif`` / ``.mp4``;
@@ -30,9 +30,9 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
-from . import figures
-from ._describe import fmt
-from .flags import explain
+from . import _figures as figures
+from .._shared.describe import fmt
+from .._shared.flags import explain
 
 __all__ = ["SavedResults", "load_results", "render_results", "write_report"]
 
@@ -157,7 +157,7 @@ def render_results(folder, *, render_3d: bool = True, volume=None, size=(1200, 9
     timing["figures"] = time.perf_counter() - start
     renders, files, notes = {}, [], []
     if render_3d:
-        from . import render
+        from . import _render as render
 
         start = time.perf_counter()
         surface = None

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import pipeline
-from ._validation import FIGURE_SUFFIXES, check_output_file
-from .options import build_parser, model_overrides, resolve_progress
+from .. import pipeline
+from .._shared.checks import FIGURE_SUFFIXES, check_output_file
+from ..options import build_parser, model_overrides, resolve_progress
 
 __all__ = ["main"]
 
@@ -27,8 +27,8 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_phantom(args) -> int:
-    from .io import write_volume
-    from .phantom import PhantomParams, make_phantom
+    from ..io import write_volume
+    from ..phantoms import PhantomParams, make_phantom
 
     out = check_output_file("--output", args.output, (".tif", ".tiff"))
     if out.exists() and not args.force:
@@ -62,14 +62,14 @@ def _cmd_phantom(args) -> int:
 
 
 def _print_lines(lines) -> None:
-    from ._describe import as_text
+    from .._shared.describe import as_text
 
     print(as_text(lines))
 
 
 def _cmd_render(args) -> int:
-    from .io import read_volume
-    from .report import load_results
+    from ..io import read_volume
+    from ..report import load_results
 
     pipeline.check_render_options(args)
     saved = load_results(args.folder)   # fails early, naming what is missing
@@ -83,13 +83,13 @@ def _cmd_render(args) -> int:
         else:
             print("surface      skipped: the scanned volume is not at hand (give --volume)")
     if args.show:
-        from .render import require_display
+        from ..report import require_display
 
         require_display()
     pipeline.report(Path(args.folder), args, volume=volume, parameters=saved.summary.get("run", {}).get("options"),
                     say=_say)
     if args.show:
-        from .render import show_tubes
+        from ..report import show_tubes
 
         show_tubes(saved.tracks, tuple(saved.summary["voxel_size_mm"]), float(saved.summary["diameter_mm"]),
                    color_by=args.color_by)
@@ -99,14 +99,14 @@ def _cmd_render(args) -> int:
 def _cmd_view(args) -> int:
     import os
 
-    from .viewer import results_layers
+    from ..napari import results_layers
 
     color_by = {"phi": "phi_deg", "r": "r_mm", "filament": "filament", None: None}[args.color_by]
     layers = results_layers(args.folder, volume=args.volume, color_by=color_by)  # a bad folder: one line, first
     try:
         import napari
 
-        from .napari_plugin import open_viewer  # needs a Qt binding
+        from ..napari import open_viewer  # needs a Qt binding
     except ImportError as exc:
         raise ValueError(f'ctbundle view needs napari and a Qt binding ({exc}): pip install "ctbundle[napari]"') \
             from None
@@ -122,7 +122,7 @@ def _cmd_view(args) -> int:
 def _cmd_validate(args) -> int:
     import pandas as pd
 
-    from .validate import grid_verdicts, run_validation, validation_grid
+    from ..validation import grid_verdicts, run_validation, validation_grid
 
     if args.processes < 1:
         raise ValueError(f"--processes {args.processes}: give the number of processes to run the cases in (1 or more)")
@@ -159,7 +159,7 @@ def _cmd_validate(args) -> int:
 
 def _validate_phantom_cases(args) -> int:
     """``validate --random K`` / ``--tight`` / ``--roi``: cases from both generators, judged by their CNR band."""
-    from .validate import BAND_TARGETS, random_cases, roi_cases, run_phantom_cases, tight_cases
+    from ..validation import BAND_TARGETS, random_cases, roi_cases, run_phantom_cases, tight_cases
 
     if args.random is not None and args.random < 1:
         raise ValueError(f"--random {args.random}: give the number of cases to draw (1 or more)")
@@ -207,7 +207,7 @@ def _print_cases(table, cols, bands, out) -> int:
 
 def _validate_packings(args) -> int:
     """``validate --packing K``: dense fibre packings drawn at random, judged by their CNR band."""
-    from .validate import PACKING_TARGETS, run_packing_cases
+    from ..validation import PACKING_TARGETS, run_packing_cases
 
     if args.packing < 1:
         raise ValueError(f"--packing {args.packing}: give the number of cases to draw (1 or more)")
@@ -220,7 +220,7 @@ def _validate_packings(args) -> int:
 
 
 def _cmd_series(args) -> int:
-    from .series import draw_series, run_series
+    from ..series import draw_series, run_series
 
     out = Path(args.out)
     if args.redraw:
@@ -285,7 +285,7 @@ def _theta_range(text: str) -> np.ndarray:
 
 
 def _cmd_model(args) -> int:
-    from . import model
+    from .. import model
 
     if args.out:
         check_output_file("--out", args.out, (".csv",))
@@ -316,7 +316,7 @@ def _cmd_model(args) -> int:
         table.to_csv(args.out, index=False, float_format="%.6g")
         print(f"wrote        {args.out}")
     if args.plot:
-        from .figures import plot_model
+        from ..report import plot_model
 
         plot_model(table, p, args.plot)
         print(f"wrote        {args.plot}")
@@ -356,14 +356,14 @@ def main(argv=None) -> int:
     resolve_progress(args)
     command = COMMANDS[args.command]
     if args.debug:
-        from ._validation import check_options
+        from .._shared.checks import check_options
 
         args.implausible = check_options(args)
         return command(args)
     previous = warnings.showwarning
     warnings.showwarning = _show_warning
     try:
-        from ._validation import check_options
+        from .._shared.checks import check_options
 
         args.implausible = check_options(args)  # every number, before any work
         return command(args)

@@ -13,7 +13,7 @@ tracker's rule that two sections never overlap would be wrong there. Two places 
   (a few sine modes, zero with zero slope where it leaves the helix, and, where clamp points may move, a
   slide of its clamp point along the clamp circle) by the least change that separates the surfaces.
 
-Everything is in mm, in the axis frame ``(s, y', x')`` of :mod:`ctbundle.phantom_geometry`.
+Everything is in mm, in the axis frame ``(s, y', x')`` of :mod:`ctbundle.phantoms`.
 """
 
 from __future__ import annotations

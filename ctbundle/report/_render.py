@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy.signal import savgol_filter
 
 __all__ = ["centrelines", "tube_mesh", "filament_meshes", "surface_mesh", "export_mesh", "render_tubes",
            "render_slab", "turntable", "show_tubes", "MESH_FORMATS"]
@@ -82,6 +81,8 @@ def centrelines(tracks: pd.DataFrame, spacing, *, smooth: bool = False):
 
 def _smoothed(points: np.ndarray, window: int = 9) -> np.ndarray:
     """A quadratic Savitzky-Golay smoothing of a path (unchanged when shorter than the window)."""
+    from scipy.signal import savgol_filter  # scipy.signal takes a second to load: only where a path is drawn
+
     return savgol_filter(points, window, 2, axis=0) if len(points) >= window else points
 
 

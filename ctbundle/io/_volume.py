@@ -35,8 +35,8 @@ from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 
-from ._findings import Findings, issue
-from ._validation import PLAUSIBLE_VOXEL_MM, POSSIBLE_VOXEL_MM, parse_voxel_size
+from .._shared.findings import Findings, issue
+from .._shared.checks import PLAUSIBLE_VOXEL_MM, POSSIBLE_VOXEL_MM, parse_voxel_size
 
 __all__ = [
     "Volume",

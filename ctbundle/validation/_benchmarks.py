@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
-from . import _json
+from .._shared import strict_json as _json
 
 __all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "truth_sections", "truth_section_labels",
            "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS", "PhantomCase", "draw_case", "random_cases",
@@ -80,7 +80,7 @@ def score_tracks(tracks: pd.DataFrame, truth_centres: pd.DataFrame, diameter_px:
     >>> score["recall"], score["switches"], score["complete"]
     (1.0, 2, 0)
     """
-    from ._validation import check_number, check_table
+    from .._shared.checks import check_number, check_table
 
     check_table("tracks", tracks, ("filament", "z", "y", "x"), "tracks with filament, z, y, x in voxels")
     check_table("truth_centres", truth_centres, ("filament", "z", "y", "x"), "the phantom truth's centres")
@@ -138,7 +138,7 @@ class ValidationCase:
 
     def params(self, **overrides):
         """Phantom parameters for this case: d = 2.5 mm at 0.21 mm voxels (12 voxels), clamp to clamp."""
-        from .phantom import PhantomParams
+        from ..phantoms import PhantomParams
 
         base = dict(n_filaments=self.n_filaments, theta_deg=self.theta_deg, cnr=self.cnr, tilt_deg=self.tilt_deg,
                     tilt_azimuth_deg=35.0, migration_amplitude_mm=0.25 if self.migration else 0.0,
@@ -176,8 +176,8 @@ RANDOM_RANGES = dict(generator=("paper", "tube"), n_filaments=(2, 32), theta_deg
 
 @dataclass(frozen=True)
 class PhantomCase:
-    """One validation phantom from either generator: ``generator`` ("paper": :func:`ctbundle.phantom.make_phantom`,
-    "tube": :func:`ctbundle.tube_phantom.make_tube_phantom`) and its keyword arguments."""
+    """One validation phantom from either generator: ``generator`` ("paper": :func:`ctbundle.phantoms.make_phantom`,
+    "tube": :func:`ctbundle.phantoms.make_tube_phantom`) and its keyword arguments."""
 
     generator: str
     kwargs: tuple
@@ -192,10 +192,10 @@ class PhantomCase:
 
     def make(self, rng):
         if self.generator == "paper":
-            from .phantom import make_phantom
+            from ..phantoms import make_phantom
 
             return make_phantom(rng=rng, **dict(self.kwargs))
-        from .tube_phantom import make_tube_phantom
+        from ..phantoms import make_tube_phantom
 
         return make_tube_phantom(rng=rng, **dict(self.kwargs))
 
@@ -334,7 +334,7 @@ def _each_case(score_one, items, processes: int, progress: bool, desc: str = "va
 
 def _phantom_case_row(item) -> dict:
     """Generate, track and score one :class:`PhantomCase`: ``item`` is (case number, case, rng, workers)."""
-    from .track import track_volume
+    from ..track import track_volume
 
     k, case, rng, workers, *rest = item
     diameter_mm = rest[0] if rest else 2.5
@@ -384,8 +384,8 @@ def run_phantom_cases(cases, *, seed: int = 0, workers: int | None = None, progr
 def _grid_case_row(item) -> dict:
     """Generate, track and score one grid :class:`ValidationCase`: ``item`` is (case number, case, rng,
     workers, phantom overrides)."""
-    from .phantom import make_phantom
-    from .track import track_volume
+    from ..phantoms import make_phantom
+    from ..track import track_volume
 
     k, case, rng, workers, overrides = item
     params = case.params(**overrides)
@@ -436,7 +436,7 @@ def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress
     Examples
     --------
     >>> import ctbundle as cb
-    >>> from ctbundle.validate import ValidationCase
+    >>> from ctbundle.validation import ValidationCase
     >>> case = ValidationCase(n_filaments=2, theta_deg=720.0, cnr=8.0, tilt_deg=0.0, migration=False, rings=False)
     >>> table = cb.run_validation([case], voxel_size_mm=0.5)
     >>> float(table.recall.iloc[0]) > 0.95, int(table.switches.iloc[0])
@@ -447,7 +447,7 @@ def run_validation(cases, *, seed: int = 0, workers: int | None = None, progress
     return _each_case(_grid_case_row, items, processes, progress)
 
 
-# -- dense fibre packings (ctbundle.packing) ---------------------------------------------------------------
+# -- dense fibre packings (ctbundle.track) ---------------------------------------------------------------
 
 # targets for packings of fibres a few voxels across, by contrast-to-noise band; scored over the truth more
 # than half a diameter inside the image (a section cut by the side has no maximum); ``inside`` is the
@@ -461,7 +461,7 @@ PACKING_RANGES = dict(diameter_px=(4.0, 12.0), cnr=(2.0, 6.0), tilt_deg=(0.0, 12
 
 
 def draw_packing_case(rng: np.random.Generator) -> dict:
-    """Keyword arguments of :func:`ctbundle.packing_phantom.make_packing_phantom` drawn from
+    """Keyword arguments of :func:`ctbundle.phantoms.make_packing_phantom` drawn from
     :data:`PACKING_RANGES`: diameter, contrast-to-noise, common tilt (any azimuth), each fibre's
     deviation from it, waviness (period 10-30 d), clearance, packing density (placement attempts),
     point-spread function and diameter spread uniform; the volume 10-20 d deep and 8-16 d across."""
@@ -518,7 +518,7 @@ def fibres_staying_inside(tracks: pd.DataFrame, shape, diameter_px: float) -> li
 
 def run_packing_cases(k: int, *, seed: int = 0, progress: bool = False) -> pd.DataFrame:
     """Draw ``k`` packing phantoms (:func:`draw_packing_case`, case j with ``rng = seed + j``), track
-    them as :func:`ctbundle.packing.track_packing` does with defaults (diameter learned) and score
+    them as :func:`ctbundle.track.track_packing` does with defaults (diameter learned) and score
     them; one row per case with its parameters, scores, the CNR band's verdict (``meets``) and
     whether a miss was flagged (``flagged``)."""
     rng = np.random.default_rng(seed)
@@ -528,8 +528,8 @@ def run_packing_cases(k: int, *, seed: int = 0, progress: bool = False) -> pd.Da
 
 def _packing_case_row(item) -> dict:
     """Generate, track and score one packing: ``item`` is (case number, phantom keywords, rng)."""
-    from .packing import track_packing
-    from .packing_phantom import make_packing_phantom
+    from ..track import track_packing
+    from ..phantoms import make_packing_phantom
 
     j, kw, rng = item
     row = {"case": j, **{key: ("x".join(map(str, v)) if isinstance(v, tuple) else v) for key, v in kw.items()}}
@@ -562,7 +562,7 @@ BUNDLE_TARGETS = dict(R_err_rel=0.02, phi_err_deg=1.0, omega_err_rel=0.02, alpha
 
 def truth_migration(truth) -> pd.DataFrame:
     """The migration statistics of the phantom's own centres over its true bundle region."""
-    from .measure.migration import migration_statistics
+    from ..measure.migration import migration_statistics
 
     c, s_range = truth.centres, None
     if truth.bundled:  # the bundle region as measured: every filament between the two ends, not each own helix
@@ -664,7 +664,7 @@ def bundle_cases() -> list[dict]:
 def truth_torque_Nmm(truth, model_params) -> float:
     """Eq. (12) from a phantom's true entry radii, clamp distance and bundle length (the reference for the
     torque that :func:`ctbundle.compare_with_model` forms from measured ones)."""
-    from . import model
+    from .. import model
 
     r_entry = 0.5 * (truth.filaments.r_low_mm + truth.filaments.r_high_mm)
     tension = model_params.F_1_N + model_params.F_mu_N / model_params.n
@@ -678,8 +678,8 @@ def score_model_comparison(measurement, truth) -> dict:
     ``torque_err_rel`` (Eq. (12) from the measured entry radii, L and L_B against it on the truth),
     ``alpha_f_deg`` and ``alpha_f_eq9_deg`` (the measured mean fan-out inclination and Eq. (9)'s at the
     measured entry radii). NaN where the comparison cannot be formed (no bundle, no fan-out in view)."""
-    from .model import ModelParams
-    from .model_comparison import compare_with_model
+    from ..model import ModelParams
+    from ..model import compare_with_model
 
     p = truth.params
     nan = dict(omega_model_ratio=np.nan, torque_err_rel=np.nan, alpha_f_deg=np.nan, alpha_f_eq9_deg=np.nan)
@@ -703,9 +703,9 @@ def run_bundle_validation(cases=None, *, seed: int = 0, workers: int | None = No
                           from_truth: bool = False) -> pd.DataFrame:
     """Generate, track, measure and score every case (``from_truth``: measure the true centres instead of
     tracking, which isolates the measurement's own error)."""
-    from .measure import measure_bundle
-    from .phantom import PhantomParams, make_phantom
-    from .track import track_volume
+    from ..measure import measure_bundle
+    from ..phantoms import PhantomParams, make_phantom
+    from ..track import track_volume
 
     cases = bundle_cases() if cases is None else cases
     rows = []
@@ -759,9 +759,9 @@ def make_phantom_series(folder, scans=SERIES_SCANS, *, voxel_size_mm: float = 0.
     clamp radius, the radiograms' diameter (the phantoms' d) and, unless ``render``, ``no_render``.
     Returns the manifest's path.
     """
-    from .io import write_volume
-    from .phantom import PhantomParams, make_phantom
-    from .radiogram import phantom_radiogram, write_radiogram
+    from ..io import write_volume
+    from ..phantoms import PhantomParams, make_phantom
+    from ..radiogram import phantom_radiogram, write_radiogram
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -849,7 +849,7 @@ def truth_sections(centres: pd.DataFrame, voxel_size_mm) -> pd.DataFrame:
         tz = np.where(np.abs(tz) < 0.17, np.copysign(0.17, tz), tz)  # at most 80 deg from z
         return pd.DataFrame({"z": centres.z, "filament": centres.filament, "y": centres.y, "x": centres.x,
                              "slope_y": centres.ty / tz, "slope_x": centres.tx / tz})
-    from .labels import track_sections
+    from ..segment import track_sections
 
     return track_sections(centres, voxel_size_mm)
 
@@ -888,8 +888,8 @@ def score_labels(labels, truth, diameter_mm: float = 2.5) -> dict:
     assignment of most shared voxels in the cores):
     ``apart`` inside the cores of sections that touch no other (the promise), ``contact`` inside the
     cores near another section, ``all`` inside every whole section, ``unexplained`` the fraction of the
-    cores labelled :data:`ctbundle.labels.UNEXPLAINED`, ``background`` the fraction labelled 0."""
-    from .labels import UNEXPLAINED
+    cores labelled :data:`ctbundle.segment.UNEXPLAINED`, ``background`` the fraction labelled 0."""
+    from ..segment import UNEXPLAINED
 
     sections = truth_sections(truth.centres_outside_clamps(), truth.voxel_size_mm)
     slices = [(int(z), rows) for z, rows in sections.groupby("z") if 0 <= int(z) < labels.shape[0]]

@@ -46,7 +46,7 @@ for particles):
 Cross-section rows carry the centre, the pixels above the threshold within d/2
 of it (``area``, ``intensity_area``), ``minor = d``, ``major`` and the tilt
 from the track's slope; ``blob`` is -1, since sections are not split from blobs.
-Validated on random phantoms (:func:`ctbundle.validate.run_packing_cases`) and
+Validated on random phantoms (:func:`ctbundle.validation.run_packing_cases`) and
 on a measured fibre composite (``sample_volumes/measured``, README "Dense
 packings and a measured volume").
 """
@@ -65,12 +65,12 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from . import _kernels
-from ._findings import issue
-from .columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
-from .segment import SegmentationPlan, denoise_slice, robust_sigma
-from .track.quality import close_gaps, poor_fit_runs, slice_ranges, track_ends
-from .track.result import TrackingResult
-from .track.sections import linear_fit
+from .._shared.findings import issue
+from .._shared.columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
+from ..segment import SegmentationPlan, denoise_slice, robust_sigma
+from .quality import close_gaps, poor_fit_runs, slice_ranges, track_ends
+from .result import TrackingResult
+from .sections import linear_fit
 
 __all__ = ["track_packing", "plan_packing", "detect_centres", "link_centres", "fibre_direction"]
 
@@ -254,7 +254,7 @@ def _extrema_levels(sample, d_px) -> tuple[float, float]:
 
 
 def _occupancy(pts, data, centres, slopes, a_mm, scale, edge, tile: int = 24):
-    """:func:`ctbundle._kernels.union_occupancy` over a whole slice, tile by tile: each square tile of
+    """:func:`ctbundle.track.union_occupancy` over a whole slice, tile by tile: each square tile of
     ``tile`` pixels sees only the sections whose centres lie within the tile plus a section's reach,
     so the cost grows with the pixels, not with pixels times sections. Returns the same
     ``(model, owner, mass)``."""

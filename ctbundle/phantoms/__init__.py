@@ -1,0 +1,29 @@
+"""Synthetic CT volumes with exact truth: the paper's geometry, tight tubes, fibre packings, and what keeps filaments apart."""
+
+from ._geometry import (
+    hyperboloid_length,
+    contact_angle,
+    ring_radius,
+    compact_packing,
+    BundleGeometry,
+    resolve_geometry,
+    sample_centrelines,
+    separate_fanouts,
+    Centrelines,
+    min_separation,
+    bend_fanouts,
+)
+from ._packing import PackingPhantomParams, make_packing_phantom
+from ._paper import (
+    PhantomParams,
+    PhantomTruth,
+    make_phantom,
+    benchmark_params,
+    REGION_NAMES,
+    tilt_rotation,
+    MAX_PHANTOM_VOXELS,
+)
+from ._separation import helix_distance, helix_gaps, push_apart_helices, bend, relax_fanouts, closest_surfaces
+from ._tube import TubePhantomParams, TubeTruth, make_tube_phantom, tight_packing
+
+__all__ = ["hyperboloid_length", "contact_angle", "ring_radius", "compact_packing", "BundleGeometry", "resolve_geometry", "sample_centrelines", "separate_fanouts", "Centrelines", "min_separation", "PackingPhantomParams", "make_packing_phantom", "PhantomParams", "PhantomTruth", "make_phantom", "benchmark_params", "REGION_NAMES", "helix_distance", "helix_gaps", "push_apart_helices", "bend", "relax_fanouts", "closest_surfaces", "TubePhantomParams", "TubeTruth", "make_tube_phantom", "tight_packing"]
