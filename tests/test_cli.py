@@ -153,7 +153,7 @@ def test_no_library_module_imports_the_command_line():
     root = Path(__file__).resolve().parents[1] / "ctbundle"
     offenders = []
     for path in root.rglob("*.py"):
-        if path.name in ("cli.py", "__main__.py"):
+        if path.parent.name == "cli" or path.name == "__main__.py":
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom):
@@ -219,3 +219,52 @@ def test_the_package_has_no_import_circle():
         if node not in state:
             visit(node, [node])
     assert not circles, circles
+
+
+def test_no_package_reaches_into_another_packages_private_modules():
+    """Across packages only public names of the package itself (``from ..io import read_volume``), never a
+    ``_module`` or ``_name`` of another (``_shared`` is everyone's): each package's ``__init__`` is its door."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    offenders = []
+    for path in (root / "ctbundle").rglob("*.py"):
+        parts = path.relative_to(root).with_suffix("").parts
+        package = parts[:-1] if parts[-1] != "__init__" else parts
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                module = list(package[: len(package) - (node.level - 1)]) + (node.module.split(".") if node.module else [])
+                if module[:2] in (list(package[:2]), ["ctbundle", "_shared"]):
+                    continue
+                private = [a.name for a in node.names if a.name.startswith("_")] + [p for p in module[2:] if
+                                                                                    p.startswith("_")]
+                if private:
+                    offenders.append(f"{path.relative_to(root)}:{node.lineno} {'.'.join(module)} {private}")
+    assert not offenders, offenders
+
+
+def test_every_module_imports_alone():
+    """Each module imported first, with no other ctbundle module loaded before it (third-party ones stay
+    loaded, so this takes seconds): no module relies on another having been imported."""
+    import importlib
+    import pkgutil
+
+    import ctbundle
+
+    names = [m.name for m in pkgutil.walk_packages(ctbundle.__path__, "ctbundle.") if m.name != "ctbundle.__main__"]
+    saved = {k: v for k, v in sys.modules.items() if k == "ctbundle" or k.startswith("ctbundle.")}
+    failed = []
+    try:
+        for name in names:
+            for k in [k for k in sys.modules if k == "ctbundle" or k.startswith("ctbundle.")]:
+                del sys.modules[k]
+            try:
+                importlib.import_module(name)
+            except Exception as error:  # noqa: BLE001 - every failure is listed
+                failed.append(f"{name}: {type(error).__name__}: {error}")
+    finally:
+        for k in [k for k in sys.modules if k == "ctbundle" or k.startswith("ctbundle.")]:
+            del sys.modules[k]
+        sys.modules.update(saved)
+    assert len(names) > 50 and not failed, failed
