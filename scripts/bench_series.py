@@ -3,7 +3,7 @@
     python scripts/bench_series.py [--cache DIR] [--workers N] [--no-radiograms]
 
 Generates (once, into the cache folder; default ``~/.cache/ctbundle/series_phantoms``) the validation
-series of ``ctbundle.validation.make_phantom_series`` (n = 4 and 16; theta = 60, 120, 180, 240, 360, 720,
+series of ``ctbundle.phantoms.make_phantom_series`` (n = 4 and 16; theta = 60, 120, 180, 240, 360, 720,
 1080 deg; 0.3 mm voxels, d = 8 voxels, CNR 8, 1 deg tilt; and each one's radiogram, SNR 20), then in
 one process times
 
@@ -33,7 +33,7 @@ import pandas as pd
 from ctbundle.cli import main as ctbundle
 from ctbundle.phantoms import PhantomTruth
 from ctbundle.series import read_manifest, run_series
-from ctbundle.validation import make_phantom_series
+from ctbundle.phantoms import make_phantom_series
 
 
 def main(argv=None) -> None:

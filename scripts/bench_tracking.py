@@ -146,7 +146,7 @@ def roi(args) -> None:
 def _tube_bench(args, what, how, **view) -> None:
     """The tube generator's n = 16 turned by 940 deg inside the bundle, in the view ``view``: (a), (b), b/a
     (target 3) and the accuracy."""
-    volume, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, cnr=8.0, tilt_deg=2.0, tilt_azimuth_deg=30.0,
+    volume, truth = make_tube_phantom(n_filaments=16, bundle_twist_deg=940.0, cnr=8.0, tilt_deg=2.0, tilt_azimuth_deg=30.0,
                                       migration_amplitude_mm=0.25, rng=0, **view)
     print(f"phantom    {what} {volume.shape} voxels, n=16, 940 deg inside the bundle, {how}")
     t_track, t_base, result = timed(volume, truth.voxel_size_mm, 16, args.repeat, args.workers)

@@ -122,7 +122,7 @@ def main(argv=None) -> None:
         case = type(case)(case.generator, tuple(sorted(kwargs.items())))
         volume, truth = case.make(rng=args.seed + k)
         rows.append(score(f"{case.generator}-{k}", volume, truth.voxel_size_mm, case.n_filaments, truth, kwargs))
-        rows[-1].update({key: kwargs.get(key) for key in ("theta_deg", "twist_deg", "fanout_bend_mm", "crop_fraction",
+        rows[-1].update({key: kwargs.get(key) for key in ("theta_deg", "bundle_twist_deg", "fanout_bend_mm", "crop_fraction",
                                                            "max_view_mm", "cnr")})
         _show(rows[-1])
     table = pd.DataFrame(rows)

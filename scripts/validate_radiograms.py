@@ -3,10 +3,10 @@
     python scripts/validate_radiograms.py [--cases K] [--seed S] [--out table.csv]
 
 (1) K side views of straight filaments before contact built the second way
-(``ctbundle.validation.straight_filament_radiogram``: exact line integrals, no voxels): n 2-16, R_0
+(``ctbundle.phantoms.straight_filament_radiogram``: exact line integrals, no voxels): n 2-16, R_0
 12-30 mm, L 60-150 mm, d 1.5-3.5 mm, pixels of d/12 to d/5, tilts up to 3 deg, any phase, SNR 8-40,
 theta up to where the waist is a diameter outside the ring's contact radius;
-(2) K side views of ctbundle's voxel phantoms (``ctbundle.radiogram.phantom_radiogram``): n 2-16,
+(2) K side views of ctbundle's voxel phantoms (``ctbundle.phantoms.phantom_radiogram``): n 2-16,
 theta 30-1440 deg, pixels of d/10 to d/6, tilts up to 3 deg, migration up to 0.3 mm, SNR 10-40.
 
 Prints per case the error of the waist (target 2 %) or L_B (target 5 %) and the flags, and counts
@@ -24,8 +24,8 @@ import numpy as np
 import pandas as pd
 
 from ctbundle.phantoms import PhantomParams
-from ctbundle.radiogram import measure_radiogram, phantom_radiogram
-from ctbundle.validation import straight_filament_radiogram
+from ctbundle.phantoms import phantom_radiogram, straight_filament_radiogram
+from ctbundle.radiogram import measure_radiogram
 
 WAIST_TARGET, LENGTH_TARGET = 0.02, 0.05
 # flags that say a number is uncertain (a silent miss is a miss without one of them)

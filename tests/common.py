@@ -86,7 +86,8 @@ def tiff_declaring_too_much(path, compression="zlib"):
 
 # --- the command line, run as a user runs it ---------------------------------------------------------------
 
-SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
+REPO = Path(__file__).resolve().parents[1]  # tests/common.py: the repository above it
+SAMPLES = REPO / "sample_volumes"
 N4, N16 = SAMPLES / "n04_theta720.tif", SAMPLES / "n16_theta720.tif"
 
 ENV = {**os.environ, "MPLBACKEND": "Agg", "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow"}
@@ -152,3 +153,11 @@ def write_imagej(path, data, spacing=0.23, unit="mm"):
     """``data`` as an ImageJ z stack of cubic voxels ``spacing`` in ``unit``."""
     tifffile.imwrite(path, data, imagej=True, resolution=(1 / spacing, 1 / spacing),
                      metadata={"spacing": spacing, "unit": unit, "axes": "ZYX"})
+
+
+def examples(n: int) -> int:
+    """A property test's count of examples: ``n`` under the ``ci`` hypothesis profile (the default), fewer under
+    ``dev`` (``python -m pytest --hypothesis-profile dev``), whose max_examples caps it."""
+    from hypothesis import settings
+
+    return min(n, settings.default.max_examples)

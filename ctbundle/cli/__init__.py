@@ -2,4 +2,5 @@
 
 from ._main import main, COMMANDS
 
-__all__ = ["main"]
+__all__ = ["main",
+           "COMMANDS"]

@@ -225,21 +225,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     point, direction, region = axis_and_region(tr, pos, d, per_slice_contacts)
     tangents = path_tangents(tr, spacing, d, direction)
     tr["s_mm"], tr["r_mm"], _ = radial_offsets(pos, point, direction)
-    s_mid, point, central_z = central_section(tr.s_mm, point, direction, region, dz, (z_all.min(), z_all.max()))
-    # every row within d/2 of the central section fitted on measured slices only: margin of half the tangents'
-    # window beyond d/2
-    margin = tangent_window(d, dz) // 2 + int(math.ceil(0.5 * d / dz))
-    moved = measured_centre(tr.s_mm, tr.z, tr.filament, s_mid, central_z, d, margin) - s_mid
-    if moved:  # blank slices at the middle or within the margin of it: the nearest slice clear of them
-        old_z = central_z
-        s_mid, point = s_mid + moved, point + moved * direction
-        central_z = int(np.clip(round(point[0] / dz), z_all.min(), z_all.max()))
-        moved_note = (f"the bundle's middle (slice {old_z}) lies in or near slices left out of tracking (blank): "
-                      f"the central cross-section is taken at slice {central_z}, the nearest where every filament "
-                      f"is measured, with the slices its inclination is fitted over ({moved:+.2f} mm along the axis)")
-    tr["s_mm"] = tr.s_mm - s_mid
-    if region is not None:
-        region = replace(region, s_start_mm=region.s_start_mm - s_mid, s_end_mm=region.s_end_mm - s_mid)
+    point, region, central_z, moved_note = _centred(tr, point, direction, region, d, dz, z_all)
     tilt_deg = math.degrees(math.acos(min(1.0, abs(direction[0]))))
     tr["phi_deg"] = inclination_deg(tangents, direction)
     tr["region"] = region_labels(tr, region)
@@ -252,54 +238,15 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     ellipse = ellipse_estimates(tr, tangents, direction, central_z, cross_sections)
     fil, lines = _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles,
                                  clamp_radius_mm, _track_ends(quality))
-    omega = omega_se = omega_pred = None
-    if region is not None:
-        omega, omega_se = twist_rate(fil.r_core_mm, fil.tan_phi_core)
-        if omega is not None:
-            fil["eq2_residual_deg"] = np.degrees(np.arctan(fil.tan_phi_core) - np.arctan(omega * fil.r_core_mm))
-        if theta_deg is not None and theta_c_deg is not None and not region.cut_by_field_of_view:
-            # (theta - theta_c) / L_B needs the whole L_B: a bundle cut by the field of view gives a lower bound
-            omega_pred = math.radians(theta_deg - theta_c_deg) / region.length_mm
-            fil["phi_predicted_deg"] = np.degrees(model.bundle_inclination(
-                math.radians(theta_deg), math.radians(theta_c_deg), region.length_mm, fil.r_core_mm))
+    omega, omega_se, omega_pred = _twist_rates(fil, region, theta_deg, theta_c_deg)
     fil = fil.merge(migration_statistics(
         tr, d, dz, None if region is None else (region.s_start_mm, region.s_end_mm)), on="filament", how="left")
-
-    # -- fan-outs: those whose lines miss the clamp ring the others reach are outliers, left out of alpha_f, its
-    # spread and L; then L and Eq. (9) / the hyperboloid's prediction
-    for col in ("r_core_mm", "r_entry_mm", "tan_phi_core", "s_clamp_low_mm", "s_clamp_high_mm"):
-        if col not in fil:
-            fil[col] = np.nan
-    outliers = fanout_outliers(fil, lines, point, direction, clamp_radius_mm)
-    length_mm = clamp_length(fil, outliers) if clamp_radius_mm is not None else None
-    if length_mm is not None:
-        predicted = predicted_alpha_deg(fil, region, length_mm, clamp_radius_mm, theta_deg)
-        if predicted is not None:
-            fil["alpha_predicted_deg"] = predicted
-    left_out = {(o[0], o[1]) for o in outliers}  # (filament, end)
-    for end in ("low", "high"):
-        fil[f"alpha_{end}_outlier"] = [(int(f), end) in left_out for f in fil.filament]
-    kept = fil[["alpha_low_deg", "alpha_high_deg"]].where(~fil[["alpha_low_outlier", "alpha_high_outlier"]].to_numpy())
-    fil["alpha_deg"] = kept.mean(axis=1, skipna=True)
-    alpha_f, alpha_spread, alpha_count = alpha_statistics(fil, left_out)
+    fil, outliers, length_mm = _fanouts(fil, lines, point, direction, region, clamp_radius_mm, theta_deg)
+    alpha_f, alpha_spread, alpha_count = alpha_statistics(fil, {(o[0], o[1]) for o in outliers})
 
     hand = handedness(tr, pos, point, direction, d)
     found, flags = _findings(omega, omega_se, region, per_slice_contacts, d, len(at_c), len(ids), central_z)
-    if moved:
-        found.insert(0, moved_note)
-    gap = _unmeasured_share(z_all, region)
-    if gap > MIGRATION_GAP and fil.rms_deviation.notna().any():
-        flags.append("migration_incomplete")
-        found.append(f"{100 * gap:.0f}% of the bundle region's slices are not measured (blank): the migration "
-                     f"statistics (Ybar, D, I, F) are those of the measured part, and a filament's path through "
-                     f"the gap is unknown")
-    for fid, end, alpha, near, r_k, ring in outliers:
-        if "fanout_outlier" not in flags:
-            flags.append("fanout_outlier")
-        found.append(f"filament {fid}, {end} end: its fan-out ({alpha:.2f} deg; the others' median {near:.2f} deg) "
-                     f"passes {r_k:.1f} mm from the axis at the clamp plane, where the others reach the ring at "
-                     f"{ring:.1f} mm (more than the {OUTLIER_MARGIN_MM:g} mm, plus {OUTLIER_SLACK:g} of the "
-                     f"distance to that plane, allowed): left out of alpha_f, its spread and L")
+    _gap_and_outlier_findings(found, flags, moved_note, _unmeasured_share(z_all, region), fil, outliers)
     issue(found)
     radii = central_radii(at_c)
     return BundleMeasurement(
@@ -314,6 +261,88 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         alpha_f_missing=missing_alphas(fil), handedness=hand,
         fanout_outliers=tuple({"filament": f, "end": e, "alpha_deg": a, "others_median_deg": m,
                                "radius_at_clamp_mm": r_k, "clamp_ring_mm": ring} for f, e, a, m, r_k, ring in outliers))
+
+
+def _centred(tr: pd.DataFrame, point, direction, region, d: float, dz: float, z_all):
+    """Every position measured from the central cross-section: ``tr.s_mm`` shifted, the axis point moved
+    there, the region's ends with it. The central section lies where every filament is measured within
+    d/2 of it and half the tangents' window beyond (blank slices at the middle move it to the nearest such
+    slice, said in the returned note). Returns ``point, region, central_z, note`` (note None where it did
+    not move)."""
+    s_mid, point, central_z = central_section(tr.s_mm, point, direction, region, dz, (z_all.min(), z_all.max()))
+    margin = tangent_window(d, dz) // 2 + int(math.ceil(0.5 * d / dz))
+    moved = measured_centre(tr.s_mm, tr.z, tr.filament, s_mid, central_z, d, margin) - s_mid
+    note = None
+    if moved:
+        old_z = central_z
+        s_mid, point = s_mid + moved, point + moved * direction
+        central_z = int(np.clip(round(point[0] / dz), z_all.min(), z_all.max()))
+        note = (f"the bundle's middle (slice {old_z}) lies in or near slices left out of tracking (blank): "
+                f"the central cross-section is taken at slice {central_z}, the nearest where every filament "
+                f"is measured, with the slices its inclination is fitted over ({moved:+.2f} mm along the axis)")
+    tr["s_mm"] = tr.s_mm - s_mid
+    if region is not None:
+        region = replace(region, s_start_mm=region.s_start_mm - s_mid, s_end_mm=region.s_end_mm - s_mid)
+    return point, region, central_z, note
+
+
+def _twist_rates(fil: pd.DataFrame, region, theta_deg, theta_c_deg):
+    """Omega_B fitted to Eq. (2) over the filaments' core (with each one's residual) and, given theta and
+    theta_c and a whole bundle, the rate Eq. (2) predicts (with each filament's predicted phi). Returns
+    ``omega, omega_se, omega_predicted`` (None where not measured)."""
+    omega = omega_se = omega_pred = None
+    if region is None:
+        return omega, omega_se, omega_pred
+    omega, omega_se = twist_rate(fil.r_core_mm, fil.tan_phi_core)
+    if omega is not None:
+        fil["eq2_residual_deg"] = np.degrees(np.arctan(fil.tan_phi_core) - np.arctan(omega * fil.r_core_mm))
+    if theta_deg is not None and theta_c_deg is not None and not region.cut_by_field_of_view:
+        # (theta - theta_c) / L_B needs the whole L_B: a bundle cut by the field of view gives a lower bound
+        omega_pred = math.radians(theta_deg - theta_c_deg) / region.length_mm
+        fil["phi_predicted_deg"] = np.degrees(model.bundle_inclination(
+            math.radians(theta_deg), math.radians(theta_c_deg), region.length_mm, fil.r_core_mm))
+    return omega, omega_se, omega_pred
+
+
+def _fanouts(fil: pd.DataFrame, lines, point, direction, region, clamp_radius_mm, theta_deg):
+    """The fan-outs' outliers (lines that miss the clamp ring the others reach: left out of alpha_f, its
+    spread and L), L from the clamps and Eq. (9) / the hyperboloid's prediction of alpha, and each
+    filament's alpha over its ends that are not outliers. Returns ``fil, outliers, length_mm``."""
+    for col in ("r_core_mm", "r_entry_mm", "tan_phi_core", "s_clamp_low_mm", "s_clamp_high_mm"):
+        if col not in fil:
+            fil[col] = np.nan
+    outliers = fanout_outliers(fil, lines, point, direction, clamp_radius_mm)
+    length_mm = clamp_length(fil, outliers) if clamp_radius_mm is not None else None
+    if length_mm is not None:
+        predicted = predicted_alpha_deg(fil, region, length_mm, clamp_radius_mm, theta_deg)
+        if predicted is not None:
+            fil["alpha_predicted_deg"] = predicted
+    left_out = {(o[0], o[1]) for o in outliers}  # (filament, end)
+    for end in ("low", "high"):
+        fil[f"alpha_{end}_outlier"] = [(int(f), end) in left_out for f in fil.filament]
+    kept = fil[["alpha_low_deg", "alpha_high_deg"]].where(~fil[["alpha_low_outlier", "alpha_high_outlier"]].to_numpy())
+    fil["alpha_deg"] = kept.mean(axis=1, skipna=True)
+    return fil, outliers, length_mm
+
+
+def _gap_and_outlier_findings(found: list, flags: list, moved_note, gap: float, fil: pd.DataFrame, outliers) -> None:
+    """The findings of a moved central section (first), of a bundle region with more than ``MIGRATION_GAP``
+    of its slices unmeasured (``migration_incomplete``) and of each fan-out outlier, added to ``found`` and
+    ``flags``."""
+    if moved_note:
+        found.insert(0, moved_note)
+    if gap > MIGRATION_GAP and fil.rms_deviation.notna().any():
+        flags.append("migration_incomplete")
+        found.append(f"{100 * gap:.0f}% of the bundle region's slices are not measured (blank): the migration "
+                     f"statistics (Ybar, D, I, F) are those of the measured part, and a filament's path through "
+                     f"the gap is unknown")
+    for fid, end, alpha, near, r_k, ring in outliers:
+        if "fanout_outlier" not in flags:
+            flags.append("fanout_outlier")
+        found.append(f"filament {fid}, {end} end: its fan-out ({alpha:.2f} deg; the others' median {near:.2f} deg) "
+                     f"passes {r_k:.1f} mm from the axis at the clamp plane, where the others reach the ring at "
+                     f"{ring:.1f} mm (more than the {OUTLIER_MARGIN_MM:g} mm, plus {OUTLIER_SLACK:g} of the "
+                     f"distance to that plane, allowed): left out of alpha_f, its spread and L")
 
 
 # the share of the bundle region's slices that may be unmeasured before the migration statistics are flagged: a

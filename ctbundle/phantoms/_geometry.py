@@ -247,47 +247,8 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
                               zeros, zeros, float(migration_wavelength), "hyperboloid", psi0 - theta / 2.0)
 
     dtheta = theta - theta_c
-    start = pos = None
-    if packing == "disordered":
-        # the radial instability of the paper: start from the contact ring, jittered, and let it collapse;
-        # the filaments keep roughly the azimuthal order of their clamps, as on the apparatus
-        ring = n * d / (2.0 * np.pi)
-        rr = ring * (1.0 + 0.25 * rng.standard_normal(n))
-        aa = 2.0 * np.pi * (np.arange(n) + 0.2 * rng.standard_normal(n)) / n
-        start = np.column_stack([rr * np.sin(aa), rr * np.cos(aa)])
-    omega = 0.0
-    for _ in range(6):  # the packing depends weakly on the twist rate through the oblique sections
-        if packing == "ring":
-            r0 = np.full(n, ring_radius(n, d * (1.0 - compression), omega))
-            psi0 = 2.0 * np.pi * np.arange(n) / n
-        else:  # the first packing from the random start, then short re-relaxations from the last one
-            pos = compact_packing(n, d * (1.0 - compression), omega, start if pos is None else pos,
-                                  n_iter=400 if pos is None else 60)
-            r0 = np.hypot(pos[:, 0], pos[:, 1])
-            psi0 = np.arctan2(pos[:, 0], pos[:, 1])
-        R_B = float(np.sqrt(np.mean(r0**2)))
-        W = 2.0 * np.sqrt(R_0**2 - R_B**2) + R_B * dtheta
-        if max_inclination is not None and L is None and L_B is None:
-            L_B_res = dtheta * float(r0.max()) / np.tan(max_inclination)
-            L_res = L_B_res + 2.0 * (R_0 - R_B) * L_B_res / (dtheta * R_B)
-        elif L is None:
-            if W >= L_0:
-                raise ValueError(f"filaments of length L_0 = {L_0} mm are too short to be twisted by "
-                                 f"{np.degrees(theta):.0f} deg on clamps of radius {R_0} mm")
-            L_res = float(np.sqrt(L_0**2 - W**2))
-        else:
-            L_res = float(L)
-        if max_inclination is None or L is not None or L_B is not None:
-            L_B_res = L_res * R_B * dtheta / W if L_B is None else float(L_B)
-        new_omega = dtheta / L_B_res
-        if abs(new_omega - omega) < 1e-6 * new_omega:
-            break
-        omega = new_omega
-    if not 0 < L_B_res < L_res:
-        raise ValueError(f"bundle length L_B = {L_B_res:.3g} mm must lie between 0 and L = {L_res:.3g} mm")
-    if np.any(r0 >= R_0):
-        raise ValueError(f"the bundle (R_max = {r0.max():.3g} mm) does not fit inside the clamps (R_0 = {R_0} mm)")
-
+    r0, psi0, L_res, L_B_res = _settled_packing(n, d, d * (1.0 - compression), dtheta, packing, rng, R_0=R_0,
+                                                L_0=L_0, L=L, L_B=L_B, max_inclination=max_inclination, theta=theta)
     amplitude = np.minimum(float(migration_amplitude), 0.8 * r0)
     phase = rng.uniform(0, 2 * np.pi, n) if migration_amplitude > 0 else zeros
     omega_B = float(dtheta / L_B_res)
@@ -300,6 +261,61 @@ def resolve_geometry(n: int, theta: float, *, d: float, R_0: float, L_0: float, 
                          r0, psi0 + rotation, amplitude, phase, float(migration_wavelength), packing, clamp_low,
                          junction_mm=0.5 * d)
     return _stagger_exits(geo)
+
+
+def _settled_packing(n: int, d: float, d_contact: float, dtheta: float, packing: str, rng, *, R_0, L_0, L, L_B,
+                     max_inclination, theta):
+    """The bundle's packing (radii ``r0``, azimuths ``psi0`` at its centre) of filaments ``d_contact`` across
+    (``d`` less the compression), and the lengths L and L_B (mm) that go with it: the packing depends
+    weakly on the twist rate (through the oblique sections), the lengths on the packing's R_B, so the two
+    are iterated to agreement."""
+    start = pos = None
+    if packing == "disordered":
+        # the radial instability of the paper: start from the contact ring (of filaments d across), jittered,
+        # and let it collapse; the filaments keep roughly the azimuthal order of their clamps, as on the apparatus
+        ring = n * d / (2.0 * np.pi)
+        rr = ring * (1.0 + 0.25 * rng.standard_normal(n))
+        aa = 2.0 * np.pi * (np.arange(n) + 0.2 * rng.standard_normal(n)) / n
+        start = np.column_stack([rr * np.sin(aa), rr * np.cos(aa)])
+    omega = 0.0
+    for _ in range(6):
+        if packing == "ring":
+            r0 = np.full(n, ring_radius(n, d_contact, omega))
+            psi0 = 2.0 * np.pi * np.arange(n) / n
+        else:  # the first packing from the random start, then short re-relaxations from the last one
+            pos = compact_packing(n, d_contact, omega, start if pos is None else pos, n_iter=400 if pos is None else 60)
+            r0 = np.hypot(pos[:, 0], pos[:, 1])
+            psi0 = np.arctan2(pos[:, 0], pos[:, 1])
+        L_res, L_B_res = _bundle_lengths(r0, dtheta, R_0=R_0, L_0=L_0, L=L, L_B=L_B, max_inclination=max_inclination,
+                                         theta=theta)
+        new_omega = dtheta / L_B_res
+        if abs(new_omega - omega) < 1e-6 * new_omega:
+            break
+        omega = new_omega
+    if not 0 < L_B_res < L_res:
+        raise ValueError(f"bundle length L_B = {L_B_res:.3g} mm must lie between 0 and L = {L_res:.3g} mm")
+    if np.any(r0 >= R_0):
+        raise ValueError(f"the bundle (R_max = {r0.max():.3g} mm) does not fit inside the clamps (R_0 = {R_0} mm)")
+    return r0, psi0, L_res, L_B_res
+
+
+def _bundle_lengths(r0: np.ndarray, dtheta: float, *, R_0, L_0, L, L_B, max_inclination, theta) -> tuple[float, float]:
+    """L and L_B (mm) of a bundle packed at radii ``r0`` (see :func:`resolve_geometry`): given, from the
+    outermost filament's inclination, or from the filaments' length L_0 with the bundle's and fan-outs'
+    inclinations equal."""
+    R_B = float(np.sqrt(np.mean(r0**2)))
+    W = 2.0 * np.sqrt(R_0**2 - R_B**2) + R_B * dtheta
+    if max_inclination is not None and L is None and L_B is None:
+        L_B_res = dtheta * float(r0.max()) / np.tan(max_inclination)
+        return L_B_res + 2.0 * (R_0 - R_B) * L_B_res / (dtheta * R_B), L_B_res
+    if L is None:
+        if W >= L_0:
+            raise ValueError(f"filaments of length L_0 = {L_0} mm are too short to be twisted by "
+                             f"{np.degrees(theta):.0f} deg on clamps of radius {R_0} mm")
+        L_res = float(np.sqrt(L_0**2 - W**2))
+    else:
+        L_res = float(L)
+    return L_res, (L_res * R_B * dtheta / W if L_B is None else float(L_B))
 
 
 def _stagger_exits(g: BundleGeometry, *, clearance: float = 0.9, step: float = 0.25,

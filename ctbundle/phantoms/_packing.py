@@ -14,8 +14,10 @@ volume with its truth, to validate :func:`ctbundle.track.track_packing`:
   a per-fibre tilt spread and a waviness.
 * **Rendering**: each slice by supersampling (4 x 4 per pixel) the fibres'
   oblique sections (ellipses of semi-minor d/2 and semi-major (d/2)/cos(tilt)
-  along the tilt), occupancies added and clipped at 1; then a 3D Gaussian
-  point-spread function and Gaussian noise at a contrast-to-noise ratio.
+  along the tilt), occupancies added and clipped at 1; then the shared
+  scanner model's 3D Gaussian point-spread function
+  (:mod:`ctbundle.phantoms._scanner`) and Gaussian noise at a contrast-to-noise
+  ratio.
 
 The truth is the centre of every fibre in every slice where it is inside the
 image (``filament, z, y, x`` in voxels).
@@ -28,7 +30,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
-from scipy import ndimage
+from . import _scanner as scanner
 
 __all__ = ["PackingPhantomParams", "make_packing_phantom"]
 
@@ -37,6 +39,10 @@ __all__ = ["PackingPhantomParams", "make_packing_phantom"]
 class PackingPhantomParams:
     """Parameters of a fibre-packing phantom (voxels, degrees).
 
+    Lengths are in voxels (``_px``), where the other generators' are in mm: a piece of a composite is
+    described by its fibres' size in the image (how many voxels across, the tracker's ``diameter_px``),
+    and it has no clamps, twist or bundle whose physical size would matter.
+
     shape : (nz, ny, nx).
     diameter_px, diameter_spread : fibre diameter d, each scaled by ``1 + spread N(0, 1)``.
     gap : fibres are kept at least ``d (1 + gap)`` apart (centre to centre) in every slice; 0 makes
@@ -44,7 +50,7 @@ class PackingPhantomParams:
     fill_attempts : placement attempts per fibre the image could hold (more fill it denser).
     tilt_deg, tilt_azimuth_deg, tilt_spread_deg : the common inclination of the fibres to z and its
         azimuth in the (y, x) plane (from +x towards +y), and each fibre's deviation from it.
-    wave_px, wave_period : amplitude and period (slices) of each fibre's waviness (random phases
+    wave_px, wave_period_px : amplitude and period (in slices) of each fibre's waviness (random phases
         and directions).
     cnr : contrast-to-noise ratio (fibre minus matrix level over the noise's deviation).
     psf_px : sigma of the Gaussian point-spread function.
@@ -59,7 +65,7 @@ class PackingPhantomParams:
     tilt_azimuth_deg: float = 20.0
     tilt_spread_deg: float = 0.7
     wave_px: float = 0.8
-    wave_period: float = 120.0
+    wave_period_px: float = 120.0
     cnr: float = 3.0
     psf_px: float = 0.8
 
@@ -86,7 +92,7 @@ def _paths(p: PackingPhantomParams, rng):
         direction = np.array([math.sin(angle), math.cos(angle)])
 
         def at(zz, centre=centre, tilt=tilt, phase=phase, direction=direction):
-            wave = p.wave_px * np.sin(2 * math.pi * zz / p.wave_period + phase)
+            wave = p.wave_px * np.sin(2 * math.pi * zz / p.wave_period_px + phase)
             return centre + tilt * (zz - mid)[:, None] + wave[:, None] * direction
 
         path = at(check)
@@ -148,7 +154,9 @@ def make_packing_phantom(params: PackingPhantomParams | None = None, *, rng=None
     paths, diam = _paths(p, rng)
     slopes = np.gradient(paths, axis=1) if nz > 1 else np.zeros_like(paths)
     occupancy = np.stack([_render_slice(paths[:, k], slopes[:, k], diam, (ny, nx)) for k in range(nz)])
-    volume = 0.2 + 0.6 * ndimage.gaussian_filter(occupancy, p.psf_px) if p.psf_px > 0 else 0.2 + 0.6 * occupancy
+    # psf_px in voxels (a voxel is the unit); a piece cut from a larger packing continues as its mirror image
+    scanner.blur(occupancy, p.psf_px, (1.0, 1.0, 1.0), mode="reflect")
+    volume = 0.2 + 0.6 * occupancy
     volume += rng.normal(0.0, 0.6 / p.cnr, volume.shape)
     f, k = np.meshgrid(np.arange(len(paths)), np.arange(nz), indexing="ij")
     truth = pd.DataFrame({"filament": f.ravel(), "z": k.ravel(), "y": paths[:, :, 0].ravel(),

@@ -7,7 +7,7 @@ measurement ctbundle makes can be checked against known values.
 :func:`make_phantom` builds the paper's geometry (:mod:`ctbundle.phantoms`),
 places it in the scanner frame (optional tilt of the twist axis against z, and
 an offset from the image centre), renders every slice and degrades it like a
-CT scan:
+CT scan (the scanner model the generators share, :mod:`ctbundle.phantoms._scanner`):
 
 1. each filament is a tube of diameter ``d`` about its centreline: a voxel's
    occupancy is a one-voxel ramp of its 3D distance to the centreline, so each
@@ -38,10 +38,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import ndimage
 
 from .._shared import strict_json as _json
 from . import _geometry as geometry
+from . import _scanner as scanner
 from .._shared.findings import issue
 from ._separation import closest_surfaces
 from ..io import parse_voxel_size
@@ -584,8 +584,8 @@ def _render(params: PhantomParams, frame: _Frame, half_length_mm: float, progres
     clamp_level = 1.5
     # the filaments go on into their clamps: drawn ending at the clamp plane, an oblique section there was cut
     # short on one side for (d/2) tan(tilt) along z (1-3 px off in the slices beside the clamps at 63 deg)
-    _render_sections(volume, [_continued(w, t, 3.0 * d) for w, t in zip(frame.world, frame.world_t)], d,
-                     params.voxel_size, progress=progress)
+    scanner.draw_tubes(volume, [_continued(w, t, 3.0 * d) for w, t in zip(frame.world, frame.world_t)], d,
+                         params.voxel_size, progress=progress)
     clamp_slices = ()
     if params.clamp_thickness_mm > 0:
         clamp_slices = _render_clamps(volume, frame.R, frame.origin, half_length_mm, params.clamp_thickness_mm,
@@ -595,16 +595,14 @@ def _render(params: PhantomParams, frame: _Frame, half_length_mm: float, progres
 
 def _degrade(volume: np.ndarray, params: PhantomParams, rng, found_warnings: list) -> np.ndarray:
     """The scanner's blur, noise and rings (or a simulated acquisition and filtered back-projection),
-    then the volume in ``params.dtype``."""
-    dz, dy, dx = params.voxel_size
-    if params.psf_sigma_mm:
-        sigma = [params.psf_sigma_mm / s for s in (dz, dy, dx)]
-        ndimage.gaussian_filter(volume, sigma, output=volume, mode="nearest")
+    then the volume in ``params.dtype`` (:mod:`ctbundle.phantoms._scanner`)."""
+    scanner.blur(volume, params.psf_sigma_mm, params.voxel_size)
     if params.fbp:
-        _simulate_acquisition(volume, params, rng)
+        scanner.simulate_acquisition(volume, cnr=params.cnr, ring_amplitude=params.ring_amplitude,
+                                     n_angles=params.n_angles, rng=rng)
     else:
-        _add_noise_and_rings(volume, params, rng)
-    volume, clipped = _quantise(volume, params.dtype)
+        scanner.add_noise_and_rings(volume, cnr=params.cnr, ring_amplitude=params.ring_amplitude, rng=rng)
+    volume, clipped = scanner.quantise(volume, params.dtype)
     if clipped > 1e-4:
         found_warnings.append(f"{100 * clipped:.2f}% of voxels clipped to the {params.dtype} range; "
                               f"use dtype='float32' or a higher cnr")
@@ -619,51 +617,6 @@ def _continued(points: np.ndarray, tangents: np.ndarray, length: float) -> np.nd
     low = points[0] - t[::-1] * tangents[0] / np.linalg.norm(tangents[0])
     high = points[-1] + t * tangents[-1] / np.linalg.norm(tangents[-1])
     return np.vstack([low, points, high])
-
-
-def _render_sections(volume: np.ndarray, world: list, d: float, spacing, *, progress: bool) -> None:
-    """Draw every filament as a tube of diameter d about its centreline, with partial-volume edges.
-
-    A voxel's occupancy is a one-voxel ramp of its 3D distance to the centreline (the nearest of
-    the densely sampled centreline points ``world``, (s, 3) arrays of (z, y, x) in mm), so each
-    slice shows the filament's true section: an ellipse where the filament is straight, and
-    curved along the circle it turns on where it is helical (a section elongated 2:1 at radius
-    r bends by about (d/cos(phi))^2 / (8 r) along its length; an ellipse about the local tangent
-    misses that). The occupancies of the filaments add (clipped at 1 where migrating sections
-    overlap), as attenuation does in a CT voxel: two touching sections fill the pixels along
-    their contact (0.5 + 0.5) and show no dark seam, so a tight bundle is one bright region, as
-    in a scan.
-    """
-    from scipy.spatial import cKDTree
-
-    dz, dy, dx = spacing
-    nz, ny, nx = volume.shape
-    a = d / 2.0
-    h = math.sqrt(dy * dx)  # width of the partial-volume ramp
-    reach = a + 2 * h
-    trees = [cKDTree(w) for w in world]
-    slices = range(nz)
-    if progress:
-        from tqdm import tqdm
-
-        slices = tqdm(slices, desc="rendering", unit="slice")
-    for k in slices:
-        image = volume[k]
-        for w, tree in zip(world, trees):
-            near = np.abs(w[:, 0] - k * dz) <= reach
-            if not near.any():
-                continue
-            box = w[near]
-            y0, y1 = max(0, int((box[:, 1].min() - reach) / dy)), min(ny, int((box[:, 1].max() + reach) / dy) + 2)
-            x0, x1 = max(0, int((box[:, 2].min() - reach) / dx)), min(nx, int((box[:, 2].max() + reach) / dx) + 2)
-            if y0 >= y1 or x0 >= x1:
-                continue
-            yy, xx = np.mgrid[y0:y1, x0:x1]
-            pts = np.column_stack([np.full(yy.size, k * dz), yy.ravel() * dy, xx.ravel() * dx])
-            dist, _ = tree.query(pts, distance_upper_bound=a + h)
-            occupancy = np.clip(0.5 - (np.minimum(dist, a + h) - a) / h, 0.0, 1.0)
-            image[y0:y1, x0:x1] += occupancy.reshape(yy.shape).astype(np.float32)
-        np.minimum(image, 1.0, out=image)
 
 
 def _render_clamps(volume, R, origin, half, thickness, radius, spacing, level) -> tuple:
@@ -690,79 +643,6 @@ def _render_clamps(volume, R, origin, half, thickness, radius, spacing, level) -
             shown.append(k)
     return tuple((int(run[0]), int(run[-1])) for run in np.split(np.array(shown), np.flatnonzero(np.diff(shown) > 1) + 1)
                  if len(run))
-
-
-def _ring_image(shape_yx, rng) -> np.ndarray:
-    """Concentric rings about the image centre (the scanner's rotation axis), unit std."""
-    ny, nx = shape_yx
-    rho = np.hypot(np.arange(ny)[:, None] - (ny - 1) / 2, np.arange(nx)[None, :] - (nx - 1) / 2)
-    n_rings = max(3, int(rho.max() / 6))
-    radii = rng.uniform(0, rho.max(), n_rings)
-    amps = rng.normal(0, 1, n_rings)
-    rings = np.zeros(shape_yx)
-    for r, amp in zip(radii, amps):
-        rings += amp * np.exp(-0.5 * ((rho - r) / 0.7) ** 2)
-    std = rings.std()
-    return (rings / std if std > 0 else rings).astype(np.float32)
-
-
-def _add_noise_and_rings(volume, params: PhantomParams, rng) -> None:
-    if params.ring_amplitude > 0:
-        volume += params.ring_amplitude * _ring_image(volume.shape[1:], rng)[None]
-    if params.cnr:
-        sigma = np.float32(1.0 / params.cnr)
-        for k in range(volume.shape[0]):
-            volume[k] += sigma * rng.standard_normal(volume.shape[1:], dtype=np.float32)
-
-
-def _simulate_acquisition(volume, params: PhantomParams, rng) -> None:
-    """Radon transform, detector noise and offsets, filtered back-projection, per slice."""
-    from skimage.transform import iradon, radon
-
-    nz, ny, nx = volume.shape
-    size = max(ny, nx)
-    pad = ((0, size - ny), (0, size - nx))
-    n_angles = params.n_angles or int(np.ceil(np.pi / 2 * size))
-    angles = np.linspace(0.0, 180.0, n_angles, endpoint=False)
-
-    def fbp(sinogram):
-        return iradon(sinogram, theta=angles, filter_name="ramp", circle=True, output_size=size)
-
-    n_det = radon(np.zeros((size, size)), theta=angles[:1], circle=True).shape[0]
-    # FBP is linear: calibrate the sinogram noise that gives the requested image noise
-    noise_gain = 0.0
-    if params.cnr:
-        probe = fbp(rng.standard_normal((n_det, n_angles)))
-        core = probe[size // 4: 3 * size // 4, size // 4: 3 * size // 4]
-        noise_gain = 1.0 / params.cnr / core.std()
-    ring = np.zeros((size, size), np.float32)
-    if params.ring_amplitude > 0:  # a fixed offset per detector pixel, the same in every projection
-        offsets = np.repeat(rng.standard_normal((n_det, 1)), n_angles, axis=1)
-        ring = fbp(offsets)
-        inside = ring != 0
-        ring = (params.ring_amplitude * ring / ring[inside].std()).astype(np.float32)
-    disc = np.hypot(*np.meshgrid(np.arange(size) - (size - 1) / 2, np.arange(size) - (size - 1) / 2,
-                                 indexing="ij")) <= (size - 1) / 2
-    for k in range(nz):
-        image = np.pad(volume[k], pad) * disc
-        sinogram = radon(image, theta=angles, circle=True)
-        if noise_gain:
-            sinogram += noise_gain * rng.standard_normal(sinogram.shape)
-        volume[k] = (fbp(sinogram) + ring)[:ny, :nx]
-
-
-def _quantise(volume: np.ndarray, dtype: str) -> tuple[np.ndarray, float]:
-    """Map background 0 and filament 1 to 35% and 65% of the integer range."""
-    if dtype == "float32":
-        return volume, 0.0
-    top = np.iinfo(dtype).max
-    out = np.empty(volume.shape, dtype)
-    clipped = 0
-    for k in range(volume.shape[0]):
-        scaled = (0.35 + 0.30 * volume[k]) * top + 0.5
-        clipped += int(np.count_nonzero((scaled < 0) | (scaled > top)))
-        out[k] = np.clip(scaled, 0, top)
-    return out, clipped / volume.size
 
 
 def _fanout_inclination(points, inclination, region, code, exit_s, junction_mm) -> float:

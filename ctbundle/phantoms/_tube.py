@@ -23,15 +23,16 @@ so that the two can check each other (the 3D separation of helices and fan-outs,
   of the clamp point along the clamp circle) until their surfaces no longer
   overlap: ``tan(alpha_i) = sqrt(R_0^2 - r_i^2) / ((L - L_B)/2)`` holds on
   average, not along each fan-out.
-* **Rendering**: a voxel's occupancy is a one-voxel ramp of its 3D distance
-  to the centreline (found by a k-d tree over densely sampled centreline
-  points), not of an in-plane ellipse; the occupancies of all filaments add
-  (clipped at 1); then a 3D Gaussian point-spread function.
-* **Degradation**: a spread of diameters, an in-plane field of view that cuts
-  the fan-outs (``fov_radius_mm``: the image is the square of that half-width
-  about the axis), beam-hardening cupping (the filament signal dips towards the
-  middle of the bundle), a drift of the contrast and of the background along z,
-  Gaussian noise at a contrast-to-noise ratio, ``uint16`` quantisation.
+* **Rendering and scanning** through the scanner model both generators share
+  (:mod:`ctbundle.phantoms._scanner`): a voxel's occupancy a one-voxel ramp of
+  its 3D distance to the centreline, the occupancies of all filaments added
+  (clipped at 1); a 3D Gaussian point-spread function; beam-hardening cupping
+  (the filament signal dips towards the middle of the bundle), a drift of the
+  contrast and of the background along z, Gaussian noise at a
+  contrast-to-noise ratio, ``uint16`` quantisation.
+* **Degradation of the scene**: a spread of diameters, an in-plane field of
+  view that cuts the fan-outs (``fov_radius_mm``: the image is the square of
+  that half-width about the axis).
 
 The truth is the centre of every filament in every slice where its centreline
 crosses the slice plane inside the image (``filament, z, y, x`` in voxels),
@@ -45,9 +46,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
+from . import _scanner as scanner
 from ._separation import closest_surfaces, helix_gaps, push_apart_helices, relax_fanouts
 from ._paper import tilt_rotation  # the scanner frame: the same for both generators
 
@@ -60,7 +60,7 @@ class TubePhantomParams:
 
     n_filaments, diameter_mm, diameter_spread : n filaments of diameter d, each
         scaled by ``1 + spread * N(0, 1)`` (clipped to +-2.5 spread).
-    twist_deg : how far each filament turns about the axis inside the bundle,
+    bundle_twist_deg : how far each filament turns about the axis inside the bundle,
         ``Omega L_B`` (the applied twist theta minus theta_c and the fan-outs' turns).
     length_mm, bundle_length_mm, clamp_radius_mm : L (clamp to clamp), L_B, R_0. By default L_B is
         the length over which the twist gives the outermost filaments about ``max_inclination_deg``
@@ -91,7 +91,7 @@ class TubePhantomParams:
     n_filaments: int = 16
     diameter_mm: float = 2.5
     diameter_spread: float = 0.0
-    twist_deg: float = 720.0
+    bundle_twist_deg: float = 720.0
     length_mm: float | None = None
     bundle_length_mm: float | None = None
     max_inclination_deg: float = 50.0
@@ -116,7 +116,7 @@ class TubePhantomParams:
         if not (isinstance(self.n_filaments, (int, np.integer)) and self.n_filaments >= 2):
             raise ValueError(f"n_filaments must be an integer >= 2, got {self.n_filaments!r}")
         for name in ("diameter_mm", "length_mm", "bundle_length_mm", "clamp_radius_mm", "voxel_size_mm",
-                     "migration_wavelength_mm", "twist_deg"):
+                     "migration_wavelength_mm", "bundle_twist_deg"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         if self.crop_fraction is not None and not 0.2 <= self.crop_fraction <= 1.0:
@@ -140,7 +140,7 @@ class TubePhantomParams:
         if LB is None:
             omega = math.tan(math.radians(self.max_inclination_deg)) / (0.54 * self.diameter_mm
                                                                          * math.sqrt(self.n_filaments))
-            LB = math.radians(self.twist_deg) / omega
+            LB = math.radians(self.bundle_twist_deg) / omega
         L = self.length_mm if self.length_mm is not None else max(80.0, LB / 0.6)
         return replace(self, bundle_length_mm=float(LB), length_mm=float(L))
 
@@ -277,6 +277,48 @@ def _centrelines(p: TubePhantomParams, pos, omega, amp, phase, ds):
     return out
 
 
+def _scanner_frame(p: TubePhantomParams, lines, outer_mm: np.ndarray, diam: np.ndarray, z_range):
+    """The axis' rotation into the scanner (``tilt_deg`` towards ``tilt_azimuth_deg``), the volume's shape
+    and the bundle centre's position (z, y, x) in mm: slice k at z = k h, the bundle centre at the middle
+    of ``z_range``. The image is the square of half-width ``fov_radius_mm``, or the bundle's outer radius
+    ``outer_mm`` plus ``roi_margin_mm`` (a region of interest), or just wide enough for every filament in
+    view (times ``crop_fraction``), plus the tilted axis' excursion."""
+    h, (z_lo, z_hi) = p.voxel_size_mm, z_range
+    R = tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
+    nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
+    if p.fov_radius_mm is not None:
+        half = p.fov_radius_mm
+    elif p.roi_margin_mm is not None:
+        half = float(outer_mm.max()) + p.roi_margin_mm + max(abs(z_lo), abs(z_hi)) * math.sin(math.radians(p.tilt_deg))
+    else:
+        reach = max(np.abs(c[(c[:, 0] >= z_lo) & (c[:, 0] <= z_hi), 1:]).max() for c, _ in lines)
+        half = reach + (z_hi - z_lo) / 2 * math.sin(math.radians(p.tilt_deg)) + diam.max() + 3 * h
+        half *= p.crop_fraction or 1.0
+    ny = nx = 2 * int(math.ceil((half + max(abs(p.offset_mm[0]), abs(p.offset_mm[1]))) / h)) + 1
+    origin = np.array([-z_lo * R[0, 0], (ny - 1) / 2 * h + p.offset_mm[0], (nx - 1) / 2 * h + p.offset_mm[1]])
+    return R, (nz, ny, nx), origin
+
+
+def _truth_centres(world: list, regions: list, shape, h: float) -> pd.DataFrame:
+    """Every filament's centre (``filament, z, y, x`` in voxels, and its region) in every slice its
+    centreline crosses inside the image: the centreline ``world`` (z, y, x in mm) interpolated at the
+    slice's z."""
+    nz, ny, nx = shape
+    rows = []
+    zk = np.arange(nz) * h
+    for i, (w, region) in enumerate(zip(world, regions)):
+        inside = (zk >= w[0, 0]) & (zk <= w[-1, 0])
+        zq = zk[inside]
+        y = np.interp(zq, w[:, 0], w[:, 1]) / h
+        x = np.interp(zq, w[:, 0], w[:, 2]) / h
+        reg = region[np.clip(np.searchsorted(w[:, 0], zq), 0, len(w) - 1)]
+        rows.append(pd.DataFrame({"filament": i, "z": np.flatnonzero(inside), "y": y, "x": x,
+                                  "region": np.array(["fanout_low", "bundle", "fanout_high"])[reg]}))
+    centres = pd.concat(rows, ignore_index=True)
+    centres = centres[(centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)]
+    return centres.reset_index(drop=True)
+
+
 def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kwargs):
     """A CT volume of n tubes in a tight twisted bundle, and its truth (see the module docstring).
 
@@ -297,15 +339,17 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     Examples
     --------
     >>> import ctbundle as cb
-    >>> vol, truth = cb.make_tube_phantom(n_filaments=4, twist_deg=400.0, voxel_size_mm=0.4, cnr=None, rng=2)
+    >>> vol, truth = cb.make_tube_phantom(n_filaments=4, bundle_twist_deg=400.0, voxel_size_mm=0.4, cnr=None, rng=2)
     >>> vol.dtype.name, int(truth.centres.groupby("z").size().max())
     ('uint16', 4)
     """
     p = replace(params or TubePhantomParams(), **kwargs).resolved()
     rng = np.random.default_rng(rng)
     n, h = p.n_filaments, p.voxel_size_mm
+    spacing = (h, h, h)
+    # ---- the packing: diameters, twist rate, jammed positions, migration
     diam = p.diameter_mm * (1 + p.diameter_spread * np.clip(rng.standard_normal(n), -2.5, 2.5))
-    omega = math.radians(p.twist_deg) / p.bundle_length_mm
+    omega = math.radians(p.bundle_twist_deg) / p.bundle_length_mm
     # soft contacts: packed as if each tube were thinner by the compression, rendered at its diameter,
     # so that neighbours press up to compression * d into each other and the seam between them vanishes
     contact = diam * (1 - p.compression)
@@ -315,78 +359,25 @@ def make_tube_phantom(params: TubePhantomParams | None = None, *, rng=None, **kw
     radii = np.hypot(pos[:, 0], pos[:, 1])
     amp = np.minimum(p.migration_amplitude_mm, 0.8 * radii)
     phase = rng.uniform(0, 2 * np.pi, n)
+
+    # ---- the centrelines (fan-outs bent apart) in the axis frame, then in the scanner's
     view = min(p.length_mm / 2 - 1, 60.0) if p.roi_margin_mm is None else 0.4 * p.bundle_length_mm
     z_lo, z_hi = p.z_range_mm if p.z_range_mm is not None else (-view, view)
     hb = np.full((n, 2), p.bundle_length_mm / 2)
     lines = relax_fanouts(_centrelines(p, pos, omega, amp, phase, ds=0.03), contact, (z_lo, z_hi), p.length_mm / 2, hb)
-
-    R = tilt_rotation(math.radians(p.tilt_deg), math.radians(p.tilt_azimuth_deg))
-    nz = int(round((z_hi - z_lo) * R[0, 0] / h)) + 1
-    if p.fov_radius_mm is not None:
-        half = p.fov_radius_mm
-    elif p.roi_margin_mm is not None:
-        half = float((radii + amp + diam / 2).max()) + p.roi_margin_mm + \
-            max(abs(z_lo), abs(z_hi)) * math.sin(math.radians(p.tilt_deg))
-    else:
-        reach = max(np.abs(c[(c[:, 0] >= z_lo) & (c[:, 0] <= z_hi), 1:]).max() for c, _ in lines)
-        half = reach + (z_hi - z_lo) / 2 * math.sin(math.radians(p.tilt_deg)) + diam.max() + 3 * h
-        half *= p.crop_fraction or 1.0
-    ny = nx = 2 * int(math.ceil((half + max(abs(p.offset_mm[0]), abs(p.offset_mm[1]))) / h)) + 1
-    # world frame (z, y, x) in mm: slice k at z = k h; the bundle centre at the middle of the z range
-    origin = np.array([-z_lo * R[0, 0], (ny - 1) / 2 * h + p.offset_mm[0], (nx - 1) / 2 * h + p.offset_mm[1]])
+    R, shape, origin = _scanner_frame(p, lines, radii + amp + diam / 2, diam, (z_lo, z_hi))
     world = [(c @ R.T) + origin for c, _ in lines]
+    nz, ny, nx = shape
 
-    volume = np.zeros((nz, ny, nx), np.float32)
-    rows = []
-    yy, xx = np.mgrid[0:ny, 0:nx]
-    for i, (w, (c, region)) in enumerate(zip(world, lines)):
-        a = diam[i] / 2
-        zk = np.arange(nz) * h
-        inside = (zk >= w[0, 0]) & (zk <= w[-1, 0])
-        zq = zk[inside]
-        y = np.interp(zq, w[:, 0], w[:, 1]) / h
-        x = np.interp(zq, w[:, 0], w[:, 2]) / h
-        reg = region[np.clip(np.searchsorted(w[:, 0], zq), 0, len(w) - 1)]
-        rows.append(pd.DataFrame({"filament": i, "z": np.flatnonzero(inside), "y": y, "x": x,
-                                  "region": np.array(["fanout_low", "bundle", "fanout_high"])[reg]}))
-        tree = cKDTree(w)
-        for k in range(nz):
-            near = np.abs(w[:, 0] - k * h) <= a + 2 * h
-            if not near.any():
-                continue
-            box = w[near, 1:] / h
-            pad = (a + 2 * h) / h
-            y0, y1 = max(0, int(box[:, 0].min() - pad) - 1), min(ny, int(box[:, 0].max() + pad) + 2)
-            x0, x1 = max(0, int(box[:, 1].min() - pad) - 1), min(nx, int(box[:, 1].max() + pad) + 2)
-            if y0 >= y1 or x0 >= x1:
-                continue
-            pts = np.column_stack([np.full((y1 - y0) * (x1 - x0), k * h), yy[y0:y1, x0:x1].ravel() * h,
-                                   xx[y0:y1, x0:x1].ravel() * h])
-            dist, _ = tree.query(pts, distance_upper_bound=a + h)
-            occ = np.clip(0.5 - (np.minimum(dist, a + h) - a) / h, 0.0, 1.0)
-            volume[k, y0:y1, x0:x1] += occ.reshape(y1 - y0, x1 - x0).astype(np.float32)
-    np.minimum(volume, 1.0, out=volume)
-    if p.psf_sigma_mm:
-        ndimage.gaussian_filter(volume, p.psf_sigma_mm / h, output=volume, mode="nearest")
-
-    centres = pd.concat(rows, ignore_index=True)
-    centres = centres[(centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)]
-    centres = centres.reset_index(drop=True)
+    # ---- the truth's centres, the rendered and scanned volume
+    centres = _truth_centres(world, [region for _, region in lines], shape, h)
+    volume = np.zeros(shape, np.float32)
+    scanner.draw_tubes(volume, world, diam, spacing)
+    scanner.blur(volume, p.psf_sigma_mm, spacing)
     axis_yx = np.array([origin[1] + R[1, 0] * (np.arange(nz) * h - origin[0]) / R[0, 0],
                         origin[2] + R[2, 0] * (np.arange(nz) * h - origin[0]) / R[0, 0]]).T / h
-    signal_radius = (radii.max() + diam.max()) / h
-    out = np.empty(volume.shape, np.uint16)
-    contrast, background = 20000.0, 10000.0
-    for k in range(nz):
-        frac = k / max(nz - 1, 1) - 0.5
-        signal = volume[k]
-        if p.cupping:
-            rho2 = ((yy - axis_yx[k, 0]) ** 2 + (xx - axis_yx[k, 1]) ** 2) / signal_radius**2
-            signal = signal * (1 - p.cupping * np.clip(1 - rho2, 0, 1))
-        image = background + 0.1 * p.drift * frac * contrast + contrast * (1 + p.drift * frac) * signal
-        if p.cnr:
-            image = image + (contrast / p.cnr) * rng.standard_normal(image.shape)
-        out[k] = np.clip(np.round(image), 0, 65535)
+    out = scanner.scan_uint16(volume, cupping=p.cupping, drift=p.drift, cnr=p.cnr, axis_yx=axis_yx,
+                              signal_radius_px=(radii.max() + diam.max()) / h, rng=rng)
     ends = [(origin[0] + R[0, 0] * e) / h for e in (-p.bundle_length_mm / 2, p.bundle_length_mm / 2)]
     truth = TubeTruth(params=p, shape=out.shape, voxel_size_mm=(h, h, h), diameters_mm=diam, radii_mm=radii,
                       twist_rate_rad_per_mm=omega, bundle_z_vox=(float(ends[0]), float(ends[1])),

@@ -7,7 +7,6 @@ from ._side_view import (
     write_radiogram,
     is_radiogram,
     project_volume,
-    phantom_radiogram,
     measure_radiogram,
     write_radiogram_results,
     SILHOUETTE_COLUMNS,
@@ -18,4 +17,5 @@ from ._side_view import (
     ENDS_AGREE,
 )
 
-__all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram", "project_volume", "phantom_radiogram", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS", "HYPERBOLOID_RMS_D"]
+__all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram", "project_volume", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS", "HYPERBOLOID_RMS_D",
+           "EDGE_FRACTION", "EDGE_NOISE", "SMOOTH_ROWS_PX", "ENDS_AGREE"]

@@ -27,7 +27,7 @@ Which of the two applies is decided by the fit: the silhouette is a hyperboloid'
 generators explain both edges to within ``HYPERBOLOID_RMS_D`` filament diameters (RMS; where a
 bundle has formed they leave more); ``regime`` says which, and every number that could not be measured is NaN
 with a flag saying why. :func:`project_volume` makes a radiogram from a CT volume (line integrals
-along one axis), and :func:`phantom_radiogram` one from a phantom, with the truth.
+along one axis) (:func:`ctbundle.phantoms.phantom_radiogram` makes one from a phantom, with the truth).
 
 Measured on the validation series (2026-12-16, n = 4 and 16, 0.3 mm pixels, SNR 20): see
 ``scripts/bench_series.py`` and the README's "Series of scans".
@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -50,7 +49,7 @@ from .._shared.findings import Findings, issue
 from .._shared.columns import SILHOUETTE_COLUMNS
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
-           "project_volume", "phantom_radiogram", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS",
+           "project_volume", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS",
            "HYPERBOLOID_RMS_D"]
 
 # the edge is where the signal first rises to EDGE_FRACTION of the lower filament peaks or to
@@ -143,7 +142,8 @@ def read_radiogram(path, *, pixel_size=None) -> Radiogram:
     Examples
     --------
     >>> import tempfile, pathlib, ctbundle as cb
-    >>> from ctbundle.radiogram import phantom_radiogram, write_radiogram
+    >>> from ctbundle.phantoms import phantom_radiogram
+    >>> from ctbundle.radiogram import write_radiogram
     >>> image, pixel, truth = phantom_radiogram(cb.PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.5),
     ...                                         rng=1)
     >>> rad = cb.read_radiogram(write_radiogram(pathlib.Path(tempfile.mkdtemp()) / "side.tif", image, pixel))
@@ -216,37 +216,6 @@ def project_volume(volume, voxel_size_mm, *, axis: int = 1, background: float | 
         plane = np.asarray(volume[k], np.float32) - np.float32(background)
         image[k] = plane.sum(axis=axis - 1) * step
     return image, (dz, dx if axis == 1 else dy)
-
-
-def phantom_radiogram(params, *, rng=None, snr: float = 20.0):
-    """A side view of the phantom ``params`` (:class:`ctbundle.phantoms.PhantomParams`): the noise-free
-    volume (the same geometry as ``make_phantom(params, rng=rng)``: the packing is drawn before the
-    noise) projected along y, in mm of filament crossed (one filament seen alone: its diameter at
-    its centre), with Gaussian noise of ``d / snr``. Returns ``(image, pixel_size_mm, truth)``, the
-    truth a dict: ``waist_mm`` (closest approach of the filament axes before contact, else NaN),
-    ``bundle_length_mm`` (L_B, 0 before contact), ``bundle_radius_mm`` (R_B = R_max + d/2 at the
-    bundle centre, NaN before contact), ``length_mm`` (L), ``theta_deg``, ``alpha_f_deg``."""
-    from dataclasses import replace
-
-    from ..phantoms import make_phantom
-
-    clean = replace(params, cnr=None, ring_amplitude=0.0, fbp=False, dtype="float32")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        volume, truth = make_phantom(clean, rng=rng)
-    image, pixel = project_volume(volume, truth.voxel_size_mm, axis=1, background=0.0)
-    generator = np.random.default_rng(rng)
-    if snr:
-        image = image + generator.normal(0.0, params.diameter_mm / snr, image.shape).astype(np.float32)
-    d = params.diameter_mm
-    facts = {"n_filaments": int(params.n_filaments), "theta_deg": float(params.theta_deg),
-             "diameter_mm": float(d), "bundled": bool(truth.bundled), "length_mm": float(truth.length_mm),
-             "waist_mm": float("nan") if truth.bundled else float(truth.R_min_mm),
-             "bundle_length_mm": float(truth.bundle_length_mm),
-             "bundle_radius_mm": float(truth.R_max_mm + d / 2) if truth.bundled else float("nan"),
-             "alpha_f_deg": float(np.nanmean(truth.filaments[["alpha_low_deg", "alpha_high_deg"]].to_numpy()))
-             if "alpha_low_deg" in truth.filaments else float("nan"), "snr": float(snr or 0.0)}
-    return image, pixel, facts
 
 
 @dataclass(frozen=True)
@@ -411,47 +380,22 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     Examples
     --------
     >>> import ctbundle as cb
-    >>> from ctbundle.radiogram import phantom_radiogram
+    >>> from ctbundle.phantoms import phantom_radiogram
     >>> image, pixel, truth = phantom_radiogram(cb.PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.5),
     ...                                         rng=1)
     >>> m = cb.measure_radiogram(image, pixel, n_filaments=4, diameter_mm=2.5)
     >>> m.regime, abs(m.bundle_length_mm / truth["bundle_length_mm"] - 1) < 0.1, m.flags
     ('bundle', True, ['bundle_ends_uncertain'])
     """
-    if isinstance(radiogram, Radiogram):
-        image, pixel = radiogram.data, radiogram.pixel_size_mm
-    else:
-        if pixel_size_mm is None:
-            raise ValueError("give pixel_size_mm with a plain array")
-        image, pixel = np.asarray(radiogram, np.float32), _pixel_size(pixel_size_mm, "pixel_size_mm")
-    if image.ndim != 2:
-        raise ValueError(f"a radiogram is one 2D image (z, x), got shape {image.shape}")
+    image, (dz, dx) = _image_and_pixel(radiogram, pixel_size_mm)
     n = int(n_filaments)
     if not (diameter_mm is not None and math.isfinite(diameter_mm) and diameter_mm > 0):
         raise ValueError(f"diameter {diameter_mm}: give the filaments' diameter in mm (> 0)")
     if n < 1:
         raise ValueError(f"n_filaments {n_filaments}: give the number of filaments (1 or more)")
-    dz, dx = pixel
     flags, found = [], []
-    bg, noise, polarity = _background(image)
-    signal = polarity * (image.astype(np.float32) - bg)
-    if SMOOTH_ROWS_PX:
-        signal = ndimage.gaussian_filter1d(signal, SMOOTH_ROWS_PX, axis=0)
-    noise_rows = noise / math.sqrt(2.0 * math.sqrt(math.pi) * SMOOTH_ROWS_PX) if SMOOTH_ROWS_PX else noise
-    # the filaments' peaks, looked for inward of where a row is surely inside one
-    coarse = max(6.0 * noise_rows, 0.05 * float(np.percentile(signal, 99.9)))
-    peaks = _first_peaks(signal, coarse)
-    if len(peaks) < 10:
-        raise ValueError("the radiogram shows no filaments: no row rises above the background noise")
-    peak = float(np.percentile(peaks, 20))
-    level = max(EDGE_FRACTION * peak, EDGE_NOISE * noise_rows)
-    if level > 0.3 * peak:
-        found.append(f"the noise puts the edges at {level / peak:.2f} of the filaments' peak: they lie up to "
-                     f"{100 * (1 - math.sqrt(1 - min(level / peak, 1) ** 2)):.0f}% of a radius inside the surface")
-        flags.append("noisy_edges")
-    a = 0.5 * float(diameter_mm)
-
-    left, right, left_cut, right_cut = _edges(signal, level)
+    signal, levels = _signal_and_edge_level(image, flags, found)
+    left, right, left_cut, right_cut = _edges(signal, levels["edge_level"])
     both = np.isfinite(left) & np.isfinite(right)
     if np.count_nonzero(both) < 10:
         raise ValueError("fewer than 10 rows show both edges of the silhouette; is the radiogram cropped "
@@ -468,51 +412,96 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     silhouette = pd.DataFrame({"z": z.astype(int), "left_px": left, "right_px": right, "centre_px": centre,
                                "half_width_mm": half, "left_cut": left_cut, "right_cut": right_cut,
                                "model_left_px": np.nan, "model_right_px": np.nan})
-    result = dict(silhouette=silhouette, pixel_size_mm=(dz, dx), n_filaments=n, polarity=polarity,
-                  filament_peak=peak, noise=noise, diameter_mm=float(diameter_mm), edge_level=level,
-                  tilt_deg=math.degrees(tilt))
+    result = dict(silhouette=silhouette, pixel_size_mm=(dz, dx), n_filaments=n, diameter_mm=float(diameter_mm),
+                  tilt_deg=math.degrees(tilt), **levels)
 
+    a = 0.5 * float(diameter_mm)
     gen = _fit_generators(z, left, right, both, n, a, dz, dx, fit)
     result["hyperboloid_rms_px"] = gen["rms_px"]
     if gen["rms_px"] * dx <= HYPERBOLOID_RMS_D * diameter_mm:
         silhouette["model_left_px"], silhouette["model_right_px"] = gen["model_left"], gen["model_right"]
-        R_w, k = gen["waist_mm"], gen["slope"]
-        # the generators' own axis (for odd n the edges' midline is not the axis)
-        result.update(regime="hyperboloid", waist_mm=R_w, waist_se_mm=gen["waist_se_mm"], slope=k,
-                      alpha_deg=math.degrees(math.atan(k)), bundle_length_mm=0.0,
-                      tilt_deg=math.degrees(math.atan(gen["axis_slope"])))
-        if n < 3:
-            # two lines symmetric about the axis show only R_w cos(psi) and k sin(psi) from one side
-            result.update(waist_mm=float("nan"), waist_se_mm=float("nan"), slope=float("nan"),
-                          alpha_deg=float("nan"))
-            flags.append("waist_not_measurable")
-            found.append(f"{n} filament(s) seen from one side do not tell the waist from the view angle: the "
-                         f"waist needs a second view at another angle (or n >= 3)")
-            R_w = float("nan")
-        ring = diameter_mm / (2.0 * math.sin(math.pi / n)) if n >= 2 else 0.0
-        if R_w <= ring + 0.25 * diameter_mm:  # False for NaN
-            flags.append("at_contact")
-            found.append(f"the waist {R_w:.2f} mm is within d/4 of where the ring of {n} closes ({ring:.2f} mm): "
-                         f"the filaments touch or nearly, a bundle may have begun")
-        if gen["at_image_end"]:
-            flags.append("waist_at_image_end")
-            found.append("the waist lies at the image's end: the hyperboloid is fitted from one side only")
-        if clamp_radius_mm is not None and math.isfinite(R_w):
-            R0 = float(clamp_radius_mm)
-            if R_w < R0:
-                result.update(theta_deg=math.degrees(2.0 * math.acos(R_w / R0)),
-                              length_mm=2.0 * math.sqrt(R0**2 - R_w**2) / k)
-            else:
-                found.append(f"the waist {R_w:.2f} mm is not inside the clamp radius {R0:g} mm")
-                flags.append("waist_outside_clamps")
+        updates, more_flags, more_found = _measure_hyperboloid(gen, n, float(diameter_mm), clamp_radius_mm)
     else:
         updates, more_flags, more_found = _measure_bundle(z, left, right, half, both, centre, fit, n, a, dz, dx, tilt,
                                                           gen["rms_px"])
-        result.update(updates)
-        flags += more_flags
-        found += more_found
+    result.update(updates)
+    flags += more_flags
+    found += more_found
     issue(found)
     return RadiogramMeasurement(flags=flags, warnings=found, **result)
+
+
+def _image_and_pixel(radiogram, pixel_size_mm):
+    """The image (z, x) as float32 and its pixel size (dz, dx) in mm, from a Radiogram or a plain array."""
+    if isinstance(radiogram, Radiogram):
+        image, pixel = radiogram.data, radiogram.pixel_size_mm
+    else:
+        if pixel_size_mm is None:
+            raise ValueError("give pixel_size_mm with a plain array")
+        image, pixel = np.asarray(radiogram, np.float32), _pixel_size(pixel_size_mm, "pixel_size_mm")
+    if image.ndim != 2:
+        raise ValueError(f"a radiogram is one 2D image (z, x), got shape {image.shape}")
+    return image, pixel
+
+
+def _signal_and_edge_level(image: np.ndarray, flags: list, found: list):
+    """The filaments' signal (background subtracted, bright, smoothed along z) and the level at which the
+    silhouette's edges are taken: ``EDGE_FRACTION`` of the filaments' peak (looked for inward of where a
+    row is surely inside one), at least ``EDGE_NOISE`` times the rows' noise (flag ``noisy_edges`` where
+    the noise puts the edges far inside the surface). Returns the signal and the levels the measurement
+    reports (``polarity, filament_peak, noise, edge_level``)."""
+    bg, noise, polarity = _background(image)
+    signal = polarity * (image.astype(np.float32) - bg)
+    if SMOOTH_ROWS_PX:
+        signal = ndimage.gaussian_filter1d(signal, SMOOTH_ROWS_PX, axis=0)
+    noise_rows = noise / math.sqrt(2.0 * math.sqrt(math.pi) * SMOOTH_ROWS_PX) if SMOOTH_ROWS_PX else noise
+    coarse = max(6.0 * noise_rows, 0.05 * float(np.percentile(signal, 99.9)))
+    peaks = _first_peaks(signal, coarse)
+    if len(peaks) < 10:
+        raise ValueError("the radiogram shows no filaments: no row rises above the background noise")
+    peak = float(np.percentile(peaks, 20))
+    level = max(EDGE_FRACTION * peak, EDGE_NOISE * noise_rows)
+    if level > 0.3 * peak:
+        found.append(f"the noise puts the edges at {level / peak:.2f} of the filaments' peak: they lie up to "
+                     f"{100 * (1 - math.sqrt(1 - min(level / peak, 1) ** 2)):.0f}% of a radius inside the surface")
+        flags.append("noisy_edges")
+    return signal, dict(polarity=polarity, filament_peak=peak, noise=noise, edge_level=level)
+
+
+def _measure_hyperboloid(gen: dict, n: int, diameter_mm: float, clamp_radius_mm):
+    """Before contact: the waist, the generators' slope and alpha, and with R_0 theta and L, from the
+    generators fitted to the silhouette (``gen``, :func:`_fit_generators`). Returns the updates, flags and
+    warnings."""
+    flags, found = [], []
+    R_w, k = gen["waist_mm"], gen["slope"]
+    # the generators' own axis (for odd n the edges' midline is not the axis)
+    updates = dict(regime="hyperboloid", waist_mm=R_w, waist_se_mm=gen["waist_se_mm"], slope=k,
+                   alpha_deg=math.degrees(math.atan(k)), bundle_length_mm=0.0,
+                   tilt_deg=math.degrees(math.atan(gen["axis_slope"])))
+    if n < 3:
+        # two lines symmetric about the axis show only R_w cos(psi) and k sin(psi) from one side
+        updates.update(waist_mm=float("nan"), waist_se_mm=float("nan"), slope=float("nan"), alpha_deg=float("nan"))
+        flags.append("waist_not_measurable")
+        found.append(f"{n} filament(s) seen from one side do not tell the waist from the view angle: the "
+                     f"waist needs a second view at another angle (or n >= 3)")
+        R_w = float("nan")
+    ring = diameter_mm / (2.0 * math.sin(math.pi / n)) if n >= 2 else 0.0
+    if R_w <= ring + 0.25 * diameter_mm:  # False for NaN
+        flags.append("at_contact")
+        found.append(f"the waist {R_w:.2f} mm is within d/4 of where the ring of {n} closes ({ring:.2f} mm): "
+                     f"the filaments touch or nearly, a bundle may have begun")
+    if gen["at_image_end"]:
+        flags.append("waist_at_image_end")
+        found.append("the waist lies at the image's end: the hyperboloid is fitted from one side only")
+    if clamp_radius_mm is not None and math.isfinite(R_w):
+        R0 = float(clamp_radius_mm)
+        if R_w < R0:
+            updates.update(theta_deg=math.degrees(2.0 * math.acos(R_w / R0)),
+                           length_mm=2.0 * math.sqrt(R0**2 - R_w**2) / k)
+        else:
+            found.append(f"the waist {R_w:.2f} mm is not inside the clamp radius {R0:g} mm")
+            flags.append("waist_outside_clamps")
+    return updates, flags, found
 
 
 def _measure_bundle(z, left, right, half, both, centre, fit, n, a, dz, dx, tilt, generators_rms_px):

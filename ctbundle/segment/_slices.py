@@ -492,8 +492,47 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     ValueError
         If the volume is constant, or the threshold finds no filament.
     """
-    nz, ny, nx = volume.shape
     _, dy, dx = voxel_size_mm
+    picks, smooth = _sampled_slices(volume, denoise, sigma_px, n_samples)
+    ny, nx = smooth[0].shape
+    step = max(1, int(math.sqrt(ny * nx / 200_000)))
+    sample = np.concatenate([s[::step, ::step].ravel() for s in smooth])
+    if threshold is None:
+        _refuse_inverted(sample, smooth)
+    sure, bimodal = _sure_level(sample, smooth, step) if threshold is None else (float(threshold), None)
+    clamp, clamp_area = _clamp_slices(smooth, sure, n_filaments, diameter_mm, (dy, dx))
+    if threshold is not None:
+        level = float(threshold)
+    elif bimodal is not None:
+        level = bimodal
+    else:
+        level = _level_near_bright(smooth, clamp, sure, sample)
+    kept = np.concatenate([sm[::step, ::step].ravel() for sm, c in zip(smooth, clamp) if not c] or [sample])
+    below, above = kept[kept <= level], kept[kept > level]
+    if len(above) == 0 or len(below) == 0:
+        raise ValueError(f"the threshold {level:.6g} leaves no background or no filament; give another threshold")
+    background, foreground = float(np.median(below)), float(np.median(above))
+    # the noise of the denoised image in occupancy units, from the background's robust spread
+    noise = robust_sigma(below) / max(foreground - background, 1e-12)
+    rings = _ring_profile(smooth, clamp, level, background)
+    if rings is not None:
+        smooth = [sm - rings for sm in smooth]
+    without_clamps = [sm for sm, c in zip(smooth, clamp) if not c]
+    labelled = [_foreground(sm, level, 4)[0] for sm in without_clamps]
+    diameter_px, source, notes = _diameter(without_clamps, labelled, level, diameter_mm, (dy, dx))
+    roi = _region_of_interest(labelled, level, diameter_px)
+    return SegmentationPlan(threshold=level, background=background, foreground=foreground, denoise=denoise,
+                            sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
+                            min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
+                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]), rings=rings,
+                            noise=float(noise), notes=tuple(notes), diameter_source=source)
+
+
+def _sampled_slices(volume, denoise: str, sigma_px: float, n_samples: int):
+    """``n_samples`` evenly spaced slices, denoised: their indices and images, the constant ones (a dropout,
+    a reconstruction's padded ends: no level to learn) left out. Refuses NaN or infinite values and a
+    constant volume."""
+    nz = volume.shape[0]
     picks = np.unique(np.linspace(0, nz - 1, min(nz, n_samples)).round().astype(int))
     smooth = [denoise_slice(volume[int(k)], denoise, sigma_px) for k in picks]
     if not all(np.isfinite(sm).all() for sm in smooth):
@@ -502,14 +541,18 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
     if spreads.max() == 0:
         raise ValueError(f"the volume is constant (every sampled voxel is {float(smooth[0].flat[0]):g}); "
                          f"nothing to segment")
-    # constant slices (a dropout, a reconstruction's padded ends) hold no level to learn: left out
     measured = spreads > _BLANK_SPREAD * spreads.max()
-    picks, smooth = picks[measured], [sm for sm, m in zip(smooth, measured) if m]
-    step = max(1, int(math.sqrt(ny * nx / 200_000)))
-    sample = np.concatenate([s[::step, ::step].ravel() for s in smooth])
-    if threshold is None:
-        _refuse_inverted(sample, smooth)
-    sure, bimodal = _sure_level(sample, smooth, step) if threshold is None else (float(threshold), None)
+    return picks[measured], [sm for sm, m in zip(smooth, measured) if m]
+
+
+def _clamp_slices(smooth, sure: float, n_filaments, diameter_mm, spacing_yx):
+    """Which sampled slices show a clamp, and the area above which a blob is one. A clamp is a disc far
+    larger than any bundle section: larger than 8 times the typical largest blob (above the surely-bright
+    level ``sure``), and (when n and d are known) than n oblique sections of twice the area of a
+    cross-section; without them, than 5% of the slice. A bundle that fills a tightly cropped slice is not
+    a clamp. Refuses a volume whose filaments lie along x or y, or with nothing brighter than the noise."""
+    dy, dx = spacing_yx
+    ny, nx = smooth[0].shape
     largest, lying = [], []
     for sm in smooth:
         labels, n = _foreground(sm, sure, 1)
@@ -521,72 +564,53 @@ def plan_segmentation(volume, voxel_size_mm, *, threshold: float | None = None, 
         raise NothingBrighter("no sampled slice holds anything brighter than the background noise; "
                               "check the volume, or give a threshold")
     typical = np.median(largest[largest > 0])
-    # a clamp is a disc far larger than any bundle section: larger than 8 times the typical largest
-    # blob, and (when n is known) than n oblique sections of twice the area of a cross-section; without
-    # n, than 5% of the slice. A bundle that fills a tightly cropped slice is not a clamp.
     if n_filaments and diameter_mm:
         floor = 2.0 * n_filaments * math.pi * (diameter_mm / 2) ** 2 / (dy * dx)
     else:
         floor = 0.05 * ny * nx
     clamp_area = max(8.0 * typical, floor)
-    clamp = largest > clamp_area                      # slices that show a clamp: a huge disc
-    if threshold is not None:
-        level = float(threshold)
-    elif bimodal is not None:
-        level = bimodal
-    else:
-        near = []
-        for sm, c in zip(smooth, clamp):
-            if not c:
-                around = ndimage.binary_dilation(sm > sure, iterations=4)
-                near.append(sm[around])
-        near = np.concatenate(near) if near else sample
-        level = float(threshold_otsu(near)) if np.ptp(near) > 0 else sure
-    kept = np.concatenate([sm[::step, ::step].ravel() for sm, c in zip(smooth, clamp) if not c] or [sample])
-    below, above = kept[kept <= level], kept[kept > level]
-    if len(above) == 0 or len(below) == 0:
-        raise ValueError(f"the threshold {level:.6g} leaves no background or no filament; give another threshold")
-    background, foreground = float(np.median(below)), float(np.median(above))
-    # the noise of the denoised image in occupancy units, from the background's robust spread
-    noise = robust_sigma(below) / max(foreground - background, 1e-12)
-    rings = _ring_profile(smooth, clamp, level, background)
-    if rings is not None:
-        smooth = [sm - rings for sm in smooth]
+    return largest > clamp_area, clamp_area
 
-    # diameter from clean single blobs, region of interest from every non-clamp sampled slice
-    minors, boxes, notes = [], [], []
-    for s, c in zip(smooth, clamp):
-        if c:
-            continue
-        labels, n = _foreground(s, level, 4)
-        for sl in ndimage.find_objects(labels):
-            boxes.append((sl[0].start, sl[0].stop, sl[1].start, sl[1].stop))
-        if diameter_mm is None:
-            minors.extend(_single_blob_minor_axes(labels))
-    source = "given" if diameter_mm is not None else "isolated" if minors else "ridges"
+
+def _level_near_bright(smooth, clamp, sure: float, sample) -> float:
+    """Otsu's threshold of the pixels within 4 pixels of surely bright ones, in the slices without clamps
+    (of the whole sample where there are none)."""
+    near = [sm[ndimage.binary_dilation(sm > sure, iterations=4)] for sm, c in zip(smooth, clamp) if not c]
+    near = np.concatenate(near) if near else sample
+    return float(threshold_otsu(near)) if np.ptp(near) > 0 else sure
+
+
+def _diameter(images, labelled, level: float, diameter_mm, spacing_yx) -> tuple[float, str, list]:
+    """The filament diameter in pixels, where it came from (``given``, ``isolated``: the median minor axis
+    of clean single-filament blobs of the ``labelled`` images; ``ridges``: the packing's distance map) and a
+    note where it is a guess."""
+    dy, dx = spacing_yx
     if diameter_mm is not None:
-        diameter_px = diameter_mm / math.sqrt(dy * dx)
-    elif minors:
-        diameter_px = float(np.median(minors))
-    else:
-        diameter_px = _packed_diameter([s for s, c in zip(smooth, clamp) if not c], level)
-        if diameter_px is None:
-            raise ValueError("no isolated filament section found to learn the diameter from; give diameter_mm (--diameter MM)")
-        notes.append(f"no isolated section to learn the diameter from: {diameter_px:.1f} px "
-                     f"({diameter_px * math.sqrt(dy * dx):.3g} mm) from the ridges of the packing's distance map; "
-                     f"give --diameter to be sure")
+        return diameter_mm / math.sqrt(dy * dx), "given", []
+    minors = [minor for labels in labelled for minor in _single_blob_minor_axes(labels)]
+    if minors:
+        return float(np.median(minors)), "isolated", []
+    diameter_px = _packed_diameter(images, level)
+    if diameter_px is None:
+        raise ValueError("no isolated filament section found to learn the diameter from; give diameter_mm (--diameter MM)")
+    return diameter_px, "ridges", [f"no isolated section to learn the diameter from: {diameter_px:.1f} px "
+                                   f"({diameter_px * math.sqrt(dy * dx):.3g} mm) from the ridges of the packing's "
+                                   f"distance map; give --diameter to be sure"]
+
+
+def _region_of_interest(labelled, level: float, diameter_px: float) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1): the box of every blob (above ``level``) of the ``labelled`` sampled slices without
+    clamps, widened by two diameters."""
+    boxes = [(sl[0].start, sl[0].stop, sl[1].start, sl[1].stop)
+             for labels in labelled for sl in ndimage.find_objects(labels)]
     if not boxes:
         raise ValueError(f"the threshold {level:.6g} finds no blob of a few pixels in any sampled slice; "
                          f"give a lower threshold or check the volume")
+    ny, nx = labelled[0].shape
     boxes = np.array(boxes)
     margin = int(math.ceil(2 * diameter_px))
-    roi = (max(0, int(boxes[:, 0].min()) - margin), min(ny, int(boxes[:, 1].max()) + margin),
-           max(0, int(boxes[:, 2].min()) - margin), min(nx, int(boxes[:, 3].max()) + margin))
-    return SegmentationPlan(threshold=level, background=background, foreground=foreground, denoise=denoise,
-                            sigma_px=float(sigma_px), roi=roi, diameter_px=float(diameter_px),
-                            min_area_px=0.1 * math.pi * diameter_px**2 / 4.0, clamp_area_px=float(clamp_area),
-                            clamp_slices_sampled=tuple(int(k) for k in picks[clamp]), rings=rings,
-                            noise=float(noise), notes=tuple(notes), diameter_source=source)
+    return (max(0, int(boxes[:, 0].min()) - margin), min(ny, int(boxes[:, 1].max()) + margin),
+            max(0, int(boxes[:, 2].min()) - margin), min(nx, int(boxes[:, 3].max()) + margin))
 
 
 def _ring_profile(smooth, clamp, level, background):

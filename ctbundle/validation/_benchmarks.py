@@ -28,20 +28,18 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
-from .._shared import strict_json as _json
 
 __all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "truth_sections", "truth_section_labels",
            "validation_grid", "ValidationCase", "TARGETS", "BAND_TARGETS", "PhantomCase", "draw_case", "random_cases",
            "tight_cases", "roi_cases", "run_phantom_cases", "RANDOM_RANGES", "PACKING_TARGETS", "PACKING_RANGES",
            "draw_packing_case", "score_packing", "run_packing_cases", "fibres_staying_inside", "truth_migration",
            "score_bundle", "truth_fanout_alphas", "bundle_cases", "truth_torque_Nmm", "score_model_comparison",
-           "run_bundle_validation", "make_phantom_series", "straight_filament_radiogram"]
+           "run_bundle_validation"]
 
 # ctbundle's tracking targets on the grid, with d about 12 voxels
 TARGETS = {8.0: dict(recall=0.995, rms_px=0.3, switches=0, complete=True),
@@ -234,7 +232,7 @@ def draw_case(rng: np.random.Generator, *, soft_contacts: bool = True) -> Phanto
         kw = dict(base, theta_deg=round(theta, 1), ring_amplitude=round(u("rings"), 3), clamp_thickness_mm=2.0,
                   max_inclination_deg=round(u("max_inclination_deg"), 1), max_view_mm=60.0)
     else:
-        kw = dict(base, twist_deg=round(max(90.0, theta - 140.0), 1), cupping=round(u("cupping"), 3),
+        kw = dict(base, bundle_twist_deg=round(max(90.0, theta - 140.0), 1), cupping=round(u("cupping"), 3),
                   drift=round(u("drift"), 3), diameter_spread=round(float(rng.uniform(0, 0.05)), 3),
                   max_inclination_deg=round(u("max_inclination_deg"), 1))
     if soft_contacts:
@@ -259,7 +257,7 @@ def tight_cases() -> list[PhantomCase]:
     cropped in plane (a field of view of 0.7 of what holds every filament) in one case of four."""
     out = []
     for j, (n, theta, cnr) in enumerate(itertools.product((8, 16, 24), (720, 1080, 1440, 1800), (8.0, 4.0))):
-        kw = dict(n_filaments=n, twist_deg=theta - 140.0, cnr=cnr, tilt_deg=3.0 * (j % 2), tilt_azimuth_deg=35.0,
+        kw = dict(n_filaments=n, bundle_twist_deg=theta - 140.0, cnr=cnr, tilt_deg=3.0 * (j % 2), tilt_azimuth_deg=35.0,
                   migration_amplitude_mm=0.25 * ((j // 2) % 2), voxel_size_mm=0.21)
         if j % 4 == 3:
             kw["crop_fraction"] = 0.7
@@ -283,7 +281,7 @@ def roi_cases() -> list[PhantomCase]:
             kw = dict(n_filaments=n, cnr=cnr, compression=compression, roi_margin_mm=1.25, voxel_size_mm=0.21,
                       tilt_deg=3.0, tilt_azimuth_deg=35.0, migration_amplitude_mm=0.25)
             kw.update(theta_deg=theta, max_inclination_deg=50.0) if generator == "paper" else \
-                kw.update(twist_deg=theta - 140.0)
+                kw.update(bundle_twist_deg=theta - 140.0)
             out.append(PhantomCase(generator, tuple(sorted(kw.items()))))
     return out
 
@@ -475,7 +473,7 @@ def draw_packing_case(rng: np.random.Generator) -> dict:
     shape = (int(u("depth_d") * d), int(u("side_d") * d), int(u("side_d") * d))
     return dict(shape=shape, diameter_px=d, cnr=round(u("cnr"), 2), tilt_deg=round(u("tilt_deg"), 2),
                 tilt_azimuth_deg=round(float(rng.uniform(0, 360)), 1), tilt_spread_deg=round(u("tilt_spread_deg"), 2),
-                wave_px=round(u("wave_px"), 2), wave_period=round(float(rng.uniform(10, 30)) * d, 1),
+                wave_px=round(u("wave_px"), 2), wave_period_px=round(float(rng.uniform(10, 30)) * d, 1),
                 gap=round(u("gap"), 3), fill_attempts=int(rng.integers(*R["fill_attempts"])),
                 psf_px=round(u("psf_px"), 2), diameter_spread=round(u("diameter_spread"), 3))
 
@@ -739,105 +737,6 @@ def run_bundle_validation(cases=None, *, seed: int = 0, workers: int | None = No
                      "fanout_outliers": len(m.fanout_outliers), "flags": ",".join(m.flags),
                      "track_s": t1 - t0, "measure_s": t2 - t1})
     return pd.DataFrame(rows)
-
-
-SERIES_SCANS = [(n, theta) for n in (4, 16) for theta in (60, 120, 180, 240, 360, 720, 1080)]
-
-
-def make_phantom_series(folder, scans=SERIES_SCANS, *, voxel_size_mm: float = 0.3, cnr: float = 8.0,
-                        tilt_deg: float = 1.0, clamp_radius_mm: float = 20.0, render: bool = False,
-                        radiograms: bool = True, radiogram_snr: float = 20.0) -> Path:
-    """A series of phantoms, one per (n, theta) of ``scans``, with their truth and a manifest, in ``folder``.
-
-    Each scan ``n<n>_t<theta>.tif`` (ctbundle's paper generator, coarse voxels so that a series runs in
-    minutes: d = 2.5 mm is 8 voxels at 0.3 mm) and its ``.truth.json`` / ``.truth.csv``; scans already
-    there are kept (a cache). Before contact the whole hyperboloid is in view (clamp to clamp), after
-    it 80 mm about the middle. With ``radiograms``, each scan's side view too
-    (:func:`ctbundle.radiogram.phantom_radiogram`: the same geometry projected along y, noise
-    d / ``radiogram_snr``), ``n<n>_t<theta>.radiogram.tif`` with its truth in ``.radiogram.json``,
-    listed as the scan ``n<n>_t<theta>_side``. ``manifest.csv`` lists them with ``--theta``, the
-    clamp radius, the radiograms' diameter (the phantoms' d) and, unless ``render``, ``no_render``.
-    Returns the manifest's path.
-    """
-    from ..io import write_volume
-    from ..phantoms import PhantomParams, make_phantom
-    from ..radiogram import phantom_radiogram, write_radiogram
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    rows = ["path,filaments,theta_deg,clamp_radius_mm,no_render,label,kind,diameter"]
-    no_render = "false" if render else "true"
-    for n, theta in scans:
-        name = f"n{n}_t{theta:g}"
-        path = folder / f"{name}.tif"
-        params = PhantomParams(n_filaments=n, theta_deg=float(theta), voxel_size_mm=voxel_size_mm, cnr=cnr,
-                               tilt_deg=tilt_deg, clamp_radius_mm=clamp_radius_mm,
-                               length_mm=None if theta <= 180 else 80.0)
-        seed = n * 10000 + int(theta)
-        if not (path.is_file() and (folder / f"{name}.truth.json").is_file()):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                volume, truth = make_phantom(params, rng=seed)
-            write_volume(path, volume, truth.voxel_size_mm)
-            truth.save(path)
-        rows.append(f"{path.name},{n},{theta:g},{clamp_radius_mm:g},{no_render},{name},ct,")
-        if radiograms:
-            side = folder / f"{name}.radiogram.tif"
-            facts = folder / f"{name}.radiogram.json"
-            if not (side.is_file() and facts.is_file()):
-                image, pixel, truth_side = phantom_radiogram(params, rng=seed, snr=radiogram_snr)
-                write_radiogram(side, image, pixel)
-                facts.write_text(_json.dumps(truth_side, indent=1) + "\n")
-            rows.append(f"{side.name},{n},{theta:g},{clamp_radius_mm:g},{no_render},{name}_side,radiogram,"
-                        f"{params.diameter_mm:g}")
-    manifest = folder / "manifest.csv"
-    manifest.write_text("\n".join(rows) + "\n")
-    return manifest
-
-
-
-def straight_filament_radiogram(n: int, theta_deg: float, *, clamp_radius_mm: float = 20.0,
-                                length_mm: float = 100.0, diameter_mm: float = 2.5, pixel_mm: float = 0.3,
-                                tilt_deg: float = 0.0, phase_deg: float = 0.0, snr: float | None = 20.0,
-                                rng=None):
-    """A radiogram of n straight filaments between two clamps (the hyperboloid before contact), built a
-    second way: exact line integrals through each tube along the view (y), no voxels. Filament i runs
-    from ``R_0 (cos psi_i, sin psi_i)`` at z = -L/2 to the same point turned by theta at z = +L/2,
-    ``psi_i = phase + 2 pi i / n``; the twist axis is tilted by ``tilt_deg`` in the image plane.
-    Rows cover the clamps' span, columns the hyperboloid with a margin of 2 d. Returns
-    ``(image, (pixel, pixel), truth)`` with the truth's ``waist_mm`` (R_0 cos(theta/2)),
-    ``alpha_f_deg`` (atan(2 R_0 sin(theta/2) / L)), ``length_mm`` and ``theta_deg``."""
-    R0, L, a = float(clamp_radius_mm), float(length_mm), 0.5 * float(diameter_mm)
-    theta, tilt = math.radians(theta_deg), math.radians(tilt_deg)
-    half_x = R0 + 2.0 * diameter_mm + 0.5 * L * abs(math.tan(tilt))
-    nz, nx = int(round(L / pixel_mm)) + 1, 2 * int(math.ceil(half_x / pixel_mm)) + 1
-    z = (np.arange(nz) - (nz - 1) / 2) * pixel_mm
-    x = (np.arange(nx) - (nx - 1) / 2) * pixel_mm
-    Z, X = np.meshgrid(z, x, indexing="ij")
-    # the scene in the axis' frame: the image point (z, x) at y = 0 is (z cos t + x sin t, x cos t - z sin t)
-    # in it, and the view direction y is the same in both
-    zs, xs = Z * math.cos(tilt) + X * math.sin(tilt), X * math.cos(tilt) - Z * math.sin(tilt)
-    image = np.zeros((nz, nx))
-    for i in range(n):
-        psi = math.radians(phase_deg) + 2.0 * math.pi * i / n
-        p0 = np.array([-L / 2, R0 * math.sin(psi), R0 * math.cos(psi)])  # (z, y, x)
-        p1 = np.array([L / 2, R0 * math.sin(psi + theta), R0 * math.cos(psi + theta)])
-        u = (p1 - p0) / np.linalg.norm(p1 - p0)
-        # points (zs, y, xs) at distance <= a from the line: A y^2 + B y + C <= 0
-        dz, dx = zs - p0[0], xs - p0[2]
-        dy0 = -p0[1]
-        along0 = dz * u[0] + dy0 * u[1] + dx * u[2]
-        A = 1.0 - u[1] ** 2
-        B = 2.0 * (dy0 - along0 * u[1])
-        C = dz**2 + dy0**2 + dx**2 - along0**2 - a**2
-        disc = np.clip(B**2 - 4 * A * C, 0.0, None)
-        image += np.sqrt(disc) / A
-    if snr:
-        image = image + np.random.default_rng(rng).normal(0.0, diameter_mm / snr, image.shape)
-    truth = {"n_filaments": n, "theta_deg": float(theta_deg), "length_mm": L, "diameter_mm": float(diameter_mm),
-             "waist_mm": R0 * math.cos(theta / 2), "alpha_f_deg": math.degrees(math.atan(2 * R0 * math.sin(theta / 2) / L)),
-             "bundled": False, "bundle_length_mm": 0.0, "bundle_radius_mm": float("nan")}
-    return image.astype(np.float32), (pixel_mm, pixel_mm), truth
 
 
 def truth_sections(centres: pd.DataFrame, voxel_size_mm) -> pd.DataFrame:

@@ -2,7 +2,6 @@
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -11,7 +10,8 @@ import pytest
 from ctbundle.model import _elastic as m  # the equations, private helpers among them
 from ctbundle.cli import main
 
-SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
+from common import SAMPLES
+
 
 
 def test_prestretch_and_thinning_against_the_paper():

@@ -11,7 +11,7 @@ from ctbundle.cli import main
 from ctbundle.io import write_volume
 from ctbundle.phantoms import PhantomTruth
 from ctbundle.series import ManifestError, packing_state, read_manifest, run_series
-from ctbundle.validation import make_phantom_series
+from ctbundle.phantoms import make_phantom_series
 
 pytestmark = pytest.mark.slow  # a Dask cluster per series: about 3 minutes for the file
 

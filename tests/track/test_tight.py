@@ -21,7 +21,7 @@ from common import quiet
 @pytest.fixture(scope="module")
 def tight16():
     """n = 16, 1080 deg, every filament touching its neighbours in 3D (d = 12 voxels, CNR 8)."""
-    vol, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, bundle_length_mm=48.0, length_mm=80.0, cnr=8.0,
+    vol, truth = make_tube_phantom(n_filaments=16, bundle_twist_deg=940.0, bundle_length_mm=48.0, length_mm=80.0, cnr=8.0,
                                    rng=1)
     return vol, truth, quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=16, diameter_mm=2.5)
 
@@ -40,7 +40,7 @@ def test_tight_packing_touches_in_3d_without_overlap():
 
 
 def test_tube_phantom_truth_and_degradations():
-    kw = dict(n_filaments=6, twist_deg=400.0, cnr=None, voxel_size_mm=0.3, rng=2)
+    kw = dict(n_filaments=6, bundle_twist_deg=400.0, cnr=None, voxel_size_mm=0.3, rng=2)
     vol, truth = make_tube_phantom(**kw)
     assert vol.dtype == np.uint16 and truth.centres.groupby("z").size().max() == 6
     inside = truth.centres
@@ -69,7 +69,7 @@ def test_helical_sections_are_fitted_as_curved_tubes(tight16):
     centres of a tight 16-filament bundle (940 deg over 48 mm) come out 0.56 px off, as a tube about a
     parabolic centreline (curvature omega^2 r towards the axis) 0.03 px (noise-free, started on the
     truth, additive partial volumes; measured 2026-12-16)."""
-    vol, truth = make_tube_phantom(n_filaments=16, twist_deg=940.0, bundle_length_mm=48.0, length_mm=80.0, cnr=None,
+    vol, truth = make_tube_phantom(n_filaments=16, bundle_twist_deg=940.0, bundle_length_mm=48.0, length_mm=80.0, cnr=None,
                                    rng=1)
     sp = truth.voxel_size_mm
     plan = plan_segmentation(vol, sp, diameter_mm=2.5)
@@ -116,7 +116,7 @@ def test_a_bundle_only_view_starts_inside_the_bundle():
     """No slice shows an isolated section: the start slice's one blob is split into 16 sections by the
     model fit (round sections moved to where the others leave filament, then shaped), every centre
     within a pixel of the truth, and the tracks hold from there both ways."""
-    vol, truth = make_tube_phantom(n_filaments=16, twist_deg=1300.0, cnr=8.0, z_range_mm=(-10, 10), rng=5)
+    vol, truth = make_tube_phantom(n_filaments=16, bundle_twist_deg=1300.0, cnr=8.0, z_range_mm=(-10, 10), rng=5)
     result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=16, diameter_mm=2.5)
     assert "start_not_clean" in result.flags
     start = result.cross_sections[result.cross_sections.z == result.start_slice]
@@ -133,7 +133,7 @@ def test_a_bundle_only_view_starts_inside_the_bundle():
 def test_tube_truth_reports_how_close_filaments_come():
     """The truth's fanout_gap_mm is the closest approach of two surfaces anywhere: never above the
     packing's in the helix, nor above what the true centres show (in-plane distances bound 3D ones)."""
-    vol, truth = make_tube_phantom(n_filaments=16, twist_deg=440.0, cnr=None, voxel_size_mm=0.3, rng=8)
+    vol, truth = make_tube_phantom(n_filaments=16, bundle_twist_deg=440.0, cnr=None, voxel_size_mm=0.3, rng=8)
     h = truth.voxel_size_mm[0]
     seen = np.inf
     for z, g in truth.centres.groupby("z"):
@@ -205,7 +205,7 @@ def test_sections_cut_by_the_image_edge_are_fitted_not_averaged():
 def test_planning_holds_for_a_tight_crop():
     """A bundle filling most of a tightly cropped slice: bimodal levels, no clamp, a diameter from the
     packing's distance map when nothing is isolated."""
-    vol, truth = make_tube_phantom(n_filaments=12, twist_deg=200.0, cnr=8.0, fov_radius_mm=4.0, z_range_mm=(-8, 8),
+    vol, truth = make_tube_phantom(n_filaments=12, bundle_twist_deg=200.0, cnr=8.0, fov_radius_mm=4.0, z_range_mm=(-8, 8),
                                    rng=3)
     plan = plan_segmentation(vol, truth.voxel_size_mm, n_filaments=12, diameter_mm=2.5)
     assert not plan.clamp_slices_sampled
@@ -219,7 +219,7 @@ def test_planning_holds_for_a_tight_crop():
 def test_a_given_threshold_is_used_where_no_level_is_sure():
     """A dense, blurred, low-contrast crop (CNR 1.5) leaves no pixel surely brighter than the noise: the
     automatic planning says so and asks for a threshold; given one, it plans with it."""
-    vol, truth = make_tube_phantom(n_filaments=12, twist_deg=200.0, cnr=1.5, fov_radius_mm=4.0, z_range_mm=(-8, 8),
+    vol, truth = make_tube_phantom(n_filaments=12, bundle_twist_deg=200.0, cnr=1.5, fov_radius_mm=4.0, z_range_mm=(-8, 8),
                                    rng=3)
     vol = ndimage.gaussian_filter(vol.astype(np.float32), (0, 1.5, 1.5))
     with pytest.raises(ValueError, match="give a threshold"):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import tifffile
 
-from common import ENV, N4, N16, imagej_stack, run
+from common import ENV, N4, N16, examples, imagej_stack, run
 
 @pytest.mark.parametrize("spacing", [-0.23, 0.0, float("nan"), 1e9])
 def test_a_file_voxel_size_that_is_not_a_length_is_refused_naming_the_file(tmp_path, spacing):
@@ -202,7 +202,7 @@ def _kept_promise(rc, stderr, out, expected_files):
         assert all((out / name).is_file() for name in expected_files), sorted(p.name for p in out.iterdir())
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(15), suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(option=st.sampled_from(["--diameter", "--sigma", "--threshold", "--voxel-size", "--filaments", "--workers"]),
        value=VALUES)
 def test_any_value_of_a_number_option_keeps_the_promise(tmp_path_factory, option, value):
@@ -212,7 +212,7 @@ def test_any_value_of_a_number_option_keeps_the_promise(tmp_path_factory, option
     _kept_promise(rc, stderr, out, ["tracks.csv", "cross_sections.csv", "quality.csv", "slices.csv"])
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(12), suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(spacing=st.floats(allow_nan=True, allow_infinity=True, width=32),
        resolution=st.floats(min_value=-1e6, max_value=1e9, allow_nan=False))
 def test_any_tiff_calibration_keeps_the_promise(tmp_path_factory, spacing, resolution):
@@ -237,7 +237,7 @@ MODEL_OPTIONS = ["--theta", "--theta-c", "--clamp-radius", "--filament-length", 
 
 
 @pytest.mark.slow
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(10), suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(option=st.sampled_from(MODEL_OPTIONS), value=VALUES)
 def test_any_value_of_an_analyze_model_option_keeps_the_promise(tmp_path_factory, option, value):
     out = tmp_path_factory.mktemp("prop") / "out"
@@ -247,7 +247,7 @@ def test_any_value_of_an_analyze_model_option_keeps_the_promise(tmp_path_factory
     _kept_promise(rc, stderr, out, ["summary.json", "filaments.csv", "report.html"])
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(12), suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(option=st.sampled_from(["--filaments", *MODEL_OPTIONS[2:]]), value=VALUES)
 def test_any_value_of_a_model_option_keeps_the_promise(tmp_path_factory, option, value):
     folder = tmp_path_factory.mktemp("model")
@@ -264,7 +264,7 @@ PHANTOM_OPTIONS = ["--filaments", "--theta", "--diameter", "--clamp-radius", "--
                    "--seed"]
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(12), suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(option=st.sampled_from(PHANTOM_OPTIONS), value=VALUES)
 def test_any_value_of_a_phantom_option_keeps_the_promise(tmp_path_factory, option, value):
     folder = tmp_path_factory.mktemp("phantom")
@@ -281,13 +281,14 @@ def test_any_value_of_a_phantom_option_keeps_the_promise(tmp_path_factory, optio
 @pytest.fixture(scope="module")
 def radiogram_file(tmp_path_factory):
     from ctbundle.phantoms import PhantomParams
-    from ctbundle.radiogram import phantom_radiogram, write_radiogram
+    from ctbundle.phantoms import phantom_radiogram
+    from ctbundle.radiogram import write_radiogram
 
     image, pixel, _ = phantom_radiogram(PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.3), rng=0)
     return write_radiogram(tmp_path_factory.mktemp("radiogram") / "side.tif", image, pixel)
 
 
-@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(10), suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(option=st.sampled_from(["--filaments", "--diameter", "--pixel-size", "--clamp-radius", "--theta"]),
        value=VALUES)
 def test_any_value_of_a_radiogram_option_keeps_the_promise(tmp_path_factory, radiogram_file, option, value):

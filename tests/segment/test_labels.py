@@ -2,7 +2,6 @@
 the phantom truth of both generators, streamed slice by slice, read back with their voxel size."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +12,8 @@ from ctbundle.phantoms import PhantomTruth
 from ctbundle.track import track_volume
 from ctbundle.validation import score_labels
 
-from common import quiet
+from common import SAMPLES, quiet
 
-SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
 
 
 def _labelled(volume, voxel_size_mm, n):
@@ -40,7 +38,7 @@ def test_labels_agree_with_a_tube_phantom():
     """The second generator (tubes drawn by distance, drift and cupping): the same target."""
     from ctbundle.phantoms import make_tube_phantom
 
-    volume, truth = make_tube_phantom(n_filaments=6, twist_deg=300, voxel_size_mm=0.25, cnr=6.0, drift=0.1,
+    volume, truth = make_tube_phantom(n_filaments=6, bundle_twist_deg=300, voxel_size_mm=0.25, cnr=6.0, drift=0.1,
                                       cupping=0.1, rng=5)
     _, labels = _labelled(volume, truth.voxel_size_mm, 6)
     score = score_labels(labels, truth)

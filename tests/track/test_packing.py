@@ -1,6 +1,5 @@
 """Dense fibre packings (ctbundle.track): phantoms with truth, random draws, and a measured volume."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,9 @@ from ctbundle.phantoms import PackingPhantomParams, make_packing_phantom
 from ctbundle.track import track_volume
 from ctbundle.validation import PACKING_TARGETS, fibres_staying_inside, run_packing_cases, score_packing
 
-MEASURED = Path(__file__).resolve().parents[1] / "sample_volumes" / "measured" / "qim3d_fibres_ply.tif"
+from common import SAMPLES
+
+MEASURED = SAMPLES / "measured" / "qim3d_fibres_ply.tif"
 FAILURES = ("tracks_incomplete", "filaments_lost", "model_residual")
 
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from ctbundle.phantoms._paper import _render_sections
+from ctbundle.phantoms import draw_tubes
 from ctbundle.segment import HALO_PX, SegmentationPlan, segment_slice
 from ctbundle.segment._slices import _fill_holes
 from ctbundle.track.sections import _fit_union, _metric, _metrics_of, _partition, _slopes_of
@@ -28,7 +28,7 @@ def _sections_image(sections, shape=(120, 120), d=12.0, blur_px=1.0):
     # each section is the cut of a straight cylinder through (0, y, x) along the unit tangent (tz, ty, tx)
     t = np.linspace(-3 * d, 3 * d, 1201)[:, None]
     world = [np.array([0.0, y, x]) + t * np.array([tz, ty, tx]) for y, x, ty, tx, tz in sections]
-    _render_sections(volume, world, d, (1.0, 1.0, 1.0), progress=False)
+    draw_tubes(volume, world, d, (1.0, 1.0, 1.0), progress=False)
     return ndimage.gaussian_filter(volume[0], blur_px)
 
 
@@ -122,12 +122,12 @@ def test_union_fit_corrects_a_lagging_section_shape():
 def test_ring_artefacts_are_estimated_and_removed():
     """Rings concentric about the image centre, the same in every slice, at 20% of the contrast: the plan
     recovers them from the background (correlation > 0.95) and segmentation subtracts them."""
-    from ctbundle.phantoms._paper import _ring_image
+    from ctbundle.phantoms import ring_image
     from ctbundle.segment import plan_segmentation
 
     rng = np.random.default_rng(5)
     shape = (120, 120)
-    rings = 0.2 * _ring_image(shape, rng)
+    rings = 0.2 * ring_image(shape, rng)
     sections = [(30 + 60 * (k % 2), 30 + 20 * k, 0.0, 0.0, 1.0) for k in range(4)]
     base = _sections_image(sections, shape=shape, blur_px=0.5)
     volume = np.stack([base + rings + 0.05 * rng.standard_normal(shape) for _ in range(30)]).astype(np.float32)

@@ -258,7 +258,7 @@ def test_start_counts_of_merged_blobs_follow_the_model_fit():
 
     from scipy import ndimage
 
-    from ctbundle.phantoms._paper import _render_sections
+    from ctbundle.phantoms import draw_tubes
     from ctbundle.segment import SegmentationPlan
     from ctbundle.track.start import _blob_counts, _split_start
 
@@ -267,7 +267,7 @@ def test_start_counts_of_merged_blobs_follow_the_model_fit():
     sections = [(40, 30, 0, s, c), (52, 30, 0, s, c), (100, 80, 0, 0, 1), (100, 92, 0, 0, 1), (110.4, 86, 0, 0, 1)]
     volume = np.zeros((1, 140, 140), np.float32)
     t = np.linspace(-3 * d, 3 * d, 1201)[:, None]
-    _render_sections(volume, [np.array([0.0, y, x]) + t * np.array([tz, ty, tx]) for y, x, ty, tx, tz in sections],
+    draw_tubes(volume, [np.array([0.0, y, x]) + t * np.array([tz, ty, tx]) for y, x, ty, tx, tz in sections],
                      d, (1.0, 1.0, 1.0), progress=False)
     clean = ndimage.gaussian_filter(volume[0], 1.0)
     plan = SegmentationPlan(threshold=0.5, background=0.0, foreground=1.0, denoise="gaussian", sigma_px=1.0,

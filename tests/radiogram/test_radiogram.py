@@ -8,10 +8,8 @@ import pytest
 import tifffile
 
 from ctbundle.cli import main
-from ctbundle.phantoms import PhantomParams
-from ctbundle.radiogram import (is_radiogram, measure_radiogram, phantom_radiogram, project_volume, read_radiogram,
-                                write_radiogram)
-from ctbundle.validation import straight_filament_radiogram
+from ctbundle.phantoms import PhantomParams, phantom_radiogram, straight_filament_radiogram
+from ctbundle.radiogram import is_radiogram, measure_radiogram, project_volume, read_radiogram, write_radiogram
 
 
 def _series_params(n, theta):

@@ -23,7 +23,7 @@ ROI = dict(compression=0.05, roi_margin_mm=1.25, voxel_size_mm=0.25, migration_a
 def tube_roi():
     """n = 12 tubes pressed 5% of d into each other, the middle 80% of the bundle in an image 1.25 mm
     wider than it (d = 10 voxels)."""
-    return quiet(make_tube_phantom, n_filaments=12, twist_deg=1100.0, rng=5, **ROI)
+    return quiet(make_tube_phantom, n_filaments=12, bundle_twist_deg=1100.0, rng=5, **ROI)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def test_region_of_interest_phantoms_are_fused_and_cut(which, request):
 
 
 def test_compression_presses_neighbours_into_each_other():
-    kw = dict(n_filaments=8, twist_deg=700.0, cnr=None, voxel_size_mm=0.4, rng=2)
+    kw = dict(n_filaments=8, bundle_twist_deg=700.0, cnr=None, voxel_size_mm=0.4, rng=2)
     _, plain = make_tube_phantom(**kw)
     _, pressed = make_tube_phantom(**kw, compression=0.08)
     assert plain.min_separation_mm > -0.01
@@ -96,7 +96,7 @@ def test_region_of_interest_tracks_every_filament(which, request):
 def test_a_fused_double_helix_is_two_filaments(diameter_mm):
     # n = 2 in a view 0.9 mm wider than the pair: every slice one blob that passes for one oblique section
     # (minor axis 1.22 d); its pattern correlates as well turned by pi, which must not be read as its rate
-    vol, truth = quiet(make_tube_phantom, n_filaments=2, twist_deg=800.0, cnr=10.0, compression=0.03,
+    vol, truth = quiet(make_tube_phantom, n_filaments=2, bundle_twist_deg=800.0, cnr=10.0, compression=0.03,
                        roi_margin_mm=0.9, voxel_size_mm=0.21, tilt_deg=0.7, migration_amplitude_mm=0.18, rng=2066)
     d_px = 2.5 / 0.21
     result = quiet(track_volume, vol, truth.voxel_size_mm, n_filaments=2, diameter_mm=diameter_mm)

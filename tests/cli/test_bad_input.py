@@ -5,7 +5,7 @@ a warning plus a flag in the results; inputs read as they are give the sample's 
 ``ctbundle.cli.main`` in the test's process, as the command line would (its stdout, stderr and exit status,
 numpy's default floating-point handling, the case's folder as the working directory); a few smoke cases run
 in a child process under a time and memory limit (a hang or a runaway allocation fails them). Faults (kills,
-locks, any value of an option): ``tests/test_faults.py``.
+locks, any value of an option): ``tests/cli/test_faults.py``.
 """
 
 import functools

@@ -31,7 +31,7 @@ def test_binned_slices_average_bins():
 def wide():
     """A scan of a bundle's middle (n = 8 pressed 5% of d into each other) seen at 4 x the in-plane
     resolution by linear interpolation: a second way to make a volume of wide sections, d = 40 px."""
-    vol, truth = quiet(make_tube_phantom, n_filaments=8, twist_deg=900.0, compression=0.05, roi_margin_mm=1.25,
+    vol, truth = quiet(make_tube_phantom, n_filaments=8, bundle_twist_deg=900.0, compression=0.05, roi_margin_mm=1.25,
                        voxel_size_mm=0.25, cnr=8.0, tilt_deg=2.0, rng=4)
     vol = vol[:160]
     fine = ndimage.zoom(vol.astype(np.float32), (1, ZOOM, ZOOM), order=1, grid_mode=True, mode="grid-constant",

@@ -1,4 +1,4 @@
-"""The HTML pages ctbundle writes, opened in a real browser (headless Chromium, see tests/chromium.py):
+"""The HTML pages ctbundle writes, opened in a real browser (headless Chromium, found by ctbundle.report.find_browser):
 every image and video loads, nothing is logged as an error, and the page's screenshot is not blank."""
 
 import html
@@ -14,7 +14,8 @@ from ctbundle.report import find_browser, open_page
 from ctbundle.cli import main
 from ctbundle._shared.flags import explain
 
-SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
+from common import SAMPLES
+
 BROWSER = find_browser()
 pytestmark = pytest.mark.skipif(BROWSER is None, reason="no Chromium (Debian: apt-get install chromium)")
 

@@ -7,7 +7,6 @@ and threshold learned from the measured slices). The shipped n = 4 sample, its t
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -17,9 +16,9 @@ import ctbundle as cb
 from ctbundle.phantoms import PhantomTruth
 from ctbundle.validation import score_bundle
 
-from common import quiet
+from common import SAMPLES, quiet
 
-SAMPLE = Path(__file__).resolve().parents[1] / "sample_volumes" / "n04_theta720.tif"
+SAMPLE = SAMPLES / "n04_theta720.tif"
 
 
 @pytest.fixture(scope="module")

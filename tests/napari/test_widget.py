@@ -4,7 +4,6 @@ a virtual X server when Xvfb is installed (Debian: xvfb and the libxcb libraries
 offscreen platform has no OpenGL context for vispy."""
 
 import os
-from pathlib import Path
 
 import pytest
 
@@ -16,7 +15,8 @@ if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
 from ctbundle.cli import main  # noqa: E402
 from ctbundle.napari import TrackWidget, open_viewer  # noqa: E402
 
-SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
+from common import SAMPLES
+
 
 
 @pytest.fixture(scope="module")

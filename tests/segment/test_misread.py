@@ -3,7 +3,6 @@ filaments darker than their surroundings, or running along x or y. The shipped n
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +10,9 @@ import pytest
 import ctbundle as cb
 from ctbundle.segment import plan_segmentation
 
-SAMPLE = Path(__file__).resolve().parents[1] / "sample_volumes" / "n04_theta720.tif"
+from common import SAMPLES
+
+SAMPLE = SAMPLES / "n04_theta720.tif"
 VOXEL = (0.23, 0.23, 0.23)
 
 

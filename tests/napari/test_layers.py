@@ -1,5 +1,5 @@
 """The napari layers of a results folder, built without any GUI; the plugin's readers; `ctbundle view`'s
-refusals. The real viewer is tested in tests/test_napari.py."""
+refusals. The real viewer is tested in tests/napari/test_widget.py."""
 
 import json
 import os
@@ -15,7 +15,8 @@ import ctbundle
 from ctbundle.cli import main
 from ctbundle.napari import results_layers
 
-SAMPLES = Path(__file__).resolve().parents[1] / "sample_volumes"
+from common import SAMPLES
+
 N16 = SAMPLES / "n16_theta720.tif"
 
 
