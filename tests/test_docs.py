@@ -11,9 +11,10 @@ MODULES = ["ctbundle.io._volume", "ctbundle.phantoms._paper", "ctbundle.track.vo
            "ctbundle.model._comparison", "ctbundle.series._batch", "ctbundle.radiogram._side_view",
            "ctbundle.segment._labels", "ctbundle.report._html", "ctbundle.napari._layers", "ctbundle.phantoms._tube",
            "ctbundle.validation._benchmarks"]
+SLOW = {"ctbundle.series._batch"}  # its example runs a series of two scans on a Dask cluster (about 11 s)
 
 
-@pytest.mark.parametrize("name", MODULES)
+@pytest.mark.parametrize("name", [pytest.param(m, marks=pytest.mark.slow) if m in SLOW else m for m in MODULES])
 def test_the_docstring_examples_run(name, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)  # examples that write files write them in temporary folders
     module = importlib.import_module(name)

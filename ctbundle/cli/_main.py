@@ -21,6 +21,9 @@ from ..options import build_parser, model_overrides, resolve_progress
 __all__ = ["main"]
 
 
+# how long `series --scheduler ADDRESS` waits for the scheduler to answer before it says it cannot be reached
+SCHEDULER_TIMEOUT = "10s"
+
 def _cmd_info(args) -> int:
     _print_lines(pipeline.open_volume(args).describe())
     return 0
@@ -241,7 +244,7 @@ def _cmd_series(args) -> int:
     if args.scheduler:
         from dask.distributed import Client
 
-        client = Client(args.scheduler, timeout="10s")
+        client = Client(args.scheduler, timeout=SCHEDULER_TIMEOUT)
     start = time.perf_counter()
     try:
         table = run_series(args.manifest, out, client=client, workers=args.workers, force=args.force,

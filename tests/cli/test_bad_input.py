@@ -453,7 +453,8 @@ def _sample_tracks():
 
 @pytest.mark.parametrize("case, child", [(c, False) for c in MATRIX] + [(c, True) for c in MATRIX if c.name in CHILD],
                          ids=[c.name for c in MATRIX] + [f"{name} (child process)" for name in CHILD])
-def test_the_matrix(tmp_path, case, child):
+def test_the_matrix(tmp_path, case, child, monkeypatch):
+    monkeypatch.setattr("ctbundle.cli._main.SCHEDULER_TIMEOUT", "2s")  # an unreachable scheduler refused sooner
     argv = _argv(case, tmp_path)
     before = _tree(tmp_path)
     start = time.perf_counter()

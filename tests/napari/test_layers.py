@@ -32,6 +32,7 @@ def _by_name(layers):
     return {kwargs["name"]: (data, kwargs, kind) for data, kwargs, kind in layers}
 
 
+@pytest.mark.slow
 def test_the_layers_of_a_results_folder_match_its_tables(results):
     layers = _by_name(results_layers(results))
     assert list(layers) == ["n16_theta720.tif", "labels", "sections", "tracks"] + (
@@ -83,6 +84,7 @@ def test_a_track_folder_gives_its_layers_too(tmp_path):
                                                          .voxel_size_mm)
 
 
+@pytest.mark.slow
 def test_the_plugin_readers_claim_only_what_they_can_read(results, tmp_path):
     from ctbundle.napari import get_results_reader, get_volume_reader
 
@@ -112,6 +114,7 @@ def _view(*argv, env=None):
                           timeout=120, env={**os.environ, **(env or {})})
 
 
+@pytest.mark.slow
 def test_view_refuses_in_one_line(results, tmp_path):
     done = _view(tmp_path)
     assert done.returncode == 2 and "not a ctbundle results folder" in done.stderr
@@ -120,6 +123,7 @@ def test_view_refuses_in_one_line(results, tmp_path):
     assert done.returncode == 2 and "needs a display" in done.stderr and len(done.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_view_without_napari_names_the_extra(results, tmp_path):
     fake = tmp_path / "fake"
     fake.mkdir()

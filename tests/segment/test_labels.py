@@ -34,6 +34,7 @@ def test_labels_agree_with_the_truth_of_the_samples(name):
     assert set(np.unique(labels)) <= {0, UNEXPLAINED, *range(1, n + 1)}
 
 
+@pytest.mark.slow
 def test_labels_agree_with_a_tube_phantom():
     """The second generator (tubes drawn by distance, drift and cupping): the same target."""
     from ctbundle.phantoms import make_tube_phantom

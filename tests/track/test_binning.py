@@ -48,6 +48,7 @@ def wide_tracked(wide):
     return {d: quiet(track_volume, fine, spacing, n_filaments=8, diameter_mm=d) for d in (2.5, None)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("diameter_mm", [2.5, None])
 def test_wide_sections_track_on_bins_in_the_volumes_voxels(wide, wide_tracked, diameter_mm):
     fine, centres, spacing = wide

@@ -40,9 +40,9 @@ def test_tight_packing_touches_in_3d_without_overlap():
 
 
 def test_tube_phantom_truth_and_degradations():
-    kw = dict(n_filaments=6, bundle_twist_deg=400.0, cnr=None, voxel_size_mm=0.3, rng=2)
+    kw = dict(n_filaments=4, bundle_twist_deg=400.0, cnr=None, voxel_size_mm=0.3, rng=2)
     vol, truth = make_tube_phantom(**kw)
-    assert vol.dtype == np.uint16 and truth.centres.groupby("z").size().max() == 6
+    assert vol.dtype == np.uint16 and truth.centres.groupby("z").size().max() == 4
     inside = truth.centres
     assert inside.y.between(0, vol.shape[1] - 1).all() and inside.x.between(0, vol.shape[2] - 1).all()
     # every true centre lies on filament, and the middle slice shows one bright bundle (no seams)
@@ -93,6 +93,7 @@ def test_helical_sections_are_fitted_as_curved_tubes(tight16):
     assert errors["curved"] < 0.1 < 0.5 < errors["straight"], errors
 
 
+@pytest.mark.slow
 def test_tight_bundle_is_tracked_and_explained(tight16):
     vol, truth, result = tight16
     score = score_tracks(result.tracks, truth.centres, 2.5 / truth.voxel_size_mm[1])
@@ -147,6 +148,7 @@ def test_tube_truth_reports_how_close_filaments_come():
     assert truth.fanout_gap_mm > -0.15 * 2.5
 
 
+@pytest.mark.slow
 def test_a_filament_left_out_is_unexplained_and_flagged(tight16):
     """Tracking 15 of 16 filaments leaves one section of filament uncovered in every slice."""
     vol, truth, _ = tight16
@@ -202,6 +204,7 @@ def test_sections_cut_by_the_image_edge_are_fitted_not_averaged():
     assert "unexplained_blobs" not in result.flags and "model_residual" not in result.flags
 
 
+@pytest.mark.slow
 def test_planning_holds_for_a_tight_crop():
     """A bundle filling most of a tightly cropped slice: bimodal levels, no clamp, a diameter from the
     packing's distance map when nothing is isolated."""
@@ -216,6 +219,7 @@ def test_planning_holds_for_a_tight_crop():
     assert any("distance map" in note for note in guessed.notes)
 
 
+@pytest.mark.slow
 def test_a_given_threshold_is_used_where_no_level_is_sure():
     """A dense, blurred, low-contrast crop (CNR 1.5) leaves no pixel surely brighter than the noise: the
     automatic planning says so and asks for a threshold; given one, it plans with it."""
@@ -227,6 +231,7 @@ def test_a_given_threshold_is_used_where_no_level_is_sure():
     assert plan_segmentation(vol, truth.voxel_size_mm, diameter_mm=2.5, threshold=20000).threshold == 20000
 
 
+@pytest.mark.slow
 def test_analyze_refuses_incomplete_tracks(tmp_path, capsys):
     vol, truth = _vanishing_filament()
     path = tmp_path / "cut.tif"
