@@ -1,7 +1,7 @@
 """What a results folder looks like in napari: the layers, as napari's layer-data tuples.
 
 Every builder returns ``(data, kwargs, layer_type)`` tuples and imports nothing of napari, so the
-layers are tested without a display (``tests/napari/test_layers.py``); the napari plugin
+layers are tested without a display (``tests/napari/test_napari.py``); the napari plugin
 (:mod:`ctbundle.napari`) and ``ctbundle view`` hand them to a viewer. Axes are (z, y, x) in
 voxels, and every layer carries ``scale = voxel_size_mm``, so that the volume, the tracks, the sections
 and the labels overlay in mm.

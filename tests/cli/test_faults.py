@@ -284,7 +284,9 @@ def radiogram_file(tmp_path_factory):
     from ctbundle.phantoms import phantom_radiogram
     from ctbundle.radiogram import write_radiogram
 
-    image, pixel, _ = phantom_radiogram(PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.3), rng=0)
+    # a bundle seen in coarse pixels (0.5 mm): each run measures it in about a second, every stage of the bundle
+    # regime taken
+    image, pixel, _ = phantom_radiogram(PhantomParams(n_filaments=4, theta_deg=720, voxel_size_mm=0.5), rng=0)
     return write_radiogram(tmp_path_factory.mktemp("radiogram") / "side.tif", image, pixel)
 
 

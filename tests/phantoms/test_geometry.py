@@ -143,6 +143,7 @@ def test_before_contact_lines_lie_on_the_hyperboloid():
     np.testing.assert_allclose(np.tan(lines.inclination[0]), 2 * R0 * np.sin(theta / 2) / geo.L, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_disordered_packing_is_compact_and_seeded():
     geo = _geometry(n=16)
     geo2 = _geometry(n=16)

@@ -1,6 +1,11 @@
-"""The napari layers of a results folder, built without any GUI; the plugin's readers; `ctbundle view`'s
-refusals. The real viewer is tested in tests/napari/test_widget.py."""
+"""napari: the layers of a results folder built without any GUI, the plugin's readers and manifest,
+`ctbundle view`'s refusals; and a real viewer on the same n = 16 results (the layers added, the 3D view
+drawn, the dock widget running `track` in its worker thread). The real viewer needs napari with a Qt binding
+and a display: pytest-xvfb starts a virtual X server when Xvfb is installed (Debian: xvfb and the libxcb
+libraries, see .ci/run); Qt's offscreen platform has no OpenGL context for vispy. One module, so that both
+read one analysis of the sample."""
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -18,6 +23,11 @@ from ctbundle.napari import results_layers
 from common import SAMPLES
 
 N16 = SAMPLES / "n16_theta720.tif"
+gui = pytest.mark.skipif(
+    not all(importlib.util.find_spec(m) for m in ("napari", "qtpy")) or
+    not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")),
+    reason="a real napari viewer needs napari, a Qt binding and a display (install Xvfb and pytest-xvfb, or run "
+           "under xvfb-run)")
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +42,6 @@ def _by_name(layers):
     return {kwargs["name"]: (data, kwargs, kind) for data, kwargs, kind in layers}
 
 
-@pytest.mark.slow
 def test_the_layers_of_a_results_folder_match_its_tables(results):
     layers = _by_name(results_layers(results))
     assert list(layers) == ["n16_theta720.tif", "labels", "sections", "tracks"] + (
@@ -84,7 +93,6 @@ def test_a_track_folder_gives_its_layers_too(tmp_path):
                                                          .voxel_size_mm)
 
 
-@pytest.mark.slow
 def test_the_plugin_readers_claim_only_what_they_can_read(results, tmp_path):
     from ctbundle.napari import get_results_reader, get_volume_reader
 
@@ -114,7 +122,6 @@ def _view(*argv, env=None):
                           timeout=120, env={**os.environ, **(env or {})})
 
 
-@pytest.mark.slow
 def test_view_refuses_in_one_line(results, tmp_path):
     done = _view(tmp_path)
     assert done.returncode == 2 and "not a ctbundle results folder" in done.stderr
@@ -123,7 +130,6 @@ def test_view_refuses_in_one_line(results, tmp_path):
     assert done.returncode == 2 and "needs a display" in done.stderr and len(done.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.slow
 def test_view_without_napari_names_the_extra(results, tmp_path):
     fake = tmp_path / "fake"
     fake.mkdir()
@@ -131,3 +137,45 @@ def test_view_without_napari_names_the_extra(results, tmp_path):
     done = _view(results, env={"PYTHONPATH": str(fake)})
     assert done.returncode == 2 and 'pip install "ctbundle[napari]"' in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+@gui
+def test_the_viewer_shows_the_results_in_3d(results, tmp_path):
+    from ctbundle.napari import open_viewer
+
+    viewer = open_viewer(results, show=True)
+    try:
+        assert [layer.name for layer in viewer.layers][:4] == ["n16_theta720.tif", "labels", "sections", "tracks"]
+        viewer.dims.ndisplay = 3
+        viewer.reset_view()
+        shot = viewer.screenshot(canvas_only=True, flash=False)[..., :3]
+        assert shot.std() > 10 and (shot.max(axis=2) > 40).mean() > 0.2  # drawn, not a blank canvas
+        viewer.dims.ndisplay = 2
+        viewer.dims.set_point(0, 100 * 0.23)  # slice 100, in mm
+        flat = viewer.screenshot(canvas_only=True, flash=False)[..., :3]
+        assert flat.std() > 10
+    finally:
+        viewer.close()
+
+
+@gui
+def test_the_dock_widget_tracks_the_open_volume(qtbot, tmp_path):
+    import napari
+
+    from ctbundle.napari import TrackWidget
+
+    viewer = napari.Viewer(show=True)
+    try:
+        viewer.open(str(SAMPLES / "n04_theta720.tif"), plugin="ctbundle")
+        widget = TrackWidget(viewer)
+        qtbot.addWidget(widget)
+        widget.filaments.setValue(4)
+        widget.analyze.setChecked(False)
+        widget.out.setText(str(tmp_path / "t"))
+        widget.run()
+        qtbot.waitUntil(lambda: widget.run_button.isEnabled(), timeout=120_000)
+        assert widget.status.text().startswith("done"), widget.status.text()
+        assert (tmp_path / "t" / "tracks.csv").is_file()
+        assert {"tracks", "sections"} <= {layer.name for layer in viewer.layers}
+    finally:
+        viewer.close()
