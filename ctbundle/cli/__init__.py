@@ -2,5 +2,4 @@
 
 from ._main import main, COMMANDS
 
-__all__ = ["main",
-           "COMMANDS"]
+__all__ = ["main", "COMMANDS"]

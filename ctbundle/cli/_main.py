@@ -170,8 +170,9 @@ def _validate_phantom_cases(args) -> int:
         random_cases(args.random, seed=args.seed, soft_contacts=not args.no_soft_contacts)
     table = run_phantom_cases(cases, seed=args.seed, workers=args.workers, progress=args.progress,
                               processes=args.processes)
-    cols = ["case", "generator", "n_filaments", "theta_deg", "bundle_twist_deg", "cnr", "tilt_deg", "migration_amplitude_mm",
-            "crop_fraction", "compression", "recall", "rms_px", "switches", "complete", "meets", "flags"]
+    cols = ["case", "generator", "n_filaments", "theta_deg", "bundle_twist_deg", "cnr", "tilt_deg",
+            "migration_amplitude_mm", "crop_fraction", "compression", "recall", "rms_px", "switches", "complete",
+            "meets", "flags"]
     bands = _band_lines(table, BAND_TARGETS, 6, {"high": ">= 6", "low": "3-6"}, "all tracks complete")
     return _print_cases(table, cols, bands, args.out)
 

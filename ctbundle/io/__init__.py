@@ -1,4 +1,5 @@
-"""Reading and writing volumes: TIFF stacks and folders, multi-page TIFF with its voxel size, raw, npy, Zarr; memory-mapped."""
+"""Reading and writing volumes: TIFF stacks and folders, multi-page TIFF with its voxel size, raw, npy, Zarr;
+memory-mapped."""
 
 from ._volume import (
     Volume,
@@ -18,4 +19,5 @@ from ._volume import (
 )
 
 __all__ = ["Volume", "SliceStack", "read_volume", "write_volume", "parse_voxel_size", "volume_percentiles",
-           "TIFF_SUFFIXES", "RAW_SUFFIXES", "VOXEL_SIZE_HINT", "open_tiff", "tiff_errors", "tiff_series", "memory_limit_bytes", "tiff_voxel_size"]
+           "TIFF_SUFFIXES", "RAW_SUFFIXES", "VOXEL_SIZE_HINT", "open_tiff", "tiff_errors", "tiff_series",
+           "memory_limit_bytes", "tiff_voxel_size"]

@@ -81,6 +81,7 @@ def straight_filament_radiogram(n: int, theta_deg: float, *, clamp_radius_mm: fl
     if snr:
         image = image + np.random.default_rng(rng).normal(0.0, diameter_mm / snr, image.shape)
     truth = {"n_filaments": n, "theta_deg": float(theta_deg), "length_mm": L, "diameter_mm": float(diameter_mm),
-             "waist_mm": R0 * math.cos(theta / 2), "alpha_f_deg": math.degrees(math.atan(2 * R0 * math.sin(theta / 2) / L)),
+             "waist_mm": R0 * math.cos(theta / 2),
+             "alpha_f_deg": math.degrees(math.atan(2 * R0 * math.sin(theta / 2) / L)),
              "bundled": False, "bundle_length_mm": 0.0, "bundle_radius_mm": float("nan")}
     return image.astype(np.float32), (pixel_mm, pixel_mm), truth

@@ -17,5 +17,6 @@ from ._side_view import (
     ENDS_AGREE,
 )
 
-__all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram", "project_volume", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS", "HYPERBOLOID_RMS_D",
-           "EDGE_FRACTION", "EDGE_NOISE", "SMOOTH_ROWS_PX", "ENDS_AGREE"]
+__all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram", "project_volume",
+           "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS", "HYPERBOLOID_RMS_D", "EDGE_FRACTION",
+           "EDGE_NOISE", "SMOOTH_ROWS_PX", "ENDS_AGREE"]

@@ -32,5 +32,9 @@ from ._render import (
     require_display,
 )
 
-__all__ = ["BROWSERS", "find_browser", "CHECK", "open_page", "plot_model", "plot_radii", "plot_bundle_radii", "plot_phi_r", "plot_phi_predicted", "plot_alpha", "plot_migration", "plot_contacts", "plot_axis_view", "plot_model_fit", "plot_worst_slice", "plot_all", "SavedResults", "load_results", "render_results", "write_report", "centrelines", "tube_mesh", "filament_meshes", "surface_mesh", "export_mesh", "render_tubes", "render_slab", "turntable", "show_tubes", "MESH_FORMATS",
-           "axis_frame", "require_ffmpeg", "require_display"]
+__all__ = ["BROWSERS", "find_browser", "CHECK", "open_page", "plot_model", "plot_radii", "plot_bundle_radii",
+           "plot_phi_r", "plot_phi_predicted", "plot_alpha", "plot_migration", "plot_contacts", "plot_axis_view",
+           "plot_model_fit", "plot_worst_slice", "plot_all", "SavedResults", "load_results", "render_results",
+           "write_report", "centrelines", "tube_mesh", "filament_meshes", "surface_mesh", "export_mesh",
+           "render_tubes", "render_slab", "turntable", "show_tubes", "MESH_FORMATS", "axis_frame", "require_ffmpeg",
+           "require_display"]

@@ -16,5 +16,6 @@ from ._batch import (
 )
 from ._figures import FIGURES, DRAW, draw_all
 
-__all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "contact_from_series", "SERIES_COLUMNS", "FIGURES", "DRAW", "draw_all",
-           "REQUIRED", "OPTIONAL", "RESULT_FILE", "RESERVED", "ManifestError"]
+__all__ = ["read_manifest", "run_series", "series_table", "draw_series", "packing_state", "contact_from_series",
+           "SERIES_COLUMNS", "FIGURES", "DRAW", "draw_all", "REQUIRED", "OPTIONAL", "RESULT_FILE", "RESERVED",
+           "ManifestError"]
