@@ -2,7 +2,7 @@
 
     python scripts/validate_fanouts.py [--cases 24] [--seed 2026] [--out docs/validation_fanouts.csv]
 
-Each fan-out's alpha (the mean local inclination over its region in view, ctbundle.measure.fanout) is
+Each fan-out's alpha (the mean local inclination over its region in view, ctbundle.measure._fanout) is
 compared with the true filament's mean inclination to the true axis over the same slices: the paper
 generator's own tangents (``inclination_deg``), or, for the tube generator (a phantom built a second
 way), the inclination of its true centreline from finite differences of its centres. Cases: the five

@@ -6,7 +6,7 @@ The 40 cases of ``ctbundle.validation.roi_cases`` (n = 4, 8, 16, 24, 32 at 720-1
 soft contacts of 0 or 5% of d, both generators, the image 1.25 mm wider than the bundle, the middle
 80% of L_B, tilt 3 deg, migration 0.25 mm; d = 12 px), then four at d = 40 px (0.0625 mm voxels, the
 paper generator, n = 8 and 16 at CNR 8 and 4, 12 mm of the bundle's middle). Each is tracked with
-``--diameter 2.5`` and without it (the diameter learned from the fused sections, ctbundle.track.diameter);
+``--diameter 2.5`` and without it (the diameter learned from the fused sections, ctbundle.track._diameter);
 per case: recall, RMS, switches, complete tracks, the CNR band's verdict, the learned diameter's error,
 and how far the tracks without the diameter lie from those with it (the RMS, 99th percentile and
 largest distance between the two runs' centres of one true filament in one slice). Prints the totals

@@ -6,8 +6,8 @@ import importlib
 import pytest
 
 # the modules of ctbundle's public surface (ctbundle.__all__) and of the stages behind it
-MODULES = ["ctbundle.io._volume", "ctbundle.phantoms._paper", "ctbundle.track.volume", "ctbundle.measure.bundle",
-           "ctbundle.measure.inclination", "ctbundle.measure.migration", "ctbundle.analyze", "ctbundle.model._elastic",
+MODULES = ["ctbundle.io._volume", "ctbundle.phantoms._paper", "ctbundle.track._volume", "ctbundle.measure._bundle",
+           "ctbundle.measure._inclination", "ctbundle.measure._migration", "ctbundle.analyze", "ctbundle.model._elastic",
            "ctbundle.model._comparison", "ctbundle.series._batch", "ctbundle.radiogram._side_view",
            "ctbundle.segment._labels", "ctbundle.report._html", "ctbundle.napari._layers", "ctbundle.phantoms._tube",
            "ctbundle.validation._benchmarks"]

@@ -67,7 +67,7 @@ class SegmentationPlan:
     notes : what the planning had to guess, for the run's warnings.
     diameter_source : ``"given"``, ``"isolated"`` (the median minor axis of clean single sections),
         ``"ridges"`` (a packing's distance map: a rough guess) or ``"fused fit"`` (the model fit of a fused
-        bundle's sections, :mod:`ctbundle.track.diameter`).
+        bundle's sections, :mod:`ctbundle.track._diameter`).
     """
 
     threshold: float

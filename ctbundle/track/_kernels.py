@@ -78,7 +78,7 @@ def _pairs(pts, centres, slopes, curvatures, a_mm, margin_mm, scale):
 @njit(cache=True, nogil=True)
 def union_fit(pts, w, centres, slopes, curvatures, a_mm, scale, edge_px, fit_shape, slope_weight, iterations,
               min_sep_px, sep_weight):
-    """Gauss-Newton fit of the blurred union of tube sections; see ``ctbundle.track.sections._fit_union``."""
+    """Gauss-Newton fit of the blurred union of tube sections; see ``ctbundle.track._sections._fit_union``."""
     m = centres.shape[0]
     k = 4 if fit_shape else 2
     c = centres.copy()

@@ -68,9 +68,9 @@ from . import _kernels
 from .._shared.findings import issue
 from .._shared.columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
 from ..segment import SegmentationPlan, denoise_slice, robust_sigma
-from .quality import close_gaps, poor_fit_runs, slice_ranges, track_ends
-from .result import TrackingResult
-from .sections import linear_fit
+from ._quality import close_gaps, poor_fit_runs, slice_ranges, track_ends
+from ._result import TrackingResult
+from ._sections import linear_fit
 
 __all__ = ["track_packing", "plan_packing", "detect_centres", "link_centres", "fibre_direction"]
 

@@ -560,7 +560,7 @@ BUNDLE_TARGETS = dict(R_err_rel=0.02, phi_err_deg=1.0, omega_err_rel=0.02, alpha
 
 def truth_migration(truth) -> pd.DataFrame:
     """The migration statistics of the phantom's own centres over its true bundle region."""
-    from ..measure.migration import migration_statistics
+    from ..measure import migration_statistics
 
     c, s_range = truth.centres, None
     if truth.bundled:  # the bundle region as measured: every filament between the two ends, not each own helix

@@ -316,7 +316,7 @@ def test_tangents_of_a_tight_helix_are_not_flattened_by_the_fit(tilt_deg):
     """A helix turning 0.12 rad per slice (a twisted pair at 1080 deg in 0.21 mm voxels): the cubic's slope
     over 25 slices is 0.9% low, phi 0.26 deg; with the axis given that gain is undone (about a tilted axis the
     sampling in z modulates it, +-0.2 deg at 5 deg, as before), and a straight path is left as it is."""
-    from ctbundle.measure.inclination import inclination_deg, path_tangents
+    from ctbundle.measure._inclination import inclination_deg, path_tangents
 
     dz, r, omega = 0.21, 1.3, 0.5735                        # tan(phi) = omega r: phi 36.7 deg
     s = np.arange(4000) * dz / 10

@@ -11,7 +11,7 @@ from scipy import ndimage
 from ctbundle.phantoms import draw_tubes
 from ctbundle.segment import HALO_PX, SegmentationPlan, segment_slice
 from ctbundle.segment._slices import _fill_holes
-from ctbundle.track.sections import _fit_union, _metric, _metrics_of, _partition, _slopes_of
+from ctbundle.track._sections import _fit_union, _metric, _metrics_of, _partition, _slopes_of
 
 
 @settings(max_examples=60, deadline=None)

@@ -5,7 +5,7 @@ import pytest
 from scipy import ndimage
 
 from ctbundle.track import track_volume
-from ctbundle.track.binning import BinnedSlices, bin_factor, binned_spacing
+from ctbundle.track._binning import BinnedSlices, bin_factor, binned_spacing
 from ctbundle.phantoms import make_tube_phantom
 from ctbundle.validation import score_tracks
 

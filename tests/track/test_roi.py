@@ -9,7 +9,7 @@ import pytest
 from ctbundle import make_phantom
 from ctbundle.segment import iter_segmented, plan_segmentation
 from ctbundle.track import track_volume
-from ctbundle.track.twist import common_rotation, helix_slopes
+from ctbundle.track._twist import common_rotation, helix_slopes
 from ctbundle.phantoms import make_tube_phantom
 from ctbundle.validation import roi_cases, score_tracks
 

@@ -189,7 +189,7 @@ def test_score_counts_switches_and_misses():
 
 def test_long_parallel_merged_sections_make_identities_uncertain():
     """The flag's geometry: long sections side by side and nearly parallel are recorded, others not."""
-    from ctbundle.track.repair import _ambiguous_runs, _parallel_pairs
+    from ctbundle.track._repair import _ambiguous_runs, _parallel_pairs
 
     recorded = []
     slope = np.array([2.0, 0.5])                          # a section 2.1 times as long as wide
@@ -207,7 +207,7 @@ def test_long_parallel_merged_sections_make_identities_uncertain():
 def test_tracks_closer_than_the_fit_allows_make_identities_uncertain():
     """Two detected centres within 0.7 d of each other in two or more slices are reported as a run;
     one such slice, pairs 0.8 d apart, and interpolated rows are not."""
-    from ctbundle.track.repair import _crowded_runs
+    from ctbundle.track._repair import _crowded_runs
 
     d = 12.0
     rows = []
@@ -224,7 +224,7 @@ def test_tracks_closer_than_the_fit_allows_make_identities_uncertain():
 def test_an_exchange_inside_an_ambiguous_run_is_undone_by_the_fan_outs_beyond():
     """Two fan-outs whose tracks exchanged identities in a run get them back where they passed closest."""
     from ctbundle.track import CROSS_SECTION_COLUMNS
-    from ctbundle.track.repair import _repair_swaps
+    from ctbundle.track._repair import _repair_swaps
 
     z = np.arange(0, 60)
     true_a = np.column_stack([100 + 0.8 * z, 100 + 0.3 * z])
@@ -260,7 +260,7 @@ def test_start_counts_of_merged_blobs_follow_the_model_fit():
 
     from ctbundle.phantoms import draw_tubes
     from ctbundle.segment import SegmentationPlan
-    from ctbundle.track.start import _blob_counts, _split_start
+    from ctbundle.track._start import _blob_counts, _split_start
 
     d = 12.0
     s, c = math.sin(math.radians(60)), math.cos(math.radians(60))
@@ -306,7 +306,7 @@ def _curved_tube_section(slope, curvature, a, h=0.015):
                                               ((0.6, 0.6), (-0.04, 0.05)), ((0.0, 0.3), (0.0, 0.08))])
 def test_section_offset_is_the_curved_tube_centroid(slope, curvature):
     # the first-order centroid shift of a curved tube's section (what a centroid or a straight fit misses)
-    from ctbundle.track.sections import _section_offset
+    from ctbundle.track._sections import _section_offset
 
     a = 1.25
     exact = _curved_tube_section(slope, curvature, a)

@@ -68,7 +68,7 @@ def central_section(s_mm, point, direction, region, dz: float, z_range) -> tuple
 def measured_centre(s_mm, z, filament, s_mid: float, central_z: int, d: float, margin: int = 0) -> float:
     """The central cross-section's position ``s_mid``, moved where slices left out of tracking (blank: no
     row there) lie within ``margin`` slices of its slice ``central_z`` (the window of the tangents' fit,
-    :func:`~ctbundle.measure.inclination.path_tangents`, poorer at a run's end, and d/2), or leave a filament
+    :func:`~ctbundle.measure._inclination.path_tangents`, poorer at a run's end, and d/2), or leave a filament
     without a centre within d/2 of it: to the nearest slice that shows every filament (its mean s) with no
     blank slice within ``margin``, so that the central radii and inclinations come from measured centres,
     never from positions or tangents bridged across a gap. ``s_mid`` itself where nothing is blank there."""

@@ -8,7 +8,7 @@ section's shape before any section is found: a helix at (y, x) moves in-plane wi
 semi-minor d/2 across the radius and semi-major (d/2) sqrt(1 + (Omega r)^2) along the azimuth
 (:func:`helix_slopes`). A fused slice of n sections (a scan of the bundle's middle, soft contacts
 hiding every seam) is then split with the shapes the twist implies
-(:func:`ctbundle.track.start._split_blob`), instead of round sections and their cells' moments.
+(:func:`ctbundle.track._start._split_blob`), instead of round sections and their cells' moments.
 """
 
 from __future__ import annotations

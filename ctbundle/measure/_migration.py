@@ -19,7 +19,7 @@ import pandas as pd
 from scipy.signal import savgol_filter
 
 from .._shared.columns import MIGRATION_COLUMNS
-from .inclination import contiguous_runs
+from ._inclination import contiguous_runs
 
 
 def migration_statistics(tr, d, dz, s_range=None) -> pd.DataFrame:

@@ -15,15 +15,15 @@ import pandas as pd
 from .. import model
 from .._shared.describe import fmt
 from .._shared.findings import issue
-from .axis import axis_and_region, radial_offsets
-from .contacts import contacts_per_slice, touching_pairs
-from .fanout import (OUTLIER_MARGIN_MM, OUTLIER_SLACK, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
+from ._axis import axis_and_region, radial_offsets
+from ._contacts import contacts_per_slice, touching_pairs
+from ._fanout import (OUTLIER_MARGIN_MM, OUTLIER_SLACK, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
                      fanout_outliers, missing_alphas, predicted_alpha_deg)
-from .inclination import (EQ2_RELATIVE_SE, ellipse_estimates, handedness, inclination_deg, path_tangents,
+from ._inclination import (EQ2_RELATIVE_SE, ellipse_estimates, handedness, inclination_deg, path_tangents,
                           tangent_window, twist_rate)
-from .migration import migration_statistics
-from .radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
-from .region import BundleRegion, region_labels
+from ._migration import migration_statistics
+from ._radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
+from ._region import BundleRegion, region_labels
 
 __all__ = ["BundleMeasurement", "measure_bundle"]
 
@@ -35,11 +35,11 @@ class BundleMeasurement:
     axis_point_vox : (z, y, x) point of the twist axis at the central cross-section.
     axis_direction : unit direction (dz, dy, dx) in physical space, dz > 0.
     tilt_deg : angle of the axis to the scanner z axis.
-    region : the :class:`~ctbundle.measure.region.BundleRegion` (ends, L_B), or None (no bundle).
+    region : the :class:`~ctbundle.measure._region.BundleRegion` (ends, L_B), or None (no bundle).
     central_z : slice of the central cross-section.
     R_g_mm, R_min_mm, R_max_mm : at the central cross-section.
     twist_rate_rad_per_mm, twist_rate_se_rad_per_mm : Omega_B of Eq. (2) and its standard error.
-    handedness : the twist's hand, ``"right"`` or ``"left"`` (:func:`~ctbundle.measure.inclination.handedness`:
+    handedness : the twist's hand, ``"right"`` or ``"left"`` (:func:`~ctbundle.measure._inclination.handedness`:
         in the volume's frame x = column, y = row, z = slice; a volume stored mirrored, or with its slices in
         reverse order, shows the other hand), None where the filaments disagree.
     predicted_twist_rate_rad_per_mm : (theta - theta_c) / L_B when theta and theta_c are given.

@@ -3,7 +3,7 @@
 Where every slice shows the bundle as one bright region (a scan of its middle, soft contacts), no
 isolated section gives the diameter, and the distance map's ridges of a packing come out up to 30%
 large. With the count n given and the bundle's common rotation read from the image
-(:mod:`ctbundle.track.twist`), two estimates follow from the sections themselves:
+(:mod:`ctbundle.track._twist`), two estimates follow from the sections themselves:
 
 1. **Area.** A pixel at r from the axis belongs to an oblique section of area
    ``(pi d^2 / 4) sqrt(1 + (Omega r)^2)``, so a slice's occupancy weighted by
@@ -11,13 +11,13 @@ large. With the count n given and the bundle's common rotation read from the ima
    (the median over slices spread through the volume).
 2. **Model fit.** Around that estimate, the diameter whose n helical sections best explain the
    pixels of a slice (the median over three slices near the volume's middle): the start's split
-   (:func:`ctbundle.track.start._split_blob`, shapes from the rotation) at the middle of the range,
+   (:func:`ctbundle.track._start._split_blob`, shapes from the rotation) at the middle of the range,
    refitted at diameters 0.88-1.12 times the area's, the least misfit refined by a parabola. The
    minor axis of an oblique section is d, and the fit sees it in the blob's outline and interstices.
 
 :func:`area_diameter` gives the first, :func:`fused_diameter` both. ``track_volume`` checks a given
 ``--diameter`` against the area's, and replaces a guessed one with the fit's
-(:func:`ctbundle.track.volume._diameter_checked`).
+(:func:`ctbundle.track._volume._diameter_checked`).
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..segment import iter_segmented
-from .binning import bin_factor, to_bins
-from .start import _blob_counts, _split_blob
-from .twist import common_rotation, section_worth
+from ._binning import bin_factor, to_bins
+from ._start import _blob_counts, _split_blob
+from ._twist import common_rotation, section_worth
 
 _BLOCKS = 5            # blocks of slices spread over the volume, each giving the rotation and an area
 _BLOCK_SLICES = 13     # slices in each block

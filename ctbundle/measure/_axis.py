@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .region import BundleRegion, bundle_region
+from ._region import BundleRegion, bundle_region
 
 AXIS_ROUNDS = 3
 
@@ -137,7 +137,7 @@ def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float,
 
     ``tr``: the tracks (``filament, z``; rows aligned with ``pos_mm``, the centres in mm). Starts
     from the line through the middle half of the tracked slices; each round measures the region
-    about the axis (:func:`ctbundle.measure.region.bundle_region`) and refits the axis on it. Returns
+    about the axis (:func:`ctbundle.measure._region.bundle_region`) and refits the axis on it. Returns
     ``point`` (mm), ``direction`` (unit, dz > 0) and the :class:`BundleRegion` (None without one).
     """
     slices = tr.z.to_numpy().astype(int)

@@ -14,7 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .result import TrackingResult
+from ._result import TrackingResult
 
 # a binned section is at least this wide (pixels; the tracker is validated from d = 12 px up): 2 x 2 bins
 # from d = 32 px, 3 x 3 from 48

@@ -3,7 +3,7 @@
 :func:`_choose_start` picks the slice where every blob is one isolated oblique section (or, failing
 that, the one with the fewest merged blobs); :func:`_blob_counts` judges how many sections each blob
 holds by its area; :func:`_split_start` splits the merged ones with no history to predict from
-(k-means restarts and moves, then the union fit of :mod:`ctbundle.track.sections`).
+(k-means restarts and moves, then the union fit of :mod:`ctbundle.track._sections`).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from scipy import ndimage
 
 from . import _kernels
 from ..segment import SliceBlobs, ellipse_from_moments
-from .sections import _MIN_SEPARATION, _fit_union, _measured_metric, _partition, _single_like, _slopes_of
-from .twist import helix_slopes, section_worth
+from ._sections import _MIN_SEPARATION, _fit_union, _measured_metric, _partition, _single_like, _slopes_of
+from ._twist import helix_slopes, section_worth
 
 _START_RESTARTS = 3      # k-means starts of the start slice's split (a farthest-point one, then k-means++)
 _START_MOVES = 3         # sections tried for each move of the start slice's split (cheapest removals first)
@@ -163,8 +163,8 @@ def _split_blob(coords, weights, halo, k, spacing_yx, d_px, edge_px, rotation=No
     k-means start with no moves left several a diameter or more off. The misfit is the summed squared
     difference of model and occupancies over the blob and its halo.
 
-    With the bundle's ``rotation`` (:class:`ctbundle.track.twist.CommonRotation`) every section has the
-    shape its helix implies wherever it is placed (:func:`~ctbundle.track.twist.helix_slopes`), in the
+    With the bundle's ``rotation`` (:class:`ctbundle.track._twist.CommonRotation`) every section has the
+    shape its helix implies wherever it is placed (:func:`~ctbundle.track._twist.helix_slopes`), in the
     moves and the final fit alike: a fused slice of a tight bundle, where the sections' ends hide in
     their neighbours, gives no cell moments to read the shapes from. With ``seeds`` (k, 2) the split
     starts from those centres alone and makes no moves (a refit, as of another diameter).

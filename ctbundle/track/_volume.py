@@ -17,15 +17,15 @@ import pandas as pd
 from .._shared.findings import issue
 from .._shared.columns import CROSS_SECTION_COLUMNS, SLICE_MEASURED
 from ..segment import NothingBrighter, iter_segmented, plan_segmentation
-from .quality import close_gaps, poor_fit_runs, slice_ranges, slice_runs, track_ends
-from .repair import _ambiguous_runs, _crowded_runs, _repair_swaps
-from .result import TrackingResult
-from .sections import _MIN_SEPARATION, _cell_row, _cell_rows, _centreline_correction, _metrics_of, _partition
-from .binning import BinnedSlices, bin_factor, binned_spacing, unbinned
-from .start import _blob_counts, _choose_start, _split_start
-from .diameter import area_diameter, fused_diameter
-from .tracker import _HISTORY, _Filament, _Tracker
-from .twist import common_rotation, section_worth
+from ._quality import close_gaps, poor_fit_runs, slice_ranges, slice_runs, track_ends
+from ._repair import _ambiguous_runs, _crowded_runs, _repair_swaps
+from ._result import TrackingResult
+from ._sections import _MIN_SEPARATION, _cell_row, _cell_rows, _centreline_correction, _metrics_of, _partition
+from ._binning import BinnedSlices, bin_factor, binned_spacing, unbinned
+from ._start import _blob_counts, _choose_start, _split_start
+from ._diameter import area_diameter, fused_diameter
+from ._tracker import _HISTORY, _Filament, _Tracker
+from ._twist import common_rotation, section_worth
 
 # a track's direction needs slices before and after: fewer than this is refused
 MIN_SLICES = 3
@@ -180,7 +180,7 @@ def _checked(volume, voxel_size_mm, n_filaments, diameter_mm, threshold, sigma_p
 
 
 def _diameter_checked(volume, plan, spacing, n_filaments, workers, found, flags):
-    """The plan with its diameter checked against the fused sections of the bundle (:mod:`ctbundle.track.diameter`)
+    """The plan with its diameter checked against the fused sections of the bundle (:mod:`ctbundle.track._diameter`)
     where the count is known: a given diameter that their area contradicts by more than 20% is a warning and
     ``diameter_disagrees``; a learned one that it contradicts (a small fused bundle taken for one isolated
     section), or one from the packing's ridges, is replaced by the fused sections' model fit. Without the
@@ -232,7 +232,7 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags,
     """The tracker with the start slice's filaments (stage 1): the cleanest slice among the outer fifths of
     the volume, its merged blobs split; and the filament count checked against the slices near the ends.
     Returns the tracker, the start slice, the slices segmented so far and the count. ``factor``: the volume
-    is :class:`~ctbundle.track.binning.BinnedSlices` of that bin (the messages give the voxels')."""
+    is :class:`~ctbundle.track._binning.BinnedSlices` of that bin (the messages give the voxels')."""
     nz, ny, nx = volume.shape
     d_px = plan.diameter_px
     spacing_yx = spacing[1:]
@@ -332,7 +332,7 @@ def _start(volume, plan, spacing, n_filaments, workers, found, flags,
 
 
 def _slice_count(blobs, d_px, spacing_yx, rotation) -> int | None:
-    """The sections a slice holds by its blobs' areas (:func:`~ctbundle.track.start._blob_counts`), or None
+    """The sections a slice holds by its blobs' areas (:func:`~ctbundle.track._start._blob_counts`), or None
     for a fused slice (a blob of three sections or more, or one blob alone) of a bundle whose rotation is
     known: its area tells the count only within 10-15% (blur fills the interstices, soft contacts overlap),
     too coarse to check a count by (:func:`_check_count_fits` refuses one it cannot hold)."""
@@ -361,7 +361,7 @@ def _check_count_fits(volume, plan, n_filaments, spacing_yx, rotation, workers, 
 
 
 def _start_rotation(start, counts, done, shape_yx, spacing, d_px, found, factor=1):
-    """The bundle's common rotation about the start slice (:mod:`ctbundle.track.twist`) where the start
+    """The bundle's common rotation about the start slice (:mod:`ctbundle.track._twist`) where the start
     must split a blob of three sections or more (or its only blob holds two: a fused double helix) and the
     slices within half a diameter of it turn as one pattern (agreement at least ``_ROTATION_AGREEMENT``);
     else None (round sections, the cells' moments)."""

@@ -3,10 +3,10 @@
 :class:`_Tracker` holds the filaments of one run and steps through the slices: it predicts each
 filament's centre from its history (:meth:`_Tracker._predict`, :meth:`_Tracker._fits`), assigns the
 predictions to the slice's blobs in one global assignment (:meth:`_Tracker._assign`), measures or
-splits each blob (:meth:`_Tracker._measure`, with :mod:`ctbundle.track.sections`), keeps the
+splits each blob (:meth:`_Tracker._measure`, with :mod:`ctbundle.track._sections`), keeps the
 prediction of a filament it misses (:meth:`_Tracker._miss`), gives an unclaimed blob to a missed
 filament (:meth:`_Tracker._unexplained`), notes pairs of long parallel sections whose identities
-rest on the prediction (:func:`~ctbundle.track.repair._parallel_pairs`) and compares the slice with the model of
+rest on the prediction (:func:`~ctbundle.track._repair._parallel_pairs`) and compares the slice with the model of
 its tracked sections (:meth:`_Tracker._residual`).
 """
 
@@ -20,10 +20,10 @@ from scipy.optimize import linear_sum_assignment
 
 from . import _kernels
 from ..segment import SegmentationPlan, SliceBlobs
-from .repair import _parallel_pairs
-from .sections import (_MIN_SEPARATION, _cell_row, _cell_rows, _centroid, _fit_union, _inside_fraction, linear_fit,
+from ._repair import _parallel_pairs
+from ._sections import (_MIN_SEPARATION, _cell_row, _cell_rows, _centroid, _fit_union, _inside_fraction, linear_fit,
                        _measured_metric, _metrics_of, _partition, _single_like, _slopes_of)
-from .twist import helix_slopes
+from ._twist import helix_slopes
 
 _HISTORY = 10         # detected centres used for the prediction fit
 _OWN_HISTORY = _HISTORY  # with a common rotation, a filament's own fit predicts it from this many centres on

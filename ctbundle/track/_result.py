@@ -16,7 +16,7 @@ class TrackingResult:
     cross_sections : one row per measured section: ``z, y, x`` (where the filament's centreline
         crosses the slice: the section's intensity-weighted centroid, or the centre of its fitted
         model in a merged blob, moved by ``centreline_shift_px`` where the centreline curves, see
-        :func:`~ctbundle.track.sections._centreline_correction`), ``area`` (pixels),
+        :func:`~ctbundle.track._sections._centreline_correction`), ``area`` (pixels),
         ``intensity_area`` (sum of occupancy weights, the partial-volume area), ``major, minor,
         orientation`` (ellipse
         by regionprops' definitions), ``tilt_deg`` = arccos(minor/major) and

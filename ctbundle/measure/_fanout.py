@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from .. import model
-from .inclination import local_tangents
+from ._inclination import local_tangents
 
 # a fan-out needs this many centres in its region to have an inclination
 MIN_FANOUT_ROWS = 5

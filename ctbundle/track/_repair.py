@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from .sections import _MIN_SEPARATION
+from ._sections import _MIN_SEPARATION
 
 _PARALLEL_COS = math.cos(math.radians(35.0))  # sections closer than this to parallel slide along each other
 _AMBIGUOUS_RUN = 5       # consecutive slices of such a pair that make its identities uncertain
