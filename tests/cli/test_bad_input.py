@@ -411,6 +411,7 @@ MATRIX += [
 # a few cases as the command line really runs them, in a child process under the memory limit
 CHILD = ("diameter zero (hung for 300 s)", "a header declaring 10 GB per slice", "a dropout slab in the bundle",
          "an all-black volume")
+CHILD_SLOW = ("a dropout slab in the bundle",)  # a whole analysis in a cold interpreter: about 7 s
 
 
 OUT_OPTION = {"track", "analyze", "radiogram", "series"}
@@ -451,7 +452,9 @@ def _sample_tracks():
         return pd.read_csv(Path(folder) / "out" / "tracks.csv")
 
 
-@pytest.mark.parametrize("case, child", [(c, False) for c in MATRIX] + [(c, True) for c in MATRIX if c.name in CHILD],
+@pytest.mark.parametrize("case, child", [(c, False) for c in MATRIX] +
+                         [pytest.param(c, True, marks=pytest.mark.slow) if c.name in CHILD_SLOW else (c, True)
+                          for c in MATRIX if c.name in CHILD],
                          ids=[c.name for c in MATRIX] + [f"{name} (child process)" for name in CHILD])
 def test_the_matrix(tmp_path, case, child, monkeypatch):
     monkeypatch.setattr("ctbundle.cli._main.SCHEDULER_TIMEOUT", "2s")  # an unreachable scheduler refused sooner

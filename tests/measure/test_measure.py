@@ -99,6 +99,7 @@ def test_hyperboloid_has_no_bundle_and_its_fan_out_angle():
     assert m.contacts_mean_per_section == 0.0
 
 
+@pytest.mark.slow
 def test_analyze_command_writes_everything_or_nothing(tmp_path, capsys):
     params, volume, truth = _phantom(n_filaments=4, theta_deg=720.0, tilt_deg=2.0, fov_mm=(-25.0, 25.0),
                                      clamp_thickness_mm=0.0)
@@ -258,6 +259,7 @@ def _truth_alpha_errors(m, truth):
     return table.alpha_deg - table.true_deg
 
 
+@pytest.mark.slow
 def test_curved_fan_outs_give_the_mean_local_inclination():
     """Fan-outs pushed aside by 2 mm: alpha (the mean local inclination) within 1 deg of the truth's mean
     over the same slices, while the straight line's inclination and the curvature show the bend."""

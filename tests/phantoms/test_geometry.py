@@ -90,6 +90,7 @@ def test_clamps_are_uniform_and_turned_by_theta():
     np.testing.assert_allclose(lines.clamp_angle_high - lines.clamp_angle_low, geo.theta, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_filaments_never_pass_through_each_other():
     # inner filaments stay in the helix until the outer fan-outs have spread (staggered exits), and
     # fan-outs that still cross are bent around each other (straight: 0.94 mm apart for 16 at 720 deg)
@@ -99,6 +100,7 @@ def test_filaments_never_pass_through_each_other():
         assert g.min_separation(lines, region=None) >= 0.9 * D  # pressed up to 0.1 d at the junctions: measured 0.90-0.98 D
 
 
+@pytest.mark.slow
 def test_bundle_packing_apart_in_3d():
     # two helices at different radii are closer somewhere along the axis than in the slice
     from ctbundle.phantoms import helix_gaps

@@ -18,11 +18,22 @@ def _series_params(n, theta):
                          clamp_radius_mm=20.0, length_mm=None if theta <= 180 else 80.0)
 
 
+class _SideViews(dict):
+    """Voxel phantoms projected (ctbundle's generator), seeds as in the validation series, each made when a
+    test first asks for it (the n = 16 ones only by the slow tests)."""
+
+    def __missing__(self, key):
+        n, theta = key
+        self[key] = phantom_radiogram(_series_params(n, theta), rng=n * 10000 + theta)
+        return self[key]
+
+
 @pytest.fixture(scope="module")
 def side_views():
-    """Voxel phantoms projected (ctbundle's generator), seeds as in the validation series."""
-    return {(n, t): phantom_radiogram(_series_params(n, t), rng=n * 10000 + t) for n, t in
-            [(4, 120), (16, 60), (4, 720), (16, 720), (16, 240)]}
+    return _SideViews()
+
+
+SIXTEEN = pytest.mark.slow  # n = 16 side views: several seconds each to make
 
 
 def test_a_radiogram_round_trips_with_its_pixel_size(tmp_path):
@@ -53,7 +64,7 @@ def test_project_volume_gives_line_integrals():
     assert image[:, :3].max() == 0
 
 
-@pytest.mark.parametrize("n, theta", [(4, 120), (16, 60)])
+@pytest.mark.parametrize("n, theta", [(4, 120), pytest.param(16, 60, marks=SIXTEEN)])
 def test_the_hyperboloid_waist_from_a_phantom_side_view(side_views, n, theta):
     image, pixel, truth = side_views[(n, theta)]
     m = measure_radiogram(image, pixel, n_filaments=n, diameter_mm=2.5, clamp_radius_mm=20.0)
@@ -92,7 +103,7 @@ def test_a_transmission_image_gives_the_same_waist():
     assert dark.waist_mm == pytest.approx(bright.waist_mm, rel=0.01)
 
 
-@pytest.mark.parametrize("n, theta", [(4, 720), (16, 720)])
+@pytest.mark.parametrize("n, theta", [(4, 720), pytest.param(16, 720, marks=SIXTEEN)])
 def test_the_bundle_length_and_radius_from_a_phantom_side_view(side_views, n, theta):
     image, pixel, truth = side_views[(n, theta)]
     m = measure_radiogram(image, pixel, n_filaments=n, diameter_mm=2.5)
@@ -104,6 +115,7 @@ def test_the_bundle_length_and_radius_from_a_phantom_side_view(side_views, n, th
     assert np.isnan(m.waist_mm)
 
 
+@pytest.mark.slow
 def test_a_bundle_shorter_than_its_diameter_is_flagged(side_views):
     image, pixel, truth = side_views[(16, 240)]
     m = measure_radiogram(image, pixel, n_filaments=16, diameter_mm=2.5)

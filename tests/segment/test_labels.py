@@ -21,7 +21,7 @@ def _labelled(volume, voxel_size_mm, n):
     return result, np.stack(list(iter_labels(volume, result.tracks, result.plan, voxel_size_mm)))
 
 
-@pytest.mark.parametrize("name", ["n08_theta720", "n16_theta720"])
+@pytest.mark.parametrize("name", ["n08_theta720", pytest.param("n16_theta720", marks=pytest.mark.slow)])
 def test_labels_agree_with_the_truth_of_the_samples(name):
     path = SAMPLES / f"{name}.tif"
     vol, truth = ctbundle.read_volume(path), PhantomTruth.load(path)

@@ -49,6 +49,7 @@ def test_region_of_interest_phantoms_are_fused_and_cut(which, request):
     assert r.max() + 1.25 < half_mm < r.max() + 1.25 + 1.25 + 0.4 * 60 * math.sin(math.radians(3)) + 0.5
 
 
+@pytest.mark.slow
 def test_compression_presses_neighbours_into_each_other():
     kw = dict(n_filaments=8, bundle_twist_deg=700.0, cnr=None, voxel_size_mm=0.4, rng=2)
     _, plain = make_tube_phantom(**kw)

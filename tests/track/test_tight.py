@@ -39,6 +39,7 @@ def test_tight_packing_touches_in_3d_without_overlap():
     assert np.all(nearest < 2.5 * 1.01)                       # and every one touches a neighbour
 
 
+@pytest.mark.slow
 def test_tube_phantom_truth_and_degradations():
     kw = dict(n_filaments=4, bundle_twist_deg=400.0, cnr=None, voxel_size_mm=0.3, rng=2)
     vol, truth = make_tube_phantom(**kw)

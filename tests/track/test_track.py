@@ -41,6 +41,7 @@ def test_tracks_table_schema(ring4):
         assert np.all(np.diff(rows.z) == 1)
 
 
+@pytest.mark.slow
 def test_disordered_tilted_migrating_bundle():
     _, truth, result, score = _track(8, 720, cnr=8.0, tilt_deg=3.0, tilt_azimuth_deg=35, migration_amplitude_mm=0.25,
                                      length_mm=80.0, rng=2)
