@@ -1,6 +1,6 @@
 """Accuracy of the fan-out inclinations alpha against phantom truth, and the outlier flag.
 
-    python scripts/validate_fanouts.py [--cases 24] [--seed 2026] [--out docs/validation_fanouts.csv]
+    python scripts/validate_fanouts.py [--cases 24] [--seed 2026] [--out docs/validation_fanouts.csv] [--fanouts F.csv]
 
 Each fan-out's alpha (the mean local inclination over its region in view, ctbundle.measure._fanout) is
 compared with the true filament's mean inclination to the true axis over the same slices: the paper
@@ -83,15 +83,21 @@ def score(name, volume, voxel, n, truth, kwargs=None):
     err = (table.alpha_deg - table.true_deg).abs()
     line = np.abs(_line_errors(m, truth, table))
     used = table[~table.outlier]
+    FANOUTS.append(table.assign(case=name, error_deg=table.alpha_deg - table.true_deg,
+                                identities_uncertain="identities_uncertain" in result.tracking.flags))
+    alpha_f_err = used.alpha_deg.mean() - used.true_deg.mean() if len(used) else np.nan
     return dict(case=name, n=n, fanouts=len(table), of=2 * n, missing=sum(m.alpha_f_missing.values()),
                 alpha_err_max=err.max() if len(err) else np.nan, alpha_err_median=err.median() if len(err) else np.nan,
                 line_err_max=line.max() if len(line) else np.nan,
-                alpha_f_err=abs(used.alpha_deg.mean() - used.true_deg.mean()) if len(used) else np.nan,
+                alpha_f_err=abs(alpha_f_err),
                 outliers=int(table.outlier.sum()), silent=int(((err > 3.0) & ~table.outlier).sum()),
                 false_flags=int((table.outlier & (err <= 3.0)).sum()),
                 curvature_max=np.nanmax(m.filaments[["fanout_low_curvature_per_mm", "fanout_high_curvature_per_mm"]]
                                         .to_numpy()) if len(table) else np.nan,
                 seconds=time.perf_counter() - start, error="")
+
+
+FANOUTS = []  # every fan-out scored: its error, the rows and length it was measured over, its case's tracking
 
 
 def _show(row: dict) -> None:
@@ -104,6 +110,8 @@ def main(argv=None) -> None:
     parser.add_argument("--cases", type=int, default=24, help="random cases after the samples (24)")
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--out", help="write the table as CSV")
+    parser.add_argument("--fanouts", help="write every fan-out scored (its error, rows, length, and whether its "
+                                          "case's tracking flagged identities_uncertain) as CSV")
     args = parser.parse_args(argv)
     rows = []
     for name, n in SAMPLES:
@@ -138,6 +146,17 @@ def main(argv=None) -> None:
     print(f"outliers flagged {int(good.outliers.sum())} (of them within 3 deg of the truth: "
           f"{int(good.false_flags.sum())}); "
           f"unflagged errors above 3 deg: {int(good.silent.sum())}")
+    fanouts = pd.concat(FANOUTS, ignore_index=True) if FANOUTS else pd.DataFrame()
+    if args.fanouts:
+        fanouts.to_csv(args.fanouts, index=False)
+        print(f"wrote {args.fanouts}")
+    if len(fanouts):
+        kept = fanouts[~fanouts.outlier]
+        off = kept.error_deg.abs() > 1.0
+        print(f"fan-outs (outliers aside) off by more than 1 deg: {int(off.sum())} of {len(kept)}; of them in cases "
+              f"whose tracking flagged identities_uncertain: {int((off & kept.identities_uncertain).sum())}; "
+              f"median error over fewer than 10 rows {kept.error_deg.abs()[kept.rows < 10].median():.2f} deg, over "
+              f"10 or more {kept.error_deg.abs()[kept.rows >= 10].median():.2f} deg")
     if args.out:
         table.to_csv(args.out, index=False)
         print(f"wrote {args.out}")

@@ -621,7 +621,8 @@ def truth_fanout_alphas(measurement, truth, to_true: dict) -> pd.DataFrame:
     """Each measured fan-out's alpha beside the true filament's mean inclination over the same slices.
 
     ``to_true`` maps measured filament ids to true ones. One row per fan-out with an alpha:
-    ``filament, end, alpha_deg, true_deg, outlier``; the slices are those of the measured fan-out
+    ``filament, end, alpha_deg, true_deg, outlier, rows, length_mm`` (the region's centres and its length along
+    the axis); the slices are those of the measured fan-out
     region (its rows of ``tracks`` within ``fanout_<end>_s_start_mm`` .. ``_s_end_mm``), where the
     true centres lie (the truth's ``inclination_deg`` is the local tangent's angle to the true axis).
     """
@@ -639,9 +640,9 @@ def truth_fanout_alphas(measurement, truth, to_true: dict) -> pd.DataFrame:
             values = [true[(v, z)] for z in zs if (v, z) in true.index]
             rows.append(dict(filament=int(k), end=end, alpha_deg=float(a),
                              true_deg=float(np.mean(values)) if values else np.nan,
-                             outlier=bool(fil[f"alpha_{end}_outlier"][k])))
-    return pd.DataFrame(rows, columns=["filament", "end", "alpha_deg", "true_deg", "outlier"]).astype(
-        {"alpha_deg": float, "true_deg": float, "outlier": bool})
+                             outlier=bool(fil[f"alpha_{end}_outlier"][k]), rows=len(zs), length_mm=float(hi - lo)))
+    return pd.DataFrame(rows, columns=["filament", "end", "alpha_deg", "true_deg", "outlier", "rows", "length_mm"]
+                        ).astype({"alpha_deg": float, "true_deg": float, "outlier": bool})
 
 
 def bundle_cases() -> list[dict]:
