@@ -29,6 +29,7 @@ import re
 import struct
 import tempfile
 import threading
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Literal, Sequence
@@ -683,19 +684,24 @@ class _TiffPageReader:
     """Decode page k of a multi-page TIFF.
 
     Each thread opens its own file handle (a shared handle's seek-and-read races under threads);
-    handles are reopened after pickling.
+    handles are reopened after pickling, and closed together when the reader is collected.
     """
 
     def __init__(self, path: Path):
         self.path = path
+        self._open()
+
+    def _open(self):
         self._local = threading.local()
+        self._handles = []  # every thread's handle, closed when the reader goes
+        weakref.finalize(self, _close_all, self._handles)
 
     def __getstate__(self):
         return {"path": self.path}
 
     def __setstate__(self, state):
         self.path = state["path"]
-        self._local = threading.local()
+        self._open()
 
     def __call__(self, k: int) -> np.ndarray:
         tif = getattr(self._local, "tif", None)
@@ -703,7 +709,13 @@ class _TiffPageReader:
             import tifffile
 
             tif = self._local.tif = tifffile.TiffFile(self.path)
+            self._handles.append(tif)
         return tif.series[0].pages[k].asarray()
+
+
+def _close_all(handles: list) -> None:
+    for handle in handles:
+        handle.close()
 
 
 def _read_one_tiff_slice(path: Path) -> np.ndarray:

@@ -287,3 +287,25 @@ def test_slice_stack_indexes_like_numpy(data):
     rest = data.draw(st.lists(st.one_of(st.integers(0, 2), st.slices(3)), max_size=1))
     key = (zkey, *rest)
     np.testing.assert_array_equal(stack[key], array[key])
+
+
+def test_a_compressed_stack_closes_its_files_when_it_goes(tmp_path):
+    """A compressed TIFF is read slice by slice through one handle per thread: every handle is closed when the
+    volume is collected (no ResourceWarning, no file left open)."""
+    import gc
+    import warnings
+
+    import tifffile
+
+    import ctbundle
+
+    path = tmp_path / "c.tif"
+    tifffile.imwrite(path, np.zeros((5, 20, 20), np.uint8), compression="zlib", imagej=True, resolution=(5, 5),
+                     metadata={"spacing": 0.2, "unit": "mm", "axes": "ZYX"})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        volume = ctbundle.read_volume(path)
+        assert type(volume.data).__name__ == "SliceStack" and volume.data[2].shape == (20, 20)
+        del volume
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)]
