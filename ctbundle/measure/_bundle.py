@@ -140,7 +140,10 @@ class BundleMeasurement:
         lines.append(("central", f"slice {self.central_z}: R_g = {self.R_g_mm:.3f} mm, R_min = {self.R_min_mm:.3f} mm, "
                                  f"R_max = {self.R_max_mm:.3f} mm"))
         if self.twist_rate_rad_per_mm is not None:
-            line = f"Omega_B = {self.twist_rate_rad_per_mm:.4f} +- {self.twist_rate_se_rad_per_mm:.4f} rad/mm"
+            # the fit's standard error is the filaments' scatter about one twist rate, not the measurement's
+            # uncertainty (the tangents and the axis add more): said so, not written as an error bar
+            line = (f"Omega_B = {self.twist_rate_rad_per_mm:.4f} rad/mm (fit standard error "
+                    f"{self.twist_rate_se_rad_per_mm:.4f}, the filaments' scatter about Eq. (2) alone)")
             if self.predicted_twist_rate_rad_per_mm is not None:
                 line += f" (predicted (theta - theta_c)/L_B = {self.predicted_twist_rate_rad_per_mm:.4f})"
             lines.append(("Eq. (2)", line))
@@ -418,7 +421,8 @@ def _findings(omega, omega_se, region, per_slice_contacts, d, n_central, n, cent
     flags: list[str] = []
     if omega is not None and omega_se > EQ2_RELATIVE_SE * abs(omega):
         flags.append("poor_eq2_fit")
-        found.append(f"Eq. (2) fits poorly: Omega_B = {omega:.4f} +- {omega_se:.4f} rad/mm")
+        found.append(f"Eq. (2) fits poorly: Omega_B = {omega:.4f} rad/mm with a fit standard error of {omega_se:.4f} "
+                     f"(more than {100 * EQ2_RELATIVE_SE:.0f}% of it): the filaments do not share one twist rate")
     if region is None:
         flags.append("no_bundle")
         touching = int((per_slice_contacts > 0).sum())

@@ -284,7 +284,8 @@ def _summary_rows(s: dict) -> list[tuple[str, str]]:
             ("central cross-section", f"slice {c['z']}: R_g = {_q(c['R_g_mm'], 'mm')}, "
                                       f"R_min = {_q(c['R_min_mm'], 'mm')}, R_max = {_q(c['R_max_mm'], 'mm')}"),
             ("Omega_B (Eq. 2)", "n/a" if s.get("twist_rate_rad_per_mm") is None else
-             f"{s['twist_rate_rad_per_mm']:.4f} +- {s['twist_rate_se_rad_per_mm']:.4f} rad/mm"),
+             f"{s['twist_rate_rad_per_mm']:.4f} rad/mm (fit standard error {s['twist_rate_se_rad_per_mm']:.4f}: the "
+             f"filaments' scatter about Eq. (2) alone, not the measurement's uncertainty)"),
             ("twist handedness", {"right": "right-handed", "left": "left-handed"}.get(
                 s.get("twist_handedness"), "undecided (the filaments disagree)") + " (frame x = column, y = row, "
                 "z = slice)"),
