@@ -62,6 +62,8 @@ def _line_errors(m, truth, table):
 
 
 def score(name, volume, voxel, n, truth, kwargs=None):
+    """One case: its row of the table, and every fan-out scored (its error, the rows and length it was measured
+    over, whether the case's tracking flagged identities_uncertain), None where nothing was measured."""
     truth = replace(truth, centres=_with_inclination(truth, kwargs or {}))
     start = time.perf_counter()
     with warnings.catch_warnings(record=True):
@@ -69,12 +71,12 @@ def score(name, volume, voxel, n, truth, kwargs=None):
         try:
             result = analyze_volume(volume, voxel, n_filaments=n, diameter_mm=2.5, allow_incomplete=True)
         except ValueError as exc:  # no bundle to measure (a packing, too few slices): said, not scored
-            return dict(case=name, n=n, error=str(exc)[:60])
+            return dict(case=name, n=n, error=str(exc)[:60]), None
     m = result.bundle
     tc = truth.centres[truth.centres.z == m.central_z]
     mc = m.tracks[m.tracks.z == m.central_z]
     if not len(tc) or not len(mc):
-        return dict(case=name, n=n, error="no truth at the central slice")
+        return dict(case=name, n=n, error="no truth at the central slice"), None
     dist = np.hypot(mc.y.to_numpy()[:, None] - tc.y.to_numpy()[None], mc.x.to_numpy()[:, None] - tc.x.to_numpy()[None])
     rows, cols = linear_sum_assignment(dist)
     ok = dist[rows, cols] < 5.0
@@ -83,9 +85,9 @@ def score(name, volume, voxel, n, truth, kwargs=None):
     err = (table.alpha_deg - table.true_deg).abs()
     line = np.abs(_line_errors(m, truth, table))
     used = table[~table.outlier]
-    FANOUTS.append(table.assign(case=name, error_deg=table.alpha_deg - table.true_deg,
-                                identities_uncertain="identities_uncertain" in result.tracking.flags))
     alpha_f_err = used.alpha_deg.mean() - used.true_deg.mean() if len(used) else np.nan
+    fanouts = table.assign(case=name, error_deg=table.alpha_deg - table.true_deg,
+                           identities_uncertain="identities_uncertain" in result.tracking.flags)
     return dict(case=name, n=n, fanouts=len(table), of=2 * n, missing=sum(m.alpha_f_missing.values()),
                 alpha_err_max=err.max() if len(err) else np.nan, alpha_err_median=err.median() if len(err) else np.nan,
                 line_err_max=line.max() if len(line) else np.nan,
@@ -94,10 +96,7 @@ def score(name, volume, voxel, n, truth, kwargs=None):
                 false_flags=int((table.outlier & (err <= 3.0)).sum()),
                 curvature_max=np.nanmax(m.filaments[["fanout_low_curvature_per_mm", "fanout_high_curvature_per_mm"]]
                                         .to_numpy()) if len(table) else np.nan,
-                seconds=time.perf_counter() - start, error="")
-
-
-FANOUTS = []  # every fan-out scored: its error, the rows and length it was measured over, its case's tracking
+                seconds=time.perf_counter() - start, error=""), fanouts
 
 
 def _show(row: dict) -> None:
@@ -113,11 +112,13 @@ def main(argv=None) -> None:
     parser.add_argument("--fanouts", help="write every fan-out scored (its error, rows, length, and whether its "
                                           "case's tracking flagged identities_uncertain) as CSV")
     args = parser.parse_args(argv)
-    rows = []
+    rows, tables = [], []
     for name, n in SAMPLES:
         path = ROOT / "sample_volumes" / f"{name}.tif"
         vol = read_volume(path)
-        rows.append(score(name, vol.data, vol.voxel_size_mm, n, PhantomTruth.load(path)))
+        row, scored = score(name, vol.data, vol.voxel_size_mm, n, PhantomTruth.load(path))
+        rows.append(row)
+        tables.append(scored)
         _show(rows[-1])
     rng = np.random.default_rng(args.seed)
     for k in range(args.cases):
@@ -129,7 +130,9 @@ def main(argv=None) -> None:
                 kwargs["max_view_mm"] = round(float(rng.uniform(25.0, 45.0)), 1)
         case = type(case)(case.generator, tuple(sorted(kwargs.items())))
         volume, truth = case.make(rng=args.seed + k)
-        rows.append(score(f"{case.generator}-{k}", volume, truth.voxel_size_mm, case.n_filaments, truth, kwargs))
+        row, scored = score(f"{case.generator}-{k}", volume, truth.voxel_size_mm, case.n_filaments, truth, kwargs)
+        rows.append(row)
+        tables.append(scored)
         rows[-1].update({key: kwargs.get(key) for key in ("theta_deg", "bundle_twist_deg", "fanout_bend_mm", "crop_fraction",
                                                            "max_view_mm", "cnr")})
         _show(rows[-1])
@@ -146,7 +149,8 @@ def main(argv=None) -> None:
     print(f"outliers flagged {int(good.outliers.sum())} (of them within 3 deg of the truth: "
           f"{int(good.false_flags.sum())}); "
           f"unflagged errors above 3 deg: {int(good.silent.sum())}")
-    fanouts = pd.concat(FANOUTS, ignore_index=True) if FANOUTS else pd.DataFrame()
+    tables = [t for t in tables if t is not None]
+    fanouts = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
     if args.fanouts:
         fanouts.to_csv(args.fanouts, index=False)
         print(f"wrote {args.fanouts}")

@@ -39,11 +39,12 @@ def migration_statistics(tr, d, dz, s_range=None) -> pd.DataFrame:
     per = part.groupby("z").agg(rmax=("r_mm", "max"), weight=("weight", "mean"))
     R_B = float(np.average(per.rmax, weights=per.weight))
     rows = []
+    in_bundle = {fid: g for fid, g in inb.groupby("filament")}
     for fid, g in part.groupby("filament"):
         Y, w = (g.r_mm.to_numpy() / R_B) ** 2, g.weight.to_numpy()
         ybar = float(np.average(Y, weights=w))
         D = float(np.sqrt(np.average((Y - ybar) ** 2, weights=w)))
-        b = inb[inb.filament == fid].sort_values("s_mm")
+        b = in_bundle.get(fid, inb.iloc[0:0]).sort_values("s_mm")
         intensity = _intensity((b.r_mm.to_numpy() / R_B) ** 2, b.s_mm.to_numpy(), b.z.to_numpy(), d, dz)
         freq = intensity / (2 * math.sqrt(3) * D) if D > 0 else np.nan
         rows.append({"filament": int(fid), "mean_position": ybar, "rms_deviation": D,
