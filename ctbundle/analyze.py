@@ -164,7 +164,7 @@ def analyze_volume(volume, voxel_size_mm, *, n_filaments: int | None = None, dia
             theta_c_deg, theta_c_source = math.degrees(params.theta_c()), THETA_C_FROM_MODEL
     bundle = measure_bundle(tracking.tracks, voxel_size_mm, d_mm, cross_sections=tracking.cross_sections,
                             theta_deg=theta_deg, theta_c_deg=theta_c_deg, clamp_radius_mm=clamp_radius_mm,
-                            quality=tracking.quality)
+                            quality=tracking.quality, uncertain_identities=tracking.uncertain_identities)
     comparison = None
     if params is not None:
         comparison = compare_with_model(bundle, params, theta_deg, theta_c_deg, theta_c_source=theta_c_source)

@@ -27,8 +27,11 @@ SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsu
 # the columns the slice loop measures (blank and poor_fit are judged after it)
 SLICE_MEASURED = SLICE_COLUMNS[:6]
 # filaments.csv: one row per filament (analyze)
-FILAMENT_COLUMNS = ["filament", "r_mm", "phi_deg", "phi_ellipse_deg", "alpha_deg", "alpha_low_deg", "alpha_high_deg",
-                    "mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm", "r_core_mm",
+# (each ``<name>_err`` column is one standard deviation of the value before it, in its unit: ctbundle.measure._uncertainty)
+FILAMENT_COLUMNS = ["filament", "r_mm", "r_err_mm", "phi_deg", "phi_err_deg", "phi_ellipse_deg", "alpha_deg",
+                    "alpha_err_deg", "alpha_low_deg", "alpha_low_err_deg", "alpha_high_deg", "alpha_high_err_deg",
+                    "mean_position", "mean_position_err", "rms_deviation", "rms_deviation_err", "intensity_per_mm",
+                    "frequency_per_mm", "r_core_mm",
                     "r_entry_mm", "eq2_residual_deg", "phi_predicted_deg", "alpha_predicted_deg",
                     # each fan-out (low and high end): the straight line's inclination, the mean curvature, the
                     # region used along the axis, why it has no alpha, whether it was left out as an outlier
@@ -46,9 +49,11 @@ SILHOUETTE_COLUMNS = ["z", "left_px", "right_px", "centre_px", "half_width_mm", 
                       "model_left_px", "model_right_px"]
 # series.csv: one row per scan of a series
 SERIES_COLUMNS = ["label", "source", "n", "theta_deg", "status", "error", "seconds", "regime", "tilt_deg",
-                  "L_B_mm", "L_mm", "waist_mm", "theta_waist_deg",
-                  "R_g_mm", "R_min_mm", "R_max_mm", "R_B_mm", "diameter_mm", "omega_rad_per_mm",
-                  "omega_se_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "alpha_f_spread_deg",
+                  "tilt_err_deg", "L_B_mm", "L_B_err_mm", "L_mm", "waist_mm", "theta_waist_deg",
+                  "R_g_mm", "R_g_err_mm", "R_min_mm", "R_min_err_mm", "R_max_mm", "R_max_err_mm", "R_B_mm",
+                  "diameter_mm", "omega_rad_per_mm", "omega_err_rad_per_mm",
+                  "omega_se_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "alpha_f_err_deg",
+                  "alpha_f_spread_deg",
                   "phi_mean_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section", "contact_slices",
                   "migration_mean_position", "migration_rms_deviation", "migration_intensity_per_mm",
                   "packing_state", "inner_filaments", "flags", "path"]

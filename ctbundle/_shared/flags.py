@@ -49,6 +49,18 @@ FLAGS = {
     "poor_eq2_fit": "Omega_B of Eq. (2) has a standard error above 10% of its value",
     "fanout_outlier": "a fan-out's line misses the clamp ring the others reach: left out of alpha_f, its "
                       "spread and L",
+    # error bars over half the tolerance (the 2-sigma interval wider than it; ctbundle.measure._uncertainty)
+    "axis_uncertain": "the twist axis' direction is uncertain by more than half of 0.3 deg: every radius and "
+                      "inclination about it carries that",
+    "radii_uncertain": "R_g, R_min or R_max is uncertain by more than 1% (half the 2% tolerance)",
+    "twist_rate_uncertain": "Omega_B is uncertain by more than 1% (half the 2% tolerance)",
+    "bundle_length_uncertain": "L_B is uncertain by more than 2.5% (half the 5% tolerance)",
+    "alpha_uncertain": "alpha_f or a fan-out's alpha is uncertain by more than 0.5 deg (half the 1 deg tolerance): "
+                       "the warnings name the fan-outs",
+    "phi_uncertain": "a filament's phi is uncertain by more than 0.5 deg (half the 1 deg tolerance): the warnings "
+                     "name the filaments",
+    "migration_uncertain": "a filament's Ybar or D is uncertain by more than 0.01 (half the 0.02 tolerance): the "
+                           "warnings name the filaments",
     # radiograms
     "noisy_edges": "the noise puts the silhouette's edges well below the filaments' peak",
     "cut_by_image_edge": "some rows of the silhouette run off the image's side and are not used",

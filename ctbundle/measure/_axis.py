@@ -16,6 +16,9 @@ import pandas as pd
 from ._region import BundleRegion, bundle_region
 
 AXIS_ROUNDS = 3
+# the axis' uncertainty from a jackknife over this many blocks of consecutive slices (neighbouring slices' errors
+# are correlated: the packing and migration change over a diameter or more, not from slice to slice)
+AXIS_BLOCKS = 8
 
 
 def _unit(v) -> np.ndarray:
@@ -116,7 +119,14 @@ def refine_axis(pos_mm, fids, slices, keep, point, direction) -> tuple[np.ndarra
         # the offset across the expected radial direction: r sin(psi - psi_model)
         return (rel @ e2) * np.cos(ang) - (rel @ e1) * np.sin(ang)
 
-    fit = least_squares(residuals, start)
+    # each phase moves only its own filament's rows: a sparse Jacobian (7 evaluations per step for 16 filaments
+    # where a dense one takes 22; the same fit)
+    from scipy.sparse import csr_matrix
+
+    rows = np.arange(len(p))
+    sparsity = csr_matrix((np.ones(len(p)), (rows, 5 + inverse)), shape=(len(p), 5 + len(labels))).tolil()
+    sparsity[:, :5] = 1
+    fit = least_squares(residuals, start, jac_sparsity=sparsity)
     c, a, _, _ = frame(fit.x)
     return c, a
 
@@ -132,13 +142,14 @@ def radial_offsets(pos_mm, point, direction) -> tuple[np.ndarray, np.ndarray, np
 
 
 def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float,
-                    per_slice_contacts: pd.Series) -> tuple[np.ndarray, np.ndarray, BundleRegion | None]:
+                    per_slice_contacts: pd.Series) -> tuple[np.ndarray, np.ndarray, BundleRegion | None, list]:
     """The twist axis and the bundle region, refined together.
 
     ``tr``: the tracks (``filament, z``; rows aligned with ``pos_mm``, the centres in mm). Starts
     from the line through the middle half of the tracked slices; each round measures the region
     about the axis (:func:`ctbundle.measure._region.bundle_region`) and refits the axis on it. Returns
-    ``point`` (mm), ``direction`` (unit, dz > 0) and the :class:`BundleRegion` (None without one).
+    ``point`` (mm), ``direction`` (unit, dz > 0), the :class:`BundleRegion` (None without one) and the
+    axis' jackknife replicates (:func:`axis_replicates`).
     """
     slices = tr.z.to_numpy().astype(int)
     fids = tr.filament.to_numpy()
@@ -160,9 +171,50 @@ def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float,
             point, direction = refine_axis(pos_mm, fids, slices, keep, point, direction)
     if region is None:  # a hyperboloid (or no bundle found): the mean centres at common s
         s, _, _ = radial_offsets(pos_mm, point, direction)
-        lo, hi = np.percentile(s, [10, 90])
-        point, direction = fit_axis_s(pos_mm, fids, point, direction, (lo, hi))
+        s_range = tuple(np.percentile(s, [10, 90]))
+        final = point, direction
+        point, direction = fit_axis_s(pos_mm, fids, point, direction, s_range)
+
+        def refit(rows):
+            return fit_axis_s(pos_mm[rows], fids[rows], *final, s_range)
+        replicate_slices = z_all
+    else:
+        final = point, direction
+
+        def refit(rows):
+            p, u = fit_axis(pos_mm[rows], slices[rows], keep)
+            return refine_axis(pos_mm[rows], fids[rows], slices[rows], keep, p, u)
+        replicate_slices = keep
+    replicates = axis_replicates(refit, slices, replicate_slices)
     if region is not None:
         frame["s_mm"], frame["r_mm"], perp = radial_offsets(pos_mm, point, direction)
         region, _ = bundle_region(frame, perp, d, per_slice_contacts)
-    return point, direction, region
+    return point, direction, region, replicates
+
+
+def axis_replicates(refit, slices: np.ndarray, fitted: np.ndarray, blocks: int = AXIS_BLOCKS) -> list:
+    """The axis refitted with each of ``blocks`` runs of consecutive slices of the ``fitted`` ones left out in
+    turn (a delete-a-block jackknife): ``[(point, direction), ...]``, from ``refit(rows)`` (a boolean mask of the
+    rows of ``slices`` to fit on). Fewer than three blocks' worth of slices give none."""
+    fitted = np.unique(fitted)
+    if len(fitted) < 3 * blocks:
+        return []
+    out = []
+    for part in np.array_split(fitted, blocks):
+        rows = ~np.isin(slices, part)
+        try:
+            point, direction = refit(rows)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        out.append((np.asarray(point, float), np.asarray(direction, float)))
+    return out
+
+
+def replicate_spread(values: np.ndarray) -> np.ndarray:
+    """The jackknife standard error of an estimate from its delete-a-block replicates (axis 0):
+    sqrt((B - 1) / B * sum (v_b - mean v)^2); NaN with fewer than three."""
+    values = np.asarray(values, float)
+    b = len(values)
+    if b < 3:
+        return np.full(values.shape[1:], np.nan)
+    return np.sqrt((b - 1) / b * np.nansum((values - np.nanmean(values, axis=0)) ** 2, axis=0))

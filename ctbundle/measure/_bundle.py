@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from .. import model
-from .._shared.describe import fmt
+from .._shared.describe import fmt, pm
 from .._shared.findings import issue
 from ._axis import axis_and_region, radial_offsets
 from ._contacts import contacts_per_slice, touching_pairs
@@ -24,6 +24,7 @@ from ._inclination import (EQ2_RELATIVE_SE, ellipse_estimates, handedness, incli
 from ._migration import migration_statistics
 from ._radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
 from ._region import BundleRegion, region_labels
+from ._uncertainty import TOLERANCES, combine, error_terms
 
 __all__ = ["BundleMeasurement", "measure_bundle"]
 
@@ -43,6 +44,11 @@ class BundleMeasurement:
         in the volume's frame x = column, y = row, z = slice; a volume stored mirrored, or with its slices in
         reverse order, shows the other hand), None where the filaments disagree.
     predicted_twist_rate_rad_per_mm : (theta - theta_c) / L_B when theta and theta_c are given.
+    errors : the error bars of the bundle's numbers (one standard deviation, in each number's unit, calibrated on
+        phantoms: :mod:`~ctbundle.measure._uncertainty`), keyed by :data:`SCALAR_ERRORS`; the filaments' in
+        ``filaments`` (``r_err_mm``, ``phi_err_deg``, ``alpha_<end>_err_deg``, ``alpha_err_deg``,
+        ``mean_position_err``, ``rms_deviation_err``); ``error_terms`` what each is made of (a table per quantity,
+        one column per term of :data:`~ctbundle.measure._uncertainty.TERMS`).
     alpha_f_deg, alpha_f_spread_deg : mean and standard deviation of the fan-outs' inclinations (each the
         mean local inclination over its region in view), outliers left out; ``alpha_f_count`` how many
         fan-outs that is, ``alpha_f_missing`` how many had none, by reason, ``fanout_outliers`` the ones
@@ -84,6 +90,13 @@ class BundleMeasurement:
     alpha_f_missing: dict = field(default_factory=dict)
     fanout_outliers: tuple[dict, ...] = ()
     handedness: str | None = None
+    errors: dict = field(default_factory=dict)
+    error_terms: dict = field(default_factory=dict, repr=False)
+
+    def error(self, name: str) -> float:
+        """The error bar (one standard deviation, the number's unit) of one of the bundle's numbers,
+        :data:`SCALAR_ERRORS` (``"tilt_deg"``, ``"R_g_mm"``, ...); NaN where it has none."""
+        return float(self.errors.get(name, np.nan))
 
     def summary(self) -> dict:
         """The JSON summary: the keys of ``summary.json``."""
@@ -92,12 +105,16 @@ class BundleMeasurement:
 
         fil = []
         for r in self.filaments.itertuples():
-            fil.append({"filament": int(r.filament), "r_mm": num(r.r_mm), "phi_deg": num(r.phi_deg),
+            fil.append({"filament": int(r.filament), "r_mm": num(r.r_mm), "r_err_mm": num(r.r_err_mm),
+                        "phi_deg": num(r.phi_deg), "phi_err_deg": num(r.phi_err_deg),
                         "phi_ellipse_deg": num(r.phi_ellipse_deg), "alpha_deg": num(r.alpha_deg),
-                        "alpha_low_deg": num(r.alpha_low_deg), "alpha_high_deg": num(r.alpha_high_deg),
+                        "alpha_err_deg": num(r.alpha_err_deg),
+                        "alpha_low_deg": num(r.alpha_low_deg), "alpha_low_err_deg": num(r.alpha_low_err_deg),
+                        "alpha_high_deg": num(r.alpha_high_deg), "alpha_high_err_deg": num(r.alpha_high_err_deg),
                         "alpha_low_reason": r.alpha_low_reason or None,
                         "alpha_high_reason": r.alpha_high_reason or None,
-                        "migration": {"mean_position": num(r.mean_position), "rms_deviation": num(r.rms_deviation),
+                        "migration": {"mean_position": num(r.mean_position), "mean_position_err": num(r.mean_position_err),
+                                      "rms_deviation": num(r.rms_deviation), "rms_deviation_err": num(r.rms_deviation_err),
                                       "intensity_per_mm": num(r.intensity_per_mm),
                                       "frequency_per_mm": num(r.frequency_per_mm)}})
         return {
@@ -105,15 +122,21 @@ class BundleMeasurement:
             "voxel_size_mm": [float(v) for v in self.voxel_size_mm],
             "diameter_mm": float(self.diameter_mm),
             "axis": {"point_vox": [float(v) for v in self.axis_point_vox],
-                     "direction": [float(v) for v in self.axis_direction], "tilt_deg": float(self.tilt_deg)},
-            "bundle": None if self.region is None else self.region.summary(),
-            "central": {"z": int(self.central_z), "R_g_mm": num(self.R_g_mm), "R_min_mm": num(self.R_min_mm),
-                        "R_max_mm": num(self.R_max_mm)},
+                     "point_err_mm": num(self.error("axis_point_mm")),
+                     "direction": [float(v) for v in self.axis_direction], "tilt_deg": float(self.tilt_deg),
+                     "tilt_err_deg": num(self.error("tilt_deg"))},
+            "bundle": None if self.region is None else {**self.region.summary(),
+                                                        "length_err_mm": num(self.error("L_B_mm"))},
+            "central": {"z": int(self.central_z), "R_g_mm": num(self.R_g_mm), "R_g_err_mm": num(self.error("R_g_mm")),
+                        "R_min_mm": num(self.R_min_mm), "R_min_err_mm": num(self.error("R_min_mm")),
+                        "R_max_mm": num(self.R_max_mm), "R_max_err_mm": num(self.error("R_max_mm"))},
             "twist_rate_rad_per_mm": num(self.twist_rate_rad_per_mm),
+            "twist_rate_err_rad_per_mm": num(self.error("twist_rate_rad_per_mm")),
             "twist_rate_se_rad_per_mm": num(self.twist_rate_se_rad_per_mm),
             "twist_handedness": self.handedness,
             "predicted_twist_rate_rad_per_mm": num(self.predicted_twist_rate_rad_per_mm),
-            "alpha_f_deg": num(self.alpha_f_deg), "alpha_f_spread_deg": num(self.alpha_f_spread_deg),
+            "alpha_f_deg": num(self.alpha_f_deg), "alpha_f_err_deg": num(self.error("alpha_f_deg")),
+            "alpha_f_spread_deg": num(self.alpha_f_spread_deg),
             "alpha_f_count": int(self.alpha_f_count), "fanouts": 2 * int(self.n_filaments),
             "alpha_f_missing": dict(self.alpha_f_missing),
             "fanout_outliers": [dict(o) for o in self.fanout_outliers],
@@ -126,7 +149,7 @@ class BundleMeasurement:
     def describe(self) -> list[tuple[str, str]]:
         """The measurement as (label, text) lines: axis, bundle region, central radii, Eq. (2), fan-outs,
         migration and contacts; the command line prints them."""
-        lines = [("twist axis", f"tilt {self.tilt_deg:.2f} deg, through (z, y, x) = "
+        lines = [("twist axis", f"tilt {pm(self.tilt_deg, self.error('tilt_deg'), ' deg', '.2f')}, through (z, y, x) = "
                                 f"({', '.join(f'{v:.1f}' for v in self.axis_point_vox)}) vox; "
                                 + (f"{self.handedness}-handed twist" if self.handedness else
                                    "handedness undecided (the filaments disagree)"))]
@@ -135,19 +158,22 @@ class BundleMeasurement:
         else:
             cut = self.region.cut_by_field_of_view
             lines.append(("bundle", f"slices {self.region.z_start}-{self.region.z_end}, "
-                                    f"L_B {'>=' if cut else '='} {self.region.length_mm:.2f} mm"
+                                    f"L_B {'>=' if cut else '='} "
+                                    f"{pm(self.region.length_mm, self.error('L_B_mm'), ' mm', '.2f')}"
                                     + (" (the bundle is cut by the field of view)" if cut else "")))
-        lines.append(("central", f"slice {self.central_z}: R_g = {self.R_g_mm:.3f} mm, R_min = {self.R_min_mm:.3f} mm, "
-                                 f"R_max = {self.R_max_mm:.3f} mm"))
+        lines.append(("central", f"slice {self.central_z}: "
+                                 + ", ".join(f"{k[:-3]} = {pm(getattr(self, k), self.error(k), ' mm')}"
+                                             for k in ("R_g_mm", "R_min_mm", "R_max_mm"))))
         if self.twist_rate_rad_per_mm is not None:
-            # the fit's standard error is the filaments' scatter about one twist rate, not the measurement's
-            # uncertainty (the tangents and the axis add more): said so, not written as an error bar
-            line = (f"Omega_B = {self.twist_rate_rad_per_mm:.4f} rad/mm (fit standard error "
-                    f"{self.twist_rate_se_rad_per_mm:.4f}, the filaments' scatter about Eq. (2) alone)")
+            # the error bar is the calibrated one; the fit's standard error (the filaments' scatter about one twist
+            # rate) is one of its terms, said beside it
+            line = (f"Omega_B = {pm(self.twist_rate_rad_per_mm, self.error('twist_rate_rad_per_mm'), ' rad/mm', '.4f')}"
+                    f" (the fit's standard error alone {self.twist_rate_se_rad_per_mm:.4f}: the filaments' scatter "
+                    f"about Eq. (2))")
             if self.predicted_twist_rate_rad_per_mm is not None:
                 line += f" (predicted (theta - theta_c)/L_B = {self.predicted_twist_rate_rad_per_mm:.4f})"
             lines.append(("Eq. (2)", line))
-        lines.append(("fan-outs", f"alpha_f = {fmt(self.alpha_f_deg, '.2f', ' deg')} "
+        lines.append(("fan-outs", f"alpha_f = {pm(self.alpha_f_deg, self.error('alpha_f_deg'), ' deg', '.2f')} "
                                   f"(spread {fmt(self.alpha_f_spread_deg, '.2f', ' deg')}) over "
                                   f"{self.alpha_f_count} of {2 * self.n_filaments} fan-outs"
                                   + (f", L = {self.length_mm:.2f} mm" if self.length_mm is not None else "")))
@@ -171,7 +197,7 @@ class BundleMeasurement:
 def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, cross_sections=None,
                    theta_deg: float | None = None, theta_c_deg: float | None = None,
                    clamp_radius_mm: float | None = None, contact_tolerance: float = 0.05,
-                   quality: pd.DataFrame | None = None) -> BundleMeasurement:
+                   quality: pd.DataFrame | None = None, uncertain_identities=()) -> BundleMeasurement:
     """Measure twist axis, bundle region, radii, inclinations, Eq. (2), fan-outs, migration and contacts.
 
     Parameters
@@ -194,6 +220,9 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     quality : DataFrame, optional
         The tracking's ``quality`` table (``filament, end_low, end_high``): why each track ends, for the
         reason a fan-out has no inclination (``cut_by_image_edge``, ``fanout_out_of_view``).
+    uncertain_identities : sequence of (filament, filament, z_first, z_last), optional
+        The runs of slices where the tracking's identities are uncertain (the tracking's
+        ``uncertain_identities``): the numbers measured over them carry it in their error bars.
 
     Returns
     -------
@@ -225,7 +254,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     per_slice_contacts = contacts_per_slice(contacts, z_all)
 
     # -- axis and bundle region, refined together; then every position from the central cross-section
-    point, direction, region = axis_and_region(tr, pos, d, per_slice_contacts)
+    point, direction, region, replicates = axis_and_region(tr, pos, d, per_slice_contacts)
     tangents = path_tangents(tr, spacing, d, direction)
     tr["s_mm"], tr["r_mm"], _ = radial_offsets(pos, point, direction)
     point, region, central_z, moved_note = _centred(tr, point, direction, region, d, dz, z_all)
@@ -247,11 +276,21 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     fil, outliers, length_mm = _fanouts(fil, lines, point, direction, region, clamp_radius_mm, theta_deg)
     alpha_f, alpha_spread, alpha_count = alpha_statistics(fil, {(o[0], o[1]) for o in outliers})
 
+    doubtful = _doubtful_rows(tr, uncertain_identities)
+    touching_only = region is None and bool((per_slice_contacts > 0).any())
+    terms = error_terms(tr, tangents, pos, point, direction, replicates, region, fil, d, spacing, omega, omega_se,
+                        lines, doubtful, touching_only)
+    errors = combine(terms)
+    fil = _with_errors(fil, errors)
     hand = handedness(tr, pos, point, direction, d)
     found, flags = _findings(omega, omega_se, region, per_slice_contacts, d, len(at_c), len(ids), central_z)
     _gap_and_outlier_findings(found, flags, moved_note, _unmeasured_share(z_all, region), fil, outliers)
-    issue(found)
     radii = central_radii(at_c)
+    values = {"tilt_deg": tilt_deg, "R_g_mm": radii.R_g_mm, "R_min_mm": radii.R_min_mm, "R_max_mm": radii.R_max_mm,
+              "twist_rate_rad_per_mm": omega, "L_B_mm": None if region is None else region.length_mm,
+              "alpha_f_deg": alpha_f}
+    _uncertain_findings(found, flags, errors, values, fil)
+    issue(found)
     return BundleMeasurement(
         n_filaments=len(ids), voxel_size_mm=spacing, diameter_mm=d,
         axis_point_vox=(float(point[0] / dz), float(point[1] / dy), float(point[2] / dx)),
@@ -263,7 +302,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
         profiles=profiles, contacts=contacts, warnings=tuple(found), flags=tuple(flags), alpha_f_count=alpha_count,
         alpha_f_missing=missing_alphas(fil), handedness=hand,
         fanout_outliers=tuple({"filament": f, "end": e, "alpha_deg": a, "others_median_deg": m,
-                               "radius_at_clamp_mm": r_k, "clamp_ring_mm": ring} for f, e, a, m, r_k, ring in outliers))
+                               "radius_at_clamp_mm": r_k, "clamp_ring_mm": ring} for f, e, a, m, r_k, ring in outliers),
+        errors={key: _scalar(errors[key]) for key in SCALAR_ERRORS}, error_terms=terms)
 
 
 def _centred(tr: pd.DataFrame, point, direction, region, d: float, dz: float, z_all):
@@ -346,6 +386,87 @@ def _gap_and_outlier_findings(found: list, flags: list, moved_note, gap: float, 
                      f"passes {r_k:.1f} mm from the axis at the clamp plane, where the others reach the ring at "
                      f"{ring:.1f} mm (more than the {OUTLIER_MARGIN_MM:g} mm, plus {OUTLIER_SLACK:g} of the "
                      f"distance to that plane, allowed): left out of alpha_f, its spread and L")
+
+
+# the bundle's numbers that carry an error bar (BundleMeasurement.errors), named as the quantities of TOLERANCES
+SCALAR_ERRORS = ("tilt_deg", "axis_point_mm", "R_g_mm", "R_min_mm", "R_max_mm", "twist_rate_rad_per_mm", "L_B_mm",
+                 "alpha_f_deg")
+# the filaments table's error columns and the quantity each is the error of
+FILAMENT_ERRORS = {"r_err_mm": "r_mm", "phi_err_deg": "phi_deg", "mean_position_err": "mean_position",
+                   "rms_deviation_err": "rms_deviation"}
+
+
+def _doubtful_rows(tr: pd.DataFrame, uncertain_identities) -> np.ndarray:
+    """Which rows of ``tr`` lie in a run of slices where their filament's identity is uncertain."""
+    doubtful = np.zeros(len(tr), bool)
+    fid, z = tr.filament.to_numpy(), tr.z.to_numpy()
+    for a, b, z0, z1 in uncertain_identities:
+        doubtful |= np.isin(fid, (a, b)) & (z >= z0) & (z <= z1)
+    return doubtful
+
+
+def _scalar(series) -> float:
+    value = float(series.iloc[0]) if len(series) else math.nan
+    return value if np.isfinite(value) else math.nan
+
+
+def _with_errors(fil: pd.DataFrame, errors: dict) -> pd.DataFrame:
+    """The filaments table with each value's error bar: ``r_err_mm``, ``phi_err_deg``, ``alpha_low_err_deg``,
+    ``alpha_high_err_deg``, ``alpha_err_deg`` (of the mean of the ends that are not outliers),
+    ``mean_position_err``, ``rms_deviation_err``."""
+    fil = fil.copy()
+    ids = fil.filament.to_numpy()
+    for column, quantity in FILAMENT_ERRORS.items():
+        fil[column] = errors[quantity].reindex(ids).to_numpy(float)
+    alpha = errors["alpha_end_deg"]
+    for end in ("low", "high"):
+        fil[f"alpha_{end}_err_deg"] = [float(alpha.get((int(f), end), np.nan)) for f in ids]
+    kept = fil[["alpha_low_err_deg", "alpha_high_err_deg"]].where(
+        ~fil[["alpha_low_outlier", "alpha_high_outlier"]].to_numpy())
+    count = kept.notna().sum(axis=1)
+    fil["alpha_err_deg"] = np.where(count > 0, np.sqrt((kept**2).sum(axis=1)) / count.clip(lower=1), np.nan)
+    return fil
+
+
+# the flags of error bars over half their tolerance (_uncertain_findings)
+UNCERTAINTY_FLAGS = ("axis_uncertain", "radii_uncertain", "twist_rate_uncertain", "bundle_length_uncertain",
+                     "alpha_uncertain", "phi_uncertain", "migration_uncertain")
+
+
+def _uncertain_findings(found: list, flags: list, errors: dict, values: dict, fil: pd.DataFrame) -> None:
+    """The numbers whose 2-sigma interval is wider than their tolerance (their error above half of it), flagged and
+    named: ``axis_uncertain`` (the tilt), ``radii_uncertain`` (R_g, R_min, R_max), ``twist_rate_uncertain``,
+    ``bundle_length_uncertain``, ``alpha_uncertain`` (alpha_f and each fan-out), ``phi_uncertain`` and
+    ``migration_uncertain`` (each filament's). ``values``: the bundle's numbers, keyed as ``errors``."""
+    def too_wide(quantity, err, value):
+        tol, relative = TOLERANCES[quantity]
+        limit = tol * abs(value) if relative else tol
+        return bool(np.isfinite(err) and np.isfinite(limit) and 2.0 * err > limit)
+
+    def say(flag, text):
+        if flag not in flags:
+            flags.append(flag)
+        found.append(text + " (one standard deviation; over half ctbundle's tolerance, see the README)")
+
+    names = {"tilt_deg": ("axis_uncertain", "the twist axis' tilt", "deg"),
+             "R_g_mm": ("radii_uncertain", "R_g", "mm"), "R_min_mm": ("radii_uncertain", "R_min", "mm"),
+             "R_max_mm": ("radii_uncertain", "R_max", "mm"),
+             "twist_rate_rad_per_mm": ("twist_rate_uncertain", "Omega_B", "rad/mm"),
+             "L_B_mm": ("bundle_length_uncertain", "L_B", "mm"), "alpha_f_deg": ("alpha_uncertain", "alpha_f", "deg")}
+    for quantity, (flag, label, unit) in names.items():
+        err, value = _scalar(errors[quantity]), values.get(quantity)
+        if value is not None and too_wide(quantity, err, value):
+            say(flag, f"{label} = {value:.4g} {unit} is uncertain by {err:.2g} {unit}")
+    per_filament = (("phi_deg", "phi_err_deg", "phi_uncertain", "phi", "deg"),
+                    ("alpha_end_deg", "alpha_low_err_deg", "alpha_uncertain", "alpha at the low end", "deg"),
+                    ("alpha_end_deg", "alpha_high_err_deg", "alpha_uncertain", "alpha at the high end", "deg"),
+                    ("mean_position", "mean_position_err", "migration_uncertain", "Ybar", ""),
+                    ("rms_deviation", "rms_deviation_err", "migration_uncertain", "D", ""))
+    for quantity, column, flag, label, unit in per_filament:
+        wide = [(int(f), e) for f, e in zip(fil.filament, fil[column]) if too_wide(quantity, e, 0.0)]
+        if wide:
+            each = ", ".join(f"{f} (+- {e:.2g}{' ' + unit if unit else ''})" for f, e in wide)
+            say(flag, f"{label} of filament{'s' if len(wide) > 1 else ''} {each} is uncertain")
 
 
 # the share of the bundle region's slices that may be unmeasured before the migration statistics are flagged: a

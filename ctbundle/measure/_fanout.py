@@ -218,7 +218,7 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
     inside = profiles[profiles.region == "bundle"]
     r_core = float(inside.R_max_mm.median()) if len(inside) else 0.0
     for end, beyond in (("low", s < region.s_start_mm), ("high", s > region.s_end_mm)):
-        sel = beyond & (r >= r_core + d)
+        sel = _without_partial_end(beyond & (r >= r_core + d), ft, end)
         if sel.sum() < MIN_FANOUT_ROWS:
             out[f"alpha_{end}_reason"] = _missing_reason(int(sel.sum()), (track_ends or {}).get(end))
             continue
@@ -229,6 +229,35 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
             low, high = _clamp_positions(pos[sel], u, point, direction, clamp_radius_mm)
             out[f"s_clamp_{end}_mm"] = low if end == "low" else high
     return out, lines
+
+
+# a section at a track's far end smaller than this share of its fan-out's median area is cut (the volume's first or
+# last slices, dimmed by the reconstruction and the blur beyond them, or the image's side): its centroid is pulled
+# towards the part in view, and the path's tangent with it
+PARTIAL_AREA = 0.85
+
+
+def _without_partial_end(sel: np.ndarray, ft, end: str) -> np.ndarray:
+    """The fan-out's rows ``sel`` less the run of partial sections at the track's far end (area below
+    ``PARTIAL_AREA`` of the region's median, at most half its rows): measured on tube phantoms (2026-12-21), the
+    first slices of a volume dimmed the sections to 55-85% of their area and tilted the fitted tangents there by
+    up to 30 deg, which took a fan-out's mean inclination 1.4-2.0 deg off. Rows without an area (tracks from
+    elsewhere) are kept."""
+    if "area" not in ft or sel.sum() < 2 * MIN_FANOUT_ROWS:
+        return sel
+    rows = np.flatnonzero(sel)  # in order of z: the far end is the first rows at the low end, the last at the high
+    area = ft.area.to_numpy(float)[rows]
+    if not np.isfinite(area).any():
+        return sel
+    small = area < PARTIAL_AREA * np.nanmedian(area)
+    order = small if end == "low" else small[::-1]
+    run = int(np.argmin(order)) if not order.all() else len(order)
+    run = min(run, len(rows) // 2)
+    if run == 0:
+        return sel
+    out = sel.copy()
+    out[rows[:run] if end == "low" else rows[len(rows) - run:]] = False
+    return out
 
 
 def _inclinations(pos, tangents, s, direction) -> tuple[dict, np.ndarray]:

@@ -31,25 +31,37 @@ def migration_statistics(tr, d, dz, s_range=None) -> pd.DataFrame:
     inb = tr[tr.region == "bundle"]
     if not len(inb):
         return pd.DataFrame(columns=cols)
-    if s_range is None:
-        part = inb.assign(weight=1.0)
-    else:
-        weight = region_weights(tr.s_mm.to_numpy(), *s_range, dz)
-        part = tr.assign(weight=weight)[weight > 0]
-    per = part.groupby("z").agg(rmax=("r_mm", "max"), weight=("weight", "mean"))
-    R_B = float(np.average(per.rmax, weights=per.weight))
+    positions, R_B = mean_positions(tr, dz, s_range)
     rows = []
     in_bundle = {fid: g for fid, g in inb.groupby("filament")}
-    for fid, g in part.groupby("filament"):
-        Y, w = (g.r_mm.to_numpy() / R_B) ** 2, g.weight.to_numpy()
-        ybar = float(np.average(Y, weights=w))
-        D = float(np.sqrt(np.average((Y - ybar) ** 2, weights=w)))
+    for fid, ybar, D in positions.itertuples():
         b = in_bundle.get(fid, inb.iloc[0:0]).sort_values("s_mm")
         intensity = _intensity((b.r_mm.to_numpy() / R_B) ** 2, b.s_mm.to_numpy(), b.z.to_numpy(), d, dz)
         freq = intensity / (2 * math.sqrt(3) * D) if D > 0 else np.nan
         rows.append({"filament": int(fid), "mean_position": ybar, "rms_deviation": D,
                      "intensity_per_mm": intensity, "frequency_per_mm": freq})
     return pd.DataFrame(rows, columns=cols)
+
+
+def mean_positions(tr, dz, s_range=None) -> tuple[pd.DataFrame, float]:
+    """Each filament's Ybar and D over the bundle (``tr.region == "bundle"``, or with ``s_range`` each row
+    weighted by its slice's share of it): a table indexed by filament (``mean_position, rms_deviation``) and
+    R_B. The bundle must hold rows."""
+    if s_range is None:
+        part = tr[tr.region == "bundle"].assign(weight=1.0)
+    else:
+        weight = region_weights(tr.s_mm.to_numpy(), *s_range, dz)
+        part = tr.assign(weight=weight)[weight > 0]
+    per = part.groupby("z").agg(rmax=("r_mm", "max"), weight=("weight", "mean"))
+    R_B = float(np.average(per.rmax, weights=per.weight))
+    Y, w = (part.r_mm.to_numpy() / R_B) ** 2, part.weight.to_numpy()
+    fid = part.filament.to_numpy()
+    frame = pd.DataFrame({"filament": fid, "wY": w * Y, "w": w})
+    sums = frame.groupby("filament").sum()
+    ybar = sums.wY / sums.w
+    frame["wdd"] = w * (Y - ybar.reindex(fid).to_numpy()) ** 2
+    D = np.sqrt(frame.groupby("filament").wdd.sum() / sums.w)
+    return pd.DataFrame({"mean_position": ybar.astype(float), "rms_deviation": D.astype(float)}), R_B
 
 
 def region_weights(s_mm, s_start_mm: float, s_end_mm: float, dz: float) -> np.ndarray:

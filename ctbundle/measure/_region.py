@@ -26,6 +26,8 @@ class BundleRegion:
     length_mm : L_B, between its ends along the twist axis.
     s_start_mm, s_end_mm : its ends along the axis (mm; from the central cross-section once measured).
     cut_by_field_of_view : the region reaches the end of the tracked slices, so L_B is a lower bound.
+    s_start_se_mm, s_end_se_mm : the standard error of each end from the scatter of the exits it is the mean of
+        (NaN where an end has fewer than two exits, or none: the region's own end, cut by the field of view).
     """
 
     z_start: int
@@ -34,6 +36,14 @@ class BundleRegion:
     s_start_mm: float
     s_end_mm: float
     cut_by_field_of_view: bool = False
+    s_start_se_mm: float = math.nan
+    s_end_se_mm: float = math.nan
+
+    @property
+    def length_se_mm(self) -> float:
+        """L_B's standard error from its ends' (an end without one counts as 0; NaN where neither has one)."""
+        ends = [v for v in (self.s_start_se_mm, self.s_end_se_mm) if np.isfinite(v)]
+        return float(math.sqrt(sum(v * v for v in ends))) if ends else math.nan
 
     def summary(self) -> dict:
         """The ``"bundle"`` entry of ``summary.json`` (the cut is reported as the flag
@@ -77,7 +87,7 @@ def bundle_region(tr, perp, d, per_slice_contacts) -> tuple[BundleRegion | None,
     while hi < len(zs) - 1 and ok[hi + 1]:
         hi += 1
     s = per.s.to_numpy()
-    s_start, s_end, cut = exits(tr, perp, s[lo], s[hi], d)
+    s_start, s_end, cut, (se_start, se_end) = exits(tr, perp, s[lo], s[hi], d)
     cut = cut or lo == 0 or hi == len(zs) - 1
     if s_end - s_start < 2 * d:
         return None, zs[middle]
@@ -85,11 +95,12 @@ def bundle_region(tr, perp, d, per_slice_contacts) -> tuple[BundleRegion | None,
     # the region's slices, trimmed by a diameter at each end where exits are staggered
     trim = keep[(s[lo:hi + 1] >= s_start + d) & (s[lo:hi + 1] <= s_end - d)]
     region = BundleRegion(z_start=int(zs[lo]), z_end=int(zs[hi]), length_mm=float(s_end - s_start),
-                          s_start_mm=float(s_start), s_end_mm=float(s_end), cut_by_field_of_view=bool(cut))
+                          s_start_mm=float(s_start), s_end_mm=float(s_end), cut_by_field_of_view=bool(cut),
+                          s_start_se_mm=se_start, s_end_se_mm=se_end)
     return region, (trim if len(trim) >= 3 else keep)
 
 
-def exits(tr, perp, s_lo, s_hi, d) -> tuple[float, float, bool]:
+def exits(tr, perp, s_lo, s_hi, d) -> tuple[float, float, bool, tuple[float, float]]:
     """Bundle ends: at each end, the earliest exit of a filament from the helix.
 
     A filament's exit is where the straight line fitted to its fan-out (least squares in 3D through
@@ -100,7 +111,8 @@ def exits(tr, perp, s_lo, s_hi, d) -> tuple[float, float, bool]:
     changes it along the bundle) its mean between one and two diameters inside the exit found
     (beyond the bend of the junction), twice more. Where a line never comes that close (a tangent
     fan-out, with noise), its closest approach. Without fan-outs at an end, the region's own end
-    there (and ``cut``).
+    there (and ``cut``). The last item: each end's standard error, the scatter of the exits it averages
+    (the earliest quarter, at least two for the scatter) over the square root of their number.
     """
     found = {"low": [], "high": []}
     quarter = 0.25 * (s_hi - s_lo)
@@ -138,10 +150,12 @@ def exits(tr, perp, s_lo, s_hi, d) -> tuple[float, float, bool]:
     # earliest quarter of the exits (at least one) at each end
     def earliest(values, sign):
         values = np.sort(sign * np.asarray(values))
-        return float(sign * values[:max(1, len(values) // 4)].mean())
+        k = max(1, len(values) // 4)
+        se = float(values[:max(2, k)].std(ddof=1) / math.sqrt(k)) if len(values) >= 2 else math.nan
+        return float(sign * values[:k].mean()), se
 
-    s_start = earliest(found["low"], -1.0) if found["low"] else s_lo
-    s_end = earliest(found["high"], 1.0) if found["high"] else s_hi
-    return float(s_start), float(s_end), not (found["low"] and found["high"])
+    s_start, se_start = earliest(found["low"], -1.0) if found["low"] else (s_lo, math.nan)
+    s_end, se_end = earliest(found["high"], 1.0) if found["high"] else (s_hi, math.nan)
+    return float(s_start), float(s_end), not (found["low"] and found["high"]), (se_start, se_end)
 
 

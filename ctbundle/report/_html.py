@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from . import _figures as figures
-from .._shared.describe import fmt
+from .._shared.describe import fmt, pm
 from .._shared.flags import explain
 
 __all__ = ["SavedResults", "load_results", "render_results", "write_report"]
@@ -260,7 +260,8 @@ def _parameter_rows(parameters: dict, s: dict) -> list[tuple[str, str]]:
 
 def _alpha_text(s: dict) -> str:
     """alpha_f with its spread, over how many fan-outs, why the others have none, the outliers left out."""
-    text = f"{_q(s.get('alpha_f_deg'), 'deg', '.2f')} (spread {_q(s.get('alpha_f_spread_deg'), 'deg', '.2f')})"
+    text = f"{pm(s.get('alpha_f_deg'), s.get('alpha_f_err_deg'), ' deg', '.2f')} " \
+           f"(spread {_q(s.get('alpha_f_spread_deg'), 'deg', '.2f')})"
     if "alpha_f_count" in s:  # (results written before 2026-12-17 do not count them)
         text += f" over {s['alpha_f_count']} of {s.get('fanouts', 2 * s['n_filaments'])} fan-outs"
     missing = s.get("alpha_f_missing") or {}
@@ -276,16 +277,17 @@ def _alpha_text(s: dict) -> str:
 def _summary_rows(s: dict) -> list[tuple[str, str]]:
     b = s.get("bundle")
     c = s["central"]
-    rows = [("twist axis tilt", f"{s['axis']['tilt_deg']:.2f} deg"),
+    # every number with its error bar (one standard deviation, calibrated on phantoms), both rounded to it
+    rows = [("twist axis tilt", pm(s["axis"]["tilt_deg"], s["axis"].get("tilt_err_deg"), " deg", ".2f")),
             ("bundle", "none (hyperboloid regime)" if not b else
              f"slices {b['z_start']}-{b['z_end']}, L_B {'>=' if b.get('length_is_lower_bound') else '='} "
-             f"{b['length_mm']:.2f} mm" + (" (the field of view cuts the bundle)" if b.get('length_is_lower_bound')
-                                           else "")),
-            ("central cross-section", f"slice {c['z']}: R_g = {_q(c['R_g_mm'], 'mm')}, "
-                                      f"R_min = {_q(c['R_min_mm'], 'mm')}, R_max = {_q(c['R_max_mm'], 'mm')}"),
+             f"{pm(b['length_mm'], b.get('length_err_mm'), ' mm', '.2f')}"
+             + (" (the field of view cuts the bundle)" if b.get('length_is_lower_bound') else "")),
+            ("central cross-section", f"slice {c['z']}: " + ", ".join(
+                f"{k} = {pm(c[k + '_mm'], c.get(k + '_err_mm'), ' mm')}" for k in ("R_g", "R_min", "R_max"))),
             ("Omega_B (Eq. 2)", "n/a" if s.get("twist_rate_rad_per_mm") is None else
-             f"{s['twist_rate_rad_per_mm']:.4f} rad/mm (fit standard error {s['twist_rate_se_rad_per_mm']:.4f}: the "
-             f"filaments' scatter about Eq. (2) alone, not the measurement's uncertainty)"),
+             f"{pm(s['twist_rate_rad_per_mm'], s.get('twist_rate_err_rad_per_mm'), ' rad/mm', '.4f')} (the fit's "
+             f"standard error alone {s['twist_rate_se_rad_per_mm']:.4f}: the filaments' scatter about Eq. (2))"),
             ("twist handedness", {"right": "right-handed", "left": "left-handed"}.get(
                 s.get("twist_handedness"), "undecided (the filaments disagree)") + " (frame x = column, y = row, "
                 "z = slice)"),
@@ -324,13 +326,16 @@ _FILAMENT_SHOWN = (("filament", "filament", "{:.0f}"), ("r_mm", "r (mm)", "{:.2f
                    ("alpha_low", "alpha low end (deg)", None), ("alpha_high", "alpha high end (deg)", None),
                    ("alpha_predicted_deg", "Eq. (9) (deg)", "{:.1f}"), ("mean_position", "Ybar", "{:.2f}"),
                    ("rms_deviation", "D", "{:.3f}"))
+# the error column beside a shown value (the cell reads "value +- err", rounded to the error bar)
+_ERROR_OF = {"r_mm": "r_err_mm", "phi_deg": "phi_err_deg", "mean_position": "mean_position_err",
+             "rms_deviation": "rms_deviation_err"}
 
 
 def _alpha_cell(row, end: str) -> str:
     value, reason = row.get(f"alpha_{end}_deg"), row.get(f"alpha_{end}_reason")
     if value is None or not np.isfinite(value):
         return f"<span class=\"why\">{html.escape(str(reason or 'n/a').replace('_', ' '))}</span>"
-    cell = f"{value:.1f}"
+    cell = pm(value, row.get(f"alpha_{end}_err_deg"), "", ".1f")
     if bool(row.get(f"alpha_{end}_outlier")):
         cell += " <span class=\"flag\">(outlier, left out)</span>"
     return cell
@@ -349,7 +354,10 @@ def _filament_table(filaments) -> str:
                 cells.append(_alpha_cell(row, key.split("_")[1]))
             elif key in row:
                 v = row[key]
-                cells.append("" if v is None or (isinstance(v, float) and not np.isfinite(v)) else spec.format(v))
+                missing = v is None or (isinstance(v, float) and not np.isfinite(v))
+                err = row.get(_ERROR_OF.get(key, ""))
+                cells.append("" if missing else pm(v, err, "", spec[2:-1]) if err is not None and np.isfinite(err)
+                             else spec.format(v))
         body.append("<tr>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     full = filaments.to_html(index=False, float_format=lambda v: f"{v:.3f}", na_rep="", border=0)
     return (f"<table class=\"filaments\"><tr>{head}</tr>{''.join(body)}</table>"

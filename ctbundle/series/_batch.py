@@ -500,14 +500,18 @@ def _ct_scalars(summary: dict) -> dict:
     fil = pd.DataFrame(summary.get("filaments") or [])
     d = summary.get("diameter_mm")
     flags = summary.get("flags") or []
+    axis = summary.get("axis") or {}
     row.update(regime="bundle" if bundle else ("contact" if "bundle_too_short" in flags else "hyperboloid"),
-               tilt_deg=(summary.get("axis") or {}).get("tilt_deg"), L_B_mm=bundle.get("length_mm"),
-               L_mm=summary.get("length_mm"), R_g_mm=central.get("R_g_mm"), R_min_mm=central.get("R_min_mm"),
-               R_max_mm=central.get("R_max_mm"), diameter_mm=d,
+               tilt_deg=axis.get("tilt_deg"), tilt_err_deg=axis.get("tilt_err_deg"), L_B_mm=bundle.get("length_mm"),
+               L_B_err_mm=bundle.get("length_err_mm"), L_mm=summary.get("length_mm"),
+               **{f"{k}{suffix}": central.get(f"{k}{suffix}") for k in ("R_g", "R_min", "R_max")
+                  for suffix in ("_mm", "_err_mm")}, diameter_mm=d,
                omega_rad_per_mm=summary.get("twist_rate_rad_per_mm"),
+               omega_err_rad_per_mm=summary.get("twist_rate_err_rad_per_mm"),
                omega_se_rad_per_mm=summary.get("twist_rate_se_rad_per_mm"),
                omega_predicted_rad_per_mm=summary.get("predicted_twist_rate_rad_per_mm"),
-               alpha_f_deg=summary.get("alpha_f_deg"), alpha_f_spread_deg=summary.get("alpha_f_spread_deg"),
+               alpha_f_deg=summary.get("alpha_f_deg"), alpha_f_err_deg=summary.get("alpha_f_err_deg"),
+               alpha_f_spread_deg=summary.get("alpha_f_spread_deg"),
                contacts_per_section=(summary.get("contacts") or {}).get("mean_per_section"),
                flags=",".join(flags))
     if row["regime"] != "hyperboloid" and row["R_max_mm"] is not None and d is not None and \

@@ -48,12 +48,16 @@ class TrackingResult:
     worst_slice : the slice with the largest residual, as compared: ``z``, ``yx`` (pixels, (P, 2)),
         ``data`` and ``model`` (occupancies at those pixels) and ``noise`` (occupancy units); None
         when nothing was compared.
-scan_kind : what the volume shows, recognised from the data: ``"whole sample"`` (the filaments'
+    scan_kind : what the volume shows, recognised from the data: ``"whole sample"`` (the filaments'
         ends in view: fan-outs, clamps), ``"cropped"`` (tracks leave through the image's sides),
         ``"region of interest"`` (no slice near the ends shows the filaments apart and the bundle
         turns as one pattern: a scan of its middle), or ``"dense packing"`` (the packing tracker's).
-        mode : ``"bundle"`` (n filaments followed from clamp to clamp) or ``"packing"`` (the fibres of a
+    mode : ``"bundle"`` (n filaments followed from clamp to clamp) or ``"packing"`` (the fibres of a
         dense packing detected and linked, :mod:`ctbundle.track`).
+    uncertain_identities : ``(filament, filament, z_first, z_last)`` of every run of slices where two tracks'
+        identities rest on the motion's prediction (the runs the flag ``identities_uncertain`` names: long
+        parallel sections merged side by side, or centres closer than the fit allows); the measurement's
+        error bars count them (:mod:`ctbundle.measure._uncertainty`).
     """
 
     cross_sections: pd.DataFrame
@@ -69,6 +73,7 @@ scan_kind : what the volume shows, recognised from the data: ``"whole sample"`` 
     slices: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=SLICE_COLUMNS))
     worst_slice: dict | None = None
     mode: str = "bundle"
+    uncertain_identities: tuple[tuple[int, int, int, int], ...] = ()
     scan_kind: str = "whole sample"
 
     def describe(self, source: str = "the volume", n_slices: int | None = None,

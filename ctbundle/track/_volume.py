@@ -533,7 +533,9 @@ def _package(tracker, plan, spacing, shape, n_filaments, start_z, excluded, blan
                           start_slice=start_z, excluded=tuple(excluded), blank=slice_runs(blank), plan=plan,
                           warnings=tuple(found),
                           flags=tuple(flags), slices=slices, worst_slice=tracker.worst_slice,
-                          scan_kind=_scan_kind(tracker, quality, excluded))
+                          scan_kind=_scan_kind(tracker, quality, excluded),
+                          uncertain_identities=tuple((int(a), int(b), int(z0), int(z1))
+                                                     for a, b, z0, z1 in (*runs, *crowded)))
 
 
 def _with_blank(slices, blank, quality, found, flags) -> pd.DataFrame:

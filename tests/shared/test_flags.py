@@ -17,6 +17,8 @@ def _raised() -> set:
         flags |= set(re.findall(r'found\.add\(.*?,\s*"([a-z]+_[a-z_]+)"\)', text, re.S))   # io.py's findings
         flags |= set(re.findall(r'\["([a-z]+_[a-z_]+)"\] if args\.implausible', text))       # cli.py
         flags |= set(re.findall(r'_add_to_summary\([^,]+, [^,]+, "([a-z_]+)"\)', text))     # cli.py
+        for names in re.findall(r'UNCERTAINTY_FLAGS = \(([^)]*)\)', text):                   # measure/_bundle.py
+            flags |= set(re.findall(r'"([a-z_]+)"', names))
     return flags
 
 

@@ -1,0 +1,352 @@
+"""Error bars: one standard deviation beside every number :func:`~ctbundle.measure.measure_bundle` reports.
+
+Each error is ``sqrt(sum_k (c_k f_k)^2)`` over the terms ``f_k`` that limit its number (:data:`TERMS`), every
+term in the number's own unit:
+
+* ``axis``: the twist axis' own uncertainty carried through. The axis is refitted with each of eight runs of
+  consecutive slices left out in turn (a delete-a-block jackknife, :func:`~ctbundle.measure._axis.axis_replicates`:
+  neighbouring slices' errors are correlated); every radius, inclination, migration statistic and Omega_B is
+  measured again about each refitted axis, and the term is the jackknife's standard error of the number.
+* ``noise``: the tracked centres' scatter (``sigma_row``, from the second differences of each path, robust)
+  carried through the fit that makes the number: a straight line's slope over the fan-out's rows, the
+  tangent's cubic over its window, a mean over the rows within d/2 of the central cross-section.
+* ``short``: a fan-out seen over a short stretch (d over its length along the axis, in deg: its junction's
+  bend and its ends weigh more); ``bend``: the difference between the fan-out's mean local inclination and
+  its straight line's (a curved fan-out), ``turn`` the angle its tangent turns through along it (deg); ``ends``: how much the number moves when the bundle region's ends
+  move in by d/2 (migration statistics, whose rows near the ends rise into the fan-outs); ``fit``: Omega_B's
+  least-squares standard error (the filaments' scatter about Eq. (2)); ``exits``: the scatter of the fan-outs'
+  exits that make a bundle end, ``diameter`` d (where an end lies within the junction's bend is uncertain by a
+  fraction of a diameter, whatever the bundle's length).
+* ``model``: how poorly the tracked sections explain the slices where the number is measured: the median over
+  its rows of the tracking's model residual (``tracks.residual``, in noise units, about 1 where the sections
+  explain the data) less 1, at least 0 (times the voxel size for radii and the axis' point, in mm); on phantoms
+  the fifth of filaments with the largest residual carried errors three times the others'.
+* ``inner``: d / (r + d) for a filament's phi: near the axis the path turns on a small circle, where the
+  centres' errors weigh more (on phantoms the inner fifth of the filaments missed their phi by over 2 sigma
+  three times as often as the outer).
+* ``identity``: the share of the rows a number uses where the tracking's identities are uncertain (the
+  tracking's ``uncertain_identities``); ``regime``: 1 where the filaments touch but no bundle region is found
+  (just past contact), so that neither the helix' axis nor the hyperboloid's fits, else 0 (both times the
+  number for radii and Omega_B, whose errors are relative).
+* ``floor``: what remains, proportional to the number (radii, Omega_B, L_B) or a constant (angles, migration).
+
+The coefficients ``c_k`` (:data:`COEFFICIENTS`) are calibrated on phantoms whose truth is known: fitted on one
+set of cases and checked on another (``scripts/validate_uncertainty.py``; the coverage table is
+docs/validation_uncertainty.csv). A number whose error reaches beyond half its tolerance (:data:`TOLERANCES`:
+its 2-sigma interval wider than the tolerance) is flagged (``alpha_uncertain``, ``phi_uncertain``, ...).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+from scipy.signal import savgol_coeffs
+
+from ._axis import radial_offsets, replicate_spread
+from ._inclination import inclination_deg, tangent_window, twist_rate
+from ._migration import mean_positions
+
+# the terms each number's error is made of (see the module docstring)
+TERMS = {
+    "tilt_deg": ("axis", "model", "identity", "regime", "floor"),
+    "axis_point_mm": ("axis", "model", "identity", "regime", "floor"),
+    "R_g_mm": ("axis", "noise", "model", "identity", "regime", "floor"),
+    "R_min_mm": ("axis", "noise", "model", "identity", "regime", "floor"),
+    "R_max_mm": ("axis", "noise", "model", "identity", "regime", "floor"),
+    "r_mm": ("axis", "noise", "model", "identity", "regime", "floor"),
+    "twist_rate_rad_per_mm": ("axis", "fit", "model", "identity", "floor"),
+    "L_B_mm": ("exits", "diameter", "floor"),
+    "phi_deg": ("axis", "noise", "inner", "model", "identity", "regime", "floor"),
+    "alpha_end_deg": ("axis", "noise", "short", "bend", "turn", "model", "identity", "regime", "floor"),
+    "alpha_f_deg": ("axis", "each", "regime", "floor"),
+    "mean_position": ("axis", "ends", "noise", "model", "identity", "floor"),
+    "rms_deviation": ("axis", "ends", "noise", "model", "identity", "floor"),
+}
+
+# c_k of each term, fitted on the calibration set (scripts/validate_uncertainty.py fit, 2026-12-21, 92 of 124 cases); 0 where the fit
+# found the term does not matter (below 1e-4)
+COEFFICIENTS = {
+    "tilt_deg": {"axis": 0.611, "model": 0, "identity": 0, "regime": 2.51, "floor": 0.0462},
+    "axis_point_mm": {"axis": 0.644, "model": 0.122, "identity": 0.00234, "regime": 0.62, "floor": 0.0019},
+    "R_g_mm": {"axis": 0, "noise": 2.37, "model": 0.191, "identity": 0.043, "regime": 0.0406, "floor": 0.000934},
+    "R_min_mm": {"axis": 0, "noise": 2.76, "model": 0.217, "identity": 0.0468, "regime": 0.311, "floor": 0.0098},
+    "R_max_mm": {"axis": 0.271, "noise": 1.82, "model": 0.32, "identity": 0.0636, "regime": 0.142, "floor": 0},
+    "r_mm": {"axis": 0, "noise": 3.03, "model": 0.313, "identity": 0.0936, "regime": 0.208, "floor": 0},
+    "twist_rate_rad_per_mm": {"axis": 0, "fit": 2.6, "model": 0, "identity": 0.000121, "floor": 0.000267},
+    "L_B_mm": {"exits": 0.771, "diameter": 0.591, "floor": 0},
+    "phi_deg": {"axis": 3.45, "noise": 1.19, "inner": 0.112, "model": 0.0985, "identity": 10.0, "regime": 2.49, "floor": 0},
+    "alpha_end_deg": {"axis": 0.409, "noise": 0.701, "short": 0.00668, "bend": 0.188, "turn": 0.00029, "model": 0.0385, "identity": 0.127, "regime": 1.07, "floor": 0.253},
+    "alpha_f_deg": {"axis": 0.0377, "each": 0.000742, "regime": 0.333, "floor": 0.098},
+    "mean_position": {"axis": 0, "ends": 2.77, "noise": 1.16, "model": 0.00198, "identity": 0.00218, "floor": 0.000207},
+    "rms_deviation": {"axis": 3.27, "ends": 0.816, "noise": 0.756, "model": 0.00174, "identity": 0, "floor": 0.00116},
+}
+
+# the tolerances ctbundle states for each number (README, "How accuracy was validated"): angles 1 deg, radii and
+# Omega_B 2% (relative), L_B 5% (relative), migration 0.02, the axis' tilt 0.3 deg; ``relative`` ones are fractions
+TOLERANCES = {"tilt_deg": (0.3, False), "R_g_mm": (0.02, True), "R_min_mm": (0.02, True), "R_max_mm": (0.02, True),
+              "r_mm": (0.02, True), "twist_rate_rad_per_mm": (0.02, True), "L_B_mm": (0.05, True),
+              "phi_deg": (1.0, False), "alpha_end_deg": (1.0, False), "alpha_f_deg": (1.0, False),
+              "mean_position": (0.02, False), "rms_deviation": (0.02, False)}
+
+
+def track_noise_mm(tr: pd.DataFrame, spacing) -> float:
+    """The tracked centres' scatter from slice to slice (mm): the median over filaments of the robust spread
+    (1.4826 MAD) of the paths' second differences in y and x, over sqrt(6) (white noise of sigma gives second
+    differences of sigma sqrt(6); a smooth path's own curvature adds little over one slice)."""
+    dz, dy, dx = spacing
+    values = []
+    for _, g in tr.groupby("filament"):
+        z = g.z.to_numpy()
+        ok = (z[2:] - z[:-2]) == 2
+        for col, scale in (("y", dy), ("x", dx)):
+            v = g[col].to_numpy() * scale
+            second = (v[2:] - 2 * v[1:-1] + v[:-2])[ok]
+            if len(second) >= 5:
+                values.append(1.4826 * np.median(np.abs(second - np.median(second))) / math.sqrt(6))
+    return float(np.median(values)) if values else np.nan
+
+
+def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil, d, spacing, omega, omega_se,
+                fanout_lines, doubtful=None, touching_only: bool = False) -> dict[str, pd.DataFrame]:
+    """Each reported number's error terms: ``{quantity: DataFrame}``, one row per value (indexed by filament,
+    by (filament, end) for ``alpha_end_deg``, a single row 0 for the bundle's numbers), one column per term of
+    :data:`TERMS`. ``tr`` holds the measured ``s_mm`` (from the central cross-section, where ``point`` lies),
+    ``r_mm``, ``phi_deg`` and ``region``; ``tangents`` its rows' unit tangents and ``pos_mm`` its centres (mm);
+    ``replicates`` the axis' jackknife refits; ``fil`` the filaments table (with its fan-outs and migration);
+    ``fanout_lines`` each fan-out's straight line, ``{(filament, end): (point, direction)}``; ``doubtful`` which
+    rows lie where their identity is uncertain; ``touching_only`` whether the filaments touch with no bundle
+    region found."""
+    dz = spacing[0]
+    sigma = track_noise_mm(tr, spacing)
+    ids = np.sort(tr.filament.unique())
+    fil_i = fil.set_index("filament").reindex(ids)
+    fanouts = [k for k in fanout_lines if np.isfinite(fil_i[f"alpha_{k[1]}_deg"].get(k[0], np.nan))]
+    used = np.array([not bool(fil_i[f"alpha_{e}_outlier"].get(f, False)) for f, e in fanouts], bool)
+    setting = _Setting(tr, tangents, pos_mm, region, d, dz, ids, [fanout_lines[k][1] for k in fanouts], used)
+    spread, direction_spread, point_spread = _axis_spreads(setting, np.asarray(point, float), replicates)
+    one = pd.Index([0])
+    nan_ids = np.full(len(ids), np.nan)
+    doubtful = np.zeros(len(tr), bool) if doubtful is None else np.asarray(doubtful, bool)
+    regime = 1.0 if touching_only else 0.0
+    used_rows = (tr.region == "bundle").to_numpy() if region is not None else np.ones(len(tr), bool)
+    share_all = float(doubtful[used_rows].mean()) if used_rows.any() else 0.0
+    out = {"tilt_deg": pd.DataFrame({"axis": direction_spread, "identity": share_all, "regime": regime,
+                                     "floor": 1.0}, index=one),
+           "axis_point_mm": pd.DataFrame({"axis": point_spread, "identity": share_all, "regime": regime,
+                                          "floor": 1.0}, index=one)}
+    central_rows = (tr.s_mm.abs() <= d).to_numpy()
+    share_central = _share(doubtful, central_rows, tr.filament.to_numpy(), ids)
+    excess = _excess_residual(tr)
+    dx = float(spacing[2])
+    model_central = _median_of(excess, central_rows, tr.filament.to_numpy(), ids)
+    model_all = float(np.median(excess[used_rows])) if used_rows.any() else 0.0
+    out["tilt_deg"]["model"] = model_all
+    out["axis_point_mm"]["model"] = model_all * dx
+    # radii: a mean over the rows within d/2 of the central cross-section
+    near = tr[tr.s_mm.abs() <= d / 2].groupby("filament").size().reindex(ids).to_numpy(float)
+    r_noise = sigma / np.sqrt(np.maximum(np.nan_to_num(near), 1.0))
+    r = fil_i.r_mm.to_numpy(float)
+    out["r_mm"] = pd.DataFrame({"axis": spread.get("r_mm", nan_ids), "noise": r_noise, "model": model_central * dx,
+                                "identity": share_central * r, "regime": regime * r, "floor": r}, index=ids)
+    ok = np.isfinite(r)
+    values = {"R_g_mm": float(np.sqrt(np.mean(r[ok] ** 2))) if ok.any() else np.nan,
+              "R_min_mm": float(r[ok].min()) if ok.any() else np.nan,
+              "R_max_mm": float(r[ok].max()) if ok.any() else np.nan}
+    for key, value in values.items():
+        noise = (float(np.sqrt(np.mean(r_noise[ok] ** 2) / ok.sum())) if key == "R_g_mm" else
+                 float(r_noise[ok][np.argmin(r[ok]) if key == "R_min_mm" else np.argmax(r[ok])])) if ok.any() \
+            else np.nan
+        pick = (np.mean if key == "R_g_mm" else
+                (lambda v: v[np.argmin(r[ok])] if key == "R_min_mm" else v[np.argmax(r[ok])]))
+        identity = float(pick(share_central[ok])) if ok.any() else np.nan
+        model = float(pick(model_central[ok])) if ok.any() else np.nan
+        out[key] = pd.DataFrame({"axis": spread.get(key, np.nan), "noise": noise, "model": model * dx,
+                                 "identity": identity * value,
+                                 "regime": regime * value, "floor": value}, index=one)
+    # phi: the tangent's cubic over its window; its slope's noise is sigma sqrt(sum c_k^2) / dz per component
+    window = tangent_window(d, dz) | 1
+    slope_noise = sigma * float(np.sqrt((savgol_coeffs(window, 3, deriv=1, use="dot") ** 2).sum())) / dz
+    phi = fil_i.phi_deg.to_numpy(float)
+    out["phi_deg"] = pd.DataFrame({"axis": spread.get("phi_deg", nan_ids),
+                                   "noise": np.degrees(slope_noise * np.cos(np.radians(phi)) ** 2),
+                                   "inner": d / (np.nan_to_num(r, nan=0.0) + d), "model": model_central,
+                                   "identity": share_central, "regime": regime, "floor": 1.0}, index=ids)
+    out["twist_rate_rad_per_mm"] = pd.DataFrame(
+        {"axis": spread.get("omega", np.nan), "fit": np.nan if omega_se is None else omega_se,
+         "model": (float(np.median(excess[setting.core])) if setting.core is not None and setting.core.any() else 0.0)
+         * (np.nan if omega is None else abs(omega)),
+         "identity": (float(doubtful[setting.core].mean()) if setting.core is not None and setting.core.any() else 0.0)
+         * (np.nan if omega is None else abs(omega)),
+         "floor": np.nan if omega is None else abs(omega)}, index=one)
+    # a bundle cut by the field of view has a lower bound for L_B, not a value with an error bar
+    whole = region is not None and not region.cut_by_field_of_view
+    out["L_B_mm"] = pd.DataFrame({"exits": region.length_se_mm if whole else np.nan,
+                                  "diameter": d if whole else np.nan,
+                                  "floor": region.length_mm if whole else np.nan}, index=one)
+    out["alpha_end_deg"] = _alpha_terms(fil_i, fanouts, spread.get("alpha_deg"), sigma, d, dz, tr, doubtful, regime,
+                                        excess)
+    out["alpha_f_deg"] = pd.DataFrame({"axis": spread.get("alpha_f_deg", np.nan), "each": np.nan, "regime": regime,
+                                       "floor": 1.0}, index=one)
+    bundle_rows = (tr.region == "bundle").to_numpy()
+    out["mean_position"], out["rms_deviation"] = _migration_terms(
+        setting, fil_i, sigma, spread, _share(doubtful, bundle_rows, tr.filament.to_numpy(), ids),
+        _median_of(excess, bundle_rows, tr.filament.to_numpy(), ids))
+    return out
+
+
+def combine(terms: dict[str, pd.DataFrame], coefficients=None) -> dict[str, pd.Series]:
+    """The errors from their terms: ``sqrt(sum_k (c_k f_k)^2)`` per value (a NaN term counts as 0; every term NaN
+    gives NaN). ``alpha_f_deg``'s ``each`` term is the rms of the fan-outs' own errors (those alpha_f averages)
+    over the square root of their number, formed here from ``alpha_end_deg``'s."""
+    coefficients = COEFFICIENTS if coefficients is None else coefficients
+    out = {}
+    for q in terms:
+        table = terms[q]
+        if q == "alpha_f_deg" and "alpha_end_deg" in out:
+            each = out["alpha_end_deg"][terms["alpha_end_deg"]["used"].to_numpy(bool)].dropna()
+            table = table.assign(each=float(np.sqrt(np.mean(each**2) / len(each))) if len(each) else np.nan)
+        c = coefficients[q]
+        parts = np.column_stack([(c.get(t, 0.0) * table[t].to_numpy(float)) ** 2 for t in TERMS[q]])
+        total = np.sqrt(np.nansum(parts, axis=1))
+        total[~np.isfinite(parts).any(axis=1)] = np.nan
+        out[q] = pd.Series(total, index=table.index)
+    return out
+
+
+class _Setting:
+    """What is measured again about each refitted axis: the rows, their tangents and centres, the bundle's core
+    and region, and the fan-outs' straight lines (``used``: those alpha_f averages)."""
+
+    def __init__(self, tr, tangents, pos_mm, region, d, dz, ids, fanout_dirs, used):
+        self.tr, self.tangents, self.pos_mm, self.region, self.d, self.dz = tr, tangents, pos_mm, region, d, dz
+        self.ids, self.fanout_dirs, self.used = ids, np.asarray(fanout_dirs, float).reshape(-1, 3), used
+        self.fid = tr.filament.to_numpy()
+        self.core = None
+        self.s_range = None
+        if region is not None:
+            half = 0.25 * (region.s_end_mm - region.s_start_mm)
+            self.core = ((tr.region == "bundle") & (tr.s_mm.abs() <= half)).to_numpy()
+            self.s_range = (region.s_start_mm, region.s_end_mm)
+
+    def numbers(self, centre, u, migration: bool = True) -> dict:
+        """Every number the axis moves, measured about the axis through ``centre`` along ``u``."""
+        s, r, _ = radial_offsets(self.pos_mm, centre, u)
+        phi = inclination_deg(self.tangents, u)
+        frame = pd.DataFrame({"filament": self.fid, "r": r, "phi": phi})
+        central = frame[np.abs(s) <= self.d / 2].groupby("filament")[["r", "phi"]].mean().reindex(self.ids)
+        rc = central.r.to_numpy(float)
+        ok = np.isfinite(rc)
+        out = {"r_mm": rc,
+               "phi_deg": central.phi.to_numpy(float),
+               "R_g_mm": float(np.sqrt(np.mean(rc[ok] ** 2))) if ok.any() else np.nan,
+               "R_min_mm": float(rc[ok].min()) if ok.any() else np.nan,
+               "R_max_mm": float(rc[ok].max()) if ok.any() else np.nan}
+        if self.core is not None and self.core.any():
+            g = frame[self.core].assign(t=np.tan(np.radians(phi[self.core]))).groupby("filament")
+            omega, _ = twist_rate(g.r.mean(), g.t.mean())
+            out["omega"] = np.nan if omega is None else omega
+        if len(self.fanout_dirs):
+            # a fan-out's alpha moves with the axis as its line's angle to it does
+            angles = np.degrees(np.arccos(np.clip(np.abs(self.fanout_dirs @ u), 0.0, 1.0)))
+            out["alpha_deg"] = angles
+            out["alpha_f_deg"] = float(angles[self.used].mean()) if self.used.any() else np.nan
+        if migration and self.region is not None:
+            out.update(self.migration(s, r))
+        return out
+
+    def migration(self, s, r, s_range=None) -> dict:
+        """Ybar and D of each filament over the bundle region (``s_range``: its ends, the region's by default)."""
+        frame = self.tr[["filament", "z", "region"]].assign(s_mm=s, r_mm=r)
+        mig = mean_positions(frame, self.dz, self.s_range if s_range is None else s_range)[0].reindex(self.ids)
+        return {"mean_position": mig.mean_position.to_numpy(float), "rms_deviation": mig.rms_deviation.to_numpy(float)}
+
+
+def _axis_spreads(setting: _Setting, centre, replicates) -> tuple[dict, float, float]:
+    """The jackknife standard error of every number the axis moves; and of the axis itself, per direction
+    across it: its direction (deg; the tilt's error bar, which a tilt near 0 cannot show as a spread of
+    tilts) and its point at the central cross-section (mm)."""
+    numbers, points, directions = [], [], []
+    for p, u in replicates:
+        c = p + float((centre - p) @ u) * u  # the central cross-section's point on the refitted axis
+        numbers.append(setting.numbers(c, u))
+        points.append(c)
+        directions.append(u)
+    if len(numbers) < 3:
+        return {}, np.nan, np.nan
+    spread = {k: replicate_spread(np.array([n[k] for n in numbers], float)) for k in numbers[0]}
+    per_direction = [float(np.linalg.norm(replicate_spread(np.array(v))) / math.sqrt(2)) for v in (directions, points)]
+    return spread, math.degrees(per_direction[0]), per_direction[1]
+
+
+def _excess_residual(tr) -> np.ndarray:
+    """Each row's model residual beyond 1 (the noise), at least 0; 0 where the tracks carry none."""
+    if "residual" not in tr:
+        return np.zeros(len(tr))
+    return np.nan_to_num(np.clip(tr.residual.to_numpy(float) - 1.0, 0.0, None))
+
+
+def _median_of(values, rows, fid, ids) -> np.ndarray:
+    """Per filament (``ids``), the median of ``values`` over its ``rows`` (a mask); 0 without rows."""
+    frame = pd.DataFrame({"f": fid[rows], "v": values[rows]})
+    return frame.groupby("f").v.median().reindex(ids).fillna(0.0).to_numpy(float)
+
+
+def _share(flag_rows, rows, fid, ids) -> np.ndarray:
+    """Per filament (``ids``), the share of its ``rows`` (a mask) where ``flag_rows`` holds (0 without rows)."""
+    frame = pd.DataFrame({"f": fid[rows], "v": flag_rows[rows].astype(float)})
+    return frame.groupby("f").v.mean().reindex(ids).fillna(0.0).to_numpy(float)
+
+
+def _alpha_terms(fil_i, fanouts, axis_spread, sigma, d, dz, tr, doubtful, regime, excess) -> pd.DataFrame:
+    """The terms of each fan-out's alpha, indexed by (filament, end), with ``used`` (not an outlier)."""
+    rows = []
+    fid, s = tr.filament.to_numpy(), tr.s_mm.to_numpy()
+    for k, (f, end) in enumerate(fanouts):
+        alpha = float(fil_i[f"alpha_{end}_deg"][f])
+        lo, hi = float(fil_i[f"fanout_{end}_s_start_mm"][f]), float(fil_i[f"fanout_{end}_s_end_mm"][f])
+        length = hi - lo
+        region_rows = (fid == f) & (s >= lo) & (s <= hi)
+        n = max(int(round(length / dz)) + 1, 3)  # rows along the region (one per slice)
+        # a straight line's slope over n rows dz apart: sigma sqrt(12 / (n (n^2 - 1))) / dz per component
+        slope = sigma * math.sqrt(12.0 / (n * (n * n - 1))) / dz
+        rows.append({"filament": int(f), "end": end,
+                     "axis": np.nan if axis_spread is None else float(axis_spread[k]),
+                     "noise": math.degrees(slope * math.cos(math.radians(alpha)) ** 2),
+                     "short": d / max(length, dz),
+                     "bend": abs(alpha - float(fil_i[f"alpha_{end}_line_deg"][f])),
+                     "turn": math.degrees(float(fil_i[f"fanout_{end}_curvature_per_mm"][f]) * length
+                                          / max(math.cos(math.radians(alpha)), 0.1)),
+                     "model": float(np.median(excess[region_rows])) if region_rows.any() else 0.0,
+                     "identity": float(doubtful[region_rows].mean()) if region_rows.any() else 0.0,
+                     "regime": regime, "floor": 1.0, "used": not bool(fil_i[f"alpha_{end}_outlier"][f])})
+    columns = ["filament", "end", "axis", "noise", "short", "bend", "turn", "model", "identity", "regime", "floor",
+               "used"]
+    return pd.DataFrame(rows, columns=columns).set_index(["filament", "end"])
+
+
+def _migration_terms(setting: _Setting, fil_i, sigma, spread, identity, model) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The terms of Ybar and D: the axis, the region's ends moved in by d/2, and the centres' noise (through
+    R_B, the mean of each slice's largest radius, and through Y's scatter about its mean)."""
+    ids = setting.ids
+    nan = np.full(len(ids), np.nan)
+    if setting.region is None or "mean_position" not in fil_i:
+        empty = pd.DataFrame({"axis": nan, "ends": nan, "noise": nan, "model": nan, "identity": nan, "floor": nan},
+                             index=ids)
+        return empty, empty.copy()
+    tr, h = setting.tr, 0.5 * setting.d
+    lo, hi = setting.s_range
+    moved = setting.migration(tr.s_mm.to_numpy(), tr.r_mm.to_numpy(), (lo + h, hi - h))
+    ybar, D = fil_i.mean_position.to_numpy(float), fil_i.rms_deviation.to_numpy(float)
+    inside = tr[tr.region == "bundle"]
+    R_B = float(inside.groupby("z").r_mm.max().mean()) if len(inside) else np.nan
+    # Y = (r / R_B)^2: a centre's noise sigma moves Y by 2 sqrt(Y) sigma / R_B, and R_B (a mean of maxima) by sigma
+    sigma_Y = 2.0 * np.sqrt(np.clip(ybar, 0, None)) * sigma / R_B
+    mean_position = pd.DataFrame({"axis": spread.get("mean_position", nan), "ends": np.abs(moved["mean_position"] - ybar),
+                                  "noise": 2.0 * ybar * sigma / R_B, "model": model, "identity": identity,
+                                  "floor": 1.0}, index=ids)
+    rms_deviation = pd.DataFrame({"axis": spread.get("rms_deviation", nan), "ends": np.abs(moved["rms_deviation"] - D),
+                                  "noise": np.minimum(sigma_Y, sigma_Y**2 / np.maximum(2 * D, 1e-9)),
+                                  "model": model, "identity": identity, "floor": 1.0}, index=ids)
+    return mean_position, rms_deviation

@@ -1,0 +1,102 @@
+"""Error bars (ctbundle.measure._uncertainty): their terms carried through, their flags, how they are shown.
+
+Whether they cover like a normal is measured on phantoms by scripts/validate_uncertainty.py (too long for the
+suite); here each piece is checked against what it must be.
+"""
+
+import math
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ctbundle._shared.describe import pm
+from ctbundle._shared.findings import CtbundleWarning
+from ctbundle.measure import measure_bundle
+from ctbundle.measure._bundle import UNCERTAINTY_FLAGS
+from ctbundle.measure._uncertainty import COEFFICIENTS, TERMS, TOLERANCES, track_noise_mm
+
+SPACING = (0.2, 0.2, 0.2)
+
+
+def _helix_bundle(rng, sigma_mm=0.0, n=6, tilt=(0.0, 0.0)):
+    """n filaments on a helix of radius 3 mm turning 0.2 rad/mm about an axis tilted by ``tilt`` (dy/dz, dx/dz),
+    400 slices of 0.2 mm, every centre moved by normal noise of ``sigma_mm`` in y and x: a tracks table."""
+    z = np.arange(400)
+    s = (z - 200) * SPACING[0]
+    rows = []
+    for k in range(n):
+        a = 0.2 * s + 2 * np.pi * k / n
+        y = 50 + (3.0 * np.cos(a) + tilt[0] * s) / SPACING[1] + rng.normal(0, sigma_mm, len(z)) / SPACING[1]
+        x = 50 + (3.0 * np.sin(a) + tilt[1] * s) / SPACING[2] + rng.normal(0, sigma_mm, len(z)) / SPACING[2]
+        rows.append(pd.DataFrame({"filament": k, "z": z, "y": y, "x": x}))
+    return pd.concat(rows, ignore_index=True)
+
+
+def _measure(tracks, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CtbundleWarning)
+        return measure_bundle(tracks, SPACING, 2.5, **kw)
+
+
+def test_every_term_has_a_coefficient_and_every_quantity_a_tolerance():
+    for quantity, terms in TERMS.items():
+        assert set(COEFFICIENTS[quantity]) == set(terms), quantity
+        assert all(c >= 0 and math.isfinite(c) for c in COEFFICIENTS[quantity].values())
+        assert quantity in TOLERANCES or quantity == "axis_point_mm"
+
+
+def test_track_noise_is_read_from_the_paths():
+    rng = np.random.default_rng(1)
+    for sigma in (0.02, 0.06):
+        assert track_noise_mm(_helix_bundle(rng, sigma), SPACING) == pytest.approx(sigma, rel=0.15)
+
+
+def test_the_axis_jackknife_matches_the_scatter_of_repeated_measurements():
+    """The axis term of the tilt (a delete-a-block jackknife of the axis fit) against the spread of the axis
+    direction over repeated noisy copies of one bundle: the same within the jackknife's own noise (8 blocks)."""
+    rng = np.random.default_rng(7)
+    directions, jackknife = [], []
+    for _ in range(12):
+        m = _measure(_helix_bundle(rng, 0.08, tilt=(0.02, -0.01)))
+        directions.append(np.asarray(m.axis_direction))
+        jackknife.append(float(m.error_terms["tilt_deg"]["axis"].iloc[0]))
+    d = np.array(directions)
+    # per direction across the axis (the tilt's error bar is that), deg
+    scatter = math.degrees(float(np.sqrt(((d - d.mean(axis=0)) ** 2).sum(axis=1).mean() / 2)))
+    assert 0.5 * scatter < np.median(jackknife) < 2.0 * scatter
+
+
+def test_every_number_carries_its_error_bar_in_the_summary_and_the_tables():
+    m = _measure(_helix_bundle(np.random.default_rng(2), 0.03))
+    s = m.summary()
+    for value in (s["axis"]["tilt_err_deg"], s["axis"]["point_err_mm"], s["central"]["R_g_err_mm"],
+                  s["central"]["R_min_err_mm"], s["central"]["R_max_err_mm"], s["twist_rate_err_rad_per_mm"]):
+        assert value is not None and value > 0
+    for f in s["filaments"]:
+        assert f["r_err_mm"] > 0 and f["phi_err_deg"] > 0
+        assert f["migration"]["mean_position_err"] > 0 and f["migration"]["rms_deviation_err"] > 0
+    # the twist rate's error bar holds the truth (0.2 rad/mm) within two of it, and the describe line shows it
+    assert abs(m.twist_rate_rad_per_mm - 0.2) <= 2 * m.error("twist_rate_rad_per_mm")
+    assert any("+-" in text for label, text in m.describe() if label in ("twist axis", "central", "Eq. (2)"))
+
+
+def test_uncertain_identities_flag_the_numbers_measured_over_them():
+    tracks = _helix_bundle(np.random.default_rng(3), 0.01)
+    clean = _measure(tracks)
+    doubtful = _measure(tracks, uncertain_identities=((0, 1, 150, 250),))  # the central slices
+    fil, ref = doubtful.filaments.set_index("filament"), clean.filaments.set_index("filament")
+    assert (fil.phi_err_deg[[0, 1]] > 5 * ref.phi_err_deg[[0, 1]]).all()
+    assert np.allclose(fil.phi_err_deg[[2, 3, 4, 5]], ref.phi_err_deg[[2, 3, 4, 5]])
+    assert "phi_uncertain" in doubtful.flags and "phi_uncertain" not in clean.flags
+    note = next(w for w in doubtful.warnings if w.startswith("phi of filaments"))
+    assert "0 (+-" in note and "1 (+-" in note and "2 (+-" not in note
+    assert set(doubtful.flags) - set(clean.flags) <= set(UNCERTAINTY_FLAGS)
+
+
+def test_error_bars_round_the_number_they_go_with():
+    assert pm(48.5317, 0.43, " deg") == "48.5 +- 0.4 deg"
+    assert pm(0.2652, 0.00013, " rad/mm") == "0.26520 +- 0.00013 rad/mm"
+    assert pm(52.0, float("nan"), " deg", ".2f") == "52.00 deg"
+    assert pm(None, 0.1) == "n/a"
