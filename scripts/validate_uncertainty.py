@@ -125,6 +125,8 @@ def track(args) -> None:
     cache.mkdir(parents=True, exist_ok=True)
     cases = case_set(args.set)
     items = [(name, case, cache / f"{name}.pkl", 1000 * SEEDS[args.set] + k) for k, (name, case) in enumerate(cases)]
+    if args.reverse:  # a second process from the other end (a case being done by the first is not begun)
+        items = items[::-1]
     if args.processes > 1:
         with ProcessPoolExecutor(args.processes) as pool:
             for line in pool.map(_track_one, items):
@@ -384,7 +386,9 @@ def fitted_errors(values: pd.DataFrame, coefficients: dict) -> pd.Series:
     return err
 
 
-# the largest coefficient a term may take in the fit (see fit_coefficients)
+# the largest coefficient a term may take in the fit (see fit_coefficients): a term seen in a few values only must not
+# grow without bound (10 deg, 10 mm for the axis' point, 10 for migration; for the radii's, Omega_B's and L_B's
+# identity and regime terms, fractions of the number, 0.5)
 CAPS = {"identity": 10.0, "regime": 10.0, "floor": 3.0}
 
 
@@ -419,7 +423,9 @@ def fit_coefficients(values: pd.DataFrame) -> dict:
 
         # each coefficient between e^-12 (the term does not matter) and a cap: a term seen in a few values only
         # cannot grow without bound (relative quantities' terms are fractions of the number, the others in its unit)
-        bounds = [(-12.0, math.log(CAPS.get(t, 100.0))) for t in terms]
+        relative = q in ("R_g_mm", "R_min_mm", "R_max_mm", "r_mm", "twist_rate_rad_per_mm", "L_B_mm")
+        bounds = [(-12.0, math.log(0.5 if relative and t in ("identity", "regime") else CAPS.get(t, 100.0)))
+                  for t in terms]
         best = min((minimize(nll, np.full(len(terms), start), method="L-BFGS-B", bounds=bounds)
                     for start in (0.0, -3.0)), key=lambda r: r.fun)
         # the errors are not normal (most values well inside their error bar, a few far out): the likelihood's
@@ -465,6 +471,7 @@ def main(argv=None) -> None:
     parser.add_argument("--set", choices=tuple(SEEDS), default="check")
     parser.add_argument("--cache", help="folder of the cached trackings (track, score)")
     parser.add_argument("--processes", type=int, default=1)
+    parser.add_argument("--reverse", action="store_true", help="track: the cases in reverse order")
     parser.add_argument("--out", help="write the coverage table as CSV")
     parser.add_argument("--values", help="write every scored value (measured, truth, err) as CSV")
     args = parser.parse_args(argv)

@@ -185,23 +185,29 @@ def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float,
             p, u = fit_axis(pos_mm[rows], slices[rows], keep)
             return refine_axis(pos_mm[rows], fids[rows], slices[rows], keep, p, u)
         replicate_slices = keep
-    replicates = axis_replicates(refit, slices, replicate_slices)
+    replicates = axis_replicates(refit, slices, replicate_slices, fids)
     if region is not None:
         frame["s_mm"], frame["r_mm"], perp = radial_offsets(pos_mm, point, direction)
         region, _ = bundle_region(frame, perp, d, per_slice_contacts)
     return point, direction, region, replicates
 
 
-def axis_replicates(refit, slices: np.ndarray, fitted: np.ndarray, blocks: int = AXIS_BLOCKS) -> list:
+def axis_replicates(refit, slices: np.ndarray, fitted: np.ndarray, fids: np.ndarray | None = None,
+                    blocks: int = AXIS_BLOCKS) -> list:
     """The axis refitted with each of ``blocks`` runs of consecutive slices of the ``fitted`` ones left out in
     turn (a delete-a-block jackknife): ``[(point, direction), ...]``, from ``refit(rows)`` (a boolean mask of the
-    rows of ``slices`` to fit on). Fewer than three blocks' worth of slices give none."""
+    rows of ``slices`` to fit on). A short stretch (fewer than three slices per block) leaves out groups of
+    filaments (``fids``, the rows' filaments) in turn instead: a bundle of a few diameters (5.5 mm, n = 20,
+    2026-12-21) has too few slices to split, and its axis was 3 deg off. None with fewer than three of either."""
     fitted = np.unique(fitted)
-    if len(fitted) < 3 * blocks:
-        return []
+    groups = []
+    if len(fitted) >= 3 * blocks:
+        groups = [~np.isin(slices, part) for part in np.array_split(fitted, blocks)]
+    elif fids is not None and len(np.unique(fids)) >= 3:
+        ids = np.unique(fids)
+        groups = [~np.isin(fids, part) for part in np.array_split(ids, min(blocks, len(ids)))]
     out = []
-    for part in np.array_split(fitted, blocks):
-        rows = ~np.isin(slices, part)
+    for rows in groups:
         try:
             point, direction = refit(rows)
         except (ValueError, np.linalg.LinAlgError):

@@ -290,6 +290,11 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
               "twist_rate_rad_per_mm": omega, "L_B_mm": None if region is None else region.length_mm,
               "alpha_f_deg": alpha_f}
     _uncertain_findings(found, flags, errors, values, fil)
+    if not replicates:
+        if "axis_uncertain" not in flags:
+            flags.append("axis_uncertain")
+        found.append("too few slices and filaments to refit the twist axis without a part of them: its uncertainty, "
+                     "and what it adds to every radius and inclination, is not in their error bars")
     issue(found)
     return BundleMeasurement(
         n_filaments=len(ids), voxel_size_mm=spacing, diameter_mm=d,

@@ -65,22 +65,24 @@ TERMS = {
     "rms_deviation": ("axis", "ends", "noise", "model", "identity", "floor"),
 }
 
-# c_k of each term, fitted on the calibration set (scripts/validate_uncertainty.py fit, 2026-12-21, 92 of 124 cases); 0 where the fit
-# found the term does not matter (below 1e-4)
+# c_k of each term, fitted on the calibration set (scripts/validate_uncertainty.py fit, 2026-12-21, on the 120 of
+# its 124 cases whose tracking did not fail); 0 where the fit found the term does not matter (below 1e-4)
 COEFFICIENTS = {
-    "tilt_deg": {"axis": 0.611, "model": 0, "identity": 0, "regime": 2.51, "floor": 0.0462},
-    "axis_point_mm": {"axis": 0.644, "model": 0.122, "identity": 0.00234, "regime": 0.62, "floor": 0.0019},
-    "R_g_mm": {"axis": 0, "noise": 2.37, "model": 0.191, "identity": 0.043, "regime": 0.0406, "floor": 0.000934},
-    "R_min_mm": {"axis": 0, "noise": 2.76, "model": 0.217, "identity": 0.0468, "regime": 0.311, "floor": 0.0098},
-    "R_max_mm": {"axis": 0.271, "noise": 1.82, "model": 0.32, "identity": 0.0636, "regime": 0.142, "floor": 0},
-    "r_mm": {"axis": 0, "noise": 3.03, "model": 0.313, "identity": 0.0936, "regime": 0.208, "floor": 0},
-    "twist_rate_rad_per_mm": {"axis": 0, "fit": 2.6, "model": 0, "identity": 0.000121, "floor": 0.000267},
-    "L_B_mm": {"exits": 0.771, "diameter": 0.591, "floor": 0},
-    "phi_deg": {"axis": 3.45, "noise": 1.19, "inner": 0.112, "model": 0.0985, "identity": 10.0, "regime": 2.49, "floor": 0},
-    "alpha_end_deg": {"axis": 0.409, "noise": 0.701, "short": 0.00668, "bend": 0.188, "turn": 0.00029, "model": 0.0385, "identity": 0.127, "regime": 1.07, "floor": 0.253},
-    "alpha_f_deg": {"axis": 0.0377, "each": 0.000742, "regime": 0.333, "floor": 0.098},
-    "mean_position": {"axis": 0, "ends": 2.77, "noise": 1.16, "model": 0.00198, "identity": 0.00218, "floor": 0.000207},
-    "rms_deviation": {"axis": 3.27, "ends": 0.816, "noise": 0.756, "model": 0.00174, "identity": 0, "floor": 0.00116},
+    "tilt_deg": {"axis": 1.06, "model": 0.00381, "identity": 0.00337, "regime": 0.464, "floor": 0.000181},
+    "axis_point_mm": {"axis": 1.1, "model": 0.0303, "identity": 0, "regime": 0.154, "floor": 0.000125},
+    "R_g_mm": {"axis": 0, "noise": 3.05, "model": 0.0832, "identity": 0.5, "regime": 0.0441, "floor": 0.00126},
+    "R_min_mm": {"axis": 0, "noise": 2.88, "model": 0.186, "identity": 0.0561, "regime": 0.297, "floor": 0},
+    "R_max_mm": {"axis": 1.07, "noise": 1.92, "model": 0.125, "identity": 0.0132, "regime": 0.0321, "floor": 0},
+    "r_mm": {"axis": 1.23, "noise": 2.96, "model": 0.0891, "identity": 0.5, "regime": 0.0685, "floor": 0},
+    "twist_rate_rad_per_mm": {"axis": 0.00351, "fit": 2.4, "model": 0, "identity": 0.5, "floor": 0.000255},
+    "L_B_mm": {"exits": 4.36, "diameter": 0.0543, "floor": 0},
+    "phi_deg": {"axis": 0.757, "noise": 1.18, "inner": 0, "model": 0.123, "identity": 0.998, "regime": 0.742, "floor":
+               0},
+    "alpha_end_deg": {"axis": 0.516, "noise": 0.478, "short": 0.233, "bend": 0.118, "turn": 0.0209, "model": 0.0698,
+                     "identity": 0, "regime": 0.938, "floor": 0},
+    "alpha_f_deg": {"axis": 0.79, "each": 0.000579, "regime": 0.000219, "floor": 0.0789},
+    "mean_position": {"axis": 1.06, "ends": 0.691, "noise": 0.769, "model": 0.0056, "identity": 0, "floor": 0.00037},
+    "rms_deviation": {"axis": 2.97, "ends": 0.67, "noise": 0.758, "model": 0.00182, "identity": 0, "floor": 0.00106},
 }
 
 # the tolerances ctbundle states for each number (README, "How accuracy was validated"): angles 1 deg, radii and
