@@ -351,7 +351,8 @@ def score(args) -> None:
         cases.append(head)
     values, cases = pd.DataFrame(rows), pd.DataFrame(cases)
     print(f"{len(paths)} of {len(names)} cases cached; {int((cases.error == '').sum())} measured, of them "
-          f"{int(cases.tracking_failed.fillna(False).astype(bool).sum())} whose tracking failed ({', '.join(TRACKING_FAILED)}: "
+          f"{int(cases.tracking_failed.fillna(False).astype(bool).sum())} whose tracking failed "
+          f"({', '.join(TRACKING_FAILED)}: "
           f"left out below); {len(values)} values scored")
     table = coverage_table(values)
     with pd.option_context("display.width", 200, "display.max_columns", 20):

@@ -27,7 +27,8 @@ SLICE_COLUMNS = ["z", "n_sections", "n_pixels", "residual", "unexplained", "unsu
 # the columns the slice loop measures (blank and poor_fit are judged after it)
 SLICE_MEASURED = SLICE_COLUMNS[:6]
 # filaments.csv: one row per filament (analyze)
-# (each ``<name>_err`` column is one standard deviation of the value before it, in its unit: ctbundle.measure._uncertainty)
+# (each ``<name>_err`` column is one standard deviation of the value before it, in its unit:
+# ctbundle.measure._uncertainty)
 FILAMENT_COLUMNS = ["filament", "r_mm", "r_err_mm", "phi_deg", "phi_err_deg", "phi_ellipse_deg", "alpha_deg",
                     "alpha_err_deg", "alpha_low_deg", "alpha_low_err_deg", "alpha_high_deg", "alpha_high_err_deg",
                     "mean_position", "mean_position_err", "rms_deviation", "rms_deviation_err", "intensity_per_mm",

@@ -179,8 +179,6 @@ def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float,
             return fit_axis_s(pos_mm[rows], fids[rows], *final, s_range)
         replicate_slices = z_all
     else:
-        final = point, direction
-
         def refit(rows):
             p, u = fit_axis(pos_mm[rows], slices[rows], keep)
             return refine_axis(pos_mm[rows], fids[rows], slices[rows], keep, p, u)

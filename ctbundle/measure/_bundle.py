@@ -113,8 +113,10 @@ class BundleMeasurement:
                         "alpha_high_deg": num(r.alpha_high_deg), "alpha_high_err_deg": num(r.alpha_high_err_deg),
                         "alpha_low_reason": r.alpha_low_reason or None,
                         "alpha_high_reason": r.alpha_high_reason or None,
-                        "migration": {"mean_position": num(r.mean_position), "mean_position_err": num(r.mean_position_err),
-                                      "rms_deviation": num(r.rms_deviation), "rms_deviation_err": num(r.rms_deviation_err),
+                        "migration": {"mean_position": num(r.mean_position),
+                                      "mean_position_err": num(r.mean_position_err),
+                                      "rms_deviation": num(r.rms_deviation),
+                                      "rms_deviation_err": num(r.rms_deviation_err),
                                       "intensity_per_mm": num(r.intensity_per_mm),
                                       "frequency_per_mm": num(r.frequency_per_mm)}})
         return {

@@ -5,17 +5,18 @@ term in the number's own unit:
 
 * ``axis``: the twist axis' own uncertainty carried through. The axis is refitted with each of eight runs of
   consecutive slices left out in turn (a delete-a-block jackknife, :func:`~ctbundle.measure._axis.axis_replicates`:
-  neighbouring slices' errors are correlated); every radius, inclination, migration statistic and Omega_B is
-  measured again about each refitted axis, and the term is the jackknife's standard error of the number.
-* ``noise``: the tracked centres' scatter (``sigma_row``, from the second differences of each path, robust)
+  neighbouring slices' errors are correlated; groups of filaments in turn where the bundle is too short to split);
+  every radius, inclination, migration statistic and Omega_B is measured again about each refitted axis, and the
+  term is the jackknife's standard error of the number.
+* ``noise``: the tracked centres' scatter (:func:`track_noise_mm`, from the second differences of each path)
   carried through the fit that makes the number: a straight line's slope over the fan-out's rows, the
   tangent's cubic over its window, a mean over the rows within d/2 of the central cross-section.
 * ``short``: a fan-out seen over a short stretch (d over its length along the axis, in deg: its junction's
   bend and its ends weigh more); ``bend``: the difference between the fan-out's mean local inclination and
-  its straight line's (a curved fan-out), ``turn`` the angle its tangent turns through along it (deg); ``ends``: how much the number moves when the bundle region's ends
-  move in by d/2 (migration statistics, whose rows near the ends rise into the fan-outs); ``fit``: Omega_B's
-  least-squares standard error (the filaments' scatter about Eq. (2)); ``exits``: the scatter of the fan-outs'
-  exits that make a bundle end, ``diameter`` d (where an end lies within the junction's bend is uncertain by a
+  its straight line's (a curved fan-out), ``turn`` the angle its tangent turns through along it (deg); ``ends``:
+  how much the number moves when the bundle region's ends move in by d/2 (migration statistics, whose rows
+  near the ends rise into the fan-outs); ``fit``: Omega_B's least-squares standard error (the filaments' scatter
+  about Eq. (2)); ``exits``: the scatter of the fan-outs' exits that make a bundle end, ``diameter`` d (where an end lies within the junction's bend is uncertain by a
   fraction of a diameter, whatever the bundle's length).
 * ``model``: how poorly the tracked sections explain the slices where the number is measured: the median over
   its rows of the tracking's model residual (``tracks.residual``, in noise units, about 1 where the sections
@@ -34,6 +35,9 @@ The coefficients ``c_k`` (:data:`COEFFICIENTS`) are calibrated on phantoms whose
 set of cases and checked on another (``scripts/validate_uncertainty.py``; the coverage table is
 docs/validation_uncertainty.csv). A number whose error reaches beyond half its tolerance (:data:`TOLERANCES`:
 its 2-sigma interval wider than the tolerance) is flagged (``alpha_uncertain``, ``phi_uncertain``, ...).
+Measured on the held-out set (2026-12-21, 302 phantoms): 61-76% of the values within 1 err and 84-97% within
+2 err, per number; short of a normal's 68% and 95% at 2 err for the fan-outs' alpha (84%), alpha_f, L_B and R_min
+(the README's "Error bars against phantom truth").
 """
 
 from __future__ import annotations
@@ -345,7 +349,8 @@ def _migration_terms(setting: _Setting, fil_i, sigma, spread, identity, model) -
     R_B = float(inside.groupby("z").r_mm.max().mean()) if len(inside) else np.nan
     # Y = (r / R_B)^2: a centre's noise sigma moves Y by 2 sqrt(Y) sigma / R_B, and R_B (a mean of maxima) by sigma
     sigma_Y = 2.0 * np.sqrt(np.clip(ybar, 0, None)) * sigma / R_B
-    mean_position = pd.DataFrame({"axis": spread.get("mean_position", nan), "ends": np.abs(moved["mean_position"] - ybar),
+    mean_position = pd.DataFrame({"axis": spread.get("mean_position", nan),
+                                  "ends": np.abs(moved["mean_position"] - ybar),
                                   "noise": 2.0 * ybar * sigma / R_B, "model": model, "identity": identity,
                                   "floor": 1.0}, index=ids)
     rms_deviation = pd.DataFrame({"axis": spread.get("rms_deviation", nan), "ends": np.abs(moved["rms_deviation"] - D),
