@@ -289,9 +289,23 @@ def _region_tangents(pos: np.ndarray, d: float) -> np.ndarray:
         return local_tangents(pos[:, 1], pos[:, 2], dz, window)
     z = pos[:, 0] - pos[:, 0].mean()
     degree = 2 if n >= 6 else 1
-    slopes = [np.polyval(np.polyder(np.polyfit(z, pos[:, k], degree)), z) for k in (1, 2)]
+    fits = [np.polyfit(z, pos[:, k], degree) for k in (1, 2)]
+    if n >= window and _curves_beyond(pos, z, fits):
+        return local_tangents(pos[:, 1], pos[:, 2], dz, window)
+    slopes = [np.polyval(np.polyder(f), z) for f in fits]
     t = np.column_stack([np.ones(n), *slopes])
     return t / np.linalg.norm(t, axis=1, keepdims=True)
+
+
+def _curves_beyond(pos, z, fits) -> bool:
+    """Whether a fan-out region's centres curve more than one parabola follows: its residual (RMS over y and x)
+    above three times the centres' own scatter (from their second differences, robust). A tube phantom's
+    fan-outs bent apart by their neighbours turned 30-56 deg along 10 mm; one parabola took their mean
+    inclination 2.3 deg off where local cubics follow them (2026-12-21)."""
+    resid = np.concatenate([pos[:, k] - np.polyval(f, z) for k, f in zip((1, 2), fits)])
+    second = np.concatenate([np.diff(pos[:, k], 2) for k in (1, 2)])
+    noise = 1.4826 * np.median(np.abs(second - np.median(second))) / math.sqrt(6)
+    return bool(np.sqrt(np.mean(resid**2)) > 3.0 * max(noise, 1e-6))
 
 
 def _missing_reason(rows_apart: int, track_end: str | None) -> str:

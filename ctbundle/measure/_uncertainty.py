@@ -35,9 +35,9 @@ The coefficients ``c_k`` (:data:`COEFFICIENTS`) are calibrated on phantoms whose
 set of cases and checked on another (``scripts/validate_uncertainty.py``; the coverage table is
 docs/validation_uncertainty.csv). A number whose error reaches beyond half its tolerance (:data:`TOLERANCES`:
 its 2-sigma interval wider than the tolerance) is flagged (``alpha_uncertain``, ``phi_uncertain``, ...).
-Measured on the held-out set (2026-12-21, 302 phantoms): 61-76% of the values within 1 err and 84-97% within
-2 err, per number; short of a normal's 68% and 95% at 2 err for the fan-outs' alpha (84%), alpha_f, L_B and R_min
-(the README's "Error bars against phantom truth").
+Measured on the held-out set (2026-12-21, 302 phantoms): 59-76% of the values within 1 err and 86-97% within
+2 err, per number; short of a normal's 68% and 95% at 2 err for the fan-outs' alpha (88%), alpha_f, L_B, R_min
+and the axis' point (the README's "Error bars against phantom truth").
 """
 
 from __future__ import annotations
@@ -82,9 +82,9 @@ COEFFICIENTS = {
     "L_B_mm": {"exits": 4.36, "diameter": 0.0543, "floor": 0},
     "phi_deg": {"axis": 0.757, "noise": 1.18, "inner": 0, "model": 0.123, "identity": 0.998, "regime": 0.742, "floor":
                0},
-    "alpha_end_deg": {"axis": 0.516, "noise": 0.478, "short": 0.233, "bend": 0.118, "turn": 0.0209, "model": 0.0698,
-                     "identity": 0, "regime": 0.938, "floor": 0},
-    "alpha_f_deg": {"axis": 0.79, "each": 0.000579, "regime": 0.000219, "floor": 0.0789},
+    "alpha_end_deg": {"axis": 0.649, "noise": 3.83, "short": 0.207, "bend": 0.31, "turn": 0.000171, "model": 0.00154,
+                     "identity": 2.82, "regime": 1.02, "floor": 0.000856},
+    "alpha_f_deg": {"axis": 0.688, "each": 0.131, "regime": 0.257, "floor": 0.0618},
     "mean_position": {"axis": 1.06, "ends": 0.691, "noise": 0.769, "model": 0.0056, "identity": 0, "floor": 0.00037},
     "rms_deviation": {"axis": 2.97, "ends": 0.67, "noise": 0.758, "model": 0.00182, "identity": 0, "floor": 0.00106},
 }
