@@ -9,7 +9,11 @@ measurement and its error bars can be scored again without tracking again. ``sco
 case (``ctbundle.measure_bundle``, with every ``<name>_err``), matches the measured filaments with the
 true ones in the central slice and prints, per quantity, how many values were scored, the coverage of
 |measured - truth| <= 1 err and <= 2 err (a normal: 68% and 95%), the median err against the tolerance, and
-the values off by more than their tolerance without their flag (silent misses).
+the values off by more than their tolerance without their flag (silent misses). ``fit`` fits the coefficients of
+ctbundle.measure._uncertainty.COEFFICIENTS on a ``score --values`` table and prints them with their coverage (they
+are pasted into that module by hand, with the date). A cache holds the tracking of the code that made it: after a
+change to tracking, track again (about 75 minutes for both sets on 2 cores, two processes with ``--reverse``);
+after a change to the measurement, score again (a few minutes).
 
 Sets (d = 2.5 mm at 0.21 mm voxels, 12 voxels, unless said): ``calibration`` (random draws of
 ``ctbundle.validation.draw_case`` with seed 11, both generators, crops and regions of interest, the paper's
