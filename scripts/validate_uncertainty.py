@@ -203,6 +203,14 @@ def uncertain_identities(record) -> tuple:
     return tuple(runs)
 
 
+def too_wide(quantity: str, err: float) -> bool:
+    """The library's rule for the flag of an absolute number (an angle, migration): its 2-err interval wider than
+    its tolerance (ctbundle.measure._uncertainty.TOLERANCES)."""
+    from ctbundle.measure._uncertainty import TOLERANCES
+
+    return bool(2 * err > TOLERANCES[quantity][0])
+
+
 def _perpendicular_frame(direction) -> np.ndarray:
     e1 = np.cross(direction, [0.0, 0.0, 1.0])
     if np.linalg.norm(e1) < 1e-6:
@@ -269,7 +277,7 @@ def scored_values(record) -> tuple[list[dict], dict]:
         if v in near.index:
             add("r_mm", k, fil.r_mm[k], near.r_mm[v], fil.r_err_mm[k], "radii_uncertain" in flags, term_key=k)
             add("phi_deg", k, fil.phi_deg[k], near.inclination_deg[v], fil.phi_err_deg[k],
-                2 * fil.phi_err_deg[k] > 1.0, term_key=k)
+                too_wide("phi_deg", fil.phi_err_deg[k]), term_key=k)
     if m.twist_rate_rad_per_mm is not None and m.region is not None:
         add("twist_rate_rad_per_mm", 0, m.twist_rate_rad_per_mm, truth.twist_rate_rad_per_mm,
             m.error("twist_rate_rad_per_mm"), "twist_rate_uncertain" in flags)
@@ -280,21 +288,21 @@ def scored_values(record) -> tuple[list[dict], dict]:
     alphas = alphas[np.isfinite(alphas.true_deg)]
     for r in alphas.itertuples():
         err = fil[f"alpha_{r.end}_err_deg"][r.filament]
-        add("alpha_end_deg", f"{r.filament}-{r.end}", r.alpha_deg, r.true_deg, err, r.outlier or 2 * err > 1.0,
+        add("alpha_end_deg", f"{r.filament}-{r.end}", r.alpha_deg, r.true_deg, err, r.outlier or too_wide("alpha_end_deg", err),
             term_key=(r.filament, r.end))
     used = alphas[~alphas.outlier]
     if len(used) and m.alpha_f_deg is not None and len(used) == m.alpha_f_count:
         add("alpha_f_deg", 0, m.alpha_f_deg, float(used.true_deg.mean()), m.error("alpha_f_deg"),
-            2 * m.error("alpha_f_deg") > 1.0)
+            too_wide("alpha_f_deg", m.error("alpha_f_deg")))
     if ends is not None and m.region is not None and fil.rms_deviation.notna().any():
         c = tc.assign(region=np.where(tc.s_mm.between(*ends), "bundle", "fan"))
         true_mig = migration_statistics(c, d, dz, ends).set_index("filament")
         for k, v in to_true.items():
             if v in true_mig.index and np.isfinite(fil.mean_position[k]):
                 add("mean_position", k, fil.mean_position[k], true_mig.mean_position[v], fil.mean_position_err[k],
-                    2 * fil.mean_position_err[k] > 0.02, term_key=k)
+                    too_wide("mean_position", fil.mean_position_err[k]), term_key=k)
                 add("rms_deviation", k, fil.rms_deviation[k], true_mig.rms_deviation[v], fil.rms_deviation_err[k],
-                    2 * fil.rms_deviation_err[k] > 0.02, term_key=k)
+                    too_wide("rms_deviation", fil.rms_deviation_err[k]), term_key=k)
     return rows, dict(error="", flags=",".join(m.flags), n=m.n_filaments, bundle=m.region is not None)
 
 

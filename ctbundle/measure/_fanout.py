@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from .. import model
-from ._inclination import local_tangents
+from ._inclination import local_tangents, second_difference_noise
 
 # a fan-out needs this many centres in its region to have an inclination
 MIN_FANOUT_ROWS = 5
@@ -303,8 +303,7 @@ def _curves_beyond(pos, z, fits) -> bool:
     fan-outs bent apart by their neighbours turned 30-56 deg along 10 mm; one parabola took their mean
     inclination 2.3 deg off where local cubics follow them (2026-12-21)."""
     resid = np.concatenate([pos[:, k] - np.polyval(f, z) for k, f in zip((1, 2), fits)])
-    second = np.concatenate([np.diff(pos[:, k], 2) for k in (1, 2)])
-    noise = 1.4826 * np.median(np.abs(second - np.median(second))) / math.sqrt(6)
+    noise = second_difference_noise(np.concatenate([np.diff(pos[:, k], 2) for k in (1, 2)]))
     return bool(np.sqrt(np.mean(resid**2)) > 3.0 * max(noise, 1e-6))
 
 

@@ -91,6 +91,14 @@ def contiguous_runs(z) -> list[np.ndarray]:
     return np.split(np.arange(len(z)), np.flatnonzero(np.diff(z) != 1) + 1)
 
 
+def second_difference_noise(values) -> float:
+    """The white noise in a path sampled once per slice: the robust spread (1.4826 MAD) of its second differences
+    over sqrt(6) (noise of sigma gives second differences of sigma sqrt(6); a smooth path's own curvature adds
+    little over one slice). ``values``: one coordinate's second differences, or several concatenated."""
+    values = np.asarray(values, float)
+    return float(1.4826 * np.median(np.abs(values - np.median(values))) / math.sqrt(6))
+
+
 def inclination_deg(tangents: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """phi: the angle (deg) of each tangent to the axis ``direction``."""
     return np.degrees(np.arccos(np.clip(np.abs(tangents @ direction), 0.0, 1.0)))

@@ -49,8 +49,9 @@ import pandas as pd
 from scipy.signal import savgol_coeffs
 
 from ._axis import radial_offsets, replicate_spread
-from ._inclination import inclination_deg, tangent_window, twist_rate
+from ._inclination import inclination_deg, second_difference_noise, tangent_window, twist_rate
 from ._migration import mean_positions
+from ._radial import at_central_section, central_radii
 
 # the terms each number's error is made of (see the module docstring)
 TERMS = {
@@ -98,9 +99,8 @@ TOLERANCES = {"tilt_deg": (0.3, False), "R_g_mm": (0.02, True), "R_min_mm": (0.0
 
 
 def track_noise_mm(tr: pd.DataFrame, spacing) -> float:
-    """The tracked centres' scatter from slice to slice (mm): the median over filaments of the robust spread
-    (1.4826 MAD) of the paths' second differences in y and x, over sqrt(6) (white noise of sigma gives second
-    differences of sigma sqrt(6); a smooth path's own curvature adds little over one slice)."""
+    """The tracked centres' scatter from slice to slice (mm): the median over filaments and over y and x of the
+    noise their second differences show (:func:`~ctbundle.measure._inclination.second_difference_noise`)."""
     dz, dy, dx = spacing
     values = []
     for _, g in tr.groupby("filament"):
@@ -110,7 +110,7 @@ def track_noise_mm(tr: pd.DataFrame, spacing) -> float:
             v = g[col].to_numpy() * scale
             second = (v[2:] - 2 * v[1:-1] + v[:-2])[ok]
             if len(second) >= 5:
-                values.append(1.4826 * np.median(np.abs(second - np.median(second))) / math.sqrt(6))
+                values.append(second_difference_noise(second))
     return float(np.median(values)) if values else np.nan
 
 
@@ -157,9 +157,8 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
     out["r_mm"] = pd.DataFrame({"axis": spread.get("r_mm", nan_ids), "noise": r_noise, "model": model_central * dx,
                                 "identity": share_central * r, "regime": regime * r, "floor": r}, index=ids)
     ok = np.isfinite(r)
-    values = {"R_g_mm": float(np.sqrt(np.mean(r[ok] ** 2))) if ok.any() else np.nan,
-              "R_min_mm": float(r[ok].min()) if ok.any() else np.nan,
-              "R_max_mm": float(r[ok].max()) if ok.any() else np.nan}
+    radii = central_radii(pd.DataFrame({"r_mm": r[ok]}))
+    values = {"R_g_mm": radii.R_g_mm, "R_min_mm": radii.R_min_mm, "R_max_mm": radii.R_max_mm}
     for key, value in values.items():
         noise = (float(np.sqrt(np.mean(r_noise[ok] ** 2) / ok.sum())) if key == "R_g_mm" else
                  float(r_noise[ok][np.argmin(r[ok]) if key == "R_min_mm" else np.argmax(r[ok])])) if ok.any() \
@@ -236,29 +235,27 @@ class _Setting:
             self.core = ((tr.region == "bundle") & (tr.s_mm.abs() <= half)).to_numpy()
             self.s_range = (region.s_start_mm, region.s_end_mm)
 
-    def numbers(self, centre, u, migration: bool = True) -> dict:
-        """Every number the axis moves, measured about the axis through ``centre`` along ``u``."""
+    def numbers(self, centre, u) -> dict:
+        """Every number the axis moves, measured about the axis through ``centre`` along ``u`` (the central
+        section's radii and phi as :func:`~ctbundle.measure._radial.at_central_section` takes them)."""
         s, r, _ = radial_offsets(self.pos_mm, centre, u)
         phi = inclination_deg(self.tangents, u)
-        frame = pd.DataFrame({"filament": self.fid, "r": r, "phi": phi})
-        central = frame[np.abs(s) <= self.d / 2].groupby("filament")[["r", "phi"]].mean().reindex(self.ids)
-        rc = central.r.to_numpy(float)
-        ok = np.isfinite(rc)
-        out = {"r_mm": rc,
-               "phi_deg": central.phi.to_numpy(float),
-               "R_g_mm": float(np.sqrt(np.mean(rc[ok] ** 2))) if ok.any() else np.nan,
-               "R_min_mm": float(rc[ok].min()) if ok.any() else np.nan,
-               "R_max_mm": float(rc[ok].max()) if ok.any() else np.nan}
+        frame = pd.DataFrame({"filament": self.fid, "s_mm": s, "r_mm": r, "phi_deg": phi})
+        at_c = at_central_section(frame, self.d)
+        radii = central_radii(at_c)
+        at_c = at_c.reindex(self.ids)
+        out = {"r_mm": at_c.r_mm.to_numpy(float), "phi_deg": at_c.phi_deg.to_numpy(float),
+               "R_g_mm": radii.R_g_mm, "R_min_mm": radii.R_min_mm, "R_max_mm": radii.R_max_mm}
         if self.core is not None and self.core.any():
             g = frame[self.core].assign(t=np.tan(np.radians(phi[self.core]))).groupby("filament")
-            omega, _ = twist_rate(g.r.mean(), g.t.mean())
+            omega, _ = twist_rate(g.r_mm.mean(), g.t.mean())
             out["omega"] = np.nan if omega is None else omega
         if len(self.fanout_dirs):
             # a fan-out's alpha moves with the axis as its line's angle to it does
             angles = np.degrees(np.arccos(np.clip(np.abs(self.fanout_dirs @ u), 0.0, 1.0)))
             out["alpha_deg"] = angles
             out["alpha_f_deg"] = float(angles[self.used].mean()) if self.used.any() else np.nan
-        if migration and self.region is not None:
+        if self.region is not None:
             out.update(self.migration(s, r))
         return out
 
