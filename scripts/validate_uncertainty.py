@@ -49,7 +49,7 @@ from ctbundle.phantoms import tilt_rotation  # noqa: E402
 from ctbundle.validation import PhantomCase, draw_case, roi_cases, tight_cases, truth_fanout_alphas  # noqa: E402
 
 SEEDS = {"calibration": 11, "check": 2027}
-RANDOM_COUNT = {"calibration": 100, "check": 220}
+RANDOM_COUNT = {"calibration": 180, "check": 220}
 
 
 def standard_grid() -> list[PhantomCase]:
@@ -83,11 +83,12 @@ def random_draws(k: int, seed: int) -> list[PhantomCase]:
 def case_set(name: str) -> list[tuple[str, PhantomCase]]:
     """(case name, case) of a set (see the module docstring)."""
     grid = standard_grid()
-    cases = [(f"random{SEEDS[name]}-{k}", c) for k, c in enumerate(random_draws(RANDOM_COUNT[name], SEEDS[name]))]
+    draws = [(f"random{SEEDS[name]}-{k}", c) for k, c in enumerate(random_draws(RANDOM_COUNT[name], SEEDS[name]))]
     if name == "calibration":
-        cases += [(f"grid-{k}", c) for k, c in enumerate(grid) if k % 2 == 0]
+        # the draws past the first 100 come after the grid: each case's noise seed is its place in the list
+        cases = draws[:100] + [(f"grid-{k}", c) for k, c in enumerate(grid) if k % 2 == 0] + draws[100:]
     else:
-        cases += [(f"grid-{k}", c) for k, c in enumerate(grid) if k % 2 == 1]
+        cases = draws + [(f"grid-{k}", c) for k, c in enumerate(grid) if k % 2 == 1]
         cases += [(f"roi-{k}", c) for k, c in enumerate(roi_cases())]
         cases += [(f"tight-{k}", c) for k, c in enumerate(tight_cases())]
     return cases
@@ -236,6 +237,8 @@ def scored_values(record) -> tuple[list[dict], dict]:
         except ValueError as exc:
             return [], dict(error=f"measure refused: {exc}"[:80])
     terms = m.error_terms
+    # where the axis could not be refitted, the library flags every number measured about it (AXIS_DEPENDENT_FLAGS)
+    axis_unchecked = not np.isfinite(terms["tilt_deg"]["axis"].iloc[0])
     point, direction = true_axis(truth, case)
     tc = true_centres(truth, point, direction)
     centre = np.asarray(m.axis_point_vox) * h
@@ -277,7 +280,7 @@ def scored_values(record) -> tuple[list[dict], dict]:
         if v in near.index:
             add("r_mm", k, fil.r_mm[k], near.r_mm[v], fil.r_err_mm[k], "radii_uncertain" in flags, term_key=k)
             add("phi_deg", k, fil.phi_deg[k], near.inclination_deg[v], fil.phi_err_deg[k],
-                too_wide("phi_deg", fil.phi_err_deg[k]), term_key=k)
+                axis_unchecked or too_wide("phi_deg", fil.phi_err_deg[k]), term_key=k)
     if m.twist_rate_rad_per_mm is not None and m.region is not None:
         add("twist_rate_rad_per_mm", 0, m.twist_rate_rad_per_mm, truth.twist_rate_rad_per_mm,
             m.error("twist_rate_rad_per_mm"), "twist_rate_uncertain" in flags)
@@ -288,21 +291,25 @@ def scored_values(record) -> tuple[list[dict], dict]:
     alphas = alphas[np.isfinite(alphas.true_deg)]
     for r in alphas.itertuples():
         err = fil[f"alpha_{r.end}_err_deg"][r.filament]
-        add("alpha_end_deg", f"{r.filament}-{r.end}", r.alpha_deg, r.true_deg, err, r.outlier or too_wide("alpha_end_deg", err),
-            term_key=(r.filament, r.end))
+        add("alpha_end_deg", f"{r.filament}-{r.end}", r.alpha_deg, r.true_deg, err,
+            r.outlier or axis_unchecked or too_wide("alpha_end_deg", err), term_key=(r.filament, r.end))
     used = alphas[~alphas.outlier]
     if len(used) and m.alpha_f_deg is not None and len(used) == m.alpha_f_count:
         add("alpha_f_deg", 0, m.alpha_f_deg, float(used.true_deg.mean()), m.error("alpha_f_deg"),
-            too_wide("alpha_f_deg", m.error("alpha_f_deg")))
+            axis_unchecked or too_wide("alpha_f_deg", m.error("alpha_f_deg")))
     if ends is not None and m.region is not None and fil.rms_deviation.notna().any():
         c = tc.assign(region=np.where(tc.s_mm.between(*ends), "bundle", "fan"))
         true_mig = migration_statistics(c, d, dz, ends).set_index("filament")
         for k, v in to_true.items():
             if v in true_mig.index and np.isfinite(fil.mean_position[k]):
                 add("mean_position", k, fil.mean_position[k], true_mig.mean_position[v], fil.mean_position_err[k],
-                    too_wide("mean_position", fil.mean_position_err[k]), term_key=k)
+                    axis_unchecked or too_wide("mean_position", fil.mean_position_err[k]), term_key=k)
                 add("rms_deviation", k, fil.rms_deviation[k], true_mig.rms_deviation[v], fil.rms_deviation_err[k],
-                    too_wide("rms_deviation", fil.rms_deviation_err[k]), term_key=k)
+                    axis_unchecked or too_wide("rms_deviation", fil.rms_deviation_err[k]), term_key=k)
+                # I and F carry no tolerance and so no flag of their own
+                for key in ("intensity_per_mm", "frequency_per_mm"):
+                    add(key, k, fil[key][k], true_mig[key][v], fil[key.replace("_per_mm", "_err_per_mm")][k],
+                        axis_unchecked, term_key=k)
     return rows, dict(error="", flags=",".join(m.flags), n=m.n_filaments, bundle=m.region is not None)
 
 
@@ -344,7 +351,8 @@ def coverage_table(values: pd.DataFrame) -> pd.DataFrame:
         out.append(dict(quantity=q, values=len(g), within_1_err=float((z <= 1).mean()),
                         within_2_err=float((z <= 2).mean()), median_err=float(g.err.median()),
                         median_abs_error=float(e.median()), tolerance=tol, relative=relative,
-                        beyond_tolerance=int((e > limit).sum()), silent_misses=int(((e > limit) & ~g.flagged).sum())))
+                        beyond_tolerance=int((e > limit).sum()) if np.isfinite(tol) else np.nan,
+                        silent_misses=int(((e > limit) & ~g.flagged).sum()) if np.isfinite(tol) else np.nan))
     return pd.DataFrame(out)
 
 
@@ -405,6 +413,22 @@ def fitted_errors(values: pd.DataFrame, coefficients: dict) -> pd.Series:
 CAPS = {"identity": 10.0, "regime": 10.0, "floor": 3.0}
 
 
+# what the fit aims at: within 1 err and 2 err on the calibration set (a normal's 68.3% and 95.4%, the second
+# raised for the held-out cases' lower coverage), and the weight of silent misses (per value) against them
+TARGET_1, TARGET_2, SILENT_WEIGHT = 0.683, 0.954, 0.0
+
+
+def _limits(quantity: str, values: pd.DataFrame):
+    """The tolerance of each value of ``quantity`` (in its unit), where its flag is its own error bar over half
+    of it; None where the flag is another's (each r_i by the bundle's radii) or there is no tolerance."""
+    from ctbundle.measure._uncertainty import TOLERANCES
+
+    if quantity not in TOLERANCES or quantity == "r_mm":
+        return None
+    tol, relative = TOLERANCES[quantity]
+    return tol * values.truth.abs().to_numpy(float) if relative else np.full(len(values), tol)
+
+
 def fit_coefficients(values: pd.DataFrame) -> dict:
     """The coefficients that make each quantity's standardised errors most like a unit normal: the maximum of the
     normal likelihood of (measured - truth) under sigma^2 = sum_k (c_k f_k)^2, c_k >= 0 (fitted as log c_k)."""
@@ -436,7 +460,8 @@ def fit_coefficients(values: pd.DataFrame) -> dict:
 
         # each coefficient between e^-12 (the term does not matter) and a cap: a term seen in a few values only
         # cannot grow without bound (relative quantities' terms are fractions of the number, the others in its unit)
-        relative = q in ("R_g_mm", "R_min_mm", "R_max_mm", "r_mm", "twist_rate_rad_per_mm", "L_B_mm")
+        relative = q in ("R_g_mm", "R_min_mm", "R_max_mm", "r_mm", "twist_rate_rad_per_mm", "L_B_mm",
+                         "intensity_per_mm", "frequency_per_mm")
         bounds = [(-12.0, math.log(0.5 if relative and t in ("identity", "regime") else CAPS.get(t, 100.0)))
                   for t in terms]
         best = min((minimize(nll, np.full(len(terms), start), method="L-BFGS-B", bounds=bounds)
@@ -448,6 +473,11 @@ def fit_coefficients(values: pd.DataFrame) -> dict:
         lo, hi = np.array(bounds).T
         ae = np.abs(e)
 
+        # the values beyond their tolerance whose flag comes from their own error bar (2 err > tolerance): a silent
+        # miss is one of them whose error bar stayed under half the tolerance
+        limit = _limits(q, g)
+        beyond = 1.0 / (1.0 + np.exp(-(ae - limit) / (0.05 * limit))) if limit is not None else None
+
         def coverage_loss(logc):
             logc = np.clip(logc, lo, hi)
             sd = np.sqrt(M @ np.exp(2 * logc) + 1e-30)
@@ -455,7 +485,11 @@ def fit_coefficients(values: pd.DataFrame) -> dict:
             c1 = np.mean(1.0 / (1.0 + np.exp((z - 1.0) / 0.03)))
             c2 = np.mean(1.0 / (1.0 + np.exp((z - 2.0) / 0.03)))
             # under-coverage at 2 err (a 95% interval that holds the truth less often) weighs four times more
-            return (c1 - 0.683) ** 2 + 4.0 * (c2 - 0.954) ** 2 + 1e-4 * nll(logc) / len(e)
+            loss = (c1 - TARGET_1) ** 2 + 4.0 * (c2 - TARGET_2) ** 2 + 1e-4 * nll(logc) / len(e)
+            if beyond is not None:
+                silent = beyond / (1.0 + np.exp((2.0 * sd - limit) / (0.05 * limit)))
+                loss += SILENT_WEIGHT * float(np.mean(silent))
+            return loss
 
         if len(e) >= 30:
             moved = minimize(coverage_loss, best.x, method="Nelder-Mead",
@@ -473,9 +507,30 @@ def fit(args) -> None:
     for q, c in coefficients.items():
         print(f"    {q!r}: {{{', '.join(f'{t!r}: {v:.3g}' for t, v in c.items())}}},")
     print("}")
-    values["err"] = fitted_errors(values, coefficients)
-    with pd.option_context("display.width", 200, "display.max_columns", 20):
-        print(coverage_table(values).round(4).to_string(index=False))
+    for name, table in (("calibration", values), ("check", pd.read_csv(args.check) if args.check else None)):
+        if table is None:
+            continue
+        table["key"] = table.key.astype(str)
+        table = refitted(table, coefficients)
+        print(f"{name} ({table.case.nunique()} cases), with these coefficients:")
+        with pd.option_context("display.width", 200, "display.max_columns", 20):
+            print(coverage_table(table).round(4).to_string(index=False))
+
+
+def refitted(values: pd.DataFrame, coefficients: dict) -> pd.DataFrame:
+    """A ``score --values`` table with each value's err formed again from its terms with ``coefficients``, and its
+    flag where that comes from its own error bar (its 2 err over the tolerance) set again from it (the other
+    flags, e.g. an outlier's, kept)."""
+    values = values.copy()
+    new = fitted_errors(values, coefficients)
+    for q, g in values.groupby("quantity"):
+        limit = _limits(q, g)
+        if limit is None:
+            continue
+        own = 2 * g.err.to_numpy(float) > limit
+        values.loc[g.index, "flagged"] = (g.flagged.to_numpy(bool) & ~own) | (2 * new[g.index].to_numpy(float) > limit)
+    values["err"] = new
+    return values
 
 
 def main(argv=None) -> None:
@@ -486,7 +541,9 @@ def main(argv=None) -> None:
     parser.add_argument("--processes", type=int, default=1)
     parser.add_argument("--reverse", action="store_true", help="track: the cases in reverse order")
     parser.add_argument("--out", help="write the coverage table as CSV")
-    parser.add_argument("--values", help="write every scored value (measured, truth, err) as CSV")
+    parser.add_argument("--values", help="score: write every scored value (measured, truth, err) as CSV; fit: "
+                                         "the calibration set's such table")
+    parser.add_argument("--check", help="fit: the check set's values table, scored with the fitted coefficients")
     args = parser.parse_args(argv)
     {"track": track, "score": score, "fit": fit}[args.command](args)
 

@@ -32,7 +32,7 @@ SLICE_MEASURED = SLICE_COLUMNS[:6]
 FILAMENT_COLUMNS = ["filament", "r_mm", "r_err_mm", "phi_deg", "phi_err_deg", "phi_ellipse_deg", "alpha_deg",
                     "alpha_err_deg", "alpha_low_deg", "alpha_low_err_deg", "alpha_high_deg", "alpha_high_err_deg",
                     "mean_position", "mean_position_err", "rms_deviation", "rms_deviation_err", "intensity_per_mm",
-                    "frequency_per_mm", "r_core_mm",
+                    "intensity_err_per_mm", "frequency_per_mm", "frequency_err_per_mm", "r_core_mm",
                     "r_entry_mm", "eq2_residual_deg", "phi_predicted_deg", "alpha_predicted_deg",
                     # each fan-out (low and high end): the straight line's inclination, the mean curvature, the
                     # region used along the axis, why it has no alpha, whether it was left out as an outlier

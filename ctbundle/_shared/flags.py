@@ -51,7 +51,8 @@ FLAGS = {
                       "spread and L",
     # error bars over half the tolerance (the 2-sigma interval wider than it; ctbundle.measure._uncertainty)
     "axis_uncertain": "the twist axis' direction is uncertain by more than half of 0.3 deg: every radius and "
-                      "inclination about it carries that",
+                      "inclination about it carries that; or too few slices and filaments to refit it, when every "
+                      "number measured about it is flagged as well",
     "radii_uncertain": "R_g, R_min or R_max is uncertain by more than 1% (half the 2% tolerance)",
     "twist_rate_uncertain": "Omega_B is uncertain by more than 1% (half the 2% tolerance)",
     "bundle_length_uncertain": "L_B is uncertain by more than 2.5% (half the 5% tolerance)",

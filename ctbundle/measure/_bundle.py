@@ -47,7 +47,8 @@ class BundleMeasurement:
     errors : the error bars of the bundle's numbers (one standard deviation, in each number's unit, calibrated on
         phantoms: :mod:`~ctbundle.measure._uncertainty`), keyed by :data:`SCALAR_ERRORS`; the filaments' in
         ``filaments`` (``r_err_mm``, ``phi_err_deg``, ``alpha_<end>_err_deg``, ``alpha_err_deg``,
-        ``mean_position_err``, ``rms_deviation_err``); ``error_terms`` what each is made of (a table per quantity,
+        ``mean_position_err``, ``rms_deviation_err``, ``intensity_err_per_mm``, ``frequency_err_per_mm``);
+        ``error_terms`` what each is made of (a table per quantity,
         one column per term of :data:`~ctbundle.measure._uncertainty.TERMS`).
     alpha_f_deg, alpha_f_spread_deg : mean and standard deviation of the fan-outs' inclinations (each the
         mean local inclination over its region in view), outliers left out; ``alpha_f_count`` how many
@@ -118,7 +119,9 @@ class BundleMeasurement:
                                       "rms_deviation": num(r.rms_deviation),
                                       "rms_deviation_err": num(r.rms_deviation_err),
                                       "intensity_per_mm": num(r.intensity_per_mm),
-                                      "frequency_per_mm": num(r.frequency_per_mm)}})
+                                      "intensity_err_per_mm": num(r.intensity_err_per_mm),
+                                      "frequency_per_mm": num(r.frequency_per_mm),
+                                      "frequency_err_per_mm": num(r.frequency_err_per_mm)}})
         return {
             "n_filaments": int(self.n_filaments),
             "voxel_size_mm": [float(v) for v in self.voxel_size_mm],
@@ -293,10 +296,14 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
               "alpha_f_deg": alpha_f}
     _uncertain_findings(found, flags, errors, values, fil)
     if not replicates:
-        if "axis_uncertain" not in flags:
-            flags.append("axis_uncertain")
+        # every number measured about the axis is then uncertain beyond its error bar: a pair of filaments at
+        # 360 deg whose axis was 3 deg off had both fan-outs' alpha 3.2 deg off with error bars of 0.03-0.1 deg
+        for flag in AXIS_DEPENDENT_FLAGS:
+            if flag not in flags:
+                flags.append(flag)
         found.append("too few slices and filaments to refit the twist axis without a part of them: its uncertainty, "
-                     "and what it adds to every radius and inclination, is not in their error bars")
+                     "and what it adds to every radius, inclination and migration statistic, is not in their error "
+                     "bars (all flagged)")
     issue(found)
     return BundleMeasurement(
         n_filaments=len(ids), voxel_size_mm=spacing, diameter_mm=d,
@@ -400,7 +407,8 @@ SCALAR_ERRORS = ("tilt_deg", "axis_point_mm", "R_g_mm", "R_min_mm", "R_max_mm", 
                  "alpha_f_deg")
 # the filaments table's error columns and the quantity each is the error of
 FILAMENT_ERRORS = {"r_err_mm": "r_mm", "phi_err_deg": "phi_deg", "mean_position_err": "mean_position",
-                   "rms_deviation_err": "rms_deviation"}
+                   "rms_deviation_err": "rms_deviation", "intensity_err_per_mm": "intensity_per_mm",
+                   "frequency_err_per_mm": "frequency_per_mm"}
 
 
 def _doubtful_rows(tr: pd.DataFrame, uncertain_identities) -> np.ndarray:
@@ -420,7 +428,7 @@ def _scalar(series) -> float:
 def _with_errors(fil: pd.DataFrame, errors: dict) -> pd.DataFrame:
     """The filaments table with each value's error bar: ``r_err_mm``, ``phi_err_deg``, ``alpha_low_err_deg``,
     ``alpha_high_err_deg``, ``alpha_err_deg`` (of the mean of the ends that are not outliers),
-    ``mean_position_err``, ``rms_deviation_err``."""
+    ``mean_position_err``, ``rms_deviation_err``, ``intensity_err_per_mm``, ``frequency_err_per_mm``."""
     fil = fil.copy()
     ids = fil.filament.to_numpy()
     for column, quantity in FILAMENT_ERRORS.items():
@@ -438,6 +446,9 @@ def _with_errors(fil: pd.DataFrame, errors: dict) -> pd.DataFrame:
 # the flags of error bars over half their tolerance (_uncertain_findings)
 UNCERTAINTY_FLAGS = ("axis_uncertain", "radii_uncertain", "twist_rate_uncertain", "bundle_length_uncertain",
                      "alpha_uncertain", "phi_uncertain", "migration_uncertain")
+# the flags of the numbers measured about the twist axis, all raised where the axis' own uncertainty is unknown
+AXIS_DEPENDENT_FLAGS = ("axis_uncertain", "radii_uncertain", "twist_rate_uncertain", "alpha_uncertain",
+                        "phi_uncertain", "migration_uncertain")
 
 
 def _uncertain_findings(found: list, flags: list, errors: dict, values: dict, fil: pd.DataFrame) -> None:

@@ -86,11 +86,15 @@ def _intensity(Y, s, z, d, dz) -> float:
         rows = order[run]
         if len(rows) < 5:
             continue
-        win = max(5, int(round(d / dz)) | 1)
-        win = min(win, len(rows) if len(rows) % 2 else len(rows) - 1)
+        win = min(intensity_window(d, dz), len(rows) if len(rows) % 2 else len(rows) - 1)
         ds = np.gradient(s[rows])
         ds[ds == 0] = np.nan
         dY = savgol_filter(Y[rows], win, 2, deriv=1) / np.nanmedian(ds)
         squares.append(dY[np.isfinite(dY)] ** 2)
     squares = np.concatenate(squares) if squares else np.zeros(0)
     return float(np.sqrt(np.mean(squares))) if len(squares) else np.nan
+
+
+def intensity_window(d, dz) -> int:
+    """The Savitzky-Golay window of I's smoothed derivative (slices, odd): a diameter, at least 5."""
+    return max(5, int(round(d / dz)) | 1)

@@ -22,6 +22,9 @@ term in the number's own unit:
   its rows of the tracking's model residual (``tracks.residual``, in noise units, about 1 where the sections
   explain the data) less 1, at least 0 (times the voxel size for radii and the axis' point, in mm); on phantoms
   the fifth of filaments with the largest residual carried errors three times the others'.
+* ``wobble``: the RMS of a filament's r or phi over the rows within d of the central cross-section about their
+  straight line in s (errors correlated over a few slices, as where touching sections are split, which the
+  white noise from second differences misses).
 * ``inner``: d / (r + d) for a filament's phi: near the axis the path turns on a small circle, where the
   centres' errors weigh more (on phantoms the inner fifth of the filaments missed their phi by over 2 sigma
   three times as often as the outer).
@@ -50,24 +53,26 @@ from scipy.signal import savgol_coeffs
 
 from ._axis import radial_offsets, replicate_spread
 from ._inclination import inclination_deg, second_difference_noise, tangent_window, twist_rate
-from ._migration import mean_positions
+from ._migration import intensity_window, migration_statistics
 from ._radial import at_central_section, central_radii
 
 # the terms each number's error is made of (see the module docstring)
 TERMS = {
     "tilt_deg": ("axis", "model", "identity", "regime", "floor"),
     "axis_point_mm": ("axis", "model", "identity", "regime", "floor"),
-    "R_g_mm": ("axis", "noise", "model", "identity", "regime", "floor"),
-    "R_min_mm": ("axis", "noise", "model", "identity", "regime", "floor"),
-    "R_max_mm": ("axis", "noise", "model", "identity", "regime", "floor"),
-    "r_mm": ("axis", "noise", "model", "identity", "regime", "floor"),
+    "R_g_mm": ("axis", "noise", "wobble", "model", "identity", "regime", "floor"),
+    "R_min_mm": ("axis", "noise", "wobble", "model", "identity", "regime", "floor"),
+    "R_max_mm": ("axis", "noise", "wobble", "model", "identity", "regime", "floor"),
+    "r_mm": ("axis", "noise", "wobble", "model", "identity", "regime", "floor"),
     "twist_rate_rad_per_mm": ("axis", "fit", "model", "identity", "floor"),
     "L_B_mm": ("exits", "diameter", "floor"),
-    "phi_deg": ("axis", "noise", "inner", "model", "identity", "regime", "floor"),
+    "phi_deg": ("axis", "noise", "wobble", "inner", "model", "identity", "regime", "floor"),
     "alpha_end_deg": ("axis", "noise", "short", "bend", "turn", "model", "identity", "regime", "floor"),
     "alpha_f_deg": ("axis", "each", "regime", "floor"),
     "mean_position": ("axis", "ends", "noise", "model", "identity", "floor"),
     "rms_deviation": ("axis", "ends", "noise", "model", "identity", "floor"),
+    "intensity_per_mm": ("axis", "ends", "noise", "model", "identity", "floor"),
+    "frequency_per_mm": ("axis", "ends", "noise", "model", "identity", "floor"),
 }
 
 # c_k of each term, fitted on the calibration set (scripts/validate_uncertainty.py fit, 2026-12-21, on the 120 of
@@ -75,20 +80,25 @@ TERMS = {
 COEFFICIENTS = {
     "tilt_deg": {"axis": 1.06, "model": 0.00381, "identity": 0.00337, "regime": 0.464, "floor": 0.000181},
     "axis_point_mm": {"axis": 1.1, "model": 0.0303, "identity": 0, "regime": 0.154, "floor": 0.000125},
-    "R_g_mm": {"axis": 0, "noise": 3.05, "model": 0.0832, "identity": 0.5, "regime": 0.0441, "floor": 0.00126},
-    "R_min_mm": {"axis": 0, "noise": 2.88, "model": 0.186, "identity": 0.0561, "regime": 0.297, "floor": 0},
-    "R_max_mm": {"axis": 1.07, "noise": 1.92, "model": 0.125, "identity": 0.0132, "regime": 0.0321, "floor": 0},
-    "r_mm": {"axis": 1.23, "noise": 2.96, "model": 0.0891, "identity": 0.5, "regime": 0.0685, "floor": 0},
+    "R_g_mm": {"axis": 0, "noise": 3.05, "wobble": 0, "model": 0.0832, "identity": 0.5, "regime": 0.0441, "floor": 0.00126},
+    "R_min_mm": {"axis": 0, "noise": 2.88, "wobble": 0, "model": 0.186, "identity": 0.0561, "regime": 0.297, "floor": 0},
+    "R_max_mm": {"axis": 1.07, "noise": 1.92, "wobble": 0, "model": 0.125, "identity": 0.0132, "regime": 0.0321, "floor": 0},
+    "r_mm": {"axis": 1.23, "noise": 2.96, "wobble": 0, "model": 0.0891, "identity": 0.5, "regime": 0.0685, "floor": 0},
     "twist_rate_rad_per_mm": {"axis": 0.00351, "fit": 2.4, "model": 0, "identity": 0.5, "floor": 0.000255},
     "L_B_mm": {"exits": 4.36, "diameter": 0.0543, "floor": 0},
-    "phi_deg": {"axis": 0.757, "noise": 1.18, "inner": 0, "model": 0.123, "identity": 0.998, "regime": 0.742, "floor":
+    "phi_deg": {"axis": 0.757, "noise": 1.18, "wobble": 0, "inner": 0, "model": 0.123, "identity": 0.998, "regime": 0.742, "floor":
                0},
     "alpha_end_deg": {"axis": 0.649, "noise": 3.83, "short": 0.207, "bend": 0.31, "turn": 0.000171, "model": 0.00154,
                      "identity": 2.82, "regime": 1.02, "floor": 0.000856},
     "alpha_f_deg": {"axis": 0.688, "each": 0.131, "regime": 0.257, "floor": 0.0618},
     "mean_position": {"axis": 1.06, "ends": 0.691, "noise": 0.769, "model": 0.0056, "identity": 0, "floor": 0.00037},
     "rms_deviation": {"axis": 2.97, "ends": 0.67, "noise": 0.758, "model": 0.00182, "identity": 0, "floor": 0.00106},
+    "intensity_per_mm": {"axis": 1, "ends": 1, "noise": 1, "model": 0, "identity": 0, "floor": 0},
+    "frequency_per_mm": {"axis": 1, "ends": 1, "noise": 1, "model": 0, "identity": 0, "floor": 0},
 }
+
+# the migration statistics (ctbundle.measure._migration), each with its error bar
+MIGRATION_NUMBERS = ("mean_position", "rms_deviation", "intensity_per_mm", "frequency_per_mm")
 
 # the tolerances ctbundle states for each number (README, "How accuracy was validated"): angles 1 deg, radii and
 # Omega_B 2% (relative), L_B 5% (relative), migration 0.02, the axis' tilt 0.3 deg; ``relative`` ones are fractions
@@ -154,7 +164,9 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
     near = tr[tr.s_mm.abs() <= d / 2].groupby("filament").size().reindex(ids).to_numpy(float)
     r_noise = sigma / np.sqrt(np.maximum(np.nan_to_num(near), 1.0))
     r = fil_i.r_mm.to_numpy(float)
-    out["r_mm"] = pd.DataFrame({"axis": spread.get("r_mm", nan_ids), "noise": r_noise, "model": model_central * dx,
+    wobble = _wobble(tr, ("r_mm", "phi_deg"), d, ids)
+    out["r_mm"] = pd.DataFrame({"axis": spread.get("r_mm", nan_ids), "noise": r_noise, "wobble": wobble["r_mm"],
+                                "model": model_central * dx,
                                 "identity": share_central * r, "regime": regime * r, "floor": r}, index=ids)
     ok = np.isfinite(r)
     radii = central_radii(pd.DataFrame({"r_mm": r[ok]}))
@@ -167,7 +179,9 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
                 (lambda v: v[np.argmin(r[ok])] if key == "R_min_mm" else v[np.argmax(r[ok])]))
         identity = float(pick(share_central[ok])) if ok.any() else np.nan
         model = float(pick(model_central[ok])) if ok.any() else np.nan
-        out[key] = pd.DataFrame({"axis": spread.get(key, np.nan), "noise": noise, "model": model * dx,
+        wob = (float(np.sqrt(np.mean(wobble["r_mm"][ok] ** 2) / ok.sum())) if key == "R_g_mm" else
+               float(pick(wobble["r_mm"][ok]))) if ok.any() else np.nan
+        out[key] = pd.DataFrame({"axis": spread.get(key, np.nan), "noise": noise, "wobble": wob, "model": model * dx,
                                  "identity": identity * value,
                                  "regime": regime * value, "floor": value}, index=one)
     # phi: the tangent's cubic over its window; its slope's noise is sigma sqrt(sum c_k^2) / dz per component
@@ -176,6 +190,7 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
     phi = fil_i.phi_deg.to_numpy(float)
     out["phi_deg"] = pd.DataFrame({"axis": spread.get("phi_deg", nan_ids),
                                    "noise": np.degrees(slope_noise * np.cos(np.radians(phi)) ** 2),
+                                   "wobble": wobble["phi_deg"],
                                    "inner": d / (np.nan_to_num(r, nan=0.0) + d), "model": model_central,
                                    "identity": share_central, "regime": regime, "floor": 1.0}, index=ids)
     out["twist_rate_rad_per_mm"] = pd.DataFrame(
@@ -195,9 +210,8 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
     out["alpha_f_deg"] = pd.DataFrame({"axis": spread.get("alpha_f_deg", np.nan), "each": np.nan, "regime": regime,
                                        "floor": 1.0}, index=one)
     bundle_rows = (tr.region == "bundle").to_numpy()
-    out["mean_position"], out["rms_deviation"] = _migration_terms(
-        setting, fil_i, sigma, spread, _share(doubtful, bundle_rows, tr.filament.to_numpy(), ids),
-        _median_of(excess, bundle_rows, tr.filament.to_numpy(), ids))
+    out.update(_migration_terms(setting, fil_i, sigma, spread, _share(doubtful, bundle_rows, tr.filament.to_numpy(), ids),
+                                _median_of(excess, bundle_rows, tr.filament.to_numpy(), ids)))
     return out
 
 
@@ -260,10 +274,12 @@ class _Setting:
         return out
 
     def migration(self, s, r, s_range=None) -> dict:
-        """Ybar and D of each filament over the bundle region (``s_range``: its ends, the region's by default)."""
+        """Ybar, D, I and F of each filament over the bundle region (``s_range``: its ends, the region's by
+        default)."""
         frame = self.tr[["filament", "z", "region"]].assign(s_mm=s, r_mm=r)
-        mig = mean_positions(frame, self.dz, self.s_range if s_range is None else s_range)[0].reindex(self.ids)
-        return {"mean_position": mig.mean_position.to_numpy(float), "rms_deviation": mig.rms_deviation.to_numpy(float)}
+        mig = migration_statistics(frame, self.d, self.dz, self.s_range if s_range is None else s_range)
+        mig = mig.set_index("filament").reindex(self.ids)
+        return {key: mig[key].to_numpy(float) for key in MIGRATION_NUMBERS}
 
 
 def _axis_spreads(setting: _Setting, centre, replicates) -> tuple[dict, float, float]:
@@ -281,6 +297,25 @@ def _axis_spreads(setting: _Setting, centre, replicates) -> tuple[dict, float, f
     spread = {k: replicate_spread(np.array([n[k] for n in numbers], float)) for k in numbers[0]}
     per_direction = [float(np.linalg.norm(replicate_spread(np.array(v))) / math.sqrt(2)) for v in (directions, points)]
     return spread, math.degrees(per_direction[0]), per_direction[1]
+
+
+def _wobble(tr, columns, d, ids) -> dict[str, np.ndarray]:
+    """Per filament (``ids``) and column, the RMS of the rows within d of the central cross-section about their
+    straight line in s: how much the number wanders over the slices next to those it is measured on (a
+    correlated error that the second differences' white noise does not show; on phantoms the sixth of phi values
+    with the largest such wobble held most of the misses beyond 1 deg). NaN with fewer than 5 rows."""
+    near = tr[tr.s_mm.abs() <= d]
+    out = {c: np.full(len(ids), np.nan) for c in columns}
+    where = {f: k for k, f in enumerate(ids)}
+    for f, g in near.groupby("filament"):
+        s = g.s_mm.to_numpy(float)
+        for c in columns:
+            v = g[c].to_numpy(float)
+            ok = np.isfinite(v)
+            if ok.sum() >= 5 and np.ptp(s[ok]) > 0:
+                fit = np.polyval(np.polyfit(s[ok], v[ok], 1), s[ok])
+                out[c][where[f]] = float(np.sqrt(np.mean((v[ok] - fit) ** 2)))
+    return out
 
 
 def _excess_residual(tr) -> np.ndarray:
@@ -329,28 +364,40 @@ def _alpha_terms(fil_i, fanouts, axis_spread, sigma, d, dz, tr, doubtful, regime
     return pd.DataFrame(rows, columns=columns).set_index(["filament", "end"])
 
 
-def _migration_terms(setting: _Setting, fil_i, sigma, spread, identity, model) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The terms of Ybar and D: the axis, the region's ends moved in by d/2, and the centres' noise (through
-    R_B, the mean of each slice's largest radius, and through Y's scatter about its mean)."""
+def _migration_terms(setting: _Setting, fil_i, sigma, spread, identity, model) -> dict[str, pd.DataFrame]:
+    """The terms of Ybar, D, I and F: the axis, the region's ends moved in by d/2, and the centres' noise (through
+    R_B, the mean of each slice's largest radius, through Y's scatter about its mean, and through the smoothed
+    derivative that makes I)."""
     ids = setting.ids
     nan = np.full(len(ids), np.nan)
+    columns = ("axis", "ends", "noise", "model", "identity", "floor")
     if setting.region is None or "mean_position" not in fil_i:
-        empty = pd.DataFrame({"axis": nan, "ends": nan, "noise": nan, "model": nan, "identity": nan, "floor": nan},
-                             index=ids)
-        return empty, empty.copy()
+        return {key: pd.DataFrame({c: nan for c in columns}, index=ids) for key in MIGRATION_NUMBERS}
     tr, h = setting.tr, 0.5 * setting.d
     lo, hi = setting.s_range
     moved = setting.migration(tr.s_mm.to_numpy(), tr.r_mm.to_numpy(), (lo + h, hi - h))
-    ybar, D = fil_i.mean_position.to_numpy(float), fil_i.rms_deviation.to_numpy(float)
+    value = {key: fil_i[key].to_numpy(float) for key in MIGRATION_NUMBERS}
+    ybar, D, intensity = value["mean_position"], value["rms_deviation"], value["intensity_per_mm"]
     inside = tr[tr.region == "bundle"]
     R_B = float(inside.groupby("z").r_mm.max().mean()) if len(inside) else np.nan
     # Y = (r / R_B)^2: a centre's noise sigma moves Y by 2 sqrt(Y) sigma / R_B, and R_B (a mean of maxima) by sigma
     sigma_Y = 2.0 * np.sqrt(np.clip(ybar, 0, None)) * sigma / R_B
-    mean_position = pd.DataFrame({"axis": spread.get("mean_position", nan),
-                                  "ends": np.abs(moved["mean_position"] - ybar),
-                                  "noise": 2.0 * ybar * sigma / R_B, "model": model, "identity": identity,
-                                  "floor": 1.0}, index=ids)
-    rms_deviation = pd.DataFrame({"axis": spread.get("rms_deviation", nan), "ends": np.abs(moved["rms_deviation"] - D),
-                                  "noise": np.minimum(sigma_Y, sigma_Y**2 / np.maximum(2 * D, 1e-9)),
-                                  "model": model, "identity": identity, "floor": 1.0}, index=ids)
-    return mean_position, rms_deviation
+    # noise adds in quadrature to a spread (D) or a derivative's RMS (I): sqrt(v^2 + n^2) - v, at most n
+    def added(v, n):
+        return np.minimum(n, n**2 / np.maximum(2 * v, 1e-9))
+    window = intensity_window(setting.d, setting.dz)
+    derivative = sigma_Y * float(np.sqrt((savgol_coeffs(window, 2, deriv=1, use="dot") ** 2).sum())) / setting.dz
+    noise = {"mean_position": 2.0 * ybar * sigma / R_B, "rms_deviation": added(D, sigma_Y),
+             "intensity_per_mm": added(intensity, derivative)}
+    # F = I / (2 sqrt(3) D): its relative error from theirs
+    with np.errstate(divide="ignore", invalid="ignore"):
+        noise["frequency_per_mm"] = value["frequency_per_mm"] * np.hypot(noise["intensity_per_mm"] / intensity,
+                                                                         noise["rms_deviation"] / D)
+    relative = ("intensity_per_mm", "frequency_per_mm")  # per mm, their terms scale with the number
+    out = {}
+    for key in MIGRATION_NUMBERS:
+        scale = np.abs(value[key]) if key in relative else 1.0
+        out[key] = pd.DataFrame({"axis": spread.get(key, nan), "ends": np.abs(moved[key] - value[key]),
+                                 "noise": noise[key], "model": model * scale, "identity": identity * scale,
+                                 "floor": scale * np.ones(len(ids))}, index=ids)
+    return out

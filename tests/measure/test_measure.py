@@ -89,7 +89,9 @@ def test_tracked_bundle_meets_the_targets(tilted8):
                 "contacts", "warnings", "flags"):
         assert key in summary
     assert set(summary["filaments"][0]["migration"]) == {"mean_position", "mean_position_err", "rms_deviation",
-                                                         "rms_deviation_err", "intensity_per_mm", "frequency_per_mm"}
+                                                         "rms_deviation_err", "intensity_per_mm",
+                                                         "intensity_err_per_mm", "frequency_per_mm",
+                                                         "frequency_err_per_mm"}
 
 
 def test_hyperboloid_has_no_bundle_and_its_fan_out_angle():

@@ -14,7 +14,7 @@ import pytest
 from ctbundle._shared.describe import pm
 from ctbundle._shared.findings import CtbundleWarning
 from ctbundle.measure import measure_bundle
-from ctbundle.measure._bundle import UNCERTAINTY_FLAGS
+from ctbundle.measure._bundle import AXIS_DEPENDENT_FLAGS, UNCERTAINTY_FLAGS
 from ctbundle.measure._uncertainty import COEFFICIENTS, TERMS, TOLERANCES, track_noise_mm
 
 SPACING = (0.2, 0.2, 0.2)
@@ -44,7 +44,8 @@ def test_every_term_has_a_coefficient_and_every_quantity_a_tolerance():
     for quantity, terms in TERMS.items():
         assert set(COEFFICIENTS[quantity]) == set(terms), quantity
         assert all(c >= 0 and math.isfinite(c) for c in COEFFICIENTS[quantity].values())
-        assert quantity in TOLERANCES or quantity == "axis_point_mm"
+        # the axis' point, I and F have no stated tolerance (and so no flag of their own)
+        assert quantity in TOLERANCES or quantity in ("axis_point_mm", "intensity_per_mm", "frequency_per_mm")
 
 
 def test_track_noise_is_read_from_the_paths():
@@ -76,7 +77,8 @@ def test_every_number_carries_its_error_bar_in_the_summary_and_the_tables():
         assert value is not None and value > 0
     for f in s["filaments"]:
         assert f["r_err_mm"] > 0 and f["phi_err_deg"] > 0
-        assert f["migration"]["mean_position_err"] > 0 and f["migration"]["rms_deviation_err"] > 0
+        for key in ("mean_position_err", "rms_deviation_err", "intensity_err_per_mm", "frequency_err_per_mm"):
+            assert f["migration"][key] > 0, key
     # the twist rate's error bar holds the truth (0.2 rad/mm) within two of it, and the describe line shows it
     assert abs(m.twist_rate_rad_per_mm - 0.2) <= 2 * m.error("twist_rate_rad_per_mm")
     assert any("+-" in text for label, text in m.describe() if label in ("twist axis", "central", "Eq. (2)"))
@@ -93,6 +95,18 @@ def test_uncertain_identities_flag_the_numbers_measured_over_them():
     note = next(w for w in doubtful.warnings if w.startswith("phi of filaments"))
     assert "0 (+-" in note and "1 (+-" in note and "2 (+-" not in note
     assert set(doubtful.flags) - set(clean.flags) <= set(UNCERTAINTY_FLAGS)
+
+
+def test_an_axis_that_cannot_be_refitted_flags_every_number_measured_about_it():
+    """Two filaments over 20 slices: too few for the axis' jackknife, so its uncertainty is in no error bar and
+    every number measured about the axis is flagged; over 60 slices the jackknife runs and nothing is."""
+    tracks = _helix_bundle(np.random.default_rng(4), 0.02, n=2)
+    short, longer = _measure(tracks[tracks.z < 20]), _measure(tracks[tracks.z < 60])
+    assert not np.isfinite(short.error_terms["tilt_deg"]["axis"].iloc[0])
+    assert set(AXIS_DEPENDENT_FLAGS) <= set(short.flags)
+    assert any("is not in their error bars" in w for w in short.warnings)
+    assert np.isfinite(longer.error_terms["tilt_deg"]["axis"].iloc[0])
+    assert not {"radii_uncertain", "phi_uncertain", "migration_uncertain"} & set(longer.flags)
 
 
 def test_error_bars_round_the_number_they_go_with():
