@@ -201,7 +201,8 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
     for end in ENDS:
         out.update({f"alpha_{end}_deg": np.nan, f"alpha_{end}_line_deg": np.nan,
                     f"fanout_{end}_curvature_per_mm": np.nan, f"fanout_{end}_s_start_mm": np.nan,
-                    f"fanout_{end}_s_end_mm": np.nan, f"alpha_{end}_reason": "", f"s_clamp_{end}_mm": np.nan})
+                    f"fanout_{end}_s_end_mm": np.nan, f"alpha_{end}_reason": "", f"s_clamp_{end}_mm": np.nan,
+                    f"alpha_{end}_other_fit_deg": np.nan})
     s, r = ft.s_mm.to_numpy(), ft.r_mm.to_numpy()
     if region is None:  # the hyperboloid: the whole path is one straight generator, both its "fan-outs"
         if len(pos) < 3:
@@ -224,6 +225,7 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
             continue
         fields, u = _inclinations(pos[sel], _region_tangents(pos[sel], d), s[sel], direction)
         out.update({k.format(end=end): v for k, v in fields.items()})
+        out[f"alpha_{end}_other_fit_deg"] = _other_fit_alpha(pos[sel], d, direction)
         lines[end] = (pos[sel].mean(axis=0), u)
         if clamp_radius_mm is not None:
             low, high = _clamp_positions(pos[sel], u, point, direction, clamp_radius_mm)
@@ -295,6 +297,26 @@ def _region_tangents(pos: np.ndarray, d: float) -> np.ndarray:
     slopes = [np.polyval(np.polyder(f), z) for f in fits]
     t = np.column_stack([np.ones(n), *slopes])
     return t / np.linalg.norm(t, axis=1, keepdims=True)
+
+
+def _other_fit_alpha(pos: np.ndarray, d: float, direction) -> float:
+    """A fan-out region's mean inclination by the tangents :func:`_region_tangents` did not choose (one
+    parabola where it took local cubics, local cubics where it took the parabola; NaN where the region is too
+    short for local cubics): how much alpha depends on that choice, one of its error terms
+    (ctbundle.measure._uncertainty)."""
+    n = len(pos)
+    dz = float(np.median(np.diff(pos[:, 0]))) if n > 1 else 1.0
+    window = max(5, int(round(2 * d / dz))) | 1
+    if n < max(window, 6):
+        return np.nan
+    chosen = _region_tangents(pos, d)
+    local = local_tangents(pos[:, 1], pos[:, 2], dz, window)
+    z = pos[:, 0] - pos[:, 0].mean()
+    slopes = [np.polyval(np.polyder(np.polyfit(z, pos[:, k], 2)), z) for k in (1, 2)]
+    parabola = np.column_stack([np.ones(n), *slopes])
+    parabola /= np.linalg.norm(parabola, axis=1, keepdims=True)
+    other = parabola if np.allclose(chosen, local) else local
+    return float(np.mean(np.degrees(np.arccos(np.clip(np.abs(other @ direction), 0.0, 1.0)))))
 
 
 def _curves_beyond(pos, z, fits) -> bool:

@@ -13,7 +13,8 @@ term in the number's own unit:
   tangent's cubic over its window, a mean over the rows within d/2 of the central cross-section.
 * ``short``: a fan-out seen over a short stretch (d over its length along the axis, in deg: its junction's
   bend and its ends weigh more); ``bend``: the difference between the fan-out's mean local inclination and
-  its straight line's (a curved fan-out), ``turn`` the angle its tangent turns through along it (deg); ``ends``:
+  its straight line's (a curved fan-out), ``turn`` the angle its tangent turns through along it (deg), ``choice``
+  how far its alpha moves when its tangents are taken the other way (one parabola or local cubics); ``ends``:
   how much the number moves when the bundle region's ends move in by d/2 (migration statistics, whose rows
   near the ends rise into the fan-outs); ``fit``: Omega_B's least-squares standard error (the filaments' scatter
   about Eq. (2)); ``exits``: the scatter of the fan-outs' exits that make a bundle end, ``diameter`` d (where an end lies within the junction's bend is uncertain by a
@@ -67,7 +68,7 @@ TERMS = {
     "twist_rate_rad_per_mm": ("axis", "fit", "model", "identity", "floor"),
     "L_B_mm": ("exits", "diameter", "floor"),
     "phi_deg": ("axis", "noise", "wobble", "inner", "model", "identity", "regime", "floor"),
-    "alpha_end_deg": ("axis", "noise", "short", "bend", "turn", "model", "identity", "regime", "floor"),
+    "alpha_end_deg": ("axis", "noise", "short", "bend", "turn", "choice", "model", "identity", "regime", "floor"),
     "alpha_f_deg": ("axis", "each", "regime", "floor"),
     "mean_position": ("axis", "ends", "noise", "model", "identity", "floor"),
     "rms_deviation": ("axis", "ends", "noise", "model", "identity", "floor"),
@@ -88,7 +89,7 @@ COEFFICIENTS = {
     "L_B_mm": {"exits": 4.36, "diameter": 0.0543, "floor": 0},
     "phi_deg": {"axis": 0.757, "noise": 1.18, "wobble": 0, "inner": 0, "model": 0.123, "identity": 0.998, "regime": 0.742, "floor":
                0},
-    "alpha_end_deg": {"axis": 0.649, "noise": 3.83, "short": 0.207, "bend": 0.31, "turn": 0.000171, "model": 0.00154,
+    "alpha_end_deg": {"axis": 0.649, "noise": 3.83, "short": 0.207, "bend": 0.31, "turn": 0.000171, "choice": 0, "model": 0.00154,
                      "identity": 2.82, "regime": 1.02, "floor": 0.000856},
     "alpha_f_deg": {"axis": 0.688, "each": 0.131, "regime": 0.257, "floor": 0.0618},
     "mean_position": {"axis": 1.06, "ends": 0.691, "noise": 0.769, "model": 0.0056, "identity": 0, "floor": 0.00037},
@@ -356,11 +357,13 @@ def _alpha_terms(fil_i, fanouts, axis_spread, sigma, d, dz, tr, doubtful, regime
                      "bend": abs(alpha - float(fil_i[f"alpha_{end}_line_deg"][f])),
                      "turn": math.degrees(float(fil_i[f"fanout_{end}_curvature_per_mm"][f]) * length
                                           / max(math.cos(math.radians(alpha)), 0.1)),
+                     "choice": abs(alpha - float(fil_i.get(f"alpha_{end}_other_fit_deg", pd.Series(np.nan,
+                                                                                                    index=[f]))[f])),
                      "model": float(np.median(excess[region_rows])) if region_rows.any() else 0.0,
                      "identity": float(doubtful[region_rows].mean()) if region_rows.any() else 0.0,
                      "regime": regime, "floor": 1.0, "used": not bool(fil_i[f"alpha_{end}_outlier"][f])})
-    columns = ["filament", "end", "axis", "noise", "short", "bend", "turn", "model", "identity", "regime", "floor",
-               "used"]
+    columns = ["filament", "end", "axis", "noise", "short", "bend", "turn", "choice", "model", "identity", "regime",
+               "floor", "used"]
     return pd.DataFrame(rows, columns=columns).set_index(["filament", "end"])
 
 
