@@ -414,8 +414,10 @@ CAPS = {"identity": 10.0, "regime": 10.0, "floor": 3.0}
 
 
 # what the fit aims at: within 1 err and 2 err on the calibration set (a normal's 68.3% and 95.4%, the second
-# raised for the held-out cases' lower coverage), and the weight of silent misses (per value) against them
-TARGET_1, TARGET_2, SILENT_WEIGHT = 0.683, 0.954, 0.0
+# raised to 96% for the held-out cases' lower coverage), and the weight of silent misses (the share of the values
+# off by more than their tolerance with an error bar under half of it) against them: with 3 (2026-12-21) the
+# held-out set's silent misses of phi fell from 39 to 30, of alpha from 59 to 31, at 1-3 points more within 1 err
+TARGET_1, TARGET_2, SILENT_WEIGHT = 0.683, 0.96, 3.0
 
 
 def _limits(quantity: str, values: pd.DataFrame):
@@ -476,7 +478,8 @@ def fit_coefficients(values: pd.DataFrame) -> dict:
         # the values beyond their tolerance whose flag comes from their own error bar (2 err > tolerance): a silent
         # miss is one of them whose error bar stayed under half the tolerance
         limit = _limits(q, g)
-        beyond = 1.0 / (1.0 + np.exp(-(ae - limit) / (0.05 * limit))) if limit is not None else None
+        beyond = 1.0 / (1.0 + np.exp(np.clip(-(ae - limit) / (0.05 * limit), -50.0, 50.0))) \
+            if limit is not None else None
 
         def coverage_loss(logc):
             logc = np.clip(logc, lo, hi)
@@ -487,7 +490,7 @@ def fit_coefficients(values: pd.DataFrame) -> dict:
             # under-coverage at 2 err (a 95% interval that holds the truth less often) weighs four times more
             loss = (c1 - TARGET_1) ** 2 + 4.0 * (c2 - TARGET_2) ** 2 + 1e-4 * nll(logc) / len(e)
             if beyond is not None:
-                silent = beyond / (1.0 + np.exp((2.0 * sd - limit) / (0.05 * limit)))
+                silent = beyond / (1.0 + np.exp(np.minimum((2.0 * sd - limit) / (0.05 * limit), 50.0)))
                 loss += SILENT_WEIGHT * float(np.mean(silent))
             return loss
 

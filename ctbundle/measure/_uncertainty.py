@@ -76,26 +76,32 @@ TERMS = {
     "frequency_per_mm": ("axis", "ends", "noise", "model", "identity", "floor"),
 }
 
-# c_k of each term, fitted on the calibration set (scripts/validate_uncertainty.py fit, 2026-12-21, on the 120 of
-# its 124 cases whose tracking did not fail); 0 where the fit found the term does not matter (below 1e-4)
+# c_k of each term, fitted on the calibration set (scripts/validate_uncertainty.py fit, 2026-12-21, on the 197 of
+# its 204 cases whose tracking did not fail); 0 where the fit found the term does not matter (below 1e-4)
 COEFFICIENTS = {
-    "tilt_deg": {"axis": 1.06, "model": 0.00381, "identity": 0.00337, "regime": 0.464, "floor": 0.000181},
-    "axis_point_mm": {"axis": 1.1, "model": 0.0303, "identity": 0, "regime": 0.154, "floor": 0.000125},
-    "R_g_mm": {"axis": 0, "noise": 3.05, "wobble": 0, "model": 0.0832, "identity": 0.5, "regime": 0.0441, "floor": 0.00126},
-    "R_min_mm": {"axis": 0, "noise": 2.88, "wobble": 0, "model": 0.186, "identity": 0.0561, "regime": 0.297, "floor": 0},
-    "R_max_mm": {"axis": 1.07, "noise": 1.92, "wobble": 0, "model": 0.125, "identity": 0.0132, "regime": 0.0321, "floor": 0},
-    "r_mm": {"axis": 1.23, "noise": 2.96, "wobble": 0, "model": 0.0891, "identity": 0.5, "regime": 0.0685, "floor": 0},
-    "twist_rate_rad_per_mm": {"axis": 0.00351, "fit": 2.4, "model": 0, "identity": 0.5, "floor": 0.000255},
-    "L_B_mm": {"exits": 4.36, "diameter": 0.0543, "floor": 0},
-    "phi_deg": {"axis": 0.757, "noise": 1.18, "wobble": 0, "inner": 0, "model": 0.123, "identity": 0.998, "regime": 0.742, "floor":
-               0},
-    "alpha_end_deg": {"axis": 0.649, "noise": 3.83, "short": 0.207, "bend": 0.31, "turn": 0.000171, "choice": 0, "model": 0.00154,
-                     "identity": 2.82, "regime": 1.02, "floor": 0.000856},
-    "alpha_f_deg": {"axis": 0.688, "each": 0.131, "regime": 0.257, "floor": 0.0618},
-    "mean_position": {"axis": 1.06, "ends": 0.691, "noise": 0.769, "model": 0.0056, "identity": 0, "floor": 0.00037},
-    "rms_deviation": {"axis": 2.97, "ends": 0.67, "noise": 0.758, "model": 0.00182, "identity": 0, "floor": 0.00106},
-    "intensity_per_mm": {"axis": 1, "ends": 1, "noise": 1, "model": 0, "identity": 0, "floor": 0},
-    "frequency_per_mm": {"axis": 1, "ends": 1, "noise": 1, "model": 0, "identity": 0, "floor": 0},
+    "tilt_deg": {"axis": 1.04, "model": 0.00374, "identity": 0.00568, "regime": 2.7, "floor": 0.000238},
+    "axis_point_mm": {"axis": 1.53, "model": 0.00803, "identity": 0, "regime": 0.892, "floor": 0},
+    "R_g_mm": {"axis": 6.01, "noise": 3.78, "wobble": 0.559, "model": 0.113, "identity": 0, "regime": 0.0031,
+               "floor": 0},
+    "R_min_mm": {"axis": 0.129, "noise": 0, "wobble": 0.852, "model": 0.18, "identity": 0.348, "regime": 0.442,
+                 "floor": 0},
+    "R_max_mm": {"axis": 2.54, "noise": 1.85, "wobble": 0, "model": 0.0653, "identity": 0.474, "regime": 0.5,
+                 "floor": 0},
+    "r_mm": {"axis": 1.18, "noise": 1.41, "wobble": 0.739, "model": 0.117, "identity": 0.5, "regime": 0.144,
+             "floor": 0},
+    "twist_rate_rad_per_mm": {"axis": 0, "fit": 2.4, "model": 0, "identity": 0.000107, "floor": 0.000255},
+    "L_B_mm": {"exits": 2.98, "diameter": 0.408, "floor": 0},
+    "phi_deg": {"axis": 0.662, "noise": 0.0092, "wobble": 1.06, "inner": 0.004, "model": 0.0527, "identity": 10.0,
+                "regime": 0.58, "floor": 0},
+    "alpha_end_deg": {"axis": 0.623, "noise": 3.09, "short": 0.362, "bend": 0.106, "turn": 0, "choice": 0.558,
+                      "model": 0, "identity": 4.28, "regime": 0.914, "floor": 0},
+    "alpha_f_deg": {"axis": 0.199, "each": 0, "regime": 3.76, "floor": 0.0803},
+    "mean_position": {"axis": 0.989, "ends": 0.683, "noise": 0.624, "model": 0.00768, "identity": 0,
+                      "floor": 0.00101},
+    "rms_deviation": {"axis": 0, "ends": 2.64, "noise": 0.814, "model": 0.00189, "identity": 10.0, "floor": 0.000841},
+    "intensity_per_mm": {"axis": 1.59, "ends": 36.4, "noise": 1.19, "model": 0.0634, "identity": 0.5,
+                         "floor": 0.0749},
+    "frequency_per_mm": {"axis": 4.75, "ends": 0.449, "noise": 0.632, "model": 0, "identity": 0.5, "floor": 0.0168},
 }
 
 # the migration statistics (ctbundle.measure._migration), each with its error bar

@@ -114,3 +114,36 @@ def test_error_bars_round_the_number_they_go_with():
     assert pm(0.2652, 0.00013, " rad/mm") == "0.26520 +- 0.00013 rad/mm"
     assert pm(52.0, float("nan"), " deg", ".2f") == "52.00 deg"
     assert pm(None, 0.1) == "n/a"
+
+
+def test_the_choice_of_tangents_is_measured_by_the_other_fit():
+    """A fan-out's 'choice' term: its mean inclination by the tangents not chosen. On a straight fan-out both
+    agree; on a short one curving beyond a parabola (a cubic in z) they differ, and the chosen local cubics are
+    the nearer to the true mean inclination."""
+    from ctbundle.measure._fanout import _other_fit_alpha, _region_tangents
+
+    axis = np.array([1.0, 0.0, 0.0])
+    z = np.arange(40) * 0.2  # 8 mm along z: shorter than 4 d, so one parabola unless it curves beyond one
+    for y, dy in ((0.5 * z, 0.5 + 0 * z), (0.5 * z + 0.01 * z**3, 0.5 + 0.03 * z**2)):
+        pos = np.column_stack([z, y, np.zeros_like(z)])
+        t = _region_tangents(pos, 2.5)
+        chosen = float(np.mean(np.degrees(np.arccos(np.abs(t @ axis)))))
+        other = _other_fit_alpha(pos, 2.5, axis)
+        truth = float(np.mean(np.degrees(np.arctan(dy))))
+        if np.allclose(dy, 0.5):
+            assert other == pytest.approx(chosen, abs=1e-6) and chosen == pytest.approx(truth, abs=1e-6)
+        else:
+            assert abs(other - chosen) > 0.3
+            assert abs(chosen - truth) < abs(other - truth)
+
+
+def test_a_path_that_wanders_over_a_few_slices_carries_a_wider_phi_error_bar():
+    """The 'wobble' term: filament 0's centres moved by a wave of 3 mm period (errors correlated over a few
+    slices, as where touching sections are split) carry a phi error bar well above the others', whose
+    centres scatter by the same white noise only."""
+    tracks = _helix_bundle(np.random.default_rng(5), 0.01)
+    zero = tracks.filament == 0
+    s = (tracks.z[zero] - 200) * SPACING[0]
+    tracks.loc[zero, "y"] += 0.06 * np.sin(2 * np.pi * s / 3.0) / SPACING[1]
+    fil = _measure(tracks).filaments.set_index("filament")
+    assert fil.phi_err_deg[0] > 2 * fil.phi_err_deg.drop(0).max()
