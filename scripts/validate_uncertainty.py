@@ -12,13 +12,15 @@ true ones in the central slice and prints, per quantity, how many values were sc
 the values off by more than their tolerance without their flag (silent misses). ``fit`` fits the coefficients of
 ctbundle.measure._uncertainty.COEFFICIENTS on a ``score --values`` table and prints them with their coverage (they
 are pasted into that module by hand, with the date). A cache holds the tracking of the code that made it: after a
-change to tracking, track again (about 75 minutes for both sets on 2 cores, two processes with ``--reverse``);
-after a change to the measurement, score again (a few minutes).
+change to tracking, track again (about 20 s a case on 2 cores: 1.7 hours for both sets, two processes with
+``--reverse``); after a change to the measurement, score again (about 10 minutes a set with ``--processes 2``).
+``fit --values CAL.csv --check CHECK.csv`` also scores the check set's table with the fitted coefficients (its
+error bars formed again from their terms), which needs no new scoring.
 
-Sets (d = 2.5 mm at 0.21 mm voxels, 12 voxels, unless said): ``calibration`` (random draws of
+Sets (d = 2.5 mm at 0.21 mm voxels, 12 voxels, unless said): ``calibration`` (180 random draws of
 ``ctbundle.validation.draw_case`` with seed 11, both generators, crops and regions of interest, the paper's
 fan-outs bent by 0-2.5 mm and in a third a field of view that cuts them; the standard grid's even cases)
-is what the error model's coefficients were fitted on; ``check`` (the same draws with seed 2027, the ROI
+is what the error model's coefficients were fitted on; ``check`` (220 such draws with seed 2027, the ROI
 grid, the tight bundles and the standard grid's odd cases) is what the coverage is reported on.
 """
 

@@ -223,9 +223,10 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
         if sel.sum() < MIN_FANOUT_ROWS:
             out[f"alpha_{end}_reason"] = _missing_reason(int(sel.sum()), (track_ends or {}).get(end))
             continue
-        fields, u = _inclinations(pos[sel], _region_tangents(pos[sel], d), s[sel], direction)
+        tangents = _region_tangents(pos[sel], d)
+        fields, u = _inclinations(pos[sel], tangents, s[sel], direction)
         out.update({k.format(end=end): v for k, v in fields.items()})
-        out[f"alpha_{end}_other_fit_deg"] = _other_fit_alpha(pos[sel], d, direction)
+        out[f"alpha_{end}_other_fit_deg"] = _other_fit_alpha(pos[sel], tangents, d, direction)
         lines[end] = (pos[sel].mean(axis=0), u)
         if clamp_radius_mm is not None:
             low, high = _clamp_positions(pos[sel], u, point, direction, clamp_radius_mm)
@@ -285,8 +286,7 @@ def _region_tangents(pos: np.ndarray, d: float) -> np.ndarray:
     curved fan-outs to 0.16 deg where a parabola left 1.6, and a parabola took 6-9 mm fan-outs of an
     n = 16 bundle to 0.67 deg where local fits left 1.2."""
     n = len(pos)
-    dz = float(np.median(np.diff(pos[:, 0]))) if n > 1 else 1.0
-    window = max(5, int(round(2 * d / dz))) | 1
+    dz, window = _local_window(pos, d)
     if n * dz >= 4 * d and n >= window:
         return local_tangents(pos[:, 1], pos[:, 2], dz, window)
     z = pos[:, 0] - pos[:, 0].mean()
@@ -299,17 +299,21 @@ def _region_tangents(pos: np.ndarray, d: float) -> np.ndarray:
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
-def _other_fit_alpha(pos: np.ndarray, d: float, direction) -> float:
-    """A fan-out region's mean inclination by the tangents :func:`_region_tangents` did not choose (one
-    parabola where it took local cubics, local cubics where it took the parabola; NaN where the region is too
-    short for local cubics): how much alpha depends on that choice, one of its error terms
+def _local_window(pos: np.ndarray, d: float) -> tuple[float, int]:
+    """A fan-out region's slice spacing along z (mm) and its local cubics' window: 2 d, odd, at least 5."""
+    dz = float(np.median(np.diff(pos[:, 0]))) if len(pos) > 1 else 1.0
+    return dz, max(5, int(round(2 * d / dz))) | 1
+
+
+def _other_fit_alpha(pos: np.ndarray, chosen: np.ndarray, d: float, direction) -> float:
+    """A fan-out region's mean inclination by the tangents :func:`_region_tangents` did not choose (``chosen``:
+    those it did; one parabola where it took local cubics, local cubics where it took the parabola; NaN where
+    the region is too short for local cubics): how much alpha depends on that choice, one of its error terms
     (ctbundle.measure._uncertainty)."""
     n = len(pos)
-    dz = float(np.median(np.diff(pos[:, 0]))) if n > 1 else 1.0
-    window = max(5, int(round(2 * d / dz))) | 1
+    dz, window = _local_window(pos, d)
     if n < max(window, 6):
         return np.nan
-    chosen = _region_tangents(pos, d)
     local = local_tangents(pos[:, 1], pos[:, 2], dz, window)
     z = pos[:, 0] - pos[:, 0].mean()
     slopes = [np.polyval(np.polyder(np.polyfit(z, pos[:, k], 2)), z) for k in (1, 2)]

@@ -17,7 +17,10 @@ term in the number's own unit:
   how far its alpha moves when its tangents are taken the other way (one parabola or local cubics); ``ends``:
   how much the number moves when the bundle region's ends move in by d/2 (migration statistics, whose rows
   near the ends rise into the fan-outs); ``fit``: Omega_B's least-squares standard error (the filaments' scatter
-  about Eq. (2)); ``exits``: the scatter of the fan-outs' exits that make a bundle end, ``diameter`` d (where an end lies within the junction's bend is uncertain by a
+  about Eq. (2)); ``exits``: the scatter of the fan-outs' exits that make a bundle end, ``junction`` R_max over
+  tan(alpha_f) (the stretch along the axis over which the outer filaments leave the bundle, within which its
+  end is a matter of definition: on phantoms |L_B - truth| grew with it, correlation 0.45-0.6 for both
+  generators), ``diameter`` d (where an end lies within the junction's bend is uncertain by a
   fraction of a diameter, whatever the bundle's length).
 * ``model``: how poorly the tracked sections explain the slices where the number is measured: the median over
   its rows of the tracking's model residual (``tracks.residual``, in noise units, about 1 where the sections
@@ -39,9 +42,10 @@ The coefficients ``c_k`` (:data:`COEFFICIENTS`) are calibrated on phantoms whose
 set of cases and checked on another (``scripts/validate_uncertainty.py``; the coverage table is
 docs/validation_uncertainty.csv). A number whose error reaches beyond half its tolerance (:data:`TOLERANCES`:
 its 2-sigma interval wider than the tolerance) is flagged (``alpha_uncertain``, ``phi_uncertain``, ...).
-Measured on the held-out set (2026-12-21, 302 phantoms): 59-76% of the values within 1 err and 86-97% within
-2 err, per number; short of a normal's 68% and 95% at 2 err for the fan-outs' alpha (88%), alpha_f, L_B, R_min
-and the axis' point (the README's "Error bars against phantom truth").
+Measured on the held-out set (2026-12-21, 302 phantoms): 61-78% of the values within 1 err and 88-97% within
+2 err, per number; short of a normal's 68% and 95% at 2 err for the axis' point, I and F (88-89%), at 1 err for
+Omega_B and L_B (61-63%), and over it at 1 err where the errors are heavy-tailed (r, R_min, R_max, alpha, Ybar:
+75-78%) (the README's "Error bars against phantom truth").
 """
 
 from __future__ import annotations
@@ -66,7 +70,7 @@ TERMS = {
     "R_max_mm": ("axis", "noise", "wobble", "model", "identity", "regime", "floor"),
     "r_mm": ("axis", "noise", "wobble", "model", "identity", "regime", "floor"),
     "twist_rate_rad_per_mm": ("axis", "fit", "model", "identity", "floor"),
-    "L_B_mm": ("exits", "diameter", "floor"),
+    "L_B_mm": ("exits", "junction", "diameter", "floor"),
     "phi_deg": ("axis", "noise", "wobble", "inner", "model", "identity", "regime", "floor"),
     "alpha_end_deg": ("axis", "noise", "short", "bend", "turn", "choice", "model", "identity", "regime", "floor"),
     "alpha_f_deg": ("axis", "each", "regime", "floor"),
@@ -90,7 +94,7 @@ COEFFICIENTS = {
     "r_mm": {"axis": 1.18, "noise": 1.41, "wobble": 0.739, "model": 0.117, "identity": 0.5, "regime": 0.144,
              "floor": 0},
     "twist_rate_rad_per_mm": {"axis": 0, "fit": 2.4, "model": 0, "identity": 0.000107, "floor": 0.000255},
-    "L_B_mm": {"exits": 2.98, "diameter": 0.408, "floor": 0},
+    "L_B_mm": {"exits": 1.57, "junction": 0.24, "diameter": 0, "floor": 0.000514},
     "phi_deg": {"axis": 0.662, "noise": 0.0092, "wobble": 1.06, "inner": 0.004, "model": 0.0527, "identity": 10.0,
                 "regime": 0.58, "floor": 0},
     "alpha_end_deg": {"axis": 0.623, "noise": 3.09, "short": 0.362, "bend": 0.106, "turn": 0, "choice": 0.558,
@@ -209,7 +213,10 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
          "floor": np.nan if omega is None else abs(omega)}, index=one)
     # a bundle cut by the field of view has a lower bound for L_B, not a value with an error bar
     whole = region is not None and not region.cut_by_field_of_view
-    out["L_B_mm"] = pd.DataFrame({"exits": region.length_se_mm if whole else np.nan,
+    alphas = np.array([float(fil_i[f"alpha_{e}_deg"][f]) for f, e in fanouts], float)[used] if fanouts else []
+    junction = (float(radii.R_max_mm) / math.tan(math.radians(max(float(np.mean(alphas)), 5.0)))
+                if whole and len(alphas) and np.isfinite(radii.R_max_mm) else np.nan)
+    out["L_B_mm"] = pd.DataFrame({"exits": region.length_se_mm if whole else np.nan, "junction": junction,
                                   "diameter": d if whole else np.nan,
                                   "floor": region.length_mm if whole else np.nan}, index=one)
     out["alpha_end_deg"] = _alpha_terms(fil_i, fanouts, spread.get("alpha_deg"), sigma, d, dz, tr, doubtful, regime,
@@ -217,8 +224,9 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
     out["alpha_f_deg"] = pd.DataFrame({"axis": spread.get("alpha_f_deg", np.nan), "each": np.nan, "regime": regime,
                                        "floor": 1.0}, index=one)
     bundle_rows = (tr.region == "bundle").to_numpy()
-    out.update(_migration_terms(setting, fil_i, sigma, spread, _share(doubtful, bundle_rows, tr.filament.to_numpy(), ids),
-                                _median_of(excess, bundle_rows, tr.filament.to_numpy(), ids)))
+    fid = tr.filament.to_numpy()
+    out.update(_migration_terms(setting, fil_i, sigma, spread, _share(doubtful, bundle_rows, fid, ids),
+                                _median_of(excess, bundle_rows, fid, ids)))
     return out
 
 
@@ -363,8 +371,7 @@ def _alpha_terms(fil_i, fanouts, axis_spread, sigma, d, dz, tr, doubtful, regime
                      "bend": abs(alpha - float(fil_i[f"alpha_{end}_line_deg"][f])),
                      "turn": math.degrees(float(fil_i[f"fanout_{end}_curvature_per_mm"][f]) * length
                                           / max(math.cos(math.radians(alpha)), 0.1)),
-                     "choice": abs(alpha - float(fil_i.get(f"alpha_{end}_other_fit_deg", pd.Series(np.nan,
-                                                                                                    index=[f]))[f])),
+                     "choice": abs(alpha - float(fil_i[f"alpha_{end}_other_fit_deg"][f])),
                      "model": float(np.median(excess[region_rows])) if region_rows.any() else 0.0,
                      "identity": float(doubtful[region_rows].mean()) if region_rows.any() else 0.0,
                      "regime": regime, "floor": 1.0, "used": not bool(fil_i[f"alpha_{end}_outlier"][f])})

@@ -128,7 +128,7 @@ def test_the_choice_of_tangents_is_measured_by_the_other_fit():
         pos = np.column_stack([z, y, np.zeros_like(z)])
         t = _region_tangents(pos, 2.5)
         chosen = float(np.mean(np.degrees(np.arccos(np.abs(t @ axis)))))
-        other = _other_fit_alpha(pos, 2.5, axis)
+        other = _other_fit_alpha(pos, t, 2.5, axis)
         truth = float(np.mean(np.degrees(np.arctan(dy))))
         if np.allclose(dy, 0.5):
             assert other == pytest.approx(chosen, abs=1e-6) and chosen == pytest.approx(truth, abs=1e-6)
