@@ -417,8 +417,9 @@ CAPS = {"identity": 10.0, "regime": 10.0, "floor": 3.0}
 
 # what the fit aims at: within 1 err and 2 err on the calibration set (a normal's 68.3% and 95.4%, the second
 # raised to 96% for the held-out cases' lower coverage), and the weight of silent misses (the share of the values
-# off by more than their tolerance with an error bar under half of it) against them: with 3 (2026-12-21) the
-# held-out set's silent misses of phi fell from 39 to 30, of alpha from 59 to 31, at 1-3 points more within 1 err
+# off by more than their tolerance with an error bar under half of it) against them: with 3 and 96% (2026-12-21;
+# against 0 and 95.4%) the held-out set's silent misses of phi fell from 39 to 30, of alpha from 59 to 31, at 1-5
+# points more within 1 err
 TARGET_1, TARGET_2, SILENT_WEIGHT = 0.683, 0.96, 3.0
 
 
