@@ -19,8 +19,8 @@ from ._axis import axis_and_region, radial_offsets
 from ._contacts import contacts_per_slice, touching_pairs
 from ._fanout import (OUTLIER_MARGIN_MM, OUTLIER_SLACK, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
                      fanout_outliers, missing_alphas, predicted_alpha_deg)
-from ._inclination import (EQ2_RELATIVE_SE, ellipse_estimates, handedness, inclination_deg, path_tangents,
-                          tangent_window, twist_rate)
+from ._inclination import (EQ2_RELATIVE_SE, azimuthal_tan, ellipse_estimates, handedness, inclination_deg,
+                          path_tangents, tangent_window, twist_rate)
 from ._migration import migration_statistics
 from ._radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
 from ._region import BundleRegion, region_labels
@@ -274,7 +274,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     at_c = at_central_section(tr, d)
     ellipse = ellipse_estimates(tr, tangents, direction, central_z, cross_sections)
     fil, lines = _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles,
-                                 clamp_radius_mm, _track_ends(quality))
+                                 clamp_radius_mm, _track_ends(quality), azimuthal_tan(tangents, pos, point, direction))
     omega, omega_se, omega_pred = _twist_rates(fil, region, theta_deg, theta_c_deg)
     fil = fil.merge(migration_statistics(
         tr, d, dz, None if region is None else (region.s_start_mm, region.s_end_mm)), on="filament", how="left")
@@ -522,22 +522,25 @@ def _checked(tracks, voxel_size_mm, diameter_mm) -> tuple[pd.DataFrame, tuple[fl
 
 
 def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles, clamp_radius_mm,
-                    track_ends) -> tuple[pd.DataFrame, dict]:
+                    track_ends, tan_twist) -> tuple[pd.DataFrame, dict]:
     """One row per filament: r and phi at the central cross-section, the ellipse's phi, in a bundle the
-    mean r and tan(phi) over its central half (for Eq. (2)) and the entry radius, and the fan-outs."""
+    mean r and the mean tangent of the path's turn about the axis (``tan_twist``, per row of ``tr``:
+    :func:`~ctbundle.measure._inclination.azimuthal_tan`) over its central half (``r_core_mm``,
+    ``tan_phi_core``: for Eq. (2)) and the entry radius, and the fan-outs."""
     rows, lines = [], {}
     core = None
     if region is not None:
         half = 0.25 * (region.s_end_mm - region.s_start_mm)
-        core = tr[(tr.region == "bundle") & (tr.s_mm.abs() <= half)]
+        core = ((tr.region == "bundle") & (tr.s_mm.abs() <= half)).to_numpy()
+    fid_rows = tr.filament.to_numpy()
     for fid in ids:
         ft = tr[tr.filament == fid]
         row = {"filament": int(fid), "r_mm": float(at_c.r_mm.get(fid, np.nan)),
                "phi_deg": float(at_c.phi_deg.get(fid, np.nan)), "phi_ellipse_deg": ellipse.get(fid, np.nan)}
         if core is not None:
-            fc = core[core.filament == fid]
-            row["r_core_mm"] = float(fc.r_mm.mean()) if len(fc) else np.nan
-            row["tan_phi_core"] = float(np.tan(np.radians(fc.phi_deg)).mean()) if len(fc) else np.nan
+            fc = core & (fid_rows == fid)
+            row["r_core_mm"] = float(tr.r_mm.to_numpy()[fc].mean()) if fc.any() else np.nan
+            row["tan_phi_core"] = float(np.nanmean(tan_twist[fc])) if fc.any() else np.nan
             row["r_entry_mm"] = entry_radius(ft, region, d)
         fanouts, fitted = fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm,
                                         track_ends.get(int(fid)))

@@ -57,7 +57,7 @@ import pandas as pd
 from scipy.signal import savgol_coeffs
 
 from ._axis import radial_offsets, replicate_spread
-from ._inclination import inclination_deg, second_difference_noise, tangent_window, twist_rate
+from ._inclination import azimuthal_tan, inclination_deg, second_difference_noise, tangent_window, twist_rate
 from ._migration import intensity_window, migration_statistics
 from ._radial import at_central_section, central_radii
 
@@ -276,7 +276,8 @@ class _Setting:
         out = {"r_mm": at_c.r_mm.to_numpy(float), "phi_deg": at_c.phi_deg.to_numpy(float),
                "R_g_mm": radii.R_g_mm, "R_min_mm": radii.R_min_mm, "R_max_mm": radii.R_max_mm}
         if self.core is not None and self.core.any():
-            g = frame[self.core].assign(t=np.tan(np.radians(phi[self.core]))).groupby("filament")
+            t = azimuthal_tan(self.tangents[self.core], self.pos_mm[self.core], centre, u)
+            g = frame[self.core].assign(t=t).groupby("filament")
             omega, _ = twist_rate(g.r_mm.mean(), g.t.mean())
             out["omega"] = np.nan if omega is None else omega
         if len(self.fanout_dirs):
