@@ -42,10 +42,10 @@ The coefficients ``c_k`` (:data:`COEFFICIENTS`) are calibrated on phantoms whose
 set of cases and checked on another (``scripts/validate_uncertainty.py``; the coverage table is
 docs/validation_uncertainty.csv). A number whose error reaches beyond half its tolerance (:data:`TOLERANCES`:
 its 2-sigma interval wider than the tolerance) is flagged (``alpha_uncertain``, ``phi_uncertain``, ...).
-Measured on the held-out set (2026-12-21, 302 phantoms): 61-78% of the values within 1 err and 88-97% within
+Measured on the held-out set (2026-12-21, 302 phantoms): 63-78% of the values within 1 err and 88-97% within
 2 err, per number; short of a normal's 68% and 95% at 2 err for the axis' point, I and F (88-89%), at 1 err for
-Omega_B and L_B (61-63%), and over it at 1 err where the errors are heavy-tailed (r, R_min, R_max, alpha, Ybar:
-75-78%) (the README's "Error bars against phantom truth").
+L_B (63%), and over it at 1 err where the errors are heavy-tailed (r, R_min, R_max, alpha, Ybar: 75-78%) (the
+README's "Error bars against phantom truth").
 """
 
 from __future__ import annotations
@@ -93,13 +93,13 @@ COEFFICIENTS = {
                  "floor": 0},
     "r_mm": {"axis": 1.18, "noise": 1.41, "wobble": 0.739, "model": 0.117, "identity": 0.5, "regime": 0.144,
              "floor": 0},
-    "twist_rate_rad_per_mm": {"axis": 0, "fit": 2.4, "model": 0, "identity": 0.000107, "floor": 0.000255},
+    "twist_rate_rad_per_mm": {"axis": 0, "fit": 1.4, "model": 0, "identity": 0.00482, "floor": 0},
     "L_B_mm": {"exits": 1.57, "junction": 0.24, "diameter": 0, "floor": 0.000514},
     "phi_deg": {"axis": 0.662, "noise": 0.0092, "wobble": 1.06, "inner": 0.004, "model": 0.0527, "identity": 10.0,
                 "regime": 0.58, "floor": 0},
     "alpha_end_deg": {"axis": 0.623, "noise": 3.09, "short": 0.362, "bend": 0.106, "turn": 0, "choice": 0.558,
                       "model": 0, "identity": 4.28, "regime": 0.914, "floor": 0},
-    "alpha_f_deg": {"axis": 0.199, "each": 0, "regime": 3.76, "floor": 0.0803},
+    "alpha_f_deg": {"axis": 0, "each": 0.243, "regime": 3.76, "floor": 0.0771},
     "mean_position": {"axis": 0.989, "ends": 0.683, "noise": 0.624, "model": 0.00768, "identity": 0,
                       "floor": 0.00101},
     "rms_deviation": {"axis": 0, "ends": 2.64, "noise": 0.814, "model": 0.00189, "identity": 10.0, "floor": 0.000841},
