@@ -532,14 +532,14 @@ def _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d
     if region is not None:
         half = 0.25 * (region.s_end_mm - region.s_start_mm)
         core = ((tr.region == "bundle") & (tr.s_mm.abs() <= half)).to_numpy()
-    fid_rows = tr.filament.to_numpy()
+    fid_rows, r_rows = tr.filament.to_numpy(), tr.r_mm.to_numpy()
     for fid in ids:
         ft = tr[tr.filament == fid]
         row = {"filament": int(fid), "r_mm": float(at_c.r_mm.get(fid, np.nan)),
                "phi_deg": float(at_c.phi_deg.get(fid, np.nan)), "phi_ellipse_deg": ellipse.get(fid, np.nan)}
         if core is not None:
             fc = core & (fid_rows == fid)
-            row["r_core_mm"] = float(tr.r_mm.to_numpy()[fc].mean()) if fc.any() else np.nan
+            row["r_core_mm"] = float(r_rows[fc].mean()) if fc.any() else np.nan
             row["tan_phi_core"] = float(np.nanmean(tan_twist[fc])) if fc.any() else np.nan
             row["r_entry_mm"] = entry_radius(ft, region, d)
         fanouts, fitted = fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radius_mm,

@@ -147,3 +147,20 @@ def test_a_path_that_wanders_over_a_few_slices_carries_a_wider_phi_error_bar():
     tracks.loc[zero, "y"] += 0.06 * np.sin(2 * np.pi * s / 3.0) / SPACING[1]
     fil = _measure(tracks).filaments.set_index("filament")
     assert fil.phi_err_deg[0] > 2 * fil.phi_err_deg.drop(0).max()
+
+
+def test_the_twist_rate_is_read_from_the_turn_about_the_axis_not_the_radial_motion():
+    """A migrating filament, r = 3 + 0.25 sin(2 pi s / 10) mm turning 0.2 rad/mm: its path's turn about the axis
+    gives tan = r Omega_B exactly, where tan(phi) also counts dr/ds (Omega_B from it 0.1-0.2% high)."""
+    from ctbundle.measure._inclination import azimuthal_tan
+
+    s = np.linspace(-20, 20, 2001)
+    r = 3 + 0.25 * np.sin(2 * np.pi * s / 10)
+    pos = np.column_stack([s, r * np.cos(0.2 * s), r * np.sin(0.2 * s)])
+    t = np.gradient(pos, s, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    inner = slice(5, -5)
+    twist = azimuthal_tan(t, pos, np.zeros(3), np.array([1.0, 0.0, 0.0]))[inner]
+    np.testing.assert_allclose(twist, 0.2 * r[inner], rtol=1e-4)
+    tan_phi = np.tan(np.arccos(np.abs(t[inner, 0])))
+    assert np.mean(tan_phi) / np.mean(twist) > 1.001
