@@ -47,6 +47,7 @@ from scipy.optimize import linear_sum_assignment  # noqa: E402
 from types import SimpleNamespace  # noqa: E402
 
 from ctbundle.measure import migration_statistics  # noqa: E402
+from ctbundle.measure._uncertainty import too_wide  # noqa: E402  (the library's flag rule)
 from ctbundle.phantoms import tilt_rotation  # noqa: E402
 from ctbundle.validation import PhantomCase, draw_case, roi_cases, tight_cases, truth_fanout_alphas  # noqa: E402
 
@@ -204,14 +205,6 @@ def uncertain_identities(record) -> tuple:
             runs += [tuple(int(v) for v in m) for m in
                      re.findall(r"filaments (\d+) and (\d+) in slices (\d+)-(\d+)", text)]
     return tuple(runs)
-
-
-def too_wide(quantity: str, err: float) -> bool:
-    """The library's rule for the flag of an absolute number (an angle, migration): its 2-err interval wider than
-    its tolerance (ctbundle.measure._uncertainty.TOLERANCES)."""
-    from ctbundle.measure._uncertainty import TOLERANCES
-
-    return bool(2 * err > TOLERANCES[quantity][0])
 
 
 def _perpendicular_frame(direction) -> np.ndarray:

@@ -24,7 +24,7 @@ from ._inclination import (EQ2_RELATIVE_SE, azimuthal_tan, ellipse_estimates, ha
 from ._migration import migration_statistics
 from ._radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
 from ._region import BundleRegion, region_labels
-from ._uncertainty import TOLERANCES, combine, error_terms
+from ._uncertainty import combine, error_terms, too_wide
 
 __all__ = ["BundleMeasurement", "measure_bundle"]
 
@@ -261,7 +261,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     # -- axis and bundle region, refined together; then every position from the central cross-section
     point, direction, region, replicates = axis_and_region(tr, pos, d, per_slice_contacts)
     tangents = path_tangents(tr, spacing, d, direction)
-    tr["s_mm"], tr["r_mm"], _ = radial_offsets(pos, point, direction)
+    tr["s_mm"], tr["r_mm"], radial = radial_offsets(pos, point, direction)
     point, region, central_z, moved_note = _centred(tr, point, direction, region, d, dz, z_all)
     tilt_deg = math.degrees(math.acos(min(1.0, abs(direction[0]))))
     tr["phi_deg"] = inclination_deg(tangents, direction)
@@ -274,7 +274,7 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     at_c = at_central_section(tr, d)
     ellipse = ellipse_estimates(tr, tangents, direction, central_z, cross_sections)
     fil, lines = _filament_table(tr, ids, region, at_c, ellipse, direction, point, spacing, d, profiles,
-                                 clamp_radius_mm, _track_ends(quality), azimuthal_tan(tangents, pos, point, direction))
+                                 clamp_radius_mm, _track_ends(quality), azimuthal_tan(tangents, radial, direction))
     omega, omega_se, omega_pred = _twist_rates(fil, region, theta_deg, theta_c_deg)
     fil = fil.merge(migration_statistics(
         tr, d, dz, None if region is None else (region.s_start_mm, region.s_end_mm)), on="filament", how="left")
@@ -456,11 +456,6 @@ def _uncertain_findings(found: list, flags: list, errors: dict, values: dict, fi
     named: ``axis_uncertain`` (the tilt), ``radii_uncertain`` (R_g, R_min, R_max), ``twist_rate_uncertain``,
     ``bundle_length_uncertain``, ``alpha_uncertain`` (alpha_f and each fan-out), ``phi_uncertain`` and
     ``migration_uncertain`` (each filament's). ``values``: the bundle's numbers, keyed as ``errors``."""
-    def too_wide(quantity, err, value):
-        tol, relative = TOLERANCES[quantity]
-        limit = tol * abs(value) if relative else tol
-        return bool(np.isfinite(err) and np.isfinite(limit) and 2.0 * err > limit)
-
     def say(flag, text):
         if flag not in flags:
             flags.append(flag)

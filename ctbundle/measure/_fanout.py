@@ -223,10 +223,10 @@ def fanout_alphas(ft, region, direction, point, spacing, d, profiles, clamp_radi
         if sel.sum() < MIN_FANOUT_ROWS:
             out[f"alpha_{end}_reason"] = _missing_reason(int(sel.sum()), (track_ends or {}).get(end))
             continue
-        tangents = _region_tangents(pos[sel], d)
-        fields, u = _inclinations(pos[sel], tangents, s[sel], direction)
+        fit = _tangent_fit(pos[sel], d)
+        fields, u = _inclinations(pos[sel], _tangents_by(pos[sel], d, fit), s[sel], direction)
         out.update({k.format(end=end): v for k, v in fields.items()})
-        out[f"alpha_{end}_other_fit_deg"] = _other_fit_alpha(pos[sel], tangents, d, direction)
+        out[f"alpha_{end}_other_fit_deg"] = _other_fit_alpha(pos[sel], d, direction, fit)
         lines[end] = (pos[sel].mean(axis=0), u)
         if clamp_radius_mm is not None:
             low, high = _clamp_positions(pos[sel], u, point, direction, clamp_radius_mm)
@@ -285,18 +285,35 @@ def _region_tangents(pos: np.ndarray, d: float) -> np.ndarray:
     than six centres). Measured on phantoms (2026-12-17): the local fits took the tube generator's
     curved fan-outs to 0.16 deg where a parabola left 1.6, and a parabola took 6-9 mm fan-outs of an
     n = 16 bundle to 0.67 deg where local fits left 1.2."""
+    return _tangents_by(pos, d, _tangent_fit(pos, d))
+
+
+def _tangent_fit(pos: np.ndarray, d: float) -> str:
+    """Which tangents :func:`_region_tangents` takes for a fan-out region: ``"local"`` (cubics over 2 d) or
+    ``"parabola"`` (one parabola, a line with fewer than six centres)."""
     n = len(pos)
     dz, window = _local_window(pos, d)
     if n * dz >= 4 * d and n >= window:
+        return "local"
+    return "local" if n >= window and _curves_beyond(pos, _polynomial_fits(pos)) else "parabola"
+
+
+def _tangents_by(pos: np.ndarray, d: float, fit: str) -> np.ndarray:
+    """Unit tangents of a fan-out region's centres by local cubics over 2 d or by one parabola (``fit``)."""
+    if fit == "local":
+        dz, window = _local_window(pos, d)
         return local_tangents(pos[:, 1], pos[:, 2], dz, window)
     z = pos[:, 0] - pos[:, 0].mean()
-    degree = 2 if n >= 6 else 1
-    fits = [np.polyfit(z, pos[:, k], degree) for k in (1, 2)]
-    if n >= window and _curves_beyond(pos, z, fits):
-        return local_tangents(pos[:, 1], pos[:, 2], dz, window)
-    slopes = [np.polyval(np.polyder(f), z) for f in fits]
-    t = np.column_stack([np.ones(n), *slopes])
+    slopes = [np.polyval(np.polyder(f), z) for f in _polynomial_fits(pos)]
+    t = np.column_stack([np.ones(len(pos)), *slopes])
     return t / np.linalg.norm(t, axis=1, keepdims=True)
+
+
+def _polynomial_fits(pos: np.ndarray) -> list:
+    """y and x of a fan-out region quadratic in z about its mean (linear with fewer than six centres)."""
+    z = pos[:, 0] - pos[:, 0].mean()
+    degree = 2 if len(pos) >= 6 else 1
+    return [np.polyfit(z, pos[:, k], degree) for k in (1, 2)]
 
 
 def _local_window(pos: np.ndarray, d: float) -> tuple[float, int]:
@@ -305,29 +322,23 @@ def _local_window(pos: np.ndarray, d: float) -> tuple[float, int]:
     return dz, max(5, int(round(2 * d / dz))) | 1
 
 
-def _other_fit_alpha(pos: np.ndarray, chosen: np.ndarray, d: float, direction) -> float:
-    """A fan-out region's mean inclination by the tangents :func:`_region_tangents` did not choose (``chosen``:
-    those it did; one parabola where it took local cubics, local cubics where it took the parabola; NaN where
-    the region is too short for local cubics): how much alpha depends on that choice, one of its error terms
+def _other_fit_alpha(pos: np.ndarray, d: float, direction, fit: str) -> float:
+    """A fan-out region's mean inclination by the tangents not chosen (``fit``: the :func:`_tangent_fit` taken;
+    one parabola where it took local cubics, local cubics where it took the parabola; NaN where the region is
+    too short for local cubics): how much alpha depends on that choice, one of its error terms
     (ctbundle.measure._uncertainty)."""
-    n = len(pos)
-    dz, window = _local_window(pos, d)
-    if n < max(window, 6):
+    if len(pos) < max(_local_window(pos, d)[1], 6):
         return np.nan
-    local = local_tangents(pos[:, 1], pos[:, 2], dz, window)
-    z = pos[:, 0] - pos[:, 0].mean()
-    slopes = [np.polyval(np.polyder(np.polyfit(z, pos[:, k], 2)), z) for k in (1, 2)]
-    parabola = np.column_stack([np.ones(n), *slopes])
-    parabola /= np.linalg.norm(parabola, axis=1, keepdims=True)
-    other = parabola if np.allclose(chosen, local) else local
+    other = _tangents_by(pos, d, "parabola" if fit == "local" else "local")
     return float(np.mean(np.degrees(np.arccos(np.clip(np.abs(other @ direction), 0.0, 1.0)))))
 
 
-def _curves_beyond(pos, z, fits) -> bool:
+def _curves_beyond(pos, fits) -> bool:
     """Whether a fan-out region's centres curve more than one parabola follows: its residual (RMS over y and x)
     above three times the centres' own scatter (from their second differences, robust). A tube phantom's
     fan-outs bent apart by their neighbours turned 30-56 deg along 10 mm; one parabola took their mean
     inclination 2.3 deg off where local cubics follow them (2026-12-21)."""
+    z = pos[:, 0] - pos[:, 0].mean()
     resid = np.concatenate([pos[:, k] - np.polyval(f, z) for k, f in zip((1, 2), fits)])
     noise = second_difference_noise(np.concatenate([np.diff(pos[:, k], 2) for k in (1, 2)]))
     return bool(np.sqrt(np.mean(resid**2)) > 3.0 * max(noise, 1e-6))

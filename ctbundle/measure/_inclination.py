@@ -104,14 +104,14 @@ def inclination_deg(tangents: np.ndarray, direction: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(np.abs(tangents @ direction), 0.0, 1.0)))
 
 
-def azimuthal_tan(tangents: np.ndarray, pos_mm: np.ndarray, point, direction) -> np.ndarray:
+def azimuthal_tan(tangents: np.ndarray, radial: np.ndarray, direction) -> np.ndarray:
     """tan of each tangent's turn about the axis: its component around the axis (along u x the radial unit
-    vector) over its component along it, |t . e_psi| / |t . u| (NaN on the axis). A filament that migrates
+    vector; ``radial``: each row's offset from the axis, :func:`~ctbundle.measure._axis.radial_offsets`' third
+    item) over its component along it, |t . e_psi| / |t . u| (NaN on the axis). A filament that migrates
     moves radially too, which tan(phi) counts and Eq. (2)'s Omega_B r does not: with migration of 0.25 mm the
     twist rate fitted to tan(phi) was 0.14-0.21% high even from the true centres (2026-12-21)."""
     u = np.asarray(direction, float)
-    rel = np.asarray(pos_mm, float) - np.asarray(point, float)
-    radial = rel - (rel @ u)[:, None] * u
+    radial = np.asarray(radial, float)
     norm = np.linalg.norm(radial, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         e_psi = np.cross(u, radial / norm[:, None])

@@ -119,6 +119,14 @@ TOLERANCES = {"tilt_deg": (0.3, False), "R_g_mm": (0.02, True), "R_min_mm": (0.0
               "mean_position": (0.02, False), "rms_deviation": (0.02, False)}
 
 
+def too_wide(quantity: str, err: float, value: float = 0.0) -> bool:
+    """The flag's rule: a number's 2-sigma interval wider than its tolerance (:data:`TOLERANCES`; a relative one
+    times ``value``); False where either is not finite."""
+    tol, relative = TOLERANCES[quantity]
+    limit = tol * abs(value) if relative else tol
+    return bool(np.isfinite(err) and np.isfinite(limit) and 2.0 * err > limit)
+
+
 def track_noise_mm(tr: pd.DataFrame, spacing) -> float:
     """The tracked centres' scatter from slice to slice (mm): the median over filaments and over y and x of the
     noise their second differences show (:func:`~ctbundle.measure._inclination.second_difference_noise`)."""
@@ -164,10 +172,11 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
            "axis_point_mm": pd.DataFrame({"axis": point_spread, "identity": share_all, "regime": regime,
                                           "floor": 1.0}, index=one)}
     central_rows = (tr.s_mm.abs() <= d).to_numpy()
-    share_central = _share(doubtful, central_rows, tr.filament.to_numpy(), ids)
+    fid = tr.filament.to_numpy()
+    share_central = _share(doubtful, central_rows, fid, ids)
     excess = _excess_residual(tr)
     dx = float(spacing[2])
-    model_central = _median_of(excess, central_rows, tr.filament.to_numpy(), ids)
+    model_central = _median_of(excess, central_rows, fid, ids)
     model_all = float(np.median(excess[used_rows])) if used_rows.any() else 0.0
     out["tilt_deg"]["model"] = model_all
     out["axis_point_mm"]["model"] = model_all * dx
@@ -224,7 +233,6 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
     out["alpha_f_deg"] = pd.DataFrame({"axis": spread.get("alpha_f_deg", np.nan), "each": np.nan, "regime": regime,
                                        "floor": 1.0}, index=one)
     bundle_rows = (tr.region == "bundle").to_numpy()
-    fid = tr.filament.to_numpy()
     out.update(_migration_terms(setting, fil_i, sigma, spread, _share(doubtful, bundle_rows, fid, ids),
                                 _median_of(excess, bundle_rows, fid, ids)))
     return out
@@ -267,7 +275,7 @@ class _Setting:
     def numbers(self, centre, u) -> dict:
         """Every number the axis moves, measured about the axis through ``centre`` along ``u`` (the central
         section's radii and phi as :func:`~ctbundle.measure._radial.at_central_section` takes them)."""
-        s, r, _ = radial_offsets(self.pos_mm, centre, u)
+        s, r, radial = radial_offsets(self.pos_mm, centre, u)
         phi = inclination_deg(self.tangents, u)
         frame = pd.DataFrame({"filament": self.fid, "s_mm": s, "r_mm": r, "phi_deg": phi})
         at_c = at_central_section(frame, self.d)
@@ -276,7 +284,7 @@ class _Setting:
         out = {"r_mm": at_c.r_mm.to_numpy(float), "phi_deg": at_c.phi_deg.to_numpy(float),
                "R_g_mm": radii.R_g_mm, "R_min_mm": radii.R_min_mm, "R_max_mm": radii.R_max_mm}
         if self.core is not None and self.core.any():
-            t = azimuthal_tan(self.tangents[self.core], self.pos_mm[self.core], centre, u)
+            t = azimuthal_tan(self.tangents[self.core], radial[self.core], u)
             g = frame[self.core].assign(t=t).groupby("filament")
             omega, _ = twist_rate(g.r_mm.mean(), g.t.mean())
             out["omega"] = np.nan if omega is None else omega

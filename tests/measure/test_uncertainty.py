@@ -120,7 +120,7 @@ def test_the_choice_of_tangents_is_measured_by_the_other_fit():
     """A fan-out's 'choice' term: its mean inclination by the tangents not chosen. On a straight fan-out both
     agree; on a short one curving beyond a parabola (a cubic in z) they differ, and the chosen local cubics are
     the nearer to the true mean inclination."""
-    from ctbundle.measure._fanout import _other_fit_alpha, _region_tangents
+    from ctbundle.measure._fanout import _other_fit_alpha, _region_tangents, _tangent_fit
 
     axis = np.array([1.0, 0.0, 0.0])
     z = np.arange(40) * 0.2  # 8 mm along z: shorter than 4 d, so one parabola unless it curves beyond one
@@ -128,7 +128,7 @@ def test_the_choice_of_tangents_is_measured_by_the_other_fit():
         pos = np.column_stack([z, y, np.zeros_like(z)])
         t = _region_tangents(pos, 2.5)
         chosen = float(np.mean(np.degrees(np.arccos(np.abs(t @ axis)))))
-        other = _other_fit_alpha(pos, t, 2.5, axis)
+        other = _other_fit_alpha(pos, 2.5, axis, _tangent_fit(pos, 2.5))
         truth = float(np.mean(np.degrees(np.arctan(dy))))
         if np.allclose(dy, 0.5):
             assert other == pytest.approx(chosen, abs=1e-6) and chosen == pytest.approx(truth, abs=1e-6)
@@ -160,7 +160,8 @@ def test_the_twist_rate_is_read_from_the_turn_about_the_axis_not_the_radial_moti
     t = np.gradient(pos, s, axis=0)
     t /= np.linalg.norm(t, axis=1, keepdims=True)
     inner = slice(5, -5)
-    twist = azimuthal_tan(t, pos, np.zeros(3), np.array([1.0, 0.0, 0.0]))[inner]
+    radial = pos * [0.0, 1.0, 1.0]  # the offsets from the axis through the origin along z
+    twist = azimuthal_tan(t, radial, np.array([1.0, 0.0, 0.0]))[inner]
     np.testing.assert_allclose(twist, 0.2 * r[inner], rtol=1e-4)
     tan_phi = np.tan(np.arccos(np.abs(t[inner, 0])))
     assert np.mean(tan_phi) / np.mean(twist) > 1.001
