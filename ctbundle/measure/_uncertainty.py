@@ -191,18 +191,23 @@ def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil,
     ok = np.isfinite(r)
     radii = central_radii(pd.DataFrame({"r_mm": r[ok]}))
     values = {"R_g_mm": radii.R_g_mm, "R_min_mm": radii.R_min_mm, "R_max_mm": radii.R_max_mm}
+    at = {"R_min_mm": int(np.argmin(r[ok])), "R_max_mm": int(np.argmax(r[ok]))} if ok.any() else {}
+
+    def of_radius(key, v, error=False):
+        """A radius' share of a per-filament term: its filament's for R_min and R_max; for R_g the mean, or for
+        an error the error of a mean (the RMS over the square root of the filaments' number)."""
+        v = np.asarray(v, float)[ok]
+        if not len(v):
+            return np.nan
+        if key != "R_g_mm":
+            return float(v[at[key]])
+        return float(np.sqrt(np.mean(v**2) / len(v))) if error else float(np.mean(v))
+
     for key, value in values.items():
-        noise = (float(np.sqrt(np.mean(r_noise[ok] ** 2) / ok.sum())) if key == "R_g_mm" else
-                 float(r_noise[ok][np.argmin(r[ok]) if key == "R_min_mm" else np.argmax(r[ok])])) if ok.any() \
-            else np.nan
-        pick = (np.mean if key == "R_g_mm" else
-                (lambda v: v[np.argmin(r[ok])] if key == "R_min_mm" else v[np.argmax(r[ok])]))
-        identity = float(pick(share_central[ok])) if ok.any() else np.nan
-        model = float(pick(model_central[ok])) if ok.any() else np.nan
-        wob = (float(np.sqrt(np.mean(wobble["r_mm"][ok] ** 2) / ok.sum())) if key == "R_g_mm" else
-               float(pick(wobble["r_mm"][ok]))) if ok.any() else np.nan
-        out[key] = pd.DataFrame({"axis": spread.get(key, np.nan), "noise": noise, "wobble": wob, "model": model * dx,
-                                 "identity": identity * value,
+        out[key] = pd.DataFrame({"axis": spread.get(key, np.nan), "noise": of_radius(key, r_noise, error=True),
+                                 "wobble": of_radius(key, wobble["r_mm"], error=True),
+                                 "model": of_radius(key, model_central) * dx,
+                                 "identity": of_radius(key, share_central) * value,
                                  "regime": regime * value, "floor": value}, index=one)
     # phi: the tangent's cubic over its window; its slope's noise is sigma sqrt(sum c_k^2) / dz per component
     window = tangent_window(d, dz) | 1
