@@ -10,7 +10,11 @@ theta up to where the waist is a diameter outside the ring's contact radius;
 theta 30-1440 deg, pixels of d/10 to d/6, tilts up to 3 deg, migration up to 0.3 mm, SNR 10-40.
 
 Prints per case the error of the waist (target 2 %) or L_B (target 5 %) and the flags, and counts
-the silent misses: a number outside its target with no flag saying why.
+the silent misses: a number outside its target with no flag saying why; and the coverage of their error
+bars (``waist_err_mm``, ``bundle_length_err_mm``): the share within 1 and 2 err of the truth (a normal: 68%
+and 95%). ``--values`` writes each scored value with its error terms in the table format of
+``scripts/validate_uncertainty.py``, whose ``fit --values`` fits their coefficients (seed 11 calibrates,
+2026 checks).
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ from ctbundle.radiogram import measure_radiogram
 
 WAIST_TARGET, LENGTH_TARGET = 0.02, 0.05
 # flags that say a number is uncertain (a silent miss is a miss without one of them)
+# the flags an error bar raises (its 2 err over the target)
+UNCERTAIN_FLAGS = {"waist_uncertain", "bundle_length_uncertain"}
 WARNING_FLAGS = {"bundle_too_short", "bundle_ends_uncertain", "waist_not_measurable", "at_contact", "noisy_edges", "cut_by_image_edge", "waist_at_image_end",
                  "bundle_reaches_image_low", "bundle_reaches_image_high", "no_bundle_region"}
 
@@ -53,15 +59,28 @@ def phantom_case(rng) -> dict:
 def score(m, truth) -> dict:
     flags = set(m.flags)
     if not truth["bundled"]:
-        err, target = m.waist_mm / truth["waist_mm"] - 1 if np.isfinite(m.waist_mm) else np.nan, WAIST_TARGET
-        quantity = "waist"
+        measured, true, sd, target = m.waist_mm, truth["waist_mm"], m.waist_err_mm, WAIST_TARGET
+        quantity, key = "waist", "waist_mm"
     else:
-        err, target = (m.bundle_length_mm / truth["bundle_length_mm"] - 1 if truth["bundle_length_mm"] > 0
-                       else np.nan), LENGTH_TARGET
-        quantity = "L_B"
+        measured, true, sd, target = m.bundle_length_mm, truth["bundle_length_mm"], m.bundle_length_err_mm, LENGTH_TARGET
+        quantity, key = "L_B", "radiogram_L_B_mm"
+    err = measured / true - 1 if np.isfinite(measured) and true > 0 else np.nan
     meets = bool(np.isfinite(err) and abs(err) <= target)
+    terms = m.error_terms[key].iloc[0]
     return {"quantity": quantity, "regime": m.regime, "error": err, "meets": meets,
-            "flagged": bool(flags & WARNING_FLAGS), "flags": ",".join(m.flags)}
+            "flagged": bool(flags & (WARNING_FLAGS | UNCERTAIN_FLAGS)), "flags": ",".join(m.flags),
+            "measured_mm": measured, "truth_mm": true, "err_mm": sd, "z": (measured - true) / sd,
+            **{f"t_{t}": float(v) for t, v in terms.items()}, "_key": key}
+
+
+def values_table(table: pd.DataFrame) -> pd.DataFrame:
+    """The scored values in scripts/validate_uncertainty.py's table format (``quantity, key, measured, truth, err,
+    flagged, t_<term>..., case, tracking_failed``), for its ``fit``."""
+    ok = table[np.isfinite(table.get("measured_mm", pd.Series(dtype=float)))].copy()
+    out = pd.DataFrame({"quantity": ok["_key"], "key": "0", "measured": ok.measured_mm, "truth": ok.truth_mm,
+                        "err": ok.err_mm, "flagged": ok.flagged, "case": ok.generator + "-" + ok.case.astype(str),
+                        "tracking_failed": False})
+    return pd.concat([out, ok[[c for c in ok if c.startswith("t_")]]], axis=1)
 
 
 def main(argv=None) -> None:
@@ -69,6 +88,8 @@ def main(argv=None) -> None:
     parser.add_argument("--cases", type=int, default=20, help="cases per generator (20)")
     parser.add_argument("--seed", type=int, default=2026)
     parser.add_argument("--out", help="write the table (CSV)")
+    parser.add_argument("--values", help="write the scored values with their error terms (CSV, for "
+                                         "validate_uncertainty.py fit)")
     args = parser.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     rows = []
@@ -106,7 +127,8 @@ def main(argv=None) -> None:
                          "flags": f"refused: {exc}"})
     table = pd.DataFrame(rows)
     with pd.option_context("display.width", 220, "display.max_columns", 30):
-        print(table.round(3).to_string(index=False))
+        print(table.drop(columns=[c for c in table if c.startswith("t_") or c == "_key"]).round(3)
+              .to_string(index=False))
     for gen, g in table.groupby("generator"):
         silent = g[~g.meets & ~g.flagged]
         print(f"{gen:<9} {int(g.meets.sum())} of {len(g)} within target; flagged {int(g.flagged.sum())}; "
@@ -115,9 +137,17 @@ def main(argv=None) -> None:
             ok = h[~h.flagged]
             print(f"          {q}: unflagged {len(ok)}, |error| median {ok.error.abs().median():.4f}, "
                   f"max {ok.error.abs().max():.4f}")
+    values = values_table(table)
+    for q, g in values.groupby("quantity"):
+        z = ((g.measured - g.truth) / g.err).abs()
+        z = z[np.isfinite(z)]
+        print(f"{q:<17} error bars: {len(z)} values, {np.mean(z <= 1):.0%} within 1 err, {np.mean(z <= 2):.0%} "
+              f"within 2 err, median err {g.err.median():.3f} mm")
     print(f"time       {time.perf_counter() - start:.0f} s")
     if args.out:
-        table.to_csv(args.out, index=False)
+        table.drop(columns="_key", errors="ignore").to_csv(args.out, index=False)
+    if args.values:
+        values.to_csv(args.values, index=False)
 
 
 if __name__ == "__main__":

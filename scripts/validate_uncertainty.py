@@ -47,6 +47,7 @@ from scipy.optimize import linear_sum_assignment  # noqa: E402
 from types import SimpleNamespace  # noqa: E402
 
 from ctbundle.measure import migration_statistics  # noqa: E402
+from ctbundle.measure._contacts import CONTACT_TOLERANCE, contacts_per_slice, touching_pairs  # noqa: E402
 from ctbundle.measure._uncertainty import too_wide  # noqa: E402  (the library's flag rule)
 from ctbundle.phantoms import tilt_rotation  # noqa: E402
 from ctbundle.validation import PhantomCase, draw_case, roi_cases, tight_cases, truth_fanout_alphas  # noqa: E402
@@ -194,6 +195,18 @@ def true_bundle_ends(truth) -> tuple[float, float] | None:
     return -half, half
 
 
+def true_contacts(truth, m, d: float) -> float:
+    """The mean number of touching pairs per cross-section among the true centres, by the library's rule
+    (``ctbundle.measure._contacts.touching_pairs``, its default tolerance), over the slices the measurement
+    averages (its bundle region's)."""
+    slices = m.profiles.z[m.profiles.region == "bundle"].to_numpy()
+    c = truth.centres
+    pairs = touching_pairs(c[c.z.between(slices.min() - 4 * d / truth.voxel_size_mm[0],
+                                         slices.max() + 4 * d / truth.voxel_size_mm[0])],
+                           tuple(truth.voxel_size_mm), d, CONTACT_TOLERANCE)
+    return float(contacts_per_slice(pairs, slices).mean())
+
+
 def uncertain_identities(record) -> tuple:
     """The tracking's ``uncertain_identities`` of a cached case; for a case cached before TrackingResult carried
     them, read back from the warnings that name the same runs ("filaments a and b in slices z0-z1")."""
@@ -282,6 +295,9 @@ def scored_values(record) -> tuple[list[dict], dict]:
     ends = true_bundle_ends(truth)
     if ends is not None and m.region is not None and not m.region.cut_by_field_of_view:
         add("L_B_mm", 0, m.region.length_mm, ends[1] - ends[0], m.error("L_B_mm"), "bundle_length_uncertain" in flags)
+    if m.region is not None:
+        add("contacts_per_section", 0, m.contacts_mean_per_section, true_contacts(truth, m, d),
+            m.error("contacts_per_section"))
     alphas = truth_fanout_alphas(m, SimpleNamespace(centres=tc), to_true)
     alphas = alphas[np.isfinite(alphas.true_deg)]
     for r in alphas.itertuples():
@@ -439,8 +455,7 @@ def fit_coefficients(values: pd.DataFrame) -> dict:
     for q in TERMS:
         g = values[(values.quantity == q) & np.isfinite(values.measured) & np.isfinite(values.truth)]
         terms = list(TERMS[q])
-        if not len(g):
-            out[q] = {t: 1.0 for t in terms}
+        if not len(g):  # not in this table (the radiograms' values come in their own)
             continue
         e = (g.measured - g.truth).to_numpy(float)
         if q == "alpha_f_deg":

@@ -65,6 +65,7 @@ FLAGS = {
     # radiograms
     "noisy_edges": "the noise puts the silhouette's edges well below the filaments' peak",
     "cut_by_image_edge": "some rows of the silhouette run off the image's side and are not used",
+    "waist_uncertain": "the radiogram's waist is uncertain by more than 1% (half the 2% tolerance)",
     "waist_not_measurable": "the waist cannot be told from the view angle with this few filaments",
     "at_contact": "the waist is within d/4 of where the ring closes: the filaments touch or nearly",
     "waist_at_image_end": "the waist lies at the image's end: the hyperboloid is fitted from one side",

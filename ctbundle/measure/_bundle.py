@@ -16,7 +16,7 @@ from .. import model
 from .._shared.describe import fmt, pm
 from .._shared.findings import issue
 from ._axis import axis_and_region, radial_offsets
-from ._contacts import contacts_per_slice, touching_pairs
+from ._contacts import CONTACT_TOLERANCE, contacts_per_slice, touching_pairs
 from ._fanout import (OUTLIER_MARGIN_MM, OUTLIER_SLACK, alpha_statistics, clamp_length, entry_radius, fanout_alphas,
                      fanout_outliers, missing_alphas, predicted_alpha_deg)
 from ._inclination import (EQ2_RELATIVE_SE, azimuthal_tan, ellipse_estimates, handedness, inclination_deg,
@@ -24,7 +24,7 @@ from ._inclination import (EQ2_RELATIVE_SE, azimuthal_tan, ellipse_estimates, ha
 from ._migration import migration_statistics
 from ._radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
 from ._region import BundleRegion, region_labels
-from ._uncertainty import combine, error_terms, too_wide
+from ._uncertainty import combine, contact_band_mm, contact_terms, error_terms, too_wide
 
 __all__ = ["BundleMeasurement", "measure_bundle"]
 
@@ -147,7 +147,8 @@ class BundleMeasurement:
             "fanout_outliers": [dict(o) for o in self.fanout_outliers],
             "length_mm": num(self.length_mm),
             "filaments": fil,
-            "contacts": {"mean_per_section": num(self.contacts_mean_per_section)},
+            "contacts": {"mean_per_section": num(self.contacts_mean_per_section),
+                         "mean_per_section_err": num(self.error("contacts_per_section"))},
             "warnings": list(self.warnings), "flags": list(self.flags),
         }
 
@@ -194,14 +195,14 @@ class BundleMeasurement:
             lines.append(("migration", f"mean Ybar {fil.mean_position.mean():.3f}, "
                                        f"mean D {fil.rms_deviation.mean():.3f}, "
                                        f"mean I {fil.intensity_per_mm.mean():.4f} /mm"))
-        lines.append(("contacts", f"{self.contacts_mean_per_section:.1f} touching pairs per cross-section "
-                                  f"(bundle mean)"))
+        lines.append(("contacts", f"{pm(self.contacts_mean_per_section, self.error('contacts_per_section'), '', '.1f')}"
+                                  f" touching pairs per cross-section (bundle mean)"))
         return lines
 
 
 def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, cross_sections=None,
                    theta_deg: float | None = None, theta_c_deg: float | None = None,
-                   clamp_radius_mm: float | None = None, contact_tolerance: float = 0.05,
+                   clamp_radius_mm: float | None = None, contact_tolerance: float = CONTACT_TOLERANCE,
                    quality: pd.DataFrame | None = None, uncertain_identities=()) -> BundleMeasurement:
     """Measure twist axis, bundle region, radii, inclinations, Eq. (2), fan-outs, migration and contacts.
 
@@ -254,8 +255,10 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     pos = np.column_stack([tr.z * dz, tr.y * dy, tr.x * dx]).astype(float)
     z_all = np.unique(tr.z.to_numpy().astype(int))
 
-    # -- contacts: they do not depend on the axis
-    contacts = touching_pairs(tr, spacing, d, contact_tolerance)
+    # -- contacts: they do not depend on the axis (the pairs just beyond the limit are kept for its error bar)
+    limit_mm, band_mm = (1 + contact_tolerance) * d, contact_band_mm(tr, spacing)
+    near = touching_pairs(tr, spacing, d, contact_tolerance, margin_mm=band_mm)
+    contacts = near[near.distance_mm <= limit_mm].reset_index(drop=True)
     per_slice_contacts = contacts_per_slice(contacts, z_all)
 
     # -- axis and bundle region, refined together; then every position from the central cross-section
@@ -285,6 +288,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     touching_only = region is None and bool((per_slice_contacts > 0).any())
     terms = error_terms(tr, tangents, pos, point, direction, replicates, region, fil, d, spacing, omega, omega_se,
                         lines, doubtful, touching_only)
+    terms["contacts_per_section"] = contact_terms(near, prof_in.z.to_numpy(), limit_mm, band_mm, contacts_mean,
+                                                  doubtful, (tr.region == "bundle").to_numpy())
     errors = combine(terms)
     fil = _with_errors(fil, errors)
     hand = handedness(tr, pos, point, direction, d)
@@ -404,7 +409,7 @@ def _gap_and_outlier_findings(found: list, flags: list, moved_note, gap: float, 
 
 # the bundle's numbers that carry an error bar (BundleMeasurement.errors), named as the quantities of TOLERANCES
 SCALAR_ERRORS = ("tilt_deg", "axis_point_mm", "R_g_mm", "R_min_mm", "R_max_mm", "twist_rate_rad_per_mm", "L_B_mm",
-                 "alpha_f_deg")
+                 "alpha_f_deg", "contacts_per_section")
 # the filaments table's error columns and the quantity each is the error of
 FILAMENT_ERRORS = {"r_err_mm": "r_mm", "phi_err_deg": "phi_deg", "mean_position_err": "mean_position",
                    "rms_deviation_err": "rms_deviation", "intensity_err_per_mm": "intensity_per_mm",

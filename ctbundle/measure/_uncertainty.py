@@ -57,6 +57,7 @@ import pandas as pd
 from scipy.signal import savgol_coeffs
 
 from ._axis import radial_offsets, replicate_spread
+from ._contacts import contact_margin
 from ._inclination import azimuthal_tan, inclination_deg, second_difference_noise, tangent_window, twist_rate
 from ._migration import intensity_window, migration_statistics
 from ._radial import at_central_section, central_radii
@@ -78,6 +79,10 @@ TERMS = {
     "rms_deviation": ("axis", "ends", "noise", "model", "identity", "floor"),
     "intensity_per_mm": ("axis", "ends", "noise", "model", "identity", "floor"),
     "frequency_per_mm": ("axis", "ends", "noise", "model", "identity", "floor"),
+    "contacts_per_section": ("margin", "identity", "floor"),
+    # a radiogram's (ctbundle.radiogram.radiogram_error_terms)
+    "waist_mm": ("fit", "pixel", "floor"),
+    "radiogram_L_B_mm": ("readings", "radius", "pixel", "floor"),
 }
 
 # c_k of each term, fitted on the calibration set (scripts/validate_uncertainty.py fit, 2026-12-21, on the 197 of
@@ -106,6 +111,9 @@ COEFFICIENTS = {
     "intensity_per_mm": {"axis": 1.59, "ends": 36.4, "noise": 1.19, "model": 0.0634, "identity": 0.5,
                          "floor": 0.0749},
     "frequency_per_mm": {"axis": 4.75, "ends": 0.449, "noise": 0.632, "model": 0, "identity": 0.5, "floor": 0.0168},
+    "contacts_per_section": {"margin": 1.0, "identity": 1.0, "floor": 0.01},
+    "waist_mm": {"fit": 1.0, "pixel": 0.1, "floor": 0.005},
+    "radiogram_L_B_mm": {"readings": 1.0, "radius": 0.3, "pixel": 0.5, "floor": 0.01},
 }
 
 # the migration statistics (ctbundle.measure._migration), each with its error bar
@@ -116,7 +124,9 @@ MIGRATION_NUMBERS = ("mean_position", "rms_deviation", "intensity_per_mm", "freq
 TOLERANCES = {"tilt_deg": (0.3, False), "R_g_mm": (0.02, True), "R_min_mm": (0.02, True), "R_max_mm": (0.02, True),
               "r_mm": (0.02, True), "twist_rate_rad_per_mm": (0.02, True), "L_B_mm": (0.05, True),
               "phi_deg": (1.0, False), "alpha_end_deg": (1.0, False), "alpha_f_deg": (1.0, False),
-              "mean_position": (0.02, False), "rms_deviation": (0.02, False)}
+              "mean_position": (0.02, False), "rms_deviation": (0.02, False),
+              # a radiogram's (README, "Side images"): the waist 2%, L_B 5%
+              "waist_mm": (0.02, True), "radiogram_L_B_mm": (0.05, True)}
 
 
 def too_wide(quantity: str, err: float, value: float = 0.0) -> bool:
@@ -141,6 +151,26 @@ def track_noise_mm(tr: pd.DataFrame, spacing) -> float:
             if len(second) >= 5:
                 values.append(second_difference_noise(second))
     return float(np.median(values)) if values else np.nan
+
+
+def contact_band_mm(tr: pd.DataFrame, spacing) -> float:
+    """How far a tracking error moves a pair's distance: 2 sqrt(2) times the centres' noise (two centres, each
+    with :func:`track_noise_mm`), 0 where the noise is unknown."""
+    sigma = track_noise_mm(tr, spacing)
+    return 2.0 * math.sqrt(2.0) * sigma if np.isfinite(sigma) else 0.0
+
+
+def contact_terms(near, slices, limit_mm, band_mm, mean, doubtful, bundle_rows) -> pd.DataFrame:
+    """The terms of the mean number of touching pairs per cross-section (over the bundle's ``slices``): ``margin``
+    the pairs per slice within ``band_mm`` of the contact limit (:func:`~ctbundle.measure._contacts.contact_margin`),
+    ``identity`` the share of the bundle's rows whose identity is uncertain times the mean, ``floor`` the mean.
+    NaN where there is no bundle region (no mean)."""
+    if not len(slices):
+        return pd.DataFrame({"margin": np.nan, "identity": np.nan, "floor": np.nan}, index=pd.Index([0]))
+    doubtful = np.asarray(doubtful, bool)
+    share = float(doubtful[bundle_rows].mean()) if np.any(bundle_rows) else 0.0
+    return pd.DataFrame({"margin": contact_margin(near, slices, limit_mm, band_mm), "identity": share * mean,
+                         "floor": mean}, index=pd.Index([0]))
 
 
 def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil, d, spacing, omega, omega_se,

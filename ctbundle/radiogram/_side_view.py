@@ -45,8 +45,10 @@ import pandas as pd
 from scipy import ndimage, optimize
 
 from .._shared import strict_json as _json
+from .._shared.describe import pm
 from .._shared.findings import Findings, issue
 from .._shared.columns import SILHOUETTE_COLUMNS
+from ..measure._uncertainty import combine, too_wide
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
            "project_volume", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS",
@@ -239,6 +241,10 @@ class RadiogramMeasurement:
     bundle_length_lines_mm : L_B read a second way, from the fan-outs' straight filaments; where it
         disagrees with ``bundle_length_mm`` by more than ``ENDS_AGREE``, the flag ``bundle_ends_uncertain``.
     bundle_rows : (first, last) image row of the bundle region.
+    waist_err_mm, bundle_length_err_mm : the waist's and L_B's error bars (one standard deviation, calibrated
+        on phantoms like the volumes' (:mod:`ctbundle.measure._uncertainty`, quantities ``waist_mm`` and
+        ``radiogram_L_B_mm``); NaN where the number is not measured or L_B is a lower bound).
+    error_terms : their terms (:func:`radiogram_error_terms`).
     flags, warnings : what limits the numbers above.
     """
 
@@ -263,14 +269,22 @@ class RadiogramMeasurement:
     bundle_length_lines_mm: float = float("nan")
     bundle_radius_mm: float = float("nan")
     bundle_rows: tuple = ()
+    waist_err_mm: float = float("nan")
+    bundle_length_err_mm: float = float("nan")
+    error_terms: dict = field(default_factory=dict, repr=False)
     flags: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
 
     def summary(self) -> dict:
         """The scalars as a JSON-ready dict (NaN as null)."""
-        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "silhouette"}
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("silhouette", "error_terms")}
         out.update(pixel_size_mm=list(self.pixel_size_mm), bundle_rows=list(self.bundle_rows))
         return _json.plain(out)
+
+    @property
+    def bundle_open(self) -> bool:
+        """Whether the bundle runs to an end of the image (its L_B a lower bound)."""
+        return any(f.startswith("bundle_reaches_image_") for f in self.flags)
 
     def describe(self, clamp_radius_mm: float | None = None) -> list[tuple[str, str]]:
         """The measurement as (label, text) lines: the silhouette, then the hyperboloid or the bundle
@@ -283,15 +297,18 @@ class RadiogramMeasurement:
             lines.append(("hyperboloid", f"straight filaments (fit RMS {self.hyperboloid_rms_px:.2f} px); the waist "
                                          f"is not measurable from one view of {self.n_filaments}"))
         elif self.regime == "hyperboloid":
-            line = (f"waist {self.waist_mm:.3f} +- {self.waist_se_mm:.3f} mm (statistical), generators at "
+            line = (f"waist {pm(self.waist_mm, self.waist_err_mm, ' mm')} (the fit's scatter alone "
+                    f"{self.waist_se_mm:.3f} mm), generators at "
                     f"{self.alpha_deg:.2f} deg to the axis (fit RMS {self.hyperboloid_rms_px:.2f} px)")
             if np.isfinite(self.theta_deg) and clamp_radius_mm is not None:
                 line += (f"; with R_0 = {clamp_radius_mm:g} mm: theta = {self.theta_deg:.1f} deg, "
                          f"L = {self.length_mm:.2f} mm")
             lines.append(("hyperboloid", line))
         elif self.regime == "bundle":
-            lines.append(("bundle", f"rows {self.bundle_rows[0]}-{self.bundle_rows[1]}, L_B = "
-                                    f"{self.bundle_length_mm:.2f} mm, R_B = {self.bundle_radius_mm:.3f} mm "
+            lines.append(("bundle", f"rows {self.bundle_rows[0]}-{self.bundle_rows[1]}, L_B "
+                                    f"{'>= ' if self.bundle_open else '= '}"
+                                    f"{pm(self.bundle_length_mm, self.bundle_length_err_mm, ' mm', '.2f')}, "
+                                    f"R_B = {self.bundle_radius_mm:.3f} mm "
                                     f"(R_B/d = {self.bundle_radius_mm / self.diameter_mm:.2f})"))
         else:
             lines.append(("regime", "unclear: neither a hyperboloid nor a bundle between two fan-outs"))
@@ -427,8 +444,44 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     result.update(updates)
     flags += more_flags
     found += more_found
+    terms = radiogram_error_terms(result, flags)
+    errors = combine(terms)
+    result.update(waist_err_mm=float(errors["waist_mm"].iloc[0]),
+                  bundle_length_err_mm=float(errors["radiogram_L_B_mm"].iloc[0]), error_terms=terms)
+    for quantity, key, flag, name in (("waist_mm", "waist_mm", "waist_uncertain", "the waist"),
+                                      ("radiogram_L_B_mm", "bundle_length_mm", "bundle_length_uncertain", "L_B")):
+        value, err = result.get(key, np.nan), float(errors[quantity].iloc[0])
+        if too_wide(quantity, err, value):
+            flags.append(flag)
+            found.append(f"{name}'s error bar {err:.2f} mm is more than half its tolerance")
     issue(found)
     return RadiogramMeasurement(flags=flags, warnings=found, **result)
+
+
+def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
+    """The terms of the waist's and L_B's error bars (:data:`ctbundle.measure._uncertainty.TERMS`), each in mm:
+    the waist's ``fit`` (the generators' fit's standard error), ``pixel`` (dx: the blurred edge's offset is a
+    fraction of a pixel) and ``floor`` (the waist); L_B's ``readings`` (how far the fan-outs' lines put it from the
+    half-width's hinges), ``radius`` (R_B: the fan-outs leave the bundle over about R_B / tan(alpha_f) along the
+    axis, where the end is a matter of definition), ``pixel`` (dz) and ``floor`` (L_B). NaN where the number is
+    not measured, or L_B is a lower bound (the bundle reaches the image's end)."""
+    dz, dx = result["pixel_size_mm"]
+    waist = result.get("waist_mm", np.nan)
+    has_waist = result.get("regime") == "hyperboloid" and np.isfinite(waist)
+    length = result.get("bundle_length_mm", np.nan)
+    has_length = (result.get("regime") == "bundle" and np.isfinite(length) and length > 0
+                  and not any(f.startswith("bundle_reaches_image_") for f in flags))
+    lines = result.get("bundle_length_lines_mm", np.nan)
+    one = pd.Index([0])
+    nan = float("nan")
+    return {"waist_mm": pd.DataFrame({"fit": result.get("waist_se_mm", nan) if has_waist else nan,
+                                      "pixel": dx if has_waist else nan, "floor": waist if has_waist else nan},
+                                     index=one),
+            "radiogram_L_B_mm": pd.DataFrame({"readings": abs(lines - length) if has_length and np.isfinite(lines)
+                                              else (0.0 if has_length else nan),
+                                              "radius": result.get("bundle_radius_mm", nan) if has_length else nan,
+                                              "pixel": dz if has_length else nan,
+                                              "floor": length if has_length else nan}, index=one)}
 
 
 def _image_and_pixel(radiogram, pixel_size_mm):

@@ -44,8 +44,9 @@ def test_every_term_has_a_coefficient_and_every_quantity_a_tolerance():
     for quantity, terms in TERMS.items():
         assert set(COEFFICIENTS[quantity]) == set(terms), quantity
         assert all(c >= 0 and math.isfinite(c) for c in COEFFICIENTS[quantity].values())
-        # the axis' point, I and F have no stated tolerance (and so no flag of their own)
-        assert quantity in TOLERANCES or quantity in ("axis_point_mm", "intensity_per_mm", "frequency_per_mm")
+        # the axis' point, I, F and the contacts have no stated tolerance (and so no flag of their own)
+        assert quantity in TOLERANCES or quantity in ("axis_point_mm", "intensity_per_mm", "frequency_per_mm",
+                                                      "contacts_per_section")
 
 
 def test_track_noise_is_read_from_the_paths():
