@@ -530,6 +530,11 @@ def _ct_scalars(summary: dict) -> dict:
     return row
 
 
+# the measured diameter's relative error: on the validation series (2026-12-16, d = 8 voxels) it came out 1.2%
+# small; where the diameter is given, the filaments' own tolerance is of that order too
+DIAMETER_ERROR = 0.012
+
+
 def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
     """Contact and the radial instability, per n, from the scans of a series table.
 
@@ -545,6 +550,11 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
       the three standard errors (the scatter only: a bias of the measured diameter is not in it; on
       the validation series d came out 1.2% small at 8 voxels and theta_c 0.4 deg high for n = 16
       against an error bar of 0.04 deg). This is the contact the phantoms are built with.
+      ``theta_c_err_deg``, its error bar, propagates instead the larger of each input's scatter and
+      its own error: R_0's from the scans' calibrated ``R_g_err_mm`` (a weighted fit), the
+      diameter's ``DIAMETER_ERROR`` (its accuracy on the validation series), L_0's scatter (L carries
+      no error bar). It is propagated, not calibrated against truth as the scans' own error bars are:
+      two validation series (n = 4 and 16) cannot tell its coverage.
     * ``theta_c_eq1_deg``: the paper's Eq. (1) with the same R0_fit, L0_fit and diameter, for comparison.
     * ``theta_c_ring_deg``: where the ring closes in the slice, ``2 R sin(pi/n) = d`` with
       R = R0_fit cos(theta/2) (ignores the filaments' inclination, which brings neighbours closer in
@@ -560,7 +570,7 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
     for n, g in done.groupby("n"):
         n = int(n)
         row = dict.fromkeys(["scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm",
-                             "theta_c_deg", "theta_c_se_deg", "theta_c_eq1_deg", "theta_c_ring_deg",
+                             "theta_c_deg", "theta_c_se_deg", "theta_c_err_deg", "theta_c_eq1_deg", "theta_c_ring_deg",
                              "no_contact_last_deg", "contact_first_deg", "ring_last_deg", "disordered_first_deg"],
                             np.nan)
         row["n"] = n
@@ -580,6 +590,9 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
             R0 = float(c @ r / (c @ c))
             R0_se = float(np.sqrt(np.sum((r - R0 * c) ** 2) / (len(r) - 1) / (c @ c))) if len(r) > 1 else np.nan
             row.update(R0_fit_mm=R0, R0_se_mm=R0_se)
+            # R_0's error from the scans' own error bars: the weighted least squares' 1 / sqrt(sum c^2 / err^2)
+            r_err = before.R_g_err_mm.to_numpy(float) if "R_g_err_mm" in before else np.full(len(r), np.nan)
+            R0_err = float(1.0 / np.sqrt(np.sum(c**2 / r_err**2))) if np.all(r_err > 0) else np.nan
             ring = d_mean / (2.0 * math.sin(math.pi / n) * R0)
             if 0 < ring < 1:
                 row["theta_c_ring_deg"] = math.degrees(2.0 * math.acos(ring))
@@ -608,6 +621,17 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
                         args[k] = x + step
                         parts.append((theta_c(*args) - value) / step * se)
                     row["theta_c_se_deg"] = float(np.sqrt(np.sum(np.square(parts))))
+                if np.isfinite(value):
+                    inputs = ((d_mean, np.fmax(d_se, DIAMETER_ERROR * d_mean)), (R0, np.fmax(R0_se, R0_err)),
+                              (L0, L0_se))
+                    parts = []
+                    for k, (x, err) in enumerate(inputs):
+                        step = 1e-4 * x
+                        args = [d_mean, R0, L0]
+                        args[k] = x + step
+                        parts.append((theta_c(*args) - value) / step * err)
+                    # NaN where one is unknown (L_0's scatter from a single scan)
+                    row["theta_c_err_deg"] = float(np.sqrt(np.sum(np.square(parts))))
         states = g[g.packing_state.isin(["ring", "disordered"])].sort_values("theta_deg")
         rings = states[states.packing_state == "ring"]
         if len(rings):
@@ -617,7 +641,7 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
                 row["disordered_first_deg"] = float(later.theta_deg.min())
         rows.append(row)
     columns = ["n", "scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm", "theta_c_deg",
-               "theta_c_se_deg", "theta_c_eq1_deg", "theta_c_ring_deg", "no_contact_last_deg", "contact_first_deg",
+               "theta_c_se_deg", "theta_c_err_deg", "theta_c_eq1_deg", "theta_c_ring_deg", "no_contact_last_deg", "contact_first_deg",
                "ring_last_deg", "disordered_first_deg"]
     return pd.DataFrame(rows, columns=columns)
 

@@ -99,6 +99,10 @@ def test_contact_angle_and_the_ring_from_the_series(series):
     # the exact contact of straight filaments, as the phantoms are built: within a degree; the ring
     # closing in the slice (inclination ignored) within five
     assert abs(four.theta_c_deg - truths["n4_t720"].theta_c_deg) < 1.0 and np.isfinite(four.theta_c_se_deg)
+    # the error bar holds the diameter's own error, which the scatter of two scans does not: wider, and the
+    # truth within 3 of it
+    assert four.theta_c_err_deg > four.theta_c_se_deg
+    assert abs(four.theta_c_deg - truths["n4_t720"].theta_c_deg) < 3 * four.theta_c_err_deg
     assert abs(four.theta_c_ring_deg - truths["n4_t720"].theta_c_deg) < 5.0
     assert four.no_contact_last_deg == 120 and four.contact_first_deg == 720
     assert four.ring_last_deg == 720 and np.isnan(four.disordered_first_deg)
