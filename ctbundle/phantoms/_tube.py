@@ -307,14 +307,31 @@ def _truth_centres(world: list, regions: list, shape, h: float) -> pd.DataFrame:
     rows = []
     zk = np.arange(nz) * h
     for i, (w, region) in enumerate(zip(world, regions)):
-        inside = (zk >= w[0, 0]) & (zk <= w[-1, 0])
-        zq = zk[inside]
-        y = np.interp(zq, w[:, 0], w[:, 1]) / h
-        x = np.interp(zq, w[:, 0], w[:, 2]) / h
-        reg = region[np.clip(np.searchsorted(w[:, 0], zq), 0, len(w) - 1)]
-        rows.append(pd.DataFrame({"filament": i, "z": np.flatnonzero(inside), "y": y, "x": x,
-                                  "region": np.array(["fanout_low", "bundle", "fanout_high"])[reg]}))
-    centres = pd.concat(rows, ignore_index=True)
+        # the pieces of the centreline inside the image's slices along which z rises: a fan-out beyond the
+        # image is free to swing far (relax_fanouts keeps only what is seen) and may come back into it (a case
+        # of 11 filaments at 1334 deg, tilted 4 deg, had two fan-outs swung 20-500 mm that turned back at the
+        # first slice, and their centres went missing); a slice crossed twice keeps its first crossing
+        near = (w[:, 0] >= 0.0) & (w[:, 0] <= (nz - 1) * h)
+        rising = np.r_[np.diff(w[:, 0]) > 0, False]
+        keep = near & rising
+        cuts = np.flatnonzero(np.diff(keep.astype(np.int8))) + 1
+        for run in np.split(np.arange(len(w)), cuts):
+            if not keep[run[0]]:
+                continue
+            # with the points either side, if z rises to them (the first and last slices)
+            if run[-1] + 1 < len(w):
+                run = np.r_[run, run[-1] + 1]
+            if run[0] > 0 and w[run[0] - 1, 0] < w[run[0], 0]:
+                run = np.r_[run[0] - 1, run]
+            wr, rr = w[run], region[run]
+            inside = (zk >= wr[0, 0]) & (zk <= wr[-1, 0])
+            zq = zk[inside]
+            y = np.interp(zq, wr[:, 0], wr[:, 1]) / h
+            x = np.interp(zq, wr[:, 0], wr[:, 2]) / h
+            reg = rr[np.clip(np.searchsorted(wr[:, 0], zq), 0, len(wr) - 1)]
+            rows.append(pd.DataFrame({"filament": i, "z": np.flatnonzero(inside), "y": y, "x": x,
+                                      "region": np.array(["fanout_low", "bundle", "fanout_high"])[reg]}))
+    centres = pd.concat(rows, ignore_index=True).drop_duplicates(["filament", "z"]).sort_values(["filament", "z"])
     centres = centres[(centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)]
     return centres.reset_index(drop=True)
 
