@@ -408,10 +408,11 @@ def fitted_errors(values: pd.DataFrame, coefficients: dict) -> pd.Series:
             continue
         parts = [(c.get(t, 0.0) * g[f"t_{t}"].fillna(0.0)) ** 2 for t in TERMS[q] if t != "each"]
         err[g.index] = np.sqrt(sum(parts))
-    ends = values[values.quantity == "alpha_end_deg"].assign(e=err)
-    each = ends[~ends.flagged | (ends.e * 2 <= 1.0)].groupby("case").e.apply(lambda e: np.sqrt(np.mean(e**2) / len(e)))
     f = values.quantity == "alpha_f_deg"
     if f.any():
+        ends = values[values.quantity == "alpha_end_deg"].assign(e=err)
+        each = ends[~ends.flagged.astype(bool) | (ends.e * 2 <= 1.0)].groupby("case").e.apply(
+            lambda e: np.sqrt(np.mean(e**2) / len(e)))
         c = coefficients["alpha_f_deg"]
         extra = (c.get("each", 0.0) * values.loc[f, "case"].map(each).fillna(0.0)) ** 2
         err[f] = np.sqrt(err[f] ** 2 + extra)
@@ -453,7 +454,9 @@ def fit_coefficients(values: pd.DataFrame) -> dict:
     out = {}
     values = values[~values.tracking_failed.astype(bool)]
     for q in TERMS:
-        g = values[(values.quantity == q) & np.isfinite(values.measured) & np.isfinite(values.truth)]
+        # the values with an error bar (none where the number is a bound, e.g. L_B cut by the field of view)
+        g = values[(values.quantity == q) & np.isfinite(values.measured) & np.isfinite(values.truth)
+                   & np.isfinite(values.err)]
         terms = list(TERMS[q])
         if not len(g):  # not in this table (the radiograms' values come in their own)
             continue

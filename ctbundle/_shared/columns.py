@@ -50,13 +50,15 @@ SILHOUETTE_COLUMNS = ["z", "left_px", "right_px", "centre_px", "half_width_mm", 
                       "model_left_px", "model_right_px"]
 # series.csv: one row per scan of a series
 SERIES_COLUMNS = ["label", "source", "n", "theta_deg", "status", "error", "seconds", "regime", "tilt_deg",
-                  "tilt_err_deg", "L_B_mm", "L_B_err_mm", "L_mm", "waist_mm", "theta_waist_deg",
+                  "tilt_err_deg", "L_B_mm", "L_B_err_mm", "L_mm", "waist_mm", "waist_err_mm", "theta_waist_deg",
                   "R_g_mm", "R_g_err_mm", "R_min_mm", "R_min_err_mm", "R_max_mm", "R_max_err_mm", "R_B_mm",
                   "diameter_mm", "omega_rad_per_mm", "omega_err_rad_per_mm",
                   "omega_se_rad_per_mm", "omega_predicted_rad_per_mm", "alpha_f_deg", "alpha_f_err_deg",
                   "alpha_f_spread_deg",
-                  "phi_mean_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section", "contact_slices",
-                  "migration_mean_position", "migration_rms_deviation", "migration_intensity_per_mm",
+                  "phi_mean_deg", "phi_mean_err_deg", "phi_min_deg", "phi_max_deg", "contacts_per_section",
+                  "contacts_err_per_section", "contact_slices",
+                  "migration_mean_position", "migration_mean_position_err", "migration_rms_deviation",
+                  "migration_rms_deviation_err", "migration_intensity_per_mm", "migration_intensity_err_per_mm",
                   "packing_state", "inner_filaments", "flags", "path"]
 
 # each file and its columns (track's tracks.csv has TRACK_SECTION_COLUMNS + residual; analyze's adds the rest)

@@ -36,6 +36,12 @@ term in the number's own unit:
   tracking's ``uncertain_identities``); ``regime``: 1 where the filaments touch but no bundle region is found
   (just past contact), so that neither the helix' axis nor the hyperboloid's fits, else 0 (both times the
   number for radii and Omega_B, whose errors are relative).
+* ``margin``: for the mean number of touching pairs per cross-section, the pairs per slice whose distance lies
+  within 2 sqrt(2) times the centres' noise of the contact limit (:func:`contact_terms`: those a tracking error
+  turns from touching to apart or back).
+* a radiogram's waist and L_B (:func:`ctbundle.radiogram._side_view.radiogram_error_terms`): ``fit`` the
+  generators' fit's standard error, ``pixel`` the pixel size, ``one_side`` the waist where it lies at the image's
+  end, ``readings`` how far the fan-outs' lines put L_B from the half-width's hinges, ``radius`` R_B.
 * ``floor``: what remains, proportional to the number (radii, Omega_B, L_B) or a constant (angles, migration).
 
 The coefficients ``c_k`` (:data:`COEFFICIENTS`) are calibrated on phantoms whose truth is known: fitted on one
@@ -81,7 +87,7 @@ TERMS = {
     "frequency_per_mm": ("axis", "ends", "noise", "model", "identity", "floor"),
     "contacts_per_section": ("margin", "identity", "floor"),
     # a radiogram's (ctbundle.radiogram.radiogram_error_terms)
-    "waist_mm": ("fit", "pixel", "floor"),
+    "waist_mm": ("fit", "pixel", "one_side", "floor"),
     "radiogram_L_B_mm": ("readings", "radius", "pixel", "floor"),
 }
 
@@ -111,9 +117,12 @@ COEFFICIENTS = {
     "intensity_per_mm": {"axis": 1.59, "ends": 36.4, "noise": 1.19, "model": 0.0634, "identity": 0.5,
                          "floor": 0.0749},
     "frequency_per_mm": {"axis": 4.75, "ends": 0.449, "noise": 0.632, "model": 0, "identity": 0.5, "floor": 0.0168},
-    "contacts_per_section": {"margin": 1.0, "identity": 1.0, "floor": 0.01},
-    "waist_mm": {"fit": 1.0, "pixel": 0.1, "floor": 0.005},
-    "radiogram_L_B_mm": {"readings": 1.0, "radius": 0.3, "pixel": 0.5, "floor": 0.01},
+    # fitted on the same set's 182 bundles (2026-12-21): where no pair lies near the limit the count is exact by
+    # its rule (22 of them, every one without error), so no floor
+    "contacts_per_section": {"margin": 0.191, "identity": 0, "floor": 0},
+    # a radiogram's: fitted on scripts/validate_radiograms.py --cases 100 --seed 11 (2026-12-21; 99 waists, 96 L_B)
+    "waist_mm": {"fit": 4.44, "pixel": 0.273, "one_side": 0.19, "floor": 0},
+    "radiogram_L_B_mm": {"readings": 0.0532, "radius": 0.281, "pixel": 2.64, "floor": 0},
 }
 
 # the migration statistics (ctbundle.measure._migration), each with its error bar

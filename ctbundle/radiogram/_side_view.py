@@ -402,7 +402,9 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     ...                                         rng=1)
     >>> m = cb.measure_radiogram(image, pixel, n_filaments=4, diameter_mm=2.5)
     >>> m.regime, abs(m.bundle_length_mm / truth["bundle_length_mm"] - 1) < 0.1, m.flags
-    ('bundle', True, ['bundle_ends_uncertain'])
+    ('bundle', True, ['bundle_ends_uncertain', 'bundle_length_uncertain'])
+    >>> print(f"{m.bundle_length_mm:.1f} +- {m.bundle_length_err_mm:.1f} mm")  # 0.5 mm pixels: over half of 5%
+    30.0 +- 1.7 mm
     """
     image, (dz, dx) = _image_and_pixel(radiogram, pixel_size_mm)
     n = int(n_filaments)
@@ -461,7 +463,8 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
 def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
     """The terms of the waist's and L_B's error bars (:data:`ctbundle.measure._uncertainty.TERMS`), each in mm:
     the waist's ``fit`` (the generators' fit's standard error), ``pixel`` (dx: the blurred edge's offset is a
-    fraction of a pixel) and ``floor`` (the waist); L_B's ``readings`` (how far the fan-outs' lines put it from the
+    fraction of a pixel), ``one_side`` (the waist where it lies at the image's end, fitted from one side: on
+    phantoms 3-26% off where the others were within 2%) and ``floor`` (the waist); L_B's ``readings`` (how far the fan-outs' lines put it from the
     half-width's hinges), ``radius`` (R_B: the fan-outs leave the bundle over about R_B / tan(alpha_f) along the
     axis, where the end is a matter of definition), ``pixel`` (dz) and ``floor`` (L_B). NaN where the number is
     not measured, or L_B is a lower bound (the bundle reaches the image's end)."""
@@ -474,9 +477,11 @@ def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
     lines = result.get("bundle_length_lines_mm", np.nan)
     one = pd.Index([0])
     nan = float("nan")
+    one_side = "waist_at_image_end" in flags
     return {"waist_mm": pd.DataFrame({"fit": result.get("waist_se_mm", nan) if has_waist else nan,
-                                      "pixel": dx if has_waist else nan, "floor": waist if has_waist else nan},
-                                     index=one),
+                                      "pixel": dx if has_waist else nan,
+                                      "one_side": (waist if one_side else 0.0) if has_waist else nan,
+                                      "floor": waist if has_waist else nan}, index=one),
             "radiogram_L_B_mm": pd.DataFrame({"readings": abs(lines - length) if has_length and np.isfinite(lines)
                                               else (0.0 if has_length else nan),
                                               "radius": result.get("bundle_radius_mm", nan) if has_length else nan,

@@ -293,7 +293,8 @@ def _summary_rows(s: dict) -> list[tuple[str, str]]:
                 "z = slice)"),
             ("alpha_f", _alpha_text(s)),
             ("clamp distance L", _q(s.get("length_mm"), "mm", ".2f")),
-            ("contacts per cross-section", _q(s.get("contacts", {}).get("mean_per_section"), "", ".1f"))]
+            ("contacts per cross-section", pm((s.get("contacts") or {}).get("mean_per_section"),
+                                              (s.get("contacts") or {}).get("mean_per_section_err"), "", ".1f"))]
     m = s.get("model") or {}
     if "skipped" in m:
         rows.append(("model comparison", html.escape(m["skipped"])))

@@ -487,8 +487,10 @@ def _radiogram_scalars(summary: dict) -> dict:
     """A radiogram's row: the side view's regime, L_B and R_B after contact, the hyperboloid's waist,
     theta from it, L and the generators' inclination (alpha_f before contact) before."""
     return {"regime": summary.get("regime"), "tilt_deg": summary.get("tilt_deg"),
-            "L_B_mm": summary.get("bundle_length_mm"), "R_B_mm": summary.get("bundle_radius_mm"),
+            "L_B_mm": summary.get("bundle_length_mm"), "L_B_err_mm": summary.get("bundle_length_err_mm"),
+            "R_B_mm": summary.get("bundle_radius_mm"),
             "L_mm": summary.get("length_mm"), "waist_mm": summary.get("waist_mm"),
+            "waist_err_mm": summary.get("waist_err_mm"),
             "theta_waist_deg": summary.get("theta_deg"), "alpha_f_deg": summary.get("alpha_deg"),
             "diameter_mm": summary.get("diameter_mm"), "flags": ",".join(summary.get("flags") or [])}
 
@@ -513,16 +515,24 @@ def _ct_scalars(summary: dict) -> dict:
                alpha_f_deg=summary.get("alpha_f_deg"), alpha_f_err_deg=summary.get("alpha_f_err_deg"),
                alpha_f_spread_deg=summary.get("alpha_f_spread_deg"),
                contacts_per_section=(summary.get("contacts") or {}).get("mean_per_section"),
+               contacts_err_per_section=(summary.get("contacts") or {}).get("mean_per_section_err"),
                flags=",".join(flags))
     if row["regime"] != "hyperboloid" and row["R_max_mm"] is not None and d is not None and \
             math.isfinite(row["R_max_mm"]):
         row["R_B_mm"] = row["R_max_mm"] + 0.5 * d  # the outer envelope, as a side image shows it
     if len(fil):
+        # a mean over the filaments carries the mean of their error bars: their errors share the axis' and the
+        # tracking's, so the error of a mean of independent ones (the rms over sqrt(n)) would be too small; this
+        # is an upper bound, not calibrated as the filaments' own are
         if "phi_deg" in fil and fil.phi_deg.notna().any():
-            row.update(phi_mean_deg=fil.phi_deg.mean(), phi_min_deg=fil.phi_deg.min(), phi_max_deg=fil.phi_deg.max())
+            row.update(phi_mean_deg=fil.phi_deg.mean(), phi_min_deg=fil.phi_deg.min(), phi_max_deg=fil.phi_deg.max(),
+                       phi_mean_err_deg=pd.to_numeric(fil.get("phi_err_deg"), errors="coerce").mean())
         migration = pd.DataFrame([m if isinstance(m, dict) else {} for m in fil.get("migration", [])])
-        for key, col in (("migration_mean_position", "mean_position"), ("migration_rms_deviation", "rms_deviation"),
-                         ("migration_intensity_per_mm", "intensity_per_mm")):
+        for key, col in (("migration_mean_position", "mean_position"),
+                         ("migration_mean_position_err", "mean_position_err"),
+                         ("migration_rms_deviation", "rms_deviation"), ("migration_rms_deviation_err", "rms_deviation_err"),
+                         ("migration_intensity_per_mm", "intensity_per_mm"),
+                         ("migration_intensity_err_per_mm", "intensity_err_per_mm")):
             if col in migration:
                 row[key] = pd.to_numeric(migration[col], errors="coerce").mean()
         if "r_mm" in fil and d is not None:

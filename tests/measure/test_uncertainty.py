@@ -20,16 +20,16 @@ from ctbundle.measure._uncertainty import COEFFICIENTS, TERMS, TOLERANCES, track
 SPACING = (0.2, 0.2, 0.2)
 
 
-def _helix_bundle(rng, sigma_mm=0.0, n=6, tilt=(0.0, 0.0)):
-    """n filaments on a helix of radius 3 mm turning 0.2 rad/mm about an axis tilted by ``tilt`` (dy/dz, dx/dz),
+def _helix_bundle(rng, sigma_mm=0.0, n=6, tilt=(0.0, 0.0), radius_mm=3.0):
+    """n filaments on a helix of radius ``radius_mm`` (3 mm) turning 0.2 rad/mm about an axis tilted by ``tilt`` (dy/dz, dx/dz),
     400 slices of 0.2 mm, every centre moved by normal noise of ``sigma_mm`` in y and x: a tracks table."""
     z = np.arange(400)
     s = (z - 200) * SPACING[0]
     rows = []
     for k in range(n):
         a = 0.2 * s + 2 * np.pi * k / n
-        y = 50 + (3.0 * np.cos(a) + tilt[0] * s) / SPACING[1] + rng.normal(0, sigma_mm, len(z)) / SPACING[1]
-        x = 50 + (3.0 * np.sin(a) + tilt[1] * s) / SPACING[2] + rng.normal(0, sigma_mm, len(z)) / SPACING[2]
+        y = 50 + (radius_mm * np.cos(a) + tilt[0] * s) / SPACING[1] + rng.normal(0, sigma_mm, len(z)) / SPACING[1]
+        x = 50 + (radius_mm * np.sin(a) + tilt[1] * s) / SPACING[2] + rng.normal(0, sigma_mm, len(z)) / SPACING[2]
         rows.append(pd.DataFrame({"filament": k, "z": z, "y": y, "x": x}))
     return pd.concat(rows, ignore_index=True)
 
@@ -166,3 +166,19 @@ def test_the_twist_rate_is_read_from_the_turn_about_the_axis_not_the_radial_moti
     np.testing.assert_allclose(twist, 0.2 * r[inner], rtol=1e-4)
     tan_phi = np.tan(np.arccos(np.abs(t[inner, 0])))
     assert np.mean(tan_phi) / np.mean(twist) > 1.001
+
+
+def test_contacts_are_uncertain_where_pairs_lie_at_the_contact_limit():
+    # six filaments on a helix of 2.5 mm: neighbours 2.28 mm apart in 3D (the slice's 2.5 mm less the
+    # inclination), far inside the limit of 1.05 d = 2.625 mm against noise of 0.01 mm, so the count is sure; on
+    # one of 2.95 mm they are 2.60 mm apart, within the noise's reach of the limit, and the count is not
+    rng = np.random.default_rng(5)
+    sure = _measure(_helix_bundle(rng, 0.01, radius_mm=2.5))
+    edge = _measure(_helix_bundle(rng, 0.01, radius_mm=2.95))
+    assert sure.contacts_mean_per_section == pytest.approx(6.0)
+    assert sure.error_terms["contacts_per_section"].margin.iloc[0] == 0.0
+    assert edge.error_terms["contacts_per_section"].margin.iloc[0] > 2.0  # pairs per slice at the limit
+    assert edge.error("contacts_per_section") > 5 * sure.error("contacts_per_section")
+    assert edge.error("contacts_per_section") > 0.3
+    summary = edge.summary()["contacts"]
+    assert summary["mean_per_section_err"] == pytest.approx(edge.error("contacts_per_section"))

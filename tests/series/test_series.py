@@ -57,6 +57,10 @@ def test_series_table_is_the_per_scan_summaries(series):
         summary = json.loads((out / "scans" / row.label / "radiogram.json").read_text())
         assert row.regime == summary["regime"] and summary["inputs"]["theta_deg"] == row.theta_deg
         assert row.L_B_mm == summary["bundle_length_mm"] and (out / "scans" / row.label / "radiogram.png").is_file()
+        assert np.isnan(row.waist_err_mm) if summary["waist_err_mm"] is None else \
+            row.waist_err_mm == summary["waist_err_mm"]
+        if row.regime == "hyperboloid" and np.isfinite(row.waist_mm):
+            assert row.waist_err_mm > 0
 
 
 def test_series_measures_the_phantoms(series):
@@ -73,6 +77,9 @@ def test_series_measures_the_phantoms(series):
             assert abs(row.L_B_mm / truth.bundle_length_mm - 1) < 0.05
             assert abs(row.omega_rad_per_mm / truth.twist_rate_rad_per_mm - 1) < 0.02
             assert row.R_B_mm == pytest.approx(row.R_max_mm + row.diameter_mm / 2)
+            # every number beside its error bar (the scan's summary.json's)
+            assert np.isfinite([row.L_B_err_mm, row.R_g_err_mm, row.contacts_err_per_section, row.phi_mean_err_deg,
+                                row.migration_mean_position_err]).all(), row.label
         else:
             assert np.isnan(row.L_B_mm) and "no_bundle" in row.flags and row.regime == "hyperboloid"
             assert np.isnan(row.R_B_mm)  # no bundle, no bundle radius
