@@ -358,7 +358,9 @@ def coverage_table(values: pd.DataFrame) -> pd.DataFrame:
         e = (g.measured - g.truth).abs()
         tol, relative = TOLERANCES.get(q, (np.nan, False))
         limit = tol * g.truth.abs() if relative else tol
-        z = e / g.err.where(g.err > 0)
+        # an error bar of 0 says the number is exact (the contacts where no pair lies near the limit): within it
+        # where the error is 0 too
+        z = (e / g.err.where(g.err > 0)).where(~((g.err == 0) & (e == 0)), 0.0)
         out.append(dict(quantity=q, values=len(g), within_1_err=float((z <= 1).mean()),
                         within_2_err=float((z <= 2).mean()), median_err=float(g.err.median()),
                         median_abs_error=float(e.median()), tolerance=tol, relative=relative,

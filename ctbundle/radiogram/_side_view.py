@@ -48,7 +48,7 @@ from .._shared import strict_json as _json
 from .._shared.describe import pm
 from .._shared.findings import Findings, issue
 from .._shared.columns import SILHOUETTE_COLUMNS
-from ..measure._uncertainty import combine, too_wide
+from ..measure._uncertainty import TERMS, combine, too_wide
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
            "project_volume", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS",
@@ -464,29 +464,28 @@ def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
     """The terms of the waist's and L_B's error bars (:data:`ctbundle.measure._uncertainty.TERMS`), each in mm:
     the waist's ``fit`` (the generators' fit's standard error), ``pixel`` (dx: the blurred edge's offset is a
     fraction of a pixel), ``one_side`` (the waist where it lies at the image's end, fitted from one side: on
-    phantoms 3-26% off where the others were within 2%) and ``floor`` (the waist); L_B's ``readings`` (how far the fan-outs' lines put it from the
-    half-width's hinges), ``radius`` (R_B: the fan-outs leave the bundle over about R_B / tan(alpha_f) along the
-    axis, where the end is a matter of definition), ``pixel`` (dz) and ``floor`` (L_B). NaN where the number is
-    not measured, or L_B is a lower bound (the bundle reaches the image's end)."""
+    phantoms 3-26% off where the others were within 2%) and ``floor`` (the waist); L_B's ``readings`` (how far
+    the fan-outs' lines put it from the half-width's hinges), ``radius`` (R_B: the fan-outs leave the bundle over
+    about R_B / tan(alpha_f) along the axis, where the end is a matter of definition), ``few`` (L_B for 2 or 3
+    filaments, whose side view has no flat waist between the fan-outs to put the hinges on: 17-90% off on
+    phantoms where 4-16 filaments were within a few %), ``pixel`` (dz) and ``floor`` (L_B). NaN where the number
+    is not measured, or L_B is a lower bound (the bundle reaches the image's end)."""
     dz, dx = result["pixel_size_mm"]
-    waist = result.get("waist_mm", np.nan)
-    has_waist = result.get("regime") == "hyperboloid" and np.isfinite(waist)
-    length = result.get("bundle_length_mm", np.nan)
-    has_length = (result.get("regime") == "bundle" and np.isfinite(length) and length > 0
-                  and not any(f.startswith("bundle_reaches_image_") for f in flags))
-    lines = result.get("bundle_length_lines_mm", np.nan)
-    one = pd.Index([0])
     nan = float("nan")
-    one_side = "waist_at_image_end" in flags
-    return {"waist_mm": pd.DataFrame({"fit": result.get("waist_se_mm", nan) if has_waist else nan,
-                                      "pixel": dx if has_waist else nan,
-                                      "one_side": (waist if one_side else 0.0) if has_waist else nan,
-                                      "floor": waist if has_waist else nan}, index=one),
-            "radiogram_L_B_mm": pd.DataFrame({"readings": abs(lines - length) if has_length and np.isfinite(lines)
-                                              else (0.0 if has_length else nan),
-                                              "radius": result.get("bundle_radius_mm", nan) if has_length else nan,
-                                              "pixel": dz if has_length else nan,
-                                              "floor": length if has_length else nan}, index=one)}
+    waist_terms = dict.fromkeys(TERMS["waist_mm"], nan)
+    waist = result.get("waist_mm", nan)
+    if result.get("regime") == "hyperboloid" and np.isfinite(waist):
+        waist_terms.update(fit=result.get("waist_se_mm", nan), pixel=dx,
+                           one_side=waist if "waist_at_image_end" in flags else 0.0, floor=waist)
+    length_terms = dict.fromkeys(TERMS["radiogram_L_B_mm"], nan)
+    length, lines = result.get("bundle_length_mm", nan), result.get("bundle_length_lines_mm", nan)
+    if (result.get("regime") == "bundle" and np.isfinite(length) and length > 0
+            and not any(f.startswith("bundle_reaches_image_") for f in flags)):
+        length_terms.update(readings=abs(lines - length) if np.isfinite(lines) else 0.0,
+                            radius=result.get("bundle_radius_mm", nan),
+                            few=length if result["n_filaments"] <= 3 else 0.0, pixel=dz, floor=length)
+    one = pd.Index([0])
+    return {"waist_mm": pd.DataFrame(waist_terms, index=one), "radiogram_L_B_mm": pd.DataFrame(length_terms, index=one)}
 
 
 def _image_and_pixel(radiogram, pixel_size_mm):
