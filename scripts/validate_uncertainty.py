@@ -15,7 +15,9 @@ are pasted into that module by hand, with the date). A cache holds the tracking 
 change to tracking, track again (about 20 s a case on 2 cores: 1.7 hours for both sets, two processes with
 ``--reverse``); after a change to the measurement, score again (about 10 minutes a set with ``--processes 2``).
 ``fit --values CAL.csv --check CHECK.csv`` also scores the check set's table with the fitted coefficients (its
-error bars formed again from their terms), which needs no new scoring.
+error bars formed again from their terms), which needs no new scoring. A radiogram's waist and L_B are fitted the
+same way on the tables ``scripts/validate_radiograms.py --values`` writes (seed 11 calibrates, 2026 checks:
+docs/validation_radiograms_uncertainty.csv).
 
 Sets (d = 2.5 mm at 0.21 mm voxels, 12 voxels, unless said): ``calibration`` (180 random draws of
 ``ctbundle.validation.draw_case`` with seed 11, both generators, crops and regions of interest, the paper's
@@ -532,8 +534,12 @@ def fit(args) -> None:
         table["key"] = table.key.astype(str)
         table = refitted(table, coefficients)
         print(f"{name} ({table.case.nunique()} cases), with these coefficients:")
+        coverage = coverage_table(table)
         with pd.option_context("display.width", 200, "display.max_columns", 20):
-            print(coverage_table(table).round(4).to_string(index=False))
+            print(coverage.round(4).to_string(index=False))
+        if name == "check" and args.out:
+            coverage.to_csv(args.out, index=False)
+            print(f"wrote {args.out}")
 
 
 def refitted(values: pd.DataFrame, coefficients: dict) -> pd.DataFrame:
@@ -559,7 +565,7 @@ def main(argv=None) -> None:
     parser.add_argument("--cache", help="folder of the cached trackings (track, score)")
     parser.add_argument("--processes", type=int, default=1)
     parser.add_argument("--reverse", action="store_true", help="track: the cases in reverse order")
-    parser.add_argument("--out", help="write the coverage table as CSV")
+    parser.add_argument("--out", help="write the coverage table as CSV (score; fit: the check set's)")
     parser.add_argument("--values", help="score: write every scored value (measured, truth, err) as CSV; fit: "
                                          "the calibration set's such table")
     parser.add_argument("--check", help="fit: the check set's values table, scored with the fitted coefficients")

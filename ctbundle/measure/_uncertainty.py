@@ -41,8 +41,7 @@ term in the number's own unit:
   turns from touching to apart or back).
 * a radiogram's waist and L_B (:func:`ctbundle.radiogram._side_view.radiogram_error_terms`): ``fit`` the
   generators' fit's standard error, ``pixel`` the pixel size, ``one_side`` the waist where it lies at the image's
-  end, ``readings`` how far the fan-outs' lines put L_B from the half-width's hinges, ``radius`` R_B, ``few``
-  L_B for 2 or 3 filaments.
+  end, ``readings`` how far the fan-outs' lines put L_B from the half-width's hinges, ``radius`` R_B.
 * ``floor``: what remains, proportional to the number (radii, Omega_B, L_B) or a constant (angles, migration).
 
 The coefficients ``c_k`` (:data:`COEFFICIENTS`) are calibrated on phantoms whose truth is known: fitted on one
@@ -89,7 +88,7 @@ TERMS = {
     "contacts_per_section": ("margin", "identity", "floor"),
     # a radiogram's (ctbundle.radiogram.radiogram_error_terms)
     "waist_mm": ("fit", "pixel", "one_side", "floor"),
-    "radiogram_L_B_mm": ("readings", "radius", "few", "pixel", "floor"),
+    "radiogram_L_B_mm": ("readings", "radius", "pixel", "floor"),
 }
 
 # c_k of each term, fitted on the calibration set (scripts/validate_uncertainty.py fit, 2026-12-21, on the 197 of
@@ -123,7 +122,7 @@ COEFFICIENTS = {
     "contacts_per_section": {"margin": 0.191, "identity": 0, "floor": 0},
     # a radiogram's: fitted on scripts/validate_radiograms.py --cases 100 --seed 11 (2026-12-21; 99 waists, 96 L_B)
     "waist_mm": {"fit": 4.44, "pixel": 0.273, "one_side": 0.19, "floor": 0},
-    "radiogram_L_B_mm": {"readings": 0.0532, "radius": 0.281, "few": 0, "pixel": 2.64, "floor": 0},
+    "radiogram_L_B_mm": {"readings": 0.0532, "radius": 0.281, "pixel": 2.64, "floor": 0},
 }
 
 # the migration statistics (ctbundle.measure._migration), each with its error bar

@@ -75,6 +75,8 @@ HYPERBOLOID_RMS_D = 0.1
 # both series and random phantoms: every L_B more than 5 % off but two (5.5 %, 8.4 %) disagree by more
 # than 5 %, and 8 of the 19 within 5 % do too (false alarms, mostly the lines' fit failing)
 ENDS_AGREE = 0.05
+# what the waist's and L_B's error bars raise where they are over half their tolerance (2% and 5%)
+RADIOGRAM_UNCERTAINTY_FLAGS = ("waist_uncertain", "bundle_length_uncertain")
 
 
 
@@ -450,8 +452,8 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     errors = combine(terms)
     result.update(waist_err_mm=float(errors["waist_mm"].iloc[0]),
                   bundle_length_err_mm=float(errors["radiogram_L_B_mm"].iloc[0]), error_terms=terms)
-    for quantity, key, flag, name in (("waist_mm", "waist_mm", "waist_uncertain", "the waist"),
-                                      ("radiogram_L_B_mm", "bundle_length_mm", "bundle_length_uncertain", "L_B")):
+    for quantity, key, flag, name in zip(("waist_mm", "radiogram_L_B_mm"), ("waist_mm", "bundle_length_mm"),
+                                         RADIOGRAM_UNCERTAINTY_FLAGS, ("the waist", "L_B")):
         value, err = result.get(key, np.nan), float(errors[quantity].iloc[0])
         if too_wide(quantity, err, value):
             flags.append(flag)
@@ -466,9 +468,8 @@ def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
     fraction of a pixel), ``one_side`` (the waist where it lies at the image's end, fitted from one side: on
     phantoms 3-26% off where the others were within 2%) and ``floor`` (the waist); L_B's ``readings`` (how far
     the fan-outs' lines put it from the half-width's hinges), ``radius`` (R_B: the fan-outs leave the bundle over
-    about R_B / tan(alpha_f) along the axis, where the end is a matter of definition), ``few`` (L_B for 2 or 3
-    filaments, whose side view has no flat waist between the fan-outs to put the hinges on: 17-90% off on
-    phantoms where 4-16 filaments were within a few %), ``pixel`` (dz) and ``floor`` (L_B). NaN where the number
+    about R_B / tan(alpha_f) along the axis, where the end is a matter of definition), ``pixel`` (dz) and
+    ``floor`` (L_B). NaN where the number
     is not measured, or L_B is a lower bound (the bundle reaches the image's end)."""
     dz, dx = result["pixel_size_mm"]
     nan = float("nan")
@@ -482,8 +483,7 @@ def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
     if (result.get("regime") == "bundle" and np.isfinite(length) and length > 0
             and not any(f.startswith("bundle_reaches_image_") for f in flags)):
         length_terms.update(readings=abs(lines - length) if np.isfinite(lines) else 0.0,
-                            radius=result.get("bundle_radius_mm", nan),
-                            few=length if result["n_filaments"] <= 3 else 0.0, pixel=dz, floor=length)
+                            radius=result.get("bundle_radius_mm", nan), pixel=dz, floor=length)
     one = pd.Index([0])
     return {"waist_mm": pd.DataFrame(waist_terms, index=one), "radiogram_L_B_mm": pd.DataFrame(length_terms, index=one)}
 
