@@ -50,8 +50,9 @@ docs/validation_uncertainty.csv). A number whose error reaches beyond half its t
 its 2-sigma interval wider than the tolerance) is flagged (``alpha_uncertain``, ``phi_uncertain``, ...).
 Measured on the held-out set (2026-12-21, 302 phantoms): 63-78% of the values within 1 err and 88-97% within
 2 err, per number; short of a normal's 68% and 95% at 2 err for the axis' point, I and F (88-89%), at 1 err for
-L_B (63%), and over it at 1 err where the errors are heavy-tailed (r, R_min, R_max, alpha, Ybar: 75-78%) (the
-README's "Error bars against phantom truth").
+L_B (63%), and over it at 1 err where the errors are heavy-tailed (r, R_min, R_max, alpha, Ybar: 75-78%); the
+contacts 74% and 93%; a radiogram's waist 78% and 98%, its L_B 66% and 85% (291 side views) (the README's "Error
+bars against phantom truth").
 """
 
 from __future__ import annotations
