@@ -48,7 +48,7 @@ from .._shared import strict_json as _json
 from .._shared.describe import pm
 from .._shared.findings import Findings, issue
 from .._shared.columns import SILHOUETTE_COLUMNS
-from ..measure._uncertainty import TERMS, combine, too_wide
+from ..measure import ERROR_TERMS, combine_errors, too_wide
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
            "project_volume", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS",
@@ -449,7 +449,7 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
     flags += more_flags
     found += more_found
     terms = radiogram_error_terms(result, flags)
-    errors = combine(terms)
+    errors = combine_errors(terms)
     result.update(waist_err_mm=float(errors["waist_mm"].iloc[0]),
                   bundle_length_err_mm=float(errors["radiogram_L_B_mm"].iloc[0]), error_terms=terms)
     for quantity, key, flag, name in zip(("waist_mm", "radiogram_L_B_mm"), ("waist_mm", "bundle_length_mm"),
@@ -463,7 +463,7 @@ def measure_radiogram(radiogram: Radiogram | np.ndarray, pixel_size_mm=None, *, 
 
 
 def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
-    """The terms of the waist's and L_B's error bars (:data:`ctbundle.measure._uncertainty.TERMS`), each in mm:
+    """The terms of the waist's and L_B's error bars (:data:`ctbundle.measure.ERROR_TERMS`), each in mm:
     the waist's ``fit`` (the generators' fit's standard error), ``pixel`` (dx: the blurred edge's offset is a
     fraction of a pixel), ``one_side`` (the waist where it lies at the image's end, fitted from one side: on
     phantoms 3-26% off where the others were within 2%) and ``floor`` (the waist); L_B's ``readings`` (how far
@@ -473,12 +473,12 @@ def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
     is not measured, or L_B is a lower bound (the bundle reaches the image's end)."""
     dz, dx = result["pixel_size_mm"]
     nan = float("nan")
-    waist_terms = dict.fromkeys(TERMS["waist_mm"], nan)
+    waist_terms = dict.fromkeys(ERROR_TERMS["waist_mm"], nan)
     waist = result.get("waist_mm", nan)
     if result.get("regime") == "hyperboloid" and np.isfinite(waist):
         waist_terms.update(fit=result.get("waist_se_mm", nan), pixel=dx,
                            one_side=waist if "waist_at_image_end" in flags else 0.0, floor=waist)
-    length_terms = dict.fromkeys(TERMS["radiogram_L_B_mm"], nan)
+    length_terms = dict.fromkeys(ERROR_TERMS["radiogram_L_B_mm"], nan)
     length, lines = result.get("bundle_length_mm", nan), result.get("bundle_length_lines_mm", nan)
     if (result.get("regime") == "bundle" and np.isfinite(length) and length > 0
             and not any(f.startswith("bundle_reaches_image_") for f in flags)):
