@@ -107,7 +107,8 @@ def main(argv=None) -> None:
     for c in contact.itertuples():
         true = acc[acc.label.str.startswith(f"n{c.n}_")].theta_c_truth.iloc[0]
         print(f"n = {c.n:<3}    theta_c from {c.scans_before_contact} scans before contact: {c.theta_c_deg:.2f} "
-              f"+- {c.theta_c_err_deg:.2f} deg (scatter alone {c.theta_c_se_deg:.2f}), ring closing {c.theta_c_ring_deg:.1f} deg (phantoms: {true:.2f}); "
+              f"+- {c.theta_c_err_deg:.2f} deg (scatter alone {c.theta_c_se_deg:.2f}), ring closing "
+              f"{c.theta_c_ring_deg:.1f} deg (phantoms: {true:.2f}); "
               f"contact between {c.no_contact_last_deg:g} and {c.contact_first_deg:g} deg; ring up to "
               f"{c.ring_last_deg:g} deg, disordered from {c.disordered_first_deg:g} deg")
 

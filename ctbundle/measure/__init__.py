@@ -25,8 +25,9 @@ module named after it:
 7. **Contacts** (:mod:`~ctbundle.measure._contacts`): the touching pairs in each slice and their
    number per cross-section (the paper had to assume n_c = 1, 4, 12, 22 for n = 2, 4, 8, 16).
 8. **Error bars** (:mod:`~ctbundle.measure._uncertainty`): one standard deviation beside every number of
-   1-7 (and, through :func:`combine_errors`, of a radiogram's waist and L_B), from the terms that limit it (the axis' jackknife carried through, the centres' noise, the tracking's
-   residual and uncertain identities, ...), calibrated on phantoms; flags where one exceeds half its tolerance.
+   1-7 (and, through :func:`combine_errors`, of a radiogram's waist and L_B), from the terms that limit it (the
+   axis' jackknife carried through, the centres' noise, the tracking's residual and uncertain identities, ...),
+   calibrated on phantoms; flags where one exceeds half its tolerance.
 
 :mod:`~ctbundle.measure._bundle` checks the tracks, calls these in order and packages the
 :class:`BundleMeasurement`. Units: positions in voxels (``z, y, x``), physical quantities in mm,

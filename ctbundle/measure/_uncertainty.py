@@ -87,7 +87,7 @@ TERMS = {
     "intensity_per_mm": ("axis", "ends", "noise", "model", "identity", "floor"),
     "frequency_per_mm": ("axis", "ends", "noise", "model", "identity", "floor"),
     "contacts_per_section": ("margin", "identity", "floor"),
-    # a radiogram's (ctbundle.radiogram.radiogram_error_terms)
+    # a radiogram's (ctbundle.radiogram._side_view.radiogram_error_terms)
     "waist_mm": ("fit", "pixel", "one_side", "floor"),
     "radiogram_L_B_mm": ("readings", "radius", "pixel", "floor"),
 }
@@ -176,7 +176,7 @@ def contact_terms(near, slices, limit_mm, band_mm, mean, doubtful, bundle_rows) 
     ``identity`` the share of the bundle's rows whose identity is uncertain times the mean, ``floor`` the mean.
     NaN where there is no bundle region (no mean)."""
     if not len(slices):
-        return pd.DataFrame({"margin": np.nan, "identity": np.nan, "floor": np.nan}, index=pd.Index([0]))
+        return pd.DataFrame(dict.fromkeys(TERMS["contacts_per_section"], np.nan), index=pd.Index([0]))
     doubtful = np.asarray(doubtful, bool)
     share = float(doubtful[bundle_rows].mean()) if np.any(bundle_rows) else 0.0
     return pd.DataFrame({"margin": contact_margin(near, slices, limit_mm, band_mm), "identity": share * mean,

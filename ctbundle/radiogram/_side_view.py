@@ -286,7 +286,7 @@ class RadiogramMeasurement:
     @property
     def bundle_open(self) -> bool:
         """Whether the bundle runs to an end of the image (its L_B a lower bound)."""
-        return any(f.startswith("bundle_reaches_image_") for f in self.flags)
+        return _reaches_image_end(self.flags)
 
     def describe(self, clamp_radius_mm: float | None = None) -> list[tuple[str, str]]:
         """The measurement as (label, text) lines: the silhouette, then the hyperboloid or the bundle
@@ -469,8 +469,8 @@ def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
     phantoms 3-26% off where the others were within 2%) and ``floor`` (the waist); L_B's ``readings`` (how far
     the fan-outs' lines put it from the half-width's hinges), ``radius`` (R_B: the fan-outs leave the bundle over
     about R_B / tan(alpha_f) along the axis, where the end is a matter of definition), ``pixel`` (dz) and
-    ``floor`` (L_B). NaN where the number
-    is not measured, or L_B is a lower bound (the bundle reaches the image's end)."""
+    ``floor`` (L_B). NaN where the number is not measured, or L_B is a lower bound (the bundle reaches the
+    image's end)."""
     dz, dx = result["pixel_size_mm"]
     nan = float("nan")
     waist_terms = dict.fromkeys(ERROR_TERMS["waist_mm"], nan)
@@ -480,12 +480,17 @@ def radiogram_error_terms(result: dict, flags) -> dict[str, pd.DataFrame]:
                            one_side=waist if "waist_at_image_end" in flags else 0.0, floor=waist)
     length_terms = dict.fromkeys(ERROR_TERMS["radiogram_L_B_mm"], nan)
     length, lines = result.get("bundle_length_mm", nan), result.get("bundle_length_lines_mm", nan)
-    if (result.get("regime") == "bundle" and np.isfinite(length) and length > 0
-            and not any(f.startswith("bundle_reaches_image_") for f in flags)):
+    if result.get("regime") == "bundle" and np.isfinite(length) and length > 0 and not _reaches_image_end(flags):
         length_terms.update(readings=abs(lines - length) if np.isfinite(lines) else 0.0,
                             radius=result.get("bundle_radius_mm", nan), pixel=dz, floor=length)
     one = pd.Index([0])
-    return {"waist_mm": pd.DataFrame(waist_terms, index=one), "radiogram_L_B_mm": pd.DataFrame(length_terms, index=one)}
+    return {"waist_mm": pd.DataFrame(waist_terms, index=one),
+            "radiogram_L_B_mm": pd.DataFrame(length_terms, index=one)}
+
+
+def _reaches_image_end(flags) -> bool:
+    """Whether the flags say the bundle runs to an end of the image (``bundle_reaches_image_low`` or ``_high``)."""
+    return any(f.startswith("bundle_reaches_image_") for f in flags)
 
 
 def _image_and_pixel(radiogram, pixel_size_mm):

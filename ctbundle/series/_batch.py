@@ -530,7 +530,8 @@ def _ct_scalars(summary: dict) -> dict:
         migration = pd.DataFrame([m if isinstance(m, dict) else {} for m in fil.get("migration", [])])
         for key, col in (("migration_mean_position", "mean_position"),
                          ("migration_mean_position_err", "mean_position_err"),
-                         ("migration_rms_deviation", "rms_deviation"), ("migration_rms_deviation_err", "rms_deviation_err"),
+                         ("migration_rms_deviation", "rms_deviation"),
+                         ("migration_rms_deviation_err", "rms_deviation_err"),
                          ("migration_intensity_per_mm", "intensity_per_mm"),
                          ("migration_intensity_err_per_mm", "intensity_err_per_mm")):
             if col in migration:
@@ -543,6 +544,18 @@ def _ct_scalars(summary: dict) -> dict:
 # the measured diameter's relative error: on the validation series (2026-12-16, d = 8 voxels) it came out 1.2%
 # small; where the diameter is given, the filaments' own tolerance is of that order too
 DIAMETER_ERROR = 0.012
+
+
+def _propagated(f, values, errors) -> float:
+    """The error of ``f(*values)`` from independent ``errors`` of its arguments (first-order, each derivative by a
+    forward step of 1e-4 of the value)."""
+    value = f(*values)
+    parts = []
+    for k, (x, err) in enumerate(zip(values, errors)):
+        moved = list(values)
+        moved[k] = x + 1e-4 * x
+        parts.append((f(*moved) - value) / (1e-4 * x) * err)
+    return float(np.sqrt(np.sum(np.square(parts))))
 
 
 def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
@@ -580,8 +593,9 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
     for n, g in done.groupby("n"):
         n = int(n)
         row = dict.fromkeys(["scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm",
-                             "theta_c_deg", "theta_c_se_deg", "theta_c_err_deg", "theta_c_eq1_deg", "theta_c_ring_deg",
-                             "no_contact_last_deg", "contact_first_deg", "ring_last_deg", "disordered_first_deg"],
+                             "theta_c_deg", "theta_c_se_deg", "theta_c_err_deg", "theta_c_eq1_deg",
+                             "theta_c_ring_deg", "no_contact_last_deg", "contact_first_deg", "ring_last_deg",
+                             "disordered_first_deg"],
                             np.nan)
         row["n"] = n
         touching = g.contact_slices.fillna(0) > 0
@@ -623,25 +637,13 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
                 row["theta_c_deg"] = value
                 with contextlib.suppress(ValueError):
                     row["theta_c_eq1_deg"] = math.degrees(model.contact_angle_eq1(n, d_mean, R0, L0))
-                if np.isfinite(value) and np.isfinite(R0_se) and np.isfinite(L0_se):
-                    parts = []
-                    for k, (x, se) in enumerate(((d_mean, d_se), (R0, R0_se), (L0, L0_se))):
-                        step = 1e-4 * x
-                        args = [d_mean, R0, L0]
-                        args[k] = x + step
-                        parts.append((theta_c(*args) - value) / step * se)
-                    row["theta_c_se_deg"] = float(np.sqrt(np.sum(np.square(parts))))
                 if np.isfinite(value):
-                    inputs = ((d_mean, np.fmax(d_se, DIAMETER_ERROR * d_mean)), (R0, np.fmax(R0_se, R0_err)),
-                              (L0, L0_se))
-                    parts = []
-                    for k, (x, err) in enumerate(inputs):
-                        step = 1e-4 * x
-                        args = [d_mean, R0, L0]
-                        args[k] = x + step
-                        parts.append((theta_c(*args) - value) / step * err)
+                    inputs = (d_mean, R0, L0)
+                    if np.isfinite(R0_se) and np.isfinite(L0_se):
+                        row["theta_c_se_deg"] = _propagated(theta_c, inputs, (d_se, R0_se, L0_se))
                     # NaN where one is unknown (L_0's scatter from a single scan)
-                    row["theta_c_err_deg"] = float(np.sqrt(np.sum(np.square(parts))))
+                    row["theta_c_err_deg"] = _propagated(theta_c, inputs, (
+                        np.fmax(d_se, DIAMETER_ERROR * d_mean), np.fmax(R0_se, R0_err), L0_se))
         states = g[g.packing_state.isin(["ring", "disordered"])].sort_values("theta_deg")
         rings = states[states.packing_state == "ring"]
         if len(rings):
@@ -651,8 +653,8 @@ def contact_from_series(table: pd.DataFrame) -> pd.DataFrame:
                 row["disordered_first_deg"] = float(later.theta_deg.min())
         rows.append(row)
     columns = ["n", "scans_before_contact", "R0_fit_mm", "R0_se_mm", "L0_fit_mm", "L0_se_mm", "theta_c_deg",
-               "theta_c_se_deg", "theta_c_err_deg", "theta_c_eq1_deg", "theta_c_ring_deg", "no_contact_last_deg", "contact_first_deg",
-               "ring_last_deg", "disordered_first_deg"]
+               "theta_c_se_deg", "theta_c_err_deg", "theta_c_eq1_deg", "theta_c_ring_deg", "no_contact_last_deg",
+               "contact_first_deg", "ring_last_deg", "disordered_first_deg"]
     return pd.DataFrame(rows, columns=columns)
 
 

@@ -21,8 +21,9 @@ SPACING = (0.2, 0.2, 0.2)
 
 
 def _helix_bundle(rng, sigma_mm=0.0, n=6, tilt=(0.0, 0.0), radius_mm=3.0):
-    """n filaments on a helix of radius ``radius_mm`` (3 mm) turning 0.2 rad/mm about an axis tilted by ``tilt`` (dy/dz, dx/dz),
-    400 slices of 0.2 mm, every centre moved by normal noise of ``sigma_mm`` in y and x: a tracks table."""
+    """n filaments on a helix of radius ``radius_mm`` (3 mm) turning 0.2 rad/mm about an axis tilted by ``tilt``
+    (dy/dz, dx/dz), 400 slices of 0.2 mm, every centre moved by normal noise of ``sigma_mm`` in y and x: a tracks
+    table."""
     z = np.arange(400)
     s = (z - 200) * SPACING[0]
     rows = []
