@@ -29,12 +29,13 @@ import pandas as pd
 
 from ctbundle.phantoms import PhantomParams
 from ctbundle.phantoms import phantom_radiogram, straight_filament_radiogram
-from ctbundle.radiogram import measure_radiogram
+from ctbundle.radiogram import RADIOGRAM_UNCERTAINTY_FLAGS, measure_radiogram
+from validate_uncertainty import coverage_table  # the same counting of the error bars' coverage
 
 WAIST_TARGET, LENGTH_TARGET = 0.02, 0.05
-# flags that say a number is uncertain (a silent miss is a miss without one of them)
 # the flags an error bar raises (its 2 err over the target)
-UNCERTAIN_FLAGS = {"waist_uncertain", "bundle_length_uncertain"}
+UNCERTAIN_FLAGS = set(RADIOGRAM_UNCERTAINTY_FLAGS)
+# flags that say a number is uncertain (a silent miss is a miss without one of them or of UNCERTAIN_FLAGS)
 WARNING_FLAGS = {"bundle_too_short", "bundle_ends_uncertain", "waist_not_measurable", "at_contact", "noisy_edges", "cut_by_image_edge", "waist_at_image_end",
                  "bundle_reaches_image_low", "bundle_reaches_image_high", "no_bundle_region"}
 
@@ -138,11 +139,9 @@ def main(argv=None) -> None:
             print(f"          {q}: unflagged {len(ok)}, |error| median {ok.error.abs().median():.4f}, "
                   f"max {ok.error.abs().max():.4f}")
     values = values_table(table)
-    for q, g in values.groupby("quantity"):
-        z = ((g.measured - g.truth) / g.err).abs()
-        z = z[np.isfinite(z)]
-        print(f"{q:<17} error bars: {len(z)} values, {np.mean(z <= 1):.0%} within 1 err, {np.mean(z <= 2):.0%} "
-              f"within 2 err, median err {g.err.median():.3f} mm")
+    for c in coverage_table(values).itertuples():
+        print(f"{c.quantity:<17} error bars: {c.values} values, {c.within_1_err:.0%} within 1 err, "
+              f"{c.within_2_err:.0%} within 2 err, median err {c.median_err:.3f} mm")
     print(f"time       {time.perf_counter() - start:.0f} s")
     if args.out:
         table.drop(columns="_key", errors="ignore").to_csv(args.out, index=False)

@@ -48,9 +48,8 @@ sys.path.insert(0, str(ROOT))
 from scipy.optimize import linear_sum_assignment  # noqa: E402
 from types import SimpleNamespace  # noqa: E402
 
-from ctbundle.measure import migration_statistics  # noqa: E402
+from ctbundle.measure import migration_statistics, too_wide  # noqa: E402  (too_wide: the library's flag rule)
 from ctbundle.measure._contacts import CONTACT_TOLERANCE, contacts_per_slice, touching_pairs  # noqa: E402
-from ctbundle.measure._uncertainty import too_wide  # noqa: E402  (the library's flag rule)
 from ctbundle.phantoms import tilt_rotation  # noqa: E402
 from ctbundle.validation import PhantomCase, draw_case, roi_cases, tight_cases, truth_fanout_alphas  # noqa: E402
 

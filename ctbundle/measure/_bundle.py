@@ -24,7 +24,7 @@ from ._inclination import (EQ2_RELATIVE_SE, azimuthal_tan, ellipse_estimates, ha
 from ._migration import migration_statistics
 from ._radial import at_central_section, central_radii, central_section, measured_centre, radial_profiles
 from ._region import BundleRegion, region_labels
-from ._uncertainty import combine, contact_band_mm, contact_terms, error_terms, too_wide
+from ._uncertainty import combine, contact_band_mm, contact_terms, error_terms, too_wide, track_noise_mm
 
 __all__ = ["BundleMeasurement", "measure_bundle"]
 
@@ -256,7 +256,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
     z_all = np.unique(tr.z.to_numpy().astype(int))
 
     # -- contacts: they do not depend on the axis (the pairs just beyond the limit are kept for its error bar)
-    limit_mm, band_mm = (1 + contact_tolerance) * d, contact_band_mm(tr, spacing)
+    sigma = track_noise_mm(tr, spacing)  # the centres' noise, for the contacts' and every other error bar
+    limit_mm, band_mm = (1 + contact_tolerance) * d, contact_band_mm(sigma)
     near = touching_pairs(tr, spacing, d, contact_tolerance, margin_mm=band_mm)
     contacts = near[near.distance_mm <= limit_mm].reset_index(drop=True)
     per_slice_contacts = contacts_per_slice(contacts, z_all)
@@ -286,8 +287,8 @@ def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, c
 
     doubtful = _doubtful_rows(tr, uncertain_identities)
     touching_only = region is None and bool((per_slice_contacts > 0).any())
-    terms = error_terms(tr, tangents, pos, point, direction, replicates, region, fil, d, spacing, omega, omega_se,
-                        lines, doubtful, touching_only)
+    terms = error_terms(tr, tangents, pos, point, direction, replicates, region, fil, d, spacing, sigma, omega,
+                        omega_se, lines, doubtful, touching_only)
     terms["contacts_per_section"] = contact_terms(near, prof_in.z.to_numpy(), limit_mm, band_mm, contacts_mean,
                                                   doubtful, (tr.region == "bundle").to_numpy())
     errors = combine(terms)

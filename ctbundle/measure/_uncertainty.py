@@ -163,11 +163,10 @@ def track_noise_mm(tr: pd.DataFrame, spacing) -> float:
     return float(np.median(values)) if values else np.nan
 
 
-def contact_band_mm(tr: pd.DataFrame, spacing) -> float:
-    """How far a tracking error moves a pair's distance: 2 sqrt(2) times the centres' noise (two centres, each
-    with :func:`track_noise_mm`), 0 where the noise is unknown."""
-    sigma = track_noise_mm(tr, spacing)
-    return 2.0 * math.sqrt(2.0) * sigma if np.isfinite(sigma) else 0.0
+def contact_band_mm(sigma_mm: float) -> float:
+    """How far a tracking error moves a pair's distance: 2 sqrt(2) times the centres' noise ``sigma_mm`` (two
+    centres, each with :func:`track_noise_mm`'s), 0 where the noise is unknown."""
+    return 2.0 * math.sqrt(2.0) * sigma_mm if np.isfinite(sigma_mm) else 0.0
 
 
 def contact_terms(near, slices, limit_mm, band_mm, mean, doubtful, bundle_rows) -> pd.DataFrame:
@@ -183,18 +182,17 @@ def contact_terms(near, slices, limit_mm, band_mm, mean, doubtful, bundle_rows) 
                          "floor": mean}, index=pd.Index([0]))
 
 
-def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil, d, spacing, omega, omega_se,
+def error_terms(tr, tangents, pos_mm, point, direction, replicates, region, fil, d, spacing, sigma, omega, omega_se,
                 fanout_lines, doubtful=None, touching_only: bool = False) -> dict[str, pd.DataFrame]:
     """Each reported number's error terms: ``{quantity: DataFrame}``, one row per value (indexed by filament,
     by (filament, end) for ``alpha_end_deg``, a single row 0 for the bundle's numbers), one column per term of
     :data:`TERMS`. ``tr`` holds the measured ``s_mm`` (from the central cross-section, where ``point`` lies),
     ``r_mm``, ``phi_deg`` and ``region``; ``tangents`` its rows' unit tangents and ``pos_mm`` its centres (mm);
-    ``replicates`` the axis' jackknife refits; ``fil`` the filaments table (with its fan-outs and migration);
-    ``fanout_lines`` each fan-out's straight line, ``{(filament, end): (point, direction)}``; ``doubtful`` which
-    rows lie where their identity is uncertain; ``touching_only`` whether the filaments touch with no bundle
-    region found."""
+    ``replicates`` the axis' jackknife refits; ``sigma`` the centres' noise (mm, :func:`track_noise_mm`);
+    ``fil`` the filaments table (with its fan-outs and migration); ``fanout_lines`` each fan-out's straight line,
+    ``{(filament, end): (point, direction)}``; ``doubtful`` which rows lie where their identity is uncertain;
+    ``touching_only`` whether the filaments touch with no bundle region found."""
     dz = spacing[0]
-    sigma = track_noise_mm(tr, spacing)
     ids = np.sort(tr.filament.unique())
     fil_i = fil.set_index("filament").reindex(ids)
     fanouts = [k for k in fanout_lines if np.isfinite(fil_i[f"alpha_{k[1]}_deg"].get(k[0], np.nan))]

@@ -15,8 +15,9 @@ from ._side_view import (
     EDGE_NOISE,
     SMOOTH_ROWS_PX,
     ENDS_AGREE,
+    RADIOGRAM_UNCERTAINTY_FLAGS,
 )
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram", "project_volume",
            "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS", "HYPERBOLOID_RMS_D", "EDGE_FRACTION",
-           "EDGE_NOISE", "SMOOTH_ROWS_PX", "ENDS_AGREE"]
+           "EDGE_NOISE", "SMOOTH_ROWS_PX", "ENDS_AGREE", "RADIOGRAM_UNCERTAINTY_FLAGS"]

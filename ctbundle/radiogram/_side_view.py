@@ -52,6 +52,7 @@ from ..measure import ERROR_TERMS, combine_errors, too_wide
 
 __all__ = ["Radiogram", "RadiogramMeasurement", "read_radiogram", "write_radiogram", "is_radiogram",
            "project_volume", "measure_radiogram", "write_radiogram_results", "SILHOUETTE_COLUMNS",
+           "RADIOGRAM_UNCERTAINTY_FLAGS",
            "HYPERBOLOID_RMS_D"]
 
 # the edge is where the signal first rises to EDGE_FRACTION of the lower filament peaks or to
