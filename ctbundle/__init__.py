@@ -33,6 +33,7 @@ _LAZY = {
     "load_results": "report", "render_results": "report",
     "results_layers": "napari",
     "make_tube_phantom": "phantoms",
+    "simulate": "simulation", "read_simulation": "simulation",
     "TABLES": "_shared.columns", "FLAGS": "_shared.flags",
     "score_tracks": "validation", "run_validation": "validation",
 }

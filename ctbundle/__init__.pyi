@@ -13,6 +13,7 @@ from .segment import write_labels as write_labels, iter_labels as iter_labels
 from .report import load_results as load_results, render_results as render_results
 from .napari import results_layers as results_layers
 from .phantoms import make_tube_phantom as make_tube_phantom
+from .simulation import simulate as simulate, read_simulation as read_simulation
 from ._shared.columns import TABLES as TABLES
 from ._shared.flags import FLAGS as FLAGS
 from .validation import score_tracks as score_tracks, run_validation as run_validation

@@ -334,6 +334,35 @@ def build_parser() -> argparse.ArgumentParser:
     mod.add_argument("--plot", metavar="FILE", help="draw L/L_0, torque and energies against theta (PNG, PDF, SVG)")
     _model_options(mod, setup_default="bench")
 
+    sim = sub.add_parser("simulate", help="twist n Cosserat rods between the clamps (PyElastica): one state per angle",
+                         description="Simulate the apparatus: n elastic rods clamped on circles of radius R_0, one "
+                                     "clamp turned quasi-statically through the angles asked for while the other "
+                                     "slides along the axis under the load, with contact between every pair. Each "
+                                     "state is held until at rest and written to DIR (simulation.csv: theta, "
+                                     "torque, L, L_B, R_B, R_g, contacts, energies; centrelines/theta_<deg>.csv; a "
+                                     "checkpoint: running again goes on where it stopped).")
+    sim.add_argument("--filaments", type=int, required=True, metavar="N", help="number of filaments n")
+    sim.add_argument("--theta", required=True, metavar="START:STOP:STEP",
+                     help="twist angles in degrees, STOP included, or a list A,B,C")
+    sim.add_argument("--out", required=True, metavar="DIR", help="simulation folder")
+    g = sim.add_argument_group("apparatus (defaults: the paper's optical apparatus; mm, N, MPa)")
+    g.add_argument("--setup", choices=("bench", "xray"), default="bench",
+                   help="apparatus: bench (R_0 = 25, L_f = 162) or xray (R_0 = 20, L_f = 110); (bench)")
+    g.add_argument("--clamp-radius", type=float, metavar="MM", help="clamp radius R_0 (from --setup)")
+    g.add_argument("--filament-length", type=float, metavar="MM", help="relaxed filament length L_f (from --setup)")
+    g.add_argument("--diameter", type=float, metavar="MM", help="relaxed filament diameter d_0 (2.60)")
+    g.add_argument("--shear-modulus", type=float, metavar="MPA", help="shear modulus mu (1.43)")
+    g.add_argument("--poisson", type=float, metavar="NU", help="Poisson ratio, sets E = 2 mu (1 + nu) (0.5)")
+    g.add_argument("--load", type=float, metavar="N", help="load per filament F_1 (0.735)")
+    g.add_argument("--friction", type=float, default=0.0, metavar="N",
+                   help="slider friction F_mu added to the load n F_1, as the model adds it (0: a simulation has "
+                        "no sliders)")
+    n = sim.add_argument_group("numerics")
+    n.add_argument("--elements", type=int, default=40, metavar="K", help="elements per filament (40)")
+    n.add_argument("--turn-rate", type=float, default=45.0, metavar="DEG_PER_S",
+                   help="how fast the clamp turns in simulated time (45; the states at rest do not depend on it)")
+    _progress_options(sim, "over angles")
+
     val = sub.add_parser("validate", help="track phantoms over a grid and score them against their truth",
                          description="Generate phantoms over the validation grid (n, theta, contrast-to-noise, "
                                      "tilt, migration, rings), track them, and print recall, RMS error, identity "

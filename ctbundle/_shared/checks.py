@@ -76,6 +76,9 @@ RULES = {
     "load": Rule(low=0.0, high=1e6, what="a load in N, 0 to 1e6"),
     "friction": Rule(low=0.0, high=1e6, what="a force in N, 0 to 1e6"),
     "contacts": Rule(low=0.0, high=1000.0, open_low=True, what="a number of contacts, above 0 and at most 1000"),
+    "elements": Rule(low=10, high=400, integer=True, what="a number of elements per filament, 10 to 400"),
+    "turn_rate": Rule(low=0.0, high=3600.0, open_low=True, what="a turn rate in degrees per second, above 0 and "
+                      "at most 3600"),
     "workers": Rule(low=1, high=1024, integer=True, what="a number of threads, 1 to 1024"),
     "processes": Rule(low=1, high=1024, integer=True, what="a number of processes, 1 to 1024"),
     "angles": Rule(low=2, integer=True, what="a number of projections >= 2"),

@@ -327,6 +327,31 @@ def _cmd_model(args) -> int:
     return 0
 
 
+def _cmd_simulate(args) -> int:
+    from .. import model
+    from ..simulation import simulate
+
+    if args.filaments < 2:
+        raise ValueError(f"--filaments {args.filaments}: a bundle needs 2 filaments or more")
+    given = {"R_0_mm": args.clamp_radius, "L_f_mm": args.filament_length, "d_0_mm": args.diameter,
+             "mu_MPa": args.shear_modulus, "nu": args.poisson, "F_1_N": args.load, "F_mu_N": args.friction}
+    params = model.ModelParams.setup(args.setup, args.filaments, **{k: v for k, v in given.items() if v is not None})
+    theta_deg = _theta_range(args.theta)
+    start = time.perf_counter()
+    table = simulate(params, theta_deg, args.out, elements=args.elements, turn_rate_deg_per_s=args.turn_rate,
+                     progress=args.progress)
+    cols = ["theta_deg", "equilibrium", "torque_Nmm", "L_mm", "L_B_mm", "R_B_mm", "R_g_mm", "contacts", "min_gap_mm",
+            "wall_s"]
+    import pandas as pd
+
+    with pd.option_context("display.width", 200, "display.max_rows", 10000):
+        print(table[cols].round(4).to_string(index=False))
+    rest = int(table.equilibrium.sum())
+    print(f"simulated    {len(table)} states ({rest} at rest) of n = {params.n} in {time.perf_counter() - start:.1f} s")
+    print(f"wrote        {args.out}/simulation.csv, simulation.json, centrelines/, checkpoint.npz")
+    return 0 if rest == len(table) else 1
+
+
 def _say(text: str, error: bool = False) -> None:
     """What a run says (:mod:`ctbundle.pipeline`), printed: its lines on stdout, the line of a failure on stderr."""
     print(text, file=sys.stderr if error else sys.stdout)
@@ -347,7 +372,7 @@ def _cmd_radiogram(args) -> int:
 # each command's function, by the name the parser gives (ctbundle.options defines the options alone)
 COMMANDS = {"info": _cmd_info, "phantom": _cmd_phantom, "track": _cmd_track, "analyze": _cmd_analyze,
             "render": _cmd_render, "view": _cmd_view, "radiogram": _cmd_radiogram, "series": _cmd_series,
-            "model": _cmd_model, "validate": _cmd_validate}
+            "model": _cmd_model, "validate": _cmd_validate, "simulate": _cmd_simulate}
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):

@@ -52,6 +52,14 @@ REFUSED = [
     ("render size too small", ["analyze", N4, "--filaments", "4", "--size", "2", "2"], "--size 2"),
     ("radiogram diameter negative", ["radiogram", N4, "--filaments", "4", "--diameter", "-1"], "--diameter -1.0"),
     ("phantom crop fraction above 1", ["phantom", "-o", "p.tif", "--crop-fraction", "1.5"], "--crop-fraction 1.5"),
+    ("simulate one filament", ["simulate", "--filaments", "1", "--theta", "0:90:30", "--out", "sim"], "--filaments 1"),
+    ("simulate filaments wider than their spacing on the clamp",
+     ["simulate", "--filaments", "16", "--theta", "0:90:30", "--out", "sim", "--clamp-radius", "5"], "--diameter 2.6"),
+    ("simulate without a load (slack rods buckle)",
+     ["simulate", "--filaments", "4", "--theta", "0:90:30", "--out", "sim", "--load", "0"], "--load 0"),
+    ("simulate too few elements", ["simulate", "--filaments", "4", "--theta", "90", "--out", "sim", "--elements", "3"],
+     "--elements 3"),
+    ("simulate theta negative", ["simulate", "--filaments", "4", "--theta", "-90", "--out", "sim"], "--theta"),
 ]
 
 

@@ -1,0 +1,19 @@
+"""The experiment simulated: n Cosserat rods (PyElastica) twisted between the clamps, one equilibrium per angle.
+
+:func:`simulate` runs a quasi-static sweep and writes a folder (``simulation.csv``, each state's
+centrelines, a checkpoint to go on from); :func:`read_simulation` reads it back. The mechanics are in
+:mod:`ctbundle.simulation._rods`, the numbers read from a state in :mod:`ctbundle.simulation._state`.
+"""
+
+from ._state import CONTACT_GAP, state_numbers, state_table
+from ._sweep import (
+    EQUILIBRIUM_TOLERANCES,
+    SIMULATION_COLUMNS,
+    Simulation,
+    check_apparatus,
+    read_simulation,
+    simulate,
+)
+
+__all__ = ["simulate", "read_simulation", "Simulation", "SIMULATION_COLUMNS", "EQUILIBRIUM_TOLERANCES",
+           "check_apparatus", "state_table", "state_numbers", "CONTACT_GAP"]

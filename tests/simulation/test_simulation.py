@@ -1,0 +1,139 @@
+"""The simulated apparatus (ctbundle.simulation): a short sweep of two rods against the model's hyperboloid,
+the equilibrium checks, the folder it writes and going on from it."""
+
+import json
+import math
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import ctbundle as cb
+from ctbundle.model import ModelParams, contact_angle, hyperboloid_length, torque_hyperboloid
+from ctbundle.simulation import SIMULATION_COLUMNS, read_simulation, state_numbers, state_table
+
+ANGLES = [0.0, 60.0, 120.0, 180.0]
+PARAMS = ModelParams.setup("bench", 2, F_mu_N=0.0)
+ELEMENTS = 20  # coarse (8 mm elements) to keep the sweep to seconds; the checks below hold at 40 too
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "n2"
+    table = cb.simulate(PARAMS, ANGLES, out, elements=ELEMENTS)
+    return out, table
+
+
+def test_every_state_comes_to_rest_and_is_written(sweep):
+    out, table = sweep
+    assert list(table.columns) == SIMULATION_COLUMNS
+    assert table.theta_deg.tolist() == ANGLES
+    assert table.equilibrium.all()
+    for t in ANGLES:
+        nodes = pd.read_csv(out / "centrelines" / f"theta_{t:g}.csv")
+        assert len(nodes) == 2 * (ELEMENTS + 1)
+    meta = json.loads((out / "simulation.json").read_text())
+    assert meta["apparatus"]["n"] == 2 and meta["numerics"]["elements"] == ELEMENTS
+    pd.testing.assert_frame_equal(pd.read_csv(out / "simulation.csv"), table, check_dtype=False, atol=1e-5)
+
+
+def test_before_contact_the_rods_lie_on_the_hyperboloid(sweep):
+    """Clamp distance and waist against the straight-generator hyperboloid at the rods' own stretched length
+    (PyElastica's stretch law is not quite the model's linear one: L_0 is read from the state at 0 deg)."""
+    out, table = sweep
+    L_0 = float(table.L_mm.iloc[0])
+    for row in table[(table.theta_deg > 0) & (table.theta_deg < 170)].itertuples():
+        theta = math.radians(row.theta_deg)
+        assert row.L_mm == pytest.approx(float(hyperboloid_length(L_0, PARAMS.R_0_mm, theta)), rel=0.003)
+        assert row.R_g_mm == pytest.approx(PARAMS.R_0_mm * math.cos(theta / 2), abs=0.01 * PARAMS.R_0_mm)
+        assert row.contact_pairs == 0 and row.min_gap_mm > 0
+        # the turned and the sliding clamp hold the same torque
+        assert row.torque_sliding_Nmm == pytest.approx(row.torque_Nmm, rel=0.01)
+        # above Eq. (4), by what it drops: the rods leave the clamps straight and bend over sqrt(EI / T) (no
+        # less than one element here: the pivots of the straight spans lie that far inside the clamps), and
+        # each rod is twisted about itself by theta
+        EI = math.pi * PARAMS.mu_MPa * 3 * PARAMS.d_0_mm**4 / 64  # N mm^2, E = 3 mu
+        bending = math.sqrt(EI / PARAMS.F_1_N)
+        element = PARAMS.L_f_mm / ELEMENTS
+        twist = 2 * (PARAMS.mu_MPa * math.pi * PARAMS.d_0_mm**4 / 32) * theta / PARAMS.L_f_mm
+        eq4 = float(torque_hyperboloid(theta, PARAMS.load_N, PARAMS.R_0_mm, L_0))  # at the hyperboloid's L
+        assert eq4 == pytest.approx(PARAMS.load_N * PARAMS.R_0_mm**2 * math.sin(theta) / row.L_mm, rel=0.003)
+        low = eq4 * row.L_mm / (row.L_mm - 2 * bending) + twist
+        high = eq4 * row.L_mm / (row.L_mm - 2 * (bending + element)) + twist
+        assert eq4 < low <= row.torque_Nmm <= high
+
+
+def test_the_pair_touches_at_the_contact_angle(sweep):
+    out, table = sweep
+    theta_c = math.degrees(contact_angle(2, float(table.diameter_mm.iloc[0]), PARAMS.R_0_mm, float(table.L_mm.iloc[0])))
+    assert 120 < theta_c < 180
+    last = table.iloc[-1]
+    assert last.contact_pairs == 1 and last.min_gap_mm < 0.02 * last.diameter_mm
+    assert last.R_g_mm == pytest.approx(last.diameter_mm / 2, rel=0.05)  # the pair's centres a diameter apart
+
+
+def test_a_second_run_goes_on_from_the_checkpoint(sweep, tmp_path):
+    out, table = sweep
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    more = cb.simulate(PARAMS, ANGLES + [200.0], copy, elements=ELEMENTS)
+    assert more.theta_deg.tolist() == ANGLES + [200.0]
+    pd.testing.assert_frame_equal(more.iloc[:-1], table, check_dtype=False)  # nothing redone
+    assert more.equilibrium.all() and more.L_mm.iloc[-1] < table.L_mm.iloc[-1]
+    with pytest.raises(ValueError, match="other parameters"):
+        cb.simulate(PARAMS, ANGLES, copy, elements=ELEMENTS + 2)
+    with pytest.warns(UserWarning, match="below the last state"):
+        cb.simulate(PARAMS, [90.0], copy, elements=ELEMENTS)
+
+
+def test_a_state_that_does_not_come_to_rest_is_flagged(tmp_path, monkeypatch):
+    monkeypatch.setattr("ctbundle.simulation._sweep.MAX_HOLD_S", 0.01)
+    with pytest.warns(UserWarning, match="did not come to rest"):
+        table = cb.simulate(PARAMS, [0.0, 90.0], tmp_path / "s", elements=ELEMENTS, turn_rate_deg_per_s=900.0)
+    assert not table.equilibrium.iloc[-1]
+    sim = read_simulation(tmp_path / "s")
+    with pytest.raises(ValueError, match="did not come to rest"):
+        sim.centrelines(90.0)
+    assert len(sim.centrelines(90.0, allow_unconverged=True)) == 2 * (ELEMENTS + 1)
+    with pytest.raises(ValueError, match="no state at that angle"):
+        sim.centrelines(45.0)
+
+
+def test_a_folder_that_is_no_simulation_is_refused(tmp_path):
+    (tmp_path / "other.txt").write_text("x")
+    with pytest.raises(ValueError, match="holds no simulation"):
+        cb.simulate(PARAMS, [0.0], tmp_path, elements=ELEMENTS)
+    with pytest.raises(ValueError, match="no simulation.json"):
+        read_simulation(tmp_path)
+
+
+def test_state_numbers_of_drawn_centrelines():
+    """The numbers of a state against centrelines whose answer is known: two straight rods crossing at
+    a point (touching there only) and three parallel ones in a touching row."""
+    z = np.linspace(0.0, 100.0, 51)
+    d = 2.0
+    # a pair of crossing lines, a diameter apart at z = 50 (closest approach of two skew lines)
+    a = np.column_stack([np.full_like(z, 1.0), (z - 50) * 0.2, z])
+    b = np.column_stack([np.full_like(z, -1.0), -(z - 50) * 0.2, z])
+    nums = state_numbers(state_table(np.stack([a, b]), np.full((2, 50), d)))
+    assert nums["contact_pairs"] == 1 and nums["contacts"] == 1
+    assert nums["min_gap_mm"] == pytest.approx(0.0, abs=1e-9)
+    assert nums["R_g_mm"] == pytest.approx(1.0) and nums["L_mm"] == pytest.approx(100.0)
+    # three parallel touching rods in a row: a "bundle" over the whole length
+    rows = np.stack([np.column_stack([np.full_like(z, x), np.zeros_like(z), z]) for x in (-2.0, 0.0, 2.0)])
+    nums = state_numbers(state_table(rows, np.full((3, 50), d)))
+    assert nums["contact_pairs"] == 2 and nums["L_B_mm"] == pytest.approx(98.0)  # element midpoints
+    assert nums["R_min_mm"] == 0.0 and nums["R_max_mm"] == 2.0 and nums["R_B_mm"] == pytest.approx(2.0)
+
+
+def test_the_command_line_runs_a_sweep(tmp_path, capsys):
+    from ctbundle.cli import main
+
+    rc = main(["simulate", "--filaments", "2", "--theta", "0:90:90", "--out", str(tmp_path / "s"), "--elements", "16"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "2 states (2 at rest)" in printed
+    assert read_simulation(tmp_path / "s").table.equilibrium.all()
