@@ -74,8 +74,7 @@ def _rod_setup(params: ModelParams, elements: int):
 def _meta(params: ModelParams, elements: int, turn_rate: float) -> dict:
     from . import _rods
 
-    import elastica
-    from .. import __version__
+    from importlib.metadata import version
 
     fields = {k: v for k, v in asdict(params).items() if k not in ("R_B_mm", "n_c")}
     return {"apparatus": fields, "load_N": params.load_N,
@@ -84,7 +83,7 @@ def _meta(params: ModelParams, elements: int, turn_rate: float) -> dict:
                          "contact_k_N_per_m": _rods.CONTACT_K_N_PER_M, "turn_rate_deg_per_s": float(turn_rate),
                          "check_every_s": CHECK_EVERY_S, "max_hold_s": MAX_HOLD_S,
                          "equilibrium_tolerances": EQUILIBRIUM_TOLERANCES},
-            "versions": {"ctbundle": __version__, "pyelastica": getattr(elastica, "__version__", "1.0")}}
+            "versions": {"ctbundle": version("ctbundle"), "pyelastica": version("pyelastica")}}
 
 
 def _write_atomic(path: Path, write) -> None:
@@ -141,6 +140,16 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 40,
     -------
     DataFrame
         ``simulation.csv``: one row per angle (:data:`SIMULATION_COLUMNS`).
+
+    Examples
+    --------
+    Two rods twisted to a right angle, lying on the hyperboloid (its waist R_0 cos(theta / 2) = 17.7 mm):
+
+    >>> import ctbundle as cb
+    >>> table = cb.simulate(cb.ModelParams(n=2, F_mu_N=0.0), [0, 90], "sim2", elements=16)
+    >>> row = table.iloc[-1]
+    >>> float(row.theta_deg), bool(row.equilibrium), round(float(row.R_g_mm), 1)
+    (90.0, True, 17.7)
     """
     theta = np.unique(np.asarray(theta_deg, float))
     if theta.size == 0 or not np.all(np.isfinite(theta)) or theta.min() < 0:
@@ -252,7 +261,27 @@ class Simulation:
 
 
 def read_simulation(folder) -> Simulation:
-    """A folder :func:`simulate` wrote; a ValueError naming what is missing."""
+    """A folder :func:`simulate` wrote, read back.
+
+    Parameters
+    ----------
+    folder : path
+        The ``out`` folder of :func:`simulate` (or ``ctbundle simulate --out``).
+
+    Returns
+    -------
+    Simulation
+        Its table, its :class:`ctbundle.ModelParams`, its metadata and a reader of each state's centrelines;
+        a ValueError naming what is missing where the folder holds no simulation.
+
+    Examples
+    --------
+    >>> import ctbundle as cb
+    >>> _ = cb.simulate(cb.ModelParams(n=2, F_mu_N=0.0), [0, 45], "sim3", elements=16)
+    >>> sim = cb.read_simulation("sim3")
+    >>> sim.params.n, len(sim.centrelines(45)), sorted(sim.centrelines(45).columns)[:3]
+    (2, 34, ['diameter_mm', 'filament', 'node'])
+    """
     folder = Path(folder)
     meta_path, table_path = folder / "simulation.json", folder / "simulation.csv"
     if not meta_path.is_file() or not table_path.is_file():
