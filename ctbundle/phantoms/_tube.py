@@ -299,10 +299,11 @@ def _scanner_frame(p: TubePhantomParams, lines, outer_mm: np.ndarray, diam: np.n
     return R, (nz, ny, nx), origin
 
 
-def _truth_centres(world: list, regions: list, shape, h: float) -> pd.DataFrame:
+def _truth_centres(world: list, regions: list, shape, h: float,
+                   names=("fanout_low", "bundle", "fanout_high")) -> pd.DataFrame:
     """Every filament's centre (``filament, z, y, x`` in voxels, and its region) in every slice its
     centreline crosses inside the image: the centreline ``world`` (z, y, x in mm) interpolated at the
-    slice's z."""
+    slice's z; ``regions`` codes each centreline point's region, an index into ``names``."""
     nz, ny, nx = shape
     rows = []
     zk = np.arange(nz) * h
@@ -330,7 +331,7 @@ def _truth_centres(world: list, regions: list, shape, h: float) -> pd.DataFrame:
             x = np.interp(zq, wr[:, 0], wr[:, 2]) / h
             reg = rr[np.clip(np.searchsorted(wr[:, 0], zq), 0, len(wr) - 1)]
             rows.append(pd.DataFrame({"filament": i, "z": np.flatnonzero(inside), "y": y, "x": x,
-                                      "region": np.array(["fanout_low", "bundle", "fanout_high"])[reg]}))
+                                      "region": np.array(names)[reg]}))
     centres = pd.concat(rows, ignore_index=True).drop_duplicates(["filament", "z"]).sort_values(["filament", "z"])
     centres = centres[(centres.y >= 0) & (centres.y <= ny - 1) & (centres.x >= 0) & (centres.x <= nx - 1)]
     return centres.reset_index(drop=True)

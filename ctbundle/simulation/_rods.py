@@ -92,6 +92,7 @@ class Apparatus:
         self.dt = TIME_STEP_40 * min(1.0, 40.0 / K)
         self.theta = 0.0
         self.time = 0.0
+        self._frames = None
 
         class _System(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping, ea.CallBacks):
             pass
@@ -126,11 +127,14 @@ class Apparatus:
 
     # -- the constraints read these ------------------------------------------------------------------
     def clamp_frames(self):
-        """Per rod: the turned clamp's node position and frame, from ``theta``."""
-        R = _turn(self.theta)
-        a = self.azimuths + self.theta
-        pos = np.column_stack([self.setup.R_0 * np.cos(a), self.setup.R_0 * np.sin(a), np.zeros(len(a))])
-        return pos, R
+        """Per rod: the turned clamp's node position and frame, from ``theta`` (computed once per theta: every
+        rod's constraint asks)."""
+        if self._frames is None or self._frames[0] != self.theta:
+            R = _turn(self.theta)
+            a = self.azimuths + self.theta
+            pos = np.column_stack([self.setup.R_0 * np.cos(a), self.setup.R_0 * np.sin(a), np.zeros(len(a))])
+            self._frames = (self.theta, pos, R)
+        return self._frames[1], self._frames[2]
 
     # -- stepping -------------------------------------------------------------------------------------
     def run(self, steps: int, theta_to: float | None = None) -> None:
@@ -303,11 +307,21 @@ def contact_kernel(pos, vel, radius, k, nu, out):  # pragma: no cover - compiled
             half[a, i] = 0.5 * math.sqrt(dx * dx + dy * dy + dz * dz)
     rmax = radius.max()
     hmax = half.max()
+    reach = 2 * (hmax + rmax)
+    rising = np.ones(n, np.bool_)  # rods whose element midpoints rise along z: their candidates found by bisection
+    for a in range(n):
+        for i in range(K - 1):
+            if zmid[a, i + 1] <= zmid[a, i]:
+                rising[a] = False
     for a in range(n):
         for b in range(a + 1, n):
             for i in range(K):
-                for j in range(K):
-                    if abs(zmid[a, i] - zmid[b, j]) > 2 * (hmax + rmax):
+                j0, j1 = 0, K
+                if rising[b]:
+                    j0 = np.searchsorted(zmid[b], zmid[a, i] - reach)
+                    j1 = np.searchsorted(zmid[b], zmid[a, i] + reach, side="right")
+                for j in range(j0, j1):
+                    if abs(zmid[a, i] - zmid[b, j]) > reach:
                         continue
                     # the closest points p0 + s u and q0 + t v of the two segments (clamped normal equations)
                     ux = pos[a, 0, i + 1] - pos[a, 0, i]
