@@ -159,6 +159,10 @@ def _phantom_parser(sub) -> None:
                                    "with its ground truth beside it (<name>.truth.json, <name>.truth.csv).")
     p.add_argument("-o", "--output", required=True, metavar="OUT.tif", help="output TIFF")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    p.add_argument("--from-simulation", metavar="DIR",
+                   help="render the state at --theta of a `ctbundle simulate` folder instead of drawing the paper's "
+                        "geometry: the geometry comes from the simulation (leave its options out), the scanner "
+                        "frame and degradation from the options below; a uint16 volume")
     g = p.add_argument_group("geometry (mm, degrees)")
     g.add_argument("--filaments", type=int, default=16, metavar="N", help="number of filaments n (16)")
     g.add_argument("--theta", type=float, default=720.0, metavar="DEG", help="applied twist theta (720)")
@@ -202,7 +206,8 @@ def _phantom_parser(sub) -> None:
     d.add_argument("--fbp", action="store_true", help="simulate projections and filtered back-projection")
     d.add_argument("--angles", type=int, metavar="N", help="projections for --fbp")
     o = p.add_argument_group("output")
-    o.add_argument("--out-dtype", choices=("uint8", "uint16", "float32"), default="uint8", help="(uint8)")
+    o.add_argument("--out-dtype", choices=("uint8", "uint16", "float32"),
+                   help="(uint8; uint16 with --from-simulation, the only one it writes)")
     o.add_argument("--no-compress", action="store_true", help="write uncompressed (memory-mappable) TIFF")
     o.add_argument("--seed", type=int, default=0, help="random seed (0); the same seed gives the same bytes")
     _progress_options(o)

@@ -55,8 +55,8 @@ def run(n: int, args) -> Path:
         cb.simulate(params, angles, out, elements=args.elements, progress=args.progress)
     for w in caught:
         print(f"  n = {n}: {w.message}")
-    print(f"n = {n:2d}: sweep of {len(angles)} angles to {args.stop:g} deg in {out}: {time.perf_counter() - start:.0f} s "
-          f"this run")
+    print(f"n = {n:2d}: sweep of {len(angles)} angles to {args.stop:g} deg in {out}: "
+          f"{time.perf_counter() - start:.0f} s this run")
     return out
 
 
@@ -100,8 +100,8 @@ def report(folders: dict, args) -> None:
             fil, fit = bundle_inclinations(nodes, numbers["bundle_z_mm"])
             expected = math.radians(theta - theta_c) / numbers["L_B_mm"]
             flag = "" if bool(row.equilibrium.iloc[0]) else "  (not at rest)"
-            print(f"  {n:2d}  {theta:5.0f}  {numbers['L_B_mm']:6.1f}  {fit['r2']:.3f}  {fit['phi_residual_deg']:19.2f}  "
-                  f"{fit['omega_rad_per_mm']:9.4f}  "
+            print(f"  {n:2d}  {theta:5.0f}  {numbers['L_B_mm']:6.1f}  {fit['r2']:.3f}  "
+                  f"{fit['phi_residual_deg']:19.2f}  {fit['omega_rad_per_mm']:9.4f}  "
                   f"{expected:21.4f}  {fil.phi_deg.min():5.1f}-{fil.phi_deg.max():5.1f}  "
                   f"{fil.r_mm.min():5.2f}-{fil.r_mm.max():5.2f}{flag}")
     print("\n4. after contact: torque, R_B, R_g, R_min (every state from theta_c - 4 to 300 deg)")

@@ -36,6 +36,8 @@ def _cmd_phantom(args) -> int:
     out = check_output_file("--output", args.output, (".tif", ".tiff"))
     if out.exists() and not args.force:
         raise ValueError(f"{out}: exists already; use --force to overwrite")
+    if args.from_simulation:
+        return _phantom_from_simulation(args, out)
     params = PhantomParams(
         n_filaments=args.filaments, theta_deg=args.theta, diameter_mm=args.diameter,
         clamp_radius_mm=args.clamp_radius, filament_length_mm=args.filament_length, length_mm=args.length,
@@ -46,7 +48,7 @@ def _cmd_phantom(args) -> int:
         voxel_size_mm=args.voxel_size, fov_mm=None if args.fov is None else tuple(args.fov),
         clamp_thickness_mm=args.clamp_thickness, crop_fraction=args.crop_fraction, psf_sigma_mm=args.psf_sigma or None,
         cnr=None if args.cnr == 0 else args.cnr, ring_amplitude=args.rings, fbp=args.fbp,
-        n_angles=args.angles, dtype=args.out_dtype)
+        n_angles=args.angles, dtype=args.out_dtype or "uint8")
     start = time.perf_counter()
     volume, truth = make_phantom(params, rng=args.seed, progress=args.progress)
     elapsed = time.perf_counter() - start
@@ -59,6 +61,49 @@ def _cmd_phantom(args) -> int:
     nz, ny, nx = truth.shape
     print(f"phantom      {out} (z={nz} y={ny} x={nx}, {truth.voxel_size_mm[0]:.4g} mm voxels, "
           f"{elapsed:.1f} s)")
+    print(f"truth        {json_path.name}, {csv_path.name}")
+    _print_lines(truth.describe())
+    return 0
+
+
+# the phantom's geometry options and their defaults: with --from-simulation the geometry is the simulation's
+PHANTOM_GEOMETRY = {"filaments": 16, "diameter": 2.5, "clamp_radius": 20.0, "filament_length": 110.0, "length": None,
+                    "bundle_length": None, "theta_c": None, "packing": "auto", "migration_amplitude": 0.0,
+                    "fanout_bend": 0.0, "compression": 0.0, "migration_wavelength": 20.0, "clamp_thickness": 0.0}
+
+
+def _phantom_from_simulation(args, out: Path) -> int:
+    """``phantom --from-simulation DIR --theta DEG``: a simulated state through the scanner model."""
+    from ..io import write_volume
+    from ..phantoms import SimulatedPhantomParams, make_simulated_phantom
+    from .._shared.checks import parse_voxel_size
+
+    given = [name for name, default in PHANTOM_GEOMETRY.items() if getattr(args, name) != default]
+    if given:
+        raise ValueError(f"--{given[0].replace('_', '-')}: with --from-simulation the geometry is the simulation's; "
+                         f"leave the geometry options out")
+    if args.out_dtype not in (None, "uint16"):
+        raise ValueError(f"--out-dtype {args.out_dtype}: a simulated state is written as uint16 only")
+    voxel = parse_voxel_size(args.voxel_size, name="--voxel-size")
+    if len(set(voxel)) != 1:
+        raise ValueError(f"--voxel-size {args.voxel_size}: a simulated state is rendered in cubic voxels; give one "
+                         f"number")
+    params = SimulatedPhantomParams(
+        voxel_size_mm=voxel[0], z_range_mm=None if args.fov is None else tuple(args.fov),
+        crop_fraction=args.crop_fraction, roi_margin_mm=args.roi, tilt_deg=args.tilt,
+        tilt_azimuth_deg=args.tilt_azimuth, offset_mm=tuple(args.offset_mm), psf_sigma_mm=args.psf_sigma,
+        cnr=None if args.cnr == 0 else args.cnr, rings=args.rings, fbp=args.fbp, n_angles=args.angles)
+    start = time.perf_counter()
+    volume, truth = make_simulated_phantom(args.from_simulation, args.theta, params, rng=args.seed)
+    elapsed = time.perf_counter() - start
+    write_volume(out, volume, truth.voxel_size_mm, compression=None if args.no_compress else "zlib")
+    try:
+        json_path, csv_path = truth.save(out)
+    except BaseException:
+        out.unlink(missing_ok=True)
+        raise
+    nz, ny, nx = truth.shape
+    print(f"phantom      {out} (z={nz} y={ny} x={nx}, {truth.voxel_size_mm[0]:.4g} mm voxels, {elapsed:.1f} s)")
     print(f"truth        {json_path.name}, {csv_path.name}")
     _print_lines(truth.describe())
     return 0

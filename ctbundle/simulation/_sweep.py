@@ -252,7 +252,9 @@ class Simulation:
         there is none, or (unless ``allow_unconverged``) where it did not come to rest."""
         row = self.table[np.isclose(self.table.theta_deg, theta_deg, atol=1e-6)]
         if row.empty:
-            have = ", ".join(f"{t:g}" for t in self.table.theta_deg)
+            t = self.table.theta_deg
+            have = ", ".join(f"{v:g}" for v in t) if len(t) <= 12 else \
+                f"{len(t)} states from {t.min():g} to {t.max():g}, listed in simulation.csv"
             raise ValueError(f"--theta {theta_deg:g}: {self.folder} has no state at that angle (it has {have} deg)")
         if not bool(row.equilibrium.iloc[0]) and not allow_unconverged:
             raise ValueError(f"--theta {theta_deg:g}: the state in {self.folder} did not come to rest (equilibrium "

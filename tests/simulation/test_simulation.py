@@ -137,3 +137,64 @@ def test_the_command_line_runs_a_sweep(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "2 states (2 at rest)" in printed
     assert read_simulation(tmp_path / "s").table.equilibrium.all()
+
+
+# -- the simulated states as CT volumes (ctbundle.phantoms.make_simulated_phantom) ---------------------------
+
+def test_a_rendered_state_is_tracked_against_its_own_truth(sweep):
+    from ctbundle.phantoms import make_simulated_phantom
+    from ctbundle.track import track_volume
+    from ctbundle.validation import score_tracks
+
+    out, table = sweep
+    volume, truth = make_simulated_phantom(out, 120.0, voxel_size_mm=0.25, z_range_mm=(-30.0, 30.0), rng=3)
+    again, _ = make_simulated_phantom(out, 120.0, voxel_size_mm=0.25, z_range_mm=(-30.0, 30.0), rng=3)
+    assert np.array_equal(volume, again)  # the same seed, the same bytes
+    row = table[table.theta_deg == 120.0].iloc[0]
+    assert not truth.bundled and truth.R_g_mm == pytest.approx(row.R_g_mm, rel=1e-3)
+    assert truth.centres.groupby("z").size().eq(2).all() and len(truth.centres) == 2 * volume.shape[0]
+    assert set(truth.centres.region) == {"hyperboloid"}
+    # the centres' radii and inclinations are the state's: the waist at s = 0, and there the inclination of the
+    # straight span, atan(2 R_0 sin(theta / 2) / (L - 2 l)), its pivots l (the bending length, at most one element
+    # more) inside the clamps
+    mid = truth.centres[truth.centres.s_mm.abs() < 0.2]
+    assert mid.r_mm.to_numpy() == pytest.approx(row.R_g_mm, abs=0.02)
+    chord = 2 * PARAMS.R_0_mm * math.sin(math.radians(60.0))
+    bending = cb.simulation.bending_length_mm(PARAMS)
+    low, high = (math.degrees(math.atan(chord / (row.L_mm - 2 * pivot)))
+                 for pivot in (bending, bending + PARAMS.L_f_mm / ELEMENTS))
+    assert np.all((mid.inclination_deg > low) & (mid.inclination_deg < high))
+    result = track_volume(volume, truth.voxel_size_mm, n_filaments=2, diameter_mm=truth.diameter_mm)
+    score = score_tracks(result.tracks, truth.centres_outside_clamps(), truth.diameter_mm / 0.25)
+    assert score["recall"] > 0.98 and score["rms_px"] < 0.5 and score["switches"] == 0
+
+
+def test_a_state_in_contact_has_a_bundle_in_its_truth(sweep, tmp_path):
+    from ctbundle.phantoms import make_simulated_phantom
+
+    out, table = sweep
+    volume, truth = make_simulated_phantom(out, 180.0, voxel_size_mm=0.4, cnr=None, rng=0)
+    assert truth.R_g_mm == pytest.approx(truth.diameter_mm / 2, rel=0.05)
+    assert truth.torque_Nmm == pytest.approx(float(table.torque_Nmm.iloc[-1]))
+    json_path, csv_path = truth.save(tmp_path / "p.tif")
+    saved = json.loads(json_path.read_text())
+    assert saved["theta_deg"] == 180.0 and saved["n_filaments"] == 2
+    assert len(pd.read_csv(csv_path)) == len(truth.centres)
+
+
+def test_the_command_line_renders_a_state_and_refuses_what_it_cannot(sweep, tmp_path, capsys):
+    from ctbundle.cli import main
+
+    out, _ = sweep
+    target = tmp_path / "state.tif"
+    rc = main(["phantom", "--from-simulation", str(out), "--theta", "60", "-o", str(target), "--voxel-size", "0.5",
+               "--fov", "-10", "10"])
+    assert rc == 0 and target.is_file() and (tmp_path / "state.truth.json").is_file()
+    assert "theta = 60 deg" in capsys.readouterr().out
+    for extra, words in ((["--theta", "61"], "--theta 61: "), (["--theta", "60", "--filaments", "4"], "--filaments"),
+                         (["--theta", "60", "--out-dtype", "uint8"], "--out-dtype uint8"),
+                         (["--theta", "60", "--voxel-size", "0.5,0.4,0.4"], "cubic voxels")):
+        rc = main(["phantom", "--from-simulation", str(out), "-o", str(tmp_path / "x.tif"), *extra])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and words in err[0], (extra, err)
+    assert not (tmp_path / "x.tif").exists()
