@@ -382,6 +382,12 @@ def build_parser() -> argparse.ArgumentParser:
     val.add_argument("--tight", action="store_true", help="the tight-bundle set (n = 8, 16, 24 at 720-1800 deg)")
     val.add_argument("--roi", action="store_true", help="scans of the bundle's middle: n = 4-32 at 720-1800 deg, "
                      "the image just wider than the bundle, soft contacts 0 or 5%% of d")
+    val.add_argument("--simulated", nargs="+", metavar="DIR", help="render the states at rest of these `ctbundle "
+                     "simulate` folders (at --states), track and measure them, and score them against the "
+                     "simulation's own numbers")
+    val.add_argument("--states", default="360,720,1080", metavar="A,B,...",
+                     help="with --simulated: the twist angles of the states to take (360,720,1080)")
+    val.add_argument("--cnr", type=float, default=8.0, help="with --simulated: the scans' contrast-to-noise ratio (8)")
     val.add_argument("--packing", type=int, metavar="K", help="K dense fibre packings drawn at random (see "
                      "ctbundle.validation.PACKING_RANGES), tracked as a packing")
     val.add_argument("--out", metavar="CSV", help="write the table")

@@ -11,7 +11,7 @@ MODULES = ["ctbundle.io._volume", "ctbundle.phantoms._paper", "ctbundle.track._v
            "ctbundle.model._comparison", "ctbundle.series._batch", "ctbundle.radiogram._side_view",
            "ctbundle.segment._labels", "ctbundle.report._html", "ctbundle.napari._layers", "ctbundle.phantoms._tube",
            "ctbundle.validation._benchmarks", "ctbundle.simulation._sweep",
-           "ctbundle.phantoms._simulated"]
+           "ctbundle.phantoms._simulated", "ctbundle.validation._simulated"]
 SLOW = {"ctbundle.series._batch"}  # its example runs a series of two scans on a Dask cluster (about 11 s)
 
 

@@ -178,6 +178,8 @@ def _cmd_validate(args) -> int:
         check_output_file("--out", args.out, (".csv",))
     if args.packing is not None:
         return _validate_packings(args)
+    if args.simulated:
+        return _validate_simulated(args)
     if args.random is not None or args.tight or args.roi:
         return _validate_phantom_cases(args)
     indices = None
@@ -252,6 +254,27 @@ def _print_cases(table, cols, bands, out) -> int:
         table.to_csv(out, index=False, float_format="%.4f")
         print(f"wrote        {out}")
     return 0
+
+
+def _validate_simulated(args) -> int:
+    """``validate --simulated DIR ...``: rendered simulation states against the simulation's own numbers."""
+    from ..validation import BUNDLE_TARGETS, run_simulated_validation
+
+    try:
+        states = [float(v) for v in args.states.split(",")]
+    except ValueError:
+        raise ValueError(f"--states {args.states!r}: give twist angles in degrees separated by commas") from None
+    table = run_simulated_validation(args.simulated, theta_deg=states, cnr=args.cnr or 8.0, seed=args.seed,
+                                     workers=args.workers, progress=args.progress)
+    cols = ["case", "n_filaments", "theta_deg", "recall", "rms_px", "switches", "complete", "meets", "R_g_err_rel",
+            "R_min_err_rel", "R_max_err_rel", "phi_err_deg", "omega_err_rel", "L_B_err_rel", "bundle_meets", "flags"]
+    t = BUNDLE_TARGETS
+    band = "high" if (args.cnr or 8.0) >= 6 else "low"
+    bands = [f"tracks: {int(table.meets.sum())} of {len(table)} states meet the cnr {band} band's targets",
+             f"bundle: {int(table['bundle_meets'].fillna(False).sum()) if 'bundle_meets' in table else 0} of {len(table)} "
+             f"meet R within {t['R_err_rel']:.0%}, phi within {t['phi_err_deg']:g} deg, Omega_B within "
+             f"{t['omega_err_rel']:.0%}, L_B within {t['L_B_err_rel']:.0%} of the simulation's"]
+    return _print_cases(table, cols, bands, args.out)
 
 
 def _validate_packings(args) -> int:

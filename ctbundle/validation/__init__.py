@@ -1,4 +1,5 @@
-"""Phantom benchmarks: the validation grid, random, tight and region-of-interest cases, scored against truth."""
+"""Phantom benchmarks: the validation grid, random, tight, region-of-interest and simulated cases, scored against
+truth."""
 
 from ._benchmarks import (
     score_tracks,
@@ -40,4 +41,7 @@ __all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "t
            "draw_case", "random_cases", "tight_cases", "roi_cases", "run_phantom_cases", "RANDOM_RANGES",
            "PACKING_TARGETS", "PACKING_RANGES", "draw_packing_case", "score_packing", "run_packing_cases",
            "fibres_staying_inside", "truth_migration", "score_bundle", "truth_fanout_alphas", "bundle_cases",
-           "truth_torque_Nmm", "score_model_comparison", "run_bundle_validation", "FAILURE_FLAGS", "BUNDLE_TARGETS"]
+           "truth_torque_Nmm", "score_model_comparison", "run_bundle_validation", "FAILURE_FLAGS", "BUNDLE_TARGETS",
+           "simulated_cases", "score_simulated", "run_simulated_validation", "SIMULATED_THETAS"]
+
+from ._simulated import SIMULATED_THETAS, run_simulated_validation, score_simulated, simulated_cases  # noqa: E402

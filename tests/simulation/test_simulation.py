@@ -198,3 +198,14 @@ def test_the_command_line_renders_a_state_and_refuses_what_it_cannot(sweep, tmp_
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and words in err[0], (extra, err)
     assert not (tmp_path / "x.tif").exists()
+
+
+def test_validate_simulated_refuses_a_folder_without_the_states(sweep, capsys):
+    from ctbundle.cli import main
+
+    out, _ = sweep
+    rc = main(["validate", "--simulated", str(out), "--states", "720"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "no state at rest at 720 deg" in err[0]
+    rc = main(["validate", "--simulated", str(out), "--states", "a,b"])
+    assert rc == 2 and "--states 'a,b'" in capsys.readouterr().err

@@ -1,0 +1,169 @@
+"""Rendered simulation states, tracked and measured, scored against the simulation's own numbers.
+
+A case is one state at rest of a folder :func:`ctbundle.simulate` wrote, rendered by
+:func:`ctbundle.phantoms.make_simulated_phantom` (d about 12 voxels, the contrast-to-noise ratio given),
+tracked as a scan is (:func:`ctbundle.track_volume` with the diameter given) and measured
+(:func:`ctbundle.measure_bundle`). The scores are those of the other generators where they apply:
+the tracks' recall, RMS error, switches and complete tracks against the truth's centres (judged by
+:data:`BAND_TARGETS`), and the bundle's numbers against the simulation's (:func:`score_simulated`,
+judged by :data:`BUNDLE_TARGETS`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import linear_sum_assignment
+
+from ._benchmarks import BAND_TARGETS, BUNDLE_TARGETS, FAILURE_FLAGS, _tracks_meet, score_tracks
+
+__all__ = ["simulated_cases", "score_simulated", "run_simulated_validation", "SIMULATED_THETAS"]
+
+# the states the validation takes by default: a bundle a turn, two and three turns past the start
+SIMULATED_THETAS = (360.0, 720.0, 1080.0)
+
+
+def simulated_cases(folders, theta_deg=SIMULATED_THETAS) -> list[tuple[str, float]]:
+    """(folder, theta) of every state at rest among ``theta_deg`` in the simulation folders; a ValueError
+    naming a folder that holds no simulation or none of the angles."""
+    from ..simulation import read_simulation
+
+    cases = []
+    for folder in folders:
+        table = read_simulation(folder).table
+        found = [float(t) for t in theta_deg if np.isclose(table.theta_deg, t).any()]
+        at_rest = [t for t in found if bool(table.equilibrium[np.isclose(table.theta_deg, t)].iloc[0])]
+        if not at_rest:
+            raise ValueError(f"--simulated {folder}: no state at rest at {', '.join(f'{t:g}' for t in theta_deg)} "
+                             f"deg; simulate those angles first (ctbundle simulate --theta ...)")
+        cases += [(str(folder), t) for t in at_rest]
+    return cases
+
+
+def score_simulated(measurement, truth) -> dict:
+    """Errors of a :class:`ctbundle.measure.BundleMeasurement` against a simulated state's truth: R_g, R_min,
+    R_max and each filament's phi in the measured central slice (filaments matched there by position, the
+    truth's radii and inclinations those of its centres in that slice), Omega_B against Eq. (2)'s rate
+    fitted to the simulation's filaments, L_B against the simulation's (the length over which every
+    filament touches a neighbour), the tilt against the frame's."""
+    m, t = measurement, truth
+    out = {}
+    tc = t.centres[t.centres.z == m.central_z]
+    mc = m.tracks[m.tracks.z == m.central_z]
+    dist = np.hypot(mc.y.to_numpy()[:, None] - tc.y.to_numpy()[None], mc.x.to_numpy()[:, None] - tc.x.to_numpy()[None])
+    rows, cols = linear_sum_assignment(dist)
+    to_true = dict(zip(mc.filament.to_numpy()[rows], tc.filament.to_numpy()[cols]))
+    r_true = tc.r_mm.to_numpy()
+    for key, value in (("R_g", math.sqrt(np.mean(r_true**2))), ("R_min", r_true.min()), ("R_max", r_true.max())):
+        out[f"{key}_err_rel"] = abs(getattr(m, f"{key}_mm") - value) / value
+    out["R_err_rel"] = max(out["R_g_err_rel"], out["R_min_err_rel"], out["R_max_err_rel"])
+    true_phi = tc.set_index("filament").inclination_deg
+    fil = m.filaments.set_index("filament")
+    out["phi_err_deg"] = float(max(abs(fil.phi_deg[k] - true_phi[v]) for k, v in to_true.items()))
+    out["tilt_err_deg"] = abs(m.tilt_deg - t.tilt_deg)
+    if t.bundled and m.region is not None:
+        out["L_B_err_rel"] = abs(m.region.length_mm - t.bundle_length_mm) / t.bundle_length_mm
+        out["L_B_cut"] = bool(m.region.cut_by_field_of_view)
+        out["omega_err_rel"] = (abs(m.twist_rate_rad_per_mm - t.twist_rate_rad_per_mm) / t.twist_rate_rad_per_mm
+                                if m.twist_rate_rad_per_mm is not None else np.nan)
+    else:
+        out["L_B_err_rel"] = out["omega_err_rel"] = np.nan
+        out["L_B_cut"] = False
+    out["bundle_found"] = m.region is not None
+    return out
+
+
+def _meets_bundle(score: dict) -> bool:
+    target = BUNDLE_TARGETS
+    checks = [score["R_err_rel"] <= target["R_err_rel"], score["phi_err_deg"] <= target["phi_err_deg"]]
+    for key in ("omega_err_rel", "L_B_err_rel"):
+        if np.isfinite(score[key]):
+            checks.append(score[key] <= target[key])
+    return bool(all(checks))
+
+
+def run_simulated_validation(folders, *, theta_deg=SIMULATED_THETAS, cnr: float = 8.0,
+                             voxel_size_mm: float | None = None, seed: int = 0, workers: int | None = None,
+                             progress: bool = False) -> pd.DataFrame:
+    """Render, track, measure and score every state at rest among ``theta_deg`` in ``folders``.
+
+    Parameters
+    ----------
+    folders : sequence of path
+        Folders :func:`ctbundle.simulate` wrote.
+    theta_deg : sequence of float
+        The states to take (those at rest; 360, 720 and 1080 deg by default).
+    cnr : float
+        Contrast-to-noise ratio of the rendered scans.
+    voxel_size_mm : float, optional
+        Default: the filaments' diameter over 12 (the measurement targets' resolution).
+    seed : int
+        Case k is rendered with ``rng = seed + k``.
+    workers : int, optional
+        Threads of each tracking.
+    progress : bool
+
+    Returns
+    -------
+    DataFrame
+        One row per state: its n and theta, the tracks' scores and ``meets`` (:data:`BAND_TARGETS`), the
+        bundle's errors (:func:`score_simulated`) and ``bundle_meets`` (:data:`BUNDLE_TARGETS`), whether a
+        miss raised a failure flag (``flagged``), the flags and the times.
+
+    Examples
+    --------
+    >>> import ctbundle as cb
+    >>> from ctbundle.validation import run_simulated_validation
+    >>> _ = cb.simulate(cb.ModelParams(n=2, F_mu_N=0.0), [0, 120], "sim5", elements=16)
+    >>> table = run_simulated_validation(["sim5"], theta_deg=[120], voxel_size_mm=0.4)
+    >>> int(table.n_filaments.iloc[0]), bool(table.recall.iloc[0] > 0.95), int(table.switches.iloc[0])
+    (2, True, 0)
+    """
+    from ..measure import measure_bundle
+    from ..phantoms import make_simulated_phantom
+    from ..simulation import read_simulation
+    from ..track import track_volume
+
+    cases = simulated_cases(folders, theta_deg)
+    iterator = enumerate(cases)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, total=len(cases), desc="validating", unit="state")
+    rows = []
+    for k, (folder, theta) in iterator:
+        sim = read_simulation(folder)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = time.perf_counter()
+            d = float(sim.table.diameter_mm[np.isclose(sim.table.theta_deg, theta)].iloc[0])
+            volume, truth = make_simulated_phantom(sim, theta, voxel_size_mm=voxel_size_mm or d / 12, cnr=cnr,
+                                                   rng=seed + k)
+            t1 = time.perf_counter()
+            row = {"case": k, "simulation": folder, "n_filaments": truth.n_filaments, "theta_deg": theta, "cnr": cnr,
+                   "shape": "x".join(map(str, volume.shape)), "L_B_true_mm": truth.bundle_length_mm,
+                   "eq2_r2": truth.eq2_r2}
+            try:
+                result = track_volume(volume, truth.voxel_size_mm, n_filaments=truth.n_filaments,
+                                      diameter_mm=truth.diameter_mm, workers=workers)
+            except ValueError as exc:
+                rows.append({**row, "recall": 0.0, "meets": False, "flagged": True, "flags": f"error: {exc}"})
+                continue
+            t2 = time.perf_counter()
+            score = score_tracks(result.tracks, truth.centres_outside_clamps(), truth.diameter_mm / truth.voxel_size_mm[1])
+            measurement = measure_bundle(result.tracks, truth.voxel_size_mm, truth.diameter_mm,
+                                         cross_sections=result.cross_sections, theta_deg=theta,
+                                         clamp_radius_mm=sim.params.R_0_mm)
+            t3 = time.perf_counter()
+        meets = _tracks_meet(score, BAND_TARGETS["high" if cnr >= 6 else "low"]) and \
+            score["complete"] >= score["n_true_filaments"]
+        bundle = score_simulated(measurement, truth)
+        flags = tuple(result.flags) + tuple(measurement.flags)
+        rows.append({**row, **score, "meets": meets, **bundle, "bundle_meets": _meets_bundle(bundle),
+                     "flagged": any(f in FAILURE_FLAGS for f in flags), "flags": ",".join(flags),
+                     "phantom_s": t1 - t0, "track_s": t2 - t1, "measure_s": t3 - t2})
+    return pd.DataFrame(rows)
