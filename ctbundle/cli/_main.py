@@ -270,10 +270,10 @@ def _validate_simulated(args) -> int:
             "R_min_err_rel", "R_max_err_rel", "phi_err_deg", "omega_err_rel", "L_B_err_rel", "bundle_meets", "flags"]
     t = BUNDLE_TARGETS
     band = "high" if (args.cnr or 8.0) >= 6 else "low"
+    met = int(table["bundle_meets"].fillna(False).sum()) if "bundle_meets" in table else 0
     bands = [f"tracks: {int(table.meets.sum())} of {len(table)} states meet the cnr {band} band's targets",
-             f"bundle: {int(table['bundle_meets'].fillna(False).sum()) if 'bundle_meets' in table else 0} of {len(table)} "
-             f"meet R within {t['R_err_rel']:.0%}, phi within {t['phi_err_deg']:g} deg, Omega_B within "
-             f"{t['omega_err_rel']:.0%}, L_B within {t['L_B_err_rel']:.0%} of the simulation's"]
+             f"bundle: {met} of {len(table)} meet R within {t['R_err_rel']:.0%}, phi within {t['phi_err_deg']:g} deg, "
+             f"Omega_B within {t['omega_err_rel']:.0%}, L_B within {t['L_B_err_rel']:.0%} of the simulation's"]
     return _print_cases(table, cols, bands, args.out)
 
 

@@ -154,7 +154,8 @@ def run_simulated_validation(folders, *, theta_deg=SIMULATED_THETAS, cnr: float 
                 rows.append({**row, "recall": 0.0, "meets": False, "flagged": True, "flags": f"error: {exc}"})
                 continue
             t2 = time.perf_counter()
-            score = score_tracks(result.tracks, truth.centres_outside_clamps(), truth.diameter_mm / truth.voxel_size_mm[1])
+            d_px = truth.diameter_mm / truth.voxel_size_mm[1]
+            score = score_tracks(result.tracks, truth.centres_outside_clamps(), d_px)
             measurement = measure_bundle(result.tracks, truth.voxel_size_mm, truth.diameter_mm,
                                          cross_sections=result.cross_sections, theta_deg=theta,
                                          clamp_radius_mm=sim.params.R_0_mm)
