@@ -13,14 +13,19 @@ tolerances are written for metres. Everything leaving it is converted to mm, N m
   F_mu`` as one rigid body (the filaments' end nodes share one z and one axial velocity: the
   averaging is exactly a rigid clamp of their summed mass, since every end node has the same mass).
 * **Contact** between every pair of filaments: a penalty force ``k gamma`` along the shortest line
-  between two elements' centreline segments, ``gamma`` their surfaces' overlap, with a damping of
-  the approach velocity, applied at the closest points (split onto the segment's two nodes); no
+  between two elements' centreline segments, ``gamma`` their surfaces' overlap (its stiffness rising
+  smoothly from 0 over the first 5 um), with a damping of the approach velocity, applied at the
+  closest points (split onto the segment's two nodes); no
   friction (the paper found a lubricant left the bundle unchanged). All pairs in one numba kernel,
   elements rejected first by their distance along the axis.
 * **Dynamics as a relaxation**: only the equilibria are wanted, and they do not depend on the mass,
-  so the density is scaled up (``DENSITY_SCALE``) for a stable step of 1e-4 s at 40 elements, and a
-  uniform linear damping removes the motion; :meth:`Apparatus.equilibrium` says how far a state is
-  from rest (kinetic energy, the largest residual force on a free node and on the sliding clamp).
+  so the density is scaled up (``DENSITY_SCALE``) for a stable step of 3e-4 s at 40 elements. While
+  the clamp turns, a uniform viscous damping (about critical for the filaments' slowest vibration)
+  keeps the motion quasi-static; at each angle :meth:`Apparatus.relax` then brings the rods to rest
+  by kinetic damping (light damping, every velocity zeroed when the kinetic energy passes a maximum),
+  which settles the soft modes of a bundle (filaments sliding along each other) that overdamped
+  motion leaves creeping; :meth:`Apparatus.equilibrium` says how far a state is from rest (kinetic
+  energy, the largest residual force on a free node and on the sliding clamp).
 """
 
 from __future__ import annotations
@@ -44,10 +49,14 @@ TIME_STEP_40 = 3e-4
 # uniform damping rate (1/s) of velocities and angular velocities: about critical for the slowest mode, the
 # filaments' transverse vibration under the load (omega = pi sqrt(T / rho A) / L, 11 rad/s at the scaled density)
 DAMPING_PER_S = 22.0
+# the light damping under kinetic damping (Apparatus.relax)
+RELAX_DAMPING_PER_S = 2.0
 # contact stiffness (N/m per element pair) and damping (N s/m): a pressed pair overlaps by F / k, about
 # 10 um at the forces of a twisted bundle of 16 (0.1 N per element)
 CONTACT_K_N_PER_M = 1e4
 CONTACT_NU_N_S_PER_M = 1.0
+# the overlap over which the contact force's stiffness rises from 0 to k (a C1 onset), m
+CONTACT_ONSET_M = 5e-6
 
 
 @dataclass(frozen=True)
@@ -93,6 +102,9 @@ class Apparatus:
         self.theta = 0.0
         self.time = 0.0
         self._frames = None
+        # the velocities' and angular velocities' factor per step (uniform viscous damping; the clamps' constraint
+        # applies it to every rod once their rates are set): :meth:`run` may change the rate
+        self.damping_per_s = DAMPING_PER_S
 
         class _System(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping, ea.CallBacks):
             pass
@@ -113,8 +125,6 @@ class Apparatus:
         self.azimuths = 2 * np.pi * np.arange(n) / n
         for k, rod in enumerate(self.rods):
             self.sim.constrain(rod).using(_Clamps, apparatus=self, index=k)
-            self.sim.dampen(rod).using(ea.AnalyticalLinearDamper, uniform_damping_constant=DAMPING_PER_S,
-                                       time_step=self.dt)
         # the axial load on the sliding clamp, shared by its n end nodes; all contacts from the first rod's
         # forcing (it runs once per step, after the internal forces and before the velocities are updated)
         end_force = np.array([0.0, 0.0, setup.load / n])
@@ -145,6 +155,30 @@ class Apparatus:
                 self.theta = theta_from + (theta_to - theta_from) * (i + 1) / steps
             self.time = float(self.stepper.step(self.sim, self.time, self.dt))
 
+    def kinetic(self) -> float:
+        """The rods' kinetic energy (translational and rotational, J, at the scaled density)."""
+        return float(sum(rod.compute_translational_energy() + rod.compute_rotational_energy() for rod in self.rods))
+
+    def relax(self, steps: int, every: int = 10) -> None:
+        """``steps`` steps of kinetic damping (dynamic relaxation): light viscous damping, and every velocity
+        set to zero whenever the kinetic energy has passed a maximum (checked every ``every`` steps). Slow,
+        soft modes (filaments sliding along each other in a bundle) reach rest in a few of their periods
+        instead of the many that overdamped viscous motion takes."""
+        heavy, self.damping_per_s = self.damping_per_s, RELAX_DAMPING_PER_S
+        try:
+            previous = self.kinetic()
+            for _ in range(max(1, steps // every)):
+                self.run(every)
+                now = self.kinetic()
+                if now < previous:
+                    for rod in self.rods:
+                        rod.velocity_collection[:] = 0.0
+                        rod.omega_collection[:] = 0.0
+                    now = 0.0
+                previous = now
+        finally:
+            self.damping_per_s = heavy
+
     def positions(self) -> np.ndarray:
         """Centreline nodes, (n, K + 1, 3) as (x, y, z) in m."""
         return np.stack([rod.position_collection.T.copy() for rod in self.rods])
@@ -163,7 +197,7 @@ class Apparatus:
         the unscaled density), the largest residual force on a free node (N), the sliding clamp's
         residual axial force (N) and the largest residual couple on a free element (N m)."""
         self._forces_now()
-        kinetic = sum(rod.compute_translational_energy() + rod.compute_rotational_energy() for rod in self.rods)
+        kinetic = self.kinetic()
         free, couple, clamp_z = 0.0, 0.0, self.setup.load
         for k, rod in enumerate(self.rods):
             total = rod.internal_forces + self.contact_force[k]
@@ -255,8 +289,11 @@ class _Clamps(_constraint_base()):
         if self.last:
             rods = self.apparatus.rods
             vz = float(np.mean([r.velocity_collection[2, -1] for r in rods]))
+            factor = math.exp(-self.apparatus.damping_per_s * self.apparatus.dt)
             for r in rods:
                 r.velocity_collection[2, -1] = vz
+                r.velocity_collection *= factor
+                r.omega_collection *= factor
 
 
 class _EndLoad(_import_elastica().NoForces):
@@ -290,11 +327,11 @@ def _apply_contacts(apparatus: Apparatus, out: np.ndarray) -> None:
     pos = np.stack([r.position_collection for r in rods])
     vel = np.stack([r.velocity_collection for r in rods])
     radius = np.stack([r.radius for r in rods])
-    contact_kernel(pos, vel, radius, CONTACT_K_N_PER_M, CONTACT_NU_N_S_PER_M, out)
+    contact_kernel(pos, vel, radius, CONTACT_K_N_PER_M, CONTACT_NU_N_S_PER_M, CONTACT_ONSET_M, out)
 
 
 @numba.njit(cache=True)
-def contact_kernel(pos, vel, radius, k, nu, out):  # pragma: no cover - compiled
+def contact_kernel(pos, vel, radius, k, nu, delta, out):  # pragma: no cover - compiled
     n, _, m = pos.shape
     K = m - 1
     zmid = 0.5 * (pos[:, 2, 1:] + pos[:, 2, :-1])
@@ -358,7 +395,13 @@ def contact_kernel(pos, vel, radius, k, nu, out):  # pragma: no cover - compiled
                         va = (1 - s) * vel[a, c, i] + s * vel[a, c, i + 1]
                         vb = (1 - t) * vel[b, c, j] + t * vel[b, c, j + 1]
                         rv += (va - vb) * nc
-                    fn = k * gamma - nu * rv
+                    # a C1 onset: k gamma^2 / (2 delta) below delta, k (gamma - delta / 2) beyond (a force jumping from
+                    # 0 to k gamma as a pair touches made the integrator chatter: touching pairs flickered in and out
+                    # of contact, and a state held 10 s kept a residual of 0.5% of the load, 2026-12-21); the
+                    # damping of the approach ramps in with it
+                    ramp = min(gamma / delta, 1.0)
+                    spring = k * gamma * gamma / (2.0 * delta) if gamma < delta else k * (gamma - 0.5 * delta)
+                    fn = spring - nu * ramp * rv
                     if fn <= 0.0:
                         continue
                     fx, fy, fz = fn * nx, fn * ny, fn * nz

@@ -57,6 +57,11 @@ def check_apparatus(params: ModelParams, elements: int) -> None:
     if not params.F_1_N > 0:
         raise ValueError(f"--load {params.F_1_N:g}: the filaments must be pulled taut (a load above 0 N per "
                          f"filament); without it they are slack and buckle as the clamp turns")
+    EA = 2.0 * params.mu_MPa * (1.0 + params.nu) * math.pi * d**2 / 4  # N (MPa x mm^2)
+    if params.load_N / n >= 0.3 * EA:
+        raise ValueError(f"--load {params.F_1_N:g}: {params.load_N / n:.3g} N per filament stretches them by more "
+                         f"than 40% (E A = {EA:.3g} N), beyond the rods' stretch law; give a smaller --load "
+                         f"(or --friction)")
     if not params.L_f_mm > 2 * d:
         raise ValueError(f"--filament-length {params.L_f_mm:g}: give a length of several diameters")
     if not (isinstance(elements, (int, np.integer)) and 10 <= elements <= 400):
@@ -80,7 +85,10 @@ def _meta(params: ModelParams, elements: int, turn_rate: float) -> dict:
     return {"apparatus": fields, "load_N": params.load_N,
             "numerics": {"elements": int(elements), "time_step_s": _rods.TIME_STEP_40 * min(1.0, 40.0 / elements),
                          "density_scale": _rods.DENSITY_SCALE, "damping_per_s": _rods.DAMPING_PER_S,
-                         "contact_k_N_per_m": _rods.CONTACT_K_N_PER_M, "turn_rate_deg_per_s": float(turn_rate),
+                         "relax_damping_per_s": _rods.RELAX_DAMPING_PER_S,
+                         "contact_k_N_per_m": _rods.CONTACT_K_N_PER_M,
+                         "contact_nu_N_s_per_m": _rods.CONTACT_NU_N_S_PER_M,
+                         "contact_onset_m": _rods.CONTACT_ONSET_M, "turn_rate_deg_per_s": float(turn_rate),
                          "check_every_s": CHECK_EVERY_S, "max_hold_s": MAX_HOLD_S,
                          "equilibrium_tolerances": EQUILIBRIUM_TOLERANCES},
             "versions": {"ctbundle": version("ctbundle"), "pyelastica": version("pyelastica")}}
@@ -112,10 +120,11 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 40,
              turn_rate_deg_per_s: float = TURN_RATE_DEG_PER_S, progress: bool = False) -> pd.DataFrame:
     """Twist n Cosserat rods between the clamps through the angles ``theta_deg``, one equilibrium each.
 
-    The clamp at z = 0 turns at ``turn_rate_deg_per_s`` from one angle to the next, the other slides
-    under the load ``n F_1 + F_mu`` (``params.load_N``); after each turn the rods are held until they
-    are at rest (:data:`EQUILIBRIUM_TOLERANCES`, checked every 0.05 s of simulated time, for at most
-    10 s). A state that does not come to rest is written with ``equilibrium`` False and a warning.
+    The clamp at z = 0 turns at ``turn_rate_deg_per_s`` from one angle to the next (viscous damping),
+    the other slides under the load ``n F_1 + F_mu`` (``params.load_N``); after each turn the rods are
+    held (kinetic damping) until they are at rest (:data:`EQUILIBRIUM_TOLERANCES`, checked every 0.05 s
+    of simulated time, for at most 10 s). A state that does not come to rest is written with
+    ``equilibrium`` False and a warning.
     See :mod:`ctbundle.simulation._rods` for the mechanics and :mod:`ctbundle.simulation._state` for the
     numbers.
 
@@ -191,7 +200,11 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 40,
 
         iterator = tqdm(todo, desc="simulating", unit="angle")
     for t in iterator:
-        row, nodes = _one_angle(apparatus, params, float(t), turn_rate_deg_per_s)
+        try:
+            row, nodes = _one_angle(apparatus, params, float(t), turn_rate_deg_per_s)
+        except FloatingPointError:
+            raise ValueError(f"theta = {t:g} deg: the integration diverged (the rods' state is no longer finite); "
+                             f"the angles before it are written in {out}") from None
         rows.append(row)
         table = nodes
         _write_atomic(out / "centrelines" / _theta_name(t), lambda p: table.to_csv(p, index=False, float_format="%.6f"))
@@ -217,7 +230,7 @@ def _one_angle(apparatus, params: ModelParams, theta_deg: float, turn_rate: floa
     check = max(1, int(round(CHECK_EVERY_S / dt)))
     held, at_rest = 0, False
     while True:
-        apparatus.run(check)
+        apparatus.relax(check)
         held += check
         eq = apparatus.equilibrium()
         at_rest = _at_rest(eq, params)

@@ -57,6 +57,8 @@ REFUSED = [
      ["simulate", "--filaments", "16", "--theta", "0:90:30", "--out", "sim", "--clamp-radius", "5"], "--diameter 2.6"),
     ("simulate without a load (slack rods buckle)",
      ["simulate", "--filaments", "4", "--theta", "0:90:30", "--out", "sim", "--load", "0"], "--load 0"),
+    ("simulate a load stretching the rods beyond their law",
+     ["simulate", "--filaments", "4", "--theta", "0:90:30", "--out", "sim", "--load", "20"], "--load 20"),
     ("simulate too few elements", ["simulate", "--filaments", "4", "--theta", "90", "--out", "sim", "--elements", "3"],
      "--elements 3"),
     ("simulate theta negative", ["simulate", "--filaments", "4", "--theta", "-90", "--out", "sim"], "--theta"),
