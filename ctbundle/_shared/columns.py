@@ -7,7 +7,8 @@ the modules that fill a table take its columns from here, and :data:`TABLES` map
 
 __all__ = ["CROSS_SECTION_COLUMNS", "TRACK_COLUMNS", "TRACK_SECTION_COLUMNS", "ANALYZE_TRACK_COLUMNS",
            "QUALITY_COLUMNS", "SLICE_COLUMNS", "SLICE_MEASURED", "FILAMENT_COLUMNS", "PROFILE_COLUMNS",
-           "CONTACT_COLUMNS", "MIGRATION_COLUMNS", "SILHOUETTE_COLUMNS", "SERIES_COLUMNS", "TABLES"]
+           "CONTACT_COLUMNS", "MIGRATION_COLUMNS", "SILHOUETTE_COLUMNS", "SERIES_COLUMNS", "SIMULATION_COLUMNS",
+           "SIMULATED_NODE_COLUMNS", "TABLES"]
 
 # cross_sections.csv: one row per measured section (track, analyze)
 CROSS_SECTION_COLUMNS = ["z", "y", "x", "area", "intensity_area", "major", "minor", "orientation", "tilt_deg",
@@ -61,6 +62,15 @@ SERIES_COLUMNS = ["label", "source", "n", "theta_deg", "status", "error", "secon
                   "migration_rms_deviation_err", "migration_intensity_per_mm", "migration_intensity_err_per_mm",
                   "packing_state", "inner_filaments", "flags", "path"]
 
+# simulation.csv: one row per twist angle of a simulation (ctbundle simulate); lengths in mm, torques in N mm,
+# energies in mJ, the residuals of the state at rest in N and J
+SIMULATION_COLUMNS = ["theta_deg", "equilibrium", "torque_Nmm", "torque_sliding_Nmm", "L_mm", "L_B_mm", "R_B_mm",
+                      "R_g_mm", "R_min_mm", "R_max_mm", "contacts", "contact_pairs", "min_gap_mm", "diameter_mm",
+                      "E_stretch_mJ", "E_bend_mJ", "E_twist_mJ", "kinetic_J", "residual_force_N",
+                      "clamp_residual_N", "steps", "wall_s"]
+# centrelines/theta_<deg>.csv: one row per rod and node of a simulated state, in mm in the apparatus' frame
+SIMULATED_NODE_COLUMNS = ["filament", "node", "z_mm", "y_mm", "x_mm", "diameter_mm", "r_mm", "s_mm"]
+
 # each file and its columns (track's tracks.csv has TRACK_SECTION_COLUMNS + residual; analyze's adds the rest)
 TABLES = {
     "cross_sections.csv": CROSS_SECTION_COLUMNS,
@@ -72,4 +82,6 @@ TABLES = {
     "contacts.csv": CONTACT_COLUMNS,
     "silhouette.csv": SILHOUETTE_COLUMNS,
     "series.csv": SERIES_COLUMNS,
+    "simulation.csv": SIMULATION_COLUMNS,
+    "centrelines/theta_<deg>.csv": SIMULATED_NODE_COLUMNS,
 }

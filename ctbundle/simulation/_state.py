@@ -24,6 +24,8 @@ import math
 import numpy as np
 import pandas as pd
 
+from .._shared.columns import SIMULATED_NODE_COLUMNS
+
 __all__ = ["state_table", "state_numbers", "CONTACT_GAP"]
 
 # two surfaces closer than this fraction of d touch (the penalty overlap is about 1e-3 d)
@@ -43,9 +45,10 @@ def state_table(nodes_mm: np.ndarray, diameters_mm: np.ndarray) -> pd.DataFrame:
     d_node[:, 0], d_node[:, -1] = diameters_mm[:, 0], diameters_mm[:, -1]
     L = float(nodes_mm[:, -1, 2].mean())
     x, y, z = nodes_mm[..., 0], nodes_mm[..., 1], nodes_mm[..., 2]
-    return pd.DataFrame({"filament": np.repeat(np.arange(n), m), "node": np.tile(np.arange(m), n),
-                         "z_mm": z.ravel(), "y_mm": y.ravel(), "x_mm": x.ravel(), "diameter_mm": d_node.ravel(),
-                         "r_mm": np.hypot(x, y).ravel(), "s_mm": (z - L / 2).ravel()})
+    table = pd.DataFrame({"filament": np.repeat(np.arange(n), m), "node": np.tile(np.arange(m), n),
+                          "z_mm": z.ravel(), "y_mm": y.ravel(), "x_mm": x.ravel(), "diameter_mm": d_node.ravel(),
+                          "r_mm": np.hypot(x, y).ravel(), "s_mm": (z - L / 2).ravel()})
+    return table[SIMULATED_NODE_COLUMNS]
 
 
 def _segment_gaps(p: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -26,16 +26,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .._shared.columns import SIMULATION_COLUMNS
 from ..model import ModelParams
 from ._state import state_numbers, state_table
 
 __all__ = ["simulate", "read_simulation", "Simulation", "SIMULATION_COLUMNS", "EQUILIBRIUM_TOLERANCES",
            "check_apparatus"]
-
-SIMULATION_COLUMNS = ["theta_deg", "equilibrium", "torque_Nmm", "torque_sliding_Nmm", "L_mm", "L_B_mm", "R_B_mm",
-                      "R_g_mm", "R_min_mm", "R_max_mm", "contacts", "contact_pairs", "min_gap_mm", "diameter_mm",
-                      "E_stretch_mJ", "E_bend_mJ", "E_twist_mJ", "kinetic_J", "residual_force_N",
-                      "clamp_residual_N", "steps", "wall_s"]
 
 # a state is at rest when every free node's residual force is below force_rel x the load per filament, the
 # sliding clamp's below clamp_rel x the load, and the kinetic energy below kinetic_rel x load x d
