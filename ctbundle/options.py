@@ -332,7 +332,11 @@ def build_parser() -> argparse.ArgumentParser:
                                      "along theta: equilibrium length L/L_0, contraction, torque (energy "
                                      "derivative and Eq. 4) and the stretching, twisting, bending and contact "
                                      "energies, with the pre-stretch and the contact angle theta_c.")
-    mod.add_argument("--filaments", type=int, required=True, metavar="N", help="number of filaments n")
+    mod.add_argument("--filaments", type=int, metavar="N", help="number of filaments n (not with --simulation)")
+    mod.add_argument("--simulation", metavar="DIR",
+                     help="a `ctbundle simulate` folder: its L, torque, theta_c and L_B beside the model (Eq. (5), "
+                          "Eq. (4), Eq. (4) with the clamps' bending layers, the exact contact angle and Eq. (1), "
+                          "the energy model) at its apparatus and its own pre-stretched length")
     mod.add_argument("--theta", default="0:1800:10", metavar="START:STOP:STEP",
                      help="twist angles in degrees, STOP included, or a list A,B,C (0:1800:10)")
     mod.add_argument("--out", metavar="CSV", help="write the whole table")

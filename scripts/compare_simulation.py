@@ -122,33 +122,10 @@ def report(folders: dict, args) -> None:
         pd.concat(tables).to_csv(args.table, index=False, float_format="%.6g")
         print(f"wrote {args.table}")
     if args.plot:
-        plot(tables, args.plot)
+        from ctbundle.report import plot_simulation
+
+        plot_simulation(tables, args.plot)
         print(f"wrote {args.plot}")
-
-
-def plot(tables, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
-    for side in tables:
-        n = int(side.n.iloc[0])
-        line, = axes[0].plot(side.theta_deg, side.L_mm / side.attrs["L_0_mm"], "o", ms=3, label=f"n = {n}")
-        axes[0].plot(side.theta_deg, side.L_eq5_mm / side.attrs["L_0_mm"], "-", color=line.get_color(), lw=1)
-        axes[0].plot(side.theta_deg, side.L_energy_mm / side.attrs["L_0_mm"], ":", color=line.get_color(), lw=1)
-        axes[1].plot(side.theta_deg, side.torque_Nmm, "o", ms=3, color=line.get_color())
-        axes[1].plot(side.theta_deg, side.M_eq4_Nmm, "-", color=line.get_color(), lw=1)
-        axes[1].plot(side.theta_deg, side.M_energy_Nmm, ":", color=line.get_color(), lw=1)
-        axes[2].plot(side.theta_deg, side.L_B_mm, "o", ms=3, color=line.get_color())
-        axes[2].axvline(side.attrs["theta_c_sim_deg"], color=line.get_color(), lw=0.5)
-    axes[0].set(xlabel="theta (deg)", ylabel="L / L_0", title="points: simulation; -: Eq. (5); :: energy model")
-    axes[1].set(xlabel="theta (deg)", ylabel="torque (N mm)", title="-: Eq. (4); :: energy model")
-    axes[2].set(xlabel="theta (deg)", ylabel="L_B (mm)", title="bundle length (lines: simulated theta_c)")
-    axes[0].legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
 
 
 def main() -> None:

@@ -363,6 +363,10 @@ def _cmd_model(args) -> int:
         check_output_file("--out", args.out, (".csv",))
     if args.plot:
         check_output_file("--plot", args.plot, FIGURE_SUFFIXES)
+    if args.simulation:
+        return _model_beside_simulation(args)
+    if args.filaments is None:
+        raise ValueError("--filaments: give the number of filaments n (or --simulation DIR)")
     p = model.ModelParams.setup(args.setup, args.filaments, **model_overrides(args))
     theta_deg = _theta_range(args.theta)
     table = model.model_table(p, np.radians(theta_deg))
@@ -418,6 +422,39 @@ def _cmd_simulate(args) -> int:
     print(f"simulated    {len(table)} states ({rest} at rest) of n = {params.n} in {time.perf_counter() - start:.1f} s")
     print(f"wrote        {args.out}/simulation.csv, simulation.json, centrelines/, checkpoint.npz")
     return 0 if rest == len(table) else 1
+
+
+def _model_beside_simulation(args) -> int:
+    """``model --simulation DIR``: a simulated sweep beside the model (:func:`ctbundle.simulation.beside_model`)."""
+    import pandas as pd
+
+    from ..simulation import beside_model, read_simulation
+
+    given = [f"--{k.replace('_', '-')}" for k, v in vars(args).items() if k in ("filaments", "clamp_radius",
+             "filament_length", "relaxed_diameter", "shear_modulus", "poisson", "load", "friction",
+             "bundle_radius", "contacts") and v is not None]
+    if given:
+        raise ValueError(f"{given[0]}: with --simulation the apparatus is the simulation's; leave it out")
+    sim = read_simulation(args.simulation)
+    side = beside_model(sim)
+    a, p = side.attrs, sim.params
+    print(f"simulation   {args.simulation}: n = {p.n}, R_0 = {p.R_0_mm:g} mm, L_f = {p.L_f_mm:g} mm, d_0 = "
+          f"{p.d_0_mm:g} mm, load {p.load_N:g} N; L_0 = {a['L_0_mm']:.2f} mm, d = {a['d_mm']:.3f} mm at 0 deg")
+    print(f"contact      theta_c = {a['theta_c_sim_deg']:.2f} deg simulated, {a['theta_c_exact_deg']:.2f} (exact, "
+          f"straight filaments), {a['theta_c_eq1_deg']:.2f} (Eq. 1)")
+    cols = ["theta_deg", "equilibrium", "L_mm", "L_eq5_mm", "L_energy_mm", "torque_Nmm", "M_eq4_Nmm",
+            "M_clamped_Nmm", "M_energy_Nmm", "L_B_mm", "R_g_mm", "contacts"]
+    with pd.option_context("display.width", 220, "display.max_rows", 10000):
+        print(side[cols].round(3).to_string(index=False))
+    if args.out:
+        side.to_csv(args.out, index=False, float_format="%.6g")
+        print(f"wrote        {args.out}")
+    if args.plot:
+        from ..report import plot_simulation
+
+        plot_simulation([side.assign(n=p.n)], args.plot)
+        print(f"wrote        {args.plot}")
+    return 0
 
 
 def _say(text: str, error: bool = False) -> None:

@@ -56,6 +56,31 @@ def plot_model(table, params, path) -> Path:
     return _save(fig, path)
 
 
+def plot_simulation(tables, path) -> Path:
+    """Simulated sweeps beside the model (:func:`ctbundle.simulation.beside_model` tables, one per n): L/L_0
+    with Eq. (5) and the energy model, the torque with Eq. (4) and the energy model, and L_B, the simulated
+    contact angles marked."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    for k, side in enumerate(tables):
+        n, colour, L_0 = int(side.n.iloc[0]) if "n" in side else None, f"C{k}", side.attrs["L_0_mm"]
+        label = f"n = {n}" if n is not None else "simulation"
+        axes[0].plot(side.theta_deg, side.L_mm / L_0, "o", ms=3, color=colour, label=label)
+        axes[0].plot(side.theta_deg, side.L_eq5_mm / L_0, "-", color=colour, lw=1)
+        axes[0].plot(side.theta_deg, side.L_energy_mm / L_0, ":", color=colour, lw=1)
+        axes[1].plot(side.theta_deg, side.torque_Nmm, "o", ms=3, color=colour)
+        axes[1].plot(side.theta_deg, side.M_eq4_Nmm, "-", color=colour, lw=1)
+        axes[1].plot(side.theta_deg, side.M_energy_Nmm, ":", color=colour, lw=1)
+        axes[2].plot(side.theta_deg, side.L_B_mm, "o", ms=3, color=colour)
+        for ax in axes:
+            ax.axvline(side.attrs["theta_c_sim_deg"], color=colour, lw=0.6, ls="--")
+    axes[0].set(xlabel="theta (deg)", ylabel="L / L_0", title="points: simulated; -: Eq. (5); dots: energy model")
+    axes[1].set(xlabel="theta (deg)", ylabel="torque (N mm)", title="-: Eq. (4); dots: energy model")
+    axes[2].set(xlabel="theta (deg)", ylabel="L_B (mm)", title="bundle length (dashed: simulated theta_c)")
+    axes[0].legend(frameon=False)
+    return _save(fig, path)
+
+
 # ---------------------------------------------------------------------------------------------------
 # per-scan figures, from the tables of ctbundle analyze
 # ---------------------------------------------------------------------------------------------------

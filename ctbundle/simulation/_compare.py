@@ -12,7 +12,7 @@
   torque is that of a hyperboloid of length ``L - 2 l_b``), and each filament is twisted about itself by
   theta (``G J theta / L_f`` each).
 * :func:`contact_from_sweep`: theta_c where the closest approach of two surfaces falls to zero,
-  extrapolated from the last two states apart.
+  extrapolated from the last states apart.
 * :func:`bundle_inclinations`: each filament's radius r_i and inclination phi_i over the middle half
   of the bundle, and Eq. (2)'s fit ``tan(phi_i) = Omega r_i`` through the origin with its R^2.
 * :func:`beside_model`: the table of the sweep beside the model (Eq. (5), Eq. (4), the clamped
@@ -84,19 +84,23 @@ def generator_deviation(nodes: pd.DataFrame, R_0_mm: float, margin_mm: float = 0
 
 def contact_from_sweep(table: pd.DataFrame) -> float:
     """theta_c (degrees): where the closest approach of two surfaces (``min_gap_mm``) reaches 0, extrapolated
-    linearly from the last two states apart (in contact the gap stays at the penalty's overlap, so the
-    first state in contact says only that theta_c lies before it); NaN where the sweep never touches or
-    has fewer than two states apart."""
+    from the last states apart by a parabola through the last three (a line through two where only two
+    are apart): in contact the gap stays at the penalty's overlap, so the first state in contact says
+    only that theta_c lies before it (the result is capped there). NaN where the sweep never touches or
+    has fewer than two states apart. Its error falls with the sweep's step near contact (about 0.1 deg
+    for steps of 1 deg, 2026-12-21)."""
     t = table.sort_values("theta_deg")
     touching = (t.min_gap_mm <= 0).to_numpy()
     if not touching.any() or int(np.argmax(touching)) < 2:
         return math.nan
     k = int(np.argmax(touching))
-    g0, g1 = float(t.min_gap_mm.iloc[k - 2]), float(t.min_gap_mm.iloc[k - 1])
-    th0, th1 = float(t.theta_deg.iloc[k - 2]), float(t.theta_deg.iloc[k - 1])
-    if not g1 < g0:
-        return float(t.theta_deg.iloc[k])
-    return min(th1 + (th1 - th0) * g1 / (g0 - g1), float(t.theta_deg.iloc[k]))
+    first_touch, last_apart = float(t.theta_deg.iloc[k]), float(t.theta_deg.iloc[k - 1])
+    apart = t.iloc[max(0, k - 3):k]
+    coefficients = np.polyfit(apart.theta_deg, apart.min_gap_mm, min(2, len(apart) - 1))
+    roots = np.roots(coefficients)
+    roots = roots[np.isreal(roots)].real
+    roots = roots[(roots >= last_apart) & (roots <= first_touch)]
+    return float(roots.min()) if len(roots) else first_touch
 
 
 def bundle_inclinations(nodes: pd.DataFrame, bundle_z_mm: tuple[float, float]) -> tuple[pd.DataFrame, dict]:

@@ -13,7 +13,7 @@ import ctbundle as cb
 from ctbundle.model import ModelParams, contact_angle, hyperboloid_length, torque_hyperboloid
 from ctbundle.simulation import SIMULATION_COLUMNS, read_simulation, state_numbers, state_table
 
-ANGLES = [0.0, 60.0, 120.0, 180.0]
+ANGLES = [0.0, 60.0, 120.0, 172.0, 174.0, 180.0]  # two just before contact (174.1 deg), for theta_c
 PARAMS = ModelParams.setup("bench", 2, F_mu_N=0.0)
 ELEMENTS = 20  # coarse (8 mm elements) to keep the sweep to seconds; the checks below hold at 40 too
 
@@ -209,3 +209,22 @@ def test_validate_simulated_refuses_a_folder_without_the_states(sweep, capsys):
     assert rc == 2 and len(err) == 1 and "no state at rest at 720 deg" in err[0]
     rc = main(["validate", "--simulated", str(out), "--states", "a,b"])
     assert rc == 2 and "--states 'a,b'" in capsys.readouterr().err
+
+
+def test_model_beside_a_simulation(sweep, tmp_path, capsys):
+    from ctbundle.cli import main
+    from ctbundle.simulation import beside_model
+
+    out, table = sweep
+    side = beside_model(read_simulation(out))
+    assert side.attrs["theta_c_sim_deg"] == pytest.approx(side.attrs["theta_c_exact_deg"], rel=0.003)
+    before = side[(side.theta_deg > 0) & (side.theta_deg < 170)]
+    assert before.L_err_rel.abs().max() < 0.003
+    assert np.isnan(side.L_eq5_mm.iloc[-1])  # no hyperboloid after contact
+    rc = main(["model", "--simulation", str(out), "--out", str(tmp_path / "side.csv"), "--plot",
+               str(tmp_path / "side.png")])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "simulated" in printed and (tmp_path / "side.png").stat().st_size > 10_000
+    assert len(pd.read_csv(tmp_path / "side.csv")) == len(table)
+    assert main(["model", "--simulation", str(out), "--load", "1"]) == 2
+    assert "--load: with --simulation" in capsys.readouterr().err
