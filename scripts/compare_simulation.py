@@ -4,9 +4,11 @@ Runs (or goes on with: the sweeps are resumable) one quasi-static sweep per n in
 ten degrees before the exact straight-filament contact angle, every degree across it, every 5 deg to 300 deg
 (the radial instability the paper reports near 194 deg for n = 16), then every 30 deg to ``--stop``. Then:
 
-1. before contact: the centrelines' distance from the hyperboloid's straight generators (/ R_0), everywhere
-   and beyond the clamps' bending layers (l_b plus an element); L against Eq. (5); the torque against
-   Eq. (4) and against Eq. (4) with the clamps' bending layers and the filaments' own twist;
+1. before contact, at 40 elements and at ``--fine-elements`` (80; a second sweep of the states before contact,
+   every 15 deg to 2 deg before theta_c, into ``n<N>_fine``): the centrelines' distance from the hyperboloid's
+   straight generators (/ R_0), and from the straight spans' beyond two bending lengths of the clamps; L
+   against Eq. (5); the torque against Eq. (4) and against Eq. (4) with the clamps' bending layers and the
+   filaments' own twist;
 2. contact: theta_c where the surfaces meet, against the exact contact angle and Eq. (1);
 3. the bundle at 720 deg: Eq. (2)'s fit tan(phi_i) = Omega r_i (R^2), Omega against (theta - theta_c) / L_B;
 4. after contact: torque, R_B, R_g and R_min along theta (the radial instability);
@@ -45,6 +47,18 @@ def sweep_angles(params: cb.ModelParams, stop: float) -> np.ndarray:
     return np.unique(np.concatenate([coarse, fine, middle, far, [stop]]))
 
 
+def run_fine(n: int, args) -> Path:
+    """The states before contact at ``--fine-elements`` (the clamps' bending layers resolved)."""
+    params = cb.ModelParams.setup("bench", n, F_mu_N=0.0)
+    out = Path(args.out) / f"n{n}_fine"
+    angles = np.arange(0.0, math.degrees(params.theta_c()) - 2, 15.0)
+    start = time.perf_counter()
+    cb.simulate(params, angles, out, elements=args.fine_elements)
+    print(f"n = {n:2d}: {len(angles)} states before contact at {args.fine_elements} elements in {out}: "
+          f"{time.perf_counter() - start:.0f} s this run")
+    return out
+
+
 def run(n: int, args) -> Path:
     params = cb.ModelParams.setup("bench", n, F_mu_N=0.0)
     out = Path(args.out) / f"n{n}"
@@ -60,25 +74,34 @@ def run(n: int, args) -> Path:
     return out
 
 
+def before_contact(n: int, folder: Path) -> str:
+    """Section 1's line for one sweep."""
+    sim = read_simulation(folder)
+    side = beside_model(sim)
+    p = model_params(sim)
+    lb = bending_length_mm(p)
+    pre = side[(side.theta_deg > 0) & (side.theta_deg <= side.attrs["theta_c_exact_deg"] - 2)]
+    nodes = [sim.centrelines(t, allow_unconverged=True) for t in pre.theta_deg]
+    dev = max(generator_deviation(x, p.R_0_mm) for x in nodes)
+    inner = max(generator_deviation(x, p.R_0_mm, 2 * lb, lb) for x in nodes)
+    return (f"  {n:2d}  {sim.meta['numerics']['elements']:8d}  {dev:10.4f}  {inner:18.4f}  "
+            f"{pre.L_err_rel.abs().max():16.4f}  {pre.M_err_rel.min():+.3f} to {pre.M_err_rel.max():+.3f}     "
+            f"{pre.M_clamped_err_rel.min():+.3f} to {pre.M_clamped_err_rel.max():+.3f}")
+
+
 def report(folders: dict, args) -> None:
     tables = []
     print("\n1. before contact (states up to 2 deg before the exact contact angle)")
-    print("   n  dev/R_0: from the clamp points' lines, from the spans' (pivots l_b inside) beyond 2 l_b; "
+    print("   n  elements  dev/R_0: from the clamp points' lines, from the spans' (pivots l_b inside) beyond 2 l_b; "
           "max |L/Eq.5 - 1|; Eq.(4): torque/model - 1; with the clamps' layers and twist: - 1")
     for n, folder in folders.items():
-        sim = read_simulation(folder)
-        side = beside_model(sim)
+        side = beside_model(read_simulation(folder))
         side.insert(0, "n", n)
         tables.append(side)
-        p = model_params(sim)
-        lb = bending_length_mm(p)
-        pre = side[(side.theta_deg > 0) & (side.theta_deg <= side.attrs["theta_c_exact_deg"] - 2)]
-        dev = [generator_deviation(sim.centrelines(t, allow_unconverged=True), p.R_0_mm) for t in pre.theta_deg]
-        inner = [generator_deviation(sim.centrelines(t, allow_unconverged=True), p.R_0_mm, 2 * lb, lb)
-                 for t in pre.theta_deg]
-        print(f"  {n:2d}  {max(dev):10.4f}  {max(inner):18.4f}  {pre.L_err_rel.abs().max():16.4f}  "
-              f"{pre.M_err_rel.min():+.3f} to {pre.M_err_rel.max():+.3f}     {pre.M_clamped_err_rel.min():+.3f} to "
-              f"{pre.M_clamped_err_rel.max():+.3f}")
+        print(before_contact(n, folder))
+        fine = Path(args.out) / f"n{n}_fine"
+        if (fine / "simulation.csv").is_file():
+            print(before_contact(n, fine))
     print("\n2. contact angle (deg)")
     print("   n  simulated  exact (straight filaments)  Eq.(1)  simulated/exact - 1")
     for side in tables:
@@ -133,6 +156,7 @@ def main() -> None:
     ap.add_argument("--filaments", default="2,4,8,16", help="n, comma-separated")
     ap.add_argument("--stop", type=float, default=720.0, help="the sweep's last angle (deg)")
     ap.add_argument("--elements", type=int, default=40)
+    ap.add_argument("--fine-elements", type=int, default=80, help="elements of the sweeps before contact")
     ap.add_argument("--out", default="/tmp/ctbundle_sim", help="the sweeps' folders (one per n; resumable)")
     ap.add_argument("--table", help="write every state beside the model (CSV)")
     ap.add_argument("--plot", help="draw L, torque and L_B against theta")
@@ -141,6 +165,9 @@ def main() -> None:
     args = ap.parse_args()
     ns = [int(v) for v in args.filaments.split(",")]
     folders = {n: Path(args.out) / f"n{n}" for n in ns} if args.report_only else {n: run(n, args) for n in ns}
+    if not args.report_only:
+        for n in ns:
+            run_fine(n, args)
     report(folders, args)
 
 

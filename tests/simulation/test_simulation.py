@@ -3,7 +3,6 @@ the equilibrium checks, the folder it writes and going on from it."""
 
 import json
 import math
-import warnings
 
 import numpy as np
 import pandas as pd
