@@ -109,7 +109,8 @@ def report(folders: dict, args) -> None:
         print(f"  {int(side.n.iloc[0]):2d}  {a['theta_c_sim_deg']:9.2f}  {a['theta_c_exact_deg']:26.2f}  "
               f"{a['theta_c_eq1_deg']:6.2f}  {a['theta_c_sim_deg'] / a['theta_c_exact_deg'] - 1:+.4f}")
     print("\n3. the bundle: Eq. (2) tan(phi_i) = Omega r_i over the bundle's middle half")
-    print("   n  theta  L_B_mm  R^2    max|phi - Eq.2| deg  Omega fit  (theta - theta_c)/L_B  phi (deg)  r (mm)")
+    print("   n  theta  L_B_mm  R^2 (through 0, centred)  max|phi - Eq.2| deg  Omega fit  (theta - theta_c)/L_B  "
+          "phi (deg)  r (mm)")
     for n, folder in folders.items():
         sim = read_simulation(folder)
         side = next(s for s in tables if int(s.n.iloc[0]) == n)
@@ -123,7 +124,7 @@ def report(folders: dict, args) -> None:
             fil, fit = bundle_inclinations(nodes, numbers["bundle_z_mm"])
             expected = math.radians(theta - theta_c) / numbers["L_B_mm"]
             flag = "" if bool(row.equilibrium.iloc[0]) else "  (not at rest)"
-            print(f"  {n:2d}  {theta:5.0f}  {numbers['L_B_mm']:6.1f}  {fit['r2']:.3f}  "
+            print(f"  {n:2d}  {theta:5.0f}  {numbers['L_B_mm']:6.1f}  {fit['r2']:.3f}  {fit['r2_centred']:13.3f}  "
                   f"{fit['phi_residual_deg']:19.2f}  {fit['omega_rad_per_mm']:9.4f}  "
                   f"{expected:21.4f}  {fil.phi_deg.min():5.1f}-{fil.phi_deg.max():5.1f}  "
                   f"{fil.r_mm.min():5.2f}-{fil.r_mm.max():5.2f}{flag}")

@@ -108,8 +108,9 @@ def bundle_inclinations(nodes: pd.DataFrame, bundle_z_mm: tuple[float, float]) -
     ``r_mm`` and inclination ``phi_deg`` (the tangent's angle to the axis, from the centreline's
     nodes); and Eq. (2)'s least-squares twist rate ``tan(phi_i) = Omega r_i`` through the origin
     (``omega_rad_per_mm``), the fraction of the sum of squares of tan(phi_i) it explains (``r2``, the
-    uncentred R^2 of a fit without intercept) and the largest ``|phi_i - atan(Omega r_i)|``
-    (``phi_residual_deg``)."""
+    uncentred R^2 of a fit without intercept), the fraction of their spread about the mean it explains
+    (``r2_centred``; NaN where the radii lie within 5% of each other: n = 2, a symmetric ring) and the largest
+    ``|phi_i - atan(Omega r_i)|`` (``phi_residual_deg``)."""
     lo, hi = bundle_z_mm
     quarter = (hi - lo) / 4
     rows = []
@@ -126,14 +127,20 @@ def bundle_inclinations(nodes: pd.DataFrame, bundle_z_mm: tuple[float, float]) -
         rows.append({"filament": int(f), "r_mm": r, "phi_deg": math.degrees(phi)})
     table = pd.DataFrame(rows)
     if len(table) < 2:
-        return table, {"omega_rad_per_mm": math.nan, "r2": math.nan, "phi_residual_deg": math.nan}
+        return table, {"omega_rad_per_mm": math.nan, "r2": math.nan, "r2_centred": math.nan,
+                       "phi_residual_deg": math.nan}
     r, tan = table.r_mm.to_numpy(), np.tan(np.radians(table.phi_deg.to_numpy()))
     omega = float((r @ tan) / (r @ r))
     # R^2 of a fit through the origin is the uncentred one (the model has no intercept): filaments at one
     # radius (n = 2, a symmetric 4) leave no variance about the mean to explain
-    r2 = 1.0 - float(((tan - omega * r) ** 2).sum() / (tan @ tan))
+    residual = ((tan - omega * r) ** 2).sum()
+    r2 = 1.0 - float(residual / (tan @ tan))
+    # the centred R^2: how much of the spread of tan(phi_i) the radii explain (none to explain where they are
+    # within 5% of each other)
+    spread = ((tan - tan.mean()) ** 2).sum()
+    r2_centred = 1.0 - float(residual / spread) if r.std() > 0.05 * r.mean() else math.nan
     worst = float(np.abs(table.phi_deg - np.degrees(np.arctan(omega * r))).max())
-    return table, {"omega_rad_per_mm": omega, "r2": r2, "phi_residual_deg": worst}
+    return table, {"omega_rad_per_mm": omega, "r2": r2, "r2_centred": r2_centred, "phi_residual_deg": worst}
 
 
 def beside_model(sim) -> pd.DataFrame:
