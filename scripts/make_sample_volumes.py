@@ -2,9 +2,9 @@
 
     python scripts/make_sample_volumes.py [--out sample_volumes] [--simulated-only]
 
-The simulated sample (``simulated_n04/``, ``sim_n04_theta720.*``) comes from ``ctbundle.simulate``: four
-Cosserat rods on the paper's optical apparatus twisted to 720 deg (about 2 minutes on 2 cores), its state at
-720 deg rendered by ``make_simulated_phantom``.
+The simulated sample (``simulated_n04/``, ``sim_n04_theta360.*``) comes from ``ctbundle.simulate``: four
+Cosserat rods on the paper's optical apparatus twisted to 720 deg (about a minute on 2 cores), its state at
+360 deg rendered by ``make_simulated_phantom``.
 
 Every sample is reproducible from its seed: running this script again gives the
 same bytes. The voxel size (0.23 mm) puts the 2.5 mm filaments at about 11
@@ -41,7 +41,7 @@ SAMPLES = {
 FANOUT_IN_VIEW_MM = 8.0
 # the simulated sample: n = 4 on the optical apparatus (no slider friction), 40 elements, every 30 deg to 720
 SIMULATED = dict(params=ModelParams.setup("bench", 4, F_mu_N=0.0), theta_deg=np.arange(0.0, 721.0, 30.0),
-                 elements=40, render_theta=720.0, seed=4)
+                 elements=40, render_theta=360.0, seed=4)
 
 
 def main(argv=None) -> None:
@@ -71,7 +71,7 @@ def main(argv=None) -> None:
             truth = PhantomTruth.load(path)
             rows.append((name, truth.params, seed, purpose, truth, path.stat().st_size / 1e6))
     simulated = _simulated_sample(args.out)
-    (args.out / "README.md").write_text(_readme(rows) + simulated)
+    (args.out / "README.md").write_text(_readme(rows) + "\n" + simulated)
 
 
 def _simulated_sample(out: Path) -> str:
@@ -84,10 +84,11 @@ def _simulated_sample(out: Path) -> str:
     half = min(probe.bundle_length_mm / 2 + FANOUT_IN_VIEW_MM, probe.length_mm / 2 - 1)
     volume, truth = make_simulated_phantom(folder, theta, voxel_size_mm=0.23, z_range_mm=(-half, half),
                                            rng=SIMULATED["seed"])
-    path = write_volume(out / "sim_n04_theta720.tif", volume, truth.voxel_size_mm, compression="zlib")
+    name = f"sim_n04_theta{theta:g}"
+    path = write_volume(out / f"{name}.tif", volume, truth.voxel_size_mm, compression="zlib")
     truth.save(path)
     size_mb = path.stat().st_size / 1e6
-    print(f"sim_n04_theta720: shape {truth.shape}, {size_mb:.1f} MB, {time.perf_counter() - start:.1f} s "
+    print(f"{name}: shape {truth.shape}, {size_mb:.1f} MB, {time.perf_counter() - start:.1f} s "
           f"(simulation and rendering)")
     row = table[table.theta_deg == theta].iloc[0]
     return "\n".join([
@@ -95,21 +96,23 @@ def _simulated_sample(out: Path) -> str:
         "",
         "`simulated_n04/` is a `ctbundle simulate` folder: four Cosserat rods (PyElastica) on the paper's optical",
         "apparatus (R_0 = 25 mm, L_f = 162 mm, d_0 = 2.6 mm, mu = 1.43 MPa, F_1 = 0.735 N, no slider friction),",
-        f"{SIMULATED['elements']} elements each, twisted every 30 deg from 0 to 720 deg, every state at rest "
-        f"({int(table.equilibrium.sum())} of {len(table)}):",
+        f"{SIMULATED['elements']} elements each, twisted every 30 deg from 0 to 720 deg ({int(table.equilibrium.sum())} "
+        f"of {len(table)} states at rest;",
+        "those between 450 and 720 deg that are not, as the bundle rearranges, are flagged `equilibrium = False`",
+        "in `simulation.csv` and refused by `phantom --from-simulation`):",
         "`simulation.csv` (theta, torque, L, L_B, R_B, R_g, contacts, energies), `centrelines/theta_<deg>.csv`",
         "(each rod's nodes in mm, the twist axis along z, the turned clamp at z = 0) and `checkpoint.npz`",
         "(`ctbundle simulate ... --out sample_volumes/simulated_n04 --theta 0:1080:30` goes on from 720 deg).",
         "",
-        "`sim_n04_theta720.tif` is its state at 720 deg rendered as a CT volume (`ctbundle phantom",
-        "--from-simulation sample_volumes/simulated_n04 --theta 720`; 0.23 mm voxels, contrast-to-noise 8,",
+        f"`{name}.tif` is its state at {theta:g} deg rendered as a CT volume (`ctbundle phantom",
+        f"--from-simulation sample_volumes/simulated_n04 --theta {theta:g}`; 0.23 mm voxels, contrast-to-noise 8,",
         "uint16, the bundle plus 8 mm of each fan-out), with its truth beside it (`.truth.json`: the",
         "simulation's L_B, R_g, R_min, R_max, Eq. (2)'s twist rate; `.truth.csv`: every filament's centre",
         "in every slice, with `s_mm, r_mm, inclination_deg, region`).",
         "",
         "| file | n | theta (deg) | L (mm) | L_B (mm) | Omega_B (rad/mm) | R_g (mm) | torque (N mm) | shape (z, y, x) | MB | seed |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
-        f"| `sim_n04_theta720.tif` | 4 | {theta:g} | {row.L_mm:.2f} | {truth.bundle_length_mm:.2f} | "
+        f"| `{name}.tif` | 4 | {theta:g} | {row.L_mm:.2f} | {truth.bundle_length_mm:.2f} | "
         f"{truth.twist_rate_rad_per_mm:.4f} | {truth.R_g_mm:.3f} | {row.torque_Nmm:.2f} | {truth.shape} | "
         f"{size_mb:.1f} | {SIMULATED['seed']} |",
         ""])

@@ -227,3 +227,31 @@ def test_model_beside_a_simulation(sweep, tmp_path, capsys):
     assert len(pd.read_csv(tmp_path / "side.csv")) == len(table)
     assert main(["model", "--simulation", str(out), "--load", "1"]) == 2
     assert "--load: with --simulation" in capsys.readouterr().err
+
+
+def test_the_shipped_simulated_sample_is_tracked_and_measured_against_its_truth():
+    """sample_volumes/sim_n04_theta360.tif (rendered from sample_volumes/simulated_n04): the tracks against the
+    truth's centres, and R_g, phi and Omega_B of the bundle against the simulation's own."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from ctbundle.measure import measure_bundle
+    from ctbundle.track import track_volume
+    from ctbundle.validation import score_simulated, score_tracks
+
+    root = Path(__file__).resolve().parents[2] / "sample_volumes"
+    volume = cb.read_volume(root / "sim_n04_theta360.tif")
+    truth_json = json.loads((root / "sim_n04_theta360.truth.json").read_text())
+    centres = pd.read_csv(root / "sim_n04_theta360.truth.csv")
+    states = read_simulation(root / "simulated_n04").table
+    assert bool(states.equilibrium[states.theta_deg == 360].iloc[0])
+    d = truth_json["diameter_mm"]
+    result = track_volume(volume.data, volume.voxel_size_mm, n_filaments=4, diameter_mm=d)
+    score = score_tracks(result.tracks, centres, d / volume.voxel_size_mm[1])
+    assert score["recall"] > 0.99 and score["rms_px"] < 0.3 and score["switches"] == 0
+    m = measure_bundle(result.tracks, volume.voxel_size_mm, d, cross_sections=result.cross_sections, theta_deg=360.0)
+
+    truth = SimpleNamespace(centres=centres, **{k: truth_json[k] for k in ("tilt_deg", "bundled", "bundle_length_mm",
+                                                                           "twist_rate_rad_per_mm")})
+    errors = score_simulated(m, truth)
+    assert errors["R_g_err_rel"] < 0.02 and errors["phi_err_deg"] < 1.0 and errors["omega_err_rel"] < 0.05
