@@ -30,7 +30,6 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_phantom(args) -> int:
-    from ..io import write_volume
     from ..phantoms import PhantomParams, make_phantom
 
     out = check_output_file("--output", args.output, (".tif", ".tiff"))
@@ -51,16 +50,22 @@ def _cmd_phantom(args) -> int:
         n_angles=args.angles, dtype=args.out_dtype or "uint8")
     start = time.perf_counter()
     volume, truth = make_phantom(params, rng=args.seed, progress=args.progress)
-    elapsed = time.perf_counter() - start
-    write_volume(out, volume, truth.voxel_size_mm, compression=None if args.no_compress else "zlib")
+    return _write_phantom(out, volume, truth, time.perf_counter() - start, args.no_compress)
+
+
+def _write_phantom(out: Path, volume, truth, elapsed: float, no_compress: bool) -> int:
+    """The volume and its truth beside it (the volume removed again if the truth cannot be written), and
+    what they are."""
+    from ..io import write_volume
+
+    write_volume(out, volume, truth.voxel_size_mm, compression=None if no_compress else "zlib")
     try:
         json_path, csv_path = truth.save(out)
     except BaseException:
         out.unlink(missing_ok=True)
         raise
     nz, ny, nx = truth.shape
-    print(f"phantom      {out} (z={nz} y={ny} x={nx}, {truth.voxel_size_mm[0]:.4g} mm voxels, "
-          f"{elapsed:.1f} s)")
+    print(f"phantom      {out} (z={nz} y={ny} x={nx}, {truth.voxel_size_mm[0]:.4g} mm voxels, {elapsed:.1f} s)")
     print(f"truth        {json_path.name}, {csv_path.name}")
     _print_lines(truth.describe())
     return 0
@@ -74,7 +79,6 @@ PHANTOM_GEOMETRY = {"filaments": 16, "diameter": 2.5, "clamp_radius": 20.0, "fil
 
 def _phantom_from_simulation(args, out: Path) -> int:
     """``phantom --from-simulation DIR --theta DEG``: a simulated state through the scanner model."""
-    from ..io import write_volume
     from ..phantoms import SimulatedPhantomParams, make_simulated_phantom
     from .._shared.checks import parse_voxel_size
 
@@ -95,18 +99,7 @@ def _phantom_from_simulation(args, out: Path) -> int:
         cnr=None if args.cnr == 0 else args.cnr, rings=args.rings, fbp=args.fbp, n_angles=args.angles)
     start = time.perf_counter()
     volume, truth = make_simulated_phantom(args.from_simulation, args.theta, params, rng=args.seed)
-    elapsed = time.perf_counter() - start
-    write_volume(out, volume, truth.voxel_size_mm, compression=None if args.no_compress else "zlib")
-    try:
-        json_path, csv_path = truth.save(out)
-    except BaseException:
-        out.unlink(missing_ok=True)
-        raise
-    nz, ny, nx = truth.shape
-    print(f"phantom      {out} (z={nz} y={ny} x={nx}, {truth.voxel_size_mm[0]:.4g} mm voxels, {elapsed:.1f} s)")
-    print(f"truth        {json_path.name}, {csv_path.name}")
-    _print_lines(truth.describe())
-    return 0
+    return _write_phantom(out, volume, truth, time.perf_counter() - start, args.no_compress)
 
 
 def _print_lines(lines) -> None:

@@ -294,24 +294,11 @@ class PhantomTruth:
 
     def summary(self) -> dict:
         """Everything but the per-slice centres, as plain JSON-ready values."""
-        out = {}
-        for f in fields(self):
-            if f.name in ("centres", "filaments"):
-                continue
-            value = getattr(self, f.name)
-            out[f.name] = asdict(value) if f.name == "params" else _plain(value)
-        out["filaments"] = _plain(self.filaments.to_dict(orient="records"))
-        return out
+        return truth_summary(self)
 
     def save(self, volume_path) -> tuple[Path, Path]:
         """Write ``<stem>.truth.json`` (summary and per filament) and ``<stem>.truth.csv`` (centres)."""
-        volume_path = Path(volume_path)
-        stem = volume_path.with_suffix("")
-        json_path = stem.with_name(stem.name + ".truth.json")
-        csv_path = stem.with_name(stem.name + ".truth.csv")
-        json_path.write_text(_json.dumps(self.summary(), indent=2) + "\n")
-        self.centres.to_csv(csv_path, index=False, float_format="%.4f")
-        return json_path, csv_path
+        return save_truth(self, volume_path)
 
     @classmethod
     def load(cls, volume_path) -> "PhantomTruth":
@@ -337,6 +324,29 @@ class PhantomTruth:
             if data.get(key) is None:  # NaN (no bundle, or an older truth) is stored as JSON null
                 data[key] = float("nan")
         return cls(params=PhantomParams(**params), centres=pd.read_csv(csv_path), filaments=filaments, **data)
+
+
+def truth_summary(truth) -> dict:
+    """A truth dataclass (``params``, ``centres``, ``filaments`` and scalars) as plain JSON-ready values,
+    without the per-slice centres (the generators' ``summary``)."""
+    out = {}
+    for f in fields(truth):
+        if f.name in ("centres", "filaments"):
+            continue
+        value = getattr(truth, f.name)
+        out[f.name] = asdict(value) if f.name == "params" else _plain(value)
+    out["filaments"] = _plain(truth.filaments.to_dict(orient="records"))
+    return out
+
+
+def save_truth(truth, volume_path) -> tuple[Path, Path]:
+    """Write ``<stem>.truth.json`` (``truth.summary()``) and ``<stem>.truth.csv`` (the centres) beside a volume."""
+    stem = Path(volume_path).with_suffix("")
+    json_path = stem.with_name(stem.name + ".truth.json")
+    csv_path = stem.with_name(stem.name + ".truth.csv")
+    json_path.write_text(_json.dumps(truth.summary(), indent=2) + "\n")
+    truth.centres.to_csv(csv_path, index=False, float_format="%.4f")
+    return json_path, csv_path
 
 
 def _plain(value):

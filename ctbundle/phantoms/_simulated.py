@@ -21,9 +21,8 @@ Eq. (2)'s twist rate fitted to them (:func:`ctbundle.simulation.bundle_inclinati
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,7 @@ import pandas as pd
 from scipy.interpolate import CubicSpline
 
 from . import _scanner as scanner
+from ._paper import save_truth, truth_summary
 from ._tube import _scanner_frame, _truth_centres
 
 __all__ = ["SimulatedPhantomParams", "SimulatedTruth", "make_simulated_phantom"]
@@ -123,37 +123,12 @@ class SimulatedTruth:
         return lines
 
     def summary(self) -> dict:
-        out = {}
-        for f in fields(self):
-            if f.name in ("centres", "filaments"):
-                continue
-            value = getattr(self, f.name)
-            out[f.name] = asdict(value) if f.name == "params" else _plain(value)
-        out["filaments"] = _plain(self.filaments.to_dict(orient="records"))
-        return out
+        """Everything but the per-slice centres, as plain JSON-ready values."""
+        return truth_summary(self)
 
     def save(self, volume_path) -> tuple[Path, Path]:
         """Write ``<stem>.truth.json`` (summary and per filament) and ``<stem>.truth.csv`` (centres)."""
-        stem = Path(volume_path).with_suffix("")
-        json_path = stem.with_name(stem.name + ".truth.json")
-        csv_path = stem.with_name(stem.name + ".truth.csv")
-        json_path.write_text(json.dumps(self.summary(), indent=2, allow_nan=False) + "\n")
-        self.centres.to_csv(csv_path, index=False, float_format="%.4f")
-        return json_path, csv_path
-
-
-def _plain(value):
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, (np.floating, float)):
-        return None if not math.isfinite(float(value)) else float(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
+        return save_truth(self, volume_path)
 
 
 def _dense(nodes: pd.DataFrame, ds: float) -> list[np.ndarray]:

@@ -11,15 +11,13 @@ judged by :data:`BUNDLE_TARGETS`).
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import linear_sum_assignment
 
-from ._benchmarks import BAND_TARGETS, BUNDLE_TARGETS, FAILURE_FLAGS, _tracks_meet, score_tracks
+from ._benchmarks import BAND_TARGETS, BUNDLE_TARGETS, FAILURE_FLAGS, _tracks_meet, central_slice_errors, score_tracks
 
 __all__ = ["simulated_cases", "score_simulated", "run_simulated_validation", "SIMULATED_THETAS"]
 
@@ -51,19 +49,7 @@ def score_simulated(measurement, truth) -> dict:
     fitted to the simulation's filaments, L_B against the simulation's (the length over which every
     filament touches a neighbour), the tilt against the frame's."""
     m, t = measurement, truth
-    out = {}
-    tc = t.centres[t.centres.z == m.central_z]
-    mc = m.tracks[m.tracks.z == m.central_z]
-    dist = np.hypot(mc.y.to_numpy()[:, None] - tc.y.to_numpy()[None], mc.x.to_numpy()[:, None] - tc.x.to_numpy()[None])
-    rows, cols = linear_sum_assignment(dist)
-    to_true = dict(zip(mc.filament.to_numpy()[rows], tc.filament.to_numpy()[cols]))
-    r_true = tc.r_mm.to_numpy()
-    for key, value in (("R_g", math.sqrt(np.mean(r_true**2))), ("R_min", r_true.min()), ("R_max", r_true.max())):
-        out[f"{key}_err_rel"] = abs(getattr(m, f"{key}_mm") - value) / value
-    out["R_err_rel"] = max(out["R_g_err_rel"], out["R_min_err_rel"], out["R_max_err_rel"])
-    true_phi = tc.set_index("filament").inclination_deg
-    fil = m.filaments.set_index("filament")
-    out["phi_err_deg"] = float(max(abs(fil.phi_deg[k] - true_phi[v]) for k, v in to_true.items()))
+    out, _ = central_slice_errors(m, t.centres)
     out["tilt_err_deg"] = abs(m.tilt_deg - t.tilt_deg)
     if t.bundled and m.region is not None:
         out["L_B_err_rel"] = abs(m.region.length_mm - t.bundle_length_mm) / t.bundle_length_mm
