@@ -96,13 +96,14 @@ def _simulated_sample(out: Path) -> str:
         "",
         "`simulated_n04/` is a `ctbundle simulate` folder: four Cosserat rods (PyElastica) on the paper's optical",
         "apparatus (R_0 = 25 mm, L_f = 162 mm, d_0 = 2.6 mm, mu = 1.43 MPa, F_1 = 0.735 N, no slider friction),",
-        f"{SIMULATED['elements']} elements each, twisted every 30 deg from 0 to 720 deg ({int(table.equilibrium.sum())} "
-        f"of {len(table)} states at rest;",
+        f"{SIMULATED['elements']} elements each, twisted every 30 deg from 0 to 720 deg "
+        f"({int(table.equilibrium.sum())} of {len(table)} states at rest;",
         "those between 450 and 720 deg that are not, as the bundle rearranges, are flagged `equilibrium = False`",
         "in `simulation.csv` and refused by `phantom --from-simulation`):",
         "`simulation.csv` (theta, torque, L, L_B, R_B, R_g, contacts, energies), `centrelines/theta_<deg>.csv`",
         "(each rod's nodes in mm, the twist axis along z, the turned clamp at z = 0) and `checkpoint.npz`",
-        "(`ctbundle simulate ... --out sample_volumes/simulated_n04 --theta 0:1080:30` goes on from 720 deg).",
+        "(`ctbundle simulate --filaments 4 --theta 0:1080:30 --out sample_volumes/simulated_n04` goes on from",
+        "720 deg).",
         "",
         f"`{name}.tif` is its state at {theta:g} deg rendered as a CT volume (`ctbundle phantom",
         f"--from-simulation sample_volumes/simulated_n04 --theta {theta:g}`; 0.23 mm voxels, contrast-to-noise 8,",

@@ -33,7 +33,8 @@ from ._render import (
     require_display,
 )
 
-__all__ = ["BROWSERS", "find_browser", "CHECK", "open_page", "plot_model", "plot_simulation", "plot_radii", "plot_bundle_radii",
+__all__ = ["BROWSERS", "find_browser", "CHECK", "open_page", "plot_model", "plot_simulation", "plot_radii",
+           "plot_bundle_radii",
            "plot_phi_r", "plot_phi_predicted", "plot_alpha", "plot_migration", "plot_contacts", "plot_axis_view",
            "plot_model_fit", "plot_worst_slice", "plot_all", "SavedResults", "load_results", "render_results",
            "write_report", "centrelines", "tube_mesh", "filament_meshes", "surface_mesh", "export_mesh",
