@@ -102,11 +102,11 @@ class Apparatus:
         self.theta = 0.0
         self.time = 0.0
         self._frames = None
-        # the velocities' and angular velocities' factor per step (uniform viscous damping; the clamps' constraint
-        # applies it to every rod once their rates are set): :meth:`run` may change the rate
+        # the uniform viscous damping rate of velocities and angular velocities (the clamps' constraint applies it
+        # to every rod once their rates are set): :meth:`relax` lowers it while it holds a state
         self.damping_per_s = DAMPING_PER_S
 
-        class _System(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.Damping, ea.CallBacks):
+        class _System(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.CallBacks):
             pass
 
         self.sim = _System()
