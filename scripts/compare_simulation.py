@@ -74,10 +74,8 @@ def run(n: int, args) -> Path:
     return out
 
 
-def before_contact(n: int, folder: Path) -> str:
-    """Section 1's line for one sweep."""
-    sim = read_simulation(folder)
-    side = beside_model(sim)
+def before_contact(n: int, sim, side) -> str:
+    """Section 1's line for one sweep (its :func:`beside_model` table ``side``)."""
     p = model_params(sim)
     lb = bending_length_mm(p)
     pre = side[(side.theta_deg > 0) & (side.theta_deg <= side.attrs["theta_c_exact_deg"] - 2)]
@@ -95,13 +93,15 @@ def report(folders: dict, args) -> None:
     print("   n  elements  dev/R_0: from the clamp points' lines, from the spans' (pivots l_b inside) beyond 2 l_b; "
           "max |L/Eq.5 - 1|; Eq.(4): torque/model - 1; with the clamps' layers and twist: - 1")
     for n, folder in folders.items():
-        side = beside_model(read_simulation(folder))
+        sim = read_simulation(folder)
+        side = beside_model(sim)
+        print(before_contact(n, sim, side))
         side.insert(0, "n", n)
         tables.append(side)
-        print(before_contact(n, folder))
         fine = Path(args.out) / f"n{n}_fine"
         if (fine / "simulation.csv").is_file():
-            print(before_contact(n, fine))
+            fine_sim = read_simulation(fine)
+            print(before_contact(n, fine_sim, beside_model(fine_sim)))
     print("\n2. contact angle (deg)")
     print("   n  simulated  exact (straight filaments)  Eq.(1)  simulated/exact - 1")
     for side in tables:

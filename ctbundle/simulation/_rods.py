@@ -102,6 +102,7 @@ class Apparatus:
         self.theta = 0.0
         self.time = 0.0
         self._frames = None
+        self._forces_at = None  # the time of the state the forces of _forces_now were computed for
         # the uniform viscous damping rate of velocities and angular velocities (the clamps' constraint applies it
         # to every rod once their rates are set): :meth:`relax` lowers it while it holds a state
         self.damping_per_s = DAMPING_PER_S
@@ -186,7 +187,10 @@ class Apparatus:
     # -- equilibrium ----------------------------------------------------------------------------------
     def _forces_now(self):
         """Internal forces and torques at the current state, and the contact forces (the integrator's
-        own arrays are mid-step values)."""
+        own arrays are mid-step values); once per state (the rest checks and both clamps' torques read them)."""
+        if self._forces_at == self.time:
+            return
+        self._forces_at = self.time
         for rod in self.rods:
             rod.compute_internal_forces_and_torques(self.time)
         self.contact_force[:] = 0.0
@@ -250,6 +254,7 @@ class Apparatus:
                 getattr(rod, name)[...] = saved[name][k]
         self.theta = float(saved["theta"])
         self.time = float(saved["time"])
+        self._forces_at = None
 
 
 def _constraint_base():
