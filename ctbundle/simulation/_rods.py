@@ -15,17 +15,15 @@ tolerances are written for metres. Everything leaving it is converted to mm, N m
 * **Contact** between every pair of filaments: a penalty force ``k gamma`` along the shortest line
   between two elements' centreline segments, ``gamma`` their surfaces' overlap (its stiffness rising
   smoothly from 0 over the first 5 um), with a damping of the approach velocity, applied at the
-  closest points (split onto the segment's two nodes); no
+  closest points (split onto the segment's two nodes), the surfaces those of the pre-stretched filaments; no
   friction (the paper found a lubricant left the bundle unchanged). All pairs in one numba kernel,
   elements rejected first by their distance along the axis.
 * **Dynamics as a relaxation**: only the equilibria are wanted, and they do not depend on the mass,
-  so the density is scaled up (``DENSITY_SCALE``) for a stable step of 3e-4 s at 40 elements. While
-  the clamp turns, a uniform viscous damping (about critical for the filaments' slowest vibration)
-  keeps the motion quasi-static; at each angle :meth:`Apparatus.relax` then brings the rods to rest
-  by kinetic damping (light damping, every velocity zeroed when the kinetic energy passes a maximum),
-  which settles the soft modes of a bundle (filaments sliding along each other) that overdamped
-  motion leaves creeping; :meth:`Apparatus.equilibrium` says how far a state is from rest (kinetic
-  energy, the largest residual force on a free node and on the sliding clamp).
+  so the density is scaled up (``DENSITY_SCALE``) for a stable step of 3e-4 s at 40 elements. A
+  uniform viscous damping (about critical for the filaments' slowest vibration) keeps the motion
+  quasi-static while the clamp turns and brings the rods to rest while it holds;
+  :meth:`Apparatus.equilibrium` says how far a state is from rest (kinetic energy, the largest
+  residual force on a free node and on the sliding clamp).
 """
 
 from __future__ import annotations
@@ -49,8 +47,6 @@ TIME_STEP_40 = 3e-4
 # uniform damping rate (1/s) of velocities and angular velocities: about critical for the slowest mode, the
 # filaments' transverse vibration under the load (omega = pi sqrt(T / rho A) / L, 11 rad/s at the scaled density)
 DAMPING_PER_S = 22.0
-# the light damping under kinetic damping (Apparatus.relax)
-RELAX_DAMPING_PER_S = 2.0
 # contact stiffness (N/m per element pair) and damping (N s/m): a pressed pair overlaps by F / k, about
 # 10 um at the forces of a twisted bundle of 16 (0.1 N per element)
 CONTACT_K_N_PER_M = 1e4
@@ -104,7 +100,7 @@ class Apparatus:
         self._frames = None
         self._forces_at = None  # the time of the state the forces of _forces_now were computed for
         # the uniform viscous damping rate of velocities and angular velocities (the clamps' constraint applies it
-        # to every rod once their rates are set): :meth:`relax` lowers it while it holds a state
+        # to every rod once their rates are set)
         self.damping_per_s = DAMPING_PER_S
 
         class _System(ea.BaseSystemCollection, ea.Constraints, ea.Forcing, ea.CallBacks):
@@ -135,6 +131,12 @@ class Apparatus:
         self.sim.finalize()
         self.stepper = ea.PositionVerlet()
         self.contact_force = np.zeros((n, 3, K + 1))
+        # the filaments' surfaces for contact: a constant radius, the pre-stretched one (PyElastica's own radius
+        # follows each element's stretch, and a contact force through it does work the penalty potential does not
+        # account for: with it a bundle of eight at 570 deg kept a kinetic energy of 1e-6 J and residual forces of
+        # 0.5 N under damping that should have stopped it; with the radius held, the same state comes to rest at
+        # 1e-12 N in 2.5 s, 2026-12-22)
+        self.contact_radius = np.full((n, K), setup.d_0 / 2 / math.sqrt(stretch))
 
     # -- the constraints read these ------------------------------------------------------------------
     def clamp_frames(self):
@@ -159,26 +161,6 @@ class Apparatus:
     def kinetic(self) -> float:
         """The rods' kinetic energy (translational and rotational, J, at the scaled density)."""
         return float(sum(rod.compute_translational_energy() + rod.compute_rotational_energy() for rod in self.rods))
-
-    def relax(self, steps: int, every: int = 10) -> None:
-        """``steps`` steps of kinetic damping (dynamic relaxation): light viscous damping, and every velocity
-        set to zero whenever the kinetic energy has passed a maximum (checked every ``every`` steps). Slow,
-        soft modes (filaments sliding along each other in a bundle) reach rest in a few of their periods
-        instead of the many that overdamped viscous motion takes."""
-        heavy, self.damping_per_s = self.damping_per_s, RELAX_DAMPING_PER_S
-        try:
-            previous = self.kinetic()
-            for _ in range(max(1, steps // every)):
-                self.run(every)
-                now = self.kinetic()
-                if now < previous:
-                    for rod in self.rods:
-                        rod.velocity_collection[:] = 0.0
-                        rod.omega_collection[:] = 0.0
-                    now = 0.0
-                previous = now
-        finally:
-            self.damping_per_s = heavy
 
     def positions(self) -> np.ndarray:
         """Centreline nodes, (n, K + 1, 3) as (x, y, z) in m."""
@@ -331,8 +313,7 @@ def _apply_contacts(apparatus: Apparatus, out: np.ndarray) -> None:
     rods = apparatus.rods
     pos = np.stack([r.position_collection for r in rods])
     vel = np.stack([r.velocity_collection for r in rods])
-    radius = np.stack([r.radius for r in rods])
-    contact_kernel(pos, vel, radius, CONTACT_K_N_PER_M, CONTACT_NU_N_S_PER_M, CONTACT_ONSET_M, out)
+    contact_kernel(pos, vel, apparatus.contact_radius, CONTACT_K_N_PER_M, CONTACT_NU_N_S_PER_M, CONTACT_ONSET_M, out)
 
 
 @numba.njit(cache=True)

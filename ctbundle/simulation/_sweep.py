@@ -81,7 +81,7 @@ def _meta(params: ModelParams, elements: int, turn_rate: float) -> dict:
     return {"apparatus": fields, "load_N": params.load_N,
             "numerics": {"elements": int(elements), "time_step_s": _rods.TIME_STEP_40 * min(1.0, 40.0 / elements),
                          "density_scale": _rods.DENSITY_SCALE, "damping_per_s": _rods.DAMPING_PER_S,
-                         "relax_damping_per_s": _rods.RELAX_DAMPING_PER_S,
+                         "contact_diameter": "pre-stretched",
                          "contact_k_N_per_m": _rods.CONTACT_K_N_PER_M,
                          "contact_nu_N_s_per_m": _rods.CONTACT_NU_N_S_PER_M,
                          "contact_onset_m": _rods.CONTACT_ONSET_M, "turn_rate_deg_per_s": float(turn_rate),
@@ -118,7 +118,7 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 40,
 
     The clamp at z = 0 turns at ``turn_rate_deg_per_s`` from one angle to the next (viscous damping),
     the other slides under the load ``n F_1 + F_mu`` (``params.load_N``); after each turn the rods are
-    held (kinetic damping) until they are at rest (:data:`EQUILIBRIUM_TOLERANCES`, checked every 0.05 s
+    held (the same damping) until they are at rest (:data:`EQUILIBRIUM_TOLERANCES`, checked every 0.05 s
     of simulated time, for at most 10 s). A state that does not come to rest is written with
     ``equilibrium`` False and a warning.
     See :mod:`ctbundle.simulation._rods` for the mechanics and :mod:`ctbundle.simulation._state` for the
@@ -226,7 +226,7 @@ def _one_angle(apparatus, params: ModelParams, theta_deg: float, turn_rate: floa
     check = max(1, int(round(CHECK_EVERY_S / dt)))
     held, at_rest = 0, False
     while True:
-        apparatus.relax(check)
+        apparatus.run(check)
         held += check
         eq = apparatus.equilibrium()
         at_rest = _at_rest(eq, params)
@@ -234,7 +234,7 @@ def _one_angle(apparatus, params: ModelParams, theta_deg: float, turn_rate: floa
             break
     energies = apparatus.energies()
     nodes = apparatus.positions() * 1e3
-    diameters = np.stack([2e3 * rod.radius for rod in apparatus.rods])
+    diameters = 2e3 * apparatus.contact_radius
     table = state_table(nodes, diameters)
     numbers = state_numbers(table)
     row = {"theta_deg": theta_deg, "equilibrium": bool(at_rest), "torque_Nmm": 1e3 * apparatus.torque(0),
