@@ -260,13 +260,15 @@ def _validate_simulated(args) -> int:
     table = run_simulated_validation(args.simulated, theta_deg=states, cnr=args.cnr or 8.0, seed=args.seed,
                                      workers=args.workers, progress=args.progress)
     cols = ["case", "n_filaments", "theta_deg", "recall", "rms_px", "switches", "complete", "meets", "R_g_err_rel",
-            "R_min_err_rel", "R_max_err_rel", "phi_err_deg", "omega_err_rel", "L_B_err_rel", "bundle_meets", "flags"]
+            "R_min_err_rel", "R_max_err_rel", "phi_err_deg", "omega_err_rel", "L_B_err_rel", "tilt_err_deg",
+            "bundle_meets", "R_err_rel_frame", "L_B_rel_frame", "tilt_deg_frame", "flags"]
     t = BUNDLE_TARGETS
     band = "high" if (args.cnr or 8.0) >= 6 else "low"
     met = int(table["bundle_meets"].fillna(False).sum()) if "bundle_meets" in table else 0
     bands = [f"tracks: {int(table.meets.sum())} of {len(table)} states meet the cnr {band} band's targets",
              f"bundle: {met} of {len(table)} meet R within {t['R_err_rel']:.0%}, phi within {t['phi_err_deg']:g} deg, "
-             f"Omega_B within {t['omega_err_rel']:.0%}, L_B within {t['L_B_err_rel']:.0%} of the simulation's"]
+             f"Omega_B within {t['omega_err_rel']:.0%}, L_B within {t['L_B_err_rel']:.0%} of the same measurement on the "
+             f"exact centres (*_frame: that measurement against the apparatus' axis and the contact extent)"]
     return _print_cases(table, cols, bands, args.out)
 
 

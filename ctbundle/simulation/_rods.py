@@ -364,7 +364,7 @@ def contact_kernel(pos, vel, radius, k, nu, delta, out):  # pragma: no cover - c
                     den = uu * vv - uv * uv
                     s = (uv * vw - vv * uw) / den if den > 1e-18 * uu * vv else 0.0
                     s = min(max(s, 0.0), 1.0)
-                    t = (uw + s * uv) / vv
+                    t = (vw + s * uv) / vv
                     if t < 0.0 or t > 1.0:
                         t = min(max(t, 0.0), 1.0)
                         s = min(max((t * uv - uw) / uu, 0.0), 1.0)

@@ -62,7 +62,7 @@ def _segment_gaps(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(den > 1e-12 * uu * vv, (uv * vw - vv * uw) / den, 0.0)
     s = np.clip(s, 0, 1)
-    t = (uw + s * uv) / vv
+    t = (vw + s * uv) / vv
     t_c = np.clip(t, 0, 1)
     s = np.where(t == t_c, s, np.clip((t_c * uv - uw) / uu, 0, 1))
     diff = w + s[..., None] * u - t_c[..., None] * v

@@ -5,8 +5,13 @@ A case is one state at rest of a folder :func:`ctbundle.simulate` wrote, rendere
 tracked as a scan is (:func:`ctbundle.track_volume` with the diameter given) and measured
 (:func:`ctbundle.measure_bundle`). The scores are those of the other generators where they apply:
 the tracks' recall, RMS error, switches and complete tracks against the truth's centres (judged by
-:data:`BAND_TARGETS`), and the bundle's numbers against the simulation's (:func:`score_simulated`,
-judged by :data:`BUNDLE_TARGETS`).
+:data:`BAND_TARGETS`), and the bundle's numbers (:func:`score_simulated`, judged by
+:data:`BUNDLE_TARGETS`) against the same measurement made on the truth's exact centres
+(:func:`reference_measurement`): the simulated bundle in ctbundle's definitions. A simulated bundle is
+not the apparatus-centred helix the other generators draw (it bows, winds about the apparatus' axis at
+large twist, and its filaments touch beyond where they leave the helix), so its numbers in the
+apparatus' frame differ from those definitions by more than a measurement's tolerance; the scores give
+that difference too (``*_frame``), measured apart from the scan's errors.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import pandas as pd
 
 from ._benchmarks import BAND_TARGETS, BUNDLE_TARGETS, FAILURE_FLAGS, _tracks_meet, central_slice_errors, score_tracks
 
-__all__ = ["simulated_cases", "score_simulated", "run_simulated_validation", "SIMULATED_THETAS"]
+__all__ = ["simulated_cases", "score_simulated", "reference_measurement", "run_simulated_validation", "SIMULATED_THETAS"]
 
 # the states the validation takes by default: a bundle a turn, two and three turns past the start
 SIMULATED_THETAS = (360.0, 720.0, 1080.0)
@@ -42,24 +47,54 @@ def simulated_cases(folders, theta_deg=SIMULATED_THETAS) -> list[tuple[str, floa
     return cases
 
 
-def score_simulated(measurement, truth) -> dict:
-    """Errors of a :class:`ctbundle.measure.BundleMeasurement` against a simulated state's truth: R_g, R_min,
-    R_max and each filament's phi in the measured central slice (filaments matched there by position, the
-    truth's radii and inclinations those of its centres in that slice), Omega_B against Eq. (2)'s rate
-    fitted to the simulation's filaments, L_B against the simulation's (the length over which every
-    filament touches a neighbour), the tilt against the frame's."""
+def reference_measurement(truth):
+    """:func:`ctbundle.measure_bundle` on a simulated phantom's exact centres: the simulation's bundle in
+    ctbundle's definitions (the twist axis fitted to the filaments, L_B from the fan-outs' exits, Omega_B
+    fitted to Eq. (2)), what a measurement of the rendered scan is scored against."""
+    from ..measure import measure_bundle
+
+    exact = truth.centres[["filament", "z", "y", "x"]]
+    return measure_bundle(exact, truth.voxel_size_mm, truth.diameter_mm, theta_deg=truth.theta_deg)
+
+
+def score_simulated(measurement, truth, reference=None) -> dict:
+    """Errors of a :class:`ctbundle.measure.BundleMeasurement` of a rendered simulation state.
+
+    Against ``reference`` (:func:`reference_measurement`, computed when not given): R_g, R_min, R_max,
+    L_B, Omega_B and the tilt, and each filament's phi (filaments matched by position in the measured
+    central slice). The simulated bundle bows and winds about the apparatus' axis at large twist, so its
+    numbers in the apparatus' frame (the truth's ``r_mm``, the contact extent) and those of a fitted axis
+    differ by more than a measurement's tolerance; both are given: ``*_frame`` the reference's differences
+    from the frame's (R in the central slice, L_B against the contact extent, the tilt)."""
     m, t = measurement, truth
-    out, _ = central_slice_errors(m, t.centres)
-    out["tilt_err_deg"] = abs(m.tilt_deg - t.tilt_deg)
-    if t.bundled and m.region is not None:
-        out["L_B_err_rel"] = abs(m.region.length_mm - t.bundle_length_mm) / t.bundle_length_mm
+    ref = reference_measurement(t) if reference is None else reference
+    frame, to_true = central_slice_errors(m, t.centres)
+    out = {}
+    for key in ("R_g", "R_min", "R_max"):
+        value = getattr(ref, f"{key}_mm")
+        out[f"{key}_err_rel"] = abs(getattr(m, f"{key}_mm") - value) / value
+    out["R_err_rel"] = max(out["R_g_err_rel"], out["R_min_err_rel"], out["R_max_err_rel"])
+    fil, ref_fil = m.filaments.set_index("filament"), ref.filaments.set_index("filament")
+    out["phi_err_deg"] = float(max(abs(fil.phi_deg[k] - ref_fil.phi_deg[v]) for k, v in to_true.items()))
+    out["tilt_err_deg"] = abs(m.tilt_deg - ref.tilt_deg)
+    if ref.region is not None and m.region is not None:
+        out["L_B_err_rel"] = abs(m.region.length_mm - ref.region.length_mm) / ref.region.length_mm
         out["L_B_cut"] = bool(m.region.cut_by_field_of_view)
-        out["omega_err_rel"] = (abs(m.twist_rate_rad_per_mm - t.twist_rate_rad_per_mm) / t.twist_rate_rad_per_mm
-                                if m.twist_rate_rad_per_mm is not None else np.nan)
+        out["omega_err_rel"] = (abs(m.twist_rate_rad_per_mm - ref.twist_rate_rad_per_mm) / ref.twist_rate_rad_per_mm
+                                if m.twist_rate_rad_per_mm is not None and ref.twist_rate_rad_per_mm else np.nan)
     else:
         out["L_B_err_rel"] = out["omega_err_rel"] = np.nan
         out["L_B_cut"] = False
     out["bundle_found"] = m.region is not None
+    out["reference_bundled"] = ref.region is not None
+    # the reference against the simulation's frame: how far ctbundle's definitions sit from the apparatus'
+    ref_frame, _ = central_slice_errors(ref, t.centres)
+    out["R_err_rel_frame"] = ref_frame["R_err_rel"]
+    out["tilt_deg_frame"] = abs(ref.tilt_deg - t.tilt_deg)
+    out["L_B_ref_mm"] = ref.region.length_mm if ref.region is not None else np.nan
+    out["L_B_rel_frame"] = (ref.region.length_mm / t.bundle_length_mm - 1.0
+                            if ref.region is not None and t.bundled else np.nan)
+    out["R_err_rel_vs_frame"] = frame["R_err_rel"]
     return out
 
 

@@ -128,6 +128,36 @@ def test_state_numbers_of_drawn_centrelines():
     assert nums["R_min_mm"] == 0.0 and nums["R_max_mm"] == 2.0 and nums["R_B_mm"] == pytest.approx(2.0)
 
 
+def _brute_distance(p, q, samples=2001):
+    s = np.linspace(0.0, 1.0, samples)[:, None]
+    a, b = p[0] + s * (p[1] - p[0]), q[0] + s * (q[1] - q[0])
+    return float(np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min())
+
+
+def test_segment_distances_and_contact_forces_against_brute_force():
+    """The closest approach of two segments (the state's gaps and the contact kernel's) against a dense
+    search over both, for segments drawn at random; and the kernel's force on a pressed pair: the penalty
+    k (gamma - delta / 2) along the line between the closest points, equal and opposite. (Closest points
+    off by a sign made the contact do work and kept bundles moving under damping, 2026-12-22.)"""
+    from ctbundle.simulation._rods import contact_kernel
+    from ctbundle.simulation._state import _segment_gaps
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        p, q = rng.normal(size=(2, 3)), rng.normal(size=(2, 3))
+        brute, exact = _brute_distance(p, q), _segment_gaps(p, q)[0, 0]
+        assert brute - 1e-4 <= exact <= brute + 1e-12
+        # the kernel: two one-element rods (x, y, z rows) whose surfaces overlap by 0.01
+        gamma, k, delta = 0.01, 100.0, 1e-3
+        radius = np.full((2, 1), 0.5 * (exact + gamma))
+        pos = np.stack([p.T, q.T])
+        out = np.zeros((2, 3, 2))
+        contact_kernel(pos, np.zeros_like(pos), radius, k, 0.0, delta, out)
+        force = out[0].sum(axis=1)
+        assert np.linalg.norm(force) == pytest.approx(k * (gamma - delta / 2), rel=1e-3)
+        assert np.allclose(out[0].sum(axis=1), -out[1].sum(axis=1))
+
+
 def test_the_command_line_runs_a_sweep(tmp_path, capsys):
     from ctbundle.cli import main
 
@@ -231,7 +261,7 @@ def test_model_beside_a_simulation(sweep, tmp_path, capsys):
 
 def test_the_shipped_simulated_sample_is_tracked_and_measured_against_its_truth():
     """sample_volumes/sim_n04_theta360.tif (rendered from sample_volumes/simulated_n04): the tracks against the
-    truth's centres, and R_g, phi and Omega_B of the bundle against the simulation's own."""
+    truth's centres, and the bundle's numbers against those measured on the truth's exact centres."""
     from pathlib import Path
     from types import SimpleNamespace
 
@@ -251,7 +281,11 @@ def test_the_shipped_simulated_sample_is_tracked_and_measured_against_its_truth(
     assert score["recall"] > 0.99 and score["rms_px"] < 0.3 and score["switches"] == 0
     m = measure_bundle(result.tracks, volume.voxel_size_mm, d, cross_sections=result.cross_sections, theta_deg=360.0)
 
-    truth = SimpleNamespace(centres=centres, **{k: truth_json[k] for k in ("tilt_deg", "bundled", "bundle_length_mm",
-                                                                           "twist_rate_rad_per_mm")})
-    errors = score_simulated(m, truth)
-    assert errors["R_g_err_rel"] < 0.02 and errors["phi_err_deg"] < 1.0 and errors["omega_err_rel"] < 0.05
+    keys = ("tilt_deg", "bundled", "bundle_length_mm", "twist_rate_rad_per_mm", "voxel_size_mm", "diameter_mm",
+            "theta_deg")
+    truth = SimpleNamespace(centres=centres, **{k: truth_json[k] for k in keys})
+    errors = score_simulated(m, truth)  # against measure_bundle on the exact centres
+    assert errors["R_err_rel"] < 0.02 and errors["phi_err_deg"] < 1.0 and errors["omega_err_rel"] < 0.02
+    assert errors["L_B_err_rel"] < 0.05 and errors["tilt_err_deg"] < 0.3
+    # the reference's radii from its fitted axis sit within 3% of the truth's from the apparatus' axis
+    assert errors["R_err_rel_frame"] < 0.03
