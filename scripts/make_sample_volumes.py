@@ -98,8 +98,8 @@ def _simulated_sample(out: Path) -> str:
         "apparatus (R_0 = 25 mm, L_f = 162 mm, d_0 = 2.6 mm, mu = 1.43 MPa, F_1 = 0.735 N, no slider friction),",
         f"{SIMULATED['elements']} elements each, twisted every 30 deg from 0 to 720 deg "
         f"({int(table.equilibrium.sum())} of {len(table)} states at rest;",
-        "those between 450 and 720 deg that are not, as the bundle rearranges, are flagged `equilibrium = False`",
-        "in `simulation.csv` and refused by `phantom --from-simulation`):",
+        "a state that is not would be flagged `equilibrium = False` in `simulation.csv` and refused by",
+        "`phantom --from-simulation`):",
         "`simulation.csv` (theta, torque, L, L_B, R_B, R_g, contacts, energies), `centrelines/theta_<deg>.csv`",
         "(each rod's nodes in mm, the twist axis along z, the turned clamp at z = 0) and `checkpoint.npz`",
         "(`ctbundle simulate --filaments 4 --theta 0:1080:30 --out sample_volumes/simulated_n04` goes on from",

@@ -42,6 +42,8 @@ __all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "t
            "PACKING_TARGETS", "PACKING_RANGES", "draw_packing_case", "score_packing", "run_packing_cases",
            "fibres_staying_inside", "truth_migration", "score_bundle", "truth_fanout_alphas", "bundle_cases",
            "truth_torque_Nmm", "score_model_comparison", "run_bundle_validation", "FAILURE_FLAGS", "BUNDLE_TARGETS",
-           "simulated_cases", "score_simulated", "run_simulated_validation", "SIMULATED_THETAS"]
+           "simulated_cases", "score_simulated", "reference_measurement", "run_simulated_validation",
+           "SIMULATED_THETAS"]
 
-from ._simulated import SIMULATED_THETAS, run_simulated_validation, score_simulated, simulated_cases  # noqa: E402
+from ._simulated import (SIMULATED_THETAS, reference_measurement, run_simulated_validation, score_simulated,  # noqa: E402
+                         simulated_cases)
