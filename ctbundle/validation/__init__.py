@@ -45,5 +45,5 @@ __all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "t
            "simulated_cases", "score_simulated", "reference_measurement", "run_simulated_validation",
            "SIMULATED_THETAS"]
 
-from ._simulated import (SIMULATED_THETAS, reference_measurement, run_simulated_validation, score_simulated,  # noqa: E402
-                         simulated_cases)
+from ._simulated import (  # noqa: E402
+    SIMULATED_THETAS, reference_measurement, run_simulated_validation, score_simulated, simulated_cases)

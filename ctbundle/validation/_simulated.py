@@ -24,7 +24,8 @@ import pandas as pd
 
 from ._benchmarks import BAND_TARGETS, BUNDLE_TARGETS, FAILURE_FLAGS, _tracks_meet, central_slice_errors, score_tracks
 
-__all__ = ["simulated_cases", "score_simulated", "reference_measurement", "run_simulated_validation", "SIMULATED_THETAS"]
+__all__ = ["simulated_cases", "score_simulated", "reference_measurement", "run_simulated_validation",
+           "SIMULATED_THETAS"]
 
 # the states the validation takes by default: a bundle a turn, two and three turns past the start
 SIMULATED_THETAS = (360.0, 720.0, 1080.0)
