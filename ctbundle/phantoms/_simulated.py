@@ -7,10 +7,10 @@ twist angle, which nobody drew. They are rendered through the scanner model the 
 uses) about a cubic spline through its nodes, a Gaussian point-spread function, beam-hardening cupping
 and a drift along z, then Gaussian noise and rings in the image or a simulated acquisition (Radon
 transform, detector noise and offsets, filtered back-projection), ``uint16`` at background 10000 and
-filaments 30000 (the tube generator's levels). The frame is the tube generator's: the bundle's centre (the middle of the
-simulated bundle, or of the clamps before contact) at the middle of ``z_range_mm``, the axis tilted
-by ``tilt_deg``, the image the square of ``fov_radius_mm`` or just wider than the filaments in view
-(``roi_margin_mm``: just wider than the bundle).
+filaments 30000 (the tube generator's levels). The frame is the tube generator's: the bundle's centre
+(the middle of the simulated bundle, or of the clamps before contact) at the middle of ``z_range_mm``,
+the axis tilted by ``tilt_deg``, the image the square of ``fov_radius_mm`` or just wider than the
+filaments in view (``roi_margin_mm``: just wider than the bundle).
 
 The truth is the simulation's own: every filament's centre in every slice it crosses (``filament, z, y,
 x`` in voxels, ``s_mm``, ``r_mm``, ``inclination_deg`` and ``region``), the bundle's ends and length

@@ -15,9 +15,9 @@ tolerances are written for metres. Everything leaving it is converted to mm, N m
 * **Contact** between every pair of filaments: a penalty force ``k gamma`` along the shortest line
   between two elements' centreline segments, ``gamma`` their surfaces' overlap (its stiffness rising
   smoothly from 0 over the first 5 um), with a damping of the approach velocity, applied at the
-  closest points (split onto the segment's two nodes), the surfaces those of the pre-stretched filaments; no
-  friction (the paper found a lubricant left the bundle unchanged). All pairs in one numba kernel,
-  elements rejected first by their distance along the axis.
+  closest points (split onto the segment's two nodes), the surfaces those of the pre-stretched
+  filaments; no friction (the paper found a lubricant left the bundle unchanged). All pairs in one
+  numba kernel, elements rejected first by their distance along the axis.
 * **Dynamics as a relaxation**: only the equilibria are wanted, and they do not depend on the mass,
   so the density is scaled up (``DENSITY_SCALE``) for a stable step of 3e-4 s at 40 elements. A
   uniform viscous damping (about critical for the filaments' slowest vibration) keeps the motion

@@ -8,8 +8,8 @@ the tracks' recall, RMS error, switches and complete tracks against the truth's 
 :data:`BAND_TARGETS`), and the bundle's numbers (:func:`score_simulated`, judged by
 :data:`BUNDLE_TARGETS`) against the same measurement made on the truth's exact centres
 (:func:`reference_measurement`): the simulated bundle in ctbundle's definitions. A simulated bundle is
-not the apparatus-centred helix the other generators draw (it bows, winds about the apparatus' axis at
-large twist, and its filaments touch beyond where they leave the helix), so its numbers in the
+not the apparatus-centred helix the other generators draw (it lies off the apparatus' axis at large
+twist, and its filaments touch beyond where they leave the helix), so its numbers in the
 apparatus' frame differ from those definitions by more than a measurement's tolerance; the scores give
 that difference too (``*_frame``), measured apart from the scan's errors.
 """
@@ -63,13 +63,13 @@ def score_simulated(measurement, truth, reference=None) -> dict:
 
     Against ``reference`` (:func:`reference_measurement`, computed when not given): R_g, R_min, R_max,
     L_B, Omega_B and the tilt, and each filament's phi (filaments matched by position in the measured
-    central slice). The simulated bundle bows and winds about the apparatus' axis at large twist, so its
+    central slice). The simulated bundle lies off the apparatus' axis at large twist, so its
     numbers in the apparatus' frame (the truth's ``r_mm``, the contact extent) and those of a fitted axis
     differ by more than a measurement's tolerance; both are given: ``*_frame`` the reference's differences
     from the frame's (R in the central slice, L_B against the contact extent, the tilt)."""
     m, t = measurement, truth
     ref = reference_measurement(t) if reference is None else reference
-    frame, to_true = central_slice_errors(m, t.centres)
+    _, to_true = central_slice_errors(m, t.centres)
     out = {}
     for key in ("R_g", "R_min", "R_max"):
         value = getattr(ref, f"{key}_mm")
@@ -95,7 +95,6 @@ def score_simulated(measurement, truth, reference=None) -> dict:
     out["L_B_ref_mm"] = ref.region.length_mm if ref.region is not None else np.nan
     out["L_B_rel_frame"] = (ref.region.length_mm / t.bundle_length_mm - 1.0
                             if ref.region is not None and t.bundled else np.nan)
-    out["R_err_rel_vs_frame"] = frame["R_err_rel"]
     return out
 
 
@@ -182,9 +181,10 @@ def run_simulated_validation(folders, *, theta_deg=SIMULATED_THETAS, cnr: float 
                                          cross_sections=result.cross_sections, theta_deg=theta,
                                          clamp_radius_mm=sim.params.R_0_mm)
             t3 = time.perf_counter()
+            reference = reference_measurement(truth)
         meets = _tracks_meet(score, BAND_TARGETS["high" if cnr >= 6 else "low"]) and \
             score["complete"] >= score["n_true_filaments"]
-        bundle = score_simulated(measurement, truth)
+        bundle = score_simulated(measurement, truth, reference)
         flags = tuple(result.flags) + tuple(measurement.flags)
         rows.append({**row, **score, "meets": meets, **bundle, "bundle_meets": _meets_bundle(bundle),
                      "flagged": any(f in FAILURE_FLAGS for f in flags), "flags": ",".join(flags),

@@ -137,8 +137,8 @@ def _brute_distance(p, q, samples=2001):
 def test_segment_distances_and_contact_forces_against_brute_force():
     """The closest approach of two segments (the state's gaps and the contact kernel's) against a dense
     search over both, for segments drawn at random; and the kernel's force on a pressed pair: the penalty
-    k (gamma - delta / 2) along the line between the closest points, equal and opposite. (Closest points
-    off by a sign made the contact do work and kept bundles moving under damping, 2026-12-22.)"""
+    k (gamma - delta / 2) along the line between the closest points, equal and opposite. (A closest point
+    solved with the wrong dot product made the contact do work and kept bundles moving under damping.)"""
     from ctbundle.simulation._rods import contact_kernel
     from ctbundle.simulation._state import _segment_gaps
 
