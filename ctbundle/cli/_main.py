@@ -268,7 +268,7 @@ def _validate_simulated(args) -> int:
     bands = [f"tracks: {int(table.meets.sum())} of {len(table)} states meet the cnr {band} band's targets",
              f"bundle: {met} of {len(table)} meet R within {t['R_err_rel']:.0%}, phi within {t['phi_err_deg']:g} deg, "
              f"Omega_B within {t['omega_err_rel']:.0%}, L_B within {t['L_B_err_rel']:.0%} of the same measurement "
-             f"on the exact centres (*_frame: that measurement against the apparatus' axis and the contact extent)"]
+             f"on the exact centres (*_frame: that measurement against the simulation's own numbers)"]
     return _print_cases(table, cols, bands, args.out)
 
 

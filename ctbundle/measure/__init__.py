@@ -34,10 +34,10 @@ module named after it:
 degrees or rad/mm, named so.
 """
 
-from ._bundle import BundleMeasurement, measure_bundle
+from ._bundle import BundleMeasurement, bundle_axis_and_region, measure_bundle
 from ._migration import migration_statistics
 from ._region import BundleRegion
 from ._uncertainty import TERMS as ERROR_TERMS, combine as combine_errors, too_wide
 
-__all__ = ["BundleMeasurement", "BundleRegion", "measure_bundle", "migration_statistics", "ERROR_TERMS",
-           "combine_errors", "too_wide"]
+__all__ = ["BundleMeasurement", "BundleRegion", "measure_bundle", "bundle_axis_and_region", "migration_statistics",
+           "ERROR_TERMS", "combine_errors", "too_wide"]

@@ -141,15 +141,15 @@ def radial_offsets(pos_mm, point, direction) -> tuple[np.ndarray, np.ndarray, np
 
 
 
-def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float,
-                    per_slice_contacts: pd.Series) -> tuple[np.ndarray, np.ndarray, BundleRegion | None, list]:
+def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float, per_slice_contacts: pd.Series, *,
+                    replicates: bool = True) -> tuple[np.ndarray, np.ndarray, BundleRegion | None, list]:
     """The twist axis and the bundle region, refined together.
 
     ``tr``: the tracks (``filament, z``; rows aligned with ``pos_mm``, the centres in mm). Starts
     from the line through the middle half of the tracked slices; each round measures the region
     about the axis (:func:`ctbundle.measure._region.bundle_region`) and refits the axis on it. Returns
     ``point`` (mm), ``direction`` (unit, dz > 0), the :class:`BundleRegion` (None without one) and the
-    axis' jackknife replicates (:func:`axis_replicates`).
+    axis' jackknife replicates (:func:`axis_replicates`; none with ``replicates`` False).
     """
     slices = tr.z.to_numpy().astype(int)
     fids = tr.filament.to_numpy()
@@ -183,7 +183,7 @@ def axis_and_region(tr: pd.DataFrame, pos_mm: np.ndarray, d: float,
             p, u = fit_axis(pos_mm[rows], slices[rows], keep)
             return refine_axis(pos_mm[rows], fids[rows], slices[rows], keep, p, u)
         replicate_slices = keep
-    replicates = axis_replicates(refit, slices, replicate_slices, fids)
+    replicates = axis_replicates(refit, slices, replicate_slices, fids) if replicates else []
     if region is not None:
         frame["s_mm"], frame["r_mm"], perp = radial_offsets(pos_mm, point, direction)
         region, _ = bundle_region(frame, perp, d, per_slice_contacts)

@@ -26,7 +26,7 @@ from ._radial import at_central_section, central_radii, central_section, measure
 from ._region import BundleRegion, region_labels
 from ._uncertainty import combine, contact_band_mm, contact_terms, error_terms, too_wide, track_noise_mm
 
-__all__ = ["BundleMeasurement", "measure_bundle"]
+__all__ = ["BundleMeasurement", "measure_bundle", "bundle_axis_and_region"]
 
 
 @dataclass(frozen=True)
@@ -198,6 +198,24 @@ class BundleMeasurement:
         lines.append(("contacts", f"{pm(self.contacts_mean_per_section, self.error('contacts_per_section'), '', '.1f')}"
                                   f" touching pairs per cross-section (bundle mean)"))
         return lines
+
+
+def bundle_axis_and_region(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *,
+                           contact_tolerance: float = CONTACT_TOLERANCE):
+    """The twist axis and the bundle region as :func:`measure_bundle` finds them, and nothing else.
+
+    No error bars, per-filament numbers or findings: for exact centrelines (a simulated state's), where
+    the axis' jackknife that makes most of :func:`measure_bundle`'s time tells nothing. Returns ``point``
+    (mm, (z, y, x), the axis' point the region's ``s_start_mm, s_end_mm`` are measured from), ``direction``
+    (unit, dz > 0) and the :class:`~ctbundle.measure._region.BundleRegion` (None where there is no bundle).
+    """
+    tr, spacing, d = _checked(tracks, voxel_size_mm, diameter_mm)
+    pos = np.column_stack([tr.z * spacing[0], tr.y * spacing[1], tr.x * spacing[2]]).astype(float)
+    near = touching_pairs(tr, spacing, d, contact_tolerance)
+    contacts = near[near.distance_mm <= (1 + contact_tolerance) * d]
+    per_slice = contacts_per_slice(contacts, np.unique(tr.z.to_numpy().astype(int)))
+    point, direction, region, _ = axis_and_region(tr, pos, d, per_slice, replicates=False)
+    return point, direction, region
 
 
 def measure_bundle(tracks: pd.DataFrame, voxel_size_mm, diameter_mm: float, *, cross_sections=None,

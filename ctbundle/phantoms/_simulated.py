@@ -14,7 +14,7 @@ filaments in view (``roi_margin_mm``: just wider than the bundle).
 
 The truth is the simulation's own: every filament's centre in every slice it crosses (``filament, z, y,
 x`` in voxels, ``s_mm``, ``r_mm``, ``inclination_deg`` and ``region``), the bundle's ends and length
-(where every filament touches a neighbour, :mod:`ctbundle.simulation._state`), R_g, R_min, R_max in
+(as :func:`ctbundle.measure_bundle` finds them, :mod:`ctbundle.simulation._state`), R_g, R_min, R_max in
 the central plane, and each filament's radius and inclination over the middle half of the bundle with
 Eq. (2)'s twist rate fitted to them (:func:`ctbundle.simulation.bundle_inclinations`).
 """

@@ -58,8 +58,8 @@ def plot_model(table, params, path) -> Path:
 
 def plot_simulation(tables, path) -> Path:
     """Simulated sweeps beside the model (:func:`ctbundle.simulation.beside_model` tables, one per n): L/L_0
-    with Eq. (5) and the energy model, the torque with Eq. (4) and the energy model, and L_B, the simulated
-    contact angles marked."""
+    with Eq. (5) and the energy model, the torque with Eq. (4) and the energy model, and L_B (as
+    measure_bundle finds it, the contact extent, the energy model's), the simulated contact angles marked."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
     for k, side in enumerate(tables):
@@ -71,12 +71,17 @@ def plot_simulation(tables, path) -> Path:
         axes[1].plot(side.theta_deg, side.torque_Nmm, "o", ms=3, color=colour)
         axes[1].plot(side.theta_deg, side.M_eq4_Nmm, "-", color=colour, lw=1)
         axes[1].plot(side.theta_deg, side.M_energy_Nmm, ":", color=colour, lw=1)
-        axes[2].plot(side.theta_deg, side.L_B_mm, "o", ms=3, color=colour)
+        found = side.L_B_mm > 0  # where measure_bundle's definition finds a bundle
+        axes[2].plot(side.theta_deg[found], side.L_B_mm[found], "o", ms=3, color=colour)
+        axes[2].plot(side.theta_deg, side.contact_length_mm, "x", ms=3, color=colour, alpha=0.4)
+        if "L_B_energy_mm" in side:
+            axes[2].plot(side.theta_deg, side.L_B_energy_mm, ":", color=colour, lw=1)
         for ax in axes:
             ax.axvline(side.attrs["theta_c_sim_deg"], color=colour, lw=0.6, ls="--")
     axes[0].set(xlabel="theta (deg)", ylabel="L / L_0", title="points: simulated; -: Eq. (5); dots: energy model")
     axes[1].set(xlabel="theta (deg)", ylabel="torque (N mm)", title="-: Eq. (4); dots: energy model")
-    axes[2].set(xlabel="theta (deg)", ylabel="L_B (mm)", title="bundle length (dashed: simulated theta_c)")
+    axes[2].set(xlabel="theta (deg)", ylabel="L_B (mm)",
+                title="L_B: points measured, x contact extent; dots: energy model")
     axes[0].legend(frameon=False)
     return _save(fig, path)
 

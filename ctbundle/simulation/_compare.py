@@ -146,14 +146,15 @@ def bundle_inclinations(nodes: pd.DataFrame, bundle_z_mm: tuple[float, float]) -
 def beside_model(sim) -> pd.DataFrame:
     """The sweep's L, torque, L_B and contact beside the model at the same angles (see the module
     docstring): ``L_eq5_mm`` (the hyperboloid, before contact), ``M_eq4_Nmm``, ``M_clamped_Nmm``, the
-    energy model's ``L_energy_mm`` and ``M_energy_Nmm``, and the relative differences."""
+    energy model's ``L_energy_mm``, ``M_energy_Nmm`` and ``L_B_energy_mm`` (after contact), and the relative
+    differences."""
     p = model_params(sim)
     t = sim.table.sort_values("theta_deg").reset_index(drop=True)
     theta = np.radians(t.theta_deg.to_numpy())
     theta_c = p.theta_c()
     before = theta < theta_c
-    out = t[["theta_deg", "equilibrium", "L_mm", "torque_Nmm", "L_B_mm", "R_B_mm", "R_g_mm", "contacts",
-             "min_gap_mm"]].copy()
+    out = t[["theta_deg", "equilibrium", "L_mm", "torque_Nmm", "L_B_mm", "contact_length_mm", "R_B_mm", "R_g_mm",
+             "contacts", "min_gap_mm"]].copy()
     out["L_eq5_mm"] = np.where(before, hyperboloid_length(p.L_0_mm, p.R_0_mm, np.where(before, theta, 0.0)), np.nan)
     out["M_eq4_Nmm"] = np.where(before, torque_hyperboloid(np.where(before, theta, 0.0), p.load_N, p.R_0_mm,
                                                            p.L_0_mm), np.nan)
@@ -164,8 +165,12 @@ def beside_model(sim) -> pd.DataFrame:
     try:
         energy = model_table(p, theta)
         out["L_energy_mm"], out["M_energy_Nmm"] = energy.L_mm.to_numpy(), energy.M_Nmm.to_numpy()
+        # the model's bundle: a helix whose inclination is the fan-outs' (alpha_f = phi_f), so L_B / cL_B = L / cL
+        L_e, W = energy.L_mm.to_numpy(), energy.W_mm.to_numpy()
+        L_B = energy.bundle_curvilinear_mm.to_numpy() * L_e / np.hypot(L_e, W)
+        out["L_B_energy_mm"] = np.where(before, np.nan, L_B)
     except ValueError:  # no bundle radius for this n
-        out["L_energy_mm"] = out["M_energy_Nmm"] = np.nan
+        out["L_energy_mm"] = out["M_energy_Nmm"] = out["L_B_energy_mm"] = np.nan
     out.attrs.update(theta_c_exact_deg=math.degrees(theta_c),
                      theta_c_eq1_deg=math.degrees(contact_angle_eq1(p.n, p.d_mm, p.R_0_mm, p.L_0_mm)),
                      theta_c_sim_deg=contact_from_sweep(t), L_0_mm=p.L_0_mm, d_mm=p.d_mm,

@@ -10,11 +10,19 @@ truth is, with the same words:
   penalty contact presses touching pairs a few micrometres into each other); ``contacts`` counts the
   pairs touching across the central plane (within half an element of it), ``contact_pairs`` the pairs
   touching anywhere, ``min_gap_mm`` the closest approach of two surfaces (negative: overlap).
-* the bundle: each filament's first and last point of contact along z; the bundle reaches from the
-  latest first contact to the earliest last one (every filament touches a neighbour at both ends of
-  it: the length over which every filament is in the bundle, as the phantoms' truth has it); L_B is
-  its length, 0 before contact. ``R_B_mm`` is the mean over the bundle of the largest r_i in a
-  cross-section (the bundle's radius as a side view shows it, to the outermost filament's centre).
+* the bundle as :func:`ctbundle.measure_bundle` finds it in a scan, so that L_B has one definition
+  throughout ctbundle (:mod:`ctbundle.measure._region`): the centrelines (cubic splines through the
+  nodes, as a phantom renders them) sampled every ``SAMPLE_MM`` along z are measured as exact tracks
+  (:func:`ctbundle.measure.bundle_axis_and_region`): the twist axis fitted to them, the region where
+  the largest r_i stays within d/4 of its median over the central third, its ends where the fan-outs'
+  straight lines leave the helix' cylinder (the mean of the earliest quarter of the exits at each end).
+  L_B is its length, 0 where no bundle is found (before contact, while the region is shorter than 2 d,
+  and where the largest r_i does not settle along z, as just after a radial collapse). ``R_B_mm`` is
+  the mean over the bundle of the largest r_i in a cross-section (the bundle's radius as a side view
+  shows it, to the outermost filament's centre, about the apparatus' axis).
+* ``contact_length_mm``: the contact extent, from the latest first contact of any filament to the
+  earliest last one along z (where every filament touches a neighbour), in steps of the elements'
+  midpoints.
 """
 
 from __future__ import annotations
@@ -26,10 +34,12 @@ import pandas as pd
 
 from .._shared.columns import SIMULATED_NODE_COLUMNS
 
-__all__ = ["state_table", "state_numbers", "CONTACT_GAP"]
+__all__ = ["state_table", "state_numbers", "CONTACT_GAP", "SAMPLE_MM"]
 
 # two surfaces closer than this fraction of d touch (the penalty overlap is about 1e-3 d)
 CONTACT_GAP = 0.02
+# the spacing along z at which the centrelines are sampled for the bundle's measurement (mm)
+SAMPLE_MM = 0.5
 
 
 def state_table(nodes_mm: np.ndarray, diameters_mm: np.ndarray) -> pd.DataFrame:
@@ -98,14 +108,44 @@ def state_numbers(table: pd.DataFrame) -> dict:
             for k, zz in ((a, za), (b, zb)):
                 first[k], last[k] = min(first[k], zz.min()), max(last[k], zz.max())
             central += bool(np.any(np.abs(0.5 * (za + zb) - L / 2) <= element / 2))
-    bundled = bool(np.all(np.isfinite(first))) and first.max() < last.min()
-    z_lo, z_hi = (float(first.max()), float(last.min())) if bundled else (math.nan, math.nan)
+    touching = bool(np.all(np.isfinite(first))) and first.max() < last.min()
+    contact_length = float(last.min() - first.max()) if touching else 0.0
+    ends = _bundle_ends(table) if pairs else None
+    bundled = ends is not None
+    z_lo, z_hi = ends if bundled else (math.nan, math.nan)
     R_B = math.nan
     if bundled:
         zq = np.linspace(z_lo, z_hi, 41)
         r_q = np.array([np.hypot(np.interp(zq, p[:, 2], p[:, 0]), np.interp(zq, p[:, 2], p[:, 1])) for p in pts])
         R_B = float(r_q.max(axis=0).mean())
     return {"L_mm": L, "L_B_mm": z_hi - z_lo if bundled else 0.0, "bundle_z_mm": (z_lo, z_hi),
+            "contact_length_mm": contact_length,
             "R_B_mm": R_B, "R_g_mm": float(math.sqrt(np.mean(r_mid**2))), "R_min_mm": float(r_mid.min()),
             "R_max_mm": float(r_mid.max()), "contacts": int(central), "contact_pairs": int(pairs),
             "min_gap_mm": float(min_gap), "diameter_mm": d}
+
+
+def _bundle_ends(table: pd.DataFrame) -> tuple[float, float] | None:
+    """The bundle's ends (z, mm) as :func:`ctbundle.measure_bundle` finds them in a scan of the state (see the
+    module docstring; :func:`ctbundle.measure.bundle_axis_and_region`); None where it finds no bundle."""
+    from scipy.interpolate import CubicSpline
+
+    from ..measure import bundle_axis_and_region
+
+    fils = [g.sort_values("node") for _, g in table.groupby("filament")]
+    L = float(np.mean([g.z_mm.iloc[-1] for g in fils]))
+    z = np.arange(1, int((L - SAMPLE_MM / 2) / SAMPLE_MM) + 1) * SAMPLE_MM
+    rows = []
+    for g in fils:
+        p = g[["z_mm", "y_mm", "x_mm"]].to_numpy()
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
+        dense = CubicSpline(arc, p, axis=0)(np.linspace(0.0, arc[-1], 8 * len(p) + 1))
+        order = np.argsort(dense[:, 0])  # the filaments rise from clamp to clamp
+        y, x = (np.interp(z, dense[order, 0], dense[order, c]) for c in (1, 2))
+        rows.append(pd.DataFrame({"filament": int(g.filament.iloc[0]), "z": np.rint(z / SAMPLE_MM).astype(int),
+                                  "y": y / SAMPLE_MM, "x": x / SAMPLE_MM}))
+    point, direction, region = bundle_axis_and_region(pd.concat(rows, ignore_index=True), (SAMPLE_MM,) * 3,
+                                                      float(table.diameter_mm.mean()))
+    if region is None:
+        return None
+    return float(point[0] + direction[0] * region.s_start_mm), float(point[0] + direction[0] * region.s_end_mm)

@@ -7,11 +7,11 @@ tracked as a scan is (:func:`ctbundle.track_volume` with the diameter given) and
 the tracks' recall, RMS error, switches and complete tracks against the truth's centres (judged by
 :data:`BAND_TARGETS`), and the bundle's numbers (:func:`score_simulated`, judged by
 :data:`BUNDLE_TARGETS`) against the same measurement made on the truth's exact centres
-(:func:`reference_measurement`): the simulated bundle in ctbundle's definitions. A simulated bundle is
-not the apparatus-centred helix the other generators draw (it lies off the apparatus' axis at large
-twist, and its filaments touch beyond where they leave the helix), so its numbers in the
-apparatus' frame differ from those definitions by more than a measurement's tolerance; the scores give
-that difference too (``*_frame``), measured apart from the scan's errors.
+(:func:`reference_measurement`): the simulated bundle in ctbundle's definitions, with what the
+rendered field of view shows. A simulated bundle is not the apparatus-centred helix the other
+generators draw (it lies off the apparatus' axis at large twist), so its radii from the apparatus'
+axis differ from those of a fitted axis by more than a measurement's tolerance; the scores give that
+difference too (``*_frame``), measured apart from the scan's errors.
 """
 
 from __future__ import annotations
@@ -63,10 +63,11 @@ def score_simulated(measurement, truth, reference=None) -> dict:
 
     Against ``reference`` (:func:`reference_measurement`, computed when not given): R_g, R_min, R_max,
     L_B, Omega_B and the tilt, and each filament's phi (filaments matched by position in the measured
-    central slice). The simulated bundle lies off the apparatus' axis at large twist, so its
-    numbers in the apparatus' frame (the truth's ``r_mm``, the contact extent) and those of a fitted axis
-    differ by more than a measurement's tolerance; both are given: ``*_frame`` the reference's differences
-    from the frame's (R in the central slice, L_B against the contact extent, the tilt)."""
+    central slice). The simulated bundle lies off the apparatus' axis at large twist, so its radii from
+    the apparatus' axis (the truth's ``r_mm``) and those from a fitted axis differ by more than a
+    measurement's tolerance; both are given: ``*_frame`` the reference's differences from the
+    simulation's (R in the central slice from the apparatus' axis, the tilt, and L_B against the
+    simulation's own, the same definition on the whole centrelines rather than those in view)."""
     m, t = measurement, truth
     ref = reference_measurement(t) if reference is None else reference
     _, to_true = central_slice_errors(m, t.centres)

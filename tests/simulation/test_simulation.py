@@ -11,6 +11,7 @@ import pytest
 import ctbundle as cb
 from ctbundle.model import ModelParams, contact_angle, hyperboloid_length, torque_hyperboloid
 from ctbundle.simulation import SIMULATION_COLUMNS, read_simulation, state_numbers, state_table
+from ctbundle.simulation._state import SAMPLE_MM
 
 ANGLES = [0.0, 60.0, 120.0, 172.0, 174.0, 180.0]  # two just before contact (174.1 deg), for theta_c
 PARAMS = ModelParams.setup("bench", 2, F_mu_N=0.0)
@@ -121,11 +122,36 @@ def test_state_numbers_of_drawn_centrelines():
     assert nums["contact_pairs"] == 1 and nums["contacts"] == 1
     assert nums["min_gap_mm"] == pytest.approx(0.0, abs=1e-9)
     assert nums["R_g_mm"] == pytest.approx(1.0) and nums["L_mm"] == pytest.approx(100.0)
-    # three parallel touching rods in a row: a "bundle" over the whole length
+    # three parallel touching rods in a row: a "bundle" over the whole length (no fan-outs: the region
+    # reaches the first and last sampled heights), in contact between the first and last element midpoints
     rows = np.stack([np.column_stack([np.full_like(z, x), np.zeros_like(z), z]) for x in (-2.0, 0.0, 2.0)])
     nums = state_numbers(state_table(rows, np.full((3, 50), d)))
-    assert nums["contact_pairs"] == 2 and nums["L_B_mm"] == pytest.approx(98.0)  # element midpoints
+    assert nums["contact_pairs"] == 2 and nums["contact_length_mm"] == pytest.approx(98.0)
+    assert nums["L_B_mm"] == pytest.approx(100.0 - 2 * SAMPLE_MM)
     assert nums["R_min_mm"] == 0.0 and nums["R_max_mm"] == 2.0 and nums["R_B_mm"] == pytest.approx(2.0)
+
+
+def test_the_bundle_of_a_drawn_helix_with_straight_fanouts():
+    """The model's geometry drawn: four filaments on a helix of radius 1.84 mm from z = 50 to 110 mm, straight
+    fan-outs to clamps of radius 25 mm at z = 0 and 160. L_B is the helix' length (measure_bundle's
+    definition: where the fan-outs' lines leave the helix' cylinder), its ends the helix' ends."""
+    n, radius, omega, R_0, d = 4, 1.84, 0.2, 25.0, 2.56
+    lines = []
+    for k in range(n):
+        phase = 2 * math.pi * k / n
+        zh = np.arange(50.0, 110.01, 1.0)
+        helix = np.column_stack([radius * np.cos(phase + omega * (zh - 50)), radius * np.sin(phase + omega * (zh - 50)),
+                                 zh])
+        c0 = np.array([R_0 * math.cos(phase - 1.0), R_0 * math.sin(phase - 1.0), 0.0])
+        c1 = np.array([R_0 * math.cos(phase + 60 * omega + 1.0), R_0 * math.sin(phase + 60 * omega + 1.0), 160.0])
+        t = np.linspace(0.0, 1.0, 51)[:, None]
+        lines.append(np.vstack([c0 + t[:-1] * (helix[0] - c0), helix, helix[-1] + t[1:] * (c1 - helix[-1])]))
+    nodes = np.stack(lines)
+    nums = state_numbers(state_table(nodes, np.full((n, nodes.shape[1] - 1), d)))
+    assert nums["L_B_mm"] == pytest.approx(60.0, abs=0.05)
+    assert nums["bundle_z_mm"] == pytest.approx((50.0, 110.0), abs=0.05)
+    # R_B from the nodes joined by straight chords: within the chords' sagitta, radius (1 - cos(omega / 2))
+    assert nums["R_B_mm"] == pytest.approx(radius, abs=0.01) and nums["contact_pairs"] == 4
 
 
 def _brute_distance(p, q, samples=2001):
@@ -198,11 +224,16 @@ def test_a_rendered_state_is_tracked_against_its_own_truth(sweep):
     assert score["recall"] > 0.98 and score["rms_px"] < 0.5 and score["switches"] == 0
 
 
-def test_a_state_in_contact_has_a_bundle_in_its_truth(sweep, tmp_path):
+def test_a_state_just_in_contact_is_a_touching_pair_in_its_truth(sweep, tmp_path):
+    """6 deg past contact the pair touches over one element (contact_length_mm) but no bundle of 2 d has
+    formed: L_B 0, as measure_bundle would say of a scan of it; the truth's pair a diameter apart."""
     from ctbundle.phantoms import make_simulated_phantom
 
     out, table = sweep
+    last = table.iloc[-1]
+    assert last.contact_length_mm > 0 and last.L_B_mm == 0.0
     volume, truth = make_simulated_phantom(out, 180.0, voxel_size_mm=0.4, cnr=None, rng=0)
+    assert not truth.bundled and truth.bundle_length_mm == 0.0
     assert truth.R_g_mm == pytest.approx(truth.diameter_mm / 2, rel=0.05)
     assert truth.torque_Nmm == pytest.approx(float(table.torque_Nmm.iloc[-1]))
     json_path, csv_path = truth.save(tmp_path / "p.tif")
