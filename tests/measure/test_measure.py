@@ -351,3 +351,36 @@ def test_tangents_of_a_tight_helix_are_not_flattened_by_the_fit(tilt_deg):
         else:
             np.testing.assert_allclose(undone, plain, atol=1e-6)
             assert np.abs(undone).max() < 0.01
+
+
+def test_the_axis_and_region_alone_are_measure_bundles():
+    """bundle_axis_and_region (no jackknife, no error bars: for exact centrelines) finds the axis and the
+    bundle's length measure_bundle finds, on tracks of a drawn helix with straight fan-outs (four
+    filaments, helix radius 1.84 mm over 60 mm, d = 2.56 mm, 0.5 mm voxels)."""
+    import math
+
+    from ctbundle.measure import bundle_axis_and_region
+
+    h, n, radius, omega, R_0 = 0.5, 4, 1.84, 0.2, 25.0
+    z = np.arange(1, 320) * h
+    rows = []
+    for k in range(n):
+        phase = 2 * math.pi * k / n
+        in_helix = np.clip(z, 50.0, 110.0)
+        angle = phase + omega * (in_helix - 50.0)
+        y, x = radius * np.sin(angle), radius * np.cos(angle)
+        for end, zc, a in ((z < 50.0, 0.0, phase - 1.0), (z > 110.0, 160.0, phase + 60 * omega + 1.0)):
+            start = np.array([radius * math.cos(phase if zc == 0 else phase + 60 * omega),
+                              radius * math.sin(phase if zc == 0 else phase + 60 * omega)])
+            clamp = np.array([R_0 * math.cos(a), R_0 * math.sin(a)])
+            t = np.abs(z[end] - (50.0 if zc == 0 else 110.0)) / 50.0
+            x[end], y[end] = start[0] + t * (clamp[0] - start[0]), start[1] + t * (clamp[1] - start[1])
+        rows.append(pd.DataFrame({"filament": k, "z": np.arange(1, 320), "y": (y + 30) / h, "x": (x + 30) / h}))
+    tracks = pd.concat(rows, ignore_index=True)
+    point, direction, region = bundle_axis_and_region(tracks, (h, h, h), 2.56)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = measure_bundle(tracks, (h, h, h), 2.56)
+    assert region.length_mm == pytest.approx(m.region.length_mm, abs=1e-9)
+    assert region.length_mm == pytest.approx(60.0, abs=0.3)
+    assert np.allclose(direction, m.axis_direction, atol=1e-9) and abs(direction[0]) == pytest.approx(1.0)
