@@ -367,7 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="slider friction F_mu added to the load n F_1, as the model adds it (0: a simulation has "
                         "no sliders)")
     n = sim.add_argument_group("numerics")
-    n.add_argument("--elements", type=int, default=40, metavar="K", help="elements per filament (40)")
+    n.add_argument("--elements", type=int, default=80, metavar="K",
+                   help="elements per filament (80: 2 mm, 0.8 d, at L_f = 162 mm)")
     n.add_argument("--turn-rate", type=float, default=45.0, metavar="DEG_PER_S",
                    help="how fast the clamp turns in simulated time (45; the states at rest do not depend on it)")
     _progress_options(sim, "over angles")

@@ -20,6 +20,12 @@ truth is, with the same words:
   and where the largest r_i does not settle along z, as just after a radial collapse). ``R_B_mm`` is
   the mean over the bundle of the largest r_i in a cross-section (the bundle's radius as a side view
   shows it, to the outermost filament's centre, about the apparatus' axis).
+* ``spline_gap_mm``: how well the elements resolve the contacts: over the pairs whose elements touch,
+  the largest median gap, where they touch, between the surfaces about the smooth centrelines (the
+  splines a phantom renders). Straight elements cut inside a tight helix, so touching elements leave
+  their nodes, and the splines through them, further apart than d: above ``SPLINE_GAP`` d (the
+  contact tolerance of :func:`ctbundle.measure_bundle`) a rendering shows touching filaments apart
+  and the simulation warns (more elements resolve it).
 * ``contact_length_mm``: the contact extent, from the latest first contact of any filament to the
   earliest last one along z (where every filament touches a neighbour), in steps of the elements'
   midpoints.
@@ -34,12 +40,15 @@ import pandas as pd
 
 from .._shared.columns import SIMULATED_NODE_COLUMNS
 
-__all__ = ["state_table", "state_numbers", "CONTACT_GAP", "SAMPLE_MM"]
+__all__ = ["state_table", "state_numbers", "CONTACT_GAP", "SAMPLE_MM", "SPLINE_GAP"]
 
 # two surfaces closer than this fraction of d touch (the penalty overlap is about 1e-3 d)
 CONTACT_GAP = 0.02
 # the spacing along z at which the centrelines are sampled for the bundle's measurement (mm)
 SAMPLE_MM = 0.5
+# the smooth centrelines of touching elements may stand this fraction of d apart (measure_bundle's contact
+# tolerance): beyond it the elements do not resolve the contact
+SPLINE_GAP = 0.05
 
 
 def state_table(nodes_mm: np.ndarray, diameters_mm: np.ndarray) -> pd.DataFrame:
@@ -92,7 +101,8 @@ def state_numbers(table: pd.DataFrame) -> dict:
     element = L / (len(pts[0]) - 1)
     first = np.full(n, np.inf)
     last = np.full(n, -np.inf)
-    min_gap, pairs, central = np.inf, 0, 0
+    min_gap, pairs, central, spline_gap = np.inf, 0, 0, 0.0
+    z_s, xy_s = _sampled(table)
     for a in range(n):
         for b in range(a + 1, n):
             dist = _segment_gaps(pts[a], pts[b])
@@ -108,9 +118,10 @@ def state_numbers(table: pd.DataFrame) -> dict:
             for k, zz in ((a, za), (b, zb)):
                 first[k], last[k] = min(first[k], zz.min()), max(last[k], zz.max())
             central += bool(np.any(np.abs(0.5 * (za + zb) - L / 2) <= element / 2))
+            spline_gap = max(spline_gap, _spline_gap(z_s, xy_s, a, b, za, d))
     touching = bool(np.all(np.isfinite(first))) and first.max() < last.min()
     contact_length = float(last.min() - first.max()) if touching else 0.0
-    ends = _bundle_ends(table) if pairs else None
+    ends = _bundle_ends(z_s, xy_s, d) if pairs else None
     bundled = ends is not None
     z_lo, z_hi = ends if bundled else (math.nan, math.nan)
     R_B = math.nan
@@ -119,33 +130,54 @@ def state_numbers(table: pd.DataFrame) -> dict:
         r_q = np.array([np.hypot(np.interp(zq, p[:, 2], p[:, 0]), np.interp(zq, p[:, 2], p[:, 1])) for p in pts])
         R_B = float(r_q.max(axis=0).mean())
     return {"L_mm": L, "L_B_mm": z_hi - z_lo if bundled else 0.0, "bundle_z_mm": (z_lo, z_hi),
-            "contact_length_mm": contact_length,
+            "contact_length_mm": contact_length, "spline_gap_mm": spline_gap,
             "R_B_mm": R_B, "R_g_mm": float(math.sqrt(np.mean(r_mid**2))), "R_min_mm": float(r_mid.min()),
             "R_max_mm": float(r_mid.max()), "contacts": int(central), "contact_pairs": int(pairs),
             "min_gap_mm": float(min_gap), "diameter_mm": d}
 
 
-def _bundle_ends(table: pd.DataFrame) -> tuple[float, float] | None:
-    """The bundle's ends (z, mm) as :func:`ctbundle.measure_bundle` finds them in a scan of the state (see the
-    module docstring; :func:`ctbundle.measure.bundle_axis_and_region`); None where it finds no bundle."""
+def _sampled(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The heights ``z`` (every ``SAMPLE_MM``, inside the clamps) and each filament's (x, y) there, (n, len(z),
+    2): cubic splines through the nodes by arc length (as a phantom renders them), read at each z (the
+    filaments rise from clamp to clamp)."""
     from scipy.interpolate import CubicSpline
-
-    from ..measure import bundle_axis_and_region
 
     fils = [g.sort_values("node") for _, g in table.groupby("filament")]
     L = float(np.mean([g.z_mm.iloc[-1] for g in fils]))
     z = np.arange(1, int((L - SAMPLE_MM / 2) / SAMPLE_MM) + 1) * SAMPLE_MM
-    rows = []
-    for g in fils:
+    xy = np.empty((len(fils), len(z), 2))
+    for k, g in enumerate(fils):
         p = g[["z_mm", "y_mm", "x_mm"]].to_numpy()
         arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
         dense = CubicSpline(arc, p, axis=0)(np.linspace(0.0, arc[-1], 8 * len(p) + 1))
-        order = np.argsort(dense[:, 0])  # the filaments rise from clamp to clamp
-        y, x = (np.interp(z, dense[order, 0], dense[order, c]) for c in (1, 2))
-        rows.append(pd.DataFrame({"filament": int(g.filament.iloc[0]), "z": np.rint(z / SAMPLE_MM).astype(int),
-                                  "y": y / SAMPLE_MM, "x": x / SAMPLE_MM}))
-    point, direction, region = bundle_axis_and_region(pd.concat(rows, ignore_index=True), (SAMPLE_MM,) * 3,
-                                                      float(table.diameter_mm.mean()))
+        order = np.argsort(dense[:, 0])
+        xy[k, :, 0] = np.interp(z, dense[order, 0], dense[order, 2])
+        xy[k, :, 1] = np.interp(z, dense[order, 0], dense[order, 1])
+    return z, xy
+
+
+def _bundle_ends(z: np.ndarray, xy: np.ndarray, d: float) -> tuple[float, float] | None:
+    """The bundle's ends (z, mm) as :func:`ctbundle.measure_bundle` finds them in a scan of the state (see the
+    module docstring; :func:`ctbundle.measure.bundle_axis_and_region`) from :func:`_sampled`'s centrelines;
+    None where it finds no bundle."""
+    from ..measure import bundle_axis_and_region
+
+    slices = np.rint(z / SAMPLE_MM).astype(int)
+    tracks = pd.concat([pd.DataFrame({"filament": k, "z": slices, "y": xy[k, :, 1] / SAMPLE_MM,
+                                      "x": xy[k, :, 0] / SAMPLE_MM}) for k in range(len(xy))], ignore_index=True)
+    point, direction, region = bundle_axis_and_region(tracks, (SAMPLE_MM,) * 3, d)
     if region is None:
         return None
     return float(point[0] + direction[0] * region.s_start_mm), float(point[0] + direction[0] * region.s_end_mm)
+
+
+def _spline_gap(z: np.ndarray, xy: np.ndarray, a: int, b: int, z_touch: np.ndarray, d: float) -> float:
+    """The median gap between the surfaces of filaments ``a`` and ``b`` about their smooth centrelines (the
+    splines of :func:`_sampled`) at the heights ``z_touch`` where their elements touch: the distance from
+    a's centre there to b's centres within 2 d along z, less d."""
+    w = max(1, int(math.ceil(2 * d / SAMPLE_MM)))
+    k = np.clip(np.rint(z_touch / SAMPLE_MM).astype(int) - 1, 0, len(z) - 1)
+    window = np.clip(k[:, None] + np.arange(-w, w + 1)[None], 0, len(z) - 1)
+    here = np.column_stack([xy[a, k], z[k]])[:, None]
+    there = np.concatenate([xy[b, window], z[window][..., None]], axis=2)
+    return float(np.median(np.sqrt(((here - there) ** 2).sum(axis=2)).min(axis=1)) - d)

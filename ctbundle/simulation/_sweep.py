@@ -28,7 +28,7 @@ import pandas as pd
 
 from .._shared.columns import SIMULATION_COLUMNS
 from ..model import ModelParams
-from ._state import state_numbers, state_table
+from ._state import SPLINE_GAP, state_numbers, state_table
 
 __all__ = ["simulate", "read_simulation", "Simulation", "SIMULATION_COLUMNS", "EQUILIBRIUM_TOLERANCES",
            "check_apparatus"]
@@ -112,7 +112,7 @@ def _at_rest(eq: dict, params: ModelParams) -> bool:
             * params.load_N and eq["kinetic_J"] < tol["kinetic_rel"] * params.load_N * params.d_0_mm * 1e-3)
 
 
-def simulate(params: ModelParams, theta_deg, out, *, elements: int = 40,
+def simulate(params: ModelParams, theta_deg, out, *, elements: int = 80,
              turn_rate_deg_per_s: float = TURN_RATE_DEG_PER_S, progress: bool = False) -> pd.DataFrame:
     """Twist n Cosserat rods between the clamps through the angles ``theta_deg``, one equilibrium each.
 
@@ -134,7 +134,10 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 40,
         The folder (see the module docstring). A folder holding a simulation with the same
         parameters is continued: its angles are not run again.
     elements : int
-        Elements per filament (40: 4 mm at L_f = 162 mm).
+        Elements per filament (80: 2 mm, 0.8 d, at L_f = 162 mm). Straight elements cut inside a tight
+        helix; where touching elements leave the smooth centrelines further apart than the contact
+        tolerance (``spline_gap_mm`` above ``SPLINE_GAP`` d, as 40 elements do from about 360 deg) the
+        sweep warns: more elements resolve it.
     turn_rate_deg_per_s : float
         How fast the clamp turns, in simulated time (quasi-static: the states at rest do not depend
         on it within the tolerances, 2026-12-21).
@@ -190,6 +193,7 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 40,
         warnings.warn(f"{out}: angles {', '.join(f'{t:g}' for t in skipped)} deg lie below the last state "
                       f"({math.degrees(apparatus.theta):g} deg) and are not run (the sweep only turns forward); "
                       f"run them into another --out", stacklevel=2)
+    unresolved = []  # (theta, spline gap) of the states whose elements do not resolve the contacts
     iterator = todo
     if progress:
         from tqdm import tqdm
@@ -207,10 +211,19 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 40,
         frame = pd.DataFrame(rows, columns=SIMULATION_COLUMNS).sort_values("theta_deg")
         _write_atomic(table_path, lambda p: frame.to_csv(p, index=False, float_format="%.6g"))
         _write_atomic(ckpt_path, lambda p: _save_npz(p, apparatus.state()))
+        if row["spline_gap_mm"] > SPLINE_GAP * row["diameter_mm"]:
+            unresolved.append((t, row["spline_gap_mm"]))
         if not row["equilibrium"]:
             warnings.warn(f"theta = {t:g} deg: the rods did not come to rest within {MAX_HOLD_S:g} s (residual "
                           f"force {row['residual_force_N']:.2g} N); the state is written with equilibrium = False",
                           stacklevel=2)
+    if unresolved:
+        worst = max(g for _, g in unresolved)
+        warnings.warn(f"{len(unresolved)} states ({', '.join(f'{t:g}' for t, _ in unresolved[:6])}"
+                      f"{' ...' if len(unresolved) > 6 else ''} deg): the {elements} elements do not resolve the "
+                      f"contacts (touching filaments' smooth centrelines up to {worst:.2f} mm apart, beyond "
+                      f"{SPLINE_GAP:.0%} of d: a rendering shows them apart); run with more --elements",
+                      stacklevel=2)
     return pd.DataFrame(rows, columns=SIMULATION_COLUMNS).sort_values("theta_deg").reset_index(drop=True)
 
 

@@ -184,6 +184,33 @@ def test_segment_distances_and_contact_forces_against_brute_force():
         assert np.allclose(out[0].sum(axis=1), -out[1].sum(axis=1))
 
 
+def test_the_spline_gap_says_when_elements_cut_inside_a_tight_helix():
+    """A pair wound at 0.24 rad/mm whose straight 4 mm elements touch (the chords' closest approach d) has
+    its nodes, and the smooth centrelines through them, d / cos(omega h / 2) apart: a spline gap of
+    d (1 / cos(omega h / 2) - 1) = 0.30 mm; with 0.5 mm elements it is about 0."""
+    d, omega = 2.56, 0.24
+
+    def pair(h, radius):
+        z = np.arange(0.0, 120.0 + h / 2, h)
+        return np.stack([np.column_stack([radius * np.cos(omega * z + k * math.pi),
+                                          radius * np.sin(omega * z + k * math.pi), z]) for k in (0, 1)])
+
+    coarse = pair(4.0, 0.5 * d / math.cos(omega * 4.0 / 2))
+    nums = state_numbers(state_table(coarse, np.full((2, coarse.shape[1] - 1), d)))
+    assert nums["contact_pairs"] == 1
+    assert nums["spline_gap_mm"] == pytest.approx(d / math.cos(omega * 2.0) - d, rel=0.05)
+    fine = pair(0.5, 0.5 * d / math.cos(omega * 0.5 / 2))
+    assert state_numbers(state_table(fine, np.full((2, fine.shape[1] - 1), d)))["spline_gap_mm"] < 0.01
+
+
+def test_a_sweep_warns_when_its_elements_do_not_resolve_the_contacts(tmp_path, monkeypatch):
+    from ctbundle.simulation import _sweep
+
+    monkeypatch.setattr(_sweep, "SPLINE_GAP", -1.0)  # every state in contact counts as unresolved
+    with pytest.warns(UserWarning, match="do not resolve the contacts"):
+        cb.simulate(PARAMS, [0.0, 180.0], tmp_path / "s", elements=ELEMENTS)
+
+
 def test_the_command_line_runs_a_sweep(tmp_path, capsys):
     from ctbundle.cli import main
 
