@@ -1,6 +1,6 @@
 """The simulation's cost: time per step for n = 2, 4, 8, 16 rods, against the same rods without contact.
 
-    python scripts/bench_simulation.py [--elements 40] [--steps 1000] [--sweeps /tmp/ctbundle_sim]
+    python scripts/bench_simulation.py [--elements 80] [--steps 1000] [--sweeps /tmp/ctbundle_sim]
 
 Prints, per n, the wall time per integration step (the clamps, the load, the damping and the contact kernel
 included) and its ratio to a baseline run in the same process: the same rods and clamps with the contact
@@ -38,7 +38,7 @@ def per_step(n: int, elements: int, steps: int, contact: bool) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--elements", type=int, default=40)
+    ap.add_argument("--elements", type=int, default=80)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--sweeps", help="the sweeps' folders (n<N>/ each)")
     args = ap.parse_args()

@@ -4,8 +4,8 @@ Runs (or goes on with: the sweeps are resumable) one quasi-static sweep per n in
 ten degrees before the exact straight-filament contact angle, every degree across it, every 5 deg to 300 deg
 (the radial instability the paper reports near 194 deg for n = 16), then every 30 deg to ``--stop``. Then:
 
-1. before contact, at 40 elements and at ``--fine-elements`` (80; a second sweep of the states before contact,
-   every 15 deg to 2 deg before theta_c, into ``n<N>_fine``): the centrelines' distance from the hyperboloid's
+1. before contact, at ``--elements`` (80) and at ``--other-elements`` (40; a second sweep of the states before
+   contact, every 15 deg to 2 deg before theta_c, into ``n<N>_e<K>``): the centrelines' distance from the hyperboloid's
    straight generators (/ R_0), and from the straight spans' beyond two bending lengths of the clamps; L
    against Eq. (5); the torque against Eq. (4) and against Eq. (4) with the clamps' bending layers and the
    filaments' own twist;
@@ -15,7 +15,7 @@ ten degrees before the exact straight-filament contact angle, every degree acros
 5. cost: wall time per angle and for the sweep.
 
     python scripts/compare_simulation.py --filaments 2,4,8,16 --stop 1080 --out /tmp/ctbundle_sim
-    python scripts/compare_simulation.py --filaments 4 --stop 360 --elements 80 --out /tmp/ctbundle_sim80
+    python scripts/compare_simulation.py --filaments 4 --stop 360 --elements 40 --out /tmp/ctbundle_sim40
 
 ``--table CSV`` writes every state beside the model; ``--plot FILE`` draws L and torque against theta.
 """
@@ -47,14 +47,15 @@ def sweep_angles(params: cb.ModelParams, stop: float) -> np.ndarray:
     return np.unique(np.concatenate([coarse, fine, middle, far, [stop]]))
 
 
-def run_fine(n: int, args) -> Path:
-    """The states before contact at ``--fine-elements`` (the clamps' bending layers resolved)."""
+def run_other(n: int, args) -> Path:
+    """The states before contact at ``--other-elements`` (how the resolution of the clamps' bending layers
+    moves the comparison)."""
     params = cb.ModelParams.setup("bench", n, F_mu_N=0.0)
-    out = Path(args.out) / f"n{n}_fine"
+    out = Path(args.out) / f"n{n}_e{args.other_elements}"
     angles = np.arange(0.0, math.degrees(params.theta_c()) - 2, 15.0)
     start = time.perf_counter()
-    cb.simulate(params, angles, out, elements=args.fine_elements)
-    print(f"n = {n:2d}: {len(angles)} states before contact at {args.fine_elements} elements in {out}: "
+    cb.simulate(params, angles, out, elements=args.other_elements)
+    print(f"n = {n:2d}: {len(angles)} states before contact at {args.other_elements} elements in {out}: "
           f"{time.perf_counter() - start:.0f} s this run")
     return out
 
@@ -98,10 +99,10 @@ def report(folders: dict, args) -> None:
         print(before_contact(n, sim, side))
         side.insert(0, "n", n)
         tables.append(side)
-        fine = Path(args.out) / f"n{n}_fine"
-        if (fine / "simulation.csv").is_file():
-            fine_sim = read_simulation(fine)
-            print(before_contact(n, fine_sim, beside_model(fine_sim)))
+        other = Path(args.out) / f"n{n}_e{args.other_elements}"
+        if (other / "simulation.csv").is_file():
+            other_sim = read_simulation(other)
+            print(before_contact(n, other_sim, beside_model(other_sim)))
     print("\n2. contact angle (deg)")
     print("   n  simulated  exact (straight filaments)  Eq.(1)  simulated/exact - 1")
     for side in tables:
@@ -156,8 +157,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--filaments", default="2,4,8,16", help="n, comma-separated")
     ap.add_argument("--stop", type=float, default=720.0, help="the sweep's last angle (deg)")
-    ap.add_argument("--elements", type=int, default=40)
-    ap.add_argument("--fine-elements", type=int, default=80, help="elements of the sweeps before contact")
+    ap.add_argument("--elements", type=int, default=80)
+    ap.add_argument("--other-elements", type=int, default=40, help="elements of the second sweeps before contact")
     ap.add_argument("--out", default="/tmp/ctbundle_sim", help="the sweeps' folders (one per n; resumable)")
     ap.add_argument("--table", help="write every state beside the model (CSV)")
     ap.add_argument("--plot", help="draw L, torque and L_B against theta")
@@ -168,7 +169,7 @@ def main() -> None:
     folders = {n: Path(args.out) / f"n{n}" for n in ns} if args.report_only else {n: run(n, args) for n in ns}
     if not args.report_only:
         for n in ns:
-            run_fine(n, args)
+            run_other(n, args)
     report(folders, args)
 
 

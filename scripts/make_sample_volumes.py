@@ -39,9 +39,9 @@ SAMPLES = {
                      "before contact: hyperboloid"),
 }
 FANOUT_IN_VIEW_MM = 8.0
-# the simulated sample: n = 4 on the optical apparatus (no slider friction), 40 elements, every 30 deg to 720
+# the simulated sample: n = 4 on the optical apparatus (no slider friction), 80 elements, every 30 deg to 720
 SIMULATED = dict(params=ModelParams.setup("bench", 4, F_mu_N=0.0), theta_deg=np.arange(0.0, 721.0, 30.0),
-                 elements=40, render_theta=360.0, seed=4)
+                 elements=80, render_theta=360.0, seed=4)
 
 
 def main(argv=None) -> None:
