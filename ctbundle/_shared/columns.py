@@ -66,7 +66,7 @@ SERIES_COLUMNS = ["label", "source", "n", "theta_deg", "status", "error", "secon
 # energies in mJ, the residuals of the state at rest in N and J
 SIMULATION_COLUMNS = ["theta_deg", "equilibrium", "torque_Nmm", "torque_sliding_Nmm", "L_mm", "L_B_mm",
                       "contact_length_mm", "R_B_mm", "R_g_mm", "R_min_mm", "R_max_mm", "contacts", "contact_pairs",
-                      "min_gap_mm", "spline_gap_mm", "diameter_mm",
+                      "min_gap_mm", "spline_gap_mm", "turns_back", "diameter_mm",
                       "E_stretch_mJ", "E_bend_mJ", "E_twist_mJ", "kinetic_J", "residual_force_N",
                       "clamp_residual_N", "steps", "wall_s"]
 # centrelines/theta_<deg>.csv: one row per rod and node of a simulated state, in mm in the apparatus' frame

@@ -22,6 +22,7 @@ Eq. (2)'s twist rate fitted to them (:func:`ctbundle.simulation.bundle_inclinati
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -180,6 +181,9 @@ def make_simulated_phantom(simulation, theta_deg: float, params: SimulatedPhanto
     nodes = sim.centrelines(theta_deg)
     row = sim.table[np.isclose(sim.table.theta_deg, theta_deg, atol=1e-6)].iloc[0]
     numbers = state_numbers(nodes)
+    if numbers["turns_back"]:
+        warnings.warn(f"theta = {theta_deg:g} deg: a filament runs back along the axis, so a slice crosses it "
+                      f"twice; the truth keeps one centre per slice and is not exact there", stacklevel=2)
     n = int(nodes.filament.nunique())
     L = numbers["L_mm"]
     bundled = numbers["L_B_mm"] > 0

@@ -26,6 +26,10 @@ truth is, with the same words:
   their nodes, and the splines through them, further apart than d: above ``SPLINE_GAP`` d (the
   contact tolerance of :func:`ctbundle.measure_bundle`) a rendering shows touching filaments apart
   and the simulation warns (more elements resolve it).
+* ``turns_back``: a filament somewhere runs back along z (an element whose far node lies lower than its
+  near one: at large twist an outer filament of a disordered bundle of 16 loops out). A slice then
+  crosses it twice: the slice-by-slice truth, tracking and the sampled numbers above (L_B,
+  ``spline_gap_mm``) are not defined there.
 * ``contact_length_mm``: the contact extent, from the latest first contact of any filament to the
   earliest last one along z (where every filament touches a neighbour), in steps of the elements'
   midpoints.
@@ -131,6 +135,7 @@ def state_numbers(table: pd.DataFrame) -> dict:
         R_B = float(r_q.max(axis=0).mean())
     return {"L_mm": L, "L_B_mm": z_hi - z_lo if bundled else 0.0, "bundle_z_mm": (z_lo, z_hi),
             "contact_length_mm": contact_length, "spline_gap_mm": spline_gap,
+            "turns_back": bool(any(np.any(np.diff(p[:, 2]) <= 0) for p in pts)),
             "R_B_mm": R_B, "R_g_mm": float(math.sqrt(np.mean(r_mid**2))), "R_min_mm": float(r_mid.min()),
             "R_max_mm": float(r_mid.max()), "contacts": int(central), "contact_pairs": int(pairs),
             "min_gap_mm": float(min_gap), "diameter_mm": d}

@@ -194,6 +194,7 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 80,
                       f"({math.degrees(apparatus.theta):g} deg) and are not run (the sweep only turns forward); "
                       f"run them into another --out", stacklevel=2)
     unresolved = []  # (theta, spline gap) of the states whose elements do not resolve the contacts
+    backwards = []  # the states in which a filament runs back along z
     iterator = todo
     if progress:
         from tqdm import tqdm
@@ -211,12 +212,19 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 80,
         frame = pd.DataFrame(rows, columns=SIMULATION_COLUMNS).sort_values("theta_deg")
         _write_atomic(table_path, lambda p: frame.to_csv(p, index=False, float_format="%.6g"))
         _write_atomic(ckpt_path, lambda p: _save_npz(p, apparatus.state()))
+        if row["turns_back"]:
+            backwards.append(t)
         if row["spline_gap_mm"] > SPLINE_GAP * row["diameter_mm"]:
             unresolved.append((t, row["spline_gap_mm"]))
         if not row["equilibrium"]:
             warnings.warn(f"theta = {t:g} deg: the rods did not come to rest within {MAX_HOLD_S:g} s (residual "
                           f"force {row['residual_force_N']:.2g} N); the state is written with equilibrium = False",
                           stacklevel=2)
+    if backwards:
+        warnings.warn(f"{len(backwards)} states ({', '.join(f'{t:g}' for t in backwards[:6])}"
+                      f"{' ...' if len(backwards) > 6 else ''} deg): a filament runs back along the axis, so a "
+                      f"slice crosses it twice (turns_back in simulation.csv): such a state is not rendered as a "
+                      f"scored phantom", stacklevel=2)
     if unresolved:
         worst = max(g for _, g in unresolved)
         warnings.warn(f"{len(unresolved)} states ({', '.join(f'{t:g}' for t, _ in unresolved[:6])}"

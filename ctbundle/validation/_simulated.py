@@ -32,8 +32,9 @@ SIMULATED_THETAS = (360.0, 720.0, 1080.0)
 
 
 def simulated_cases(folders, theta_deg=SIMULATED_THETAS) -> list[tuple[str, float]]:
-    """(folder, theta) of every state at rest among ``theta_deg`` in the simulation folders; a ValueError
-    naming a folder that holds no simulation or none of the angles."""
+    """(folder, theta) of every state at rest among ``theta_deg`` in the simulation folders, but those in
+    which a filament runs back along the axis (``turns_back``: one centre per slice is not its truth; a
+    warning names them); a ValueError naming a folder that holds no simulation or none of the angles."""
     from ..simulation import read_simulation
 
     cases = []
@@ -41,8 +42,15 @@ def simulated_cases(folders, theta_deg=SIMULATED_THETAS) -> list[tuple[str, floa
         table = read_simulation(folder).table
         found = [float(t) for t in theta_deg if np.isclose(table.theta_deg, t).any()]
         at_rest = [t for t in found if bool(table.equilibrium[np.isclose(table.theta_deg, t)].iloc[0])]
+        if "turns_back" in table:
+            back = [t for t in at_rest if bool(table.turns_back[np.isclose(table.theta_deg, t)].iloc[0])]
+            if back:
+                warnings.warn(f"--simulated {folder}: at {', '.join(f'{t:g}' for t in back)} deg a filament runs "
+                              f"back along the axis (a slice crosses it twice): not scored", stacklevel=2)
+            at_rest = [t for t in at_rest if t not in back]
         if not at_rest:
-            raise ValueError(f"--simulated {folder}: no state at rest at {', '.join(f'{t:g}' for t in theta_deg)} "
+            raise ValueError(f"--simulated {folder}: no state at rest (crossing every slice once) at "
+                             f"{', '.join(f'{t:g}' for t in theta_deg)} "
                              f"deg; simulate those angles first (ctbundle simulate --theta ...)")
         cases += [(str(folder), t) for t in at_rest]
     return cases

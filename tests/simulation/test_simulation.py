@@ -129,6 +129,10 @@ def test_state_numbers_of_drawn_centrelines():
     assert nums["contact_pairs"] == 2 and nums["contact_length_mm"] == pytest.approx(98.0)
     assert nums["L_B_mm"] == pytest.approx(100.0 - 2 * SAMPLE_MM)
     assert nums["R_min_mm"] == 0.0 and nums["R_max_mm"] == 2.0 and nums["R_B_mm"] == pytest.approx(2.0)
+    assert not nums["turns_back"]
+    # one of them running back along z over an element: a slice crosses it twice
+    rows[1, 20, 2], rows[1, 21, 2] = rows[1, 21, 2], rows[1, 20, 2]
+    assert state_numbers(state_table(rows, np.full((3, 50), d)))["turns_back"]
 
 
 def test_the_bundle_of_a_drawn_helix_with_straight_fanouts():
@@ -293,7 +297,7 @@ def test_validate_simulated_refuses_a_folder_without_the_states(sweep, capsys):
     out, _ = sweep
     rc = main(["validate", "--simulated", str(out), "--states", "720"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 2 and len(err) == 1 and "no state at rest at 720 deg" in err[0]
+    assert rc == 2 and len(err) == 1 and "no state at rest (crossing every slice once) at 720 deg" in err[0]
     rc = main(["validate", "--simulated", str(out), "--states", "a,b"])
     assert rc == 2 and "--states 'a,b'" in capsys.readouterr().err
 
