@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy.interpolate import CubicSpline
 
 from . import _scanner as scanner
 from ._paper import save_truth, truth_summary
@@ -132,18 +131,6 @@ class SimulatedTruth:
         return save_truth(self, volume_path)
 
 
-def _dense(nodes: pd.DataFrame, ds: float) -> list[np.ndarray]:
-    """Each filament's centreline: a cubic spline through its nodes (by arc length), sampled every ``ds``
-    mm, as (z, y, x) in the simulation's frame."""
-    lines = []
-    for _, g in nodes.groupby("filament"):
-        p = g.sort_values("node")[["z_mm", "y_mm", "x_mm"]].to_numpy()
-        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
-        spline = CubicSpline(arc, p, axis=0)
-        lines.append(spline(np.arange(0.0, arc[-1] + ds / 2, ds)))
-    return lines
-
-
 def make_simulated_phantom(simulation, theta_deg: float, params: SimulatedPhantomParams | None = None, *,
                            rng=None, **kwargs):
     """A CT volume of a simulated state, and its truth (see the module docstring).
@@ -174,6 +161,7 @@ def make_simulated_phantom(simulation, theta_deg: float, params: SimulatedPhanto
     ('uint16', 2, 17.7)
     """
     from ..simulation import bundle_inclinations, read_simulation, state_numbers
+    from ..simulation._state import smooth_centrelines
 
     sim = read_simulation(simulation) if not hasattr(simulation, "centrelines") else simulation
     p = replace(params or SimulatedPhantomParams(), **kwargs)
@@ -193,7 +181,7 @@ def make_simulated_phantom(simulation, theta_deg: float, params: SimulatedPhanto
 
     # ---- the centrelines in the axis frame (s from the bundle's centre), with their regions
     lines = []
-    for c in _dense(nodes, ds=min(0.03, h / 4)):
+    for c in smooth_centrelines(nodes, ds=min(0.03, h / 4)):
         s = c[:, 0] - centre
         if bundled:
             lo, hi = (z - centre for z in numbers["bundle_z_mm"])

@@ -44,7 +44,7 @@ import pandas as pd
 
 from .._shared.columns import SIMULATED_NODE_COLUMNS
 
-__all__ = ["state_table", "state_numbers", "CONTACT_GAP", "SAMPLE_MM", "SPLINE_GAP"]
+__all__ = ["state_table", "state_numbers", "smooth_centrelines", "CONTACT_GAP", "SAMPLE_MM", "SPLINE_GAP"]
 
 # two surfaces closer than this fraction of d touch (the penalty overlap is about 1e-3 d)
 CONTACT_GAP = 0.02
@@ -141,23 +141,31 @@ def state_numbers(table: pd.DataFrame) -> dict:
             "min_gap_mm": float(min_gap), "diameter_mm": d}
 
 
-def _sampled(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    """The heights ``z`` (every ``SAMPLE_MM``, inside the clamps) and each filament's (x, y) there, (n, len(z),
-    2): cubic splines through the nodes by arc length (as a phantom renders them), read at each z (the
-    filaments rise from clamp to clamp)."""
+def smooth_centrelines(table: pd.DataFrame, ds: float) -> list[np.ndarray]:
+    """Each filament's centreline as a phantom renders it: a cubic spline through its nodes (by arc
+    length), sampled every ``ds`` mm of it, as (z, y, x) rows in the apparatus' frame."""
     from scipy.interpolate import CubicSpline
 
-    fils = [g.sort_values("node") for _, g in table.groupby("filament")]
-    L = float(np.mean([g.z_mm.iloc[-1] for g in fils]))
-    z = np.arange(1, int((L - SAMPLE_MM / 2) / SAMPLE_MM) + 1) * SAMPLE_MM
-    xy = np.empty((len(fils), len(z), 2))
-    for k, g in enumerate(fils):
-        p = g[["z_mm", "y_mm", "x_mm"]].to_numpy()
+    lines = []
+    for _, g in table.groupby("filament"):
+        p = g.sort_values("node")[["z_mm", "y_mm", "x_mm"]].to_numpy()
         arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))]
-        dense = CubicSpline(arc, p, axis=0)(np.linspace(0.0, arc[-1], 8 * len(p) + 1))
-        order = np.argsort(dense[:, 0])
-        xy[k, :, 0] = np.interp(z, dense[order, 0], dense[order, 2])
-        xy[k, :, 1] = np.interp(z, dense[order, 0], dense[order, 1])
+        lines.append(CubicSpline(arc, p, axis=0)(np.arange(0.0, arc[-1] + ds / 2, ds)))
+    return lines
+
+
+def _sampled(table: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The heights ``z`` (every ``SAMPLE_MM``, inside the clamps) and each filament's (x, y) there, (n, len(z),
+    2), from :func:`smooth_centrelines` (read at each z: the filaments rise from clamp to clamp but where
+    one ``turns_back``)."""
+    lines = smooth_centrelines(table, SAMPLE_MM / 4)
+    L = float(np.mean([c[-1, 0] for c in lines]))
+    z = np.arange(1, int((L - SAMPLE_MM / 2) / SAMPLE_MM) + 1) * SAMPLE_MM
+    xy = np.empty((len(lines), len(z), 2))
+    for k, c in enumerate(lines):
+        order = np.argsort(c[:, 0])
+        xy[k, :, 0] = np.interp(z, c[order, 0], c[order, 2])
+        xy[k, :, 1] = np.interp(z, c[order, 0], c[order, 1])
     return z, xy
 
 
