@@ -160,8 +160,7 @@ def make_simulated_phantom(simulation, theta_deg: float, params: SimulatedPhanto
     >>> volume.dtype.name, int(truth.centres.groupby("z").size().max()), round(truth.R_g_mm, 1)
     ('uint16', 2, 17.7)
     """
-    from ..simulation import bundle_inclinations, read_simulation, state_numbers
-    from ..simulation._state import smooth_centrelines
+    from ..simulation import bundle_inclinations, read_simulation, smooth_centrelines, state_numbers
 
     sim = read_simulation(simulation) if not hasattr(simulation, "centrelines") else simulation
     p = replace(params or SimulatedPhantomParams(), **kwargs)

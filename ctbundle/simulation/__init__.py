@@ -9,7 +9,7 @@ is :func:`ctbundle.phantoms.make_simulated_phantom`.
 
 from ._compare import beside_model, bending_length_mm, bundle_inclinations, clamped_torque, contact_from_sweep, \
     generator_deviation, model_params
-from ._state import CONTACT_GAP, state_numbers, state_table
+from ._state import CONTACT_GAP, SPLINE_GAP, smooth_centrelines, state_numbers, state_table
 from ._sweep import (
     EQUILIBRIUM_TOLERANCES,
     SIMULATION_COLUMNS,
@@ -20,5 +20,6 @@ from ._sweep import (
 )
 
 __all__ = ["simulate", "read_simulation", "Simulation", "SIMULATION_COLUMNS", "EQUILIBRIUM_TOLERANCES",
-           "check_apparatus", "state_table", "state_numbers", "CONTACT_GAP", "beside_model", "bending_length_mm",
+           "check_apparatus", "state_table", "state_numbers", "smooth_centrelines", "CONTACT_GAP", "SPLINE_GAP",
+           "beside_model", "bending_length_mm",
            "bundle_inclinations", "clamped_torque", "contact_from_sweep", "generator_deviation", "model_params"]
