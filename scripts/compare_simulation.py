@@ -89,12 +89,11 @@ def before_contact(n: int, sim, side) -> str:
 
 
 def report(folders: dict, args) -> None:
-    tables = []
+    tables, sims = [], {n: read_simulation(folder) for n, folder in folders.items()}
     print("\n1. before contact (states up to 2 deg before the exact contact angle)")
     print("   n  elements  dev/R_0: from the clamp points' lines, from the spans' (pivots l_b inside) beyond 2 l_b; "
           "max |L/Eq.5 - 1|; Eq.(4): torque/model - 1; with the clamps' layers and twist: - 1")
-    for n, folder in folders.items():
-        sim = read_simulation(folder)
+    for n, sim in sims.items():
         side = beside_model(sim)
         print(before_contact(n, sim, side))
         side.insert(0, "n", n)
@@ -112,9 +111,7 @@ def report(folders: dict, args) -> None:
     print("\n3. the bundle: Eq. (2) tan(phi_i) = Omega r_i over the bundle's middle half")
     print("   n  theta  L_B_mm  R^2 (through 0, centred)  max|phi - Eq.2| deg  Omega fit  (theta - theta_c)/L_B  "
           "phi (deg)  r (mm)")
-    for n, folder in folders.items():
-        sim = read_simulation(folder)
-        side = next(s for s in tables if int(s.n.iloc[0]) == n)
+    for (n, sim), side in zip(sims.items(), tables):
         theta_c = side.attrs["theta_c_sim_deg"]
         for theta in (360.0, 720.0, 1080.0):
             row = sim.table[np.isclose(sim.table.theta_deg, theta)]
@@ -138,8 +135,8 @@ def report(folders: dict, args) -> None:
         print(f"  n = {n}")
         print(part[cols].round(3).to_string(index=False))
     print("\n5. cost (2 cores, PyElastica 1.0)")
-    for n, folder in folders.items():
-        t = read_simulation(folder).table
+    for n, sim in sims.items():
+        t = sim.table
         print(f"  n = {n:2d}: {len(t)} angles to {t.theta_deg.max():g} deg, {t.wall_s.sum() / 60:.1f} min in all, "
               f"{t.wall_s.median():.1f} s per angle (median), {t.steps.sum()} steps, "
               f"{1e3 * t.wall_s.sum() / t.steps.sum():.2f} ms per step; {int((~t.equilibrium).sum())} not at rest")

@@ -105,8 +105,8 @@ def state_numbers(table: pd.DataFrame) -> dict:
     element = L / (len(pts[0]) - 1)
     first = np.full(n, np.inf)
     last = np.full(n, -np.inf)
-    min_gap, pairs, central, spline_gap = np.inf, 0, 0, 0.0
-    z_s, xy_s = _sampled(table)
+    min_gap, pairs, central = np.inf, 0, 0
+    touching_at = []  # (a, b, z of a's touching elements) of every pair in contact
     for a in range(n):
         for b in range(a + 1, n):
             dist = _segment_gaps(pts[a], pts[b])
@@ -122,10 +122,14 @@ def state_numbers(table: pd.DataFrame) -> dict:
             for k, zz in ((a, za), (b, zb)):
                 first[k], last[k] = min(first[k], zz.min()), max(last[k], zz.max())
             central += bool(np.any(np.abs(0.5 * (za + zb) - L / 2) <= element / 2))
-            spline_gap = max(spline_gap, _spline_gap(z_s, xy_s, a, b, za, d))
+            touching_at.append((a, b, za))
     touching = bool(np.all(np.isfinite(first))) and first.max() < last.min()
     contact_length = float(last.min() - first.max()) if touching else 0.0
-    ends = _bundle_ends(z_s, xy_s, d) if pairs else None
+    spline_gap, ends = 0.0, None
+    if touching_at:  # the smooth centrelines, sampled along z, for the spline gap and the bundle's ends
+        z_s, xy_s = _sampled(table)
+        spline_gap = max([0.0] + [_spline_gap(z_s, xy_s, a, b, za, d) for a, b, za in touching_at])
+        ends = _bundle_ends(z_s, xy_s, d)
     bundled = ends is not None
     z_lo, z_hi = ends if bundled else (math.nan, math.nan)
     R_B = math.nan

@@ -105,6 +105,11 @@ def _theta_name(theta_deg: float) -> str:
     return f"theta_{theta_deg:g}.csv"
 
 
+def _angles(theta, most: int = 6) -> str:
+    """Angles for a message: the first ``most`` of them, and "..." when there are more."""
+    return ", ".join(f"{t:g}" for t in list(theta)[:most]) + (" ..." if len(theta) > most else "")
+
+
 def _at_rest(eq: dict, params: ModelParams) -> bool:
     tol = EQUILIBRIUM_TOLERANCES
     per = params.load_N / params.n
@@ -190,7 +195,7 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 80,
     todo = [t for t in theta if round(float(t), 9) not in done and math.radians(t) >= apparatus.theta - 1e-12]
     skipped = [t for t in theta if round(float(t), 9) not in done and math.radians(t) < apparatus.theta - 1e-12]
     if skipped:
-        warnings.warn(f"{out}: angles {', '.join(f'{t:g}' for t in skipped)} deg lie below the last state "
+        warnings.warn(f"{out}: angles {_angles(skipped, len(skipped))} deg lie below the last state "
                       f"({math.degrees(apparatus.theta):g} deg) and are not run (the sweep only turns forward); "
                       f"run them into another --out", stacklevel=2)
     unresolved = []  # (theta, spline gap) of the states whose elements do not resolve the contacts
@@ -221,15 +226,14 @@ def simulate(params: ModelParams, theta_deg, out, *, elements: int = 80,
                           f"force {row['residual_force_N']:.2g} N); the state is written with equilibrium = False",
                           stacklevel=2)
     if backwards:
-        warnings.warn(f"{len(backwards)} states ({', '.join(f'{t:g}' for t in backwards[:6])}"
-                      f"{' ...' if len(backwards) > 6 else ''} deg): a filament runs back along the axis, so a "
-                      f"slice crosses it twice (turns_back in simulation.csv): such a state is not rendered as a "
-                      f"scored phantom", stacklevel=2)
+        warnings.warn(f"{len(backwards)} states ({_angles(backwards)} deg): a filament runs back along the axis, "
+                      f"so a slice crosses it twice (turns_back in simulation.csv): such a state is not rendered as "
+                      f"a scored phantom", stacklevel=2)
     if unresolved:
         worst = max(g for _, g in unresolved)
-        warnings.warn(f"{len(unresolved)} states ({', '.join(f'{t:g}' for t, _ in unresolved[:6])}"
-                      f"{' ...' if len(unresolved) > 6 else ''} deg): the {elements} elements do not resolve the "
-                      f"contacts (touching filaments' smooth centrelines up to {worst:.2f} mm apart, beyond "
+        warnings.warn(f"{len(unresolved)} states ({_angles([t for t, _ in unresolved])} deg): the {elements} "
+                      f"elements do not resolve the contacts (touching filaments' smooth centrelines up to "
+                      f"{worst:.2f} mm apart, beyond "
                       f"{SPLINE_GAP:.0%} of d: a rendering shows them apart); run with more --elements",
                       stacklevel=2)
     return pd.DataFrame(rows, columns=SIMULATION_COLUMNS).sort_values("theta_deg").reset_index(drop=True)

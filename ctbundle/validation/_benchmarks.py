@@ -39,7 +39,7 @@ __all__ = ["score_tracks", "run_validation", "grid_verdicts", "score_labels", "t
            "tight_cases", "roi_cases", "run_phantom_cases", "RANDOM_RANGES", "PACKING_TARGETS", "PACKING_RANGES",
            "draw_packing_case", "score_packing", "run_packing_cases", "fibres_staying_inside", "truth_migration",
            "score_bundle", "truth_fanout_alphas", "bundle_cases", "truth_torque_Nmm", "score_model_comparison",
-           "run_bundle_validation", "central_slice_errors"]
+           "run_bundle_validation", "central_slice_errors", "radius_errors"]
 
 # ctbundle's tracking targets on the grid, with d about 12 voxels
 TARGETS = {8.0: dict(recall=0.995, rms_px=0.3, switches=0, complete=True),
@@ -569,6 +569,15 @@ def truth_migration(truth) -> pd.DataFrame:
     return migration_statistics(c, truth.params.diameter_mm, truth.voxel_size_mm[0], s_range)
 
 
+def radius_errors(measurement, R_g: float, R_min: float, R_max: float) -> dict:
+    """``R_g_err_rel``, ``R_min_err_rel``, ``R_max_err_rel`` of a measured bundle against true radii, and the
+    largest of them (``R_err_rel``)."""
+    out = {f"{key}_err_rel": abs(getattr(measurement, f"{key}_mm") - value) / value
+           for key, value in (("R_g", R_g), ("R_min", R_min), ("R_max", R_max))}
+    out["R_err_rel"] = max(out.values())
+    return out
+
+
 def central_slice_errors(measurement, centres: pd.DataFrame) -> tuple[dict, dict]:
     """R_g, R_min, R_max and the largest phi error of a measured bundle against the true ``centres`` (with
     ``r_mm`` and ``inclination_deg``) in its central slice, the filaments matched there by position; and the
@@ -580,10 +589,7 @@ def central_slice_errors(measurement, centres: pd.DataFrame) -> tuple[dict, dict
     rows, cols = linear_sum_assignment(dist)
     to_true = dict(zip(mc.filament.to_numpy()[rows], tc.filament.to_numpy()[cols]))
     r_true = tc.r_mm.to_numpy()
-    out = {}
-    for key, value in (("R_g", math.sqrt(np.mean(r_true**2))), ("R_min", r_true.min()), ("R_max", r_true.max())):
-        out[f"{key}_err_rel"] = abs(getattr(m, f"{key}_mm") - value) / value
-    out["R_err_rel"] = max(out["R_g_err_rel"], out["R_min_err_rel"], out["R_max_err_rel"])
+    out = radius_errors(m, math.sqrt(np.mean(r_true**2)), r_true.min(), r_true.max())
     true_phi = tc.set_index("filament").inclination_deg
     fil = m.filaments.set_index("filament")
     out["phi_err_deg"] = float(max(abs(fil.phi_deg[k] - true_phi[v]) for k, v in to_true.items()))

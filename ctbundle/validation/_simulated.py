@@ -22,7 +22,8 @@ import warnings
 import numpy as np
 import pandas as pd
 
-from ._benchmarks import BAND_TARGETS, BUNDLE_TARGETS, FAILURE_FLAGS, _tracks_meet, central_slice_errors, score_tracks
+from ._benchmarks import (BAND_TARGETS, BUNDLE_TARGETS, FAILURE_FLAGS, _tracks_meet, central_slice_errors,
+                          radius_errors, score_tracks)
 
 __all__ = ["simulated_cases", "score_simulated", "reference_measurement", "run_simulated_validation",
            "SIMULATED_THETAS"]
@@ -40,10 +41,11 @@ def simulated_cases(folders, theta_deg=SIMULATED_THETAS) -> list[tuple[str, floa
     cases = []
     for folder in folders:
         table = read_simulation(folder).table
-        found = [float(t) for t in theta_deg if np.isclose(table.theta_deg, t).any()]
-        at_rest = [t for t in found if bool(table.equilibrium[np.isclose(table.theta_deg, t)].iloc[0])]
+        states = {float(t): table[np.isclose(table.theta_deg, t)] for t in theta_deg}
+        states = {t: rows.iloc[0] for t, rows in states.items() if len(rows)}
+        at_rest = [t for t, row in states.items() if bool(row.equilibrium)]
         if "turns_back" in table:
-            back = [t for t in at_rest if bool(table.turns_back[np.isclose(table.theta_deg, t)].iloc[0])]
+            back = [t for t in at_rest if bool(states[t].turns_back)]
             if back:
                 warnings.warn(f"--simulated {folder}: at {', '.join(f'{t:g}' for t in back)} deg a filament runs "
                               f"back along the axis (a slice crosses it twice): not scored", stacklevel=2)
@@ -79,11 +81,7 @@ def score_simulated(measurement, truth, reference=None) -> dict:
     m, t = measurement, truth
     ref = reference_measurement(t) if reference is None else reference
     _, to_true = central_slice_errors(m, t.centres)
-    out = {}
-    for key in ("R_g", "R_min", "R_max"):
-        value = getattr(ref, f"{key}_mm")
-        out[f"{key}_err_rel"] = abs(getattr(m, f"{key}_mm") - value) / value
-    out["R_err_rel"] = max(out["R_g_err_rel"], out["R_min_err_rel"], out["R_max_err_rel"])
+    out = radius_errors(m, ref.R_g_mm, ref.R_min_mm, ref.R_max_mm)
     fil, ref_fil = m.filaments.set_index("filament"), ref.filaments.set_index("filament")
     out["phi_err_deg"] = float(max(abs(fil.phi_deg[k] - ref_fil.phi_deg[v]) for k, v in to_true.items()))
     out["tilt_err_deg"] = abs(m.tilt_deg - ref.tilt_deg)
@@ -164,9 +162,9 @@ def run_simulated_validation(folders, *, theta_deg=SIMULATED_THETAS, cnr: float 
         from tqdm import tqdm
 
         iterator = tqdm(iterator, total=len(cases), desc="validating", unit="state")
-    rows = []
+    rows, sims = [], {folder: read_simulation(folder) for folder, _ in cases}
     for k, (folder, theta) in iterator:
-        sim = read_simulation(folder)
+        sim = sims[folder]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             t0 = time.perf_counter()
